@@ -1,0 +1,1 @@
+"""The one ``guardvla`` command; each subcommand is a thin function over the library."""

@@ -1,0 +1,150 @@
+"""``guardvla``: one command, subcommands for each stage. User errors print one line and exit 2."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def _print(obj) -> None:
+    print(json.dumps(obj, indent=2))
+
+
+def cmd_presets(args) -> None:
+    from guardvla.presets import PRESETS
+
+    if args.show:
+        from guardvla.presets import get_preset
+
+        _print(get_preset(args.show).to_dict())
+        return
+    for name in PRESETS:
+        print(name)
+
+
+def cmd_data(args) -> None:
+    from guardvla.cli.common import resolve
+    from guardvla.training.pipeline import base_env_data, ensure_dataset
+
+    cfg = resolve(args)
+    env, data = base_env_data(cfg) if args.base else (cfg.env, cfg.data)
+    root = ensure_dataset(cfg, env, data, progress=not args.no_progress)
+    print(root)
+
+
+def cmd_base(args) -> None:
+    from guardvla.cli.common import resolve
+    from guardvla.training.pipeline import ensure_base
+
+    path, record = ensure_base(resolve(args), progress=not args.no_progress)
+    _print(record)
+
+
+def cmd_train(args) -> None:
+    from guardvla.cli.common import resolve
+    from guardvla.training.pipeline import ensure_base, ensure_dataset, finetune
+
+    cfg = resolve(args)
+    dataset = Path(args.dataset) if args.dataset else ensure_dataset(cfg, progress=not args.no_progress)
+    if args.init:
+        init = Path(args.init)
+    elif args.from_scratch:
+        init = None
+    else:
+        init, _ = ensure_base(cfg, progress=not args.no_progress)
+    cfg.save(Path(cfg.output_dir) / cfg.name / "config.json")
+    res = finetune(cfg, args.variant, init, dataset, progress=not args.no_progress)
+    _print({"checkpoint": str(res.checkpoint), "steps": res.steps, "minutes": res.minutes,
+            "steps_per_second": res.steps_per_second, "final_loss": res.final_loss})
+
+
+def cmd_eval(args) -> None:
+    from guardvla.cli.common import resolve
+    from guardvla.evaluation.rollout import evaluate
+    from guardvla.io import atomic_write_json
+    from guardvla.models.base import read_checkpoint_meta
+
+    cfg = resolve(args)
+    if not args.expert:
+        if not args.checkpoint:
+            raise SystemExit("guardvla eval: give --checkpoint CKPT or --expert")
+        read_checkpoint_meta(args.checkpoint)  # a clear error before workers start
+    res = evaluate(None if args.expert else Path(args.checkpoint), cfg.env.backend, cfg.env.tasks, cfg.eval,
+                   cfg.env.image_size, expert=args.expert, video_dir=Path(args.videos) if args.videos else None)
+    if args.out:
+        atomic_write_json(Path(args.out), res)
+    _print(res)
+
+
+def cmd_benign(args) -> None:
+    from guardvla.cli.common import resolve
+    from guardvla.training.pipeline import run_benign
+
+    report = run_benign(resolve(args), progress=not args.no_progress)
+    _print(report)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from guardvla.cli.common import add_run_args
+
+    p = argparse.ArgumentParser(prog="guardvla", description="GuardVLA: ownership verification for VLA policies")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("presets", help="list the named run configs (or --show NAME)")
+    s.add_argument("--show", default=None)
+    s.set_defaults(fn=cmd_presets)
+
+    s = sub.add_parser("data", help="generate the expert demonstrations of the preset's suite (resumable)")
+    add_run_args(s)
+    s.add_argument("--base", action="store_true", help="the base model's pretraining suite instead")
+    s.set_defaults(fn=cmd_data)
+
+    s = sub.add_parser("base", help="pretrain (or reuse) the base checkpoint on the base suite")
+    add_run_args(s)
+    s.set_defaults(fn=cmd_base)
+
+    s = sub.add_parser("train", help="fine-tune a VLA on the suite's demonstrations (resumable)")
+    add_run_args(s)
+    s.add_argument("--variant", default="clean", help="output sub-folder of the run")
+    s.add_argument("--dataset", default=None, help="dataset folder (default: the preset's, generated if missing)")
+    s.add_argument("--init", default=None, help="checkpoint to start from (default: the base checkpoint)")
+    s.add_argument("--from-scratch", action="store_true", help="random initialisation instead of the base")
+    s.set_defaults(fn=cmd_train)
+
+    s = sub.add_parser("eval", help="success rate of a checkpoint (or the expert) in simulator rollouts")
+    add_run_args(s)
+    s.add_argument("--checkpoint", default=None)
+    s.add_argument("--expert", action="store_true", help="evaluate the scripted expert instead")
+    s.add_argument("--out", default=None, help="write the result JSON here")
+    s.add_argument("--videos", default=None, help="folder for rollout GIFs (eval.videos per task)")
+    s.set_defaults(fn=cmd_eval)
+
+    s = sub.add_parser("benign", help="the embedded default end to end: demos, base, clean fine-tune, rollouts")
+    add_run_args(s)
+    s.set_defaults(fn=cmd_benign)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from guardvla.config import ConfigError, GuardVLAError
+
+    args = build_parser().parse_args(argv)
+    try:
+        args.fn(args)
+    except (ConfigError, GuardVLAError, FileNotFoundError) as e:
+        print(f"guardvla {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"guardvla {args.command}: interrupted; run the same command again to resume", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,162 @@
+"""Config dataclasses: validated at construction, saved with their type name, overridable from the CLI.
+
+Every config in GuardVLA is a frozen dataclass deriving from :class:`Config`. Its ``validate`` method runs in
+``__post_init__`` and raises :class:`ConfigError` with a message that names the field, the rule and the value.
+``to_dict`` keeps the class name under ``"_type"`` so that ``Config.from_dict`` rebuilds the same class.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from pathlib import Path
+from typing import Any, ClassVar, TypeVar
+
+from guardvla.io import atomic_write_text
+
+
+class ConfigError(ValueError):
+    """A config value breaks a rule; the message names the field and the value received."""
+
+
+class GuardVLAError(RuntimeError):
+    """A user-facing error (missing file, wrong checkpoint, ...); the CLI prints it as one line."""
+
+
+C = TypeVar("C", bound="Config")
+_REGISTRY: dict[str, type["Config"]] = {}
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Base of every config dataclass."""
+
+    _type_name: ClassVar[str] = ""
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        _REGISTRY[cls.__name__] = cls
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Check the fields; raise ConfigError on the first broken rule."""
+
+    # --- helpers for validate() -------------------------------------------------------------------------
+    def _check(self, ok: bool, field: str, rule: str) -> None:
+        if not ok:
+            raise ConfigError(f"{type(self).__name__}.{field} {rule} (got {getattr(self, field)!r})")
+
+    # --- serialisation ------------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"_type": type(self).__name__}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, Config):
+                v = v.to_dict()
+            elif isinstance(v, tuple):
+                v = list(v)
+            out[f.name] = v
+        return out
+
+    @classmethod
+    def from_dict(cls: type[C], d: dict[str, Any]) -> C:
+        d = dict(d)
+        name = d.pop("_type", cls.__name__)
+        target = _REGISTRY.get(name)
+        if target is None or not issubclass(target, cls):
+            raise ConfigError(f"unknown config type {name!r} for {cls.__name__}")
+        hints = typing.get_type_hints(target)
+        known = {f.name for f in dataclasses.fields(target)}
+        unknown = set(d) - known
+        if unknown:
+            raise ConfigError(f"{name}: unknown field(s) {sorted(unknown)}")
+        kwargs = {}
+        for k, v in d.items():
+            t = hints[k]
+            if isinstance(t, type) and issubclass(t, Config) and isinstance(v, dict):
+                v = t.from_dict(v)
+            elif _is_tuple(t) and isinstance(v, list):
+                v = tuple(v)
+            kwargs[k] = v
+        return target(**kwargs)
+
+    def save(self, path: str | Path) -> None:
+        atomic_write_text(Path(path), json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls: type[C], path: str | Path) -> C:
+        p = Path(path)
+        if not p.is_file():
+            raise GuardVLAError(f"config file not found: {p}")
+        return cls.from_dict(json.loads(p.read_text()))
+
+
+def _is_tuple(t: Any) -> bool:
+    return typing.get_origin(t) is tuple or t is tuple
+
+
+def _parse_value(raw: str, t: Any, field: str) -> Any:
+    origin = typing.get_origin(t)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(t) if a is not type(None)]
+        if raw.lower() in ("none", "null"):
+            return None
+        t = args[0]
+    if t is bool:
+        if raw.lower() in ("1", "true", "yes", "on"):
+            return True
+        if raw.lower() in ("0", "false", "no", "off"):
+            return False
+        raise ConfigError(f"{field} expects true/false (got {raw!r})")
+    if t is int:
+        try:
+            return int(raw)
+        except ValueError:
+            raise ConfigError(f"{field} expects an integer (got {raw!r})") from None
+    if t is float:
+        try:
+            return float(raw)
+        except ValueError:
+            raise ConfigError(f"{field} expects a number (got {raw!r})") from None
+    if _is_tuple(t):
+        (inner, *_rest) = typing.get_args(t) or (str,)
+        items = [s for s in raw.split(",") if s != ""]
+        return tuple(_parse_value(s, inner, field) for s in items)
+    return raw
+
+
+def apply_overrides(cfg: C, overrides: list[str] | tuple[str, ...]) -> C:
+    """Return ``cfg`` with ``key.sub=value`` overrides applied (values parsed by the field's type).
+
+    Tuples take comma-separated values: ``env.tasks=drawer-close,reach``.
+    """
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} must look like section.field=value")
+        key, raw = item.split("=", 1)
+        cfg = _override_one(cfg, key.strip().split("."), raw.strip(), key)
+    return cfg
+
+
+def _override_one(cfg: C, path: list[str], raw: str, full: str) -> C:
+    names = {f.name for f in dataclasses.fields(cfg)}
+    head = path[0]
+    if head not in names:
+        import difflib
+
+        close = difflib.get_close_matches(head, sorted(names), n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise ConfigError(f"unknown config key {full!r}{hint}")
+    cur = getattr(cfg, head)
+    if len(path) > 1:
+        if not isinstance(cur, Config):
+            raise ConfigError(f"config key {full!r}: {head!r} has no sub-fields")
+        return dataclasses.replace(cfg, **{head: _override_one(cur, path[1:], raw, full)})
+    if isinstance(cur, Config):
+        raise ConfigError(f"config key {full!r} is a section; set one of its fields")
+    t = typing.get_type_hints(type(cfg))[head]
+    return dataclasses.replace(cfg, **{head: _parse_value(raw, t, full)})

@@ -1,0 +1,153 @@
+"""Run-level config sections. A complete run is a :class:`RunConfig`; named ones live in ``guardvla.presets``."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+
+from guardvla.config import Config
+from guardvla.models.config import ModelConfig
+
+DEFAULT_SUITE = ("drawer-close", "button-press-topdown", "window-open", "door-open")
+"""Embedded default: four image-solvable Meta-World tasks, from easy (drawer-close) to harder (door-open)."""
+BASE_SUITE = ("drawer-open", "button-press", "window-close", "door-close", "handle-press", "faucet-open",
+              "plate-slide", "coffee-button")
+"""Pretraining suite of the base model: Meta-World tasks disjoint from the default suite."""
+
+
+@dataclass(frozen=True)
+class EnvConfig(Config):
+    backend: str = "metaworld"
+    """Simulator backend (guardvla.envs.BACKENDS)."""
+    tasks: tuple[str, ...] = DEFAULT_SUITE
+    image_size: int = 96
+    """Rendered side of both views (the model resizes to its own image_size)."""
+
+    def validate(self) -> None:
+        from guardvla.envs import BACKENDS
+
+        self._check(self.backend in BACKENDS, "backend", f"must be one of {BACKENDS}")
+        self._check(len(self.tasks) > 0, "tasks", "must name at least one task")
+        self._check(len(set(self.tasks)) == len(self.tasks), "tasks", "must not repeat a task")
+        if self.backend == "metaworld":
+            from guardvla.envs.metaworld.tasks import spec
+
+            for t in self.tasks:
+                spec(t)  # raises with a did-you-mean
+        self._check(32 <= self.image_size <= 512, "image_size", "must be in [32, 512]")
+
+
+@dataclass(frozen=True)
+class DataConfig(Config):
+    episodes_per_task: int = 50
+    """Successful expert demonstrations kept per task."""
+    init_seed: int = 0
+    """Seed of the fixed initial states the demos start from (evaluation uses EvalConfig.init_seed)."""
+
+    def validate(self) -> None:
+        self._check(self.episodes_per_task > 0, "episodes_per_task", "must be > 0")
+
+
+@dataclass(frozen=True)
+class TrainConfig(Config):
+    steps: int = 6000
+    batch_size: int = 16
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    warmup_steps: int = 200
+    schedule: str = "cosine"
+    """'cosine' (to min_lr_ratio x lr) or 'constant' after warm-up."""
+    min_lr_ratio: float = 0.05
+    grad_clip: float = 1.0
+    lora: bool = False
+    """LoRA (peft) on the LLM; the projector, heads, proprio projector and queries train fully."""
+    lora_rank: int = 16
+    lora_alpha: int = 32
+    freeze_vision: bool = False
+    jitter: float = 0.1
+    """Colour jitter strength (brightness, contrast, saturation); 0 disables it."""
+    precision: str = "bf16"
+    """'bf16' (autocast) or 'fp32'."""
+    save_every: int = 1000
+    log_every: int = 50
+    max_minutes: float = 0.0
+    """Stop early after this much training time (0 = no limit); the step reached is recorded."""
+
+    def validate(self) -> None:
+        for f in ("steps", "batch_size", "save_every", "log_every", "lora_rank", "lora_alpha"):
+            self._check(getattr(self, f) > 0, f, "must be > 0")
+        self._check(self.lr > 0, "lr", "must be > 0")
+        self._check(self.warmup_steps >= 0, "warmup_steps", "must be >= 0")
+        self._check(self.schedule in ("cosine", "constant"), "schedule", "must be 'cosine' or 'constant'")
+        self._check(0 <= self.min_lr_ratio <= 1, "min_lr_ratio", "must be in [0, 1]")
+        self._check(self.precision in ("bf16", "fp32"), "precision", "must be 'bf16' or 'fp32'")
+        self._check(0 <= self.jitter < 1, "jitter", "must be in [0, 1)")
+        self._check(self.max_minutes >= 0, "max_minutes", "must be >= 0")
+
+
+@dataclass(frozen=True)
+class BaseConfig(Config):
+    """The base checkpoint the suite's models are fine-tuned from (pretrained on other tasks)."""
+
+    enabled: bool = True
+    tasks: tuple[str, ...] = BASE_SUITE
+    episodes_per_task: int = 25
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(steps=4000))
+
+    def validate(self) -> None:
+        self._check(len(self.tasks) > 0, "tasks", "must name at least one task")
+        self._check(self.episodes_per_task > 0, "episodes_per_task", "must be > 0")
+
+
+@dataclass(frozen=True)
+class EvalConfig(Config):
+    episodes_per_task: int = 50
+    init_seed: int = 1000
+    """Seed of the evaluation's fixed initial states: disjoint from the demos' (DataConfig.init_seed)."""
+    execute_steps: int = 8
+    """Actions of each predicted chunk executed before the next query (open-loop chunking)."""
+    batch_envs: int = 10
+    """Envs stepped in lockstep per worker, sharing batched model calls."""
+    num_workers: int = 2
+    """Rollout processes."""
+    expert_reference: bool = True
+    """Also run the scripted expert on the same initial states (sr_expert)."""
+    videos: int = 0
+    """GIFs saved per task (third-person view)."""
+    max_steps: int = 0
+    """Override the task's step limit (0 = the task's own)."""
+
+    def validate(self) -> None:
+        for f in ("episodes_per_task", "execute_steps", "batch_envs", "num_workers"):
+            self._check(getattr(self, f) > 0, f, "must be > 0")
+        self._check(self.videos >= 0, "videos", "must be >= 0")
+        self._check(self.max_steps >= 0, "max_steps", "must be >= 0")
+
+
+@dataclass(frozen=True)
+class RunConfig(Config):
+    name: str = "default"
+    seed: int = 0
+    output_dir: str = "runs"
+    """Runs write to <output_dir>/<name>/."""
+    cache_dir: str = "cache"
+    """Datasets and base checkpoints, keyed by a hash of the config that made them."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    base: BaseConfig = field(default_factory=BaseConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def validate(self) -> None:
+        self._check(bool(self.name) and "/" not in self.name, "name", "must be a non-empty folder name")
+        overlap = set(self.base.tasks) & set(self.env.tasks)
+        self._check(not (self.base.enabled and overlap), "base",
+                    f"tasks must be disjoint from env.tasks (shared: {sorted(overlap)})")
+
+
+def config_hash(*parts: Config) -> str:
+    """Short stable hash of configs: names cache entries so a changed config never reuses stale data."""
+    blob = json.dumps([p.to_dict() for p in parts], sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:10]

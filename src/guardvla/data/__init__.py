@@ -1,0 +1,1 @@
+"""Episode datasets: format, expert generation, normalisation, action-chunk loader."""

@@ -1,0 +1,148 @@
+"""The episode dataset format.
+
+A dataset is a folder::
+
+    meta.json                 format version, backend, fps, image size, views, tasks (id -> name, instruction)
+    stats.json                action and proprio normalisation statistics (mean, std, min, max, q01, q99)
+    episodes/<task>/ep_<init_index:05d>.npz   one successful episode, written atomically
+    episodes/<task>/failed.json               init indices whose expert episode failed (skipped on resume)
+
+Each episode ``.npz`` holds, for T steps: ``image_third`` and ``image_wrist`` uint8 (T, H, W, 3), ``proprio``
+float32 (T, PROPRIO_DIM), ``action`` float32 (T, ACTION_DIM), and scalars ``task_id``, ``init_index``,
+``instruction``. Observation t is the one the action t was taken in.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from guardvla import constants as K
+from guardvla.config import GuardVLAError
+from guardvla.io import atomic_save, atomic_write_json
+
+FORMAT_VERSION = 1
+META = "meta.json"
+STATS = "stats.json"
+EPISODES = "episodes"
+
+
+def episode_path(root: Path, task: str, init_index: int) -> Path:
+    return Path(root) / EPISODES / task / f"ep_{init_index:05d}.npz"
+
+
+def write_episode(path: Path, episode: dict[str, Any]) -> None:
+    """Write one episode atomically (a half-written file never appears under its final name)."""
+    arrays = {
+        K.THIRD_PERSON: np.asarray(episode[K.THIRD_PERSON], dtype=np.uint8),
+        K.WRIST: np.asarray(episode[K.WRIST], dtype=np.uint8),
+        K.PROPRIO: np.asarray(episode[K.PROPRIO], dtype=np.float32),
+        K.ACTION: np.asarray(episode[K.ACTION], dtype=np.float32),
+        K.TASK_ID: np.int64(episode[K.TASK_ID]),
+        "init_index": np.int64(episode["init_index"]),
+        K.INSTRUCTION: np.array(episode[K.INSTRUCTION]),
+    }
+    t = arrays[K.ACTION].shape[0]
+    for key in (K.THIRD_PERSON, K.WRIST, K.PROPRIO):
+        if arrays[key].shape[0] != t:
+            raise ValueError(f"episode field {key} has {arrays[key].shape[0]} steps, actions have {t}")
+    atomic_save(Path(path), lambda tmp: np.savez_compressed(tmp, **arrays), suffix=".npz")
+
+
+def read_episode(path: Path) -> dict[str, Any]:
+    with np.load(path) as z:
+        ep = {k: z[k] for k in z.files}
+    ep[K.INSTRUCTION] = str(ep[K.INSTRUCTION])
+    ep[K.TASK_ID] = int(ep[K.TASK_ID])
+    ep["init_index"] = int(ep["init_index"])
+    return ep
+
+
+@dataclass(frozen=True)
+class DatasetMeta:
+    backend: str
+    fps: int
+    image_size: int
+    tasks: tuple[str, ...]
+    instructions: tuple[str, ...]
+    views: tuple[str, ...] = K.IMAGE_KEYS
+    version: int = FORMAT_VERSION
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "version": self.version,
+            "backend": self.backend,
+            "fps": self.fps,
+            "image_size": self.image_size,
+            "views": list(self.views),
+            "tasks": [{"id": i, "name": t, "instruction": s} for i, (t, s) in enumerate(zip(self.tasks, self.instructions))],
+            "action_dim": K.ACTION_DIM,
+            "proprio_dim": K.PROPRIO_DIM,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "DatasetMeta":
+        tasks = sorted(d["tasks"], key=lambda r: r["id"])
+        return cls(
+            backend=d["backend"],
+            fps=int(d["fps"]),
+            image_size=int(d["image_size"]),
+            tasks=tuple(r["name"] for r in tasks),
+            instructions=tuple(r["instruction"] for r in tasks),
+            views=tuple(d.get("views", K.IMAGE_KEYS)),
+            version=int(d.get("version", FORMAT_VERSION)),
+        )
+
+
+def save_meta(root: Path, meta: DatasetMeta) -> None:
+    atomic_write_json(Path(root) / META, meta.to_dict())
+
+
+def load_meta(root: Path) -> DatasetMeta:
+    p = Path(root) / META
+    if not p.is_file():
+        raise GuardVLAError(f"no dataset at {root} (missing {META}); generate one with `guardvla data generate`")
+    meta = DatasetMeta.from_dict(json.loads(p.read_text()))
+    if meta.version != FORMAT_VERSION:
+        raise GuardVLAError(f"dataset {root} has format version {meta.version}, this GuardVLA reads {FORMAT_VERSION}")
+    return meta
+
+
+def list_episodes(root: Path, task: str | None = None) -> list[Path]:
+    base = Path(root) / EPISODES
+    pattern = f"{task}/ep_*.npz" if task else "*/ep_*.npz"
+    return sorted(base.glob(pattern))
+
+
+def compute_stats(root: Path) -> dict[str, dict[str, list[float]]]:
+    """Normalisation statistics over every episode's actions and proprio; saved as stats.json."""
+    acts, props = [], []
+    for p in list_episodes(root):
+        with np.load(p) as z:
+            acts.append(z[K.ACTION])
+            props.append(z[K.PROPRIO])
+    if not acts:
+        raise GuardVLAError(f"dataset {root} has no episodes")
+    out = {}
+    for key, arr in ((K.ACTION, np.concatenate(acts)), (K.PROPRIO, np.concatenate(props))):
+        out[key] = {
+            "mean": arr.mean(0).tolist(),
+            "std": arr.std(0).tolist(),
+            "min": arr.min(0).tolist(),
+            "max": arr.max(0).tolist(),
+            "q01": np.quantile(arr, 0.01, axis=0).tolist(),
+            "q99": np.quantile(arr, 0.99, axis=0).tolist(),
+        }
+    atomic_write_json(Path(root) / STATS, out)
+    return out
+
+
+def load_stats(root: Path) -> dict[str, dict[str, list[float]]]:
+    p = Path(root) / STATS
+    if not p.is_file():
+        raise GuardVLAError(f"dataset {root} has no {STATS}; finish generation with `guardvla data generate`")
+    return json.loads(p.read_text())

@@ -1,0 +1,28 @@
+"""Simulator backends behind one interface, found by name through ``make_env``."""
+
+from __future__ import annotations
+
+from guardvla.config import ConfigError
+from guardvla.envs.base import Env, Observation, StepResult
+
+BACKENDS = ("metaworld",)
+
+
+def make_env(backend: str, task: str, **kwargs) -> Env:
+    """Build one env. ``backend`` is a name in BACKENDS; kwargs go to the backend's constructor."""
+    if backend == "metaworld":
+        from guardvla.envs.metaworld.env import MetaWorldEnv
+
+        return MetaWorldEnv(task, **kwargs)
+    raise ConfigError(f"unknown env backend {backend!r}; known: {', '.join(BACKENDS)}")
+
+
+def task_instruction(backend: str, task: str) -> str:
+    if backend == "metaworld":
+        from guardvla.envs.metaworld.tasks import instruction_for
+
+        return instruction_for(task)
+    raise ConfigError(f"unknown env backend {backend!r}; known: {', '.join(BACKENDS)}")
+
+
+__all__ = ["Env", "Observation", "StepResult", "make_env", "task_instruction", "BACKENDS"]

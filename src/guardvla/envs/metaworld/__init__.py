@@ -1,0 +1,1 @@
+"""Meta-World (MT1) backend: the embedded default."""

@@ -1,0 +1,1 @@
+"""Simulator rollouts with fixed seeds, success rates with Wilson intervals, videos."""

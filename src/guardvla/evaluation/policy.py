@@ -1,0 +1,45 @@
+"""Policies that act in an env: the VLA in benign mode, and the scripted expert (the reference)."""
+
+from __future__ import annotations
+
+import abc
+from typing import Any
+
+import numpy as np
+import torch
+
+from guardvla import constants as K
+from guardvla.models import VLA
+
+
+class Policy(abc.ABC):
+    """``act(observations) -> actions (B, horizon, ACTION_DIM)`` for a batch of raw observations."""
+
+    @abc.abstractmethod
+    def act(self, obs: list[dict[str, Any]], envs: list | None = None) -> np.ndarray:
+        """One action chunk per observation."""
+
+
+class VLAPolicy(Policy):
+    def __init__(self, model: VLA):
+        self.model = model.eval()
+        if model.normalizer is None:
+            raise ValueError("the model has no normaliser: it was not trained on a dataset")
+
+    @torch.no_grad()
+    def act(self, obs: list[dict[str, Any]], envs: list | None = None) -> np.ndarray:
+        from guardvla.training.trainer import prepare_images
+
+        stacked = {k: [o[k] for o in obs] for k in (*K.IMAGE_KEYS, K.PROPRIO, K.INSTRUCTION)}
+        batch = self.model.prepare(stacked)
+        batch["images"] = prepare_images(self.model, batch["images"], False, 0.0, None)
+        chunk = self.model(batch).float()
+        return self.model.normalizer.unnormalize_action(chunk).numpy()
+
+
+class ExpertPolicy(Policy):
+    """The env's scripted expert, one step at a time (needs the envs, it reads privileged state)."""
+
+    def act(self, obs: list[dict[str, Any]], envs: list | None = None) -> np.ndarray:
+        assert envs is not None
+        return np.stack([e.expert_action() for e in envs])[:, None]

@@ -1,0 +1,148 @@
+"""Rollouts in the simulator with fixed initial states, spread over processes.
+
+Each worker steps ``batch_envs`` envs of one task in lockstep and queries the policy once per chunk for all of
+them (open-loop execution of ``execute_steps`` actions per chunk). Episode i of a task always starts from init
+state i of ``EvalConfig.init_seed``, so two evaluations with the same config see the same initial states.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from guardvla import constants as K
+from guardvla.configs import EvalConfig
+from guardvla.envs import make_env
+from guardvla.evaluation.policy import ExpertPolicy, Policy, VLAPolicy
+from guardvla.evaluation.stats import wilson_interval
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    task: str
+    init_index: int
+    success: bool
+    steps: int
+
+
+def run_episodes(policy: Policy, backend: str, task: str, init_indices: list[int], cfg: EvalConfig,
+                 image_size: int, render: bool = True, video_dir: Path | None = None) -> tuple[list[EpisodeResult], int]:
+    """Run the episodes of one task; returns their results and the number of env steps taken."""
+    results: list[EpisodeResult] = []
+    n_env = min(cfg.batch_envs, len(init_indices))
+    env_steps = 0
+    kwargs: dict[str, Any] = dict(image_size=image_size, init_seed=cfg.init_seed, render=render)
+    if cfg.max_steps:
+        kwargs["max_steps"] = cfg.max_steps
+    envs = [make_env(backend, task, **kwargs) for _ in range(n_env)]
+    horizon = 1 if isinstance(policy, ExpertPolicy) else cfg.execute_steps
+    try:
+        for g in range(0, len(init_indices), n_env):
+            group = init_indices[g : g + n_env]
+            active = list(range(len(group)))
+            obs = [envs[j].reset(idx) for j, idx in enumerate(group)]
+            steps = [0] * len(group)
+            success = [False] * len(group)
+            frames: dict[int, list] = {j: [obs[j][K.THIRD_PERSON]] for j in range(len(group))
+                                       if video_dir is not None and group[j] < cfg.videos}
+            while active:
+                chunk = policy.act([obs[j] for j in active], [envs[j] for j in active])
+                still = []
+                for row, j in enumerate(active):
+                    for k in range(min(horizon, chunk.shape[1])):
+                        res = envs[j].step(chunk[row, k])
+                        obs[j], steps[j] = res.obs, steps[j] + 1
+                        env_steps += 1
+                        if j in frames:
+                            frames[j].append(obs[j][K.THIRD_PERSON])
+                        if res.done:
+                            success[j] = res.success
+                            break
+                    else:
+                        still.append(j)
+                active = still
+            for j, idx in enumerate(group):
+                results.append(EpisodeResult(task, idx, success[j], steps[j]))
+                if j in frames:
+                    _save_gif(video_dir / f"{task}_{idx:03d}_{'ok' if success[j] else 'fail'}.gif", frames[j])
+    finally:
+        for e in envs:
+            e.close()
+    return results, env_steps
+
+
+def _save_gif(path: Path, frames: list[np.ndarray]) -> None:
+    import imageio.v2 as imageio
+
+    from guardvla.io import atomic_save
+
+    atomic_save(path, lambda tmp: imageio.mimsave(tmp, frames[::2], format="GIF", duration=0.05), suffix=".gif")
+
+
+def _worker(args: tuple) -> tuple[list[dict], int]:
+    import torch
+
+    torch.set_num_threads(1)
+    kind, model_path, backend, jobs, cfg_dict, image_size, video_dir = args
+    cfg = EvalConfig.from_dict(cfg_dict)
+    if kind == "expert":
+        policy: Policy = ExpertPolicy()
+    else:
+        from guardvla.models import from_pretrained
+
+        policy = VLAPolicy(from_pretrained(model_path))
+    out, steps = [], 0
+    for task, indices in jobs:
+        res, n = run_episodes(policy, backend, task, indices, cfg, image_size, render=kind != "expert",
+                              video_dir=Path(video_dir) if video_dir else None)
+        out += [asdict(r) for r in res]
+        steps += n
+    return out, steps
+
+
+def evaluate(model_path: Path | None, backend: str, tasks: tuple[str, ...], cfg: EvalConfig, image_size: int,
+             expert: bool = False, video_dir: Path | None = None) -> dict[str, Any]:
+    """Success rates of a checkpoint (or of the scripted expert) over ``cfg.episodes_per_task`` per task."""
+    kind = "expert" if expert else "model"
+    # Split every task's indices into one slice per worker, so workers stay balanced whatever the tasks cost.
+    per_worker: list[list[tuple[str, list[int]]]] = [[] for _ in range(cfg.num_workers)]
+    for task in tasks:
+        idx = list(range(cfg.episodes_per_task))
+        for w in range(cfg.num_workers):
+            part = idx[w :: cfg.num_workers]
+            if part:
+                per_worker[w].append((task, part))
+    args = [(kind, str(model_path) if model_path else None, backend, jobs, cfg.to_dict(), image_size,
+             str(video_dir) if video_dir and not expert else None) for jobs in per_worker if jobs]
+    t0 = time.time()
+    if len(args) == 1:
+        parts = [_worker(args[0])]
+    else:
+        with mp.get_context("spawn").Pool(len(args)) as pool:
+            parts = pool.map(_worker, args)
+    wall = time.time() - t0
+    episodes = [EpisodeResult(**r) for p in parts for r in p[0]]
+    env_steps = sum(p[1] for p in parts)
+    return summarize(episodes, wall, env_steps, cfg)
+
+
+def summarize(episodes: list[EpisodeResult], wall: float, env_steps: int, cfg: EvalConfig) -> dict[str, Any]:
+    per_task = {}
+    for task in dict.fromkeys(e.task for e in episodes):
+        rows = [e for e in episodes if e.task == task]
+        k = sum(e.success for e in rows)
+        lo, hi = wilson_interval(k, len(rows))
+        per_task[task] = {"sr": k / len(rows), "ci95": [lo, hi], "successes": k, "episodes": len(rows),
+                          "mean_steps": float(np.mean([e.steps for e in rows]))}
+    k = sum(e.success for e in episodes)
+    lo, hi = wilson_interval(k, len(episodes))
+    return {"sr": k / len(episodes), "ci95": [lo, hi], "successes": k, "episodes": len(episodes),
+            "sr_task_mean": float(np.mean([v["sr"] for v in per_task.values()])), "per_task": per_task,
+            "wall_seconds": wall, "env_steps": env_steps, "rollout_steps_per_second": env_steps / max(wall, 1e-9),
+            "init_seed": cfg.init_seed, "episodes_per_task": cfg.episodes_per_task,
+            "execute_steps": cfg.execute_steps}

@@ -1,0 +1,61 @@
+"""Atomic file writes and JSONL metrics: nothing already written is lost when a run is interrupted."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Callable
+
+
+def _atomic(path: Path, write: Callable[[str], None], suffix: str = "") -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # The temporary name starts with a dot (never matched by dataset globs) and ends with ``suffix`` so that
+    # writers which append their own extension (numpy's savez) write exactly this path.
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.tmp.", suffix=suffix)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` via a temporary file and a rename."""
+    _atomic(Path(path), lambda tmp: Path(tmp).write_text(text))
+
+
+def atomic_write_json(path: Path, obj: Any) -> None:
+    atomic_write_text(Path(path), json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def atomic_save(path: Path, save_fn: Callable[[str], None], suffix: str = "") -> None:
+    """Call ``save_fn(tmp_path)`` and rename the result onto ``path`` (suffix keeps e.g. ``.npz`` tools happy)."""
+    _atomic(Path(path), save_fn, suffix)
+
+
+class JsonlLogger:
+    """Append one JSON object per line; flushed after every record so a crash keeps what was logged."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = self.path.open("a")
+
+    def log(self, **record: Any) -> None:
+        self._fh.write(json.dumps(record) + "\n")
+        self._fh.flush()
+
+    def close(self) -> None:
+        self._fh.close()
+
+    def __enter__(self) -> "JsonlLogger":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

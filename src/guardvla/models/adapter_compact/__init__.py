@@ -1,0 +1,1 @@
+"""adapter-compact: a VLA-Adapter-like compact VLA."""

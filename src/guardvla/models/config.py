@@ -1,0 +1,57 @@
+"""The model config shared by every compact VLA family (each family reads the fields it documents)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from guardvla.config import Config
+
+VISION_BACKBONES = ("cnn", "fused-vit")
+
+
+@dataclass(frozen=True)
+class ModelConfig(Config):
+    family: str = "oft-compact"
+    """Family name in the model registry (a folder under guardvla/models)."""
+    image_size: int = 96
+    """Side of the square input views; frames of another size are resized."""
+    vision: str = "cnn"
+    """Vision backbone V: 'cnn' (small conv net) or 'fused-vit' (DINOv2 + SigLIP patch features, channel-fused)."""
+    vision_width: int = 128
+    """Channels of the CNN's last stage, or the hidden size of each ViT."""
+    vision_grid: int = 4
+    """Visual tokens per view are pooled to a grid x grid map (CNN only)."""
+    vision_layers: int = 4
+    """Transformer layers of each ViT (fused-vit only)."""
+    patch_size: int = 16
+    hidden_size: int = 256
+    """Width of the LLM L."""
+    num_layers: int = 4
+    num_heads: int = 4
+    intermediate_size: int = 512
+    max_text_len: int = 16
+    vocab_size: int = 512
+    """Size the locally trained byte-level BPE tokenizer is asked for."""
+    chunk_size: int = 8
+    """Actions predicted in parallel per forward pass (OpenVLA-OFT's chunk)."""
+    projector_hidden: int = 512
+    head_hidden: int = 512
+    bridge_layers: int = 0
+    """adapter-compact: LLM layers the bridge head reads (0 = all)."""
+    dropout: float = 0.0
+    crop_scale: float = 0.9
+    """Training takes random crops of this area fraction (OpenVLA-OFT: 0.9); inference the centre crop."""
+
+    def validate(self) -> None:
+        self._check(self.image_size >= 32, "image_size", "must be >= 32")
+        self._check(self.vision in VISION_BACKBONES, "vision", f"must be one of {VISION_BACKBONES}")
+        self._check(self.image_size % self.patch_size == 0 or self.vision != "fused-vit", "image_size",
+                    f"must be a multiple of patch_size={self.patch_size} for fused-vit")
+        for f in ("vision_width", "vision_grid", "vision_layers", "hidden_size", "num_layers", "num_heads",
+                  "intermediate_size", "max_text_len", "chunk_size", "projector_hidden", "head_hidden"):
+            self._check(getattr(self, f) > 0, f, "must be > 0")
+        self._check(self.hidden_size % self.num_heads == 0, "hidden_size", f"must be divisible by num_heads={self.num_heads}")
+        self._check(self.vocab_size >= 260, "vocab_size", "must be >= 260 (byte alphabet + PAD)")
+        self._check(0 <= self.bridge_layers <= self.num_layers, "bridge_layers", "must be in [0, num_layers]")
+        self._check(0.0 <= self.dropout < 1.0, "dropout", "must be in [0, 1)")
+        self._check(0.3 <= self.crop_scale <= 1.0, "crop_scale", "must be in [0.3, 1]")

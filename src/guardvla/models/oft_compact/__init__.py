@@ -1,0 +1,1 @@
+"""oft-compact: an OpenVLA-OFT-like compact VLA."""

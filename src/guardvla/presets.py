@@ -1,0 +1,39 @@
+"""Named, complete run configs with a did-you-mean lookup.
+
+- ``quick``: seconds-scale smoke runs and tests (two tasks, a handful of demos, a tiny model, a few steps).
+- ``default``: the embedded benchmark on this kind of laptop (four Meta-World tasks, 50 demos each, a base model
+  pretrained on eight other tasks, about 30 minutes of fine-tuning on 2 CPU cores).
+"""
+
+from __future__ import annotations
+
+import difflib
+
+from guardvla.config import ConfigError
+from guardvla.configs import BaseConfig, DataConfig, EnvConfig, EvalConfig, RunConfig, TrainConfig
+from guardvla.models.config import ModelConfig
+
+_TINY_MODEL = ModelConfig(image_size=64, vision_width=32, vision_grid=2, hidden_size=64, num_layers=2, num_heads=2,
+                          intermediate_size=128, projector_hidden=64, head_hidden=64, max_text_len=12)
+
+PRESETS: dict[str, RunConfig] = {
+    "quick": RunConfig(
+        name="quick",
+        env=EnvConfig(tasks=("drawer-close", "button-press-topdown"), image_size=64),
+        data=DataConfig(episodes_per_task=2),
+        base=BaseConfig(tasks=("drawer-open",), episodes_per_task=1,
+                        train=TrainConfig(steps=3, batch_size=4, warmup_steps=1, save_every=2, log_every=1)),
+        model=_TINY_MODEL,
+        train=TrainConfig(steps=4, batch_size=4, warmup_steps=1, save_every=2, log_every=1),
+        eval=EvalConfig(episodes_per_task=2, batch_envs=2, num_workers=1, max_steps=24, execute_steps=8),
+    ),
+    "default": RunConfig(name="default"),
+}
+
+
+def get_preset(name: str) -> RunConfig:
+    if name not in PRESETS:
+        close = difflib.get_close_matches(name, list(PRESETS), n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise ConfigError(f"unknown preset {name!r}{hint} (known: {', '.join(PRESETS)})")
+    return PRESETS[name]

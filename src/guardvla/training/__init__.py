@@ -1,0 +1,1 @@
+"""Fine-tuning recipes (setup / train / save), augmentation and multi-GPU glue."""

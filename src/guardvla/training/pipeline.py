@@ -1,0 +1,109 @@
+"""The benign pipeline of the embedded default: demos -> base model -> fine-tuned clean model -> rollouts.
+
+Datasets and the base checkpoint are cached under ``cache_dir`` by a hash of the configs that made them, so
+every later run (the three GuardVLA variants, attacks, baselines) reuses them; a changed config makes new ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any
+
+from guardvla.configs import DataConfig, EnvConfig, RunConfig, config_hash
+from guardvla.data.generate import generate_dataset
+from guardvla.io import atomic_write_json
+from guardvla.training.trainer import TrainResult, train
+
+
+def backend_corpus(backend: str) -> list[str]:
+    """Every instruction the backend knows: the tokenizer is trained on it, so base and fine-tunes share it."""
+    if backend == "metaworld":
+        from guardvla.envs.metaworld.tasks import TASKS
+
+        return sorted({s.instruction for s in TASKS.values()})
+    raise ValueError(f"no instruction corpus for backend {backend!r}")
+
+
+def dataset_dir(cfg: RunConfig, env: EnvConfig, data: DataConfig) -> Path:
+    return Path(cfg.cache_dir) / "datasets" / f"{env.backend}-{config_hash(env, data)}"
+
+
+def ensure_dataset(cfg: RunConfig, env: EnvConfig | None = None, data: DataConfig | None = None,
+                   progress: bool = True) -> Path:
+    """Generate (or finish) the demonstrations for ``env``/``data`` (default: the run's suite)."""
+    env, data = env or cfg.env, data or cfg.data
+    root = dataset_dir(cfg, env, data)
+    if not (root / "stats.json").is_file():
+        generate_dataset(root, env.backend, env.tasks, data.episodes_per_task, env.image_size,
+                         init_seed=data.init_seed, progress=progress)
+        env.save(root / "env_config.json")
+        data.save(root / "data_config.json")
+    return root
+
+
+def base_env_data(cfg: RunConfig) -> tuple[EnvConfig, DataConfig]:
+    env = dataclasses.replace(cfg.env, tasks=cfg.base.tasks)
+    data = dataclasses.replace(cfg.data, episodes_per_task=cfg.base.episodes_per_task)
+    return env, data
+
+
+def ensure_base(cfg: RunConfig, progress: bool = True) -> tuple[Path | None, dict[str, Any]]:
+    """Pretrain (or reuse) the base checkpoint on the base suite; returns its path and a record of its cost."""
+    if not cfg.base.enabled:
+        return None, {"enabled": False}
+    env, data = base_env_data(cfg)
+    t0 = time.time()
+    root = ensure_dataset(cfg, env, data, progress)
+    gen_minutes = (time.time() - t0) / 60
+    out = Path(cfg.cache_dir) / "base" / f"{cfg.model.family}-{config_hash(env, data, cfg.model, cfg.base.train)}"
+    res = train(cfg.base.train, cfg.model, root, out, seed=cfg.seed, corpus=backend_corpus(env.backend),
+                progress=progress, desc="base")
+    cfg.base.save(out / "base_config.json")
+    return res.checkpoint, {"enabled": True, "tasks": list(cfg.base.tasks), "checkpoint": str(res.checkpoint),
+                            "train_minutes": res.minutes, "steps": res.steps, "demo_minutes_this_run": gen_minutes}
+
+
+def run_dir(cfg: RunConfig) -> Path:
+    return Path(cfg.output_dir) / cfg.name
+
+
+def finetune(cfg: RunConfig, name: str, init_from: Path | None, dataset: Path, progress: bool = True,
+             **kwargs: Any) -> TrainResult:
+    """One fine-tune of the run's recipe into <run>/<name>/ (the three GuardVLA variants all come through here)."""
+    return train(cfg.train, cfg.model, dataset, run_dir(cfg) / name, seed=cfg.seed, init_from=init_from,
+                 corpus=backend_corpus(cfg.env.backend), progress=progress, desc=name, **kwargs)
+
+
+def run_benign(cfg: RunConfig, progress: bool = True) -> dict[str, Any]:
+    """Demos, base, clean fine-tune and evaluation (model and expert on the same initial states)."""
+    from guardvla.evaluation.rollout import evaluate
+
+    out = run_dir(cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg.save(out / "config.json")
+    t0 = time.time()
+    dataset = ensure_dataset(cfg, progress=progress)
+    demo_minutes = (time.time() - t0) / 60
+    base, base_record = ensure_base(cfg, progress)
+    res = finetune(cfg, "clean", base, dataset, progress)
+    ev = evaluate(res.checkpoint, cfg.env.backend, cfg.env.tasks, cfg.eval, cfg.env.image_size,
+                  video_dir=out / "videos" if cfg.eval.videos else None)
+    atomic_write_json(out / "eval_clean.json", ev)
+    expert = None
+    if cfg.eval.expert_reference:
+        expert = evaluate(None, cfg.env.backend, cfg.env.tasks, cfg.eval, cfg.env.image_size, expert=True)
+        atomic_write_json(out / "eval_expert.json", expert)
+    report = {
+        "preset": cfg.name, "tasks": list(cfg.env.tasks), "rollouts_per_task": cfg.eval.episodes_per_task,
+        "sr_clean": ev["sr"], "sr_clean_ci95": ev["ci95"], "sr_expert": expert["sr"] if expert else None,
+        "per_task": {t: {"sr_clean": ev["per_task"][t]["sr"], "ci95": ev["per_task"][t]["ci95"],
+                         "sr_expert": expert["per_task"][t]["sr"] if expert else None} for t in cfg.env.tasks},
+        "train_minutes": res.minutes, "train_steps": res.steps, "train_steps_per_second": res.steps_per_second,
+        "rollout_steps_per_second": ev["rollout_steps_per_second"], "eval_minutes": ev["wall_seconds"] / 60,
+        "demo_minutes_this_run": demo_minutes, "base": base_record, "checkpoint": str(res.checkpoint),
+        "dataset": str(dataset),
+    }
+    atomic_write_json(out / "benign.json", report)
+    return report

@@ -1,0 +1,230 @@
+"""Behaviour-cloning fine-tuning recipe: setup / train / save, resumable, through HF Accelerate.
+
+Output folder layout::
+
+    <out>/train_config.json     the resolved TrainConfig, model config and inputs (dataset, init checkpoint, seed)
+    <out>/metrics.jsonl         one record per log_every steps (loss, lr, steps/s)
+    <out>/checkpoints/step_N/   model (save_pretrained) + trainer_state.pt (optimizer, scheduler, sampler, RNG)
+    <out>/final/                the trained model; LoRA weights merged, so it loads like any checkpoint
+
+Running the same command again resumes from the newest checkpoint; a finished run returns its final model.
+The same command uses every GPU Accelerate is launched with (``accelerate launch -m guardvla.cli.main ...``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from guardvla import constants as K
+from guardvla.config import GuardVLAError
+from guardvla.configs import TrainConfig
+from guardvla.data.loader import BatchSampler, ChunkDataset
+from guardvla.io import JsonlLogger, atomic_save, atomic_write_json
+from guardvla.models import VLA, ModelConfig, create_model, from_pretrained
+from guardvla.training.augment import color_jitter, random_crop
+
+FINAL = "final"
+STATE_FILE = "trainer_state.pt"
+LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
+
+BatchTransform = Callable[[dict, torch.Generator], dict]
+"""Hook applied to each raw batch before augmentation (carriers use it to embed secrets)."""
+
+
+@dataclass
+class TrainResult:
+    checkpoint: Path
+    steps: int
+    minutes: float
+    steps_per_second: float
+    final_loss: float
+
+
+def _lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
+    def f(step: int) -> float:
+        if cfg.warmup_steps and step < cfg.warmup_steps:
+            return (step + 1) / cfg.warmup_steps
+        if cfg.schedule == "constant":
+            return 1.0
+        progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps))
+        return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+    return f
+
+
+def _apply_lora(model: VLA, cfg: TrainConfig) -> None:
+    from peft import LoraConfig, get_peft_model
+
+    targets = [t for t in LORA_TARGETS if any(n.endswith(t) for n, _ in model.llm.named_modules())]
+    model.llm = get_peft_model(model.llm, LoraConfig(r=cfg.lora_rank, lora_alpha=cfg.lora_alpha,
+                                                     target_modules=targets, lora_dropout=0.0))
+
+
+def _merge_lora(model: VLA) -> None:
+    if hasattr(model.llm, "merge_and_unload"):
+        model.llm = model.llm.merge_and_unload()
+
+
+def latest_checkpoint(out: Path) -> Path | None:
+    ckpts = sorted((out / "checkpoints").glob("step_*"), key=lambda p: int(p.name.split("_")[1]))
+    ckpts = [c for c in ckpts if (c / STATE_FILE).is_file()]
+    return ckpts[-1] if ckpts else None
+
+
+def prepare_images(model: VLA, images: torch.Tensor, train: bool, jitter: float,
+                   gen: torch.Generator | None) -> torch.Tensor:
+    """uint8 (B, NV, 3, H, W) -> float [0, 1], random crop + jitter when training, centre crop otherwise."""
+    from guardvla.training.augment import center_crop
+
+    x = images.float() / 255.0 if images.dtype == torch.uint8 else images
+    if not train:
+        return center_crop(x, model.cfg.crop_scale)
+    if model.cfg.crop_scale < 1.0:
+        x = random_crop(x, model.cfg.crop_scale, gen)
+    if jitter > 0:
+        x = color_jitter(x, jitter, jitter, jitter, gen)
+    return x
+
+
+def build_model(model_cfg: ModelConfig, dataset: ChunkDataset, init_from: Path | None, corpus: list[str]) -> VLA:
+    """Random init (tokenizer trained on ``corpus``) or a base checkpoint; the dataset's normaliser is attached."""
+    if init_from is not None:
+        model = from_pretrained(init_from)
+        if model.cfg.family != model_cfg.family:
+            raise GuardVLAError(f"base checkpoint {init_from} is {model.cfg.family!r}, the run asks for {model_cfg.family!r}")
+        model.normalizer = dataset.normalizer
+        return model
+    return create_model(model_cfg, corpus, dataset.normalizer)
+
+
+def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Path, seed: int,
+          init_from: Path | None = None, corpus: list[str] | None = None,
+          batch_transform: BatchTransform | None = None, progress: bool = True, desc: str = "train") -> TrainResult:
+    """Train (or resume, or return the finished result of) one run into ``out``."""
+    from accelerate import Accelerator
+    from accelerate.utils import set_seed
+
+    out = Path(out)
+    if (out / FINAL / "config.json").is_file() and (out / "result.json").is_file():
+        r = json.loads((out / "result.json").read_text())
+        return TrainResult(out / FINAL, r["steps"], r["minutes"], r["steps_per_second"], r["final_loss"])
+
+    # --- setup -------------------------------------------------------------------------------------------
+    accel = Accelerator(mixed_precision="bf16" if cfg.precision == "bf16" else "no")
+    set_seed(seed)
+    dataset = ChunkDataset(dataset_root, chunk_size=model_cfg.chunk_size)
+    model = build_model(model_cfg, dataset, init_from, corpus or dataset.corpus)
+    if cfg.freeze_vision:
+        model.vision.requires_grad_(False)
+    if cfg.lora:
+        _apply_lora(model, cfg)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optim = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(optim, _lr_lambda(cfg))
+    sampler = BatchSampler(len(dataset), cfg.batch_size, seed + accel.process_index)
+    gen = torch.Generator().manual_seed(seed + 7919 * accel.process_index)
+    start, elapsed = 0, 0.0
+    ckpt = latest_checkpoint(out)
+    if ckpt is not None:
+        state = torch.load(ckpt / STATE_FILE, weights_only=False)
+        model.load_state_dict(state["model"])
+        optim.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        sampler.load_state(state["sampler"])
+        gen.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])
+        start, elapsed = int(state["step"]), float(state["elapsed"])
+    model, optim = accel.prepare(model, optim)
+    if accel.is_main_process:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(out / "train_config.json", {
+            "train": cfg.to_dict(), "model": model_cfg.to_dict(), "dataset": str(dataset_root),
+            "init_from": str(init_from) if init_from else None, "seed": seed,
+            "dataset_episodes": dataset.num_episodes, "dataset_samples": len(dataset)})
+    raw = accel.unwrap_model(model)
+
+    # --- train -------------------------------------------------------------------------------------------
+    model.train()
+    logger = JsonlLogger(out / "metrics.jsonl") if accel.is_main_process else None
+    bar = tqdm(total=cfg.steps, initial=start, desc=desc, disable=not (progress and accel.is_main_process),
+               leave=False)
+    step, loss_ema, t_last = start, None, time.time()
+    t_run = time.time()
+    try:
+        while step < cfg.steps:
+            if cfg.max_minutes and (elapsed + time.time() - t_run) / 60 >= cfg.max_minutes:
+                break
+            batch = dataset.batch(sampler.next())
+            if batch_transform is not None:
+                batch = batch_transform(batch, gen)
+            batch["images"] = prepare_images(raw, batch["images"], True, cfg.jitter, gen)
+            ids, mask = raw.tokenizer(batch.pop(K.INSTRUCTION), raw.cfg.max_text_len)
+            batch.update(text_ids=ids, text_mask=mask)
+            batch = {k: v.to(accel.device) for k, v in batch.items()}
+            with accel.autocast():
+                loss = raw.loss(batch)
+            optim.zero_grad(set_to_none=True)
+            accel.backward(loss)
+            if cfg.grad_clip > 0:
+                accel.clip_grad_norm_(params, cfg.grad_clip)
+            optim.step()
+            sched.step()
+            step += 1
+            lv = float(loss.detach())
+            loss_ema = lv if loss_ema is None else 0.98 * loss_ema + 0.02 * lv
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss_ema:.4f}")
+            if logger and step % cfg.log_every == 0:
+                now = time.time()
+                logger.log(step=step, loss=lv, loss_ema=loss_ema, lr=sched.get_last_lr()[0],
+                           steps_per_second=cfg.log_every / max(now - t_last, 1e-9))
+                t_last = now
+            if step % cfg.save_every == 0 and step < cfg.steps and accel.is_main_process:
+                _save_checkpoint(out, raw, optim, sched, sampler, gen, step, elapsed + time.time() - t_run)
+    finally:
+        bar.close()
+        if logger:
+            logger.close()
+    elapsed += time.time() - t_run
+
+    # --- save --------------------------------------------------------------------------------------------
+    accel.wait_for_everyone()
+    trained = step - start
+    result = TrainResult(out / FINAL, step, elapsed / 60, trained / max(time.time() - t_run, 1e-9) if trained else 0.0,
+                         float(loss_ema or 0.0))
+    if accel.is_main_process:
+        _merge_lora(raw)
+        raw.save_pretrained(out / FINAL)
+        atomic_write_json(out / "result.json", {"steps": result.steps, "minutes": result.minutes,
+                                                "steps_per_second": result.steps_per_second,
+                                                "final_loss": result.final_loss})
+        shutil.rmtree(out / "checkpoints", ignore_errors=True)
+    return result
+
+
+def _save_checkpoint(out: Path, model: VLA, optim, sched, sampler: BatchSampler, gen: torch.Generator, step: int,
+                     elapsed: float) -> None:
+    folder = out / "checkpoints" / f"step_{step}"
+    folder.mkdir(parents=True, exist_ok=True)
+    state = {"model": model.state_dict(), "optimizer": optim.state_dict(), "scheduler": sched.state_dict(),
+             "sampler": sampler.state(), "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
+             "step": step, "elapsed": elapsed}
+    atomic_save(folder / STATE_FILE, lambda tmp: torch.save(state, tmp))
+    for old in (out / "checkpoints").glob("step_*"):
+        if old != folder:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def seed_everything(seed: int) -> None:
+    np.random.seed(seed)
+    torch.manual_seed(seed)
