@@ -66,6 +66,7 @@ class VLA(nn.Module, abc.ABC):
         self.text_embed = nn.Embedding(tokenizer.vocab_size, cfg.hidden_size)
         self.queries = nn.Parameter(torch.randn(cfg.chunk_size, cfg.hidden_size) * 0.02)
         self.llm = self.build_llm()
+        self.llm.get_input_embeddings().requires_grad_(False)  # unused: text enters through text_embed
         self.action_head = self.build_action_head()
 
     # --- what a family provides ----------------------------------------------------------------------------

@@ -64,7 +64,8 @@ class FusedViT(nn.Module):
                       num_attention_heads=max(1, cfg.vision_width // 64), intermediate_size=cfg.vision_width * 4,
                       image_size=cfg.image_size, patch_size=cfg.patch_size)
         self.dino = Dinov2Model(Dinov2Config(**common))
-        self.siglip = SiglipVisionModel(SiglipVisionConfig(**common))
+        self.siglip = SiglipVisionModel(SiglipVisionConfig(**common, vision_use_head=False))
+        self.dino.embeddings.mask_token.requires_grad_(False)  # only used for masked-image pretraining
         self.norm = _ImageNorm()
         self.view_embed = nn.Parameter(torch.zeros(num_views, 1, 2 * cfg.vision_width))
         self.out_dim = 2 * cfg.vision_width

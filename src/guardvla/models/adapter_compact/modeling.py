@@ -24,7 +24,7 @@ class BridgeBlock(nn.Module):
         self.norm_kv = nn.LayerNorm(d)
         self.attn_vis = nn.MultiheadAttention(d, heads, batch_first=True)
         self.attn_q = nn.MultiheadAttention(d, heads, batch_first=True)
-        self.gate = nn.Parameter(torch.zeros(1))  # tanh(0) = 0: vision enters as training finds it useful
+        self.gate = nn.Parameter(torch.full((1,), 0.5))  # learned ratio of raw vision per layer, tanh(0.5) = 0.46
         self.norm_ff = nn.LayerNorm(d)
         self.ff = mlp(d, ff, d)
 

@@ -1,0 +1,30 @@
+"""Shared fixtures: a tiny Meta-World dataset and a tiny trained checkpoint, made once per test session."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import pytest
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import torch  # noqa: E402
+
+torch.set_num_threads(2)
+
+
+@pytest.fixture(scope="session")
+def quick_cfg(tmp_path_factory):
+    from guardvla.presets import get_preset
+
+    root = tmp_path_factory.mktemp("gv")
+    return dataclasses.replace(get_preset("quick"), output_dir=str(root / "runs"), cache_dir=str(root / "cache"))
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(quick_cfg):
+    from guardvla.training.pipeline import ensure_dataset
+
+    return ensure_dataset(quick_cfg, progress=False)

@@ -1,0 +1,54 @@
+import pytest
+
+from guardvla.config import ConfigError, apply_overrides
+from guardvla.configs import EnvConfig, RunConfig, TrainConfig
+from guardvla.models.config import ModelConfig
+from guardvla.presets import PRESETS, get_preset
+
+
+def test_validation_names_field_and_value():
+    with pytest.raises(ConfigError, match=r"TrainConfig.lr must be > 0 \(got -1.0\)"):
+        TrainConfig(lr=-1.0)
+    with pytest.raises(ConfigError, match="hidden_size must be divisible"):
+        ModelConfig(hidden_size=100, num_heads=3)
+
+
+def test_unknown_task_has_did_you_mean():
+    with pytest.raises(ConfigError, match="did you mean 'drawer-close'"):
+        EnvConfig(tasks=("drawer-clos",))
+
+
+def test_overrides_parse_by_type():
+    cfg = apply_overrides(get_preset("quick"), ["train.steps=7", "train.lr=1e-3", "train.lora=true",
+                                                 "env.tasks=reach,push", "model.family=adapter-compact"])
+    assert cfg.train.steps == 7 and cfg.train.lr == 1e-3 and cfg.train.lora is True
+    assert cfg.env.tasks == ("reach", "push") and cfg.model.family == "adapter-compact"
+
+
+@pytest.mark.parametrize("bad,match", [("train.stps=3", "did you mean 'steps'"), ("train=3", "is a section"),
+                                       ("train.steps=abc", "expects an integer"), ("nokey", "must look like")])
+def test_bad_overrides(bad, match):
+    with pytest.raises(ConfigError, match=match):
+        apply_overrides(get_preset("quick"), [bad])
+
+
+def test_override_revalidates():
+    with pytest.raises(ConfigError, match="batch_size must be > 0"):
+        apply_overrides(get_preset("quick"), ["train.batch_size=0"])
+
+
+def test_base_and_suite_must_be_disjoint():
+    with pytest.raises(ConfigError, match="disjoint"):
+        apply_overrides(get_preset("quick"), ["base.tasks=drawer-close"])
+
+
+@pytest.mark.parametrize("name", list(PRESETS))
+def test_presets_round_trip(name, tmp_path):
+    cfg = get_preset(name)
+    cfg.save(tmp_path / "c.json")
+    assert RunConfig.load(tmp_path / "c.json") == cfg
+
+
+def test_unknown_preset():
+    with pytest.raises(ConfigError, match="did you mean 'quick'"):
+        get_preset("quik")

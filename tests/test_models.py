@@ -1,0 +1,121 @@
+"""Registry-driven: every family folder under guardvla/models is tested without being listed here."""
+
+import pytest
+import torch
+import torch.nn as nn
+
+from guardvla import constants as K
+from guardvla.config import GuardVLAError
+from guardvla.models import LLMOutput, available_families, create_model, from_pretrained
+from guardvla.presets import get_preset
+
+FAMILIES = available_families()
+CORPUS = ["close the drawer", "open the door"]
+
+
+def test_registry_has_the_compact_families():
+    assert {"oft-compact", "adapter-compact"} <= set(FAMILIES)
+
+
+def _model(family, vision="cnn"):
+    import dataclasses
+
+    cfg = dataclasses.replace(get_preset("quick").model, family=family, vision=vision)
+    torch.manual_seed(0)
+    return create_model(cfg, CORPUS)
+
+
+def _batch(model, b=3):
+    s = model.cfg.image_size
+    ids, mask = model.tokenizer(["close the drawer", "open the door", "x"][:b], model.cfg.max_text_len)
+    g = torch.Generator().manual_seed(1)
+    return {"images": torch.randint(0, 256, (b, 2, 3, s, s), dtype=torch.uint8, generator=g),
+            K.PROPRIO: torch.randn(b, K.PROPRIO_DIM, generator=g), "text_ids": ids, "text_mask": mask,
+            "actions": torch.rand(b, model.cfg.chunk_size, K.ACTION_DIM, generator=g) * 2 - 1}
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+@pytest.mark.parametrize("vision", ["cnn", "fused-vit"])
+def test_shapes_and_backward(family, vision):
+    m = _model(family, vision)
+    for name in ("vision", "projector", "llm", "action_head"):
+        assert isinstance(getattr(m, name), nn.Module)
+    batch = _batch(m)
+    out = m(batch)
+    assert out.shape == (3, m.cfg.chunk_size, K.ACTION_DIM)
+    loss = m.loss(batch)
+    loss.backward()
+    assert torch.isfinite(loss)
+    no_grad = [n for n, p in m.named_parameters() if p.requires_grad and (p.grad is None or not p.grad.abs().sum())]
+    assert no_grad == []  # every trainable parameter is used and learns
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_save_load_identity(family, tmp_path):
+    m = _model(family).eval()
+    batch = _batch(m)
+    m.save_pretrained(tmp_path / "ckpt")
+    m2 = from_pretrained(tmp_path / "ckpt").eval()
+    with torch.no_grad():
+        assert torch.equal(m(batch), m2(batch))
+    assert type(m2) is type(m) and m2.cfg == m.cfg
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_checkpoint_of_another_family_is_refused(family, tmp_path):
+    _model(family).save_pretrained(tmp_path / "ckpt")
+    other = next(f for f in FAMILIES if f != family)
+    with pytest.raises(GuardVLAError, match=f"is a '{family}' model, expected '{other}'"):
+        from_pretrained(tmp_path / "ckpt", family=other)
+
+
+class _Classifier(nn.Module):
+    def __init__(self, d):
+        super().__init__()
+        self.lin = nn.Linear(d, 1)
+
+    def forward(self, out: LLMOutput):
+        return torch.sigmoid(self.lin(out.last.mean(1))).squeeze(-1)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_swap_api(family):
+    m = _model(family).eval()
+    batch = _batch(m)
+    benign_p, benign_h = m.projector, m.action_head
+    with torch.no_grad():
+        before = m(batch)
+        p_t = nn.Sequential(nn.Linear(m.vision.out_dim, m.cfg.hidden_size))
+        h_c = _Classifier(m.cfg.hidden_size)
+        with m.swapped(projector=p_t, head=h_c):
+            assert m.projector is p_t and m.action_head is h_c
+            prob = m(batch)
+        assert prob.shape == (3,) and ((prob > 0) & (prob < 1)).all()
+        assert m.projector is benign_p and m.action_head is benign_h
+        assert torch.equal(m(batch), before)
+        # the trigger projector changes what the LLM sees
+        with m.swapped(projector=p_t):
+            assert not torch.allclose(m(batch), before)
+    with pytest.raises(RuntimeError):
+        with m.swapped(head=h_c):
+            raise RuntimeError("boom")
+    assert m.action_head is benign_h
+
+
+def test_missing_checkpoint_is_a_clear_error(tmp_path):
+    with pytest.raises(GuardVLAError, match="no GuardVLA checkpoint"):
+        from_pretrained(tmp_path / "nothing")
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_overfits_one_batch(family):
+    m = _model(family)
+    batch = _batch(m)
+    opt = torch.optim.AdamW(m.parameters(), lr=1e-3)
+    first = float(m.loss(batch))
+    for _ in range(60):
+        loss = m.loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(m.loss(batch)) < 0.3 * first

@@ -1,0 +1,54 @@
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from guardvla.models import from_pretrained
+from guardvla.training.pipeline import backend_corpus
+from guardvla.training.trainer import latest_checkpoint, train
+
+
+class _Stop(Exception):
+    pass
+
+
+def _train(cfg, ds, out, **kw):
+    return train(cfg.train, cfg.model, ds, out, seed=0, corpus=backend_corpus("metaworld"), progress=False, **kw)
+
+
+def test_two_steps_then_resume_matches_uninterrupted(quick_cfg, tiny_dataset, tmp_path):
+    cfg = dataclasses.replace(quick_cfg, train=dataclasses.replace(quick_cfg.train, steps=4, save_every=2))
+    full = _train(cfg, tiny_dataset, tmp_path / "full")
+    assert full.steps == 4
+
+    calls = {"n": 0}
+
+    def crash_at_step_3(batch, gen):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise _Stop()
+        return batch
+
+    with pytest.raises(_Stop):
+        _train(cfg, tiny_dataset, tmp_path / "resumed", batch_transform=crash_at_step_3)
+    ckpt = latest_checkpoint(tmp_path / "resumed")
+    assert ckpt is not None and ckpt.name == "step_2"
+    resumed = _train(cfg, tiny_dataset, tmp_path / "resumed")
+    assert resumed.steps == 4
+    a, b = from_pretrained(full.checkpoint), from_pretrained(resumed.checkpoint)
+    for (n, p), (_, q) in zip(a.state_dict().items(), b.state_dict().items()):
+        torch.testing.assert_close(p, q, msg=n)
+    lines = [json.loads(s) for s in (tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lines] == [1, 2, 3, 4]
+    assert json.loads((tmp_path / "resumed" / "train_config.json").read_text())["seed"] == 0
+
+
+def test_lora_and_base_init(quick_cfg, tiny_dataset, tmp_path):
+    base = _train(quick_cfg, tiny_dataset, tmp_path / "base")
+    cfg = dataclasses.replace(quick_cfg, train=dataclasses.replace(quick_cfg.train, lora=True, freeze_vision=True))
+    res = _train(cfg, tiny_dataset, tmp_path / "lora", init_from=base.checkpoint)
+    b, m = from_pretrained(base.checkpoint), from_pretrained(res.checkpoint)
+    assert not any("lora" in k for k in m.state_dict())  # merged into the weights
+    torch.testing.assert_close(b.vision.net[0].weight, m.vision.net[0].weight)  # frozen
+    assert not torch.equal(b.llm.layers[0].self_attn.q_proj.weight, m.llm.layers[0].self_attn.q_proj.weight)
