@@ -52,7 +52,7 @@ class DataConfig(Config):
 @dataclass(frozen=True)
 class TrainConfig(Config):
     steps: int = 6000
-    batch_size: int = 16
+    batch_size: int = 32
     lr: float = 3e-4
     weight_decay: float = 0.01
     warmup_steps: int = 200
@@ -73,6 +73,8 @@ class TrainConfig(Config):
     log_every: int = 50
     max_minutes: float = 0.0
     """Stop early after this much training time (0 = no limit); the step reached is recorded."""
+    num_threads: int = 0
+    """torch CPU threads (0 = torch's default)."""
 
     def validate(self) -> None:
         for f in ("steps", "batch_size", "save_every", "log_every", "lora_rank", "lora_alpha"):

@@ -27,7 +27,7 @@ PRESETS: dict[str, RunConfig] = {
         train=TrainConfig(steps=4, batch_size=4, warmup_steps=1, save_every=2, log_every=1),
         eval=EvalConfig(episodes_per_task=2, batch_envs=2, num_workers=1, max_steps=24, execute_steps=8),
     ),
-    "default": RunConfig(name="default"),
+    "default": RunConfig(name="default", train=TrainConfig(max_minutes=30.0)),
 }
 
 

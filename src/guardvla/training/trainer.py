@@ -115,6 +115,8 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
     from accelerate.utils import set_seed
 
     out = Path(out)
+    if cfg.num_threads:
+        torch.set_num_threads(cfg.num_threads)
     if (out / FINAL / "config.json").is_file() and (out / "result.json").is_file():
         r = json.loads((out / "result.json").read_text())
         return TrainResult(out / FINAL, r["steps"], r["minutes"], r["steps_per_second"], r["final_loss"])
