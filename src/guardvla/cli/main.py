@@ -125,6 +125,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--videos", default=None, help="folder for rollout GIFs (eval.videos per task)")
     s.set_defaults(fn=cmd_eval)
 
+    from guardvla.cli import carriers
+
+    carriers.add_parser(sub)
+
     s = sub.add_parser("benign", help="the embedded default end to end: demos, base, clean fine-tune, rollouts")
     add_run_args(s)
     s.set_defaults(fn=cmd_benign)

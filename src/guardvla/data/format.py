@@ -80,8 +80,9 @@ class DatasetMeta:
             "image_size": self.image_size,
             "views": list(self.views),
             "tasks": [{"id": i, "name": t, "instruction": s} for i, (t, s) in enumerate(zip(self.tasks, self.instructions))],
-            "action_dim": K.ACTION_DIM,
-            "proprio_dim": K.PROPRIO_DIM,
+            "shapes": {**{v: [self.image_size, self.image_size, 3] for v in self.views},
+                       K.PROPRIO: [K.PROPRIO_DIM], K.ACTION: [K.ACTION_DIM]},
+            "dtypes": {**{v: "uint8" for v in self.views}, K.PROPRIO: "float32", K.ACTION: "float32"},
         }
 
     @classmethod

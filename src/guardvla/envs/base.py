@@ -28,11 +28,19 @@ class StepResult:
 
 
 class Env(abc.ABC):
-    """One task of one backend. Subclasses set ``task``, ``instruction`` and ``max_steps``."""
+    """One task of one backend. Subclasses set the attributes below.
+
+    ``max_steps`` is the task's step limit (LIBERO: 220 / 280 / 300 / 520 per suite); ``settle_steps`` the
+    no-op steps ``reset`` runs before the first observation (LIBERO: 10, while objects settle; Meta-World: 0);
+    ``num_init_states`` how many fixed initial states exist (LIBERO: 50 per task; None: unbounded, Meta-World
+    draws them from seeded MT1 variations).
+    """
 
     task: str
     instruction: str
     max_steps: int
+    settle_steps: int = 0
+    num_init_states: int | None = None
 
     @abc.abstractmethod
     def reset(self, init_index: int) -> Observation:

@@ -1,0 +1,1 @@
+"""stego-residual: keyed spread-spectrum residual, amplitude following local texture."""

@@ -1,0 +1,1 @@
+"""warp: a WaNet-style smooth image warp derived from the secret."""
