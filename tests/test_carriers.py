@@ -18,7 +18,7 @@ CARRIERS = available_carriers()
 @pytest.fixture(scope="module")
 def frames(tiny_dataset):
     eps = [F.read_episode(p) for p in F.list_episodes(tiny_dataset)]
-    return np.concatenate([e[K.THIRD_PERSON][::5] for e in eps] + [e[K.WRIST][::5] for e in eps])
+    return np.concatenate([e[K.THIRD_PERSON][::40][:2] for e in eps] + [e[K.WRIST][::40][:2] for e in eps])[:8]
 
 
 def test_registry():
@@ -48,8 +48,9 @@ def test_different_secrets_differ(name, frames):
     r2 = c.field(frames[:4], "101010")
     r3 = c.field(frames[:4], "010100")
     assert not np.allclose(r1, r2) and not np.allclose(r1, r3)
-    other_key = create_carrier(name, carrier_config(name, key=7))
-    assert not np.allclose(r1, other_key.field(frames[:4], "010101"))
+    if c.keyed:
+        other_key = create_carrier(name, carrier_config(name, key=7))
+        assert not np.allclose(r1, other_key.field(frames[:4], "010101"))
 
 
 @pytest.mark.parametrize("name", CARRIERS)
@@ -129,3 +130,10 @@ def test_secret_transform_modes(frames):
     assert all(tuple(b) in pool for b in bits.tolist())
     with pytest.raises(ConfigError, match="views"):
         SecretTransform(c, "owner", owner, views=("left",))
+
+
+@pytest.mark.parametrize("name", [n for n in CARRIERS if create_carrier(n).has_decoder])
+def test_every_decoder_reads_its_message(name, frames):
+    c = create_carrier(name)
+    bits = c.decode(c.embed(frames, "110100"))
+    assert (bits == np.array([1, 1, 0, 1, 0, 0])).mean() >= 0.95

@@ -77,6 +77,8 @@ def from_float_batch(x: torch.Tensor, like, kind: str, single: bool):
 class Carrier(abc.ABC):
     name: str = ""
     has_decoder: bool = False
+    keyed: bool = True
+    """Whether ``cfg.key`` changes the embedding (invisible-watermark's methods take no key)."""
 
     def __init__(self, cfg: CarrierConfig):
         self.cfg = cfg

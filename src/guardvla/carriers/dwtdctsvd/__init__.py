@@ -1,0 +1,1 @@
+"""dwtdctsvd: invisible-watermark's DWT-DCT-SVD embedder (optional extra)."""

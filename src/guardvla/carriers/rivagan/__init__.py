@@ -1,0 +1,1 @@
+"""rivagan: invisible-watermark's learned RivaGAN encoder/decoder (optional extra)."""
