@@ -1,4 +1,4 @@
-"""Rewrite the results tables in README.md from benchmarks/results/*.json (run after any benchmark).
+"""Rewrite the results tables in README.md and docs/ from benchmarks/results/*.json (run after any benchmark).
 
     python benchmarks/render_tables.py [--check]
 
@@ -16,6 +16,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
+DOCS = (ROOT / "README.md", ROOT / "docs" / "carriers.md")
 
 
 def _pct(x: float | None) -> str:
@@ -53,7 +54,28 @@ def benign_table() -> str | None:
     return "\n".join(lines)
 
 
-TABLES = {"benign": benign_table}
+def carriers_table() -> str | None:
+    p = RESULTS / "carriers.json"
+    if not p.is_file():
+        return None
+    r = json.loads(p.read_text())
+
+    def acc(v):
+        return "-" if v is None else f"{100 * v:.1f}%"
+
+    lines = ["| carrier | size | PSNR dB | SSIM | bits clean | JPEG q75 | resize 0.9 | ms / image |",
+             "|---|---|---|---|---|---|---|---|"]
+    for row in sorted(r["rows"], key=lambda x: (x["carrier"], x["size"])):
+        lines.append(f"| {row['carrier']} | {row['size']} | {row['psnr_db']:.1f} | {row['ssim']:.3f} | "
+                     f"{acc(row['bit_acc_clean'])} | {acc(row['bit_acc_jpeg75'])} | {acc(row['bit_acc_resize'])} | "
+                     f"{row['ms_per_image']:.1f} |")
+    lines.append("")
+    lines.append(f"Secret `{r['secret']}` (6 bits), frames of both views along expert trajectories of "
+                 f"{', '.join(r['tasks'])}; one CPU thread; `{r['command'].strip()}`.")
+    return "\n".join(lines)
+
+
+TABLES = {"benign": benign_table, "carriers": carriers_table}
 
 
 def render(text: str) -> str:
@@ -70,15 +92,17 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--check", action="store_true")
     args = ap.parse_args()
-    readme = ROOT / "README.md"
-    old = readme.read_text()
-    new = render(old)
-    if args.check:
+    stale = []
+    for doc in DOCS:
+        old = doc.read_text()
+        new = render(old)
         if new != old:
-            print("README.md tables differ from benchmarks/results; run python benchmarks/render_tables.py")
-            return 1
-        return 0
-    readme.write_text(new)
+            stale.append(doc.name)
+            if not args.check:
+                doc.write_text(new)
+    if args.check and stale:
+        print(f"{', '.join(stale)}: tables differ from benchmarks/results; run python benchmarks/render_tables.py")
+        return 1
     return 0
 
 
