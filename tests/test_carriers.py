@@ -12,7 +12,15 @@ from guardvla.carriers.transform import SecretTransform
 from guardvla.config import ConfigError
 from guardvla.data import format as F
 
-CARRIERS = available_carriers()
+def _usable(name):
+    try:
+        create_carrier(name)
+        return True
+    except ConfigError:  # an optional extra or trained weights missing
+        return False
+
+
+CARRIERS = [n for n in available_carriers() if _usable(n)]
 
 
 @pytest.fixture(scope="module")
@@ -137,3 +145,15 @@ def test_every_decoder_reads_its_message(name, frames):
     c = create_carrier(name)
     bits = c.decode(c.embed(frames, "110100"))
     assert (bits == np.array([1, 1, 0, 1, 0, 0])).mean() >= 0.95
+
+
+def test_stegastamp_trains_and_loads(tiny_dataset, tmp_path, frames):
+    from guardvla.carriers.stegastamp.train import train_stegastamp
+
+    with pytest.raises(ConfigError, match="no trained weights"):
+        create_carrier("stegastamp", carrier_config("stegastamp", weights=str(tmp_path / "none")))
+    report = train_stegastamp(tiny_dataset, tmp_path / "ss", steps=3, batch_size=4, crop=32, progress=False)
+    assert set(report) >= {"heldout_psnr_db", "heldout_bit_acc", "heldout_bit_acc_jpeg75"}
+    c = create_carrier("stegastamp", carrier_config("stegastamp", weights=str(tmp_path / "ss")))
+    out = c.embed(frames[:2], OWNER_SECRET)
+    assert out.shape == frames[:2].shape and c.decode(out).shape == (2, 6)

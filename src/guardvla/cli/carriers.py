@@ -56,6 +56,15 @@ def cmd_apply(args) -> None:
     print(out)
 
 
+def cmd_train_stegastamp(args) -> None:
+    from guardvla.carriers.stegastamp.train import train_stegastamp
+
+    report = train_stegastamp(Path(args.dataset), Path(args.out), bits=args.bits, steps=args.steps,
+                              batch_size=args.batch_size, crop=args.crop, max_minutes=args.max_minutes,
+                              target_psnr=args.target_psnr, seed=args.seed, progress=not args.no_progress)
+    print(json.dumps(report, indent=2))
+
+
 def add_parser(sub) -> None:
     from guardvla import constants as K
     from guardvla.carriers.secrets import OWNER_SECRET
@@ -91,4 +100,17 @@ def add_parser(sub) -> None:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(fn=cmd_apply)
+
+    s = cs.add_parser("train-stegastamp", help="train the learned stegastamp encoder/decoder on dataset frames")
+    s.add_argument("--dataset", required=True)
+    s.add_argument("--out", required=True)
+    s.add_argument("--bits", type=int, default=6)
+    s.add_argument("--steps", type=int, default=3000)
+    s.add_argument("--batch-size", type=int, default=32)
+    s.add_argument("--crop", type=int, default=64)
+    s.add_argument("--target-psnr", type=float, default=36.0)
+    s.add_argument("--max-minutes", type=float, default=0.0)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--no-progress", action="store_true")
+    s.set_defaults(fn=cmd_train_stegastamp)
 

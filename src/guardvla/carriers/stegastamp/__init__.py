@@ -1,0 +1,1 @@
+"""stegastamp: a learned encoder/decoder of the StegaStamp / HiDDeN kind, trained on rendered frames."""
