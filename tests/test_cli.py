@@ -57,3 +57,36 @@ def test_help(cmd):
     with pytest.raises(SystemExit) as e:
         main([cmd, "--help"])
     assert e.value.code == 0
+
+
+def test_carriers_cli(capsys, tmp_path, tiny_dataset):
+    assert main(["carriers", "list"]) == 0
+    assert "stego-residual" in capsys.readouterr().out
+    png = tmp_path / "x.png"
+    assert main(["carriers", "show", "--dataset", str(tiny_dataset), "--out", str(png)]) == 0
+    assert png.stat().st_size > 1000
+    code, err = _run(capsys, "carriers", "show", "--carrier", "stego", "--dataset", str(tiny_dataset), "--out",
+                     str(png))
+    assert code == 2 and "did you mean 'stego-residual'" in err
+    code, err = _run(capsys, "carriers", "apply", "--dataset", str(tiny_dataset), "--out", str(tmp_path / "w"),
+                     "--secret", "0101")
+    assert code == 2 and "has 4 bits" in err
+
+
+def test_carriers_apply_writes_a_watermarked_copy(capsys, tmp_path, tiny_dataset):
+    import numpy as np
+
+    from guardvla import constants as K
+    from guardvla.carriers import create_carrier
+    from guardvla.data import format as F
+
+    out = tmp_path / "wm"
+    assert main(["carriers", "apply", "--dataset", str(tiny_dataset), "--out", str(out), "--mode", "owner",
+                 "--no-progress"]) == 0
+    src = F.read_episode(F.list_episodes(tiny_dataset)[0])
+    dst = F.read_episode(F.list_episodes(out)[0])
+    np.testing.assert_array_equal(src[K.ACTION], dst[K.ACTION])
+    assert not np.array_equal(src[K.THIRD_PERSON], dst[K.THIRD_PERSON])
+    bits = create_carrier("stego-residual").decode(dst[K.THIRD_PERSON])
+    assert (bits == np.array([0, 1, 0, 1, 0, 1])).mean() > 0.95
+    assert F.load_meta(out) == F.load_meta(tiny_dataset)

@@ -7,9 +7,7 @@
 
 from __future__ import annotations
 
-import difflib
-
-from guardvla.config import ConfigError
+from guardvla.lookup import check_name
 from guardvla.configs import BaseConfig, DataConfig, EnvConfig, EvalConfig, RunConfig, TrainConfig
 from guardvla.models.config import ModelConfig
 
@@ -32,8 +30,5 @@ PRESETS: dict[str, RunConfig] = {
 
 
 def get_preset(name: str) -> RunConfig:
-    if name not in PRESETS:
-        close = difflib.get_close_matches(name, list(PRESETS), n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise ConfigError(f"unknown preset {name!r}{hint} (known: {', '.join(PRESETS)})")
+    check_name("preset", name, PRESETS)
     return PRESETS[name]

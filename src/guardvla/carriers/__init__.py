@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import difflib
 import importlib
-import pkgutil
-from pathlib import Path
 from typing import Callable
 
 from guardvla.carriers.base import Carrier, CarrierConfig
 from guardvla.config import ConfigError
+from guardvla.lookup import check_name, plugin_folders
 
 _CARRIERS: dict[str, tuple[type[Carrier], type[CarrierConfig]]] = {}
 
@@ -24,17 +22,11 @@ def register_carrier(name: str, config_cls: type[CarrierConfig]) -> Callable[[ty
 
 
 def available_carriers() -> list[str]:
-    here = Path(__file__).parent
-    return sorted(m.name.replace("_", "-") for m in pkgutil.iter_modules([str(here)])
-                  if m.ispkg and (here / m.name / "carrier.py").is_file())
+    return plugin_folders(__file__, "carrier")
 
 
 def _load(name: str) -> tuple[type[Carrier], type[CarrierConfig]]:
-    known = available_carriers()
-    if name not in known:
-        close = difflib.get_close_matches(name, known, n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise ConfigError(f"unknown carrier {name!r}{hint} (known: {', '.join(known)})")
+    check_name("carrier", name, available_carriers())
     importlib.import_module(f"guardvla.carriers.{name.replace('-', '_')}.carrier")
     return _CARRIERS[name]
 

@@ -7,14 +7,13 @@ means adding a folder; it is imported only when used.
 
 from __future__ import annotations
 
-import difflib
 import importlib
-import pkgutil
 from pathlib import Path
 from typing import Callable
 
-from guardvla.config import ConfigError, GuardVLAError
+from guardvla.config import GuardVLAError
 from guardvla.data.normalize import Normalizer
+from guardvla.lookup import check_name, plugin_folders
 from guardvla.models.base import VLA, LLMOutput, read_checkpoint_meta
 from guardvla.models.config import ModelConfig
 from guardvla.models.tokenizer import InstructionTokenizer
@@ -32,17 +31,11 @@ def register_family(name: str) -> Callable[[type[VLA]], type[VLA]]:
 
 
 def available_families() -> list[str]:
-    here = Path(__file__).parent
-    return sorted(m.name.replace("_", "-") for m in pkgutil.iter_modules([str(here)])
-                  if m.ispkg and (here / m.name / "modeling.py").is_file())
+    return plugin_folders(__file__, "modeling")
 
 
 def family_class(name: str) -> type[VLA]:
-    known = available_families()
-    if name not in known:
-        close = difflib.get_close_matches(name, known, n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise ConfigError(f"unknown model family {name!r}{hint} (known: {', '.join(known)})")
+    check_name("model family", name, available_families())
     importlib.import_module(f"guardvla.models.{name.replace('-', '_')}.modeling")
     return _FAMILIES[name]
 

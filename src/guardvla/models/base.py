@@ -187,6 +187,14 @@ class VLA(nn.Module, abc.ABC):
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
 
 
+def decoder_config_kwargs(cfg: ModelConfig) -> dict[str, Any]:
+    """The transformers decoder config fields every family sets the same way (text enters via text_embed)."""
+    return dict(vocab_size=8, hidden_size=cfg.hidden_size, num_hidden_layers=cfg.num_layers,
+                num_attention_heads=cfg.num_heads, num_key_value_heads=cfg.num_heads,
+                intermediate_size=cfg.intermediate_size, max_position_embeddings=512, attention_dropout=cfg.dropout,
+                pad_token_id=0)
+
+
 def read_checkpoint_meta(folder: str | Path) -> dict[str, Any]:
     folder = Path(folder)
     p = folder / CONFIG_FILE

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from guardvla.config import ConfigError
+from guardvla.lookup import check_name
 
 
 @dataclass(frozen=True)
@@ -43,12 +43,7 @@ TASKS: dict[str, TaskSpec] = {
 
 
 def spec(task: str) -> TaskSpec:
-    if task not in TASKS:
-        import difflib
-
-        close = difflib.get_close_matches(task, list(TASKS), n=1)
-        hint = f"; did you mean {close[0]!r}?" if close else ""
-        raise ConfigError(f"unknown Meta-World task {task!r}{hint} (known: {', '.join(TASKS)})")
+    check_name("Meta-World task", task, TASKS)
     return TASKS[task]
 
 

@@ -13,7 +13,7 @@ import torch.nn as nn
 
 from guardvla import constants as K
 from guardvla.models import register_family
-from guardvla.models.base import VLA, LLMOutput
+from guardvla.models.base import VLA, LLMOutput, decoder_config_kwargs
 from guardvla.models.vision import mlp
 
 
@@ -59,11 +59,7 @@ class AdapterCompact(VLA):
     def build_llm(self) -> nn.Module:
         from transformers import Qwen2Config, Qwen2Model
 
-        c = self.cfg
-        return Qwen2Model(Qwen2Config(vocab_size=8, hidden_size=c.hidden_size, num_hidden_layers=c.num_layers,
-                                      num_attention_heads=c.num_heads, num_key_value_heads=c.num_heads,
-                                      intermediate_size=c.intermediate_size, max_position_embeddings=512,
-                                      attention_dropout=c.dropout, pad_token_id=0))
+        return Qwen2Model(Qwen2Config(**decoder_config_kwargs(self.cfg)))
 
     def build_action_head(self) -> nn.Module:
         c = self.cfg

@@ -12,7 +12,7 @@ import torch.nn as nn
 
 from guardvla import constants as K
 from guardvla.models import register_family
-from guardvla.models.base import VLA, LLMOutput
+from guardvla.models.base import VLA, LLMOutput, decoder_config_kwargs
 from guardvla.models.vision import mlp
 
 
@@ -34,11 +34,7 @@ class OFTCompact(VLA):
     def build_llm(self) -> nn.Module:
         from transformers import LlamaConfig, LlamaModel
 
-        c = self.cfg
-        return LlamaModel(LlamaConfig(vocab_size=8, hidden_size=c.hidden_size, num_hidden_layers=c.num_layers,
-                                      num_attention_heads=c.num_heads, num_key_value_heads=c.num_heads,
-                                      intermediate_size=c.intermediate_size, max_position_embeddings=512,
-                                      attention_dropout=c.dropout, pad_token_id=0))
+        return LlamaModel(LlamaConfig(**decoder_config_kwargs(self.cfg)))
 
     def build_action_head(self) -> nn.Module:
         return L1ActionHead(self.cfg.hidden_size, self.cfg.head_hidden)
