@@ -71,6 +71,22 @@ def test_loader_chunks(tiny_dataset):
     assert ((ds.actions >= -1) & (ds.actions <= 1)).all()
 
 
+def test_constant_dimensions_come_back():
+    """A gripper command that is always +1 in the data must be +1 after unnormalising, whatever the model says."""
+    stats = {K.ACTION: {"q01": [-1, -1, -1, 0, 0, 0, 1], "q99": [1, 1, 1, 0, 0, 0, 1]},
+             K.PROPRIO: {"mean": [0, 0, 0, 0], "std": [1, 1, 1, 1]}}
+    n = Normalizer.from_stats(stats)
+    a = np.array([[0.5, 0, 0, 0, 0, 0, 1.0]], np.float32)
+    z = n.normalize_action(a)
+    assert z[0, 6] == 0
+    out = n.unnormalize_action(np.array([[0.5, 0, 0, 0.3, 0.3, 0.3, -0.7]], np.float32))
+    np.testing.assert_allclose(out[0, 3:], [0, 0, 0, 1.0])
+    import torch
+
+    t = n.unnormalize_action(torch.zeros(2, 8, 7))
+    assert torch.all(t[..., 6] == 1.0) and torch.all(t[..., 3:6] == 0)
+
+
 def test_normalizer_round_trip():
     stats = {K.ACTION: {"q01": [-1, -2, 0, 0, 0, 0, -1], "q99": [1, 2, 1, 0, 0, 0, 1]},
              K.PROPRIO: {"mean": [0, 0, 0, 0], "std": [1, 2, 1, 1]}}

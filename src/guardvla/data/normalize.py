@@ -1,7 +1,8 @@
 """Action and proprio normalisation, saved beside every model (no hidden preprocessing state).
 
 Actions are mapped to [-1, 1] with the 1st/99th percentile bounds (OpenVLA-OFT's BOUNDS_Q99) and clipped;
-dimensions that never move (Meta-World's rotation deltas) stay 0. Proprio is standardised with mean and std.
+dimensions that never move in the data (Meta-World's rotation deltas, a gripper command that is always +1)
+normalise to 0 and unnormalise to their constant value. Proprio is standardised with mean and std.
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ class Normalizer:
         lo, hi = self._bounds(a)
         live = (hi - lo) > _EPS
         out = (a.clip(-1, 1) + 1) / 2 * (hi - lo) + lo
-        return out * live
+        return out * live + lo * ~live  # a constant dimension comes back as its constant
 
     def normalize_proprio(self, p):
         mean = np.asarray(self.proprio_mean, dtype=np.float32)
