@@ -20,7 +20,7 @@ DOCS = (ROOT / "README.md", ROOT / "docs" / "carriers.md")
 
 
 def _pct(x: float | None) -> str:
-    return "-" if x is None else f"{100 * x:.0f}%"
+    return "-" if x is None else f"{100 * x:.1f}%".replace(".0%", "%")
 
 
 def _ci(ci) -> str:
