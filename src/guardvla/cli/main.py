@@ -42,7 +42,7 @@ def cmd_base(args) -> None:
     from guardvla.cli.common import resolve
     from guardvla.training.pipeline import ensure_base
 
-    path, record = ensure_base(resolve(args), progress=not args.no_progress)
+    path, record = ensure_base(resolve(args), progress=not args.no_progress, use_shipped=not args.retrain)
     _print(record)
 
 
@@ -107,6 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("base", help="pretrain (or reuse) the base checkpoint on the base suite")
     add_run_args(s)
+    s.add_argument("--retrain", action="store_true",
+                   help="train it in the cache even when a matching base checkpoint ships with the package")
     s.set_defaults(fn=cmd_base)
 
     s = sub.add_parser("train", help="fine-tune a VLA on the suite's demonstrations (resumable)")

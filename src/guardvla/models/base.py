@@ -164,6 +164,7 @@ class VLA(nn.Module, abc.ABC):
         folder = Path(folder)
         folder.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}."))
+        tmp.chmod(0o755)
         try:
             meta = {"family": self.family, "model": self.cfg.to_dict(),
                     "normalizer": self.normalizer.to_dict() if self.normalizer else None}

@@ -7,6 +7,7 @@ every later run (the three GuardVLA variants, attacks, baselines) reuses them; a
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -49,20 +50,41 @@ def base_env_data(cfg: RunConfig) -> tuple[EnvConfig, DataConfig]:
     return env, data
 
 
-def ensure_base(cfg: RunConfig, progress: bool = True) -> tuple[Path | None, dict[str, Any]]:
-    """Pretrain (or reuse) the base checkpoint on the base suite; returns its path and a record of its cost."""
+def base_name(cfg: RunConfig) -> str:
+    env, data = base_env_data(cfg)
+    return f"{cfg.model.family}-{config_hash(env, data, cfg.model, cfg.base.train)}"
+
+
+def shipped_base(name: str) -> Path | None:
+    """A base checkpoint that ships with the package (src/guardvla/assets/base/<name>), if there is one."""
+    from importlib.resources import files
+
+    p = Path(str(files("guardvla") / "assets" / "base" / name))
+    return p if (p / "final" / "config.json").is_file() and (p / "result.json").is_file() else None
+
+
+def ensure_base(cfg: RunConfig, progress: bool = True, use_shipped: bool = True) -> tuple[Path | None, dict[str, Any]]:
+    """The base checkpoint for the run's configs: the shipped one when its config hash matches (unless
+    ``use_shipped`` is False), else pretrained (or resumed, or reused) in the cache. Returns its path and a
+    record of what it cost."""
     if not cfg.base.enabled:
         return None, {"enabled": False}
     env, data = base_env_data(cfg)
+    name = base_name(cfg)
+    out = Path(cfg.cache_dir) / "base" / name
+    shipped = shipped_base(name) if use_shipped else None
+    if shipped is not None and not (out / "result.json").is_file():
+        r = json.loads((shipped / "result.json").read_text())
+        return shipped / "final", {"enabled": True, "tasks": list(cfg.base.tasks), "checkpoint": str(shipped / "final"),
+                                   "shipped": True, "train_minutes": r["minutes"], "steps": r["steps"]}
     t0 = time.time()
     root = ensure_dataset(cfg, env, data, progress)
     gen_minutes = (time.time() - t0) / 60
-    out = Path(cfg.cache_dir) / "base" / f"{cfg.model.family}-{config_hash(env, data, cfg.model, cfg.base.train)}"
     res = train(cfg.base.train, cfg.model, root, out, seed=cfg.seed, corpus=backend_corpus(env.backend),
                 progress=progress, desc="base")
     cfg.base.save(out / "base_config.json")
     return res.checkpoint, {"enabled": True, "tasks": list(cfg.base.tasks), "checkpoint": str(res.checkpoint),
-                            "train_minutes": res.minutes, "steps": res.steps, "demo_minutes_this_run": gen_minutes}
+                            "shipped": False, "train_minutes": res.minutes, "steps": res.steps, "demo_minutes_this_run": gen_minutes}
 
 
 def run_dir(cfg: RunConfig) -> Path:
