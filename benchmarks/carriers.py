@@ -56,6 +56,8 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=48)
     ap.add_argument("--slow-frames", type=int, default=16, help="frames for carriers slower than 100 ms/image")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "carriers.json"))
+    ap.add_argument("--stegastamp-weights", default="", help="trained stegastamp folder to include it")
+    ap.add_argument("--only", default="", help="comma-separated carriers (default: all)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     sizes = [int(s) for s in args.sizes.split(",")]
@@ -63,9 +65,11 @@ def main() -> int:
     rows, skipped = [], {}
     for size in sizes:
         frames = render_frames(size, args.frames, DEFAULT_SUITE)
-        for name in available_carriers():
+        names = args.only.split(",") if args.only else available_carriers()
+        for name in names:
             try:
-                c = create_carrier(name)
+                fields = {"weights": args.stegastamp_weights} if name == "stegastamp" and args.stegastamp_weights else {}
+                c = create_carrier(name, **fields)
             except ConfigError as e:  # optional extra missing
                 skipped[name] = str(e)
                 continue
@@ -91,9 +95,17 @@ def main() -> int:
                 amp = 20.0 if name != "warp" else 4.0
                 save_png(ROOT / "docs" / "img" / f"carrier_{name}.png", preview(c, frames[0], OWNER_SECRET, amp), 2)
             del probe
-    atomic_write_json(Path(args.out), {"benchmark": "carriers", "command": "python benchmarks/carriers.py "
-                                       + " ".join(sys.argv[1:]), "secret": OWNER_SECRET, "rows": rows,
-                                       "skipped": skipped, "threads": 1, "tasks": list(DEFAULT_SUITE)})
+    out = Path(args.out)
+    command = "python benchmarks/carriers.py " + " ".join(sys.argv[1:])
+    commands = [command]
+    if args.only and out.is_file():  # merge: replace only the rows of the carriers measured now
+        old = json.loads(out.read_text())
+        rows = [r for r in old["rows"] if r["carrier"] not in names] + rows
+        skipped = {**{k: v for k, v in old.get("skipped", {}).items() if k not in names}, **skipped}
+        commands = [c for c in old.get("commands", [old["command"]]) if c != command] + [command]
+    atomic_write_json(out, {"benchmark": "carriers", "command": commands[0], "commands": commands,
+                            "secret": OWNER_SECRET, "rows": rows, "skipped": skipped, "threads": 1,
+                            "tasks": list(DEFAULT_SUITE)})
     return 0
 
 

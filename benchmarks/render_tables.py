@@ -71,7 +71,8 @@ def carriers_table() -> str | None:
                      f"{row['ms_per_image']:.1f} |")
     lines.append("")
     lines.append(f"Secret `{r['secret']}` (6 bits), frames of both views along expert trajectories of "
-                 f"{', '.join(r['tasks'])}; one CPU thread; `{r['command'].strip()}`.")
+                 f"{', '.join(r['tasks'])}; one CPU thread; "
+                 + "; ".join(f"`{c.strip()}`" for c in r.get("commands", [r["command"]])) + ".")
     return "\n".join(lines)
 
 
