@@ -52,3 +52,14 @@ def test_lora_and_base_init(quick_cfg, tiny_dataset, tmp_path):
     assert not any("lora" in k for k in m.state_dict())  # merged into the weights
     torch.testing.assert_close(b.vision.net[0].weight, m.vision.net[0].weight)  # frozen
     assert not torch.equal(b.llm.layers[0].self_attn.q_proj.weight, m.llm.layers[0].self_attn.q_proj.weight)
+
+
+def test_reusing_a_run_folder_with_other_settings_is_refused(quick_cfg, tiny_dataset, tmp_path):
+    from guardvla.config import GuardVLAError
+
+    _train(quick_cfg, tiny_dataset, tmp_path / "run")
+    other = dataclasses.replace(quick_cfg, train=dataclasses.replace(quick_cfg.train, lr=1e-2))
+    with pytest.raises(GuardVLAError, match=r"other settings \(train: lr\)"):
+        _train(other, tiny_dataset, tmp_path / "run")
+    again = _train(quick_cfg, tiny_dataset, tmp_path / "run")  # same settings: the finished result comes back
+    assert again.steps == quick_cfg.train.steps

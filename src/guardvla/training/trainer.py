@@ -117,6 +117,8 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
     out = Path(out)
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
+    _check_same_run(out, {"train": cfg.to_dict(), "model": model_cfg.to_dict(), "dataset": str(dataset_root),
+                          "init_from": str(init_from) if init_from else None, "seed": seed})
     if (out / FINAL / "config.json").is_file() and (out / "result.json").is_file():
         r = json.loads((out / "result.json").read_text())
         return TrainResult(out / FINAL, r["steps"], r["minutes"], r["steps_per_second"], r["final_loss"])
@@ -212,6 +214,24 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
                                                 "final_loss": result.final_loss})
         shutil.rmtree(out / "checkpoints", ignore_errors=True)
     return result
+
+
+def _check_same_run(out: Path, inputs: dict) -> None:
+    """A run folder holds one run: resuming or reusing it with other settings is an error, not a silent mix."""
+    p = out / "train_config.json"
+    if not p.is_file():
+        return
+    saved = json.loads(p.read_text())
+    ignore = {"max_minutes", "save_every", "log_every", "num_threads"}  # do not change what is trained
+    for key, new in inputs.items():
+        old = saved.get(key)
+        if isinstance(new, dict) and isinstance(old, dict):
+            diff = sorted(k for k in set(new) | set(old) if k not in ignore and new.get(k) != old.get(k))
+        else:
+            diff = [] if old == new else [key]
+        if diff:
+            raise GuardVLAError(f"{out} holds a run with other settings ({key}: {', '.join(diff)}); "
+                                "choose another run name or delete the folder")
 
 
 def _save_checkpoint(out: Path, model: VLA, optim, sched, sampler: BatchSampler, gen: torch.Generator, step: int,
