@@ -102,6 +102,10 @@ def build_model(model_cfg: ModelConfig, dataset: ChunkDataset, init_from: Path |
         model = from_pretrained(init_from)
         if model.cfg.family != model_cfg.family:
             raise GuardVLAError(f"base checkpoint {init_from} is {model.cfg.family!r}, the run asks for {model_cfg.family!r}")
+        if model.cfg != model_cfg:
+            a, b = model.cfg.to_dict(), model_cfg.to_dict()
+            diff = ", ".join(f"{k}={a[k]!r} vs {b[k]!r}" for k in a if a[k] != b.get(k))
+            raise GuardVLAError(f"base checkpoint {init_from} has another model config than the run ({diff})")
         model.normalizer = dataset.normalizer
         return model
     return create_model(model_cfg, corpus, dataset.normalizer)
