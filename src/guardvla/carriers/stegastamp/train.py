@@ -115,7 +115,7 @@ def train_stegastamp(dataset: Path, out: Path, bits: int = 6, steps: int = 3000,
         opt.zero_grad()
         loss.backward()
         opt.step()
-        p = 10 * math.log10(1 / max(float(mse), 1e-10))
+        p = 10 * math.log10(1 / max(float(mse.detach()), 1e-10))
         acc = float(((logits > 0).float() == m).float().mean())
         w_img = w_img * 1.01 if p < target_psnr else max(w_img / 1.01, 1e-3) if acc < 0.99 else w_img
         if step % 50 == 0:
