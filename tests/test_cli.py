@@ -65,7 +65,7 @@ def test_carriers_cli(capsys, tmp_path, tiny_dataset):
     png = tmp_path / "x.png"
     assert main(["carriers", "show", "--dataset", str(tiny_dataset), "--out", str(png)]) == 0
     assert png.stat().st_size > 1000
-    code, err = _run(capsys, "carriers", "show", "--carrier", "stego", "--dataset", str(tiny_dataset), "--out",
+    code, err = _run(capsys, "carriers", "show", "--carrier", "stego-residul", "--dataset", str(tiny_dataset), "--out",
                      str(png))
     assert code == 2 and "did you mean 'stego-residual'" in err
     code, err = _run(capsys, "carriers", "apply", "--dataset", str(tiny_dataset), "--out", str(tmp_path / "w"),

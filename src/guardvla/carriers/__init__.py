@@ -31,6 +31,10 @@ def _load(name: str) -> tuple[type[Carrier], type[CarrierConfig]]:
     return _CARRIERS[name]
 
 
+def carrier_class(name: str) -> type[Carrier]:
+    return _load(name)[0]
+
+
 def carrier_config(name: str, **fields) -> CarrierConfig:
     """The default config of carrier ``name`` with ``fields`` changed."""
     return _load(name)[1](**fields)
@@ -44,4 +48,5 @@ def create_carrier(name: str, cfg: CarrierConfig | None = None, **fields) -> Car
     return cls(cfg)
 
 
-__all__ = ["Carrier", "CarrierConfig", "register_carrier", "available_carriers", "carrier_config", "create_carrier"]
+__all__ = ["Carrier", "CarrierConfig", "register_carrier", "available_carriers", "carrier_class", "carrier_config",
+           "create_carrier"]

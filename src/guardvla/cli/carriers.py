@@ -15,11 +15,18 @@ def _carrier(args):
 
 
 def cmd_list(args) -> None:
-    from guardvla.carriers import available_carriers, carrier_config, create_carrier
+    from guardvla.carriers import available_carriers, carrier_class, carrier_config, create_carrier
+    from guardvla.config import ConfigError
 
     for name in available_carriers():
-        c = create_carrier(name, carrier_config(name))
-        print(f"{name:16s} decoder={'yes' if c.has_decoder else 'no ':3s} {json.dumps(c.cfg.to_dict())}")
+        cfg = carrier_config(name)
+        try:
+            create_carrier(name, cfg)
+            status = "ready"
+        except ConfigError as e:  # an optional extra or trained weights missing
+            status = f"unavailable: {e}"
+        decoder = "yes" if carrier_class(name).has_decoder else "no"
+        print(f"{name:16s} decoder={decoder:3s} {json.dumps(cfg.to_dict())}  [{status}]")
 
 
 def cmd_show(args) -> None:
