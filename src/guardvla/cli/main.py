@@ -66,6 +66,7 @@ def cmd_train(args) -> None:
 
 def cmd_eval(args) -> None:
     from guardvla.cli.common import resolve
+    from guardvla.config import GuardVLAError
     from guardvla.evaluation.rollout import evaluate
     from guardvla.io import atomic_write_json
     from guardvla.models.base import read_checkpoint_meta
@@ -73,7 +74,7 @@ def cmd_eval(args) -> None:
     cfg = resolve(args)
     if not args.expert:
         if not args.checkpoint:
-            raise SystemExit("guardvla eval: give --checkpoint CKPT or --expert")
+            raise GuardVLAError("give --checkpoint CKPT or --expert")
         read_checkpoint_meta(args.checkpoint)  # a clear error before workers start
     res = evaluate(None if args.expert else Path(args.checkpoint), cfg.env.backend, cfg.env.tasks, cfg.eval,
                    cfg.env.image_size, expert=args.expert, video_dir=Path(args.videos) if args.videos else None)

@@ -28,7 +28,7 @@ class VLAPolicy(Policy):
 
     @torch.no_grad()
     def act(self, obs: list[dict[str, Any]], envs: list | None = None) -> np.ndarray:
-        from guardvla.training.trainer import prepare_images
+        from guardvla.training.augment import prepare_images
 
         stacked = {k: [o[k] for o in obs] for k in (*K.IMAGE_KEYS, K.PROPRIO, K.INSTRUCTION)}
         batch = self.model.prepare(stacked)

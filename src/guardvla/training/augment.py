@@ -2,7 +2,8 @@
 
 Input and output: float images (B, NV, 3, H, W) in [0, 1]. The crop keeps ``crop_scale`` of the area
 (OpenVLA-OFT uses 0.9) at a random position and resizes back; evaluation uses the centre crop of the same
-area (``center_crop``) so train and test see the same scale.
+area (``center_crop``) so train and test see the same scale. ``prepare_images`` is the one entry point both
+the trainer and the evaluation policy use, so the two can never preprocess differently.
 """
 
 from __future__ import annotations
@@ -57,3 +58,16 @@ def color_jitter(images: torch.Tensor, brightness: float, contrast: float, satur
     gray = (0.299 * x[:, :, 0:1] + 0.587 * x[:, :, 1:2] + 0.114 * x[:, :, 2:3])
     x = (x - gray) * factor(saturation) + gray
     return x.clamp(0, 1)
+
+
+def prepare_images(model, images: torch.Tensor, train: bool, jitter: float,
+                   gen: torch.Generator | None) -> torch.Tensor:
+    """uint8 (B, NV, 3, H, W) -> float [0, 1], random crop + jitter when training, centre crop otherwise."""
+    x = images.float() / 255.0 if images.dtype == torch.uint8 else images
+    if not train:
+        return center_crop(x, model.cfg.crop_scale)
+    if model.cfg.crop_scale < 1.0:
+        x = random_crop(x, model.cfg.crop_scale, gen)
+    if jitter > 0:
+        x = color_jitter(x, jitter, jitter, jitter, gen)
+    return x

@@ -21,7 +21,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -31,7 +30,7 @@ from guardvla.configs import TrainConfig
 from guardvla.data.loader import BatchSampler, ChunkDataset
 from guardvla.io import JsonlLogger, atomic_save, atomic_write_json
 from guardvla.models import VLA, ModelConfig, create_model, from_pretrained
-from guardvla.training.augment import color_jitter, random_crop
+from guardvla.training.augment import prepare_images
 
 FINAL = "final"
 STATE_FILE = "trainer_state.pt"
@@ -79,21 +78,6 @@ def latest_checkpoint(out: Path) -> Path | None:
     ckpts = sorted((out / "checkpoints").glob("step_*"), key=lambda p: int(p.name.split("_")[1]))
     ckpts = [c for c in ckpts if (c / STATE_FILE).is_file()]
     return ckpts[-1] if ckpts else None
-
-
-def prepare_images(model: VLA, images: torch.Tensor, train: bool, jitter: float,
-                   gen: torch.Generator | None) -> torch.Tensor:
-    """uint8 (B, NV, 3, H, W) -> float [0, 1], random crop + jitter when training, centre crop otherwise."""
-    from guardvla.training.augment import center_crop
-
-    x = images.float() / 255.0 if images.dtype == torch.uint8 else images
-    if not train:
-        return center_crop(x, model.cfg.crop_scale)
-    if model.cfg.crop_scale < 1.0:
-        x = random_crop(x, model.cfg.crop_scale, gen)
-    if jitter > 0:
-        x = color_jitter(x, jitter, jitter, jitter, gen)
-    return x
 
 
 def build_model(model_cfg: ModelConfig, dataset: ChunkDataset, init_from: Path | None, corpus: list[str]) -> VLA:
@@ -250,7 +234,3 @@ def _save_checkpoint(out: Path, model: VLA, optim, sched, sampler: BatchSampler,
         if old != folder:
             shutil.rmtree(old, ignore_errors=True)
 
-
-def seed_everything(seed: int) -> None:
-    np.random.seed(seed)
-    torch.manual_seed(seed)
