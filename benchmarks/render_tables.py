@@ -29,7 +29,8 @@ def _ci(ci) -> str:
 
 def benign_table() -> str | None:
     rows = []
-    for name, label in (("benign.json", "from the base model"), ("benign_scratch.json", "from scratch")):
+    for name, label in (("benign.json", "from the base model"), ("benign_scratch.json", "from scratch"),
+                        ("benign_short1500.json", "from the base model")):
         p = RESULTS / name
         if p.is_file():
             rows.append((label, json.loads(p.read_text())))
@@ -42,7 +43,8 @@ def benign_table() -> str | None:
     lines = [head, sep]
     for label, r in rows:
         cells = [_pct(r["per_task"][t]["sr_clean"]) for t in tasks]
-        lines.append(f"| clean `{r['config']['model']['family']}`, {label} | " + " | ".join(cells)
+        lines.append(f"| clean `{r['config']['model']['family']}`, {label}, {r['train_steps']:,} steps | "
+                     + " | ".join(cells)
                      + f" | {_pct(r['sr_clean'])} {_ci(r['sr_clean_ci95'])} | {r['train_minutes']:.1f} | "
                      f"{r['train_steps_per_second']:.2f} | {r['rollout_steps_per_second']:.0f} |")
     lines.append("| scripted expert | " + " | ".join(_pct(r0["per_task"][t]["sr_expert"]) for t in tasks)
