@@ -13,7 +13,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from guardvla.carriers.base import CarrierConfig
+from guardvla.carriers.base import Carrier, CarrierConfig
 from guardvla.config import ConfigError
 
 
@@ -32,6 +32,17 @@ def require(name: str):
         import imwatermark  # noqa: F401
     except ImportError:
         raise ConfigError(f"carrier {name!r} needs the optional extra: pip install 'guardvla[iwm]'") from None
+
+
+class IwmCarrier(Carrier):
+    """Base of the invisible-watermark carriers: they decode, take no key, and need the optional extra."""
+
+    has_decoder = True
+    keyed = False
+
+    def __init__(self, cfg: IwmConfig):
+        require(self.name)
+        super().__init__(cfg)
 
 
 def resize(x: torch.Tensor, h: int, w: int) -> torch.Tensor:

@@ -12,8 +12,8 @@ import numpy as np
 import torch
 
 from guardvla.carriers import register_carrier
-from guardvla.carriers.base import Carrier, to_float_batch
-from guardvla.carriers.iwm import IwmConfig, decode_via, embed_via, require
+from guardvla.carriers.base import to_float_batch
+from guardvla.carriers.iwm import IwmCarrier, IwmConfig, decode_via, embed_via
 from guardvla.carriers.secrets import Message
 
 
@@ -29,14 +29,7 @@ class DwtDctSvdConfig(IwmConfig):
 
 
 @register_carrier("dwtdctsvd", DwtDctSvdConfig)
-class DwtDctSvd(Carrier):
-    has_decoder = True
-    keyed = False
-
-    def __init__(self, cfg: DwtDctSvdConfig):
-        require("dwtdctsvd")
-        super().__init__(cfg)
-
+class DwtDctSvd(IwmCarrier):
     def _coder(self, bits: list[int]):
         from imwatermark.dwtDctSvd import EmbedDwtDctSvd
 

@@ -13,8 +13,8 @@ import numpy as np
 import torch
 
 from guardvla.carriers import register_carrier
-from guardvla.carriers.base import Carrier, to_float_batch
-from guardvla.carriers.iwm import IwmConfig, decode_via, embed_via, require
+from guardvla.carriers.base import to_float_batch
+from guardvla.carriers.iwm import IwmCarrier, IwmConfig, decode_via, embed_via
 from guardvla.carriers.secrets import Message
 
 RIVA_BITS = 32
@@ -27,19 +27,15 @@ class RivaGanConfig(IwmConfig):
 
 
 @register_carrier("rivagan", RivaGanConfig)
-class RivaGan(Carrier):
-    has_decoder = True
-    keyed = False
-
+class RivaGan(IwmCarrier):
     def __init__(self, cfg: RivaGanConfig):
-        require("rivagan")
+        super().__init__(cfg)
         try:
             import onnxruntime  # noqa: F401
         except ImportError:
             from guardvla.config import ConfigError
 
             raise ConfigError("carrier 'rivagan' needs onnxruntime: pip install 'guardvla[iwm]'") from None
-        super().__init__(cfg)
         from imwatermark.rivaGan import RivaWatermark
 
         RivaWatermark.loadModel()
