@@ -7,7 +7,9 @@ import json
 from dataclasses import dataclass, field
 
 from guardvla.config import Config
+from guardvla.guard.config import GuardConfig
 from guardvla.models.config import ModelConfig
+from guardvla.training.config import TrainConfig
 
 DEFAULT_SUITE = ("drawer-close", "button-press-topdown", "window-open", "door-open")
 """Embedded default: four image-solvable Meta-World tasks, from easy (drawer-close) to harder (door-open)."""
@@ -47,45 +49,6 @@ class DataConfig(Config):
 
     def validate(self) -> None:
         self._check(self.episodes_per_task > 0, "episodes_per_task", "must be > 0")
-
-
-@dataclass(frozen=True)
-class TrainConfig(Config):
-    steps: int = 6000
-    batch_size: int = 32
-    lr: float = 3e-4
-    weight_decay: float = 0.01
-    warmup_steps: int = 200
-    schedule: str = "cosine"
-    """'cosine' (to min_lr_ratio x lr) or 'constant' after warm-up."""
-    min_lr_ratio: float = 0.05
-    grad_clip: float = 1.0
-    lora: bool = False
-    """LoRA (peft) on the LLM; the projector, heads, proprio projector and queries train fully."""
-    lora_rank: int = 16
-    lora_alpha: int = 32
-    freeze_vision: bool = False
-    jitter: float = 0.1
-    """Colour jitter strength (brightness, contrast, saturation); 0 disables it."""
-    precision: str = "bf16"
-    """'bf16' (autocast) or 'fp32'."""
-    save_every: int = 1000
-    log_every: int = 50
-    max_minutes: float = 0.0
-    """Stop early after this much training time (0 = no limit); the step reached is recorded."""
-    num_threads: int = 0
-    """torch CPU threads (0 = torch's default)."""
-
-    def validate(self) -> None:
-        for f in ("steps", "batch_size", "save_every", "log_every", "lora_rank", "lora_alpha"):
-            self._check(getattr(self, f) > 0, f, "must be > 0")
-        self._check(self.lr > 0, "lr", "must be > 0")
-        self._check(self.warmup_steps >= 0, "warmup_steps", "must be >= 0")
-        self._check(self.schedule in ("cosine", "constant"), "schedule", "must be 'cosine' or 'constant'")
-        self._check(0 <= self.min_lr_ratio <= 1, "min_lr_ratio", "must be in [0, 1]")
-        self._check(self.precision in ("bf16", "fp32"), "precision", "must be 'bf16' or 'fp32'")
-        self._check(0 <= self.jitter < 1, "jitter", "must be in [0, 1)")
-        self._check(self.max_minutes >= 0, "max_minutes", "must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -141,6 +104,8 @@ class RunConfig(Config):
     model: ModelConfig = field(default_factory=ModelConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    guard: GuardConfig = field(default_factory=GuardConfig)
+    """The GuardVLA method: variants, co-training, calibration, verification."""
 
     def validate(self) -> None:
         self._check(bool(self.name) and "/" not in self.name, "name", "must be a non-empty folder name")

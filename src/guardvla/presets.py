@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from guardvla.lookup import check_name
 from guardvla.configs import BaseConfig, DataConfig, EnvConfig, EvalConfig, RunConfig, TrainConfig
+from guardvla.guard.config import CotrainConfig, GuardConfig, VerifyConfig
 from guardvla.models.config import ModelConfig
 
 _TINY_MODEL = ModelConfig(image_size=64, vision_width=32, vision_grid=2, hidden_size=64, num_layers=2, num_heads=2,
@@ -24,8 +25,12 @@ PRESETS: dict[str, RunConfig] = {
         model=_TINY_MODEL,
         train=TrainConfig(steps=4, batch_size=4, warmup_steps=1, save_every=2, log_every=1),
         eval=EvalConfig(episodes_per_task=2, batch_envs=2, num_workers=1, max_steps=24, execute_steps=8),
+        guard=GuardConfig(recipe=TrainConfig(steps=4, batch_size=4, warmup_steps=1, save_every=2, log_every=1),
+                          cotrain=CotrainConfig(steps=6, batch_size=4, frames=24, decay_after=3, head_hidden=32),
+                          verify=VerifyConfig(episodes_per_task=2, steps_per_trial=2)),
     ),
-    "default": RunConfig(name="default", train=TrainConfig(max_minutes=30.0)),
+    "default": RunConfig(name="default", train=TrainConfig(max_minutes=30.0),
+                         guard=GuardConfig(verify=VerifyConfig(episodes_per_task=10))),
 }
 
 

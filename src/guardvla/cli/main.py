@@ -135,6 +135,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("benign", help="the embedded default end to end: demos, base, clean fine-tune, rollouts")
     add_run_args(s)
     s.set_defaults(fn=cmd_benign)
+
+    from guardvla.cli import guard
+
+    guard.add_parsers(sub)
     return p
 
 

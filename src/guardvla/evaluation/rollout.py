@@ -31,8 +31,11 @@ class EpisodeResult:
 
 
 def run_episodes(policy: Policy, backend: str, task: str, init_indices: list[int], cfg: EvalConfig,
-                 image_size: int, render: bool = True, video_dir: Path | None = None) -> tuple[list[EpisodeResult], int]:
-    """Run the episodes of one task; returns their results and the number of env steps taken."""
+                 image_size: int, render: bool = True, video_dir: Path | None = None,
+                 record: int = 0, recorded: list | None = None) -> tuple[list[EpisodeResult], int]:
+    """Run the episodes of one task; returns their results and the number of env steps taken. With ``record``
+    > 0, the observations at each episode's first ``record`` policy calls are appended to ``recorded`` (as
+    dicts with the observation keys plus ``task``, ``init_index`` and ``query``): verification's trigger queries."""
     results: list[EpisodeResult] = []
     n_env = min(cfg.batch_envs, len(init_indices))
     env_steps = 0
@@ -50,7 +53,14 @@ def run_episodes(policy: Policy, backend: str, task: str, init_indices: list[int
             success = [False] * len(group)
             frames: dict[int, list] = {j: [obs[j][K.THIRD_PERSON]] for j in range(len(group))
                                        if video_dir is not None and group[j] < cfg.videos}
+            calls = [0] * len(group)
             while active:
+                if record and recorded is not None:
+                    for j in active:
+                        if calls[j] < record:
+                            recorded.append({**{k: obs[j][k] for k in (*K.IMAGE_KEYS, K.PROPRIO, K.INSTRUCTION)},
+                                             "task": task, "init_index": group[j], "query": calls[j]})
+                        calls[j] += 1
                 chunk = policy.act([obs[j] for j in active], [envs[j] for j in active])
                 still = []
                 for row, j in enumerate(active):
@@ -84,11 +94,11 @@ def _save_gif(path: Path, frames: list[np.ndarray]) -> None:
     atomic_save(path, lambda tmp: imageio.mimsave(tmp, frames[::2], format="GIF", duration=0.05), suffix=".gif")
 
 
-def _worker(args: tuple) -> tuple[list[dict], int]:
+def _worker(args: tuple) -> tuple[list[dict], int, list[dict]]:
     import torch
 
     torch.set_num_threads(1)
-    kind, model_path, backend, jobs, cfg_dict, image_size, video_dir = args
+    kind, model_path, backend, jobs, cfg_dict, image_size, video_dir, record = args
     cfg = EvalConfig.from_dict(cfg_dict)
     if kind == "expert":
         policy: Policy = ExpertPolicy()
@@ -96,18 +106,20 @@ def _worker(args: tuple) -> tuple[list[dict], int]:
         from guardvla.models import from_pretrained
 
         policy = VLAPolicy(from_pretrained(model_path))
-    out, steps = [], 0
+    out, steps, recorded = [], 0, []
     for task, indices in jobs:
         res, n = run_episodes(policy, backend, task, indices, cfg, image_size, render=kind != "expert",
-                              video_dir=Path(video_dir) if video_dir else None)
+                              video_dir=Path(video_dir) if video_dir else None, record=record, recorded=recorded)
         out += [asdict(r) for r in res]
         steps += n
-    return out, steps
+    return out, steps, recorded
 
 
 def evaluate(model_path: Path | None, backend: str, tasks: tuple[str, ...], cfg: EvalConfig, image_size: int,
-             expert: bool = False, video_dir: Path | None = None) -> dict[str, Any]:
-    """Success rates of a checkpoint (or of the scripted expert) over ``cfg.episodes_per_task`` per task."""
+             expert: bool = False, video_dir: Path | None = None, record_queries: int = 0) -> dict[str, Any]:
+    """Success rates of a checkpoint (or of the scripted expert) over ``cfg.episodes_per_task`` per task.
+    With ``record_queries`` = S > 0 the result also holds ``queries``: the observations at the first S policy
+    calls of every episode, ordered by task, initial state and call."""
     kind = "expert" if expert else "model"
     # Split every task's indices into one slice per worker, so workers stay balanced whatever the tasks cost.
     per_worker: list[list[tuple[str, list[int]]]] = [[] for _ in range(cfg.num_workers)]
@@ -118,7 +130,7 @@ def evaluate(model_path: Path | None, backend: str, tasks: tuple[str, ...], cfg:
             if part:
                 per_worker[w].append((task, part))
     args = [(kind, str(model_path) if model_path else None, backend, jobs, cfg.to_dict(), image_size,
-             str(video_dir) if video_dir and not expert else None) for jobs in per_worker if jobs]
+             str(video_dir) if video_dir and not expert else None, record_queries) for jobs in per_worker if jobs]
     t0 = time.time()
     if len(args) == 1:
         parts = [_worker(args[0])]
@@ -128,7 +140,12 @@ def evaluate(model_path: Path | None, backend: str, tasks: tuple[str, ...], cfg:
     wall = time.time() - t0
     episodes = [EpisodeResult(**r) for p in parts for r in p[0]]
     env_steps = sum(p[1] for p in parts)
-    return summarize(episodes, wall, env_steps, cfg)
+    result = summarize(episodes, wall, env_steps, cfg)
+    if record_queries:
+        order = {t: i for i, t in enumerate(tasks)}
+        result["queries"] = sorted((q for p in parts for q in p[2]),
+                                   key=lambda q: (order[q["task"]], q["init_index"], q["query"]))
+    return result
 
 
 def summarize(episodes: list[EpisodeResult], wall: float, env_steps: int, cfg: EvalConfig) -> dict[str, Any]:

@@ -87,6 +87,37 @@ def ensure_base(cfg: RunConfig, progress: bool = True, use_shipped: bool = True)
                             "shipped": False, "train_minutes": res.minutes, "steps": res.steps, "demo_minutes_this_run": gen_minutes}
 
 
+def task_name(cfg: RunConfig) -> str:
+    return f"{cfg.model.family}-{config_hash(cfg.env, cfg.data, cfg.model, cfg.train)}-{base_name(cfg) if cfg.base.enabled else 'scratch'}"
+
+
+def shipped_task_model(name: str) -> Path | None:
+    """A task model that ships with the package (src/guardvla/assets/task/<name>), if there is one."""
+    from importlib.resources import files
+
+    p = Path(str(files("guardvla") / "assets" / "task" / name))
+    return p if (p / "final" / "config.json").is_file() and (p / "result.json").is_file() else None
+
+
+def ensure_task_model(cfg: RunConfig, progress: bool = True, use_shipped: bool = True) -> tuple[Path, dict[str, Any]]:
+    """The suite's clean fine-tune of the base with the run's recipe (``guardvla benign`` trains the same model):
+    the common starting point of the GuardVLA variants on the embedded default. Shipped for the default preset,
+    else trained (or resumed, or reused) in the cache."""
+    name = task_name(cfg)
+    out = Path(cfg.cache_dir) / "task" / name
+    shipped = shipped_task_model(name) if use_shipped else None
+    if shipped is not None and not (out / "result.json").is_file():
+        r = json.loads((shipped / "result.json").read_text())
+        return shipped / "final", {"checkpoint": str(shipped / "final"), "shipped": True,
+                                   "train_minutes": r["minutes"], "steps": r["steps"]}
+    base, _ = ensure_base(cfg, progress)
+    dataset = ensure_dataset(cfg, progress=progress)
+    res = train(cfg.train, cfg.model, dataset, out, seed=cfg.seed, init_from=base,
+                corpus=backend_corpus(cfg.env.backend), progress=progress, desc="task model")
+    return res.checkpoint, {"checkpoint": str(res.checkpoint), "shipped": False, "train_minutes": res.minutes,
+                            "steps": res.steps}
+
+
 def run_dir(cfg: RunConfig) -> Path:
     return Path(cfg.output_dir) / cfg.name
 

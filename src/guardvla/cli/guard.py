@@ -1,0 +1,132 @@
+"""The GuardVLA subcommands: protect, cotrain, calibrate, verify, demo."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def _print(obj) -> None:
+    print(json.dumps(obj, indent=2))
+
+
+def cmd_protect(args) -> None:
+    from guardvla.cli.common import resolve
+    from guardvla.guard.plan import COTRAIN_ROLES
+    from guardvla.guard.protect import protect
+
+    cfg = resolve(args)
+    only = [n for s in args.only for n in s.split(",") if n] if args.only else None
+    rec = protect(cfg, only=only, roles=None if (args.all or only) else COTRAIN_ROLES, progress=not args.no_progress)
+    _print(rec)
+
+
+def _cotrain_cfg(args):
+    from guardvla.cli.common import resolve
+    from guardvla.config import apply_overrides
+    from guardvla.guard.config import COTRAIN_SETTINGS
+
+    cfg = resolve(args)
+    if getattr(args, "setting", None):
+        from guardvla.lookup import check_name
+
+        check_name("co-training setting", args.setting, COTRAIN_SETTINGS)
+        import dataclasses
+
+        cfg = dataclasses.replace(cfg, guard=dataclasses.replace(cfg.guard, cotrain=COTRAIN_SETTINGS[args.setting]))
+        cfg = apply_overrides(cfg, [o for o in args.overrides if o.startswith("guard.cotrain.")])
+    return cfg
+
+
+def cmd_cotrain(args) -> None:
+    from guardvla.guard.demo import cotrain_negatives
+    from guardvla.guard.workflow import cotrain_key, key_dir
+
+    cfg = _cotrain_cfg(args)
+    negatives = [n for s in args.negatives for n in s.split(",") if n] if args.negatives else cotrain_negatives(cfg)
+    out = Path(args.out) if args.out else key_dir(cfg)
+    key = cotrain_key(cfg, args.positive, negatives, out, secret=args.secret, progress=not args.no_progress)
+    _print({"key": str(out), **key.meta["cotrain_record"], "negatives": negatives})
+
+
+def cmd_calibrate(args) -> None:
+    from guardvla.cli.common import resolve
+    from guardvla.guard.workflow import calibrate, key_dir
+
+    cfg = resolve(args)
+    th = calibrate(cfg, Path(args.key) if args.key else key_dir(cfg), clean_reference=args.clean_reference,
+                   progress=not args.no_progress)
+    _print({k: v for k, v in th.items() if k != "reference_histogram"})
+
+
+def cmd_verify(args) -> None:
+    from guardvla.cli.common import resolve
+    from guardvla.guard.key import load_key
+    from guardvla.guard.report import write_report
+    from guardvla.guard.verify import verify
+    from guardvla.io import atomic_write_json
+    from guardvla.models.base import read_checkpoint_meta
+
+    cfg = resolve(args)
+    read_checkpoint_meta(args.suspect)  # a clear error before anything runs
+    key = load_key(args.key)
+    rec, scores = verify(Path(args.suspect), key, cfg)
+    out = Path(args.out) if args.out else Path(cfg.output_dir) / cfg.name / "verify" / Path(args.suspect).parent.name
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "result.json", rec)
+    report = write_report(out, rec, scores, key.thresholds["reference_histogram"], fmt=args.format)
+    _print({k: rec[k] for k in ("decision", "sr", "tau_sr", "wic", "tau_wic", "p_value", "queries")}
+           | {"result": str(out / "result.json"), "report": str(report)})
+
+
+def cmd_demo(args) -> None:
+    from guardvla.cli.common import resolve
+    from guardvla.guard.demo import run_demo
+    from guardvla.guard.report import table
+
+    rec = run_demo(resolve(args), progress=not args.no_progress)
+    print(table(rec["models"]))
+    if rec["other_owner_key"]:
+        print("\nunder the other owner's key:")
+        print(table(rec["other_owner_key"]))
+    print(f"\ntau_sr {rec['tau_sr']:.3f}  tau_wic {rec['tau_wic']:.4f}  "
+          f"{rec['timings']['total_minutes']:.1f} min  (runs/{rec['preset']}/demo.md)")
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    from guardvla.cli.common import add_run_args
+
+    s = sub.add_parser("protect", help="safe fine-tuning: the watermarked, clean and noise variants (resumable)")
+    add_run_args(s)
+    s.add_argument("--only", action="append", default=[], help="model name(s) of the plan, comma-separated "
+                   "(e.g. clean-1: one variant per GPU)")
+    s.add_argument("--all", action="store_true", help="every model of the plan (null and held-out models too)")
+    s.set_defaults(fn=cmd_protect)
+
+    s = sub.add_parser("cotrain", help="train the trigger projector P_t and classifier head H_c into a key")
+    add_run_args(s)
+    s.add_argument("--setting", default=None, help="named co-training setting: paper or default")
+    s.add_argument("--positive", default="watermarked")
+    s.add_argument("--negatives", action="append", default=[], help="model names (default: clean-* and noise-*)")
+    s.add_argument("--secret", default=None, help="the key's secret (default: guard.owner_secret)")
+    s.add_argument("--out", default=None, help="key folder (default: runs/<name>/key)")
+    s.set_defaults(fn=cmd_cotrain)
+
+    s = sub.add_parser("calibrate", help="tau_sr (Hoeffding) and tau_wic (quantile + DKW) into the key")
+    add_run_args(s)
+    s.add_argument("--key", default=None)
+    s.add_argument("--clean-reference", default="clean-1", help="model whose SR sets a relative floor")
+    s.set_defaults(fn=cmd_calibrate)
+
+    s = sub.add_parser("verify", help="swap-and-detect a suspect checkpoint: CRASHED / UNWATERMARKED / COPY")
+    add_run_args(s)
+    s.add_argument("--suspect", required=True, help="checkpoint folder")
+    s.add_argument("--key", required=True, help="ownership key folder")
+    s.add_argument("--out", default=None, help="folder for result.json and the report")
+    s.add_argument("--format", default="md", choices=("md", "html"))
+    s.set_defaults(fn=cmd_verify)
+
+    s = sub.add_parser("demo", help="the embedded default end to end: variants, negatives, key, verification")
+    add_run_args(s)
+    s.set_defaults(fn=cmd_demo)

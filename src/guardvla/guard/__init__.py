@@ -1,0 +1,1 @@
+"""The GuardVLA method: variants, trigger modules, thresholds, keys, verification."""

@@ -1,0 +1,185 @@
+"""Configs of the GuardVLA method: safe fine-tuning of the variants, co-training, calibration, verification.
+
+They form the ``guard`` section of a :class:`~guardvla.configs.RunConfig` (``--set guard.cotrain.steps=800``).
+Co-training has two named settings (``COTRAIN_SETTINGS``): ``paper`` (Appendix C's schedule) and ``default``
+(what works on the embedded default; see docs/verification.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from guardvla import constants as K
+from guardvla.config import Config, ConfigError
+from guardvla.training.config import TrainConfig
+
+INIT_CHOICES = ("task", "base", "scratch")
+TRIGGER_INPUTS = ("ordinary", "secret")
+POOLINGS = ("mean", "query", "visual")
+LAMBDA_ON = ("triplet", "cls")
+
+
+@dataclass(frozen=True)
+class CotrainConfig(Config):
+    """Phase II: P_t and H_c on frozen V and L of every co-training model (Algorithm 1)."""
+
+    steps: int = 600
+    batch_size: int = 32
+    lr: float = 5e-4
+    decay_after: int = 300
+    """Step after which the learning rate is multiplied by ``decay_factor`` (paper: 1,000 of 2,000)."""
+    decay_factor: float = 0.1
+    margin: float = 0.5
+    """Triplet margin alpha."""
+    lam: float = 2.0
+    """Weighting factor lambda."""
+    lam_on: str = "triplet"
+    """Which term lambda weights: 'triplet' (Eq. 9: L_cls + lambda L_tri) or 'cls' (Appendix C: lambda L_cls + L_tri)."""
+    trigger_input: str = "ordinary"
+    """Observations fed in trigger mode: 'ordinary' (Algorithms 1 and 2) or 'secret' (carrying the owner's secret)."""
+    pool: str = "mean"
+    """Hidden states H_c reads from L's last layer: 'mean' (all non-padding tokens), 'query' or 'visual'."""
+    init_projector: str = "watermarked"
+    """P_t starts as a copy of the watermarked model's projector ('watermarked') or at random ('random')."""
+    head_hidden: int = 256
+    frames: int = 2048
+    """Training frames drawn from the dataset; their V features are computed once per model."""
+    seed: int = 0
+
+    def validate(self) -> None:
+        for f in ("steps", "batch_size", "frames", "head_hidden"):
+            self._check(getattr(self, f) > 0, f, "must be > 0")
+        self._check(self.lr > 0, "lr", "must be > 0")
+        self._check(0 < self.decay_factor <= 1, "decay_factor", "must be in (0, 1]")
+        self._check(self.margin >= 0, "margin", "must be >= 0")
+        self._check(self.lam >= 0, "lam", "must be >= 0")
+        self._check(self.lam_on in LAMBDA_ON, "lam_on", f"must be one of {LAMBDA_ON}")
+        self._check(self.trigger_input in TRIGGER_INPUTS, "trigger_input", f"must be one of {TRIGGER_INPUTS}")
+        self._check(self.pool in POOLINGS, "pool", f"must be one of {POOLINGS}")
+        self._check(self.init_projector in ("watermarked", "random"), "init_projector",
+                    "must be 'watermarked' or 'random'")
+
+
+COTRAIN_SETTINGS = {
+    "paper": CotrainConfig(steps=2000, batch_size=4, lr=5e-4, decay_after=1000),
+    "default": CotrainConfig(),
+}
+
+
+@dataclass(frozen=True)
+class CalibrateConfig(Config):
+    """Thresholds: tau_sr (one-sided Hoeffding) and tau_wic (empirical quantile, DKW bound), Appendix B."""
+
+    rule: str = "null"
+    """'null': tau_wic from null models the trigger modules never saw; 'paper': from the co-training negatives
+    (their scores were fitted to 0, so this understates false claims; a warning is recorded)."""
+    sr_floor: str = "relative"
+    """'relative': p_min = kappa x SR of the clean reference; 'absolute': p_min as given."""
+    p_min: float = 0.2
+    kappa: float = 0.5
+    delta_sr: float = 0.05
+    delta_wic: float = 0.01
+    beta: float = 0.05
+    """Confidence 1 - beta of the DKW bound."""
+
+    def validate(self) -> None:
+        self._check(self.rule in ("null", "paper"), "rule", "must be 'null' or 'paper'")
+        self._check(self.sr_floor in ("relative", "absolute"), "sr_floor", "must be 'relative' or 'absolute'")
+        for f in ("p_min", "kappa", "delta_sr", "delta_wic", "beta"):
+            self._check(0 < getattr(self, f) < 1, f, "must be in (0, 1)")
+
+
+@dataclass(frozen=True)
+class VerifyConfig(Config):
+    """Algorithm 2: N trials per task (SR and trigger queries), S trigger queries per trial."""
+
+    episodes_per_task: int = 50
+    steps_per_trial: int = 10
+    """Trigger queries per trial (the paper's 10 probabilities): the observations at the first S policy calls."""
+
+    def validate(self) -> None:
+        self._check(self.episodes_per_task > 0, "episodes_per_task", "must be > 0")
+        self._check(self.steps_per_trial > 0, "steps_per_trial", "must be > 0")
+
+
+@dataclass(frozen=True)
+class PlanConfig(Config):
+    """How many models of each role a full run trains (every one with the same recipe, its own seed). The
+    defaults are the demo's; the verification benchmark asks for more (benchmarks/verification.py)."""
+
+    clean: int = 1
+    """Clean co-training negatives (the paper: 1)."""
+    noise: int = 1
+    """Noise co-training negatives (the paper: 1)."""
+    null_clean: int = 1
+    """Clean models for calibration only (never seen by co-training)."""
+    null_noise: int = 1
+    heldout_clean: int = 1
+    """Held-out negatives: never seen by co-training or calibration."""
+    heldout_noise: int = 0
+    other_owner: str = "100110"
+    """Secret of another owner whose watermarked model (and key) is a held-out negative; '' to skip."""
+    heldout_watermarked: bool = False
+    """Diagnostic: a second watermarked model (owner's secret, another seed), never seen by co-training."""
+    placebo: bool = False
+    """Diagnostic: the whole recipe again with a clean model in the watermarked model's place."""
+
+    def validate(self) -> None:
+        self._check(self.clean >= 1, "clean", "must be >= 1")
+        for f in ("noise", "null_clean", "null_noise", "heldout_clean", "heldout_noise"):
+            self._check(getattr(self, f) >= 0, f, "must be >= 0")
+        self._check(self.other_owner == "" or set(self.other_owner) <= {"0", "1"}, "other_owner",
+                    "must be a 0/1 string or ''")
+
+
+@dataclass(frozen=True)
+class GuardConfig(Config):
+    owner_secret: str = "010101"
+    carrier: str = "stego-residual"
+    carrier_options: tuple[str, ...] = ()
+    """Carrier config fields as 'field=value' (e.g. 'amplitude=4'); the rest keep the carrier's defaults."""
+    views: tuple[str, ...] = K.IMAGE_KEYS
+    """Camera views that carry the secret."""
+    noise_min_hamming: int = 1
+    init: str = "task"
+    """Where every variant starts: 'task' (the suite's clean fine-tune of the base: shipped for the default),
+    'base' (the base checkpoint), 'scratch', or a checkpoint folder."""
+    recipe: TrainConfig = field(default_factory=lambda: TrainConfig(steps=500, lr=1e-4, warmup_steps=25,
+                                                                    save_every=250))
+    """The safe fine-tuning recipe shared by every variant (Eqs. 3-5)."""
+    plan: PlanConfig = field(default_factory=PlanConfig)
+    cotrain: CotrainConfig = field(default_factory=CotrainConfig)
+    calibrate: CalibrateConfig = field(default_factory=CalibrateConfig)
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
+
+    def validate(self) -> None:
+        self._check(set(self.owner_secret) <= {"0", "1"} and len(self.owner_secret) > 0, "owner_secret",
+                    "must be a string of 0s and 1s")
+        self._check(self.plan.other_owner != self.owner_secret, "plan",
+                    "other_owner must differ from the owner's secret")
+        self._check(self.plan.other_owner == "" or len(self.plan.other_owner) == len(self.owner_secret), "plan",
+                    "other_owner must have as many bits as owner_secret")
+        bad = [v for v in self.views if v not in K.IMAGE_KEYS]
+        self._check(bool(self.views) and not bad, "views", f"must be a non-empty subset of {K.IMAGE_KEYS}")
+        self._check(self.noise_min_hamming >= 1, "noise_min_hamming", "must be >= 1")
+        for opt in self.carrier_options:
+            self._check("=" in opt, "carrier_options", "entries must look like field=value")
+
+    def carrier_config(self):
+        """The resolved carrier config (carrier defaults with ``carrier_options`` applied)."""
+        import typing
+
+        from guardvla.carriers import carrier_config
+        from guardvla.config import _parse_value
+
+        base = carrier_config(self.carrier)
+        hints = typing.get_type_hints(type(base))
+        kwargs = {}
+        for opt in self.carrier_options:
+            k, raw = opt.split("=", 1)
+            if k not in hints or k.startswith("_"):
+                raise ConfigError(f"carrier {self.carrier!r} has no option {k!r} "
+                                  f"(it has {[f.name for f in dataclasses.fields(base)]})")
+            kwargs[k] = _parse_value(raw, hints[k], f"guard.carrier_options {k}")
+        return dataclasses.replace(base, **kwargs)

@@ -1,0 +1,90 @@
+"""``guardvla demo``: the whole method on the embedded default, end to end.
+
+Data and base (reused or generated) -> every model of the plan (three variants, calibration-only null models,
+held-out negatives) -> co-training of the owner's key and of the other owner's key -> calibration on the null
+models -> swap-and-detect verification of every model -> a Table-2-style table, demo.json and report.md.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+from guardvla.configs import RunConfig
+from guardvla.guard.key import load_key
+from guardvla.guard.plan import model_plan
+from guardvla.guard.protect import protect, resolve_init
+from guardvla.guard.report import table, write_report
+from guardvla.guard.verify import verify
+from guardvla.guard.workflow import calibrate, checkpoint, cotrain_key, key_dir, observed
+from guardvla.io import atomic_write_json, atomic_write_text
+from guardvla.training.pipeline import run_dir
+
+
+def cotrain_negatives(cfg: RunConfig) -> list[str]:
+    return [m.name for m in model_plan(cfg.guard, cfg.seed) if m.role in ("clean", "noise")]
+
+
+def verify_all(cfg: RunConfig, key_path: Path, names: list[str], out: Path, progress: bool = True) -> list[dict]:
+    """Verify each named model of the plan under one key; a report per model under ``out/<name>/``."""
+    init, _ = resolve_init(cfg, progress)
+    key = load_key(key_path)
+    roles = {m.name: m.role for m in model_plan(cfg.guard, cfg.seed)}
+    rows = []
+    for name in names:
+        rec, scores = verify(checkpoint(cfg, name, init), key, cfg, obs=observed(cfg, name, init), name=name)
+        rec["role"] = roles[name]
+        (out / name).mkdir(parents=True, exist_ok=True)
+        atomic_write_json(out / name / "result.json", rec)
+        write_report(out / name, rec, scores, key.thresholds["reference_histogram"])
+        rows.append({"name": name, "role": roles[name], "sr": rec["sr"], "wic": rec["wic"],
+                     "decision": rec["decision"], "p_value": rec["p_value"], "queries": rec["queries"]})
+    return rows
+
+
+def run_demo(cfg: RunConfig, progress: bool = True) -> dict[str, Any]:
+    t0 = time.time()
+    out = run_dir(cfg)
+    timings: dict[str, float] = {}
+    protect(cfg, progress=progress)
+    timings["protect_minutes"] = (time.time() - t0) / 60
+    negatives = cotrain_negatives(cfg)
+    t = time.time()
+    cotrain_key(cfg, "watermarked", negatives, key_dir(cfg), progress=progress)
+    keys = {"owner": key_dir(cfg)}
+    if cfg.guard.plan.other_owner:
+        cotrain_key(cfg, "other-owner", negatives, key_dir(cfg, "other-owner"), secret=cfg.guard.plan.other_owner,
+                    progress=progress)
+        keys["other-owner"] = key_dir(cfg, "other-owner")
+    timings["cotrain_minutes"] = (time.time() - t) / 60
+    t = time.time()
+    thresholds = {label: calibrate(cfg, path, progress=progress) for label, path in keys.items()}
+    timings["calibrate_minutes"] = (time.time() - t) / 60
+    t = time.time()
+    names = [m.name for m in model_plan(cfg.guard, cfg.seed)]
+    rows = verify_all(cfg, keys["owner"], names, out / "verify", progress)
+    other_rows = []
+    if "other-owner" in keys:
+        other_rows = verify_all(cfg, keys["other-owner"], ["other-owner", "watermarked"], out / "verify-other-owner",
+                                progress)
+    timings["verify_minutes"] = (time.time() - t) / 60
+    timings["total_minutes"] = (time.time() - t0) / 60
+    th = thresholds["owner"]
+    record = {"preset": cfg.name, "models": rows, "other_owner_key": other_rows,
+              "tau_wic": th["tau_wic"],
+              "p_min": th["p_min"], "false_claim_bound": th["false_claim_bound"], "null_models": th["null_models"],
+              "trigger_input": cfg.guard.cotrain.trigger_input,
+              "rollouts_per_task": cfg.guard.verify.episodes_per_task, "timings": timings}
+    from guardvla.guard import thresholds as T
+
+    record["tau_sr"] = T.tau_sr(th["p_min"], cfg.guard.verify.episodes_per_task * len(cfg.env.tasks), th["delta_sr"])
+    atomic_write_json(out / "demo.json", record)
+    md = [f"# GuardVLA demo ({cfg.name})", "", "Under the owner's key:", "", table(rows), ""]
+    if other_rows:
+        md += ["Under the other owner's key:", "", table(other_rows), ""]
+    md += [f"tau_sr {record['tau_sr']:.3f}, tau_wic {record['tau_wic']:.4f} (calibrated on {', '.join(th['null_models'])}); "
+           f"{record['rollouts_per_task']} rollouts per task; {timings['total_minutes']:.1f} min", "",
+           "Per-model reports: verify/<model>/report.md", ""]
+    atomic_write_text(out / "demo.md", "\n".join(md))
+    return record

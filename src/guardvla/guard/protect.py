@@ -1,0 +1,98 @@
+"""Phase I, safe fine-tuning: every model of the plan from the same start with the same recipe (Eqs. 3-5).
+
+Each model writes to ``<run>/models/<name>/`` (the trainer's layout: resumable, ``final/`` when done). A model
+can be trained on its own (``guardvla protect --only clean-1``), so the variants can run on separate GPUs at once.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+from guardvla.carriers import create_carrier
+from guardvla.carriers.secrets import eligible_noise_secrets, parse_message
+from guardvla.carriers.transform import SecretTransform
+from guardvla.config import GuardVLAError
+from guardvla.configs import RunConfig
+from guardvla.guard.plan import ModelSpec, model_plan
+from guardvla.io import atomic_write_json
+from guardvla.training.pipeline import (backend_corpus, ensure_base, ensure_dataset, ensure_task_model, run_dir)
+from guardvla.training.trainer import train
+
+
+def models_dir(cfg: RunConfig) -> Path:
+    return run_dir(cfg) / "models"
+
+
+def resolve_init(cfg: RunConfig, progress: bool = True) -> tuple[Path | None, dict[str, Any]]:
+    """The common starting checkpoint of every variant (``guard.init``)."""
+    init = cfg.guard.init
+    if init == "scratch":
+        return None, {"init": "scratch"}
+    if init == "base":
+        path, rec = ensure_base(cfg, progress)
+        return path, {"init": "base", **rec}
+    if init == "task":
+        path, rec = ensure_task_model(cfg, progress)
+        return path, {"init": "task", **rec}
+    p = Path(init)
+    if not (p / "config.json").is_file():
+        raise GuardVLAError(f"guard.init {init!r} is neither 'task', 'base', 'scratch' nor a checkpoint folder")
+    return p, {"init": str(p)}
+
+
+def secret_transform(cfg: RunConfig, spec: ModelSpec) -> SecretTransform | None:
+    """The batch transform that makes a model's training data: clean, a fixed secret, or noise secrets."""
+    if spec.mode == "clean":
+        return None
+    carrier = create_carrier(cfg.guard.carrier, cfg.guard.carrier_config())
+    owner = parse_message(cfg.guard.owner_secret, carrier.cfg.message_bits)
+    if spec.mode == "owner":
+        return SecretTransform(carrier, "owner", parse_message(spec.secret, carrier.cfg.message_bits),
+                               views=cfg.guard.views)
+    pool = eligible_noise_secrets(owner, cfg.guard.noise_min_hamming)
+    return SecretTransform(carrier, "noise", owner, pool, views=cfg.guard.views)
+
+
+def model_path(cfg: RunConfig, spec: ModelSpec, init: Path | None) -> Path:
+    """Where a model's checkpoint is (the base role is the starting checkpoint itself)."""
+    if spec.role == "base":
+        if init is None:
+            raise GuardVLAError("the 'base' role needs a starting checkpoint (guard.init is 'scratch')")
+        return init
+    return models_dir(cfg) / spec.name / "final"
+
+
+def train_model(cfg: RunConfig, spec: ModelSpec, init: Path | None, dataset: Path, progress: bool = True) -> dict:
+    if not spec.trained:
+        return {"name": spec.name, "role": spec.role, "checkpoint": str(init), "minutes": 0.0}
+    res = train(cfg.guard.recipe, cfg.model, dataset, models_dir(cfg) / spec.name, seed=spec.seed,
+                init_from=init, corpus=backend_corpus(cfg.env.backend), batch_transform=secret_transform(cfg, spec),
+                progress=progress, desc=spec.name)
+    return {"name": spec.name, "role": spec.role, "mode": spec.mode, "secret": spec.secret, "seed": spec.seed,
+            "checkpoint": str(res.checkpoint), "steps": res.steps, "minutes": res.minutes,
+            "steps_per_second": res.steps_per_second, "final_loss": res.final_loss}
+
+
+def protect(cfg: RunConfig, only: list[str] | None = None, roles: tuple[str, ...] | None = None,
+            progress: bool = True) -> dict[str, Any]:
+    """Train the plan's models (or those named in ``only`` / with a role in ``roles``); finished ones are reused."""
+    plan = model_plan(cfg.guard, cfg.seed)
+    if only:
+        unknown = [n for n in only if n not in {m.name for m in plan}]
+        if unknown:
+            raise GuardVLAError(f"no model {unknown} in the plan (it has {[m.name for m in plan]})")
+        plan = [m for m in plan if m.name in only]
+    if roles is not None:
+        plan = [m for m in plan if m.role in roles]
+    out = run_dir(cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg.save(out / "config.json")
+    t0 = time.time()
+    dataset = ensure_dataset(cfg, progress=progress)
+    init, init_record = resolve_init(cfg, progress)
+    rows = [train_model(cfg, m, init, dataset, progress) for m in plan]
+    record = {"init": init_record, "dataset": str(dataset), "models": rows, "minutes": (time.time() - t0) / 60}
+    atomic_write_json(out / "protect.json", record)
+    return record

@@ -1,0 +1,102 @@
+"""Verification reports: a Markdown (or HTML) page with plots, and the paper's Table 2 as text."""
+
+from __future__ import annotations
+
+import html
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from guardvla.io import atomic_save, atomic_write_text
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_scores(path: Path, scores: np.ndarray, reference_histogram: Sequence[int], tau: float, title: str) -> None:
+    """The suspect's per-query scores against the pooled reference (null) distribution."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.5, 3.2))
+    edges = np.linspace(0, 1, len(reference_histogram) + 1)
+    ref = np.asarray(reference_histogram, dtype=float)
+    if ref.sum() > 0:
+        ax.stairs(ref / ref.sum(), edges, label="reference (null models)", color="tab:gray", fill=True, alpha=0.5)
+    sus = np.histogram(scores, bins=edges)[0].astype(float)
+    ax.stairs(sus / max(sus.sum(), 1), edges, label="suspect", color="tab:red", linewidth=2)
+    ax.axvline(tau, color="k", linestyle="--", label=f"tau_wic = {tau:.3f}")
+    ax.set_xlabel("per-query watermark probability")
+    ax.set_ylabel("fraction of queries")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    atomic_save(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110), suffix=".png")
+    plt.close(fig)
+
+
+def plot_sr(path: Path, per_task: dict[str, dict[str, float]], tau_sr: float, title: str) -> None:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.5, 3.0))
+    names = list(per_task)
+    ax.bar(range(len(names)), [per_task[n]["sr"] for n in names], color="tab:blue")
+    ax.axhline(tau_sr, color="k", linestyle="--", label=f"tau_sr = {tau_sr:.3f}")
+    ax.set_xticks(range(len(names)), names, rotation=15, fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    atomic_save(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110), suffix=".png")
+    plt.close(fig)
+
+
+def table(rows: Sequence[dict[str, Any]]) -> str:
+    """Rows with name, role, sr, wic, decision -> a Markdown table (the paper's Table 2 layout)."""
+    out = ["| model | role | SR | WIC | decision |", "|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['name']} | {r['role']} | {r['sr']:.3f} | {r['wic']:.4f} | {r['decision']} |")
+    return "\n".join(out)
+
+
+def write_report(folder: Path, record: dict[str, Any], scores: np.ndarray, reference_histogram: Sequence[int],
+                 fmt: str = "md") -> Path:
+    """report.md (or report.html) with the two plots, next to result.json."""
+    folder = Path(folder)
+    plot_scores(folder / "scores.png", scores, reference_histogram, record["tau_wic"], f"{record['suspect']}: trigger-mode scores")
+    plot_sr(folder / "sr.png", record["per_task"], record["tau_sr"], f"{record['suspect']}: benign-mode SR per task")
+    lines = [
+        f"# Verification of {record['suspect']}", "",
+        f"**Decision: {record['decision']}**", "",
+        f"- SR {record['sr']:.3f} (95% CI {record['sr_ci95'][0]:.3f}-{record['sr_ci95'][1]:.3f}) over "
+        f"{record['rollouts']} rollouts; tau_sr {record['tau_sr']:.3f} (p_min {record['p_min']:.3f})",
+        f"- WIC {record['wic']:.4f} +- {record['wic_halfwidth95']:.4f} over {record['queries']} trigger queries "
+        f"({record['trigger_input']} observations); tau_wic {record['tau_wic']:.4f}",
+        f"- false-claim bound per query {record['false_claim_bound']:.4f} (DKW epsilon {record['dkw_epsilon']:.4f}); "
+        f"model-level p-value {record['p_value']:.3f} against {record['null_models']} null models",
+        f"- rollouts {record['timings']['rollout_seconds']:.1f} s, trigger mode {record['timings']['trigger_seconds']:.1f} s",
+        "", "![scores](scores.png)", "", "![sr](sr.png)", "",
+        "| task | SR | WIC |", "|---|---|---|",
+        *[f"| {t} | {v['sr']:.3f} | {v['wic']:.4f} |" for t, v in record["per_task"].items()],
+        "", "| queries | running WIC | 95% half-width |", "|---|---|---|",
+        *[f"| {e['queries']} | {e['wic']:.4f} | {e['halfwidth95']:.4f} |" for e in record["evolution"]], "",
+    ]
+    if fmt == "html":
+        body = []
+        for ln in lines:
+            if ln.startswith("!["):
+                src = ln[ln.index("(") + 1 : -1]
+                body.append(f'<img src="{src}">')
+            else:
+                body.append(f"<p>{html.escape(ln)}</p>" if ln else "")
+        path = folder / "report.html"
+        atomic_write_text(path, "<html><body>\n" + "\n".join(body) + "\n</body></html>\n")
+    else:
+        path = folder / "report.md"
+        atomic_write_text(path, "\n".join(lines))
+    return path

@@ -1,0 +1,147 @@
+"""Phase III, swap-and-detect (Algorithm 2), and the benign-mode observations it runs on.
+
+``observe`` runs N benign-mode trials per task and keeps the observations at the first S policy calls of every
+trial. Those observations are the trigger queries: the action head is swapped out in trigger mode, so the
+trajectories come from the benign run. ``score`` swaps P_b -> P_t and H_a -> H_c and returns one watermark
+probability per query. ``verify`` gates on SR, reads WIC, and decides CRASHED / UNWATERMARKED / COPY.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from guardvla import constants as K
+from guardvla.config import GuardVLAError
+from guardvla.configs import RunConfig
+from guardvla.guard import thresholds as T
+from guardvla.guard.key import OwnershipKey
+from guardvla.guard.trigger import Frames, trigger_scores, with_secret
+from guardvla.io import atomic_save, atomic_write_json
+from guardvla.models import VLA, from_pretrained
+
+EVOLUTION_POINTS = (10, 20, 50, 100, 200, 500, 1000, 2000, 5000)
+
+
+@dataclass
+class Observed:
+    """A model's benign-mode run: the SR record and the recorded query observations."""
+
+    sr: dict[str, Any]
+    images: np.ndarray  # uint8 (M, NV, H, W, 3)
+    proprio: np.ndarray  # raw (M, PROPRIO_DIM)
+    instructions: list[str]
+    tasks: list[str]
+
+    def save(self, folder: Path) -> None:
+        atomic_save(folder / "queries.npz", lambda tmp: np.savez_compressed(
+            tmp, images=self.images, proprio=self.proprio, instructions=np.array(self.instructions),
+            tasks=np.array(self.tasks)), suffix=".npz")
+        atomic_write_json(folder / "benign.json", self.sr)
+
+    @classmethod
+    def load(cls, folder: Path) -> "Observed":
+        z = np.load(folder / "queries.npz")
+        return cls(json.loads((folder / "benign.json").read_text()), z["images"], z["proprio"],
+                   [str(s) for s in z["instructions"]], [str(s) for s in z["tasks"]])
+
+
+def eval_config(cfg: RunConfig):
+    return dataclasses.replace(cfg.eval, episodes_per_task=cfg.guard.verify.episodes_per_task,
+                               expert_reference=False, videos=0)
+
+
+def observe(model_path: Path, cfg: RunConfig, cache: Path | None = None) -> Observed:
+    """Benign mode: N trials per task, S recorded queries per trial (cached in ``cache`` when given)."""
+    from guardvla.evaluation.rollout import evaluate
+
+    ev_cfg = eval_config(cfg)
+    stamp = {"checkpoint": str(model_path), "eval": ev_cfg.to_dict(), "steps_per_trial": cfg.guard.verify.steps_per_trial,
+             "tasks": list(cfg.env.tasks), "image_size": cfg.env.image_size}
+    if cache is not None and (cache / "queries.npz").is_file() and (cache / "benign.json").is_file():
+        obs = Observed.load(cache)
+        if obs.sr.get("stamp") == stamp:
+            return obs
+    res = evaluate(Path(model_path), cfg.env.backend, cfg.env.tasks, ev_cfg, cfg.env.image_size,
+                   record_queries=cfg.guard.verify.steps_per_trial)
+    q = res.pop("queries")
+    res["stamp"] = stamp
+    obs = Observed(res, np.stack([np.stack([r[k] for k in K.IMAGE_KEYS]) for r in q]).astype(np.uint8),
+                   np.stack([r[K.PROPRIO] for r in q]).astype(np.float32), [r[K.INSTRUCTION] for r in q],
+                   [r["task"] for r in q])
+    if cache is not None:
+        obs.save(cache)
+    return obs
+
+
+def query_frames(model: VLA, obs: Observed, key: OwnershipKey) -> Frames:
+    """The suspect's own preprocessing of the recorded observations, with the owner's secret embedded when the
+    key's trigger input is 'secret'."""
+    images = torch.from_numpy(obs.images).permute(0, 1, 4, 2, 3).contiguous()
+    proprio = torch.as_tensor(obs.proprio)
+    if model.normalizer is not None:
+        proprio = model.normalizer.normalize_proprio(proprio).float()
+    frames = Frames(images, proprio, list(obs.instructions))
+    if key.cotrain.trigger_input == "secret":
+        carrier = key.carrier()
+        secret = key.meta["owner_secret"]
+        frames = with_secret(frames, lambda x: carrier.embed(x, secret),
+                             [K.IMAGE_KEYS.index(v) for v in key.meta["views"]])
+    return frames
+
+
+def score(model: VLA | Path, key: OwnershipKey, obs: Observed) -> np.ndarray:
+    """Per-query watermark probabilities of a model in trigger mode."""
+    model = from_pretrained(model) if not isinstance(model, VLA) else model
+    key.check_compatible(model)
+    return trigger_scores(model, key.projector, key.head, query_frames(model, obs, key))
+
+
+def evolution(scores: np.ndarray) -> list[dict[str, float]]:
+    """Running WIC and its Hoeffding 95% half-width as queries accumulate."""
+    c = np.cumsum(scores)
+    pts = [m for m in EVOLUTION_POINTS if m < len(scores)] + [len(scores)]
+    return [{"queries": m, "wic": float(c[m - 1] / m), "halfwidth95": T.hoeffding_halfwidth(m)} for m in pts]
+
+
+def verify(suspect: Path, key: OwnershipKey, cfg: RunConfig, obs: Observed | None = None,
+           name: str | None = None) -> tuple[dict[str, Any], np.ndarray]:
+    """Algorithm 2 on one suspect; returns the result record and its per-query scores."""
+    th = key.thresholds
+    if not th:
+        raise GuardVLAError(f"ownership key {key.path} is not calibrated: run `guardvla calibrate` first")
+    model = from_pretrained(suspect)
+    key.check_compatible(model)  # before any rollout
+    obs = obs if obs is not None else observe(suspect, cfg)
+    t_roll = float(obs.sr["wall_seconds"])
+    t1 = time.time()
+    s = score(model, key, obs)
+    t_trig = time.time() - t1
+    n = obs.sr["episodes"]
+    tau_s = T.tau_sr(th["p_min"], n, th["delta_sr"])
+    wic = float(s.mean())
+    decision = T.decide(obs.sr["sr"], tau_s, wic, th["tau_wic"])
+    per_task = {}
+    for task in dict.fromkeys(obs.tasks):
+        m = np.array([t == task for t in obs.tasks])
+        per_task[task] = {"sr": obs.sr["per_task"][task]["sr"], "wic": float(s[m].mean())}
+    record = {
+        "suspect": name or str(suspect), "checkpoint": str(suspect), "key": str(key.path), "decision": decision,
+        "sr": obs.sr["sr"], "sr_ci95": obs.sr["ci95"], "rollouts": n, "tau_sr": tau_s, "p_min": th["p_min"],
+        "wic": wic, "wic_halfwidth95": T.hoeffding_halfwidth(len(s)), "tau_wic": th["tau_wic"],
+        "queries": int(len(s)), "queries_above_tau": float((s >= th["tau_wic"]).mean()),
+        "false_claim_bound": th["false_claim_bound"], "dkw_epsilon": th["dkw_epsilon"],
+        "p_value": T.p_value(wic, th["null_wics"]), "null_models": len(th["null_wics"]),
+        "wic_used": decision != T.CRASHED, "per_task": per_task, "evolution": evolution(s),
+        "trigger_input": key.cotrain.trigger_input,
+        "timings": {"rollout_seconds": t_roll, "trigger_seconds": t_trig,
+                    "rollout_steps_per_second": obs.sr.get("rollout_steps_per_second")},
+    }
+    return record, s

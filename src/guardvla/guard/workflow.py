@@ -1,0 +1,128 @@
+"""The GuardVLA stages over a run folder: co-train a key, calibrate it, verify suspects.
+
+Run folder layout (``<output_dir>/<name>/``)::
+
+    models/<model>/final/     every model of the plan (guard.protect)
+    observed/<model>/         its benign-mode run: benign.json (SR) and queries.npz (trigger queries)
+    key/                      the owner's ownership key (``key-<label>/`` for others, e.g. key-other-owner)
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from guardvla import constants as K
+from guardvla.config import GuardVLAError
+from guardvla.configs import RunConfig
+from guardvla.guard import thresholds as T
+from guardvla.guard.key import OwnershipKey, architecture, load_key
+from guardvla.guard.plan import ModelSpec, model_plan
+from guardvla.guard.protect import model_path, resolve_init
+from guardvla.guard.trigger import cotrain, dataset_frames, with_secret
+from guardvla.guard.verify import Observed, observe, score
+from guardvla.models import from_pretrained
+from guardvla.training.pipeline import ensure_dataset, run_dir
+
+PAPER_RULE_WARNING = ("tau_wic was calibrated on models the trigger modules were trained on; their scores were "
+                      "fitted to 0, so the false-claim rate on innocent models is understated")
+
+
+def key_dir(cfg: RunConfig, label: str = "") -> Path:
+    return run_dir(cfg) / ("key" if not label else f"key-{label}")
+
+
+def spec(cfg: RunConfig, name: str) -> ModelSpec:
+    plan = {m.name: m for m in model_plan(cfg.guard, cfg.seed)}
+    if name not in plan:
+        raise GuardVLAError(f"no model {name!r} in the run's plan (it has {sorted(plan)})")
+    return plan[name]
+
+
+def checkpoint(cfg: RunConfig, name: str, init: Path | None) -> Path:
+    path = model_path(cfg, spec(cfg, name), init)
+    if not (path / "config.json").is_file():
+        raise GuardVLAError(f"model {name!r} is not trained yet ({path}): run `guardvla protect --only {name}`")
+    return path
+
+
+def observed(cfg: RunConfig, name: str, init: Path | None) -> Observed:
+    return observe(checkpoint(cfg, name, init), cfg, cache=run_dir(cfg) / "observed" / name)
+
+
+def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Path, secret: str | None = None,
+                progress: bool = True) -> OwnershipKey:
+    """Phase II: P_t and H_c for ``positive`` against ``negatives`` (model names of the plan); an uncalibrated key."""
+    init, _ = resolve_init(cfg, progress)
+    dataset = ensure_dataset(cfg, progress=progress)
+    secret = secret or cfg.guard.owner_secret
+    cc = cfg.guard.cotrain
+    frames = dataset_frames(dataset, cc.frames, cc.seed, cfg.model.chunk_size)
+    carrier_cfg = cfg.guard.carrier_config()
+    if cc.trigger_input == "secret":
+        from guardvla.carriers import create_carrier
+
+        carrier = create_carrier(cfg.guard.carrier, carrier_cfg)
+        frames = with_secret(frames, lambda x: carrier.embed(x, secret),
+                             [K.IMAGE_KEYS.index(v) for v in cfg.guard.views])
+    pos = from_pretrained(checkpoint(cfg, positive, init))
+    negs = [(from_pretrained(checkpoint(cfg, n, init)), "clean" if spec(cfg, n).mode == "clean" else "noise")
+            for n in negatives]
+    p_t, h_c, record = cotrain(pos, negs, frames, cc, progress=progress)
+    meta = {"owner_secret": secret, "carrier": cfg.guard.carrier, "carrier_config": carrier_cfg.to_dict(),
+            "views": list(cfg.guard.views), "cotrain": cc.to_dict(), "architecture": architecture(pos),
+            "protected_model": positive, "cotrain_models": {"positive": positive, "negatives": list(negatives)},
+            "cotrain_record": {k: v for k, v in record.items() if k != "history"},
+            "cotrain_history": record["history"], "thresholds": {},
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    key = OwnershipKey(meta, p_t, h_c)
+    key.save(out)
+    return key
+
+
+def calibrate_key(key: OwnershipKey, references: dict[str, tuple[Path, Observed]], clean_sr: float,
+                  cfg: RunConfig) -> dict[str, Any]:
+    """Thresholds from reference models' per-query scores (``references``: name -> checkpoint and observations)."""
+    c = cfg.guard.calibrate
+    if not references:
+        raise GuardVLAError("calibration needs at least one reference model")
+    scores = {n: score(p, key, o) for n, (p, o) in references.items()}
+    pooled = np.concatenate(list(scores.values()))
+    wic = T.tau_wic(pooled, c.delta_wic, c.beta)
+    p_min = T.sr_floor(c.sr_floor, c.p_min, c.kappa, clean_sr)
+    n = next(iter(references.values()))[1].sr["episodes"]
+    used = set(key.meta["cotrain_models"]["negatives"]) | {key.meta["cotrain_models"]["positive"]}
+    overlap = sorted(set(references) & used)
+    warn = [PAPER_RULE_WARNING + f" ({', '.join(overlap)})"] if overlap else []
+    for w in warn:
+        warnings.warn(w, stacklevel=2)
+    th = {"rule": c.rule, "sr_floor": c.sr_floor, "p_min": p_min, "kappa": c.kappa, "clean_reference_sr": clean_sr,
+          "delta_sr": c.delta_sr, "tau_sr_at_calibration_n": T.tau_sr(p_min, n, c.delta_sr), "calibration_n": n,
+          **wic, "null_models": sorted(scores), "null_wics": [float(s.mean()) for s in scores.values()],
+          "null_wic_by_model": {k: float(v.mean()) for k, v in scores.items()}, "warnings": warn,
+          "reference_histogram": np.histogram(pooled, bins=20, range=(0, 1))[0].tolist()}
+    key.meta["thresholds"] = th
+    key.save(key.path)
+    return th
+
+
+def reference_names(cfg: RunConfig, key: OwnershipKey) -> list[str]:
+    """The calibration references of the configured rule: null models, or (rule 'paper') the co-training negatives."""
+    if cfg.guard.calibrate.rule == "paper":
+        return list(key.meta["cotrain_models"]["negatives"])
+    names = [m.name for m in model_plan(cfg.guard, cfg.seed) if m.role in ("null-clean", "null-noise")]
+    if not names:
+        raise GuardVLAError("calibration rule 'null' needs null models: set guard.plan.null_clean or null_noise > 0")
+    return names
+
+
+def calibrate(cfg: RunConfig, key_path: Path, clean_reference: str = "clean-1", progress: bool = True) -> dict:
+    init, _ = resolve_init(cfg, progress)
+    key = load_key(key_path)
+    refs = {n: (checkpoint(cfg, n, init), observed(cfg, n, init)) for n in reference_names(cfg, key)}
+    clean_sr = observed(cfg, clean_reference, init).sr["sr"]
+    return calibrate_key(key, refs, clean_sr, cfg)
