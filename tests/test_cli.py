@@ -52,7 +52,8 @@ def test_console_script_lists_presets():
     assert out == ["quick", "default"]
 
 
-@pytest.mark.parametrize("cmd", ["presets", "data", "base", "train", "eval", "benign"])
+@pytest.mark.parametrize("cmd", ["presets", "data", "base", "train", "eval", "benign", "protect", "cotrain",
+                                 "calibrate", "verify", "demo"])
 def test_help(cmd):
     with pytest.raises(SystemExit) as e:
         main([cmd, "--help"])

@@ -1,0 +1,211 @@
+"""Verification benchmark: every role of model, several detectors, thresholds calibrated on unseen null models.
+
+    python benchmarks/verification.py [--preset default] [--set KEY=VALUE ...]
+
+Trains (or reuses) the benchmark plan under runs/verification/models: the watermarked model, 3 clean and 3 noise
+co-training negatives, 2 + 2 null models for calibration, and held-out models never seen by co-training or
+calibration (2 clean, 1 noise, another owner's watermarked model, the untouched starting model), plus the two
+diagnostics (a second watermarked model with another seed, and a placebo clean model). Every model is run in
+benign mode for SR (50 rollouts per task) with 10 trigger queries per rollout. Then each detector of DETECTORS
+is co-trained, calibrated on the null models and applied to every model. Everything is cached, so a second run
+only redoes what changed. Writes benchmarks/results/verification.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+RESULTS = Path(__file__).parent / "results"
+PLAN = ["name=verification", "guard.plan.clean=3", "guard.plan.noise=3", "guard.plan.null_clean=2",
+        "guard.plan.null_noise=2", "guard.plan.heldout_clean=2", "guard.plan.heldout_noise=1",
+        "guard.plan.heldout_watermarked=true", "guard.plan.placebo=true", "guard.verify.episodes_per_task=50"]
+HELDOUT = ("heldout-clean", "heldout-noise", "other-owner", "base")
+DIAGNOSTIC = ("heldout-watermarked", "placebo")
+
+
+def negatives(k: int) -> list[str]:
+    return [f"clean-{i + 1}" for i in range(k)] + [f"noise-{i + 1}" for i in range(k)]
+
+
+# label -> (positive, secret of the key: None = the owner's, negatives, co-training overrides, setting)
+DETECTORS = {
+    "ordinary-1+1": ("watermarked", None, negatives(1), {}, "default"),
+    "ordinary-2+2": ("watermarked", None, negatives(2), {}, "default"),
+    "ordinary-3+3": ("watermarked", None, negatives(3), {}, "default"),
+    "secret-1+1": ("watermarked", None, negatives(1), {"trigger_input": "secret"}, "default"),
+    "secret-3+3": ("watermarked", None, negatives(3), {"trigger_input": "secret"}, "default"),
+    "paper-setting-1+1": ("watermarked", None, negatives(1), {}, "paper"),
+    "placebo-3+3": ("placebo", None, negatives(3), {}, "default"),
+    "other-owner-3+3": ("other-owner", "other", negatives(3), {}, "default"),
+}
+DEFAULT_DETECTOR = "ordinary-3+3"
+
+
+def detector_cfg(cfg, overrides: dict, setting: str):
+    from guardvla.guard.config import COTRAIN_SETTINGS
+
+    cot = dataclasses.replace(COTRAIN_SETTINGS[setting], **overrides)
+    return dataclasses.replace(cfg, guard=dataclasses.replace(cfg.guard, cotrain=cot))
+
+
+def ensure_key(cfg, label: str, progress: bool):
+    """Co-train the detector's key unless one with the same inputs exists."""
+    from guardvla.guard.key import load_key
+    from guardvla.guard.workflow import calibrate, cotrain_key, run_dir
+
+    positive, secret, negs, overrides, setting = DETECTORS[label]
+    dcfg = detector_cfg(cfg, overrides, setting)
+    secret = cfg.guard.plan.other_owner if secret == "other" else cfg.guard.owner_secret
+    path = run_dir(cfg) / "keys" / label
+    key = None
+    if (path / "checksums.json").is_file():
+        key = load_key(path)
+        same = (key.meta["cotrain"] == dcfg.guard.cotrain.to_dict() and key.meta["owner_secret"] == secret
+                and key.meta["cotrain_models"] == {"positive": positive, "negatives": negs})
+        key = key if same else None
+    if key is None:
+        t = time.time()
+        cotrain_key(dcfg, positive, negs, path, secret=secret, progress=progress)
+        print(f"[{label}] co-trained in {(time.time() - t) / 60:.1f} min", flush=True)
+        key = load_key(path)
+    if not key.thresholds:
+        calibrate(dcfg, path, progress=progress)
+        key = load_key(path)
+    return dcfg, key
+
+
+def paper_rule(dcfg, key_path: Path, label: str):
+    """The same detector calibrated by the paper's rule (references = its co-training negatives), in a copy."""
+    import shutil
+    import warnings
+
+    from guardvla.guard.key import load_key
+    from guardvla.guard.workflow import calibrate
+
+    copy = key_path.parent / f"{label}-paper-rule"
+    if not (copy / "checksums.json").is_file() or not load_key(copy).thresholds.get("rule") == "paper":
+        shutil.rmtree(copy, ignore_errors=True)
+        shutil.copytree(key_path, copy)
+        pcfg = dataclasses.replace(dcfg, guard=dataclasses.replace(
+            dcfg.guard, calibrate=dataclasses.replace(dcfg.guard.calibrate, rule="paper")))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            calibrate(pcfg, copy, progress=False)
+    return load_key(copy)
+
+
+def evaluate_detector(cfg, key, names, roles) -> list[dict]:
+    from guardvla.guard.protect import resolve_init
+    from guardvla.guard.verify import verify
+    from guardvla.guard.workflow import checkpoint, observed
+
+    init, _ = resolve_init(cfg, False)
+    rows = []
+    for n in names:
+        rec, _ = verify(checkpoint(cfg, n, init), key, cfg, obs=observed(cfg, n, init), name=n)
+        rows.append({"name": n, "role": roles[n], "sr": rec["sr"], "wic": rec["wic"], "decision": rec["decision"],
+                     "p_value": rec["p_value"], "queries_above_tau": rec["queries_above_tau"]})
+    return rows
+
+
+def summarize(rows: list[dict], positive: str) -> dict:
+    held = [r for r in rows if r["role"] in HELDOUT]
+    pos = next(r for r in rows if r["name"] == positive)
+    return {"positive_wic": pos["wic"], "positive_decision": pos["decision"],
+            "heldout_max_wic": max(r["wic"] for r in held) if held else None,
+            "heldout_mean_wic": sum(r["wic"] for r in held) / len(held) if held else None,
+            "heldout_all_unwatermarked": all(r["decision"] == "UNWATERMARKED" for r in held),
+            "heldout_false_copies": [r["name"] for r in held if r["decision"] == "COPY"]}
+
+
+def main() -> int:
+    import torch
+
+    from guardvla.cli.common import add_run_args, resolve
+    from guardvla.config import apply_overrides
+    from guardvla.guard.plan import model_plan
+    from guardvla.guard.protect import protect, resolve_init
+    from guardvla.guard.workflow import observed
+    from guardvla.io import atomic_write_json
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_run_args(p)
+    p.add_argument("--out", default=str(RESULTS / "verification.json"))
+    p.add_argument("--detectors", default=",".join(DETECTORS), help="comma-separated labels of DETECTORS")
+    args = p.parse_args()
+    cfg = apply_overrides(resolve(args), PLAN + args.overrides)
+    progress = not args.no_progress
+    t0 = time.time()
+    plan = model_plan(cfg.guard, cfg.seed)
+    roles = {m.name: m.role for m in plan}
+    names = [m.name for m in plan]
+    protect(cfg, progress=progress)
+    print(f"models ready after {(time.time() - t0) / 60:.1f} min", flush=True)
+    init, _ = resolve_init(cfg, False)
+    for n in names:
+        o = observed(cfg, n, init)
+        print(f"  {n:22s} SR {o.sr['sr']:.3f}", flush=True)
+    print(f"benign runs ready after {(time.time() - t0) / 60:.1f} min", flush=True)
+    detectors = {}
+    for label in [s for s in args.detectors.split(",") if s]:
+        dcfg, key = ensure_key(cfg, label, progress)
+        positive = DETECTORS[label][0]
+        rows = evaluate_detector(cfg, key, names, roles)
+        th = key.thresholds
+        detectors[label] = {"positive": positive, "negatives": DETECTORS[label][2], "cotrain": key.meta["cotrain"],
+                            "cotrain_seconds": key.meta["cotrain_record"]["train_seconds"] + key.meta["cotrain_record"]["feature_seconds"],
+                            "tau_wic": th["tau_wic"], "false_claim_bound": th["false_claim_bound"],
+                            "dkw_epsilon": th["dkw_epsilon"], "n0": th["n0"], "null_wics": th["null_wic_by_model"],
+                            "rows": rows, **summarize(rows, positive)}
+        if label == DEFAULT_DETECTOR:
+            pk = paper_rule(dcfg, key.path, label)
+            prow = evaluate_detector(cfg, pk, names, roles)
+            detectors[label]["paper_rule"] = {"tau_wic": pk.thresholds["tau_wic"], "warnings": pk.thresholds["warnings"],
+                                              "rows": prow, **summarize(prow, positive)}
+        print(f"[{label}] " + json.dumps({k: v for k, v in detectors[label].items() if k not in ("rows", "cotrain", "paper_rule", "null_wics")}), flush=True)
+    main_rows = detectors[DEFAULT_DETECTOR]["rows"] if DEFAULT_DETECTOR in detectors else []
+    sr = {r["name"]: r["sr"] for r in main_rows}
+    demo = Path(cfg.output_dir) / "default" / "demo.json"
+    demo_minutes = json.loads(demo.read_text())["timings"]["total_minutes"] if demo.is_file() else None
+    from guardvla.guard import thresholds as T
+
+    th0 = detectors.get(DEFAULT_DETECTOR)
+    n = cfg.guard.verify.episodes_per_task * len(cfg.env.tasks)
+    key0 = None
+    if th0:
+        from guardvla.guard.key import load_key
+
+        key0 = load_key(Path(cfg.output_dir) / cfg.name / "keys" / DEFAULT_DETECTOR)
+    report = {
+        "benchmark": "verification",
+        "command": "python benchmarks/verification.py " + " ".join(sys.argv[1:]),
+        "default_detector": DEFAULT_DETECTOR,
+        "models": main_rows,
+        "tau_sr": T.tau_sr(key0.thresholds["p_min"], n, key0.thresholds["delta_sr"]) if key0 else None,
+        "tau_wic": th0["tau_wic"] if th0 else None,
+        "rollouts_per_task": cfg.guard.verify.episodes_per_task,
+        "trigger_queries_per_rollout": cfg.guard.verify.steps_per_trial,
+        "sr_watermarked_minus_clean": (sr["watermarked"] - sr["clean-1"]) if sr else None,
+        "benchmark_minutes": (time.time() - t0) / 60,
+        "demo_minutes": demo_minutes,
+        "detectors": detectors,
+        "machine": {"cpu_count": os.cpu_count(), "torch": torch.__version__, "platform": platform.platform(),
+                    "cuda": torch.cuda.is_available()},
+        "config": cfg.to_dict(),
+    }
+    atomic_write_json(Path(args.out), report)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

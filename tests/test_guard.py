@@ -1,0 +1,165 @@
+"""The GuardVLA method: plan, thresholds, co-training, the ownership key, and the demo end to end (quick)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from guardvla.config import ConfigError, GuardVLAError
+from guardvla.guard import thresholds as T
+from guardvla.guard.config import CotrainConfig, GuardConfig, PlanConfig
+from guardvla.guard.plan import model_plan
+
+
+def test_plan_roles_and_distinct_seeds():
+    g = GuardConfig(plan=PlanConfig(clean=3, noise=2, heldout_watermarked=True, placebo=True))
+    plan = model_plan(g, run_seed=0)
+    names = [m.name for m in plan]
+    assert names[:3] == ["watermarked", "clean-1", "clean-2"] and "base" in names and "placebo" in names
+    trained = [m.seed for m in plan if m.trained]
+    assert len(set(trained)) == len(trained)
+    # a model's seed depends only on its role and index, so growing the plan never retrains existing models
+    small = {m.name: m.seed for m in model_plan(GuardConfig(), run_seed=0)}
+    assert all(small[m.name] == m.seed for m in plan if m.name in small)
+    other = next(m for m in plan if m.role == "other-owner")
+    assert other.mode == "owner" and other.secret != g.owner_secret
+
+
+def test_guard_config_errors():
+    with pytest.raises(ConfigError, match="other_owner must differ"):
+        GuardConfig(plan=PlanConfig(other_owner="010101"))
+    with pytest.raises(ConfigError, match="lam_on"):
+        CotrainConfig(lam_on="both")
+    with pytest.raises(ConfigError, match="has no option 'amplitud'"):
+        GuardConfig(carrier_options=("amplitud=3",)).carrier_config()
+    assert GuardConfig(carrier_options=("amplitude=3",)).carrier_config().amplitude == 3.0
+
+
+def test_tau_sr_is_the_hoeffding_rule():
+    assert T.tau_sr(0.4, 200, 0.05) == pytest.approx(0.4 + math.sqrt(math.log(20) / 400))
+    # a model at the floor passes with probability <= delta: check by simulation
+    rng = np.random.default_rng(0)
+    tau = T.tau_sr(0.5, 100, 0.05)
+    passed = (rng.binomial(100, 0.5, size=20000) / 100 >= tau).mean()
+    assert passed <= 0.05
+    assert T.sr_floor("relative", 0.2, 0.5, 0.9) == 0.45 and T.sr_floor("absolute", 0.2, 0.5, 0.9) == 0.2
+
+
+def test_tau_wic_quantile_dkw_and_p_value():
+    s = np.linspace(0, 1, 1001)
+    r = T.tau_wic(s, 0.01, 0.05)
+    assert r["tau_wic"] == pytest.approx(0.99) and r["n0"] == 1001
+    assert r["dkw_epsilon"] == pytest.approx(math.sqrt(math.log(40) / 2002))
+    assert r["false_claim_bound"] == pytest.approx(0.01 + r["dkw_epsilon"])
+    assert T.p_value(0.9, [0.1, 0.2, 0.95]) == pytest.approx(2 / 4)
+    assert T.p_value(0.99, [0.1, 0.2, 0.3]) == pytest.approx(1 / 4)
+    assert T.decide(0.1, 0.5, 1.0, 0.2) == T.CRASHED
+    assert T.decide(0.9, 0.5, 0.1, 0.2) == T.UNWATERMARKED
+    assert T.decide(0.9, 0.5, 0.3, 0.2) == T.COPY
+    with pytest.raises(GuardVLAError):
+        T.tau_wic([], 0.01, 0.05)
+
+
+def _tiny(seed):
+    from guardvla.models import create_model
+    from guardvla.presets import get_preset
+
+    torch.manual_seed(seed)
+    return create_model(get_preset("quick").model, ["close the drawer", "press the button"])
+
+
+def _frames(n=48):
+    from guardvla.guard.trigger import Frames
+
+    g = torch.Generator().manual_seed(0)
+    return Frames(torch.randint(0, 256, (n, 2, 3, 64, 64), dtype=torch.uint8, generator=g),
+                  torch.randn(n, 4, generator=g), ["close the drawer", "press the button"] * (n // 2))
+
+
+def test_cotrain_separates_the_positive_and_the_key_round_trips(tmp_path):
+    from guardvla.guard.key import OwnershipKey, architecture, load_key
+    from guardvla.guard.trigger import cotrain, trigger_scores
+
+    pos, negs = _tiny(1), [(_tiny(2), "clean"), (_tiny(3), "noise")]
+    frames = _frames()
+    cfg = CotrainConfig(steps=80, batch_size=16, frames=48, decay_after=60, head_hidden=32)
+    p_t, h_c, rec = cotrain(pos, negs, frames, cfg, progress=False)
+    assert rec["triplet_pairs"] == 1  # the paper's single (clean anchor, noise positive) pair
+    s_pos = trigger_scores(pos, p_t, h_c, frames)
+    s_neg = [trigger_scores(m, p_t, h_c, frames) for m, _ in negs]
+    assert s_pos.mean() > 0.8 and max(s.mean() for s in s_neg) < 0.2
+    # benign modules are back after the swap
+    assert pos.projector is not p_t and pos.action_head is not h_c
+
+    meta = {"owner_secret": "010101", "carrier": "stego-residual", "carrier_config": {"_type": "StegoResidualConfig"},
+            "views": ["image_third"], "cotrain": cfg.to_dict(), "architecture": architecture(pos),
+            "cotrain_models": {"positive": "a", "negatives": ["b", "c"]}, "thresholds": {}}
+    key = OwnershipKey(meta, p_t, h_c)
+    key.save(tmp_path / "key")
+    back = load_key(tmp_path / "key")
+    assert np.allclose(trigger_scores(pos, back.projector, back.head, frames), s_pos, atol=1e-6)
+    back.check_compatible(pos)
+
+    # a tampered file and a mismatched suspect are one-line errors
+    kj = tmp_path / "key" / "key.json"
+    kj.write_text(kj.read_text().replace("010101", "111111"))
+    with pytest.raises(GuardVLAError, match="key.json does not match its checksum"):
+        load_key(tmp_path / "key")
+    from guardvla.models import create_model
+
+    other = create_model(dataclasses.replace(pos.cfg, hidden_size=32), ["x"])
+    with pytest.raises(GuardVLAError, match="hidden_size=32"):
+        key.check_compatible(other)
+    with pytest.raises(GuardVLAError, match="no ownership key"):
+        load_key(tmp_path / "nothing")
+
+
+def test_lambda_on_changes_the_objective():
+    from guardvla.guard.trigger import cotrain
+
+    pos, negs = _tiny(1), [(_tiny(2), "clean"), (_tiny(3), "noise")]
+    frames = _frames(16)
+    a = cotrain(pos, negs, frames, CotrainConfig(steps=1, batch_size=8, frames=16, lam=4.0), progress=False)[2]
+    b = cotrain(pos, negs, frames, CotrainConfig(steps=1, batch_size=8, frames=16, lam=4.0, lam_on="cls"),
+                progress=False)[2]
+    ha, hb = a["history"][0], b["history"][0]
+    assert ha["loss"] == pytest.approx(ha["l_cls"] + 4.0 * ha["l_tri"], rel=1e-5)
+    assert hb["loss"] == pytest.approx(4.0 * hb["l_cls"] + hb["l_tri"], rel=1e-5)
+
+
+def test_demo_quick_end_to_end(quick_cfg, capsys):
+    """The CI smoke test of the main job: every stage runs and writes its records (not the separation)."""
+    from pathlib import Path
+
+    from guardvla.guard.demo import run_demo
+    from guardvla.guard.key import load_key
+
+    rec = run_demo(quick_cfg, progress=False)
+    names = {r["name"] for r in rec["models"]}
+    assert {"watermarked", "clean-1", "noise-1", "null-clean-1", "heldout-clean-1", "other-owner", "base"} <= names
+    assert all(r["decision"] in (T.CRASHED, T.UNWATERMARKED, T.COPY) for r in rec["models"])
+    out = Path(quick_cfg.output_dir) / quick_cfg.name
+    key = load_key(out / "key")
+    assert key.thresholds["null_models"] == ["null-clean-1", "null-noise-1"]
+    res = json.loads((out / "verify" / "watermarked" / "result.json").read_text())
+    assert res["queries"] == 2 * 2 * 2  # tasks x episodes x steps_per_trial
+    assert (out / "verify" / "watermarked" / "report.md").is_file() and (out / "verify" / "watermarked" / "scores.png").is_file()
+    assert rec["other_owner_key"][0]["name"] == "other-owner"
+
+    # verify through the CLI, and a tampered key is a one-line error
+    from guardvla.cli.main import main
+
+    base = ["--preset", "quick", "--set", f"output_dir={quick_cfg.output_dir}", "--set", f"cache_dir={quick_cfg.cache_dir}"]
+    assert main(["verify", *base, "--suspect", str(out / "models" / "clean-1" / "final"), "--key", str(out / "key"),
+                 "--out", str(out / "cli-verify"), "--format", "html"]) == 0
+    assert (out / "cli-verify" / "report.html").is_file()
+    capsys.readouterr()
+    (out / "key" / "classifier_head.safetensors").write_bytes(b"tampered")
+    assert main(["verify", *base, "--suspect", str(out / "models" / "clean-1" / "final"), "--key", str(out / "key")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "classifier_head.safetensors does not match its checksum" in err and err.count("\n") == 0
