@@ -49,6 +49,7 @@ DETECTORS = {
     "other-owner-3+3": ("other-owner", "other", negatives(3), {}, "default"),
 }
 DEFAULT_DETECTOR = "ordinary-3+3"
+COTRAIN_THIS_RUN: list[float] = []
 
 
 def detector_cfg(cfg, overrides: dict, setting: str):
@@ -76,6 +77,7 @@ def ensure_key(cfg, label: str, progress: bool):
     if key is None:
         t = time.time()
         cotrain_key(dcfg, positive, negs, path, secret=secret, progress=progress)
+        COTRAIN_THIS_RUN.append(time.time() - t)
         print(f"[{label}] co-trained in {(time.time() - t) / 60:.1f} min", flush=True)
         key = load_key(path)
     if not key.thresholds:
@@ -119,9 +121,11 @@ def evaluate_detector(cfg, key, names, roles) -> list[dict]:
 
 
 def summarize(rows: list[dict], positive: str) -> dict:
-    held = [r for r in rows if r["role"] in HELDOUT]
+    held = [r for r in rows if r["role"] in HELDOUT and r["name"] != positive]
     pos = next(r for r in rows if r["name"] == positive)
+    wm = next(r for r in rows if r["name"] == "watermarked")
     return {"positive_wic": pos["wic"], "positive_decision": pos["decision"],
+            "watermarked_wic": wm["wic"], "watermarked_decision": wm["decision"],
             "heldout_max_wic": max(r["wic"] for r in held) if held else None,
             "heldout_mean_wic": sum(r["wic"] for r in held) / len(held) if held else None,
             "heldout_all_unwatermarked": all(r["decision"] == "UNWATERMARKED" for r in held),
@@ -157,6 +161,7 @@ def main() -> int:
         print(f"  {n:22s} SR {o.sr['sr']:.3f}", flush=True)
     print(f"benign runs ready after {(time.time() - t0) / 60:.1f} min", flush=True)
     detectors = {}
+    t_score = time.time()
     for label in [s for s in args.detectors.split(",") if s]:
         dcfg, key = ensure_key(cfg, label, progress)
         positive = DETECTORS[label][0]
@@ -186,6 +191,15 @@ def main() -> int:
         from guardvla.guard.key import load_key
 
         key0 = load_key(Path(cfg.output_dir) / cfg.name / "keys" / DEFAULT_DETECTOR)
+    # what the whole benchmark costs from nothing: training, benign runs and co-training as measured when they
+    # ran (a rerun reuses them), plus this run's scoring
+    from guardvla.guard.workflow import run_dir
+
+    train_min = sum(json.loads((run_dir(cfg) / "models" / n / "result.json").read_text())["minutes"]
+                    for n in names if roles[n] != "base")
+    benign_min = sum(observed(cfg, n, init).sr["wall_seconds"] for n in names) / 60
+    cotrain_min = sum(d["cotrain_seconds"] for d in detectors.values()) / 60
+    scoring_min = max(0.0, time.time() - t_score - sum(COTRAIN_THIS_RUN)) / 60
     report = {
         "benchmark": "verification",
         "command": "python benchmarks/verification.py " + " ".join(sys.argv[1:]),
@@ -196,7 +210,9 @@ def main() -> int:
         "rollouts_per_task": cfg.guard.verify.episodes_per_task,
         "trigger_queries_per_rollout": cfg.guard.verify.steps_per_trial,
         "sr_watermarked_minus_clean": (sr["watermarked"] - sr["clean-1"]) if sr else None,
-        "benchmark_minutes": (time.time() - t0) / 60,
+        "benchmark_minutes": train_min + benign_min + cotrain_min + scoring_min,
+        "minutes_by_stage": {"train": train_min, "benign_runs": benign_min, "cotrain": cotrain_min,
+                             "calibration_and_scoring": scoring_min, "this_run": (time.time() - t0) / 60},
         "demo_minutes": demo_minutes,
         "detectors": detectors,
         "machine": {"cpu_count": os.cpu_count(), "torch": torch.__version__, "platform": platform.platform(),

@@ -24,10 +24,10 @@ LAMBDA_ON = ("triplet", "cls")
 class CotrainConfig(Config):
     """Phase II: P_t and H_c on frozen V and L of every co-training model (Algorithm 1)."""
 
-    steps: int = 600
-    batch_size: int = 32
+    steps: int = 400
+    batch_size: int = 16
     lr: float = 5e-4
-    decay_after: int = 300
+    decay_after: int = 200
     """Step after which the learning rate is multiplied by ``decay_factor`` (paper: 1,000 of 2,000)."""
     decay_factor: float = 0.1
     margin: float = 0.5
@@ -45,9 +45,12 @@ class CotrainConfig(Config):
     head_hidden: int = 256
     frames: int = 2048
     """Training frames drawn from the dataset; their V features are computed once per model."""
+    precision: str = "bf16"
+    """'bf16' (autocast through the frozen models, as in training) or 'fp32'."""
     seed: int = 0
 
     def validate(self) -> None:
+        self._check(self.precision in ("bf16", "fp32"), "precision", "must be 'bf16' or 'fp32'")
         for f in ("steps", "batch_size", "frames", "head_hidden"):
             self._check(getattr(self, f) > 0, f, "must be > 0")
         self._check(self.lr > 0, "lr", "must be > 0")

@@ -6,6 +6,7 @@ can be trained on its own (``guardvla protect --only clean-1``), so the variants
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -94,5 +95,8 @@ def protect(cfg: RunConfig, only: list[str] | None = None, roles: tuple[str, ...
     init, init_record = resolve_init(cfg, progress)
     rows = [train_model(cfg, m, init, dataset, progress) for m in plan]
     record = {"init": init_record, "dataset": str(dataset), "models": rows, "minutes": (time.time() - t0) / 60}
-    atomic_write_json(out / "protect.json", record)
+    # protect.json keeps one row per model over every call (variants may be trained by separate commands)
+    old = json.loads((out / "protect.json").read_text()) if (out / "protect.json").is_file() else {}
+    merged = {r["name"]: r for r in old.get("models", [])} | {r["name"]: r for r in rows}
+    atomic_write_json(out / "protect.json", {**record, "models": list(merged.values())})
     return record

@@ -96,6 +96,12 @@ def vision_features(model: VLA, frames: Frames, chunk: int = 128) -> torch.Tenso
     return torch.cat(out)
 
 
+def _autocast(precision: str):
+    import contextlib
+
+    return torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16" else contextlib.nullcontext()
+
+
 def _freeze(model: VLA) -> VLA:
     model.eval()
     model.requires_grad_(False)
@@ -134,9 +140,11 @@ def cotrain(positive: VLA, negatives: list[tuple[VLA, str]], frames: Frames, cfg
         sub = frames.take(idx)
         vs, logits = [], []
         for m, f in zip(models, feats):
-            v = p_t(f[idx])
+            with _autocast(cfg.precision):
+                v = p_t(f[idx])
+                z = m.run_llm(v, text_batch(m, sub))
             vs.append(_normed(v))
-            logits.append(h_c(m.run_llm(v, text_batch(m, sub))))
+            logits.append(h_c(z).float())
         ones, zeros = torch.ones_like(logits[0]), torch.zeros_like(logits[0])
         l_pos = F.binary_cross_entropy_with_logits(logits[0], ones)
         l_neg = torch.stack([F.binary_cross_entropy_with_logits(z, zeros) for z in logits[1:]]).mean()
