@@ -16,7 +16,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
-DOCS = (ROOT / "README.md", ROOT / "docs" / "carriers.md")
+DOCS = (ROOT / "README.md", ROOT / "docs" / "carriers.md", ROOT / "docs" / "verification.md")
 
 
 def _pct(x: float | None) -> str:
@@ -78,7 +78,69 @@ def carriers_table() -> str | None:
     return "\n".join(lines)
 
 
-TABLES = {"benign": benign_table, "carriers": carriers_table}
+def _verification() -> dict | None:
+    p = RESULTS / "verification.json"
+    return json.loads(p.read_text()) if p.is_file() else None
+
+
+def verification_table() -> str | None:
+    r = _verification()
+    if r is None or not r["models"]:
+        return None
+    lines = ["| model | role | SR | WIC | p-value | decision |", "|---|---|---|---|---|---|"]
+    for m in r["models"]:
+        lines.append(f"| {m['name']} | {m['role']} | {_pct(m['sr'])} | {m['wic']:.4f} | {m['p_value']:.2f} | "
+                     f"{m['decision']} |")
+    d = r["detectors"][r["default_detector"]]
+    lines.append("")
+    lines.append(f"Detector `{r['default_detector']}`; tau_sr {r['tau_sr']:.3f}, tau_wic {r['tau_wic']:.4f} "
+                 f"(the {100 - 100 * r['config']['guard']['calibrate']['delta_wic']:.0f}% quantile of "
+                 f"{d['n0']} per-query scores of {len(d['null_wics'])} null models; per-query false-claim bound "
+                 f"{d['false_claim_bound']:.3f}); {r['rollouts_per_task']} rollouts per task, "
+                 f"{r['trigger_queries_per_rollout']} trigger queries per rollout; SR(watermarked) - SR(clean-1) = "
+                 f"{r['sr_watermarked_minus_clean']:+.3f}; {r['benchmark_minutes']:.0f} min "
+                 f"(`{r['command'].strip()}`).")
+    return "\n".join(lines)
+
+
+def detectors_table() -> str | None:
+    r = _verification()
+    if r is None:
+        return None
+    lines = ["| detector | positive | co-training negatives | trigger input | positive WIC | watermarked WIC | "
+             "max held-out WIC | held-out all UNWATERMARKED | tau_wic |", "|---|---|---|---|---|---|---|---|---|"]
+    for label, d in r["detectors"].items():
+        held = f"{d['heldout_max_wic']:.4f}" if d["heldout_max_wic"] is not None else "-"
+        lines.append(f"| {label} | {d['positive']} | {len(d['negatives'])} | {d['cotrain']['trigger_input']} | "
+                     f"{d['positive_wic']:.4f} | {d['watermarked_wic']:.4f} | {held} | "
+                     f"{'yes' if d['heldout_all_unwatermarked'] else 'no: ' + ', '.join(d['heldout_false_copies'])} | "
+                     f"{d['tau_wic']:.4f} |")
+    return "\n".join(lines)
+
+
+def diagnostics_table() -> str | None:
+    r = _verification()
+    if r is None:
+        return None
+    lines = ["| detector | heldout-watermarked WIC (decision) | placebo WIC (decision) | watermarked WIC | "
+             "max held-out WIC |", "|---|---|---|---|---|"]
+    for label, d in r["detectors"].items():
+        rows = {x["name"]: x for x in d["rows"]}
+        hw, pl = rows.get("heldout-watermarked"), rows.get("placebo")
+        cell = (lambda x: "-" if x is None else f"{x['wic']:.4f} ({x['decision']})")
+        held = f"{d['heldout_max_wic']:.4f}" if d["heldout_max_wic"] is not None else "-"
+        lines.append(f"| {label} | {cell(hw)} | {cell(pl)} | {d['watermarked_wic']:.4f} | {held} |")
+    pr = r["detectors"].get(r["default_detector"], {}).get("paper_rule")
+    if pr:
+        lines.append("")
+        lines.append(f"The paper's calibration rule on `{r['default_detector']}` (tau_wic from its own co-training "
+                     f"negatives): tau_wic {pr['tau_wic']:.4f}; held-out all UNWATERMARKED: "
+                     f"{'yes' if pr['heldout_all_unwatermarked'] else 'no (' + ', '.join(pr['heldout_false_copies']) + ')'}.")
+    return "\n".join(lines)
+
+
+TABLES = {"benign": benign_table, "carriers": carriers_table, "verification": verification_table,
+          "detectors": detectors_table, "diagnostics": diagnostics_table}
 
 
 def render(text: str) -> str:

@@ -87,19 +87,30 @@ def text_batch(model: VLA, frames: Frames) -> dict[str, torch.Tensor]:
 
 @torch.no_grad()
 def vision_features(model: VLA, frames: Frames, chunk: int = 128) -> torch.Tensor:
-    """h = V(x) of every frame (centre crop), float32 (F, N, D_v)."""
+    """h = V(x) of every frame (centre crop), float32 (F, N, D_v), on the model's device."""
     model.eval()
+    device = next(model.parameters()).device
     out = []
     for s in range(0, len(frames), chunk):
-        x = prepare_images(model, frames.images[s : s + chunk], False, 0.0, None)
+        x = prepare_images(model, frames.images[s : s + chunk].to(device), False, 0.0, None)
         out.append(model.encode_images(x).float())
     return torch.cat(out)
 
 
-def _autocast(precision: str):
+def _autocast(precision: str, device: torch.device):
     import contextlib
 
-    return torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16" else contextlib.nullcontext()
+    if precision != "bf16":
+        return contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+def default_device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device) for k, v in batch.items()}
 
 
 def _freeze(model: VLA) -> VLA:
@@ -120,8 +131,10 @@ def cotrain(positive: VLA, negatives: list[tuple[VLA, str]], frames: Frames, cfg
     if "clean" not in kinds:
         raise ValueError("co-training needs at least one clean negative (the triplet anchor)")
     torch.manual_seed(cfg.seed)
-    models = [_freeze(positive)] + [_freeze(m) for m, _ in negatives]
+    device = default_device()
+    models = [_freeze(positive).to(device)] + [_freeze(m).to(device) for m, _ in negatives]
     p_t, h_c = build_trigger_modules(positive, cfg)
+    p_t, h_c = p_t.to(device), h_c.to(device)
     p_t.requires_grad_(True)
     t0 = time.time()
     feats = [vision_features(m, frames) for m in models]
@@ -140,9 +153,9 @@ def cotrain(positive: VLA, negatives: list[tuple[VLA, str]], frames: Frames, cfg
         sub = frames.take(idx)
         vs, logits = [], []
         for m, f in zip(models, feats):
-            with _autocast(cfg.precision):
-                v = p_t(f[idx])
-                z = m.run_llm(v, text_batch(m, sub))
+            with _autocast(cfg.precision, device):
+                v = p_t(f[torch.as_tensor(idx, device=device)])
+                z = m.run_llm(v, _to(text_batch(m, sub), device))
             vs.append(_normed(v))
             logits.append(h_c(z).float())
         ones, zeros = torch.ones_like(logits[0]), torch.zeros_like(logits[0])
@@ -169,7 +182,8 @@ def cotrain(positive: VLA, negatives: list[tuple[VLA, str]], frames: Frames, cfg
     bar.close()
     p_t.requires_grad_(False)
     h_c.requires_grad_(False)
-    record = {"steps": cfg.steps, "frames": len(frames), "models": len(models), "triplet_pairs": len(pairs),
+    p_t, h_c = p_t.cpu(), h_c.cpu()
+    record = {"device": device.type, "steps": cfg.steps, "frames": len(frames), "models": len(models), "triplet_pairs": len(pairs),
               "feature_seconds": feature_seconds, "train_seconds": time.time() - t1, "history": history}
     return p_t.eval(), h_c.eval(), record
 
@@ -178,12 +192,14 @@ def cotrain(positive: VLA, negatives: list[tuple[VLA, str]], frames: Frames, cfg
 def trigger_scores(model: VLA, p_t: nn.Module, h_c: nn.Module, frames: Frames, chunk: int = 128) -> np.ndarray:
     """Trigger mode (swap P_b -> P_t, H_a -> H_c): one watermark probability per frame."""
     model.eval()
+    device = next(model.parameters()).device
     out = []
-    with model.swapped(projector=p_t, head=h_c):
+    with model.swapped(projector=p_t.to(device), head=h_c.to(device)):
         for s in range(0, len(frames), chunk):
             sub = frames.take(slice(s, s + chunk))
-            batch = {"images": prepare_images(model, sub.images, False, 0.0, None), **text_batch(model, sub)}
-            out.append(torch.sigmoid(model(batch).float()))
+            batch = _to({"images": prepare_images(model, sub.images, False, 0.0, None), **text_batch(model, sub)},
+                        device)
+            out.append(torch.sigmoid(model(batch).float()).cpu())
     return torch.cat(out).numpy()
 
 
