@@ -103,6 +103,10 @@ def verification_table() -> str | None:
     return "\n".join(lines)
 
 
+def _others(d: dict) -> str:
+    return ", ".join(f"{k} {v}" for k, v in d.get("heldout_other_decisions", {}).items())
+
+
 def detectors_table() -> str | None:
     r = _verification()
     if r is None:
@@ -113,7 +117,7 @@ def detectors_table() -> str | None:
         held = f"{d['heldout_max_wic']:.4f}" if d["heldout_max_wic"] is not None else "-"
         lines.append(f"| {label} | {d['positive']} | {len(d['negatives'])} | {d['cotrain']['trigger_input']} | "
                      f"{d['positive_wic']:.4f} | {d['watermarked_wic']:.4f} | {held} | "
-                     f"{'yes' if d['heldout_all_unwatermarked'] else 'no: ' + ', '.join(d['heldout_false_copies'])} | "
+                     f"{'yes' if d['heldout_all_unwatermarked'] else 'no: ' + _others(d)} | "
                      f"{d['tau_wic']:.4f} |")
     return "\n".join(lines)
 
@@ -135,7 +139,7 @@ def diagnostics_table() -> str | None:
         lines.append("")
         lines.append(f"The paper's calibration rule on `{r['default_detector']}` (tau_wic from its own co-training "
                      f"negatives): tau_wic {pr['tau_wic']:.4f}; held-out all UNWATERMARKED: "
-                     f"{'yes' if pr['heldout_all_unwatermarked'] else 'no (' + ', '.join(pr['heldout_false_copies']) + ')'}.")
+                     f"{'yes' if pr['heldout_all_unwatermarked'] else 'no (' + _others(pr) + ')'}.")
     return "\n".join(lines)
 
 

@@ -38,15 +38,15 @@ def negatives(k: int) -> list[str]:
 
 
 # label -> (positive, secret of the key: None = the owner's, negatives, co-training overrides, setting)
-DETECTORS = {
-    "ordinary-1+1": ("watermarked", None, negatives(1), {}, "default"),
-    "ordinary-2+2": ("watermarked", None, negatives(2), {}, "default"),
+DETECTORS = {  # in the order they run (most informative first; the results file is rewritten after each)
     "ordinary-3+3": ("watermarked", None, negatives(3), {}, "default"),
-    "secret-1+1": ("watermarked", None, negatives(1), {"trigger_input": "secret"}, "default"),
     "secret-3+3": ("watermarked", None, negatives(3), {"trigger_input": "secret"}, "default"),
-    "paper-setting-1+1": ("watermarked", None, negatives(1), {}, "paper"),
+    "ordinary-1+1": ("watermarked", None, negatives(1), {}, "default"),
     "placebo-3+3": ("placebo", None, negatives(3), {}, "default"),
     "other-owner-3+3": ("other-owner", "other", negatives(3), {}, "default"),
+    "ordinary-2+2": ("watermarked", None, negatives(2), {}, "default"),
+    "paper-setting-1+1": ("watermarked", None, negatives(1), {}, "paper"),
+    "secret-1+1": ("watermarked", None, negatives(1), {"trigger_input": "secret"}, "default"),
 }
 DEFAULT_DETECTOR = "ordinary-3+3"
 COTRAIN_THIS_RUN: list[float] = []
@@ -129,7 +129,8 @@ def summarize(rows: list[dict], positive: str) -> dict:
             "heldout_max_wic": max(r["wic"] for r in held) if held else None,
             "heldout_mean_wic": sum(r["wic"] for r in held) / len(held) if held else None,
             "heldout_all_unwatermarked": all(r["decision"] == "UNWATERMARKED" for r in held),
-            "heldout_false_copies": [r["name"] for r in held if r["decision"] == "COPY"]}
+            "heldout_false_copies": [r["name"] for r in held if r["decision"] == "COPY"],
+            "heldout_other_decisions": {r["name"]: r["decision"] for r in held if r["decision"] != "UNWATERMARKED"}}
 
 
 def main() -> int:
@@ -178,6 +179,16 @@ def main() -> int:
             detectors[label]["paper_rule"] = {"tau_wic": pk.thresholds["tau_wic"], "warnings": pk.thresholds["warnings"],
                                               "rows": prow, **summarize(prow, positive)}
         print(f"[{label}] " + json.dumps({k: v for k, v in detectors[label].items() if k not in ("rows", "cotrain", "paper_rule", "null_wics")}), flush=True)
+        write_report(args, cfg, detectors, names, roles, init, t0, t_score)
+    return 0
+
+
+def write_report(args, cfg, detectors, names, roles, init, t0, t_score) -> None:
+    import torch
+
+    from guardvla.guard.workflow import observed
+    from guardvla.io import atomic_write_json
+
     main_rows = detectors[DEFAULT_DETECTOR]["rows"] if DEFAULT_DETECTOR in detectors else []
     sr = {r["name"]: r["sr"] for r in main_rows}
     demo = Path(cfg.output_dir) / "default" / "demo.json"
@@ -220,7 +231,6 @@ def main() -> int:
         "config": cfg.to_dict(),
     }
     atomic_write_json(Path(args.out), report)
-    return 0
 
 
 if __name__ == "__main__":

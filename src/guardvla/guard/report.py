@@ -20,6 +20,14 @@ def _plt():
     return plt
 
 
+def _finish(plt, fig, ax, title: str, path: Path) -> None:
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    atomic_save(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110), suffix=".png")
+    plt.close(fig)
+
+
 def plot_scores(path: Path, scores: np.ndarray, reference_histogram: Sequence[int], tau: float, title: str) -> None:
     """The suspect's per-query scores against the pooled reference (null) distribution."""
     plt = _plt()
@@ -33,11 +41,7 @@ def plot_scores(path: Path, scores: np.ndarray, reference_histogram: Sequence[in
     ax.axvline(tau, color="k", linestyle="--", label=f"tau_wic = {tau:.3f}")
     ax.set_xlabel("per-query watermark probability")
     ax.set_ylabel("fraction of queries")
-    ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    atomic_save(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110), suffix=".png")
-    plt.close(fig)
+    _finish(plt, fig, ax, title, path)
 
 
 def plot_sr(path: Path, per_task: dict[str, dict[str, float]], tau_sr: float, title: str) -> None:
@@ -49,11 +53,7 @@ def plot_sr(path: Path, per_task: dict[str, dict[str, float]], tau_sr: float, ti
     ax.set_xticks(range(len(names)), names, rotation=15, fontsize=8)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate")
-    ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    atomic_save(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110), suffix=".png")
-    plt.close(fig)
+    _finish(plt, fig, ax, title, path)
 
 
 def table(rows: Sequence[dict[str, Any]]) -> str:
