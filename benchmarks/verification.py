@@ -107,16 +107,25 @@ def paper_rule(dcfg, key_path: Path, label: str):
 
 
 def evaluate_detector(cfg, key, names, roles) -> list[dict]:
+    """Verify every model under ``key``; the rows are cached beside the key (keyed by its checksums)."""
     from guardvla.guard.protect import resolve_init
     from guardvla.guard.verify import verify
     from guardvla.guard.workflow import checkpoint, observed
+    from guardvla.io import atomic_write_json
 
+    stamp = {"checksums": json.loads((key.path / "checksums.json").read_text()), "names": list(names)}
+    cache = key.path.parent / f"{key.path.name}.rows.json"
+    if cache.is_file():
+        saved = json.loads(cache.read_text())
+        if saved.get("stamp") == stamp:
+            return saved["rows"]
     init, _ = resolve_init(cfg, False)
     rows = []
     for n in names:
         rec, _ = verify(checkpoint(cfg, n, init), key, cfg, obs=observed(cfg, n, init), name=n)
         rows.append({"name": n, "role": roles[n], "sr": rec["sr"], "wic": rec["wic"], "decision": rec["decision"],
                      "p_value": rec["p_value"], "queries_above_tau": rec["queries_above_tau"]})
+    atomic_write_json(cache, {"stamp": stamp, "rows": rows})
     return rows
 
 
