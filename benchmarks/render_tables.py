@@ -116,7 +116,7 @@ def detectors_table() -> str | None:
     for label, d in r["detectors"].items():
         held = f"{d['heldout_max_wic']:.4f}" if d["heldout_max_wic"] is not None else "-"
         lines.append(f"| {label} | {d['positive']} | {len(d['negatives'])} | {d['cotrain']['trigger_input']} | "
-                     f"{d['positive_wic']:.4f} | {d['watermarked_wic']:.4f} | {held} | "
+                     f"{d['positive_wic']:.4f} | {d['watermarked_wic']:.4f} ({d['watermarked_decision']}) | {held} | "
                      f"{'yes' if d['heldout_all_unwatermarked'] else 'no: ' + _others(d)} | "
                      f"{d['tau_wic']:.4f} |")
     return "\n".join(lines)
