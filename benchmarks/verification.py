@@ -143,14 +143,11 @@ def summarize(rows: list[dict], positive: str) -> dict:
 
 
 def main() -> int:
-    import torch
-
     from guardvla.cli.common import add_run_args, resolve
     from guardvla.config import apply_overrides
     from guardvla.guard.plan import model_plan
     from guardvla.guard.protect import protect, resolve_init
     from guardvla.guard.workflow import observed
-    from guardvla.io import atomic_write_json
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_run_args(p)

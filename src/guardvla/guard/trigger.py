@@ -16,7 +16,7 @@ from __future__ import annotations
 import copy
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 import torch
@@ -220,6 +220,3 @@ def with_secret(frames: Frames, embed: Callable[[torch.Tensor], torch.Tensor], v
         images[:, v] = embed(images[:, v].permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
     return Frames(images, frames.proprio, frames.instructions)
 
-
-def summary(scores: dict[str, np.ndarray]) -> dict[str, Any]:
-    return {k: float(np.mean(v)) for k, v in scores.items()}
