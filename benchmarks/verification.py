@@ -2,9 +2,10 @@
 
     python benchmarks/verification.py [--preset default] [--set KEY=VALUE ...]
 
-Trains (or reuses) the benchmark plan under runs/verification/models: the watermarked model, 3 clean and 3 noise
-co-training negatives, 2 + 2 null models for calibration, and held-out models never seen by co-training or
-calibration (2 clean, 1 noise, another owner's watermarked model, the untouched starting model), plus the two
+Trains (or reuses) the benchmark plan under runs/verification/models: the watermarked model, 3 clean, 3 noise and
+2 decoy co-training negatives (a decoy carries an unrelated owner's fixed secret), 2 + 2 + 2 null models for
+calibration (clean, noise, decoy), and held-out models never seen by co-training or calibration (2 clean, 1 noise,
+1 decoy, another owner's watermarked model, the untouched starting model), plus the two
 diagnostics (a second watermarked model with another seed, and a placebo clean model). Every model is run in
 benign mode for SR (50 rollouts per task) with 10 trigger queries per rollout. Then each detector of DETECTORS
 is co-trained, calibrated on the null models and applied to every model. Everything is cached, so a second run
@@ -27,18 +28,22 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 RESULTS = Path(__file__).parent / "results"
 PLAN = ["name=verification", "guard.plan.clean=3", "guard.plan.noise=3", "guard.plan.null_clean=2",
-        "guard.plan.null_noise=2", "guard.plan.heldout_clean=2", "guard.plan.heldout_noise=1",
+        "guard.plan.null_noise=2", "guard.plan.heldout_clean=2", "guard.plan.heldout_noise=1", "guard.plan.decoy=2",
+        "guard.plan.null_decoy=2", "guard.plan.heldout_decoy=1",
         "guard.plan.heldout_watermarked=true", "guard.plan.placebo=true", "guard.verify.episodes_per_task=50"]
-HELDOUT = ("heldout-clean", "heldout-noise", "other-owner", "base")
+HELDOUT = ("heldout-clean", "heldout-noise", "heldout-decoy", "other-owner", "base")
 DIAGNOSTIC = ("heldout-watermarked", "placebo")
 
 
-def negatives(k: int) -> list[str]:
-    return [f"clean-{i + 1}" for i in range(k)] + [f"noise-{i + 1}" for i in range(k)]
+def negatives(k: int, decoys: int = 0) -> list[str]:
+    return ([f"clean-{i + 1}" for i in range(k)] + [f"noise-{i + 1}" for i in range(k)]
+            + [f"decoy-{i + 1}" for i in range(decoys)])
 
 
 # label -> (positive, secret of the key: None = the owner's, negatives, co-training overrides, setting)
 DETECTORS = {  # in the order they run (most informative first; the results file is rewritten after each)
+    "ordinary-3+3+2d": ("watermarked", None, negatives(3, 2), {}, "default"),
+    "other-owner-3+3+2d": ("other-owner", "other", negatives(3, 2), {}, "default"),
     "ordinary-3+3": ("watermarked", None, negatives(3), {}, "default"),
     "secret-3+3": ("watermarked", None, negatives(3), {"trigger_input": "secret"}, "default"),
     "ordinary-1+1": ("watermarked", None, negatives(1), {}, "default"),
@@ -48,7 +53,7 @@ DETECTORS = {  # in the order they run (most informative first; the results file
     "paper-setting-1+1": ("watermarked", None, negatives(1), {}, "paper"),
     "secret-1+1": ("watermarked", None, negatives(1), {"trigger_input": "secret"}, "default"),
 }
-DEFAULT_DETECTOR = "ordinary-3+3"
+DEFAULT_DETECTOR = "ordinary-3+3+2d"
 COTRAIN_THIS_RUN: list[float] = []
 
 
@@ -62,7 +67,7 @@ def detector_cfg(cfg, overrides: dict, setting: str):
 def ensure_key(cfg, label: str, progress: bool):
     """Co-train the detector's key unless one with the same inputs exists."""
     from guardvla.guard.key import load_key
-    from guardvla.guard.workflow import calibrate, cotrain_key, run_dir
+    from guardvla.guard.workflow import calibrate, cotrain_key, reference_names, run_dir
 
     positive, secret, negs, overrides, setting = DETECTORS[label]
     dcfg = detector_cfg(cfg, overrides, setting)
@@ -80,7 +85,7 @@ def ensure_key(cfg, label: str, progress: bool):
         COTRAIN_THIS_RUN.append(time.time() - t)
         print(f"[{label}] co-trained in {(time.time() - t) / 60:.1f} min", flush=True)
         key = load_key(path)
-    if not key.thresholds:
+    if not key.thresholds or key.thresholds["null_models"] != sorted(reference_names(dcfg, key)):
         calibrate(dcfg, path, progress=progress)
         key = load_key(path)
     return dcfg, key
@@ -95,7 +100,9 @@ def paper_rule(dcfg, key_path: Path, label: str):
     from guardvla.guard.workflow import calibrate
 
     copy = key_path.parent / f"{label}-paper-rule"
-    if not (copy / "checksums.json").is_file() or not load_key(copy).thresholds.get("rule") == "paper":
+    fresh = (copy / "checksums.json").is_file() and load_key(copy).thresholds.get("rule") == "paper" \
+        and load_key(copy).trigger_digest == load_key(key_path).trigger_digest
+    if not fresh:
         shutil.rmtree(copy, ignore_errors=True)
         shutil.copytree(key_path, copy)
         pcfg = dataclasses.replace(dcfg, guard=dataclasses.replace(
@@ -109,8 +116,7 @@ def paper_rule(dcfg, key_path: Path, label: str):
 def evaluate_detector(cfg, key, names, roles) -> list[dict]:
     """Verify every model under ``key``; the rows are cached beside the key (keyed by its checksums)."""
     from guardvla.guard.protect import resolve_init
-    from guardvla.guard.verify import verify
-    from guardvla.guard.workflow import checkpoint, observed
+    from guardvla.guard.workflow import verify_model
     from guardvla.io import atomic_write_json
 
     stamp = {"checksums": json.loads((key.path / "checksums.json").read_text()), "names": list(names)}
@@ -122,7 +128,7 @@ def evaluate_detector(cfg, key, names, roles) -> list[dict]:
     init, _ = resolve_init(cfg, False)
     rows = []
     for n in names:
-        rec, _ = verify(checkpoint(cfg, n, init), key, cfg, obs=observed(cfg, n, init), name=n)
+        rec, _ = verify_model(cfg, n, key, init)
         rows.append({"name": n, "role": roles[n], "sr": rec["sr"], "wic": rec["wic"], "decision": rec["decision"],
                      "p_value": rec["p_value"], "queries_above_tau": rec["queries_above_tau"]})
     atomic_write_json(cache, {"stamp": stamp, "rows": rows})

@@ -30,6 +30,24 @@ def test_plan_roles_and_distinct_seeds():
     assert other.mode == "owner" and other.secret != g.owner_secret
 
 
+def test_decoys_carry_distinct_secrets_far_from_both_owners():
+    g = GuardConfig(plan=PlanConfig(decoy=2, null_decoy=2, heldout_decoy=1))
+    plan = model_plan(g, run_seed=0)
+    decoys = [m for m in plan if "decoy" in m.role]
+    assert [m.role for m in decoys].count("decoy") == 2 and len(decoys) == 5
+    secrets = [m.secret for m in decoys]
+    assert len(set(secrets)) == 5 and all(m.mode == "owner" for m in decoys)
+    for s in secrets:
+        for owner in (g.owner_secret, g.plan.other_owner):
+            assert sum(a != b for a, b in zip(s, owner)) >= 2
+    # growing one role changes no other model's secret (cached models stay valid)
+    grown = GuardConfig(plan=PlanConfig(decoy=4, null_decoy=2, heldout_decoy=1))
+    by_name = {m.name: m.secret for m in model_plan(grown, 0)}
+    assert all(by_name[m.name] == m.secret for m in decoys)
+    with pytest.raises(ConfigError, match="too many decoys"):
+        model_plan(GuardConfig(plan=PlanConfig(decoy=60)))
+
+
 def test_guard_config_errors():
     with pytest.raises(ConfigError, match="other_owner must differ"):
         GuardConfig(plan=PlanConfig(other_owner="010101"))

@@ -121,6 +121,12 @@ class PlanConfig(Config):
     heldout_clean: int = 1
     """Held-out negatives: never seen by co-training or calibration."""
     heldout_noise: int = 0
+    decoy: int = 0
+    """Co-training negatives watermarked with an unrelated owner's fixed secret each (guard/plan.py)."""
+    null_decoy: int = 0
+    """Decoys for calibration only."""
+    heldout_decoy: int = 0
+    """Decoys for verification only."""
     other_owner: str = "100110"
     """Secret of another owner whose watermarked model (and key) is a held-out negative; '' to skip."""
     heldout_watermarked: bool = False
@@ -130,7 +136,8 @@ class PlanConfig(Config):
 
     def validate(self) -> None:
         self._check(self.clean >= 1, "clean", "must be >= 1")
-        for f in ("noise", "null_clean", "null_noise", "heldout_clean", "heldout_noise"):
+        for f in ("noise", "null_clean", "null_noise", "heldout_clean", "heldout_noise", "decoy", "null_decoy",
+                  "heldout_decoy"):
             self._check(getattr(self, f) >= 0, f, "must be >= 0")
         self._check(self.other_owner == "" or set(self.other_owner) <= {"0", "1"}, "other_owner",
                     "must be a 0/1 string or ''")

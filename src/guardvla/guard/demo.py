@@ -13,17 +13,16 @@ from typing import Any
 
 from guardvla.configs import RunConfig
 from guardvla.guard.key import load_key
-from guardvla.guard.plan import model_plan
+from guardvla.guard.plan import NEGATIVE_ROLES, model_plan
 from guardvla.guard.protect import protect, resolve_init
 from guardvla.guard.report import table, write_report
-from guardvla.guard.verify import verify
-from guardvla.guard.workflow import calibrate, checkpoint, cotrain_key, key_dir, observed
+from guardvla.guard.workflow import calibrate, cotrain_key, key_dir, verify_model
 from guardvla.io import atomic_write_json, atomic_write_text
 from guardvla.training.pipeline import run_dir
 
 
 def cotrain_negatives(cfg: RunConfig) -> list[str]:
-    return [m.name for m in model_plan(cfg.guard, cfg.seed) if m.role in ("clean", "noise")]
+    return [m.name for m in model_plan(cfg.guard, cfg.seed) if m.role in NEGATIVE_ROLES]
 
 
 def verify_all(cfg: RunConfig, key_path: Path, names: list[str], out: Path, progress: bool = True) -> list[dict]:
@@ -33,7 +32,7 @@ def verify_all(cfg: RunConfig, key_path: Path, names: list[str], out: Path, prog
     roles = {m.name: m.role for m in model_plan(cfg.guard, cfg.seed)}
     rows = []
     for name in names:
-        rec, scores = verify(checkpoint(cfg, name, init), key, cfg, obs=observed(cfg, name, init), name=name)
+        rec, scores = verify_model(cfg, name, key, init)
         rec["role"] = roles[name]
         (out / name).mkdir(parents=True, exist_ok=True)
         atomic_write_json(out / name / "result.json", rec)

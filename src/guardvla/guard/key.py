@@ -68,6 +68,18 @@ class OwnershipKey:
 
         return create_carrier(self.meta["carrier"], CarrierConfig.from_dict(self.meta["carrier_config"]))
 
+    @property
+    def trigger_digest(self) -> str:
+        """Identifies what a suspect's per-query scores depend on: the trigger modules and the trigger input
+        (not the thresholds), so cached scores survive a recalibration."""
+        if self.path is None:
+            raise GuardVLAError("an unsaved ownership key has no digest")
+        sums = json.loads((self.path / "checksums.json").read_text())
+        what = [sums["trigger_projector.safetensors"], sums["classifier_head.safetensors"],
+                self.meta["cotrain"]["trigger_input"], self.meta["owner_secret"], self.meta["carrier"],
+                self.meta["carrier_config"], self.meta["views"]]
+        return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
+
     def check_compatible(self, model: VLA) -> None:
         want, got = self.meta["architecture"], architecture(model)
         diff = [f"{k}={got.get(k)!r} (key: {v!r})" for k, v in want.items() if got.get(k) != v]

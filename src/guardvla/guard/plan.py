@@ -14,23 +14,37 @@ other-owner            another owner's secret (and its own key)                 
 base                   the common starting checkpoint, untouched                   verification only
 heldout-watermarked    owner's secret, another seed (diagnostic)                   verification only
 placebo                clean, another seed; the positive of a placebo co-training  diagnostic
+decoy                  one fixed secret of an unrelated owner each                 co-training (negative)
+null-decoy             as decoy, other secrets and seeds                           calibration of tau_wic only
+heldout-decoy          as decoy, other secrets and seeds                           verification only
 =====================  ==========================================================  =========================
+
+Decoys are innocent models watermarked the owner's way with someone else's fixed secret: the innocent models
+closest to the protected one. The secrets of all decoys differ from each other and are at least
+``DECOY_MIN_HAMMING`` bits from the owner's and the other owner's secret.
 """
 
 from __future__ import annotations
 
+import random
 from dataclasses import dataclass
 
+from guardvla.config import ConfigError
 from guardvla.guard.config import GuardConfig
 
-COTRAIN_ROLES = ("watermarked", "clean", "noise")
-NULL_ROLES = ("null-clean", "null-noise")
-HELDOUT_ROLES = ("heldout-clean", "heldout-noise", "other-owner", "base", "heldout-watermarked", "placebo")
+COTRAIN_ROLES = ("watermarked", "clean", "noise", "decoy")
+NULL_ROLES = ("null-clean", "null-noise", "null-decoy")
+HELDOUT_ROLES = ("heldout-clean", "heldout-noise", "other-owner", "base", "heldout-decoy", "heldout-watermarked",
+                 "placebo")
+NEGATIVE_ROLES = ("clean", "noise", "decoy")
+"""Roles whose models are the co-training negatives of the owner's key (and of the other owner's)."""
+DECOY_MIN_HAMMING = 2
 
 
 _SEED_OFFSET = {"watermarked": 0, "clean": 100, "noise": 200, "null-clean": 300, "null-noise": 400,
                 "heldout-clean": 500, "heldout-noise": 600, "other-owner": 700, "base": 0,
-                "heldout-watermarked": 800, "placebo": 900}
+                "heldout-watermarked": 800, "placebo": 900, "decoy": 1000, "null-decoy": 1100,
+                "heldout-decoy": 1200}
 
 
 @dataclass(frozen=True)
@@ -40,12 +54,32 @@ class ModelSpec:
     mode: str
     """Data the model is trained on: 'clean', 'owner' (a fixed secret) or 'noise'."""
     secret: str
-    """The fixed secret of an 'owner' model (the owner's, or the other owner's); '' otherwise."""
+    """The fixed secret of an 'owner' model (the owner's, the other owner's or a decoy's); '' otherwise."""
     seed: int
 
     @property
     def trained(self) -> bool:
         return self.role != "base"
+
+
+DECOY_ROLES = ("decoy", "null-decoy", "heldout-decoy")
+
+
+def decoy_secret(guard: GuardConfig, role: str, index: int, run_seed: int = 0) -> str:
+    """The secret of the ``index``-th (0-based) decoy of ``role``: distinct across all decoys, at least
+    DECOY_MIN_HAMMING bits from the owner's and the other owner's secret, and fixed by the run seed, the role and
+    the index alone (the roles take turns in one seeded order, so growing one role never changes another's)."""
+    length = len(guard.owner_secret)
+    taken = [s for s in (guard.owner_secret, guard.plan.other_owner) if s]
+    pool = [format(i, f"0{length}b") for i in range(2 ** length)]
+    pool = [s for s in pool if all(sum(a != b for a, b in zip(s, t)) >= DECOY_MIN_HAMMING for t in taken)]
+    random.Random(run_seed).shuffle(pool)
+    slot = index * len(DECOY_ROLES) + DECOY_ROLES.index(role)
+    if slot >= len(pool):
+        raise ConfigError(f"guard.plan: too many decoys: {length}-bit secrets leave {len(pool)} at least "
+                          f"{DECOY_MIN_HAMMING} bits from {' and '.join(map(repr, taken))}, "
+                          f"{len(pool) // len(DECOY_ROLES)} per decoy role")
+    return pool[slot]
 
 
 def model_plan(guard: GuardConfig, run_seed: int = 0) -> list[ModelSpec]:
@@ -54,13 +88,18 @@ def model_plan(guard: GuardConfig, run_seed: int = 0) -> list[ModelSpec]:
     rows: list[tuple[str, str, str, str]] = [("watermarked", "watermarked", "owner", guard.owner_secret)]
     rows += [(f"clean-{i + 1}", "clean", "clean", "") for i in range(p.clean)]
     rows += [(f"noise-{i + 1}", "noise", "noise", "") for i in range(p.noise)]
+    rows += [(f"decoy-{i + 1}", "decoy", "owner", decoy_secret(guard, "decoy", i, run_seed)) for i in range(p.decoy)]
     rows += [(f"null-clean-{i + 1}", "null-clean", "clean", "") for i in range(p.null_clean)]
     rows += [(f"null-noise-{i + 1}", "null-noise", "noise", "") for i in range(p.null_noise)]
+    rows += [(f"null-decoy-{i + 1}", "null-decoy", "owner", decoy_secret(guard, "null-decoy", i, run_seed))
+             for i in range(p.null_decoy)]
     rows += [(f"heldout-clean-{i + 1}", "heldout-clean", "clean", "") for i in range(p.heldout_clean)]
     rows += [(f"heldout-noise-{i + 1}", "heldout-noise", "noise", "") for i in range(p.heldout_noise)]
     if p.other_owner:
         rows.append(("other-owner", "other-owner", "owner", p.other_owner))
     rows.append(("base", "base", "clean", ""))
+    rows += [(f"heldout-decoy-{i + 1}", "heldout-decoy", "owner", decoy_secret(guard, "heldout-decoy", i, run_seed))
+             for i in range(p.heldout_decoy)]
     if p.heldout_watermarked:
         rows.append(("heldout-watermarked", "heldout-watermarked", "owner", guard.owner_secret))
     if p.placebo:

@@ -77,6 +77,8 @@ def observe(model_path: Path, cfg: RunConfig, cache: Path | None = None) -> Obse
                    np.stack([r[K.PROPRIO] for r in q]).astype(np.float32), [r[K.INSTRUCTION] for r in q],
                    [r["task"] for r in q])
     if cache is not None:
+        for old in cache.glob("scores-*.npy"):  # scores of the observations this run replaces
+            old.unlink()
         obs.save(cache)
     return obs
 
@@ -97,11 +99,19 @@ def query_frames(model: VLA, obs: Observed, key: OwnershipKey) -> Frames:
     return frames
 
 
-def score(model: VLA | Path, key: OwnershipKey, obs: Observed) -> np.ndarray:
-    """Per-query watermark probabilities of a model in trigger mode."""
+def score(model: VLA | Path, key: OwnershipKey, obs: Observed, cache: Path | None = None) -> np.ndarray:
+    """Per-query watermark probabilities of a model in trigger mode (read from / written to ``cache``, a .npy
+    file that must belong to this model, these observations and this key's trigger modules)."""
+    if cache is not None and cache.is_file():
+        s = np.load(cache)
+        if len(s) == len(obs.images):
+            return s
     model = from_pretrained(model) if not isinstance(model, VLA) else model
     key.check_compatible(model)
-    return trigger_scores(model, key.projector, key.head, query_frames(model, obs, key))
+    s = trigger_scores(model, key.projector, key.head, query_frames(model, obs, key))
+    if cache is not None:
+        atomic_save(cache, lambda tmp: np.save(tmp, s), suffix=".npy")
+    return s
 
 
 def evolution(scores: np.ndarray) -> list[dict[str, float]]:
@@ -112,8 +122,8 @@ def evolution(scores: np.ndarray) -> list[dict[str, float]]:
 
 
 def verify(suspect: Path, key: OwnershipKey, cfg: RunConfig, obs: Observed | None = None,
-           name: str | None = None) -> tuple[dict[str, Any], np.ndarray]:
-    """Algorithm 2 on one suspect; returns the result record and its per-query scores."""
+           name: str | None = None, cache: Path | None = None) -> tuple[dict[str, Any], np.ndarray]:
+    """Algorithm 2 on one suspect; returns the result record and its per-query scores (``cache``: see score)."""
     th = key.thresholds
     if not th:
         raise GuardVLAError(f"ownership key {key.path} is not calibrated: run `guardvla calibrate` first")
@@ -122,7 +132,7 @@ def verify(suspect: Path, key: OwnershipKey, cfg: RunConfig, obs: Observed | Non
     obs = obs if obs is not None else observe(suspect, cfg)
     t_roll = float(obs.sr["wall_seconds"])
     t1 = time.time()
-    s = score(model, key, obs)
+    s = score(model, key, obs, cache)
     t_trig = time.time() - t1
     n = obs.sr["episodes"]
     tau_s = T.tau_sr(th["p_min"], n, th["delta_sr"])

@@ -3,7 +3,8 @@
 Run folder layout (``<output_dir>/<name>/``)::
 
     models/<model>/final/     every model of the plan (guard.protect)
-    observed/<model>/         its benign-mode run: benign.json (SR) and queries.npz (trigger queries)
+    observed/<model>/         its benign-mode run: benign.json (SR) and queries.npz (trigger queries), and
+                              scores-<digest>.npy, its per-query scores under each key that scored it
     key/                      the owner's ownership key (``key-<label>/`` for others, e.g. key-other-owner)
 """
 
@@ -21,10 +22,10 @@ from guardvla.config import GuardVLAError
 from guardvla.configs import RunConfig
 from guardvla.guard import thresholds as T
 from guardvla.guard.key import OwnershipKey, architecture, load_key
-from guardvla.guard.plan import ModelSpec, model_plan
+from guardvla.guard.plan import NULL_ROLES, ModelSpec, model_plan
 from guardvla.guard.protect import model_path, resolve_init
 from guardvla.guard.trigger import cotrain, dataset_frames, with_secret
-from guardvla.guard.verify import Observed, observe, score
+from guardvla.guard.verify import Observed, observe, score, verify
 from guardvla.models import from_pretrained
 from guardvla.training.pipeline import ensure_dataset, run_dir
 
@@ -52,6 +53,21 @@ def checkpoint(cfg: RunConfig, name: str, init: Path | None) -> Path:
 
 def observed(cfg: RunConfig, name: str, init: Path | None) -> Observed:
     return observe(checkpoint(cfg, name, init), cfg, cache=run_dir(cfg) / "observed" / name)
+
+
+def _score_cache(cfg: RunConfig, name: str, key: OwnershipKey) -> Path:
+    return run_dir(cfg) / "observed" / name / f"scores-{key.trigger_digest}.npy"
+
+
+def scores(cfg: RunConfig, name: str, key: OwnershipKey, init: Path | None) -> np.ndarray:
+    """A plan model's per-query scores under ``key``, cached beside its observations."""
+    return score(checkpoint(cfg, name, init), key, observed(cfg, name, init), cache=_score_cache(cfg, name, key))
+
+
+def verify_model(cfg: RunConfig, name: str, key: OwnershipKey, init: Path | None) -> tuple[dict, np.ndarray]:
+    """Algorithm 2 on a plan model, from its cached observations (and scores, when it was scored before)."""
+    return verify(checkpoint(cfg, name, init), key, cfg, obs=observed(cfg, name, init), name=name,
+                  cache=_score_cache(cfg, name, key))
 
 
 def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Path, secret: str | None = None,
@@ -84,17 +100,17 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
     return key
 
 
-def calibrate_key(key: OwnershipKey, references: dict[str, tuple[Path, Observed]], clean_sr: float,
+def calibrate_key(key: OwnershipKey, references: dict[str, np.ndarray], n: int, clean_sr: float,
                   cfg: RunConfig) -> dict[str, Any]:
-    """Thresholds from reference models' per-query scores (``references``: name -> checkpoint and observations)."""
+    """Thresholds from reference models' per-query scores (``references``: name -> scores); ``n`` is the number
+    of benign trials of the SR reference."""
     c = cfg.guard.calibrate
     if not references:
         raise GuardVLAError("calibration needs at least one reference model")
-    scores = {n: score(p, key, o) for n, (p, o) in references.items()}
-    pooled = np.concatenate(list(scores.values()))
+    ref_scores = references
+    pooled = np.concatenate(list(ref_scores.values()))
     wic = T.tau_wic(pooled, c.delta_wic, c.beta)
     p_min = T.sr_floor(c.sr_floor, c.p_min, c.kappa, clean_sr)
-    n = next(iter(references.values()))[1].sr["episodes"]
     used = set(key.meta["cotrain_models"]["negatives"]) | {key.meta["cotrain_models"]["positive"]}
     overlap = sorted(set(references) & used)
     warn = [PAPER_RULE_WARNING + f" ({', '.join(overlap)})"] if overlap else []
@@ -102,8 +118,8 @@ def calibrate_key(key: OwnershipKey, references: dict[str, tuple[Path, Observed]
         warnings.warn(w, stacklevel=2)
     th = {"rule": c.rule, "sr_floor": c.sr_floor, "p_min": p_min, "kappa": c.kappa, "clean_reference_sr": clean_sr,
           "delta_sr": c.delta_sr, "tau_sr_at_calibration_n": T.tau_sr(p_min, n, c.delta_sr), "calibration_n": n,
-          **wic, "null_models": sorted(scores), "null_wics": [float(s.mean()) for s in scores.values()],
-          "null_wic_by_model": {k: float(v.mean()) for k, v in scores.items()}, "warnings": warn,
+          **wic, "null_models": sorted(ref_scores), "null_wics": [float(s.mean()) for s in ref_scores.values()],
+          "null_wic_by_model": {k: float(v.mean()) for k, v in ref_scores.items()}, "warnings": warn,
           "reference_histogram": np.histogram(pooled, bins=20, range=(0, 1))[0].tolist()}
     key.meta["thresholds"] = th
     key.save(key.path)
@@ -114,15 +130,15 @@ def reference_names(cfg: RunConfig, key: OwnershipKey) -> list[str]:
     """The calibration references of the configured rule: null models, or (rule 'paper') the co-training negatives."""
     if cfg.guard.calibrate.rule == "paper":
         return list(key.meta["cotrain_models"]["negatives"])
-    names = [m.name for m in model_plan(cfg.guard, cfg.seed) if m.role in ("null-clean", "null-noise")]
+    names = [m.name for m in model_plan(cfg.guard, cfg.seed) if m.role in NULL_ROLES]
     if not names:
-        raise GuardVLAError("calibration rule 'null' needs null models: set guard.plan.null_clean or null_noise > 0")
+        raise GuardVLAError("calibration rule 'null' needs null models: set guard.plan.null_clean, null_noise or null_decoy > 0")
     return names
 
 
 def calibrate(cfg: RunConfig, key_path: Path, clean_reference: str = "clean-1", progress: bool = True) -> dict:
     init, _ = resolve_init(cfg, progress)
     key = load_key(key_path)
-    refs = {n: (checkpoint(cfg, n, init), observed(cfg, n, init)) for n in reference_names(cfg, key)}
-    clean_sr = observed(cfg, clean_reference, init).sr["sr"]
-    return calibrate_key(key, refs, clean_sr, cfg)
+    refs = {n: scores(cfg, n, key, init) for n in reference_names(cfg, key)}
+    clean = observed(cfg, clean_reference, init).sr
+    return calibrate_key(key, refs, clean["episodes"], clean["sr"], cfg)
