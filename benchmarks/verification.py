@@ -57,20 +57,13 @@ DEFAULT_DETECTOR = "ordinary-3+3+2d"
 COTRAIN_THIS_RUN: list[float] = []
 
 
-def detector_cfg(cfg, overrides: dict, setting: str):
-    from guardvla.guard.config import COTRAIN_SETTINGS
-
-    cot = dataclasses.replace(COTRAIN_SETTINGS[setting], **overrides)
-    return dataclasses.replace(cfg, guard=dataclasses.replace(cfg.guard, cotrain=cot))
-
-
 def ensure_key(cfg, label: str, progress: bool):
     """Co-train the detector's key unless one with the same inputs exists."""
     from guardvla.guard.key import load_key
-    from guardvla.guard.workflow import calibrate, cotrain_key, reference_names, run_dir
+    from guardvla.guard.workflow import calibrate, cotrain_key, reference_names, run_dir, with_cotrain
 
     positive, secret, negs, overrides, setting = DETECTORS[label]
-    dcfg = detector_cfg(cfg, overrides, setting)
+    dcfg = with_cotrain(cfg, setting, **overrides)
     secret = cfg.guard.plan.other_owner if secret == "other" else cfg.guard.owner_secret
     path = run_dir(cfg) / "keys" / label
     key = None
@@ -136,7 +129,10 @@ def evaluate_detector(cfg, key, names, roles) -> list[dict]:
 
 
 def summarize(rows: list[dict], positive: str) -> dict:
-    held = [r for r in rows if r["role"] in HELDOUT and r["name"] != positive]
+    """Scores of the positive and of the held-out negatives. For a key whose positive is not our watermarked
+    model (the other owner's, the placebo's), our watermarked models are held-out negatives too."""
+    roles = HELDOUT + (() if positive == "watermarked" else ("watermarked",) + DIAGNOSTIC)
+    held = [r for r in rows if r["role"] in roles and r["name"] != positive]
     pos = next(r for r in rows if r["name"] == positive)
     wm = next(r for r in rows if r["name"] == "watermarked")
     return {"positive_wic": pos["wic"], "positive_decision": pos["decision"],

@@ -99,7 +99,8 @@ def _is_tuple(t: Any) -> bool:
     return typing.get_origin(t) is tuple or t is tuple
 
 
-def _parse_value(raw: str, t: Any, field: str) -> Any:
+def parse_value(raw: str, t: Any, field: str) -> Any:
+    """Parse one ``--set`` value (or carrier option) as the field type ``t``; ``field`` names it in errors."""
     origin = typing.get_origin(t)
     if origin in (typing.Union, types.UnionType):
         args = [a for a in typing.get_args(t) if a is not type(None)]
@@ -125,7 +126,7 @@ def _parse_value(raw: str, t: Any, field: str) -> Any:
     if _is_tuple(t):
         (inner, *_rest) = typing.get_args(t) or (str,)
         items = [s for s in raw.split(",") if s != ""]
-        return tuple(_parse_value(s, inner, field) for s in items)
+        return tuple(parse_value(s, inner, field) for s in items)
     return raw
 
 
@@ -159,4 +160,4 @@ def _override_one(cfg: C, path: list[str], raw: str, full: str) -> C:
     if isinstance(cur, Config):
         raise ConfigError(f"config key {full!r} is a section; set one of its fields")
     t = typing.get_type_hints(type(cfg))[head]
-    return dataclasses.replace(cfg, **{head: _parse_value(raw, t, full)})
+    return dataclasses.replace(cfg, **{head: parse_value(raw, t, full)})

@@ -23,18 +23,14 @@ def cmd_protect(args) -> None:
 
 
 def _cotrain_cfg(args):
+    """The run config; a named --setting replaces guard.cotrain, and --set guard.cotrain.* still apply on top."""
     from guardvla.cli.common import resolve
     from guardvla.config import apply_overrides
-    from guardvla.guard.config import COTRAIN_SETTINGS
+    from guardvla.guard.workflow import with_cotrain
 
     cfg = resolve(args)
     if getattr(args, "setting", None):
-        from guardvla.lookup import check_name
-
-        check_name("co-training setting", args.setting, COTRAIN_SETTINGS)
-        import dataclasses
-
-        cfg = dataclasses.replace(cfg, guard=dataclasses.replace(cfg.guard, cotrain=COTRAIN_SETTINGS[args.setting]))
+        cfg = with_cotrain(cfg, args.setting)
         cfg = apply_overrides(cfg, [o for o in args.overrides if o.startswith("guard.cotrain.")])
     return cfg
 
@@ -108,7 +104,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     add_run_args(s)
     s.add_argument("--setting", default=None, help="named co-training setting: paper or default")
     s.add_argument("--positive", default="watermarked")
-    s.add_argument("--negatives", action="append", default=[], help="model names (default: clean-* and noise-*)")
+    s.add_argument("--negatives", action="append", default=[], help="model names (default: clean-*, noise-* and decoy-*)")
     s.add_argument("--secret", default=None, help="the key's secret (default: guard.owner_secret)")
     s.add_argument("--out", default=None, help="key folder (default: runs/<name>/key)")
     s.set_defaults(fn=cmd_cotrain)

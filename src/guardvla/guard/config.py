@@ -181,7 +181,7 @@ class GuardConfig(Config):
         import typing
 
         from guardvla.carriers import carrier_config
-        from guardvla.config import _parse_value
+        from guardvla.config import parse_value
 
         base = carrier_config(self.carrier)
         hints = typing.get_type_hints(type(base))
@@ -191,5 +191,5 @@ class GuardConfig(Config):
             if k not in hints or k.startswith("_"):
                 raise ConfigError(f"carrier {self.carrier!r} has no option {k!r} "
                                   f"(it has {[f.name for f in dataclasses.fields(base)]})")
-            kwargs[k] = _parse_value(raw, hints[k], f"guard.carrier_options {k}")
+            kwargs[k] = parse_value(raw, hints[k], f"guard.carrier_options {k}")
         return dataclasses.replace(base, **kwargs)

@@ -37,6 +37,21 @@ def key_dir(cfg: RunConfig, label: str = "") -> Path:
     return run_dir(cfg) / ("key" if not label else f"key-{label}")
 
 
+def with_cotrain(cfg: RunConfig, setting: str | None = None, **overrides: Any) -> RunConfig:
+    """The run config with a named co-training setting (``paper``, ``default``) and field overrides applied."""
+    import dataclasses
+
+    from guardvla.guard.config import COTRAIN_SETTINGS
+    from guardvla.lookup import check_name
+
+    cot = cfg.guard.cotrain
+    if setting is not None:
+        check_name("co-training setting", setting, COTRAIN_SETTINGS)
+        cot = COTRAIN_SETTINGS[setting]
+    cot = dataclasses.replace(cot, **overrides)
+    return dataclasses.replace(cfg, guard=dataclasses.replace(cfg.guard, cotrain=cot))
+
+
 def spec(cfg: RunConfig, name: str) -> ModelSpec:
     plan = {m.name: m for m in model_plan(cfg.guard, cfg.seed)}
     if name not in plan:
