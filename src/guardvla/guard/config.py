@@ -121,8 +121,9 @@ class PlanConfig(Config):
     heldout_clean: int = 1
     """Held-out negatives: never seen by co-training or calibration."""
     heldout_noise: int = 0
-    decoy: int = 0
-    """Co-training negatives watermarked with an unrelated owner's fixed secret each (guard/plan.py)."""
+    decoy: int = 1
+    """Co-training negatives watermarked with an unrelated owner's fixed secret each (guard/plan.py). Without
+    them the other owner's key claimed our watermarked model (docs/verification.md)."""
     null_decoy: int = 0
     """Decoys for calibration only."""
     heldout_decoy: int = 0
