@@ -98,7 +98,8 @@ def verification_table() -> str | None:
                  f"{d['n0']} per-query scores of {len(d['null_wics'])} null models; per-query false-claim bound "
                  f"{d['false_claim_bound']:.3f}); {r['rollouts_per_task']} rollouts per task, "
                  f"{r['trigger_queries_per_rollout']} trigger queries per rollout; SR(watermarked) - SR(clean-1) = "
-                 f"{r['sr_watermarked_minus_clean']:+.3f}; {r['benchmark_minutes']:.0f} min "
+                 f"{r['sr_watermarked_minus_clean']:+.3f}; {r['benchmark_minutes']:.0f} min: training, benign runs and "
+                 f"co-training as measured when they ran, plus the scoring of the run that wrote the file "
                  f"(`{r['command'].strip()}`).")
     return "\n".join(lines)
 

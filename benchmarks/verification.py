@@ -40,21 +40,25 @@ def negatives(k: int, decoys: int = 0) -> list[str]:
             + [f"decoy-{i + 1}" for i in range(decoys)])
 
 
+ORD = {"trigger_input": "ordinary"}
 # label -> (positive, secret of the key: None = the owner's, negatives, co-training overrides, setting)
 DETECTORS = {  # in the order they run (most informative first; the results file is rewritten after each)
-    "ordinary-3+3+2d": ("watermarked", None, negatives(3, 2), {}, "default"),
-    "other-owner-3+3+2d": ("other-owner", "other", negatives(3, 2), {}, "default"),
-    "ordinary-3+3": ("watermarked", None, negatives(3), {}, "default"),
+    "secret-3+3+2d": ("watermarked", None, negatives(3, 2), {"trigger_input": "secret"}, "default"),
+    "other-owner-secret-3+3+2d": ("other-owner", "other", negatives(3, 2), {"trigger_input": "secret"}, "default"),
+    "ordinary-3+3+2d": ("watermarked", None, negatives(3, 2), ORD, "default"),
+    "other-owner-3+3+2d": ("other-owner", "other", negatives(3, 2), ORD, "default"),
+    "ordinary-3+3": ("watermarked", None, negatives(3), ORD, "default"),
     "secret-3+3": ("watermarked", None, negatives(3), {"trigger_input": "secret"}, "default"),
-    "ordinary-1+1": ("watermarked", None, negatives(1), {}, "default"),
-    "placebo-3+3": ("placebo", None, negatives(3), {}, "default"),
-    "other-owner-3+3": ("other-owner", "other", negatives(3), {}, "default"),
-    "ordinary-2+2": ("watermarked", None, negatives(2), {}, "default"),
-    "paper-setting-1+1": ("watermarked", None, negatives(1), {}, "paper"),
+    "ordinary-1+1": ("watermarked", None, negatives(1), ORD, "default"),
+    "placebo-3+3": ("placebo", None, negatives(3), ORD, "default"),
+    "other-owner-3+3": ("other-owner", "other", negatives(3), ORD, "default"),
+    "ordinary-2+2": ("watermarked", None, negatives(2), ORD, "default"),
+    "paper-setting-1+1": ("watermarked", None, negatives(1), ORD, "paper"),
     "secret-1+1": ("watermarked", None, negatives(1), {"trigger_input": "secret"}, "default"),
 }
-DEFAULT_DETECTOR = "ordinary-3+3+2d"
+DEFAULT_DETECTOR = "secret-3+3+2d"
 COTRAIN_THIS_RUN: list[float] = []
+SCORED_THIS_RUN: list[str] = []  # keys whose rows were not all cached
 
 
 def ensure_key(cfg, label: str, progress: bool):
@@ -119,6 +123,7 @@ def evaluate_detector(cfg, key, names, roles) -> list[dict]:
         if saved.get("stamp") == stamp:
             return saved["rows"]
     init, _ = resolve_init(cfg, False)
+    SCORED_THIS_RUN.append(key.path.name)
     rows = []
     for n in names:
         rec, _ = verify_model(cfg, n, key, init)
@@ -219,6 +224,10 @@ def write_report(args, cfg, detectors, names, roles, init, t0, t_score) -> None:
     benign_min = sum(observed(cfg, n, init).sr["wall_seconds"] for n in names) / 60
     cotrain_min = sum(d["cotrain_seconds"] for d in detectors.values()) / 60
     scoring_min = max(0.0, time.time() - t_score - sum(COTRAIN_THIS_RUN)) / 60
+    previous = json.loads(Path(args.out).read_text()) if Path(args.out).is_file() else {}
+    if not SCORED_THIS_RUN and previous.get("minutes_by_stage"):
+        # every row came from the caches: keep the scoring time measured by the run that scored
+        scoring_min = previous["minutes_by_stage"]["calibration_and_scoring"]
     report = {
         "benchmark": "verification",
         "command": "python benchmarks/verification.py " + " ".join(sys.argv[1:]),

@@ -168,6 +168,18 @@ def test_demo_quick_end_to_end(quick_cfg, capsys):
     assert res["queries"] == 2 * 2 * 2  # tasks x episodes x steps_per_trial
     assert (out / "verify" / "watermarked" / "report.md").is_file() and (out / "verify" / "watermarked" / "scores.png").is_file()
     assert rec["other_owner_key"][0]["name"] == "other-owner"
+    assert "decoy-1" in key.meta["cotrain_models"]["negatives"]
+
+    # per-query scores are cached per key digest beside the observations, and equal a fresh scoring
+    from guardvla.guard.protect import resolve_init
+    from guardvla.guard.verify import score
+    from guardvla.guard.workflow import checkpoint, observed, scores
+
+    init, _ = resolve_init(quick_cfg, False)
+    cached = out / "observed" / "clean-1" / f"scores-{key.trigger_digest}.npy"
+    assert cached.is_file()
+    fresh = score(checkpoint(quick_cfg, "clean-1", init), key, observed(quick_cfg, "clean-1", init))
+    assert np.allclose(scores(quick_cfg, "clean-1", key, init), fresh, atol=1e-6)
 
     # verify through the CLI, and a tampered key is a one-line error
     from guardvla.cli.main import main

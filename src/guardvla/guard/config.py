@@ -1,8 +1,8 @@
 """Configs of the GuardVLA method: safe fine-tuning of the variants, co-training, calibration, verification.
 
 They form the ``guard`` section of a :class:`~guardvla.configs.RunConfig` (``--set guard.cotrain.steps=800``).
-Co-training has two named settings (``COTRAIN_SETTINGS``): ``paper`` (Appendix C's schedule) and ``default``
-(what works on the embedded default; see docs/verification.md).
+Co-training has two named settings (``COTRAIN_SETTINGS``): ``paper`` (Appendix C's schedule, ordinary trigger
+input) and ``default`` (what works on the embedded default; see docs/verification.md).
 """
 
 from __future__ import annotations
@@ -36,8 +36,9 @@ class CotrainConfig(Config):
     """Weighting factor lambda."""
     lam_on: str = "triplet"
     """Which term lambda weights: 'triplet' (Eq. 9: L_cls + lambda L_tri) or 'cls' (Appendix C: lambda L_cls + L_tri)."""
-    trigger_input: str = "ordinary"
-    """Observations fed in trigger mode: 'ordinary' (Algorithms 1 and 2) or 'secret' (carrying the owner's secret)."""
+    trigger_input: str = "secret"
+    """Observations fed in trigger mode: 'secret' (carrying the owner's secret; measured better with decoy
+    negatives, docs/verification.md) or 'ordinary' (Algorithms 1 and 2, the paper setting)."""
     pool: str = "mean"
     """Hidden states H_c reads from L's last layer: 'mean' (all non-padding tokens), 'query' or 'visual'."""
     init_projector: str = "watermarked"
@@ -65,7 +66,7 @@ class CotrainConfig(Config):
 
 
 COTRAIN_SETTINGS = {
-    "paper": CotrainConfig(steps=2000, batch_size=4, lr=5e-4, decay_after=1000),
+    "paper": CotrainConfig(steps=2000, batch_size=4, lr=5e-4, decay_after=1000, trigger_input="ordinary"),
     "default": CotrainConfig(),
 }
 
