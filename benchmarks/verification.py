@@ -45,6 +45,7 @@ ORD = {"trigger_input": "ordinary"}
 DETECTORS = {  # in the order they run (most informative first; the results file is rewritten after each)
     "secret-3+3+2d": ("watermarked", None, negatives(3, 2), {"trigger_input": "secret"}, "default"),
     "other-owner-secret-3+3+2d": ("other-owner", "other", negatives(3, 2), {"trigger_input": "secret"}, "default"),
+    "placebo-secret-3+3+2d": ("placebo", None, negatives(3, 2), {"trigger_input": "secret"}, "default"),
     "ordinary-3+3+2d": ("watermarked", None, negatives(3, 2), ORD, "default"),
     "other-owner-3+3+2d": ("other-owner", "other", negatives(3, 2), ORD, "default"),
     "ordinary-3+3": ("watermarked", None, negatives(3), ORD, "default"),
