@@ -40,22 +40,22 @@ def negatives(k: int, decoys: int = 0) -> list[str]:
             + [f"decoy-{i + 1}" for i in range(decoys)])
 
 
-ORD = {"trigger_input": "ordinary"}
+ORD, SEC = {"trigger_input": "ordinary"}, {"trigger_input": "secret"}
 # label -> (positive, secret of the key: None = the owner's, negatives, co-training overrides, setting)
 DETECTORS = {  # in the order they run (most informative first; the results file is rewritten after each)
-    "secret-3+3+2d": ("watermarked", None, negatives(3, 2), {"trigger_input": "secret"}, "default"),
-    "other-owner-secret-3+3+2d": ("other-owner", "other", negatives(3, 2), {"trigger_input": "secret"}, "default"),
-    "placebo-secret-3+3+2d": ("placebo", None, negatives(3, 2), {"trigger_input": "secret"}, "default"),
+    "secret-3+3+2d": ("watermarked", None, negatives(3, 2), SEC, "default"),
+    "other-owner-secret-3+3+2d": ("other-owner", "other", negatives(3, 2), SEC, "default"),
+    "placebo-secret-3+3+2d": ("placebo", None, negatives(3, 2), SEC, "default"),
     "ordinary-3+3+2d": ("watermarked", None, negatives(3, 2), ORD, "default"),
     "other-owner-3+3+2d": ("other-owner", "other", negatives(3, 2), ORD, "default"),
     "ordinary-3+3": ("watermarked", None, negatives(3), ORD, "default"),
-    "secret-3+3": ("watermarked", None, negatives(3), {"trigger_input": "secret"}, "default"),
+    "secret-3+3": ("watermarked", None, negatives(3), SEC, "default"),
     "ordinary-1+1": ("watermarked", None, negatives(1), ORD, "default"),
     "placebo-3+3": ("placebo", None, negatives(3), ORD, "default"),
     "other-owner-3+3": ("other-owner", "other", negatives(3), ORD, "default"),
     "ordinary-2+2": ("watermarked", None, negatives(2), ORD, "default"),
     "paper-setting-1+1": ("watermarked", None, negatives(1), ORD, "paper"),
-    "secret-1+1": ("watermarked", None, negatives(1), {"trigger_input": "secret"}, "default"),
+    "secret-1+1": ("watermarked", None, negatives(1), SEC, "default"),
 }
 DEFAULT_DETECTOR = "secret-3+3+2d"
 COTRAIN_THIS_RUN: list[float] = []
@@ -98,9 +98,8 @@ def paper_rule(dcfg, key_path: Path, label: str):
     from guardvla.guard.workflow import calibrate
 
     copy = key_path.parent / f"{label}-paper-rule"
-    fresh = (copy / "checksums.json").is_file() and load_key(copy).thresholds.get("rule") == "paper" \
-        and load_key(copy).trigger_digest == load_key(key_path).trigger_digest
-    if not fresh:
+    old = load_key(copy) if (copy / "checksums.json").is_file() else None
+    if not (old and old.thresholds.get("rule") == "paper" and old.trigger_digest == load_key(key_path).trigger_digest):
         shutil.rmtree(copy, ignore_errors=True)
         shutil.copytree(key_path, copy)
         pcfg = dataclasses.replace(dcfg, guard=dataclasses.replace(

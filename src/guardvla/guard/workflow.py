@@ -122,8 +122,7 @@ def calibrate_key(key: OwnershipKey, references: dict[str, np.ndarray], n: int, 
     c = cfg.guard.calibrate
     if not references:
         raise GuardVLAError("calibration needs at least one reference model")
-    ref_scores = references
-    pooled = np.concatenate(list(ref_scores.values()))
+    pooled = np.concatenate(list(references.values()))
     wic = T.tau_wic(pooled, c.delta_wic, c.beta)
     p_min = T.sr_floor(c.sr_floor, c.p_min, c.kappa, clean_sr)
     used = set(key.meta["cotrain_models"]["negatives"]) | {key.meta["cotrain_models"]["positive"]}
@@ -133,8 +132,9 @@ def calibrate_key(key: OwnershipKey, references: dict[str, np.ndarray], n: int, 
         warnings.warn(w, stacklevel=2)
     th = {"rule": c.rule, "sr_floor": c.sr_floor, "p_min": p_min, "kappa": c.kappa, "clean_reference_sr": clean_sr,
           "delta_sr": c.delta_sr, "tau_sr_at_calibration_n": T.tau_sr(p_min, n, c.delta_sr), "calibration_n": n,
-          **wic, "null_models": sorted(ref_scores), "null_wics": [float(s.mean()) for s in ref_scores.values()],
-          "null_wic_by_model": {k: float(v.mean()) for k, v in ref_scores.items()}, "warnings": warn,
+          **wic, "null_models": sorted(references),
+          "null_wics": [float(s.mean()) for s in references.values()],
+          "null_wic_by_model": {k: float(v.mean()) for k, v in references.items()}, "warnings": warn,
           "reference_histogram": np.histogram(pooled, bins=20, range=(0, 1))[0].tolist()}
     key.meta["thresholds"] = th
     key.save(key.path)
