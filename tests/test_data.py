@@ -51,6 +51,18 @@ def test_generation_resumes(tmp_path):
         generate_dataset(root, "metaworld", ("drawer-close",), 2, 48, progress=False)
 
 
+def test_parallel_generation_gives_the_same_dataset(tmp_path):
+    tasks = ("drawer-close", "button-press-topdown")
+    one = generate_dataset(tmp_path / "one", "metaworld", tasks, 1, 32, progress=False, workers=1)
+    two = generate_dataset(tmp_path / "two", "metaworld", tasks, 1, 32, progress=False, workers=2)
+    files = sorted(p.relative_to(one) for p in one.rglob("*.npz"))
+    assert len(files) == 2 and files == sorted(p.relative_to(two) for p in two.rglob("*.npz"))
+    for f in files:
+        a, b = np.load(one / f), np.load(two / f)
+        assert all(np.array_equal(a[k], b[k]) for k in a.files)
+    assert (one / "stats.json").read_text() == (two / "stats.json").read_text()
+
+
 def test_missing_dataset_is_a_clear_error(tmp_path):
     with pytest.raises(GuardVLAError, match="no dataset at"):
         ChunkDataset(tmp_path / "none")

@@ -30,7 +30,7 @@ PRESETS: dict[str, RunConfig] = {
                           verify=VerifyConfig(episodes_per_task=2, steps_per_trial=2)),
     ),
     "default": RunConfig(name="default", train=TrainConfig(max_minutes=30.0),
-                         guard=GuardConfig(verify=VerifyConfig(episodes_per_task=10))),
+                         guard=GuardConfig(verify=VerifyConfig(episodes_per_task=8))),
 }
 
 
