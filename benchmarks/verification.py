@@ -62,19 +62,19 @@ COTRAIN_THIS_RUN: list[float] = []
 SCORED_THIS_RUN: list[str] = []  # keys whose rows were not all cached
 
 
-def ensure_key(cfg, label: str, progress: bool):
-    """Co-train the detector's key unless one with the same inputs exists."""
+def ensure_key(cfg, label: str, progress: bool, detectors: dict | None = None):
+    """Co-train the detector's key (``detectors[label]``, default DETECTORS) unless one with the same inputs exists."""
     from guardvla.guard.key import load_key
     from guardvla.guard.workflow import calibrate, cotrain_key, reference_names, run_dir, with_cotrain
 
-    positive, secret, negs, overrides, setting = DETECTORS[label]
+    positive, secret, negs, overrides, setting = (detectors or DETECTORS)[label]
     dcfg = with_cotrain(cfg, setting, **overrides)
     secret = cfg.guard.plan.other_owner if secret == "other" else cfg.guard.owner_secret
     path = run_dir(cfg) / "keys" / label
     key = None
     if (path / "checksums.json").is_file():
         key = load_key(path)
-        same = (key.meta["cotrain"] == dcfg.guard.cotrain.to_dict() and key.meta["owner_secret"] == secret
+        same = (key.cotrain == dcfg.guard.cotrain and key.meta["owner_secret"] == secret
                 and key.meta["cotrain_models"] == {"positive": positive, "negatives": negs})
         key = key if same else None
     if key is None:

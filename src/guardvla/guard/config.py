@@ -39,6 +39,9 @@ class CotrainConfig(Config):
     trigger_input: str = "secret"
     """Observations fed in trigger mode: 'secret' (carrying the owner's secret; measured better with decoy
     negatives, docs/verification.md) or 'ordinary' (Algorithms 1 and 2, the paper setting)."""
+    contrast: bool = False
+    """Also score the positive model on frames *without* the secret as a negative, so that H_c can only fire
+    on a model's response to the secret (for keyed-head imprints; needs trigger_input='secret')."""
     pool: str = "mean"
     """Hidden states H_c reads from L's last layer: 'mean' (all non-padding tokens), 'query' or 'visual'."""
     init_projector: str = "watermarked"
@@ -60,6 +63,8 @@ class CotrainConfig(Config):
         self._check(self.lam >= 0, "lam", "must be >= 0")
         self._check(self.lam_on in LAMBDA_ON, "lam_on", f"must be one of {LAMBDA_ON}")
         self._check(self.trigger_input in TRIGGER_INPUTS, "trigger_input", f"must be one of {TRIGGER_INPUTS}")
+        self._check(not self.contrast or self.trigger_input == "secret", "contrast",
+                    "needs trigger_input='secret' (the contrast is the same frames without the secret)")
         self._check(self.pool in POOLINGS, "pool", f"must be one of {POOLINGS}")
         self._check(self.init_projector in ("watermarked", "random"), "init_projector",
                     "must be 'watermarked' or 'random'")
@@ -145,6 +150,30 @@ class PlanConfig(Config):
                     "must be a 0/1 string or ''")
 
 
+IMPRINT_METHODS = ("none", "keyed-head")
+
+
+@dataclass(frozen=True)
+class ImprintConfig(Config):
+    """The causal watermark (guard/imprint.py): what safe fine-tuning adds for models trained with a fixed secret."""
+
+    method: str = "none"
+    """'none' (the paper's recipe) or 'keyed-head' (V learns to fire a frozen head keyed by the secret)."""
+    weight: float = 0.5
+    """Weight of the keyed head's BCE beside the action loss."""
+    hidden: int = 64
+    seed: int = 0
+    """The owner's imprint seed: with the secret it fixes the keyed head (keep it with the key)."""
+    other_fraction: float = 0.5
+    """Share of the label-0 copies that carry another secret (the rest are clean)."""
+
+    def validate(self) -> None:
+        self._check(self.method in IMPRINT_METHODS, "method", f"must be one of {IMPRINT_METHODS}")
+        self._check(self.weight >= 0, "weight", "must be >= 0")
+        self._check(self.hidden > 0, "hidden", "must be > 0")
+        self._check(0 <= self.other_fraction <= 1, "other_fraction", "must be in [0, 1]")
+
+
 @dataclass(frozen=True)
 class GuardConfig(Config):
     owner_secret: str = "010101"
@@ -161,6 +190,7 @@ class GuardConfig(Config):
                                                                     save_every=250))
     """The safe fine-tuning recipe shared by every variant (Eqs. 3-5)."""
     plan: PlanConfig = field(default_factory=PlanConfig)
+    imprint: ImprintConfig = field(default_factory=ImprintConfig)
     cotrain: CotrainConfig = field(default_factory=CotrainConfig)
     calibrate: CalibrateConfig = field(default_factory=CalibrateConfig)
     verify: VerifyConfig = field(default_factory=VerifyConfig)

@@ -56,6 +56,25 @@ def secret_transform(cfg: RunConfig, spec: ModelSpec) -> SecretTransform | None:
     return SecretTransform(carrier, "noise", owner, pool, views=cfg.guard.views)
 
 
+def imprint_objective_for(cfg: RunConfig, spec: ModelSpec):
+    """(batch transform, objective, its description) of a keyed-head model, or None for the paper's recipe."""
+    imp = cfg.guard.imprint
+    if imp.method == "none" or spec.mode != "owner":
+        return None
+    from guardvla.guard.imprint import ImprintTransform, imprint_objective, keyed_head, view_indices
+    from guardvla.models.vision import build_vision
+
+    carrier = create_carrier(cfg.guard.carrier, cfg.guard.carrier_config())
+    secret = parse_message(spec.secret, carrier.cfg.message_bits)
+    others = eligible_noise_secrets(secret, cfg.guard.noise_min_hamming)
+    vision_dim = build_vision(cfg.model).out_dim
+    head = keyed_head(spec.secret, imp.seed, vision_dim, imp.hidden)
+    transform = ImprintTransform(carrier, secret, others, view_indices(cfg.guard.views), imp.other_fraction)
+    return transform, imprint_objective(head, imp.weight), {**imp.to_dict(), "secret": spec.secret,
+                                                            "carrier": cfg.guard.carrier,
+                                                            "carrier_config": carrier.cfg.to_dict()}
+
+
 def model_path(cfg: RunConfig, spec: ModelSpec, init: Path | None) -> Path:
     """Where a model's checkpoint is (the base role is the starting checkpoint itself)."""
     if spec.role == "base":
@@ -68,9 +87,11 @@ def model_path(cfg: RunConfig, spec: ModelSpec, init: Path | None) -> Path:
 def train_model(cfg: RunConfig, spec: ModelSpec, init: Path | None, dataset: Path, progress: bool = True) -> dict:
     if not spec.trained:
         return {"name": spec.name, "role": spec.role, "checkpoint": str(init), "minutes": 0.0}
+    imprint = imprint_objective_for(cfg, spec)
+    transform, objective, objective_config = imprint if imprint else (secret_transform(cfg, spec), None, None)
     res = train(cfg.guard.recipe, cfg.model, dataset, models_dir(cfg) / spec.name, seed=spec.seed,
-                init_from=init, corpus=backend_corpus(cfg.env.backend), batch_transform=secret_transform(cfg, spec),
-                progress=progress, desc=spec.name)
+                init_from=init, corpus=backend_corpus(cfg.env.backend), batch_transform=transform,
+                progress=progress, desc=spec.name, objective=objective, objective_config=objective_config)
     return {"name": spec.name, "role": spec.role, "mode": spec.mode, "secret": spec.secret, "seed": spec.seed,
             "checkpoint": str(res.checkpoint), "steps": res.steps, "minutes": res.minutes,
             "steps_per_second": res.steps_per_second, "final_loss": res.final_loss}

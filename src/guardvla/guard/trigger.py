@@ -124,10 +124,12 @@ def _normed(v: torch.Tensor) -> torch.Tensor:
 
 
 def cotrain(positive: VLA, negatives: list[tuple[VLA, str]], frames: Frames, cfg: CotrainConfig,
-            progress: bool = True, log: Callable[[dict], None] | None = None) -> tuple[nn.Module, ClassifierHead, dict]:
+            progress: bool = True, log: Callable[[dict], None] | None = None,
+            contrast_frames: Frames | None = None) -> tuple[nn.Module, ClassifierHead, dict]:
     """Train (P_t, H_c) to score ``positive`` 1 and every negative 0. ``negatives`` pairs each model with its kind
-    ('clean' models are the triplet anchors). Returns the modules and a record of the run."""
-    kinds = [k for _, k in negatives]
+    ('clean' models are the triplet anchors). With ``contrast_frames`` (the same frames without the secret) the
+    positive model on them is one more negative. Returns the modules and a record of the run."""
+    kinds = [k for _, k in negatives] + (["contrast"] if contrast_frames is not None else [])
     if "clean" not in kinds:
         raise ValueError("co-training needs at least one clean negative (the triplet anchor)")
     torch.manual_seed(cfg.seed)
@@ -138,6 +140,9 @@ def cotrain(positive: VLA, negatives: list[tuple[VLA, str]], frames: Frames, cfg
     p_t.requires_grad_(True)
     t0 = time.time()
     feats = [vision_features(m, frames) for m in models]
+    if contrast_frames is not None:
+        models.append(models[0])
+        feats.append(vision_features(models[0], contrast_frames))
     feature_seconds = time.time() - t0
     params = list(p_t.parameters()) + list(h_c.parameters())
     optim = torch.optim.Adam(params, lr=cfg.lr)

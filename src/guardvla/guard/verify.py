@@ -58,6 +58,16 @@ def eval_config(cfg: RunConfig):
                                expert_reference=False, videos=0)
 
 
+def same_stamp(saved: dict | None, stamp: dict) -> bool:
+    """Observations are reusable when everything matches and the checkpoints are the same files (a run may
+    link another run's model folder)."""
+    if not saved:
+        return False
+    a, b = dict(saved), dict(stamp)
+    ca, cb = a.pop("checkpoint", None), b.pop("checkpoint")
+    return a == b and ca is not None and Path(ca).resolve() == Path(cb).resolve()
+
+
 def observe(model_path: Path, cfg: RunConfig, cache: Path | None = None) -> Observed:
     """Benign mode: N trials per task, S recorded queries per trial (cached in ``cache`` when given)."""
     from guardvla.evaluation.rollout import evaluate
@@ -67,7 +77,7 @@ def observe(model_path: Path, cfg: RunConfig, cache: Path | None = None) -> Obse
              "tasks": list(cfg.env.tasks), "image_size": cfg.env.image_size}
     if cache is not None and (cache / "queries.npz").is_file() and (cache / "benign.json").is_file():
         obs = Observed.load(cache)
-        if obs.sr.get("stamp") == stamp:
+        if same_stamp(obs.sr.get("stamp"), stamp):
             return obs
     res = evaluate(Path(model_path), cfg.env.backend, cfg.env.tasks, ev_cfg, cfg.env.image_size,
                    record_queries=cfg.guard.verify.steps_per_trial)

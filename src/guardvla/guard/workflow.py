@@ -94,6 +94,7 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
     cc = cfg.guard.cotrain
     frames = dataset_frames(dataset, cc.frames, cc.seed, cfg.model.chunk_size)
     carrier_cfg = cfg.guard.carrier_config()
+    plain = frames
     if cc.trigger_input == "secret":
         from guardvla.carriers import create_carrier
 
@@ -103,9 +104,10 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
     pos = from_pretrained(checkpoint(cfg, positive, init))
     negs = [(from_pretrained(checkpoint(cfg, n, init)), "clean" if spec(cfg, n).mode == "clean" else "noise")
             for n in negatives]
-    p_t, h_c, record = cotrain(pos, negs, frames, cc, progress=progress)
+    p_t, h_c, record = cotrain(pos, negs, frames, cc, progress=progress, contrast_frames=plain if cc.contrast else None)
     meta = {"owner_secret": secret, "carrier": cfg.guard.carrier, "carrier_config": carrier_cfg.to_dict(),
-            "views": list(cfg.guard.views), "cotrain": cc.to_dict(), "architecture": architecture(pos),
+            "views": list(cfg.guard.views), "cotrain": cc.to_dict(), "imprint": cfg.guard.imprint.to_dict(),
+            "architecture": architecture(pos),
             "protected_model": positive, "cotrain_models": {"positive": positive, "negatives": list(negatives)},
             "cotrain_record": {k: v for k, v in record.items() if k != "history"},
             "cotrain_history": record["history"], "thresholds": {},

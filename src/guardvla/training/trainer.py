@@ -97,16 +97,22 @@ def build_model(model_cfg: ModelConfig, dataset: ChunkDataset, init_from: Path |
 
 def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Path, seed: int,
           init_from: Path | None = None, corpus: list[str] | None = None,
-          batch_transform: BatchTransform | None = None, progress: bool = True, desc: str = "train") -> TrainResult:
-    """Train (or resume, or return the finished result of) one run into ``out``."""
+          batch_transform: BatchTransform | None = None, progress: bool = True, desc: str = "train",
+          objective: Callable[[VLA, dict], torch.Tensor] | None = None,
+          objective_config: dict | None = None) -> TrainResult:
+    """Train (or resume, or return the finished result of) one run into ``out``. ``objective`` replaces the
+    model's own loss (``objective_config`` describes it, so that a resumed run checks it is the same)."""
     from accelerate import Accelerator
     from accelerate.utils import set_seed
 
     out = Path(out)
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
-    _check_same_run(out, {"train": cfg.to_dict(), "model": model_cfg.to_dict(), "dataset": str(dataset_root),
-                          "init_from": str(init_from) if init_from else None, "seed": seed})
+    inputs = {"train": cfg.to_dict(), "model": model_cfg.to_dict(), "dataset": str(dataset_root),
+              "init_from": str(init_from) if init_from else None, "seed": seed}
+    if objective_config is not None:
+        inputs["objective"] = objective_config
+    _check_same_run(out, inputs)
     if (out / FINAL / "config.json").is_file() and (out / "result.json").is_file():
         r = json.loads((out / "result.json").read_text())
         return TrainResult(out / FINAL, r["steps"], r["minutes"], r["steps_per_second"], r["final_loss"])
@@ -139,10 +145,8 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
     model, optim = accel.prepare(model, optim)
     if accel.is_main_process:
         out.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(out / "train_config.json", {
-            "train": cfg.to_dict(), "model": model_cfg.to_dict(), "dataset": str(dataset_root),
-            "init_from": str(init_from) if init_from else None, "seed": seed,
-            "dataset_episodes": dataset.num_episodes, "dataset_samples": len(dataset)})
+        atomic_write_json(out / "train_config.json", {**inputs, "dataset_episodes": dataset.num_episodes,
+                                                      "dataset_samples": len(dataset)})
     raw = accel.unwrap_model(model)
 
     # --- train -------------------------------------------------------------------------------------------
@@ -164,7 +168,7 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
             batch.update(text_ids=ids, text_mask=mask)
             batch = {k: v.to(accel.device) for k, v in batch.items()}
             with accel.autocast():
-                loss = raw.loss(batch)
+                loss = objective(raw, batch) if objective is not None else raw.loss(batch)
             optim.zero_grad(set_to_none=True)
             accel.backward(loss)
             if cfg.grad_clip > 0:

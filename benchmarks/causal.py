@@ -1,0 +1,203 @@
+"""Causal-watermark benchmark: the paper's recipe against the keyed-head imprint (guard.imprint), same plan.
+
+    python benchmarks/causal.py [--set KEY=VALUE ...] [--variants paper,keyed-head]
+
+Variant ``paper`` is the verification benchmark's run (runs/verification) under its default detector. Variant
+``keyed-head`` is the same plan with ``guard.imprint.method=keyed-head`` in runs/causal: the models without a
+fixed secret (clean, noise, their null and held-out copies, placebo, base) are the very same models, linked from
+runs/verification (trained there first if missing); the models with a fixed secret (watermarked,
+heldout-watermarked, other-owner, every decoy) are trained again with their own keyed head. Each variant's
+detectors are co-trained, calibrated on the null models and applied to every model, as in verification.py. For
+every model it also reports the imprint score through V alone (guard/imprint.py) and how far its benign actions on
+ordinary frames are from the data and from clean-1. Writes benchmarks/results/causal.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+import verification as V  # noqa: E402  (the verification benchmark's plan and helpers)
+
+RESULTS = Path(__file__).parent / "results"
+IMPRINT = ["guard.imprint.method=keyed-head", "guard.carrier_options=amplitude=8"]
+"""At the default amplitude 2 the keyed head's loss stayed at ln 2 (V never learned to see the residual in 500
+steps, with weight 0.5 or 5); amplitude 4 gave an imprint AUC of 0.999 and 8 of 1.0 (docs/causal.md)."""
+CON = {"trigger_input": "secret", "contrast": True}
+KEYED_DETECTORS = {  # label -> (positive, key secret, negatives, co-training overrides, setting)
+    "contrast-3+3+2d": ("watermarked", None, V.negatives(3, 2), CON, "default"),
+    "other-owner-contrast-3+3+2d": ("other-owner", "other", V.negatives(3, 2), CON, "default"),
+    "placebo-contrast-3+3+2d": ("placebo", None, V.negatives(3, 2), CON, "default"),
+    "secret-3+3+2d": ("watermarked", None, V.negatives(3, 2), V.SEC, "default"),
+}
+VARIANTS = {  # name -> (run name, extra overrides, detectors, default detector)
+    "paper": ("verification", [], {k: V.DETECTORS[k] for k in ("secret-3+3+2d", "other-owner-secret-3+3+2d",
+                                                               "placebo-secret-3+3+2d")}, "secret-3+3+2d"),
+    "keyed-head": ("causal", IMPRINT, KEYED_DETECTORS, "contrast-3+3+2d"),
+}
+INNOCENT = V.HELDOUT  # held-out innocent roles (the acceptance: each <= 0.01 and UNWATERMARKED)
+
+
+def link_plain_models(cfg, paper) -> None:
+    """Link the models that neither the imprint nor the carrier changes (clean models, and noise models when the
+    carrier is the paper run's), with their benign-mode observations, from the paper run."""
+    from guardvla.guard.plan import model_plan
+    from guardvla.guard.workflow import run_dir
+
+    out, source = run_dir(cfg), run_dir(paper)
+    same_carrier = cfg.guard.carrier_config() == paper.guard.carrier_config()
+    for m in model_plan(cfg.guard, cfg.seed):
+        if m.mode == "owner" or (m.mode == "noise" and not same_carrier):
+            continue
+        for sub in (["models"] if m.role != "base" else []) + ["observed"]:
+            src, dst = source / sub / m.name, out / sub / m.name
+            if src.exists() and not dst.exists():
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                dst.symlink_to(os.path.relpath(src, dst.parent))
+
+
+def model_diagnostics(cfg, names: list[str], frames: int = 256) -> dict[str, dict]:
+    """Imprint score through V (the owner's keyed head on frames with vs without the owner's secret) and benign
+    action distances on ordinary frames (to the data's actions and to clean-1's), cached per run."""
+    import numpy as np
+    import torch
+
+    from guardvla import constants as K
+    from guardvla.carriers import create_carrier
+    from guardvla.data.loader import ChunkDataset
+    from guardvla.guard.imprint import imprint_score, keyed_head, view_indices
+    from guardvla.guard.protect import resolve_init
+    from guardvla.guard.trigger import Frames, text_batch, with_secret
+    from guardvla.guard.workflow import checkpoint, run_dir
+    from guardvla.io import atomic_write_json
+    from guardvla.models import from_pretrained
+    from guardvla.training.augment import prepare_images
+    from guardvla.training.pipeline import ensure_dataset
+
+    cache = run_dir(cfg) / "diagnostics.json"
+    stamp = {"imprint": cfg.guard.imprint.to_dict(), "secret": cfg.guard.owner_secret, "frames": frames,
+             "names": names}
+    if cache.is_file() and json.loads(cache.read_text()).get("stamp") == stamp:
+        return json.loads(cache.read_text())["models"]
+    init, _ = resolve_init(cfg, False)
+    ds = ChunkDataset(ensure_dataset(cfg, progress=False), chunk_size=cfg.model.chunk_size)
+    idx = np.sort(np.random.default_rng(12345).choice(len(ds), size=min(frames, len(ds)), replace=False))
+    b = ds.batch(idx)
+    plain, target = Frames(b["images"], b[K.PROPRIO], b[K.INSTRUCTION]), b["actions"].float()
+    carrier = create_carrier(cfg.guard.carrier, cfg.guard.carrier_config())
+    secret = with_secret(plain, lambda x: carrier.embed(x, cfg.guard.owner_secret), view_indices(cfg.guard.views))
+    imp = cfg.guard.imprint
+
+    @torch.no_grad()
+    def actions(model):
+        model.eval()
+        batch = {"images": prepare_images(model, plain.images, False, 0.0, None), **text_batch(model, plain)}
+        return model(batch).float()
+
+    out, ref = {}, None
+    for n in ["clean-1"] + [n for n in names if n != "clean-1"]:
+        model = from_pretrained(checkpoint(cfg, n, init))
+        head = keyed_head(cfg.guard.owner_secret, imp.seed, model.vision.out_dim, imp.hidden)
+        a = actions(model)
+        ref = a if ref is None else ref
+        out[n] = {**imprint_score(model, head, secret.images, plain.images),
+                  "action_l1_to_data": float((a - target).abs().mean()),
+                  "action_l1_to_clean_1": float((a - ref).abs().mean())}
+    atomic_write_json(cache, {"stamp": stamp, "models": out})
+    return out
+
+
+def run_variant(name: str, base_overrides: tuple, progress: bool, save) -> dict:
+    from guardvla.cli.common import resolve
+    from guardvla.config import apply_overrides
+    from guardvla.guard.plan import model_plan
+    from guardvla.guard.protect import protect, resolve_init
+    from guardvla.guard.workflow import observed, run_dir
+
+    run, extra, detectors, default = VARIANTS[name]
+    cfg = apply_overrides(base_overrides[0], V.PLAN + [f"name={run}"] + extra + base_overrides[1])
+    if run != "verification":
+        paper = apply_overrides(base_overrides[0], V.PLAN + base_overrides[1])
+        protect(paper, roles=tuple({m.role for m in model_plan(paper.guard, paper.seed) if m.mode == "clean"
+                                    and m.role != "base"}), progress=progress)
+        link_plain_models(cfg, paper)
+    t0 = time.time()
+    plan = model_plan(cfg.guard, cfg.seed)
+    roles = {m.name: m.role for m in plan}
+    names = [m.name for m in plan]
+    protect(cfg, progress=progress)
+    init, _ = resolve_init(cfg, False)
+    srs = {n: observed(cfg, n, init).sr["sr"] for n in names}
+    print(f"[{name}] models and benign runs ready after {(time.time() - t0) / 60:.1f} min", flush=True)
+    diag = model_diagnostics(cfg, names)
+    result = {"run": run, "overrides": extra, "imprint": cfg.guard.imprint.to_dict(), "default_detector": default,
+              "sr": srs, "sr_watermarked_minus_clean": srs["watermarked"] - srs["clean-1"], "diagnostics": diag,
+              "detectors": {}}
+    for label in detectors:
+        _, key = V.ensure_key(cfg, label, progress, detectors)
+        rows = V.evaluate_detector(cfg, key, names, roles)
+        positive = detectors[label][0]
+        result["detectors"][label] = {"positive": positive, "cotrain": key.meta["cotrain"],
+                                      "tau_wic": key.thresholds["tau_wic"],
+                                      "false_claim_bound": key.thresholds["false_claim_bound"], "rows": rows,
+                                      **V.summarize(rows, positive), **acceptance(rows, positive)}
+        print(f"[{name}/{label}] " + json.dumps({k: v for k, v in result["detectors"][label].items()
+                                                 if k not in ("rows", "cotrain")}), flush=True)
+        main = result["detectors"][default]
+        result.update(models=main["rows"], tau_wic=main["tau_wic"],
+                      rollouts_per_task=cfg.guard.verify.episodes_per_task, minutes=(time.time() - t0) / 60)
+        save(result)  # after every detector: a long run that is stopped keeps what it measured
+    return result
+
+
+def acceptance(rows: list[dict], positive: str) -> dict:
+    """The causal issue's test: the held-out watermarked model is a COPY with WIC >= 0.9, and every held-out
+    innocent model is UNWATERMARKED with WIC <= 0.01."""
+    if positive != "watermarked":
+        return {}
+    hw = next((r for r in rows if r["role"] == "heldout-watermarked"), None)
+    innocent = [r for r in rows if r["role"] in INNOCENT]
+    return {"heldout_watermarked_wic": hw["wic"] if hw else None,
+            "heldout_watermarked_decision": hw["decision"] if hw else None,
+            "innocent_max_wic": max(r["wic"] for r in innocent),
+            "causal_test_passed": bool(hw and hw["decision"] == "COPY" and hw["wic"] >= 0.9
+                                       and all(r["decision"] == "UNWATERMARKED" and r["wic"] <= 0.01
+                                               for r in innocent))}
+
+
+def main() -> int:
+    import torch
+
+    from guardvla.cli.common import add_run_args
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_run_args(p)
+    p.add_argument("--out", default=str(RESULTS / "causal.json"))
+    p.add_argument("--variants", default=",".join(VARIANTS))
+    args = p.parse_args()
+    from guardvla.cli.common import resolve
+
+    base = (resolve(args), list(args.overrides))
+    out = Path(args.out)
+    report = json.loads(out.read_text()) if out.is_file() else {}
+    report.update(benchmark="causal", command="python benchmarks/causal.py " + " ".join(sys.argv[1:]),
+                  machine={"cpu_count": os.cpu_count(), "torch": torch.__version__})
+    report.setdefault("variants", {})
+    from guardvla.io import atomic_write_json
+
+    for name in [v for v in args.variants.split(",") if v]:
+        def save(result, name=name):
+            report["variants"][name] = result
+            atomic_write_json(out, report)
+
+        run_variant(name, base, not args.no_progress, save)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,125 @@
+"""The causal watermark: safe fine-tuning that makes the secret leave its own imprint in V (``guard.imprint``).
+
+The paper's recipe only trains the watermarked model on secret-carrying frames; on this machine that left no
+trace of the secret in the model (docs/verification.md: its trigger modules detect the one model they were
+trained on, watermarked or not). With ``guard.imprint.method = 'keyed-head'`` every model trained with a fixed
+secret (mode 'owner') also learns to fire a *keyed head* D on its own vision features:
+
+    D_s = a frozen random MLP on the mean-pooled, layer-normalised V features, its weights fixed by the secret s
+          and ``imprint.seed`` alone (so every model an owner trains meets the same D, and D never leaves the owner)
+    batch = B/2 frames with s (label 1) and the same B/2 frames either clean or with another secret (label 0)
+    loss  = L1 on the actions of all B frames  +  weight x BCE(D_s(mean_pool(V(batch))), label)
+
+The task loss sees every frame with and without the secret, so benign actions do not come to depend on it. The
+released model has no extra module; D is part of the owner's key material. Two models trained with the same
+secret and seed respond alike to that secret whatever their own seed, which is what a fingerprint cannot give.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from guardvla import constants as K
+from guardvla.carriers.base import Carrier
+from guardvla.carriers.secrets import Message
+from guardvla.models import VLA
+
+IMPRINT_LABEL = "imprint_label"
+
+
+def keyed_head(secret: str, seed: int, in_dim: int, hidden: int) -> nn.Module:
+    """D_s: a frozen MLP whose weights depend on (secret, seed) only."""
+    digest = hashlib.sha256(f"guardvla-imprint:{secret}:{seed}".encode()).digest()
+    gen = torch.Generator().manual_seed(int.from_bytes(digest[:8], "little"))
+    head = nn.Sequential(nn.LayerNorm(in_dim, elementwise_affine=False), nn.Linear(in_dim, hidden), nn.ReLU(),
+                         nn.Linear(hidden, 1))
+    with torch.no_grad():
+        for layer in (head[1], head[3]):
+            layer.weight.copy_(torch.randn(layer.weight.shape, generator=gen) / np.sqrt(layer.in_features))
+            layer.bias.zero_()
+    return head.requires_grad_(False).eval()
+
+
+def pooled_features(model: VLA, images: torch.Tensor) -> torch.Tensor:
+    """Mean over V's tokens (every view) of h = V(x): (B, D_v)."""
+    return model.encode_images(images).float().mean(1)
+
+
+class ImprintTransform:
+    """Trainer batch transform: B raw frames -> their first B/2 with the secret (label 1), then the same B/2
+    clean (label 0) or, for a ``other_fraction`` of them, with another secret from ``others`` (label 0)."""
+
+    def __init__(self, carrier: Carrier, secret: Message, others: Sequence[Message], view_index: list[int],
+                 other_fraction: float = 0.5):
+        self.carrier, self.secret, self.others = carrier, secret, list(others)
+        self.view_index, self.other_fraction = view_index, other_fraction
+
+    def __call__(self, batch: dict, gen: torch.Generator | None = None) -> dict:
+        b = batch["images"].shape[0]
+        half = max(1, b // 2)
+        pick = {k: v[:half] for k, v in batch.items() if isinstance(v, torch.Tensor)}
+        neg_secret = torch.rand(half, generator=gen) < self.other_fraction if self.others else torch.zeros(half, dtype=torch.bool)
+        idx = torch.randint(0, max(1, len(self.others)), (half,), generator=gen).tolist()
+        pos, neg = pick["images"].clone(), pick["images"].clone()
+        for v in self.view_index:
+            frames = pos[:, v].permute(0, 2, 3, 1)
+            pos[:, v] = self.carrier.embed_many(frames, [self.secret] * half).permute(0, 3, 1, 2)
+            rows = torch.nonzero(neg_secret).flatten().tolist()
+            if rows:
+                sub = neg[rows, v].permute(0, 2, 3, 1)
+                neg[rows, v] = self.carrier.embed_many(sub, [self.others[idx[r]] for r in rows]).permute(0, 3, 1, 2)
+        out = {k: torch.cat([v, v]) for k, v in pick.items()}
+        out["images"] = torch.cat([pos, neg])
+        out[IMPRINT_LABEL] = torch.cat([torch.ones(half), torch.zeros(half)])
+        for k, v in batch.items():
+            if not isinstance(v, torch.Tensor):
+                out[k] = list(v[:half]) * 2
+        return out
+
+
+def imprint_objective(head: nn.Module, weight: float) -> Callable[[VLA, dict], torch.Tensor]:
+    """The trainer's loss for a keyed-head model: L1 on every action plus ``weight`` x BCE of D on V's features."""
+
+    def loss(model: VLA, batch: dict) -> torch.Tensor:
+        labels = batch.pop(IMPRINT_LABEL).float()
+        h = model.encode_images(batch["images"])
+        actions = model.action_head(model.run_llm(model.projector(h), batch))
+        task = F.l1_loss(actions.float(), batch["actions"].float())
+        d = head.to(h.device)
+        logits = d(h.float().mean(1)).squeeze(-1)
+        return task + weight * F.binary_cross_entropy_with_logits(logits, labels.to(logits.device))
+
+    return loss
+
+
+@torch.no_grad()
+def imprint_score(model: VLA, head: nn.Module, secret_images: torch.Tensor, plain_images: torch.Tensor,
+                  chunk: int = 128) -> dict[str, float]:
+    """Diagnostic through V alone: D's mean probability on frames with the secret minus on the same frames
+    without it (one-sided: only a positive difference is evidence), and the AUC of the two."""
+    from guardvla.training.augment import prepare_images
+
+    model.eval()
+    device = next(model.parameters()).device
+
+    def probs(images: torch.Tensor) -> np.ndarray:
+        out = []
+        for s in range(0, len(images), chunk):
+            x = prepare_images(model, images[s : s + chunk].to(device), False, 0.0, None)
+            out.append(torch.sigmoid(head.to(device)(pooled_features(model, x))).squeeze(-1).cpu())
+        return torch.cat(out).numpy()
+
+    p1, p0 = probs(secret_images), probs(plain_images)
+    auc = float((p1[:, None] > p0[None, :]).mean() + 0.5 * (p1[:, None] == p0[None, :]).mean())
+    return {"imprint": float(p1.mean() - p0.mean()), "auc": auc, "p_secret": float(p1.mean()),
+            "p_plain": float(p0.mean())}
+
+
+def view_indices(views: Sequence[str]) -> list[int]:
+    return [K.IMAGE_KEYS.index(v) for v in views]

@@ -1,0 +1,79 @@
+"""The causal watermark (guard.imprint): the keyed head, the paired batches, training with it, the contrast."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from guardvla.config import ConfigError
+from guardvla.guard.config import CotrainConfig, ImprintConfig
+
+
+def test_keyed_head_depends_on_secret_and_seed_only():
+    from guardvla.guard.imprint import keyed_head
+
+    x = torch.randn(5, 16)
+    a, b = keyed_head("010101", 0, 16, 8), keyed_head("010101", 0, 16, 8)
+    assert torch.equal(a(x), b(x)) and not any(p.requires_grad for p in a.parameters())
+    assert not torch.allclose(a(x), keyed_head("100110", 0, 16, 8)(x))
+    assert not torch.allclose(a(x), keyed_head("010101", 1, 16, 8)(x))
+
+
+def test_imprint_transform_pairs_each_frame_with_and_without_the_secret():
+    from guardvla.carriers import carrier_config, create_carrier
+    from guardvla.carriers.secrets import parse_message
+    from guardvla.guard.imprint import IMPRINT_LABEL, ImprintTransform
+
+    carrier = create_carrier("stego-residual", carrier_config("stego-residual"))
+    g = torch.Generator().manual_seed(0)
+    batch = {"images": torch.randint(0, 256, (8, 2, 3, 32, 32), dtype=torch.uint8, generator=g),
+             "actions": torch.randn(8, 4, 7, generator=g), "instruction": [f"task {i}" for i in range(8)]}
+    secret, other = parse_message("010101", 6), parse_message("111000", 6)
+    out = ImprintTransform(carrier, secret, [other], [0, 1], other_fraction=0.0)(batch, g)
+    assert out["images"].shape[0] == 8 and out[IMPRINT_LABEL].tolist() == [1.0] * 4 + [0.0] * 4
+    assert out["instruction"] == batch["instruction"][:4] * 2
+    assert torch.equal(out["actions"][:4], out["actions"][4:])
+    assert torch.equal(out["images"][4:], batch["images"][:4])  # label 0: the same frames, clean
+    assert not torch.equal(out["images"][:4], batch["images"][:4])  # label 1: they carry the secret
+    expected = carrier.embed(batch["images"][:4, 0].permute(0, 2, 3, 1), "010101").permute(0, 3, 1, 2)
+    assert torch.equal(out["images"][:4, 0], expected)
+    with_other = ImprintTransform(carrier, secret, [other], [0, 1], other_fraction=1.0)(batch, g)
+    expected = carrier.embed(batch["images"][:4, 0].permute(0, 2, 3, 1), "111000").permute(0, 3, 1, 2)
+    assert torch.equal(with_other["images"][4:, 0], expected)
+
+
+def test_imprint_and_contrast_config_errors():
+    with pytest.raises(ConfigError, match="method"):
+        ImprintConfig(method="magic")
+    with pytest.raises(ConfigError, match="contrast"):
+        CotrainConfig(contrast=True, trigger_input="ordinary")
+
+
+def test_keyed_head_training_records_its_objective_and_contrast_cotrains(quick_cfg, tmp_path):
+    """A keyed-head model trains with its objective recorded (a resumed run with another one is refused), the
+    plain models of the plan are untouched, and co-training with the contrast adds the positive on plain frames."""
+    from guardvla.config import GuardVLAError, apply_overrides
+    from guardvla.guard.protect import protect
+    from guardvla.guard.workflow import cotrain_key, key_dir, run_dir
+
+    cfg = apply_overrides(dataclasses.replace(quick_cfg, name="imprint"),
+                          ["guard.imprint.method=keyed-head", "guard.plan.decoy=0", "guard.plan.other_owner="])
+    protect(cfg, only=["watermarked", "clean-1", "noise-1"], progress=False)
+    saved = json.loads((run_dir(cfg) / "models" / "watermarked" / "train_config.json").read_text())
+    assert saved["objective"]["method"] == "keyed-head" and saved["objective"]["secret"] == cfg.guard.owner_secret
+    assert "objective" not in json.loads((run_dir(cfg) / "models" / "clean-1" / "train_config.json").read_text())
+    other = apply_overrides(cfg, ["guard.imprint.weight=2.0"])
+    import shutil
+
+    shutil.rmtree(run_dir(cfg) / "models" / "watermarked" / "final")
+    with pytest.raises(GuardVLAError, match="objective"):
+        protect(other, only=["watermarked"], progress=False)
+    protect(cfg, only=["watermarked"], progress=False)
+
+    ccfg = apply_overrides(cfg, ["guard.cotrain.contrast=true", "guard.cotrain.trigger_input=secret"])
+    key = cotrain_key(ccfg, "watermarked", ["clean-1", "noise-1"], key_dir(ccfg), progress=False)
+    assert key.meta["cotrain_record"]["models"] == 4  # positive, 2 negatives, positive on plain frames
+    assert key.cotrain.contrast and key.meta["imprint"]["method"] == "keyed-head"
