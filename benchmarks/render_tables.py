@@ -16,7 +16,8 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
-DOCS = (ROOT / "README.md", ROOT / "docs" / "carriers.md", ROOT / "docs" / "verification.md")
+DOCS = (ROOT / "README.md", ROOT / "docs" / "carriers.md", ROOT / "docs" / "verification.md",
+        ROOT / "docs" / "causal.md")
 
 
 def _pct(x: float | None) -> str:
@@ -144,8 +145,83 @@ def diagnostics_table() -> str | None:
     return "\n".join(lines)
 
 
+def _causal() -> dict | None:
+    p = RESULTS / "causal.json"
+    return json.loads(p.read_text()) if p.is_file() else None
+
+
+def causal_table() -> str | None:
+    """One row per (variant, detector): what the causal test asks and what each detector gives."""
+    r = _causal()
+    if r is None:
+        return None
+    lines = ["| variant | detector | positive | contrast | positive WIC | watermarked | heldout-watermarked | "
+             "max innocent WIC | innocents all UNWATERMARKED | tau_wic | causal test |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for v, res in r["variants"].items():
+        for label, d in res["detectors"].items():
+            rows = {x["name"]: x for x in d["rows"]}
+            cell = (lambda x: "-" if x is None else f"{x['wic']:.4f} ({x['decision']})")
+            innocent = [x for x in d["rows"] if x["role"] in ("heldout-clean", "heldout-noise", "heldout-decoy",
+                                                              "other-owner", "base") and x["name"] != d["positive"]]
+            test = d.get("causal_test_passed")
+            lines.append(f"| {v} | {label} | {d['positive']} | {'yes' if d['cotrain'].get('contrast') else 'no'} | "
+                         f"{d['positive_wic']:.4f} | {cell(rows.get('watermarked'))} | "
+                         f"{cell(rows.get('heldout-watermarked'))} | {max(x['wic'] for x in innocent):.4f} | "
+                         f"{'yes' if all(x['decision'] == 'UNWATERMARKED' for x in innocent) else 'no'} | "
+                         f"{d['tau_wic']:.4f} | {'-' if test is None else ('passed' if test else 'failed')} |")
+    return "\n".join(lines)
+
+
+def causal_models_table() -> str | None:
+    """Per model: SR, WIC under each variant's default detector, the imprint through V and the benign actions."""
+    r = _causal()
+    if r is None or not r["variants"]:
+        return None
+    variants = list(r["variants"])
+    head = "| model | role | " + " | ".join(f"SR {v} | WIC {v} | imprint {v} (AUC) | action L1 {v}" for v in variants) + " |"
+    lines = [head, "|---|---|" + "---|" * (4 * len(variants))]
+    first = r["variants"][variants[0]]
+    for m in first["models"]:
+        cells = []
+        for v in variants:
+            res = r["variants"][v]
+            row = next((x for x in res["models"] if x["name"] == m["name"]), None)
+            dg = res["diagnostics"].get(m["name"])
+            cells += [_pct(row["sr"]) if row else "-", f"{row['wic']:.4f} ({row['decision']})" if row else "-",
+                      f"{dg['imprint']:+.3f} ({dg['auc']:.2f})" if dg else "-",
+                      f"{dg['action_l1_to_data']:.4f}" if dg else "-"]
+        lines.append(f"| {m['name']} | {m['role']} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("WIC under each variant's default detector (" + ", ".join(
+        f"{v}: `{r['variants'][v]['default_detector']}`" for v in variants) + "); imprint: the owner's keyed head "
+        "on V's features, mean p(frame with the owner's secret) - mean p(same frame without), over 256 training "
+        "frames; action L1: benign actions on those frames (no secret) against the data's, normalised units. "
+        + "; ".join(f"SR(watermarked) - SR(clean-1) {v}: {r['variants'][v]['sr_watermarked_minus_clean']:+.3f}"
+                    for v in variants) + f". `{r['command'].strip()}`")
+    return "\n".join(lines)
+
+
+def imprint_probe_table() -> str | None:
+    p = RESULTS / "imprint_probe.json"
+    if not p.is_file():
+        return None
+    r = json.loads(p.read_text())
+    lines = ["| carrier amplitude | imprint weight | final training loss | imprint, watermarked (AUC) | "
+             "imprint, clean-1 (AUC) | action L1, watermarked | action L1, clean-1 |", "|---|---|---|---|---|---|---|"]
+    for s in r["settings"].values():
+        w, c = s["diagnostics"]["watermarked"], s["diagnostics"]["clean-1"]
+        lines.append(f"| {s['amplitude']:g} | {s['weight']:g} | {s['final_loss']:.3f} | {w['imprint']:+.3f} "
+                     f"({w['auc']:.3f}) | {c['imprint']:+.4f} ({c['auc']:.3f}) | {w['action_l1_to_data']:.4f} | "
+                     f"{c['action_l1_to_data']:.4f} |")
+    lines.append("")
+    lines.append(f"The final loss is L1 + weight x BCE (BCE at chance is ln 2 = 0.693). `{r['command'].strip()}`")
+    return "\n".join(lines)
+
+
 TABLES = {"benign": benign_table, "carriers": carriers_table, "verification": verification_table,
-          "detectors": detectors_table, "diagnostics": diagnostics_table}
+          "detectors": detectors_table, "diagnostics": diagnostics_table, "causal": causal_table,
+          "causal_models": causal_models_table, "imprint_probe": imprint_probe_table}
 
 
 def render(text: str) -> str:
