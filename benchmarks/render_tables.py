@@ -105,6 +105,10 @@ def verification_table() -> str | None:
     return "\n".join(lines)
 
 
+def _cell(row: dict | None) -> str:
+    return "-" if row is None else f"{row['wic']:.4f} ({row['decision']})"
+
+
 def _others(d: dict) -> str:
     return ", ".join(f"{k} {v}" for k, v in d.get("heldout_other_decisions", {}).items())
 
@@ -133,9 +137,8 @@ def diagnostics_table() -> str | None:
     for label, d in r["detectors"].items():
         rows = {x["name"]: x for x in d["rows"]}
         hw, pl = rows.get("heldout-watermarked"), rows.get("placebo")
-        cell = (lambda x: "-" if x is None else f"{x['wic']:.4f} ({x['decision']})")
         held = f"{d['heldout_max_wic']:.4f}" if d["heldout_max_wic"] is not None else "-"
-        lines.append(f"| {label} | {cell(hw)} | {cell(pl)} | {d['watermarked_wic']:.4f} | {held} |")
+        lines.append(f"| {label} | {_cell(hw)} | {_cell(pl)} | {d['watermarked_wic']:.4f} | {held} |")
     pr = r["detectors"].get(r["default_detector"], {}).get("paper_rule")
     if pr:
         lines.append("")
@@ -161,13 +164,12 @@ def causal_table() -> str | None:
     for v, res in r["variants"].items():
         for label, d in res["detectors"].items():
             rows = {x["name"]: x for x in d["rows"]}
-            cell = (lambda x: "-" if x is None else f"{x['wic']:.4f} ({x['decision']})")
             innocent = [x for x in d["rows"] if x["role"] in ("heldout-clean", "heldout-noise", "heldout-decoy",
                                                               "other-owner", "base") and x["name"] != d["positive"]]
             test = d.get("causal_test_passed")
             lines.append(f"| {v} | {label} | {d['positive']} | {'yes' if d['cotrain'].get('contrast') else 'no'} | "
-                         f"{d['positive_wic']:.4f} | {cell(rows.get('watermarked'))} | "
-                         f"{cell(rows.get('heldout-watermarked'))} | {max(x['wic'] for x in innocent):.4f} | "
+                         f"{d['positive_wic']:.4f} | {_cell(rows.get('watermarked'))} | "
+                         f"{_cell(rows.get('heldout-watermarked'))} | {max(x['wic'] for x in innocent):.4f} | "
                          f"{'yes' if all(x['decision'] == 'UNWATERMARKED' for x in innocent) else 'no'} | "
                          f"{d['tau_wic']:.4f} | {'-' if test is None else ('passed' if test else 'failed')} |")
     return "\n".join(lines)
