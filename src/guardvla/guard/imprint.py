@@ -67,10 +67,10 @@ class ImprintTransform:
         neg_secret = torch.rand(half, generator=gen) < self.other_fraction if self.others else torch.zeros(half, dtype=torch.bool)
         idx = torch.randint(0, max(1, len(self.others)), (half,), generator=gen).tolist()
         pos, neg = pick["images"].clone(), pick["images"].clone()
+        rows = torch.nonzero(neg_secret).flatten().tolist()
         for v in self.view_index:
             frames = pos[:, v].permute(0, 2, 3, 1)
             pos[:, v] = self.carrier.embed_many(frames, [self.secret] * half).permute(0, 3, 1, 2)
-            rows = torch.nonzero(neg_secret).flatten().tolist()
             if rows:
                 sub = neg[rows, v].permute(0, 2, 3, 1)
                 neg[rows, v] = self.carrier.embed_many(sub, [self.others[idx[r]] for r in rows]).permute(0, 3, 1, 2)

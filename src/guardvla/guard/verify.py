@@ -22,6 +22,7 @@ from guardvla import constants as K
 from guardvla.config import GuardVLAError
 from guardvla.configs import RunConfig
 from guardvla.guard import thresholds as T
+from guardvla.guard.imprint import view_indices
 from guardvla.guard.key import OwnershipKey
 from guardvla.guard.trigger import Frames, trigger_scores, with_secret
 from guardvla.io import atomic_save, atomic_write_json
@@ -105,7 +106,7 @@ def query_frames(model: VLA, obs: Observed, key: OwnershipKey) -> Frames:
         carrier = key.carrier()
         secret = key.meta["owner_secret"]
         frames = with_secret(frames, lambda x: carrier.embed(x, secret),
-                             [K.IMAGE_KEYS.index(v) for v in key.meta["views"]])
+                             view_indices(key.meta["views"]))
     return frames
 
 

@@ -17,10 +17,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from guardvla import constants as K
 from guardvla.config import GuardVLAError
 from guardvla.configs import RunConfig
 from guardvla.guard import thresholds as T
+from guardvla.guard.imprint import view_indices
 from guardvla.guard.key import OwnershipKey, architecture, load_key
 from guardvla.guard.plan import NULL_ROLES, ModelSpec, model_plan
 from guardvla.guard.protect import model_path, resolve_init
@@ -100,7 +100,7 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
 
         carrier = create_carrier(cfg.guard.carrier, carrier_cfg)
         frames = with_secret(frames, lambda x: carrier.embed(x, secret),
-                             [K.IMAGE_KEYS.index(v) for v in cfg.guard.views])
+                             view_indices(cfg.guard.views))
     pos = from_pretrained(checkpoint(cfg, positive, init))
     negs = [(from_pretrained(checkpoint(cfg, n, init)), "clean" if spec(cfg, n).mode == "clean" else "noise")
             for n in negatives]
