@@ -2,10 +2,12 @@
 
     python benchmarks/imprint_probe.py [--settings a2-w0.5,a2-w5,a4-w0.5,a8-w0.5]
 
-For each setting (``a<amplitude>-w<weight>``) trains only the watermarked model of the causal plan with the
-keyed-head imprint (runs/probe-<setting>, ~2 minutes each on 2 cores) and reports its final training loss and,
-beside clean-1 (linked from the verification benchmark), the imprint score through V and the benign action L1
-(benchmarks/causal.py, ``model_diagnostics``). Writes benchmarks/results/imprint_probe.json. This is how the
+For each setting (``a<amplitude>-w<weight>``, optionally ``-m<margin>`` for the hinge, ``-an<anchor>`` for the
+feature anchor, ``-full`` for full-batch pairs: guard.imprint) trains only the watermarked model of the causal
+plan with the keyed-head imprint (runs/probe-<setting>, ~2 minutes each on 2 cores) and reports its final training
+loss and, beside clean-1 and clean-2 (linked from the verification benchmark: their distance is the seed spread),
+the imprint score through V and the benign action L1 (benchmarks/causal.py, ``model_diagnostics``); with ``--sr``
+also the benign-mode SR of clean-1 and the watermarked model. Writes benchmarks/results/imprint_probe.json. This is how the
 causal benchmark's carrier amplitude was chosen (docs/causal.md).
 """
 
@@ -25,23 +27,41 @@ RESULTS = Path(__file__).parent / "results"
 SETTINGS = ("a2-w0.5", "a2-w5", "a4-w0.5", "a8-w0.5")
 
 
-def parse(setting: str) -> tuple[float, float]:
-    a, w = setting.split("-")
-    if not (a.startswith("a") and w.startswith("w")):
-        raise SystemExit(f"setting {setting!r} must look like a<amplitude>-w<weight>, e.g. a4-w0.5")
-    return float(a[1:]), float(w[1:])
+def parse(setting: str) -> dict[str, float | str]:
+    """'a8-w0.5[-m2][-an1][-full]' -> {amplitude, weight, margin, anchor, pairs}."""
+    out: dict[str, float | str] = {"amplitude": 2.0, "weight": 0.5, "margin": 0.0, "anchor": 0.0, "pairs": "half"}
+    names = {"a": "amplitude", "w": "weight", "m": "margin", "an": "anchor"}
+    for tok in setting.split("-"):
+        if tok == "full":
+            out["pairs"] = "full"
+            continue
+        key = "an" if tok.startswith("an") else tok[:1]
+        try:
+            out[names[key]] = float(tok[len(key):])
+        except (KeyError, ValueError):
+            raise SystemExit(f"setting {setting!r}: {tok!r} is not a<amplitude>, w<weight>, m<margin>, "
+                             f"an<anchor> or full (e.g. a8-w0.5-an1)") from None
+    return out
+
+
+def overrides(p: dict) -> list[str]:
+    return [f"guard.carrier_options=amplitude={p['amplitude']:g}", f"guard.imprint.weight={p['weight']:g}",
+            f"guard.imprint.margin={p['margin']:g}", f"guard.imprint.anchor={p['anchor']:g}",
+            f"guard.imprint.pairs={p['pairs']}"]
 
 
 def main() -> int:
     from guardvla.cli.common import add_run_args, resolve
     from guardvla.config import apply_overrides
-    from guardvla.guard.protect import protect
-    from guardvla.guard.workflow import run_dir
+    from guardvla.guard.protect import protect, resolve_init
+    from guardvla.guard.workflow import observed, run_dir
     from guardvla.io import atomic_write_json
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_run_args(p)
-    p.add_argument("--settings", default=",".join(SETTINGS))
+    p.add_argument("--settings", default=",".join(SETTINGS),
+                   help="comma-separated a<amplitude>-w<weight>[-m<margin>][-an<anchor>][-full]")
+    p.add_argument("--sr", action="store_true", help="also run clean-1 and the watermarked model in benign mode")
     p.add_argument("--out", default=str(RESULTS / "imprint_probe.json"))
     args = p.parse_args()
     base = resolve(args)
@@ -50,18 +70,22 @@ def main() -> int:
     report = json.loads(out.read_text()) if out.is_file() else {"settings": {}}
     report["command"] = "python benchmarks/imprint_probe.py " + " ".join(sys.argv[1:])
     for setting in [s for s in args.settings.split(",") if s]:
-        amplitude, weight = parse(setting)
-        cfg = apply_overrides(base, V.PLAN + [f"name=probe-{setting}", "guard.imprint.method=keyed-head",
-                                              f"guard.carrier_options=amplitude={amplitude:g}",
-                                              f"guard.imprint.weight={weight:g}"] + args.overrides)
+        params = parse(setting)
+        cfg = apply_overrides(base, V.PLAN + [f"name=probe-{setting}", "guard.imprint.method=keyed-head"]
+                              + overrides(params) + args.overrides)
+        protect(paper, only=["clean-1", "clean-2"], progress=not args.no_progress)  # the seed spread's reference
         C.link_plain_models(cfg, paper)
         protect(cfg, only=["watermarked"], progress=not args.no_progress)
         result = json.loads((run_dir(cfg) / "models" / "watermarked" / "result.json").read_text())
-        diag = C.model_diagnostics(cfg, ["clean-1", "watermarked"])
-        report["settings"][setting] = {"amplitude": amplitude, "weight": weight,
-                                       "final_loss": result["final_loss"], "train_minutes": result["minutes"],
-                                       "diagnostics": diag}
-        print(setting, json.dumps(report["settings"][setting]), flush=True)
+        diag = C.model_diagnostics(cfg, ["clean-1", "clean-2", "watermarked"])
+        row = {**params, "final_loss": result["final_loss"], "train_minutes": result["minutes"],
+               "diagnostics": diag, "command": report["command"]}
+        if args.sr:
+            init, _ = resolve_init(cfg, False)
+            row["sr"] = {n: observed(cfg, n, init).sr["sr"] for n in ("clean-1", "watermarked")}
+            row["rollouts_per_task"] = cfg.guard.verify.episodes_per_task
+        report["settings"][setting] = row
+        print(setting, json.dumps(row), flush=True)
         atomic_write_json(out, report)
     return 0
 

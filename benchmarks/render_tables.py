@@ -209,15 +209,24 @@ def imprint_probe_table() -> str | None:
     if not p.is_file():
         return None
     r = json.loads(p.read_text())
-    lines = ["| carrier amplitude | imprint weight | final training loss | imprint, watermarked (AUC) | "
-             "imprint, clean-1 (AUC) | action L1, watermarked | action L1, clean-1 |", "|---|---|---|---|---|---|---|"]
-    for s in r["settings"].values():
-        w, c = s["diagnostics"]["watermarked"], s["diagnostics"]["clean-1"]
-        lines.append(f"| {s['amplitude']:g} | {s['weight']:g} | {s['final_loss']:.3f} | {w['imprint']:+.3f} "
-                     f"({w['auc']:.3f}) | {c['imprint']:+.4f} ({c['auc']:.3f}) | {w['action_l1_to_data']:.4f} | "
-                     f"{c['action_l1_to_data']:.4f} |")
+    lines = ["| setting | head loss | anchor | pairs | final training loss | imprint, watermarked (AUC) | "
+             "imprint, clean-1 | action L1 to data: watermarked / clean-1 | action L1 to clean-1: watermarked / "
+             "clean-2 (seed spread) | SR watermarked / clean-1 |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, s in r["settings"].items():
+        d = s["diagnostics"]
+        w, c = d["watermarked"], d["clean-1"]
+        spread = f"{d['clean-2']['action_l1_to_clean_1']:.4f}" if "clean-2" in d else "-"
+        head = f"hinge, margin {s['margin']:g}" if s.get("margin") else "BCE"
+        sr = (f"{s['sr']['watermarked']:.3f} / {s['sr']['clean-1']:.3f} ({s['rollouts_per_task']} per task)"
+              if "sr" in s else "-")
+        lines.append(f"| a{s['amplitude']:g}, w{s['weight']:g} (`{name}`) | {head} | {s.get('anchor', 0):g} | "
+                     f"{s.get('pairs', 'half')} | {s['final_loss']:.3f} | {w['imprint']:+.3f} ({w['auc']:.3f}) | "
+                     f"{c['imprint']:+.4f} | {w['action_l1_to_data']:.4f} / {c['action_l1_to_data']:.4f} | "
+                     f"{w['action_l1_to_clean_1']:.4f} / {spread} | {sr} |")
     lines.append("")
-    lines.append(f"The final loss is L1 + weight x BCE (BCE at chance is ln 2 = 0.693). `{r['command'].strip()}`")
+    lines.append("a: carrier amplitude, w: imprint weight. The final loss is L1 + weight x the head's loss (+ anchor "
+                 "term); BCE at chance is ln 2 = 0.693. Each row: `python benchmarks/imprint_probe.py --no-progress "
+                 "--settings <setting> [--sr]`")
     return "\n".join(lines)
 
 

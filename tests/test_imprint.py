@@ -77,3 +77,82 @@ def test_keyed_head_training_records_its_objective_and_contrast_cotrains(quick_c
     key = cotrain_key(ccfg, "watermarked", ["clean-1", "noise-1"], key_dir(ccfg), progress=False)
     assert key.meta["cotrain_record"]["models"] == 4  # positive, 2 negatives, positive on plain frames
     assert key.cotrain.contrast and key.meta["imprint"]["method"] == "keyed-head"
+
+
+class _TinyVLA(torch.nn.Module):
+    """Just the four calls the imprint objective makes, on 2 views of 3x4x4 frames."""
+
+    def __init__(self):
+        super().__init__()
+        g = torch.Generator().manual_seed(0)
+        self.vision = torch.nn.Linear(48, 8)
+        self.head = torch.nn.Linear(8, 6)
+        with torch.no_grad():
+            for p in self.parameters():
+                p.copy_(torch.randn(p.shape, generator=g))
+
+    def encode_images(self, images, vision=None):
+        return (vision or self.vision)(images.float().flatten(2))
+
+    def projector(self, h):
+        return h
+
+    def run_llm(self, tokens, batch):
+        return tokens.mean(1)
+
+    def action_head(self, out):
+        return self.head(out).view(-1, 2, 3)
+
+
+class _Const(torch.nn.Module):
+    def __init__(self, c):
+        super().__init__()
+        self.c = c
+
+    def forward(self, x):
+        return torch.full((x.shape[0], 1), self.c)
+
+
+def test_imprint_objective_hinge_anchor_and_full_pairs():
+    """The hinge stops at the margin, the anchor counts only the drift of V on frames without the secret, and
+    'full' pairs keep every frame of the batch."""
+    import copy
+
+    from guardvla.carriers import carrier_config, create_carrier
+    from guardvla.carriers.secrets import parse_message
+    from guardvla.guard.imprint import IMPRINT_LABEL, ImprintTransform, imprint_objective
+
+    g = torch.Generator().manual_seed(1)
+    images = torch.rand(4, 2, 3, 4, 4, generator=g)
+    batch = lambda: {"images": images.clone(), "actions": torch.randn(4, 2, 3, generator=torch.Generator().manual_seed(2)),
+                     IMPRINT_LABEL: torch.tensor([1.0, 1.0, 0.0, 0.0])}  # noqa: E731
+    model = _TinyVLA()
+    task = imprint_objective(_Const(3.0), 0.0)(model, batch())
+    hinge = imprint_objective(_Const(3.0), 1.0, margin=1.0)(model, batch())
+    assert torch.isclose(hinge - task, torch.tensor(0.5 * (0.0 + 4.0)))  # label 1 past the margin, label 0 at 1 + 3
+    bce = imprint_objective(_Const(3.0), 1.0)(model, batch())
+    assert torch.isclose(bce - task, 0.5 * (F_softplus(-3.0) + F_softplus(3.0)))
+    v0 = copy.deepcopy(model.vision)
+    assert torch.isclose(imprint_objective(_Const(0.0), 0.0, anchor=1.0, anchor_vision=v0)(model, batch()), task)
+    with pytest.raises(ValueError, match="anchor"):
+        imprint_objective(_Const(0.0), 0.0, anchor=1.0)
+    drifted = copy.deepcopy(model)
+    with torch.no_grad():
+        drifted.vision.weight.mul_(1.5)
+    assert imprint_objective(_Const(0.0), 0.0, anchor=1.0, anchor_vision=v0)(drifted, batch()) > \
+        imprint_objective(_Const(0.0), 0.0)(drifted, batch())
+    secret_only = {**batch(), IMPRINT_LABEL: torch.ones(4)}  # every frame carries the secret: no anchor
+    assert torch.isclose(imprint_objective(_Const(0.0), 0.0, anchor=1.0, anchor_vision=v0)(drifted, secret_only),
+                         imprint_objective(_Const(0.0), 0.0)(drifted, {**batch(), IMPRINT_LABEL: torch.ones(4)}))
+
+    carrier = create_carrier("stego-residual", carrier_config("stego-residual"))
+    raw = {"images": torch.randint(0, 256, (6, 2, 3, 32, 32), dtype=torch.uint8, generator=g),
+           "actions": torch.randn(6, 4, 7, generator=g)}
+    out = ImprintTransform(carrier, parse_message("010101", 6), [], [0, 1], pairs="full")(raw, g)
+    assert out["images"].shape[0] == 12 and torch.equal(out["images"][6:], raw["images"])
+    with pytest.raises(ConfigError, match="pairs"):
+        ImprintConfig(pairs="quarter")
+
+
+def F_softplus(x: float) -> torch.Tensor:
+    return torch.nn.functional.softplus(torch.tensor(x))

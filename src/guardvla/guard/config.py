@@ -166,9 +166,20 @@ class ImprintConfig(Config):
     """The owner's imprint seed: with the secret it fixes the keyed head (keep it with the key)."""
     other_fraction: float = 0.5
     """Share of the label-0 copies that carry another secret (the rest are clean)."""
+    margin: float = 0.0
+    """0: the keyed head's loss is BCE; > 0: a hinge max(0, margin - y * logit) (y = +-1) that stops pushing V
+    once a frame is on its side of the head by the margin."""
+    anchor: float = 0.0
+    """Weight of keeping V's features on the frames without the owner's secret where the starting checkpoint had
+    them (mean squared difference over tokens, relative to their mean square): only the secret moves V."""
+    pairs: str = "half"
+    """'half': B/2 frames with the secret + the same B/2 without (a batch of B); 'full': all B frames twice."""
 
     def validate(self) -> None:
         self._check(self.method in IMPRINT_METHODS, "method", f"must be one of {IMPRINT_METHODS}")
+        self._check(self.margin >= 0, "margin", "must be >= 0")
+        self._check(self.anchor >= 0, "anchor", "must be >= 0")
+        self._check(self.pairs in ("half", "full"), "pairs", "must be 'half' or 'full'")
         self._check(self.weight >= 0, "weight", "must be >= 0")
         self._check(self.hidden > 0, "hidden", "must be > 0")
         self._check(0 <= self.other_fraction <= 1, "other_fraction", "must be in [0, 1]")

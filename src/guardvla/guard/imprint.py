@@ -8,7 +8,10 @@ secret (mode 'owner') also learns to fire a *keyed head* D on its own vision fea
     D_s = a frozen random MLP on the mean-pooled, layer-normalised V features, its weights fixed by the secret s
           and ``imprint.seed`` alone (so every model an owner trains meets the same D, and D never leaves the owner)
     batch = B/2 frames with s (label 1) and the same B/2 frames either clean or with another secret (label 0)
-    loss  = L1 on the actions of all B frames  +  weight x BCE(D_s(mean_pool(V(batch))), label)
+            (``pairs = 'full'``: all B frames, twice)
+    loss  = L1 on the actions of every frame  +  weight x BCE(D_s(mean_pool(V(batch))), label)
+            (``margin > 0``: a hinge on D's logit instead of BCE)
+            + anchor x |V(x) - V_0(x)|^2 / |V_0(x)|^2 on the label-0 frames (V_0: the starting checkpoint's V)
 
 The task loss sees every frame with and without the secret, so benign actions do not come to depend on it. The
 released model has no extra module; D is part of the owner's key material. Two models trained with the same
@@ -52,17 +55,18 @@ def pooled_features(model: VLA, images: torch.Tensor) -> torch.Tensor:
 
 
 class ImprintTransform:
-    """Trainer batch transform: B raw frames -> their first B/2 with the secret (label 1), then the same B/2
-    clean (label 0) or, for a ``other_fraction`` of them, with another secret from ``others`` (label 0)."""
+    """Trainer batch transform: B raw frames -> their first B/2 (``pairs='full'``: all B) with the secret
+    (label 1), then the same frames clean (label 0) or, for a ``other_fraction`` of them, with another secret
+    from ``others`` (label 0)."""
 
     def __init__(self, carrier: Carrier, secret: Message, others: Sequence[Message], view_index: list[int],
-                 other_fraction: float = 0.5):
+                 other_fraction: float = 0.5, pairs: str = "half"):
         self.carrier, self.secret, self.others = carrier, secret, list(others)
-        self.view_index, self.other_fraction = view_index, other_fraction
+        self.view_index, self.other_fraction, self.pairs = view_index, other_fraction, pairs
 
     def __call__(self, batch: dict, gen: torch.Generator | None = None) -> dict:
         b = batch["images"].shape[0]
-        half = max(1, b // 2)
+        half = b if self.pairs == "full" else max(1, b // 2)
         pick = {k: v[:half] for k, v in batch.items() if isinstance(v, torch.Tensor)}
         neg_secret = torch.rand(half, generator=gen) < self.other_fraction if self.others else torch.zeros(half, dtype=torch.bool)
         idx = torch.randint(0, max(1, len(self.others)), (half,), generator=gen).tolist()
@@ -83,17 +87,34 @@ class ImprintTransform:
         return out
 
 
-def imprint_objective(head: nn.Module, weight: float) -> Callable[[VLA, dict], torch.Tensor]:
-    """The trainer's loss for a keyed-head model: L1 on every action plus ``weight`` x BCE of D on V's features."""
+def imprint_objective(head: nn.Module, weight: float, margin: float = 0.0, anchor: float = 0.0,
+                      anchor_vision: nn.Module | None = None) -> Callable[[VLA, dict], torch.Tensor]:
+    """The trainer's loss for a keyed-head model: L1 on every action, plus ``weight`` x BCE of D on V's
+    features (a hinge when ``margin > 0``), plus ``anchor`` x the relative drift of V's features on the frames
+    without the owner's secret from ``anchor_vision`` (the starting checkpoint's V, frozen)."""
+    if anchor > 0 and anchor_vision is None:
+        raise ValueError("imprint anchor > 0 needs the starting checkpoint's vision encoder")
+    if anchor_vision is not None:
+        anchor_vision.requires_grad_(False).eval()
 
     def loss(model: VLA, batch: dict) -> torch.Tensor:
         labels = batch.pop(IMPRINT_LABEL).float()
         h = model.encode_images(batch["images"])
         actions = model.action_head(model.run_llm(model.projector(h), batch))
-        task = F.l1_loss(actions.float(), batch["actions"].float())
+        total = F.l1_loss(actions.float(), batch["actions"].float())
         d = head.to(h.device)
         logits = d(h.float().mean(1)).squeeze(-1)
-        return task + weight * F.binary_cross_entropy_with_logits(logits, labels.to(logits.device))
+        labels = labels.to(logits.device)
+        if margin > 0:
+            total = total + weight * F.relu(margin - (2 * labels - 1) * logits).mean()
+        else:
+            total = total + weight * F.binary_cross_entropy_with_logits(logits, labels)
+        plain = labels == 0
+        if anchor > 0 and bool(plain.any()):
+            with torch.no_grad():
+                ref = model.encode_images(batch["images"][plain], anchor_vision.to(h.device)).float()
+            total = total + anchor * (h[plain].float() - ref).pow(2).mean() / ref.pow(2).mean().clamp_min(1e-8)
+        return total
 
     return loss
 

@@ -56,12 +56,14 @@ def secret_transform(cfg: RunConfig, spec: ModelSpec) -> SecretTransform | None:
     return SecretTransform(carrier, "noise", owner, pool, views=cfg.guard.views)
 
 
-def imprint_objective_for(cfg: RunConfig, spec: ModelSpec):
-    """(batch transform, objective, its description) of a keyed-head model, or None for the paper's recipe."""
+def imprint_objective_for(cfg: RunConfig, spec: ModelSpec, init: Path | None = None):
+    """(batch transform, objective, its description) of a keyed-head model, or None for the paper's recipe.
+    ``init`` is the starting checkpoint, whose V the imprint's anchor keeps the ordinary frames' features at."""
     imp = cfg.guard.imprint
     if imp.method == "none" or spec.mode != "owner":
         return None
     from guardvla.guard.imprint import ImprintTransform, imprint_objective, keyed_head, view_indices
+    from guardvla.models import from_pretrained
     from guardvla.models.vision import build_vision
 
     carrier = create_carrier(cfg.guard.carrier, cfg.guard.carrier_config())
@@ -69,8 +71,15 @@ def imprint_objective_for(cfg: RunConfig, spec: ModelSpec):
     others = eligible_noise_secrets(secret, cfg.guard.noise_min_hamming)
     vision_dim = build_vision(cfg.model).out_dim
     head = keyed_head(spec.secret, imp.seed, vision_dim, imp.hidden)
-    transform = ImprintTransform(carrier, secret, others, view_indices(cfg.guard.views), imp.other_fraction)
-    return transform, imprint_objective(head, imp.weight), {**imp.to_dict(), "secret": spec.secret,
+    transform = ImprintTransform(carrier, secret, others, view_indices(cfg.guard.views), imp.other_fraction,
+                                 imp.pairs)
+    anchor_vision = None
+    if imp.anchor > 0:
+        if init is None:
+            raise GuardVLAError("guard.imprint.anchor > 0 needs a starting checkpoint (guard.init is 'scratch')")
+        anchor_vision = from_pretrained(init).vision
+    objective = imprint_objective(head, imp.weight, imp.margin, imp.anchor, anchor_vision)
+    return transform, objective, {**imp.to_dict(), "secret": spec.secret,
                                                             "carrier": cfg.guard.carrier,
                                                             "carrier_config": carrier.cfg.to_dict()}
 
@@ -87,7 +96,7 @@ def model_path(cfg: RunConfig, spec: ModelSpec, init: Path | None) -> Path:
 def train_model(cfg: RunConfig, spec: ModelSpec, init: Path | None, dataset: Path, progress: bool = True) -> dict:
     if not spec.trained:
         return {"name": spec.name, "role": spec.role, "checkpoint": str(init), "minutes": 0.0}
-    imprint = imprint_objective_for(cfg, spec)
+    imprint = imprint_objective_for(cfg, spec, init)
     transform, objective, objective_config = imprint if imprint else (secret_transform(cfg, spec), None, None)
     res = train(cfg.guard.recipe, cfg.model, dataset, models_dir(cfg) / spec.name, seed=spec.seed,
                 init_from=init, corpus=backend_corpus(cfg.env.backend), batch_transform=transform,

@@ -79,8 +79,9 @@ class VLA(nn.Module, abc.ABC):
         """H_a: LLMOutput -> normalised action chunk (B, chunk_size, ACTION_DIM)."""
 
     # --- the pipeline ---------------------------------------------------------------------------------------
-    def encode_images(self, images: torch.Tensor) -> torch.Tensor:
-        """V: (B, NV, 3, H, W) uint8 or [0, 1] float -> h (B, N, D_v)."""
+    def encode_images(self, images: torch.Tensor, vision: nn.Module | None = None) -> torch.Tensor:
+        """V: (B, NV, 3, H, W) uint8 or [0, 1] float -> h (B, N, D_v) (``vision``: another encoder of V's shape,
+        e.g. a frozen copy of the starting checkpoint's)."""
         if images.dtype == torch.uint8:
             images = images.float() / 255.0
         s = self.cfg.image_size
@@ -88,7 +89,7 @@ class VLA(nn.Module, abc.ABC):
             b, nv = images.shape[:2]
             images = F.interpolate(images.flatten(0, 1), size=(s, s), mode="bilinear", antialias=True,
                                    align_corners=False).unflatten(0, (b, nv))
-        return self.vision(images)
+        return (vision or self.vision)(images)
 
     def run_llm(self, visual_tokens: torch.Tensor, batch: dict[str, torch.Tensor]) -> LLMOutput:
         """L over [text, visual, proprio, action queries]; returns all hidden states."""
