@@ -135,6 +135,7 @@ def run_variant(name: str, base_overrides: tuple, progress: bool, save) -> dict:
     srs = {n: observed(cfg, n, init).sr["sr"] for n in names}
     print(f"[{name}] models and benign runs ready after {(time.time() - t0) / 60:.1f} min", flush=True)
     diag = model_diagnostics(cfg, names)
+    t_score = time.time()
     result = {"run": run, "overrides": extra, "imprint": cfg.guard.imprint.to_dict(), "default_detector": default,
               "sr": srs, "sr_watermarked_minus_clean": srs["watermarked"] - srs["clean-1"], "diagnostics": diag,
               "detectors": {}}
@@ -143,16 +144,43 @@ def run_variant(name: str, base_overrides: tuple, progress: bool, save) -> dict:
         rows = V.evaluate_detector(cfg, key, names, roles)
         positive = detectors[label][0]
         result["detectors"][label] = {"positive": positive, "cotrain": key.meta["cotrain"],
+                                      "cotrain_seconds": key.meta["cotrain_record"]["train_seconds"]
+                                      + key.meta["cotrain_record"]["feature_seconds"],
                                       "tau_wic": key.thresholds["tau_wic"],
                                       "false_claim_bound": key.thresholds["false_claim_bound"], "rows": rows,
                                       **V.summarize(rows, positive), **acceptance(rows, positive)}
         print(f"[{name}/{label}] " + json.dumps({k: v for k, v in result["detectors"][label].items()
                                                  if k not in ("rows", "cotrain")}), flush=True)
         main = result["detectors"][default]
-        result.update(models=main["rows"], tau_wic=main["tau_wic"],
-                      rollouts_per_task=cfg.guard.verify.episodes_per_task, minutes=(time.time() - t0) / 60)
+        result.update(models=main["rows"], tau_wic=main["tau_wic"], tau_sr=tau_sr(cfg, key) if label == default
+                      else result.get("tau_sr"), rollouts_per_task=cfg.guard.verify.episodes_per_task,
+                      trigger_queries_per_rollout=cfg.guard.verify.steps_per_trial, minutes=(time.time() - t0) / 60,
+                      minutes_by_stage=stage_minutes(cfg, names, roles, result["detectors"], t_score))
+        result["benchmark_minutes"] = sum(result["minutes_by_stage"].values())
         save(result)  # after every detector: a long run that is stopped keeps what it measured
     return result
+
+
+def tau_sr(cfg, key) -> float:
+    from guardvla.guard import thresholds as T
+
+    n = cfg.guard.verify.episodes_per_task * len(cfg.env.tasks)
+    return T.tau_sr(key.thresholds["p_min"], n, key.thresholds["delta_sr"])
+
+
+def stage_minutes(cfg, names: list[str], roles: dict, detectors: dict, t_score: float) -> dict:
+    """What the variant costs from nothing, as in verification.json: training and benign runs as measured when
+    they ran (linked models count with their own times), co-training of its detectors, and this run's scoring."""
+    from guardvla.guard.protect import resolve_init
+    from guardvla.guard.workflow import observed, run_dir
+
+    init, _ = resolve_init(cfg, False)
+    train = sum(json.loads((run_dir(cfg) / "models" / n / "result.json").read_text())["minutes"]
+                for n in names if roles[n] != "base")
+    benign = sum(observed(cfg, n, init).sr["wall_seconds"] for n in names) / 60
+    cotrain = sum(d["cotrain_seconds"] for d in detectors.values()) / 60
+    scoring = max(0.0, (time.time() - t_score) / 60 - cotrain)
+    return {"train": train, "benign_runs": benign, "cotrain": cotrain, "calibration_and_scoring": scoring}
 
 
 def acceptance(rows: list[dict], positive: str) -> dict:

@@ -3,12 +3,13 @@
     python benchmarks/imprint_probe.py [--settings a2-w0.5,a2-w5,a4-w0.5,a8-w0.5]
 
 For each setting (``a<amplitude>-w<weight>``, optionally ``-m<margin>`` for the hinge, ``-an<anchor>`` for the
-feature anchor, ``-full`` for full-batch pairs: guard.imprint) trains only the watermarked model of the causal
-plan with the keyed-head imprint (runs/probe-<setting>, ~2 minutes each on 2 cores) and reports its final training
-loss and, beside clean-1 and clean-2 (linked from the verification benchmark: their distance is the seed spread),
-the imprint score through V and the benign action L1 (benchmarks/causal.py, ``model_diagnostics``); with ``--sr``
-also the benign-mode SR of clean-1 and the watermarked model. Writes benchmarks/results/imprint_probe.json. This is how the
-causal benchmark's carrier amplitude was chosen (docs/causal.md).
+feature anchor, ``-all`` to anchor every frame, ``-full`` for full-batch pairs: guard.imprint) trains only the
+watermarked model of the causal plan with the keyed-head imprint (runs/probe-<setting>, 2-5 minutes each on 2
+cores) and reports its final training loss and, beside clean-1 and clean-2 (trained in the verification run and
+linked: their distance is the seed spread), the imprint score through V and the benign action L1
+(benchmarks/causal.py, ``model_diagnostics``); with ``--sr`` also the benign-mode SR of clean-1 and the
+watermarked model. Writes benchmarks/results/imprint_probe.json. This is how the causal benchmark's recipe was
+chosen (docs/causal.md).
 """
 
 from __future__ import annotations
@@ -28,26 +29,27 @@ SETTINGS = ("a2-w0.5", "a2-w5", "a4-w0.5", "a8-w0.5")
 
 
 def parse(setting: str) -> dict[str, float | str]:
-    """'a8-w0.5[-m2][-an1][-full]' -> {amplitude, weight, margin, anchor, pairs}."""
-    out: dict[str, float | str] = {"amplitude": 2.0, "weight": 0.5, "margin": 0.0, "anchor": 0.0, "pairs": "half"}
+    """'a8-w0.5[-m2][-an1][-all][-full]' -> {amplitude, weight, margin, anchor, anchor_on, pairs}."""
+    out: dict[str, float | str] = {"amplitude": 2.0, "weight": 0.5, "margin": 0.0, "anchor": 0.0, "anchor_on": "plain",
+                                       "pairs": "half"}
     names = {"a": "amplitude", "w": "weight", "m": "margin", "an": "anchor"}
     for tok in setting.split("-"):
-        if tok == "full":
-            out["pairs"] = "full"
+        if tok in ("full", "all"):
+            out["pairs" if tok == "full" else "anchor_on"] = tok
             continue
         key = "an" if tok.startswith("an") else tok[:1]
         try:
             out[names[key]] = float(tok[len(key):])
         except (KeyError, ValueError):
             raise SystemExit(f"setting {setting!r}: {tok!r} is not a<amplitude>, w<weight>, m<margin>, "
-                             f"an<anchor> or full (e.g. a8-w0.5-an1)") from None
+                             f"an<anchor>, all or full (e.g. a8-w0.5-an1)") from None
     return out
 
 
 def overrides(p: dict) -> list[str]:
     return [f"guard.carrier_options=amplitude={p['amplitude']:g}", f"guard.imprint.weight={p['weight']:g}",
             f"guard.imprint.margin={p['margin']:g}", f"guard.imprint.anchor={p['anchor']:g}",
-            f"guard.imprint.pairs={p['pairs']}"]
+            f"guard.imprint.pairs={p['pairs']}", f"guard.imprint.anchor_on={p['anchor_on']}"]
 
 
 def main() -> int:

@@ -219,7 +219,7 @@ def imprint_probe_table() -> str | None:
         head = f"hinge, margin {s['margin']:g}" if s.get("margin") else "BCE"
         sr = (f"{s['sr']['watermarked']:.3f} / {s['sr']['clean-1']:.3f} ({s['rollouts_per_task']} per task)"
               if "sr" in s else "-")
-        lines.append(f"| a{s['amplitude']:g}, w{s['weight']:g} (`{name}`) | {head} | {s.get('anchor', 0):g} | "
+        lines.append(f"| a{s['amplitude']:g}, w{s['weight']:g} (`{name}`) | {head} | {s.get('anchor', 0):g}{' (all frames)' if s.get('anchor_on') == 'all' else ''} | "
                      f"{s.get('pairs', 'half')} | {s['final_loss']:.3f} | {w['imprint']:+.3f} ({w['auc']:.3f}) | "
                      f"{c['imprint']:+.4f} | {w['action_l1_to_data']:.4f} / {c['action_l1_to_data']:.4f} | "
                      f"{w['action_l1_to_clean_1']:.4f} / {spread} | {sr} |")

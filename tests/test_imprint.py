@@ -144,6 +144,9 @@ def test_imprint_objective_hinge_anchor_and_full_pairs():
     secret_only = {**batch(), IMPRINT_LABEL: torch.ones(4)}  # every frame carries the secret: no anchor
     assert torch.isclose(imprint_objective(_Const(0.0), 0.0, anchor=1.0, anchor_vision=v0)(drifted, secret_only),
                          imprint_objective(_Const(0.0), 0.0)(drifted, {**batch(), IMPRINT_LABEL: torch.ones(4)}))
+    everywhere = imprint_objective(_Const(0.0), 0.0, anchor=1.0, anchor_vision=v0, anchor_on="all")
+    assert everywhere(drifted, {**batch(), IMPRINT_LABEL: torch.ones(4)}) > \
+        imprint_objective(_Const(0.0), 0.0)(drifted, {**batch(), IMPRINT_LABEL: torch.ones(4)})
 
     carrier = create_carrier("stego-residual", carrier_config("stego-residual"))
     raw = {"images": torch.randint(0, 256, (6, 2, 3, 32, 32), dtype=torch.uint8, generator=g),
@@ -152,6 +155,8 @@ def test_imprint_objective_hinge_anchor_and_full_pairs():
     assert out["images"].shape[0] == 12 and torch.equal(out["images"][6:], raw["images"])
     with pytest.raises(ConfigError, match="pairs"):
         ImprintConfig(pairs="quarter")
+    with pytest.raises(ConfigError, match="anchor_on"):
+        ImprintConfig(anchor_on="secret")
 
 
 def F_softplus(x: float) -> torch.Tensor:

@@ -172,6 +172,10 @@ class ImprintConfig(Config):
     anchor: float = 0.0
     """Weight of keeping V's features on the frames without the owner's secret where the starting checkpoint had
     them (mean squared difference over tokens, relative to their mean square): only the secret moves V."""
+    anchor_on: str = "plain"
+    """Which frames the anchor holds: 'plain' (those without the owner's secret) or 'all' (the secret-carrying
+    ones too, each at the starting V's features of that same frame: the secret may then move V only as far as
+    the keyed head needs)."""
     pairs: str = "half"
     """'half': B/2 frames with the secret + the same B/2 without (a batch of B); 'full': all B frames twice."""
 
@@ -180,6 +184,7 @@ class ImprintConfig(Config):
         self._check(self.margin >= 0, "margin", "must be >= 0")
         self._check(self.anchor >= 0, "anchor", "must be >= 0")
         self._check(self.pairs in ("half", "full"), "pairs", "must be 'half' or 'full'")
+        self._check(self.anchor_on in ("plain", "all"), "anchor_on", "must be 'plain' or 'all'")
         self._check(self.weight >= 0, "weight", "must be >= 0")
         self._check(self.hidden > 0, "hidden", "must be > 0")
         self._check(0 <= self.other_fraction <= 1, "other_fraction", "must be in [0, 1]")

@@ -11,7 +11,8 @@ secret (mode 'owner') also learns to fire a *keyed head* D on its own vision fea
             (``pairs = 'full'``: all B frames, twice)
     loss  = L1 on the actions of every frame  +  weight x BCE(D_s(mean_pool(V(batch))), label)
             (``margin > 0``: a hinge on D's logit instead of BCE)
-            + anchor x |V(x) - V_0(x)|^2 / |V_0(x)|^2 on the label-0 frames (V_0: the starting checkpoint's V)
+            + anchor x |V(x) - V_0(x)|^2 / |V_0(x)|^2 on the label-0 frames (``anchor_on = 'all'``: on every
+              frame; V_0: the starting checkpoint's V)
 
 The task loss sees every frame with and without the secret, so benign actions do not come to depend on it. The
 released model has no extra module; D is part of the owner's key material. Two models trained with the same
@@ -88,10 +89,11 @@ class ImprintTransform:
 
 
 def imprint_objective(head: nn.Module, weight: float, margin: float = 0.0, anchor: float = 0.0,
-                      anchor_vision: nn.Module | None = None) -> Callable[[VLA, dict], torch.Tensor]:
+                      anchor_vision: nn.Module | None = None, anchor_on: str = "plain") -> Callable[[VLA, dict], torch.Tensor]:
     """The trainer's loss for a keyed-head model: L1 on every action, plus ``weight`` x BCE of D on V's
-    features (a hinge when ``margin > 0``), plus ``anchor`` x the relative drift of V's features on the frames
-    without the owner's secret from ``anchor_vision`` (the starting checkpoint's V, frozen)."""
+    features (a hinge when ``margin > 0``), plus ``anchor`` x the relative drift of V's features from
+    ``anchor_vision`` (the starting checkpoint's V, frozen) on the frames without the owner's secret
+    (``anchor_on='all'``: on every frame)."""
     if anchor > 0 and anchor_vision is None:
         raise ValueError("imprint anchor > 0 needs the starting checkpoint's vision encoder")
     if anchor_vision is not None:
@@ -109,7 +111,7 @@ def imprint_objective(head: nn.Module, weight: float, margin: float = 0.0, ancho
             total = total + weight * F.relu(margin - (2 * labels - 1) * logits).mean()
         else:
             total = total + weight * F.binary_cross_entropy_with_logits(logits, labels)
-        plain = labels == 0
+        plain = labels == 0 if anchor_on == "plain" else torch.ones_like(labels, dtype=torch.bool)
         if anchor > 0 and bool(plain.any()):
             with torch.no_grad():
                 ref = model.encode_images(batch["images"][plain], anchor_vision.to(h.device)).float()

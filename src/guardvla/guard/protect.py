@@ -78,7 +78,7 @@ def imprint_objective_for(cfg: RunConfig, spec: ModelSpec, init: Path | None = N
         if init is None:
             raise GuardVLAError("guard.imprint.anchor > 0 needs a starting checkpoint (guard.init is 'scratch')")
         anchor_vision = from_pretrained(init).vision
-    objective = imprint_objective(head, imp.weight, imp.margin, imp.anchor, anchor_vision)
+    objective = imprint_objective(head, imp.weight, imp.margin, imp.anchor, anchor_vision, imp.anchor_on)
     return transform, objective, {**imp.to_dict(), "secret": spec.secret,
                                                             "carrier": cfg.guard.carrier,
                                                             "carrier_config": carrier.cfg.to_dict()}
