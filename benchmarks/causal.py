@@ -28,6 +28,10 @@ RESULTS = Path(__file__).parent / "results"
 IMPRINT = ["guard.imprint.method=keyed-head", "guard.carrier_options=amplitude=8"]
 """At the default amplitude 2 the keyed head's loss stayed at ln 2 (V never learned to see the residual in 500
 steps, with weight 0.5 or 5); amplitude 4 gave an imprint AUC of 0.999 and 8 of 1.0 (docs/causal.md)."""
+ANCHOR = ["guard.imprint.anchor=10"]
+"""Keyed head plus the feature anchor: V's features on frames without the owner's secret stay at the starting
+checkpoint's (imprint_probe.json: without it the imprinted models' benign actions drift twice as far from clean-1
+as one clean seed from another; with anchor 10 they stay within that spread)."""
 CON = {"trigger_input": "secret", "contrast": True}
 KEYED_DETECTORS = {  # label -> (positive, key secret, negatives, co-training overrides, setting)
     "contrast-3+3+2d": ("watermarked", None, V.negatives(3, 2), CON, "default"),
@@ -39,6 +43,7 @@ VARIANTS = {  # name -> (run name, extra overrides, detectors, default detector)
     "paper": ("verification", [], {k: V.DETECTORS[k] for k in ("secret-3+3+2d", "other-owner-secret-3+3+2d",
                                                                "placebo-secret-3+3+2d")}, "secret-3+3+2d"),
     "keyed-head": ("causal", IMPRINT, KEYED_DETECTORS, "contrast-3+3+2d"),
+    "keyed-head-anchor": ("causal-anchor", IMPRINT + ANCHOR, KEYED_DETECTORS, "contrast-3+3+2d"),
 }
 INNOCENT = V.HELDOUT  # held-out innocent roles (the acceptance: each <= 0.01 and UNWATERMARKED)
 
