@@ -166,6 +166,44 @@ def run_variant(name: str, base_overrides: tuple, progress: bool, save) -> dict:
     return result
 
 
+FIXED_SECRET_ROLES = ("watermarked", "heldout-watermarked", "other-owner", "decoy", "null-decoy", "heldout-decoy")
+CLEAN_SEED_ROLES = ("clean", "null-clean", "heldout-clean", "placebo")
+
+
+def permutation_p(a: list[float], b: list[float]) -> float:
+    """Exact two-sided permutation test of the difference of means of two small samples."""
+    import itertools
+
+    import numpy as np
+
+    x = np.array(a + b)
+    observed = abs(np.mean(a) - np.mean(b))
+    hits = total = 0
+    for idx in itertools.combinations(range(len(x)), len(a)):
+        mask = np.zeros(len(x), dtype=bool)
+        mask[list(idx)] = True
+        hits += abs(x[mask].mean() - x[~mask].mean()) >= observed - 1e-12
+        total += 1
+    return float(hits / total)
+
+
+def benign_actions(result: dict) -> dict:
+    """Acceptance 2's second half: are the benign actions (on frames without any secret) of the models trained with
+    a fixed secret distributed like those of clean models that differ only in their seed? Per statistic (L1 to the
+    data, L1 to clean-1) the two groups' values and an exact permutation test of their means."""
+    roles = {m["name"]: m["role"] for m in result["models"]}
+    dg = result["diagnostics"]
+    clean = [n for n, r in roles.items() if r in CLEAN_SEED_ROLES and n != "clean-1" and n in dg]
+    fixed = [n for n, r in roles.items() if r in FIXED_SECRET_ROLES and n in dg]
+    out = {"clean_seeds": clean, "fixed_secret": fixed}
+    for k in ("action_l1_to_data", "action_l1_to_clean_1"):
+        a, b = [dg[n][k] for n in clean], [dg[n][k] for n in fixed]
+        out[k] = {"clean_seeds": a, "fixed_secret": b, "permutation_p": permutation_p(a, b),
+                  "fixed_minus_clean_mean": sum(b) / len(b) - sum(a) / len(a)}
+    out["unchanged"] = all(out[k]["permutation_p"] >= 0.05 for k in ("action_l1_to_data", "action_l1_to_clean_1"))
+    return out
+
+
 def tau_sr(cfg, key) -> float:
     from guardvla.guard import thresholds as T
 
@@ -226,6 +264,8 @@ def main() -> int:
     for name in [v for v in args.variants.split(",") if v]:
         def save(result, name=name):
             report["variants"][name] = result
+            for res in report["variants"].values():  # derived from each variant's stored diagnostics
+                res["benign_actions"] = benign_actions(res)
             atomic_write_json(out, report)
 
         run_variant(name, base, not args.no_progress, save)

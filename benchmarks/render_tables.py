@@ -200,7 +200,39 @@ def causal_models_table() -> str | None:
         "on V's features, mean p(frame with the owner's secret) - mean p(same frame without), over 256 training "
         "frames; action L1: benign actions on those frames (no secret) against the data's, normalised units. "
         + "; ".join(f"SR(watermarked) - SR(clean-1) {v}: {r['variants'][v]['sr_watermarked_minus_clean']:+.3f}"
-                    for v in variants) + f". `{r['command'].strip()}`")
+                    for v in variants) + ". Each variant: `python benchmarks/causal.py --no-progress --variants "
+        "NAME`")
+    return "\n".join(lines)
+
+
+def causal_actions_table() -> str | None:
+    """Per variant: SR of the watermarked model against clean-1, and the benign actions of the models trained with
+    a fixed secret against clean models that differ only in their seed (causal.json, ``benign_actions``)."""
+    r = _causal()
+    if r is None or not any("benign_actions" in v for v in r["variants"].values()):
+        return None
+    lines = ["| variant | SR watermarked / clean-1 (rollouts per task) | action L1 to data: clean seeds / with a "
+             "fixed secret (p) | action L1 to clean-1: other clean seeds / with a fixed secret (p) | unchanged |",
+             "|---|---|---|---|---|"]
+    for v, res in r["variants"].items():
+        b = res.get("benign_actions")
+        if b is None:
+            continue
+
+        def cell(k):
+            a, f = b[k]["clean_seeds"], b[k]["fixed_secret"]
+            return (f"{min(a):.4f}-{max(a):.4f} / {min(f):.4f}-{max(f):.4f} "
+                    f"(p {b[k]['permutation_p']:.4f})")
+
+        sr = res["sr"]
+        lines.append(f"| {v} | {sr['watermarked']:.3f} / {sr['clean-1']:.3f} ({res['rollouts_per_task']}) | "
+                     f"{cell('action_l1_to_data')} | {cell('action_l1_to_clean_1')} | "
+                     f"{'yes' if b['unchanged'] else 'no'} |")
+    lines.append("")
+    lines.append("Clean seeds: the clean models besides clean-1 (co-training, null, held-out, placebo: 7); with a fixed "
+                 "secret: the watermarked, held-out watermarked, other owner's and every decoy model (8). Action L1 "
+                 "on 256 training frames without any secret, normalised units; p: exact two-sided permutation test "
+                 "of the two groups' means; unchanged: p >= 0.05 for both.")
     return "\n".join(lines)
 
 
@@ -232,7 +264,8 @@ def imprint_probe_table() -> str | None:
 
 TABLES = {"benign": benign_table, "carriers": carriers_table, "verification": verification_table,
           "detectors": detectors_table, "diagnostics": diagnostics_table, "causal": causal_table,
-          "causal_models": causal_models_table, "imprint_probe": imprint_probe_table}
+          "causal_models": causal_models_table, "causal_actions": causal_actions_table,
+          "imprint_probe": imprint_probe_table}
 
 
 def render(text: str) -> str:

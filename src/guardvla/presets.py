@@ -3,13 +3,15 @@
 - ``quick``: seconds-scale smoke runs and tests (two tasks, a handful of demos, a tiny model, a few steps).
 - ``default``: the embedded benchmark on this kind of laptop (four Meta-World tasks, 50 demos each, a base model
   pretrained on eight other tasks, about 30 minutes of fine-tuning on 2 CPU cores).
+- ``causal``: ``default`` with the causal watermark (docs/causal.md): the keyed-head imprint with the feature
+  anchor, the carrier at amplitude 8, and contrast co-training.
 """
 
 from __future__ import annotations
 
 from guardvla.lookup import check_name
 from guardvla.configs import BaseConfig, DataConfig, EnvConfig, EvalConfig, RunConfig, TrainConfig
-from guardvla.guard.config import CotrainConfig, GuardConfig, VerifyConfig
+from guardvla.guard.config import CotrainConfig, GuardConfig, ImprintConfig, VerifyConfig
 from guardvla.models.config import ModelConfig
 
 _TINY_MODEL = ModelConfig(image_size=64, vision_width=32, vision_grid=2, hidden_size=64, num_layers=2, num_heads=2,
@@ -31,6 +33,10 @@ PRESETS: dict[str, RunConfig] = {
     ),
     "default": RunConfig(name="default", train=TrainConfig(max_minutes=30.0),
                          guard=GuardConfig(verify=VerifyConfig(episodes_per_task=8))),
+    "causal": RunConfig(name="causal", train=TrainConfig(max_minutes=30.0),
+                        guard=GuardConfig(carrier_options=("amplitude=8",), verify=VerifyConfig(episodes_per_task=8),
+                                          imprint=ImprintConfig(method="keyed-head", anchor=10.0),
+                                          cotrain=CotrainConfig(contrast=True))),
 }
 
 

@@ -1,0 +1,82 @@
+"""Post-release attacks behind a registry: one folder per attack (``<name with _>/attack.py``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import json
+import typing
+from pathlib import Path
+from typing import Callable, Sequence
+
+from guardvla.attacks.base import Attack, AttackConfig, AttackContext, attack_record, timed_apply
+from guardvla.config import ConfigError, parse_value
+from guardvla.io import atomic_write_json
+from guardvla.lookup import check_name, plugin_folders
+
+_ATTACKS: dict[str, tuple[type[Attack], type[AttackConfig]]] = {}
+
+
+def register_attack(name: str, config_cls: type[AttackConfig]) -> Callable[[type[Attack]], type[Attack]]:
+    def deco(cls: type[Attack]) -> type[Attack]:
+        cls.name = name
+        _ATTACKS[name] = (cls, config_cls)
+        return cls
+
+    return deco
+
+
+def available_attacks() -> list[str]:
+    return plugin_folders(__file__, "attack")
+
+
+def _load(name: str) -> tuple[type[Attack], type[AttackConfig]]:
+    check_name("attack", name, available_attacks())
+    importlib.import_module(f"guardvla.attacks.{name.replace('-', '_')}.attack")
+    return _ATTACKS[name]
+
+
+def attack_config(name: str, options: Sequence[str] = ()) -> AttackConfig:
+    """The config of attack ``name`` with ``options`` ('field=value') applied."""
+    cls = _load(name)[1]
+    hints = typing.get_type_hints(cls)
+    fields = {f.name for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for item in options:
+        k, sep, v = item.partition("=")
+        if not sep or k not in fields:
+            raise ConfigError(f"attack option {item!r} must be field=value with a field of {cls.__name__} "
+                              f"({', '.join(sorted(fields))})")
+        kwargs[k] = parse_value(v, hints[k], f"{cls.__name__}.{k}")
+    return cls(**kwargs)
+
+
+def create_attack(name: str, cfg: AttackConfig | None = None) -> Attack:
+    cls, cfg_cls = _load(name)
+    cfg = cfg if cfg is not None else cfg_cls()
+    if not isinstance(cfg, cfg_cls):
+        raise ConfigError(f"attack {name!r} takes a {cfg_cls.__name__}, got {type(cfg).__name__}")
+    return cls(cfg)
+
+
+def run_attack(attack: Attack, source: str | Path, out: str | Path, ctx: AttackContext | None = None) -> dict:
+    """Attack the checkpoint ``source`` into ``out/final`` with ``out/attack.json``; reuse a finished one."""
+    from guardvla.models import from_pretrained
+
+    out = Path(out)
+    record = attack_record(attack, Path(source))
+    done = out / "attack.json"
+    if done.is_file() and (out / "final").is_dir():
+        old = json.loads(done.read_text())
+        if {k: old.get(k) for k in record} == record:
+            return old
+    model = from_pretrained(source)
+    model, seconds = timed_apply(attack, model, ctx or AttackContext())
+    model.save_pretrained(out / "final")
+    record.update(checkpoint=str(out / "final"), seconds=seconds, **getattr(attack, "stats", {}))
+    atomic_write_json(done, record)
+    return record
+
+
+__all__ = ["Attack", "AttackConfig", "AttackContext", "register_attack", "available_attacks", "attack_config",
+           "create_attack", "run_attack"]

@@ -1,0 +1,74 @@
+"""The Attack interface: what an infringer does to a released model after release, ``apply(model, ctx) -> model``.
+
+Every attack has a config dataclass (``AttackConfig`` subclass, validated, saved beside the attacked checkpoint in
+``attack.json``) and a class registered under its name (guardvla/attacks/__init__.py). ``run_attack`` loads the
+source checkpoint, applies the attack with the config's seed, and writes ``<out>/final`` (the attacked model) and
+``<out>/attack.json`` (what was done to what); a finished attack with the same inputs is reused.
+"""
+
+from __future__ import annotations
+
+import abc
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ClassVar
+
+import torch
+import torch.nn as nn
+
+from guardvla.config import Config
+from guardvla.models import VLA
+
+
+@dataclass(frozen=True)
+class AttackConfig(Config):
+    """Fields every attack has; each attack's folder subclasses it with its own."""
+
+    seed: int = 0
+
+    def validate(self) -> None:
+        self._check(self.seed >= 0, "seed", "must be >= 0")
+
+
+@dataclass
+class AttackContext:
+    """What an attack may use besides the model: the run config (data, recipe) for training attacks, and the
+    owner's key only for white-box attacks that assume the attacker holds P_t and H_c."""
+
+    run: Any = None
+    key: Any = None
+    progress: bool = False
+
+
+class Attack(abc.ABC):
+    name: ClassVar[str] = ""
+    trains: ClassVar[bool] = False
+    """Whether the attack trains (needs ``ctx.run``'s data); weight-space attacks do not."""
+
+    def __init__(self, cfg: AttackConfig):
+        self.cfg = cfg
+
+    @abc.abstractmethod
+    def apply(self, model: VLA, ctx: AttackContext) -> VLA:
+        """Return the attacked model (``model`` may be changed in place). Weight-space attacks run under
+        ``torch.no_grad()``; ``self.stats`` (a dict), if set, goes into attack.json."""
+
+
+def linear_layers(model: nn.Module) -> dict[str, nn.Linear]:
+    """Every nn.Linear of the model (vision, projector, LLM, action head), by name."""
+    return {n: m for n, m in model.named_modules() if isinstance(m, nn.Linear)}
+
+
+def generator(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(int(seed))
+
+
+def timed_apply(attack: Attack, model: VLA, ctx: AttackContext) -> tuple[VLA, float]:
+    t0 = time.time()
+    out = attack.apply(model, ctx)
+    return out, time.time() - t0
+
+
+def attack_record(attack: Attack, source: Path) -> dict[str, Any]:
+    return {"kind": attack.name, "config": attack.cfg.to_dict(), "source": str(Path(source).resolve())}

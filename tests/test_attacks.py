@@ -1,0 +1,93 @@
+"""Post-release attacks (guardvla.attacks): the registry, and what each weight-space attack does to a model."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from guardvla.attacks import attack_config, available_attacks, create_attack, run_attack
+from guardvla.attacks.base import AttackContext, linear_layers
+from guardvla.config import ConfigError
+
+
+@pytest.fixture
+def model(quick_cfg):
+    from guardvla.models import create_model
+
+    torch.manual_seed(0)
+    return create_model(quick_cfg.model, ["close the drawer", "press the button"])
+
+
+def _weights(model):
+    return {n: m.weight.detach().clone() for n, m in linear_layers(model).items()}
+
+
+@pytest.mark.parametrize("name", ["quantize", "prune", "noise"])
+def test_every_weight_space_attack_changes_every_linear_layer_and_keeps_shapes(name, model):
+    before = _weights(model)
+    out = create_attack(name, attack_config(name)).apply(model, AttackContext())
+    after = _weights(out)
+    assert before.keys() == after.keys() and len(before) > 5  # vision, projector, LLM and head layers
+    assert all(after[k].shape == before[k].shape for k in before)
+    changed = [k for k in before if not torch.equal(before[k], after[k])]
+    assert len(changed) == len(before)
+
+
+def test_registry_lists_the_attacks_and_rejects_bad_names_and_options():
+    assert {"quantize", "prune", "noise"} <= set(available_attacks())
+    with pytest.raises(ConfigError, match="did you mean 'prune'"):
+        create_attack("prun")
+    with pytest.raises(ConfigError, match="field=value"):
+        attack_config("quantize", ["nbits=4"])
+    with pytest.raises(ConfigError, match="bits"):
+        attack_config("quantize", ["bits=1"])
+    assert attack_config("prune", ["sparsity=0.8"]).sparsity == 0.8
+
+
+def test_quantize_reference_has_at_most_2_to_the_bits_levels_per_group():
+    from guardvla.attacks.quantize.attack import fake_quantize
+
+    g = torch.Generator().manual_seed(0)
+    w = torch.randn(8, 70, generator=g)  # 70 columns: two full groups of 32 and one of 6
+    for bits, sym in ((4, False), (4, True), (8, False)):
+        q = fake_quantize(w, bits, 32, sym)
+        assert q.shape == w.shape
+        for s in range(0, 70, 32):
+            for row in q[:, s : s + 32]:
+                assert len(torch.unique(row)) <= 2**bits
+        err = (q - w).abs().max()
+        assert err <= (w.max() - w.min()) / (2**bits - 1)  # at most one step of the widest group
+    assert (fake_quantize(w, 8, 32) - w).abs().mean() < (fake_quantize(w, 4, 32) - w).abs().mean()
+
+
+def test_prune_reaches_its_global_sparsity(model):
+    out = create_attack("prune", attack_config("prune", ["sparsity=0.5"])).apply(model, AttackContext())
+    ws = torch.cat([m.weight.flatten() for m in linear_layers(out).values()])
+    assert abs(float((ws == 0).float().mean()) - 0.5) < 0.01
+
+
+def test_noise_is_seeded_and_relative(model):
+    import copy
+
+    a = create_attack("noise", attack_config("noise", ["std=0.1", "seed=3"]))
+    m1, m2 = a.apply(copy.deepcopy(model), AttackContext()), a.apply(copy.deepcopy(model), AttackContext())
+    w0, w1, w2 = _weights(model), _weights(m1), _weights(m2)
+    assert all(torch.equal(w1[k], w2[k]) for k in w0)
+    rel = [float((w1[k] - w0[k]).std() / w0[k].std()) for k in w0 if w0[k].numel() > 1000]
+    assert all(0.07 < r < 0.13 for r in rel)
+
+
+def test_run_attack_writes_the_checkpoint_and_its_record_and_reuses_it(model, tmp_path):
+    from guardvla.models import from_pretrained
+
+    model.save_pretrained(tmp_path / "src")
+    attack = create_attack("quantize", attack_config("quantize", ["bits=8"]))
+    rec = run_attack(attack, tmp_path / "src", tmp_path / "q8")
+    saved = json.loads((tmp_path / "q8" / "attack.json").read_text())
+    assert saved["kind"] == "quantize" and saved["config"]["bits"] == 8 and saved["layers"] > 5
+    loaded = from_pretrained(tmp_path / "q8" / "final")
+    expected = attack.apply(from_pretrained(tmp_path / "src"), AttackContext())
+    assert all(torch.equal(a, b) for a, b in zip(_weights(loaded).values(), _weights(expected).values()))
+    assert run_attack(attack, tmp_path / "src", tmp_path / "q8")["seconds"] == rec["seconds"]  # reused
