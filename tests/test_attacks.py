@@ -91,3 +91,16 @@ def test_run_attack_writes_the_checkpoint_and_its_record_and_reuses_it(model, tm
     expected = attack.apply(from_pretrained(tmp_path / "src"), AttackContext())
     assert all(torch.equal(a, b) for a, b in zip(_weights(loaded).values(), _weights(expected).values()))
     assert run_attack(attack, tmp_path / "src", tmp_path / "q8")["seconds"] == rec["seconds"]  # reused
+
+
+def test_quantize_through_torchao_when_installed(model):
+    pytest.importorskip("torchao")
+    import copy
+
+    attack = create_attack("quantize", attack_config("quantize", ["backend=torchao"]))
+    out = attack.apply(copy.deepcopy(model), AttackContext())
+    assert 0 < attack.stats["torchao_layers"] <= attack.stats["layers"]
+    for (name, m), o in zip(linear_layers(out).items(), linear_layers(model).values()):
+        for s in range(0, m.in_features, 32):
+            assert len(torch.unique(m.weight[0, s : s + 32])) <= 16, name
+        assert (m.weight - o.weight).abs().max() <= (o.weight.max() - o.weight.min()) / 7

@@ -4,7 +4,9 @@ backend 'torch' (the reference): each weight row is cut into groups of ``group_s
 mapped to 2^bits levels between its min and max (asymmetric; ``symmetric``: +-max|w|) and back. The attacked
 checkpoint holds the dequantized weights, which is what a weight-only quantized model computes with.
 backend 'torchao': torchao's ``IntxWeightOnlyConfig`` (per-group), whose dequantized weights are written back
-the same way (the CPU path that runs on torch 2.13, facts.md; ``pip install torchao``).
+the same way (the CPU path that runs on torch 2.13, facts.md; ``pip install torchao``). torchao needs whole
+groups, so a layer whose input width is not a multiple of ``group_size`` gets the reference instead (counted in
+attack.json as ``layers`` - ``torchao_layers``).
 """
 
 from __future__ import annotations
@@ -66,12 +68,14 @@ class Quantize(Attack):
     def apply(self, model: VLA, ctx: AttackContext) -> VLA:
         c = self.cfg
         layers = linear_layers(model)
-        if c.backend == "torchao":
-            self._torchao(layers)
-        else:
-            for m in layers.values():
+        ao = {n: m for n, m in layers.items() if m.in_features % c.group_size == 0} if c.backend == "torchao" else {}
+        if ao:
+            self._torchao(ao)
+        for n, m in layers.items():
+            if n not in ao:
                 m.weight.copy_(fake_quantize(m.weight, c.bits, c.group_size, c.symmetric))
-        self.stats = {"layers": len(layers), "weights": sum(m.weight.numel() for m in layers.values())}
+        self.stats = {"layers": len(layers), "weights": sum(m.weight.numel() for m in layers.values()),
+                      "torchao_layers": len(ao)}
         return model
 
     def _torchao(self, layers) -> None:
@@ -84,9 +88,6 @@ class Quantize(Attack):
             raise GuardVLAError("quantize backend 'torchao' needs torchao (pip install torchao)") from None
         dtype = getattr(torch, f"int{self.cfg.bits}")
         for m in layers.values():
-            if m.in_features % self.cfg.group_size:
-                raise GuardVLAError(f"torchao needs in_features divisible by group_size {self.cfg.group_size} "
-                                    f"(a layer has {m.in_features}); use backend 'torch'")
             q = torch.nn.Sequential(copy.deepcopy(m))
             quantize_(q, IntxWeightOnlyConfig(weight_dtype=dtype, granularity=PerGroup(self.cfg.group_size)))
             eye = torch.eye(m.in_features, dtype=m.weight.dtype)
