@@ -39,7 +39,7 @@ def test_registry_lists_the_attacks_and_rejects_bad_names_and_options():
     assert {"quantize", "prune", "noise"} <= set(available_attacks())
     with pytest.raises(ConfigError, match="did you mean 'prune'"):
         create_attack("prun")
-    with pytest.raises(ConfigError, match="field=value"):
+    with pytest.raises(ConfigError, match="did you mean 'bits'"):
         attack_config("quantize", ["nbits=4"])
     with pytest.raises(ConfigError, match="bits"):
         attack_config("quantize", ["bits=1"])
@@ -104,3 +104,15 @@ def test_quantize_through_torchao_when_installed(model):
         for s in range(0, m.in_features, 32):
             assert len(torch.unique(m.weight[0, s : s + 32])) <= 16, name
         assert (m.weight - o.weight).abs().max() <= (o.weight.max() - o.weight.min()) / 7
+
+
+def test_attack_cli(model, tmp_path, capsys):
+    from guardvla.cli.main import main
+
+    model.save_pretrained(tmp_path / "src")
+    assert main(["attack", "--kind", "prune", "--checkpoint", str(tmp_path / "src"), "--out", str(tmp_path / "p"),
+                 "--option", "sparsity=0.2", "--no-progress"]) == 0
+    rec = json.loads((tmp_path / "p" / "attack.json").read_text())
+    assert rec["config"]["sparsity"] == 0.2 and abs(rec["sparsity_reached"] - 0.2) < 0.01
+    assert main(["attack", "--kind", "prun", "--checkpoint", str(tmp_path / "src"), "--out", str(tmp_path / "x")]) == 2
+    assert "did you mean 'prune'" in capsys.readouterr().err

@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import dataclasses
 import importlib
 import json
-import typing
 from pathlib import Path
 from typing import Callable, Sequence
 
 from guardvla.attacks.base import Attack, AttackConfig, AttackContext, attack_record, timed_apply
-from guardvla.config import ConfigError, parse_value
+from guardvla.config import ConfigError, apply_overrides
 from guardvla.io import atomic_write_json
 from guardvla.lookup import check_name, plugin_folders
 
@@ -38,17 +36,7 @@ def _load(name: str) -> tuple[type[Attack], type[AttackConfig]]:
 
 def attack_config(name: str, options: Sequence[str] = ()) -> AttackConfig:
     """The config of attack ``name`` with ``options`` ('field=value') applied."""
-    cls = _load(name)[1]
-    hints = typing.get_type_hints(cls)
-    fields = {f.name for f in dataclasses.fields(cls)}
-    kwargs = {}
-    for item in options:
-        k, sep, v = item.partition("=")
-        if not sep or k not in fields:
-            raise ConfigError(f"attack option {item!r} must be field=value with a field of {cls.__name__} "
-                              f"({', '.join(sorted(fields))})")
-        kwargs[k] = parse_value(v, hints[k], f"{cls.__name__}.{k}")
-    return cls(**kwargs)
+    return apply_overrides(_load(name)[1](), list(options))
 
 
 def create_attack(name: str, cfg: AttackConfig | None = None) -> Attack:

@@ -136,9 +136,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_run_args(s)
     s.set_defaults(fn=cmd_benign)
 
-    from guardvla.cli import guard
+    from guardvla.cli import attack, guard
 
     guard.add_parsers(sub)
+    attack.add_parser(sub)
     return p
 
 
