@@ -116,3 +116,19 @@ def test_attack_cli(model, tmp_path, capsys):
     assert rec["config"]["sparsity"] == 0.2 and abs(rec["sparsity_reached"] - 0.2) < 0.01
     assert main(["attack", "--kind", "prun", "--checkpoint", str(tmp_path / "src"), "--out", str(tmp_path / "x")]) == 2
     assert "did you mean 'prune'" in capsys.readouterr().err
+
+
+def test_finetune_attack_trains_from_the_source_on_clean_data(quick_cfg, tiny_dataset, tmp_path):
+    from guardvla.models import create_model, from_pretrained
+    from guardvla.training.pipeline import backend_corpus
+
+    src = create_model(quick_cfg.model, backend_corpus("metaworld"))
+    src.save_pretrained(tmp_path / "src")
+    attack = create_attack("finetune", attack_config("finetune", ["recipe.steps=2", "recipe.batch_size=4",
+                                                                  "recipe.warmup_steps=1", "recipe.save_every=2"]))
+    with pytest.raises(Exception, match="run config"):
+        run_attack(attack, tmp_path / "src", tmp_path / "bad")
+    rec = run_attack(attack, tmp_path / "src", tmp_path / "ft", AttackContext(run=quick_cfg))
+    assert rec["steps"] == 2 and rec["dataset"] == str(tiny_dataset)
+    before, after = _weights(from_pretrained(tmp_path / "src")), _weights(from_pretrained(tmp_path / "ft" / "final"))
+    assert any(not torch.equal(before[k], after[k]) for k in before)

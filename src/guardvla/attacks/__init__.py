@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import json
 from pathlib import Path
@@ -59,7 +60,8 @@ def run_attack(attack: Attack, source: str | Path, out: str | Path, ctx: AttackC
         if {k: old.get(k) for k in record} == record:
             return old
     model = from_pretrained(source)
-    model, seconds = timed_apply(attack, model, ctx or AttackContext())
+    ctx = dataclasses.replace(ctx or AttackContext(), source=Path(source), workdir=out / "work")
+    model, seconds = timed_apply(attack, model, ctx)
     model.save_pretrained(out / "final")
     record.update(checkpoint=str(out / "final"), seconds=seconds, **getattr(attack, "stats", {}))
     atomic_write_json(done, record)

@@ -39,6 +39,10 @@ class AttackContext:
     run: Any = None
     key: Any = None
     progress: bool = False
+    source: Path | None = None
+    """The attacked checkpoint's folder (set by ``run_attack``)."""
+    workdir: Path | None = None
+    """A folder of the attack's own (training attacks keep their checkpoints there; set by ``run_attack``)."""
 
 
 class Attack(abc.ABC):

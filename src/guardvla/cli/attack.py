@@ -17,18 +17,23 @@ def cmd_attack(args) -> None:
         from guardvla.config import GuardVLAError
 
         raise GuardVLAError("attack needs --kind, --checkpoint and --out (or --list)")
+    from guardvla.cli.common import resolve
+
     attack = create_attack(args.kind, attack_config(args.kind, args.options))
-    rec = run_attack(attack, Path(args.checkpoint), Path(args.out), AttackContext(progress=not args.no_progress))
+    ctx = AttackContext(run=resolve(args), progress=not args.no_progress)
+    rec = run_attack(attack, Path(args.checkpoint), Path(args.out), ctx)
     print(json.dumps(rec, indent=2))
 
 
 def add_parser(sub) -> None:
+    from guardvla.cli.common import add_run_args
+
     s = sub.add_parser("attack", help="apply a post-release attack (quantize, prune, noise, ...) to a checkpoint")
+    add_run_args(s)  # the run whose data training attacks use
     s.add_argument("--kind", default=None, help="the attack (--list shows them with their default options)")
     s.add_argument("--checkpoint", default=None, help="the model to attack (a checkpoint folder)")
     s.add_argument("--out", default=None, help="folder for the attacked model (final/) and attack.json")
     s.add_argument("--option", dest="options", action="append", default=[], metavar="FIELD=VALUE",
                    help="an attack config field, e.g. --option bits=8")
     s.add_argument("--list", action="store_true", help="list the attacks")
-    s.add_argument("--no-progress", action="store_true")
     s.set_defaults(fn=cmd_attack)

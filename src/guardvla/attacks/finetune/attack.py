@@ -1,0 +1,50 @@
+"""``finetune``: the infringer fine-tunes the released model on clean data with a recipe of their own.
+
+``suite='same'``: the run's own tasks (clean demonstrations, no secret); ``suite='base'``: another suite, the
+base model's pretraining tasks (cross-dataset). ``recipe`` is the whole fine-tuning recipe (steps, learning rate,
+schedule, LoRA or full; cross-method), e.g. ``--option recipe.lora=true --option recipe.lr=3e-4``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from guardvla.attacks import register_attack
+from guardvla.attacks.base import Attack, AttackConfig, AttackContext
+from guardvla.config import GuardVLAError
+from guardvla.models import VLA
+from guardvla.training.config import TrainConfig
+
+
+@dataclass(frozen=True)
+class FinetuneConfig(AttackConfig):
+    suite: str = "same"
+    """'same' (the run's tasks) or 'base' (the base suite's tasks: cross-dataset)."""
+    recipe: TrainConfig = field(default_factory=lambda: TrainConfig(steps=500, lr=1e-4, warmup_steps=25,
+                                                                    save_every=250))
+
+    def validate(self) -> None:
+        super().validate()
+        self._check(self.suite in ("same", "base"), "suite", "must be 'same' or 'base'")
+
+
+@register_attack("finetune", FinetuneConfig)
+class Finetune(Attack):
+    trains = True
+
+    def apply(self, model: VLA, ctx: AttackContext) -> VLA:
+        from guardvla.models import from_pretrained
+        from guardvla.training.pipeline import backend_corpus, base_env_data, ensure_dataset
+        from guardvla.training.trainer import train
+
+        if ctx.run is None or ctx.source is None or ctx.workdir is None:
+            raise GuardVLAError("the finetune attack needs the run config (its data) and the source checkpoint")
+        run = ctx.run
+        env, data = (run.env, run.data) if self.cfg.suite == "same" else base_env_data(run)
+        dataset = ensure_dataset(run, env, data, progress=ctx.progress)
+        res = train(self.cfg.recipe, model.cfg, dataset, ctx.workdir / "train", seed=self.cfg.seed,
+                    init_from=ctx.source, corpus=backend_corpus(env.backend), progress=ctx.progress,
+                    desc="finetune attack")
+        self.stats = {"dataset": str(dataset), "tasks": list(env.tasks), "steps": res.steps,
+                      "train_minutes": res.minutes, "final_loss": res.final_loss}
+        return from_pretrained(res.checkpoint)
