@@ -132,3 +132,26 @@ def test_finetune_attack_trains_from_the_source_on_clean_data(quick_cfg, tiny_da
     assert rec["steps"] == 2 and rec["dataset"] == str(tiny_dataset)
     before, after = _weights(from_pretrained(tmp_path / "src")), _weights(from_pretrained(tmp_path / "ft" / "final"))
     assert any(not torch.equal(before[k], after[k]) for k in before)
+
+
+def test_distill_attack_trains_a_lora_student_against_the_frozen_source(quick_cfg, tiny_dataset, tmp_path):
+    from guardvla.models import create_model, from_pretrained
+    from guardvla.training.pipeline import backend_corpus
+
+    create_model(quick_cfg.model, backend_corpus("metaworld")).save_pretrained(tmp_path / "src")
+    attack = create_attack("distill", attack_config("distill", ["recipe.steps=4", "recipe.batch_size=4",
+                                                                "recipe.warmup_steps=1", "recipe.save_every=2"]))
+    rec = run_attack(attack, tmp_path / "src", tmp_path / "d", AttackContext(run=quick_cfg))
+    assert rec["steps"] == 4 and rec["config"]["recipe"]["lora"]
+    saved = json.loads((tmp_path / "d" / "work" / "train" / "train_config.json").read_text())
+    assert saved["objective"]["attack"] == "distill" and saved["objective"]["distill_weight"] == 0.9
+    before, after = _weights(from_pretrained(tmp_path / "src")), _weights(from_pretrained(tmp_path / "d" / "final"))
+    assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("llm."))
+
+
+def test_step_schedule_decays_for_the_last_quarter():
+    from guardvla.training.config import TrainConfig
+    from guardvla.training.trainer import _lr_lambda
+
+    f = _lr_lambda(TrainConfig(steps=100, warmup_steps=0, schedule="step", min_lr_ratio=0.1))
+    assert f(0) == f(74) == 1.0 and f(75) == f(99) == 0.1

@@ -15,7 +15,8 @@ class TrainConfig(Config):
     weight_decay: float = 0.01
     warmup_steps: int = 200
     schedule: str = "cosine"
-    """'cosine' (to min_lr_ratio x lr) or 'constant' after warm-up."""
+    """'cosine' (to min_lr_ratio x lr), 'constant', or 'step' (min_lr_ratio x lr from 3/4 of the steps on)
+    after warm-up."""
     min_lr_ratio: float = 0.05
     grad_clip: float = 1.0
     lora: bool = False
@@ -39,7 +40,8 @@ class TrainConfig(Config):
             self._check(getattr(self, f) > 0, f, "must be > 0")
         self._check(self.lr > 0, "lr", "must be > 0")
         self._check(self.warmup_steps >= 0, "warmup_steps", "must be >= 0")
-        self._check(self.schedule in ("cosine", "constant"), "schedule", "must be 'cosine' or 'constant'")
+        self._check(self.schedule in ("cosine", "constant", "step"), "schedule",
+                    "must be 'cosine', 'constant' or 'step'")
         self._check(0 <= self.min_lr_ratio <= 1, "min_lr_ratio", "must be in [0, 1]")
         self._check(self.precision in ("bf16", "fp32"), "precision", "must be 'bf16' or 'fp32'")
         self._check(0 <= self.jitter < 1, "jitter", "must be in [0, 1)")

@@ -55,6 +55,8 @@ def _lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
             return (step + 1) / cfg.warmup_steps
         if cfg.schedule == "constant":
             return 1.0
+        if cfg.schedule == "step":
+            return 1.0 if step < 0.75 * cfg.steps else cfg.min_lr_ratio
         progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps))
         return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
 

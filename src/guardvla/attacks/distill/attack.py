@@ -1,0 +1,84 @@
+"""``distill``: self-distillation (the paper's Appendix F). The student starts from the released checkpoint and
+trains (LoRA on the LLM by default) against the same checkpoint frozen as teacher, on clean data:
+
+    loss = distill_weight x (L1(student actions, teacher actions) + feature_weight x MSE(student, teacher LLM
+           hidden states, every layer))  +  (1 - distill_weight) x L1(student actions, data actions)
+
+with a step decay of the learning rate (``recipe.schedule='step'``: x ``recipe.min_lr_ratio`` for the last
+quarter) over about 400 steps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+
+from guardvla.attacks import register_attack
+from guardvla.attacks.base import Attack, AttackConfig, AttackContext
+from guardvla.config import GuardVLAError
+from guardvla.models import VLA
+from guardvla.training.config import TrainConfig
+
+
+@dataclass(frozen=True)
+class DistillConfig(AttackConfig):
+    suite: str = "same"
+    """'same' (the run's tasks) or 'base' (the base suite's)."""
+    distill_weight: float = 0.9
+    feature_weight: float = 1.0
+    recipe: TrainConfig = field(default_factory=lambda: TrainConfig(
+        steps=400, lr=1e-4, warmup_steps=20, schedule="step", min_lr_ratio=0.1, lora=True, save_every=200))
+
+    def validate(self) -> None:
+        super().validate()
+        self._check(self.suite in ("same", "base"), "suite", "must be 'same' or 'base'")
+        self._check(0.0 <= self.distill_weight <= 1.0, "distill_weight", "must be in [0, 1]")
+        self._check(self.feature_weight >= 0, "feature_weight", "must be >= 0")
+
+
+def distill_objective(teacher: VLA, distill_weight: float, feature_weight: float):
+    teacher.requires_grad_(False).eval()
+
+    def run(model: VLA, batch: dict):
+        out = model.run_llm(model.projector(model.encode_images(batch["images"])), batch)
+        return out, model.action_head(out)
+
+    def loss(model: VLA, batch: dict) -> torch.Tensor:
+        out, actions = run(model, batch)
+        with torch.no_grad():
+            t_out, t_actions = run(teacher.to(actions.device), batch)
+        task = F.l1_loss(actions.float(), batch["actions"].float())
+        distill = F.l1_loss(actions.float(), t_actions.float())
+        if feature_weight:
+            feats = [F.mse_loss(h.float(), t.float()) for h, t in zip(out.hidden_states[1:], t_out.hidden_states[1:])]
+            distill = distill + feature_weight * torch.stack(feats).mean()
+        return distill_weight * distill + (1 - distill_weight) * task
+
+    return loss
+
+
+@register_attack("distill", DistillConfig)
+class Distill(Attack):
+    trains = True
+
+    def apply(self, model: VLA, ctx: AttackContext) -> VLA:
+        from guardvla.models import from_pretrained
+        from guardvla.training.pipeline import backend_corpus, base_env_data, ensure_dataset
+        from guardvla.training.trainer import train
+
+        if ctx.run is None or ctx.source is None or ctx.workdir is None:
+            raise GuardVLAError("the distill attack needs the run config (its data) and the source checkpoint")
+        run = ctx.run
+        env, data = (run.env, run.data) if self.cfg.suite == "same" else base_env_data(run)
+        dataset = ensure_dataset(run, env, data, progress=ctx.progress)
+        c = self.cfg
+        res = train(c.recipe, model.cfg, dataset, ctx.workdir / "train", seed=c.seed, init_from=ctx.source,
+                    corpus=backend_corpus(env.backend), progress=ctx.progress, desc="distill attack",
+                    objective=distill_objective(model, c.distill_weight, c.feature_weight),
+                    objective_config={"attack": "distill", "distill_weight": c.distill_weight,
+                                      "feature_weight": c.feature_weight, "teacher": str(ctx.source)})
+        self.stats = {"dataset": str(dataset), "steps": res.steps, "train_minutes": res.minutes,
+                      "final_loss": res.final_loss}
+        return from_pretrained(res.checkpoint)
