@@ -155,3 +155,50 @@ def test_step_schedule_decays_for_the_last_quarter():
 
     f = _lr_lambda(TrainConfig(steps=100, warmup_steps=0, schedule="step", min_lr_ratio=0.1))
     assert f(0) == f(74) == 1.0 and f(75) == f(99) == 0.1
+
+
+def _key_for(model, secret="010101"):
+    from guardvla.carriers import carrier_config
+    from guardvla.guard.config import CotrainConfig
+    from guardvla.guard.key import OwnershipKey, architecture
+    from guardvla.guard.trigger import build_trigger_modules
+
+    cc = CotrainConfig(head_hidden=16)
+    p_t, h_c = build_trigger_modules(model, cc)
+    meta = {"owner_secret": secret, "carrier": "stego-residual",
+            "carrier_config": carrier_config("stego-residual").to_dict(), "views": ["image_third", "image_wrist"],
+            "cotrain": cc.to_dict(), "architecture": architecture(model)}
+    return OwnershipKey(meta, p_t, h_c)
+
+
+def test_adaptive_attack_pushes_the_frozen_detector_down(quick_cfg, tiny_dataset, tmp_path):
+    """With the owner's P_t and H_c frozen, a strong removal weight lowers their score on the attacked model."""
+    import copy
+
+    from guardvla.attacks.adaptive.attack import TRIGGER_ROW, TriggerHalf
+    from guardvla.guard.trigger import dataset_frames, trigger_scores, with_secret
+    from guardvla.models import create_model, from_pretrained
+    from guardvla.training.pipeline import backend_corpus
+
+    src = create_model(quick_cfg.model, backend_corpus("metaworld"))
+    src.save_pretrained(tmp_path / "src")
+    key = _key_for(src)
+    frozen = copy.deepcopy(key.head.state_dict())
+    with pytest.raises(Exception, match="key"):
+        run_attack(create_attack("adaptive"), tmp_path / "src", tmp_path / "nokey", AttackContext(run=quick_cfg))
+    opts = ["lambda_remove=50", "recipe.steps=6", "recipe.batch_size=8", "recipe.warmup_steps=1",
+            "recipe.save_every=3", "recipe.lr=3e-3"]
+    rec = run_attack(create_attack("adaptive", attack_config("adaptive", opts)), tmp_path / "src", tmp_path / "a",
+                     AttackContext(run=quick_cfg, key=key))
+    assert rec["steps"] == 6 and rec["secret_embedded"]
+    assert all(torch.equal(v, frozen[k]) for k, v in key.head.state_dict().items())  # H_c stays frozen
+    carrier = key.carrier()
+    frames = with_secret(dataset_frames(tiny_dataset, 16, 0, quick_cfg.model.chunk_size),
+                         lambda x: carrier.embed(x, "010101"), [0, 1])
+    before = trigger_scores(from_pretrained(tmp_path / "src"), key.projector, key.head, frames).mean()
+    after = trigger_scores(from_pretrained(tmp_path / "a" / "final"), key.projector, key.head, frames).mean()
+    assert after < before
+
+    out = TriggerHalf(lambda x: carrier.embed(x, "010101"), [0])({"images": frames.images[:4].clone()})
+    assert out[TRIGGER_ROW].tolist() == [False, False, True, True]
+    assert torch.equal(out["images"][:2], frames.images[:2]) and not torch.equal(out["images"][2:], frames.images[2:])

@@ -20,7 +20,12 @@ def cmd_attack(args) -> None:
     from guardvla.cli.common import resolve
 
     attack = create_attack(args.kind, attack_config(args.kind, args.options))
-    ctx = AttackContext(run=resolve(args), progress=not args.no_progress)
+    key = None
+    if args.key:
+        from guardvla.guard.key import load_key
+
+        key = load_key(Path(args.key))
+    ctx = AttackContext(run=resolve(args), key=key, progress=not args.no_progress)
     rec = run_attack(attack, Path(args.checkpoint), Path(args.out), ctx)
     print(json.dumps(rec, indent=2))
 
@@ -35,5 +40,7 @@ def add_parser(sub) -> None:
     s.add_argument("--out", default=None, help="folder for the attacked model (final/) and attack.json")
     s.add_argument("--option", dest="options", action="append", default=[], metavar="FIELD=VALUE",
                    help="an attack config field, e.g. --option bits=8")
+    s.add_argument("--key", default=None, help="the owner's key, for attacks that assume the attacker holds it "
+                   "(adaptive)")
     s.add_argument("--list", action="store_true", help="list the attacks")
     s.set_defaults(fn=cmd_attack)
