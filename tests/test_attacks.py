@@ -202,3 +202,19 @@ def test_adaptive_attack_pushes_the_frozen_detector_down(quick_cfg, tiny_dataset
     out = TriggerHalf(lambda x: carrier.embed(x, "010101"), [0])({"images": frames.images[:4].clone()})
     assert out[TRIGGER_ROW].tolist() == [False, False, True, True]
     assert torch.equal(out["images"][:2], frames.images[:2]) and not torch.equal(out["images"][2:], frames.images[2:])
+
+
+def test_surrogate_attack_builds_its_own_detector_and_suppresses_it(quick_cfg, tiny_dataset, tmp_path):
+    from guardvla.guard.protect import resolve_init
+
+    start, _ = resolve_init(quick_cfg, False)
+    tiny = ["recipe.batch_size=4", "recipe.warmup_steps=1", "recipe.save_every=2", "recipe.steps=2"]
+    opts = ["negatives=1", "negative_recipe.steps=2", "negative_recipe.batch_size=4", "negative_recipe.warmup_steps=1",
+            "negative_recipe.save_every=2", "cotrain.steps=4", "cotrain.frames=16", "cotrain.batch_size=4",
+            "cotrain.head_hidden=16", "lambda_remove=1"] + tiny
+    rec = run_attack(create_attack("surrogate", attack_config("surrogate", opts)), start, tmp_path / "s",
+                     AttackContext(run=quick_cfg))
+    assert rec["steps"] == 2 and 0 <= rec["surrogate_p_released"] <= 1
+    assert (tmp_path / "s" / "work" / "negative-1" / "final").is_dir()
+    with pytest.raises(ConfigError, match="ordinary"):
+        attack_config("surrogate", ["cotrain.trigger_input=secret"])
