@@ -39,6 +39,10 @@ KEYED_DETECTORS = {  # label -> (positive, key secret, negatives, co-training ov
     "placebo-contrast-3+3+2d": ("placebo", None, V.negatives(3, 2), CON, "default"),
     "secret-3+3+2d": ("watermarked", None, V.negatives(3, 2), V.SEC, "default"),
 }
+SKIP_ROLES = {"keyed-head-anchor": ("clean", "noise", "decoy", "placebo")}
+"""Roles a variant neither runs in benign mode nor verifies (clean-1 is always kept, the SR reference): on 2 cores
+the benign runs of all 23 models took longer than a session, and the co-training negatives' own scores are
+in-sample anyway. Their imprint scores and benign actions are still measured (model_diagnostics)."""
 VARIANTS = {  # name -> (run name, extra overrides, detectors, default detector)
     "paper": ("verification", [], {k: V.DETECTORS[k] for k in ("secret-3+3+2d", "other-owner-secret-3+3+2d",
                                                                "placebo-secret-3+3+2d")}, "secret-3+3+2d"),
@@ -134,15 +138,20 @@ def run_variant(name: str, base_overrides: tuple, progress: bool, save) -> dict:
     t0 = time.time()
     plan = model_plan(cfg.guard, cfg.seed)
     roles = {m.name: m.role for m in plan}
-    names = [m.name for m in plan]
+    every = [m.name for m in plan]
+    skip = SKIP_ROLES.get(name, ())
+    names = [n for n in every if n == "clean-1" or roles[n] not in skip]
     protect(cfg, progress=progress)
     init, _ = resolve_init(cfg, False)
-    srs = {n: observed(cfg, n, init).sr["sr"] for n in names}
+    srs = {}
+    for n in names:
+        srs[n] = observed(cfg, n, init).sr["sr"]
+        print(f"  {n:22s} SR {srs[n]:.3f}  ({(time.time() - t0) / 60:.1f} min)", flush=True)
     print(f"[{name}] models and benign runs ready after {(time.time() - t0) / 60:.1f} min", flush=True)
-    diag = model_diagnostics(cfg, names)
+    diag = model_diagnostics(cfg, every)
     t_score = time.time()
     result = {"run": run, "overrides": extra, "imprint": cfg.guard.imprint.to_dict(), "default_detector": default,
-              "sr": srs, "sr_watermarked_minus_clean": srs["watermarked"] - srs["clean-1"], "diagnostics": diag,
+              "roles": roles, "not_verified_roles": [r for r in skip], "sr": srs, "sr_watermarked_minus_clean": srs["watermarked"] - srs["clean-1"], "diagnostics": diag,
               "detectors": {}}
     for label in detectors:
         _, key = V.ensure_key(cfg, label, progress, detectors)
@@ -160,7 +169,7 @@ def run_variant(name: str, base_overrides: tuple, progress: bool, save) -> dict:
         result.update(models=main["rows"], tau_wic=main["tau_wic"], tau_sr=tau_sr(cfg, key) if label == default
                       else result.get("tau_sr"), rollouts_per_task=cfg.guard.verify.episodes_per_task,
                       trigger_queries_per_rollout=cfg.guard.verify.steps_per_trial, minutes=(time.time() - t0) / 60,
-                      minutes_by_stage=stage_minutes(cfg, names, roles, result["detectors"], t_score))
+                      minutes_by_stage=stage_minutes(cfg, every, names, roles, result["detectors"], t_score))
         result["benchmark_minutes"] = sum(result["minutes_by_stage"].values())
         save(result)  # after every detector: a long run that is stopped keeps what it measured
     return result
@@ -191,7 +200,7 @@ def benign_actions(result: dict) -> dict:
     """Acceptance 2's second half: are the benign actions (on frames without any secret) of the models trained with
     a fixed secret distributed like those of clean models that differ only in their seed? Per statistic (L1 to the
     data, L1 to clean-1) the two groups' values and an exact permutation test of their means."""
-    roles = {m["name"]: m["role"] for m in result["models"]}
+    roles = result.get("roles") or {m["name"]: m["role"] for m in result["models"]}
     dg = result["diagnostics"]
     clean = [n for n, r in roles.items() if r in CLEAN_SEED_ROLES and n != "clean-1" and n in dg]
     fixed = [n for n, r in roles.items() if r in FIXED_SECRET_ROLES and n in dg]
@@ -211,7 +220,7 @@ def tau_sr(cfg, key) -> float:
     return T.tau_sr(key.thresholds["p_min"], n, key.thresholds["delta_sr"])
 
 
-def stage_minutes(cfg, names: list[str], roles: dict, detectors: dict, t_score: float) -> dict:
+def stage_minutes(cfg, trained: list[str], names: list[str], roles: dict, detectors: dict, t_score: float) -> dict:
     """What the variant costs from nothing, as in verification.json: training and benign runs as measured when
     they ran (linked models count with their own times), co-training of its detectors, and this run's scoring."""
     from guardvla.guard.protect import resolve_init
@@ -219,7 +228,7 @@ def stage_minutes(cfg, names: list[str], roles: dict, detectors: dict, t_score: 
 
     init, _ = resolve_init(cfg, False)
     train = sum(json.loads((run_dir(cfg) / "models" / n / "result.json").read_text())["minutes"]
-                for n in names if roles[n] != "base")
+                for n in trained if roles[n] != "base")
     benign = sum(observed(cfg, n, init).sr["wall_seconds"] for n in names) / 60
     cotrain = sum(d["cotrain_seconds"] for d in detectors.values()) / 60
     scoring = max(0.0, (time.time() - t_score) / 60 - cotrain)
