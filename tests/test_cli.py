@@ -49,7 +49,9 @@ def test_eval_missing_checkpoint(capsys, tmp_path):
 def test_console_script_lists_presets():
     out = subprocess.run([sys.executable, "-m", "guardvla.cli.main", "presets"], capture_output=True, text=True,
                          check=True).stdout.split()
-    assert out == ["quick", "default"]
+    from guardvla.presets import PRESETS
+
+    assert out == list(PRESETS) and out[:2] == ["quick", "default"]
 
 
 @pytest.mark.parametrize("cmd", ["presets", "data", "base", "train", "eval", "benign", "protect", "cotrain",
