@@ -76,3 +76,14 @@ def timed_apply(attack: Attack, model: VLA, ctx: AttackContext) -> tuple[VLA, fl
 
 def attack_record(attack: Attack, source: Path) -> dict[str, Any]:
     return {"kind": attack.name, "config": attack.cfg.to_dict(), "source": str(Path(source).resolve())}
+
+
+def training_data(ctx: AttackContext, suite: str, what: str):
+    """(dataset folder, instruction corpus, env config) of a training attack, after checking its context."""
+    from guardvla.config import GuardVLAError
+    from guardvla.training.pipeline import backend_corpus, base_env_data, ensure_dataset
+
+    if ctx.run is None or ctx.source is None or ctx.workdir is None:
+        raise GuardVLAError(f"the {what} attack needs the run config (its data) and the source checkpoint")
+    env, data = (ctx.run.env, ctx.run.data) if suite == "same" else base_env_data(ctx.run)
+    return ensure_dataset(ctx.run, env, data, progress=ctx.progress), backend_corpus(env.backend), env

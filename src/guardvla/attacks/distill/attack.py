@@ -16,8 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from guardvla.attacks import register_attack
-from guardvla.attacks.base import Attack, AttackConfig, AttackContext
-from guardvla.config import GuardVLAError
+from guardvla.attacks.base import Attack, AttackConfig, AttackContext, training_data
 from guardvla.models import VLA
 from guardvla.training.config import TrainConfig
 
@@ -65,17 +64,12 @@ class Distill(Attack):
 
     def apply(self, model: VLA, ctx: AttackContext) -> VLA:
         from guardvla.models import from_pretrained
-        from guardvla.training.pipeline import backend_corpus, base_env_data, ensure_dataset
         from guardvla.training.trainer import train
 
-        if ctx.run is None or ctx.source is None or ctx.workdir is None:
-            raise GuardVLAError("the distill attack needs the run config (its data) and the source checkpoint")
-        run = ctx.run
-        env, data = (run.env, run.data) if self.cfg.suite == "same" else base_env_data(run)
-        dataset = ensure_dataset(run, env, data, progress=ctx.progress)
+        dataset, corpus, env = training_data(ctx, self.cfg.suite, "distill")
         c = self.cfg
         res = train(c.recipe, model.cfg, dataset, ctx.workdir / "train", seed=c.seed, init_from=ctx.source,
-                    corpus=backend_corpus(env.backend), progress=ctx.progress, desc="distill attack",
+                    corpus=corpus, progress=ctx.progress, desc="distill attack",
                     objective=distill_objective(model, c.distill_weight, c.feature_weight),
                     objective_config={"attack": "distill", "distill_weight": c.distill_weight,
                                       "feature_weight": c.feature_weight, "teacher": str(ctx.source)})

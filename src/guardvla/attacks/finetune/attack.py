@@ -10,8 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from guardvla.attacks import register_attack
-from guardvla.attacks.base import Attack, AttackConfig, AttackContext
-from guardvla.config import GuardVLAError
+from guardvla.attacks.base import Attack, AttackConfig, AttackContext, training_data
 from guardvla.models import VLA
 from guardvla.training.config import TrainConfig
 
@@ -34,16 +33,11 @@ class Finetune(Attack):
 
     def apply(self, model: VLA, ctx: AttackContext) -> VLA:
         from guardvla.models import from_pretrained
-        from guardvla.training.pipeline import backend_corpus, base_env_data, ensure_dataset
         from guardvla.training.trainer import train
 
-        if ctx.run is None or ctx.source is None or ctx.workdir is None:
-            raise GuardVLAError("the finetune attack needs the run config (its data) and the source checkpoint")
-        run = ctx.run
-        env, data = (run.env, run.data) if self.cfg.suite == "same" else base_env_data(run)
-        dataset = ensure_dataset(run, env, data, progress=ctx.progress)
+        dataset, corpus, env = training_data(ctx, self.cfg.suite, "finetune")
         res = train(self.cfg.recipe, model.cfg, dataset, ctx.workdir / "train", seed=self.cfg.seed,
-                    init_from=ctx.source, corpus=backend_corpus(env.backend), progress=ctx.progress,
+                    init_from=ctx.source, corpus=corpus, progress=ctx.progress,
                     desc="finetune attack")
         self.stats = {"dataset": str(dataset), "tasks": list(env.tasks), "steps": res.steps,
                       "train_minutes": res.minutes, "final_loss": res.final_loss}
