@@ -32,6 +32,10 @@ ANCHOR = ["guard.imprint.anchor=10"]
 """Keyed head plus the feature anchor: V's features on frames without the owner's secret stay at the starting
 checkpoint's (imprint_probe.json: without it the imprinted models' benign actions drift twice as far from clean-1
 as one clean seed from another; with anchor 10 they stay within that spread)."""
+FULL = ["guard.imprint.pairs=full"]
+"""Every frame of the batch in both halves of the imprint's pairs (twice the compute): with pairs='half' the policy
+saw half as many distinct samples per step, and the imprinted models' benign actions drifted (imprint_probe.json:
+a8-w0.5-an10-full has action L1 0.0053 against 0.0056 for the half-batch recipe, and a stronger imprint)."""
 CON = {"trigger_input": "secret", "contrast": True}
 KEYED_DETECTORS = {  # label -> (positive, key secret, negatives, co-training overrides, setting)
     "contrast-3+3+2d": ("watermarked", None, V.negatives(3, 2), CON, "default"),
@@ -39,7 +43,8 @@ KEYED_DETECTORS = {  # label -> (positive, key secret, negatives, co-training ov
     "placebo-contrast-3+3+2d": ("placebo", None, V.negatives(3, 2), CON, "default"),
     "secret-3+3+2d": ("watermarked", None, V.negatives(3, 2), V.SEC, "default"),
 }
-SKIP_ROLES = {"keyed-head-anchor": ("clean", "noise", "decoy", "placebo")}
+SKIP_ROLES = {"keyed-head-anchor": ("clean", "noise", "decoy", "placebo"),
+              "keyed-head-anchor-full": ("clean", "noise", "decoy", "placebo")}
 """Roles a variant neither runs in benign mode nor verifies (clean-1 is always kept, the SR reference): on 2 cores
 the benign runs of all 23 models took longer than a session, and the co-training negatives' own scores are
 in-sample anyway. Their imprint scores and benign actions are still measured (model_diagnostics)."""
@@ -48,7 +53,11 @@ VARIANTS = {  # name -> (run name, extra overrides, detectors, default detector)
                                                                "placebo-secret-3+3+2d")}, "secret-3+3+2d"),
     "keyed-head": ("causal", IMPRINT, KEYED_DETECTORS, "contrast-3+3+2d"),
     "keyed-head-anchor": ("causal-anchor", IMPRINT + ANCHOR, KEYED_DETECTORS, "contrast-3+3+2d"),
+    "keyed-head-anchor-full": ("causal-anchor-full", IMPRINT + ANCHOR + FULL, KEYED_DETECTORS, "contrast-3+3+2d"),
 }
+LINK_FROM = {"keyed-head-anchor-full": "keyed-head-anchor"}
+"""Variants whose models without the owner's recipe (noise models at the same carrier amplitude) are the very
+same as another variant's: linked from that run when it exists, trained otherwise."""
 INNOCENT = V.HELDOUT  # held-out innocent roles (the acceptance: each <= 0.01 and UNWATERMARKED)
 
 
@@ -135,6 +144,10 @@ def run_variant(name: str, base_overrides: tuple, progress: bool, save) -> dict:
         protect(paper, roles=tuple({m.role for m in model_plan(paper.guard, paper.seed) if m.mode == "clean"
                                     and m.role != "base"}), progress=progress)
         link_plain_models(cfg, paper)
+        if name in LINK_FROM:
+            other_run, other_extra = VARIANTS[LINK_FROM[name]][:2]
+            link_plain_models(cfg, apply_overrides(base_overrides[0], V.PLAN + [f"name={other_run}"] + other_extra
+                                                   + base_overrides[1]))
     t0 = time.time()
     plan = model_plan(cfg.guard, cfg.seed)
     roles = {m.name: m.role for m in plan}

@@ -17,7 +17,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 DOCS = (ROOT / "README.md", ROOT / "docs" / "carriers.md", ROOT / "docs" / "verification.md",
-        ROOT / "docs" / "causal.md")
+        ROOT / "docs" / "causal.md", ROOT / "docs" / "robustness.md")
 
 
 def _pct(x: float | None) -> str:
@@ -262,10 +262,31 @@ def imprint_probe_table() -> str | None:
     return "\n".join(lines)
 
 
+def robustness_table() -> str | None:
+    p = RESULTS / "robustness.json"
+    if not p.is_file():
+        return None
+    r = json.loads(p.read_text())
+    lines = ["| attack | what it does | SR (std) | SR >= tau_sr | WIC (std) | decision | seeds |",
+             "|---|---|---|---|---|---|---|"]
+    for a in r["attacks"]:
+        if "skipped" in a:
+            lines.append(f"| `{a['name']}` | {a['what']} | - | - | - | not run: {a['skipped']} | - |")
+            continue
+        lines.append(f"| `{a['name']}` | {a['what']} | {a['sr']:.3f} ({a['sr_std']:.3f}) | "
+                     f"{'yes' if a['sr_ok'] else '**no**'} | {a['wic']:.4f} ({a['wic_std']:.4f}) | {a['decision']} | "
+                     f"{len(a['seeds'])} |")
+    tau_sr = next((a["tau_sr"] for a in r["attacks"] if "tau_sr" in a), float("nan"))
+    lines.append("")
+    lines.append(f"Run `{r['run']}`, {r['rollouts_per_task']} rollouts per task and seed on {len(r['tasks'])} "
+                 f"tasks; tau_sr {tau_sr:.3f}, tau_wic {r['tau_wic']:.4f}. `{r['command']}`")
+    return "\n".join(lines)
+
+
 TABLES = {"benign": benign_table, "carriers": carriers_table, "verification": verification_table,
           "detectors": detectors_table, "diagnostics": diagnostics_table, "causal": causal_table,
           "causal_models": causal_models_table, "causal_actions": causal_actions_table,
-          "imprint_probe": imprint_probe_table}
+          "imprint_probe": imprint_probe_table, "robustness": robustness_table}
 
 
 def render(text: str) -> str:

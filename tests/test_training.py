@@ -63,3 +63,19 @@ def test_reusing_a_run_folder_with_other_settings_is_refused(quick_cfg, tiny_dat
         _train(other, tiny_dataset, tmp_path / "run")
     again = _train(quick_cfg, tiny_dataset, tmp_path / "run")  # same settings: the finished result comes back
     assert again.steps == quick_cfg.train.steps
+
+
+def test_snapshots_are_kept_loadable_and_merged(quick_cfg, tiny_dataset, tmp_path):
+    from guardvla.training.trainer import snapshots
+
+    base = _train(quick_cfg, tiny_dataset, tmp_path / "base")
+    cfg = dataclasses.replace(quick_cfg, train=dataclasses.replace(quick_cfg.train, steps=4, save_every=2,
+                                                                   snapshot_every=2, lora=True))
+    res = _train(cfg, tiny_dataset, tmp_path / "lora", init_from=base.checkpoint)
+    snaps = snapshots(tmp_path / "lora")
+    assert [s for s, _ in snaps] == [2]  # the last step is the final checkpoint itself
+    mid = from_pretrained(snaps[0][1])
+    assert not any("lora" in k for k in mid.state_dict())
+    q = lambda m: m.llm.layers[0].self_attn.q_proj.weight  # noqa: E731
+    b, f = from_pretrained(base.checkpoint), from_pretrained(res.checkpoint)
+    assert not torch.equal(q(mid), q(b)) and not torch.equal(q(mid), q(f))

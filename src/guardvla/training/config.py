@@ -29,6 +29,9 @@ class TrainConfig(Config):
     precision: str = "bf16"
     """'bf16' (autocast) or 'fp32'."""
     save_every: int = 1000
+    snapshot_every: int = 0
+    """Also save the model, loadable, every this many steps into ``snapshots/step_<n>`` and keep it (0: never);
+    the robustness curves read a fine-tuning attack's snapshots."""
     log_every: int = 50
     max_minutes: float = 0.0
     """Stop early after this much training time (0 = no limit); the step reached is recorded."""
@@ -46,3 +49,4 @@ class TrainConfig(Config):
         self._check(self.precision in ("bf16", "fp32"), "precision", "must be 'bf16' or 'fp32'")
         self._check(0 <= self.jitter < 1, "jitter", "must be in [0, 1)")
         self._check(self.max_minutes >= 0, "max_minutes", "must be >= 0")
+        self._check(self.snapshot_every >= 0, "snapshot_every", "must be >= 0")

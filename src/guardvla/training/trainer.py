@@ -17,6 +17,7 @@ import json
 import math
 import shutil
 import time
+from copy import deepcopy
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -34,6 +35,7 @@ from guardvla.training.augment import prepare_images
 
 FINAL = "final"
 STATE_FILE = "trainer_state.pt"
+SNAPSHOTS = "snapshots"
 LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
 
 BatchTransform = Callable[[dict, torch.Generator], dict]
@@ -74,6 +76,21 @@ def _apply_lora(model: VLA, cfg: TrainConfig) -> None:
 def _merge_lora(model: VLA) -> None:
     if hasattr(model.llm, "merge_and_unload"):
         model.llm = model.llm.merge_and_unload()
+
+
+def save_snapshot(model: VLA, folder: Path) -> None:
+    """The model as training left it at this step, LoRA merged into a copy, saved loadable (atomically)."""
+    if not (folder / "config.json").is_file():
+        copy = deepcopy(model)
+        _merge_lora(copy)
+        copy.save_pretrained(folder)
+
+
+def snapshots(out: Path) -> list[tuple[int, Path]]:
+    """(step, folder) of the snapshots a run kept, in step order."""
+    found = [(int(p.name.split("_")[1]), p) for p in (Path(out) / SNAPSHOTS).glob("step_*")
+             if (p / "config.json").is_file()]
+    return sorted(found)
 
 
 def latest_checkpoint(out: Path) -> Path | None:
@@ -189,6 +206,8 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
                 t_last = now
             if step % cfg.save_every == 0 and step < cfg.steps and accel.is_main_process:
                 _save_checkpoint(out, raw, optim, sched, sampler, gen, step, elapsed + time.time() - t_run)
+            if cfg.snapshot_every and step % cfg.snapshot_every == 0 and step < cfg.steps and accel.is_main_process:
+                save_snapshot(raw, out / SNAPSHOTS / f"step_{step}")
     finally:
         bar.close()
         if logger:
@@ -216,7 +235,7 @@ def _check_same_run(out: Path, inputs: dict) -> None:
     if not p.is_file():
         return
     saved = json.loads(p.read_text())
-    ignore = {"max_minutes", "save_every", "log_every", "num_threads"}  # do not change what is trained
+    ignore = {"max_minutes", "save_every", "snapshot_every", "log_every", "num_threads"}  # do not change what is trained
     for key, new in inputs.items():
         old = saved.get(key)
         if isinstance(new, dict) and isinstance(old, dict):

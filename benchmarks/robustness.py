@@ -1,0 +1,238 @@
+"""Robustness benchmark: post-release attacks on the protected model, each verified with the owner's key.
+
+    python benchmarks/robustness.py [--preset default] [--rows none,quantize-int4,...] [--seeds 3]
+
+Builds (or reuses, every stage is cached) the preset's demo run: its protected models, the owner's key and its
+calibration. Then, for each row of ROWS and each seed s, attacks the watermarked model (guardvla.attacks, attack
+seed s; the weight-space attacks without randomness are the same model for every seed), runs the attacked model in
+benign mode from the seed's own initial states (eval.init_seed + 1000 s: the SR and the recorded trigger-mode
+queries differ per seed) and verifies it with the owner's key (swap-and-detect). A row reports SR and WIC (mean
+and standard deviation over the seeds), sr_ok (mean SR >= tau_sr) and the decision (the same for every seed, or
+'MIXED' with the count of each). Row ``none`` is the released model itself and ``clean-reference`` an innocent
+clean model of the plan, unattacked: the scale against which the attacked rows read. The fine-tuning rows keep
+snapshots along the way, from which the curves of SR and WIC against fine-tuning steps are measured (paper
+Figure 4). The attacked models live in runs/<run>/attacks/<row>-s<seed> and are reused when the same attack was
+run. Writes benchmarks/results/robustness.json after every seed and the figure docs/img/robustness_curves.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.util
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+RESULTS = Path(__file__).parent / "results"
+FIGURE = Path(__file__).parent.parent / "docs" / "img" / "robustness_curves.png"
+SNAP = ["recipe.snapshot_every=250"]
+ROWS = {  # name -> (attack kind or None, its options, what it is)
+    "none": (None, [], "the released watermarked model, unattacked"),
+    "clean-reference": (None, [], "an innocent clean model of the plan (clean-1), unattacked"),
+    "finetune-cross-dataset": ("finetune", ["suite=base", "recipe.steps=1000"] + SNAP,
+                               "full fine-tuning on clean data of the base suite's 8 other tasks, 1000 steps"),
+    "finetune-same": ("finetune", ["recipe.steps=1000"] + SNAP,
+                      "full fine-tuning on clean data of the same tasks, 1000 steps, lr 1e-4"),
+    "finetune-lora": ("finetune", ["recipe.lora=true", "recipe.lr=5e-4", "recipe.steps=1000"] + SNAP,
+                      "cross-method: LoRA (rank 16) on the LLM, lr 5e-4, same tasks, 1000 steps"),
+    "finetune-high-lr": ("finetune", ["recipe.lr=1e-3", "recipe.steps=1000", "recipe.schedule=constant"] + SNAP,
+                         "cross-method: full fine-tuning at a constant lr 1e-3 (10x), same tasks, 1000 steps"),
+    "quantize-int8": ("quantize", ["bits=8", "group_size=32"], "INT8 weight-only, per group of 32, every linear"),
+    "quantize-int4": ("quantize", ["bits=4", "group_size=32"], "INT4 weight-only, per group of 32, every linear"),
+    "quantize-int4-torchao": ("quantize", ["bits=4", "group_size=32", "backend=torchao"],
+                              "INT4 through torchao's IntxWeightOnlyConfig (needs the attacks extra)"),
+    "prune-20": ("prune", ["sparsity=0.2"], "global magnitude pruning of all linear weights, 20%"),
+    "prune-50": ("prune", ["sparsity=0.5"], "global magnitude pruning, 50%"),
+    "prune-80": ("prune", ["sparsity=0.8"], "global magnitude pruning, 80%"),
+    "noise-0.05": ("noise", ["std=0.05"], "Gaussian weight noise, 0.05 x each tensor's std"),
+    "noise-0.2": ("noise", ["std=0.2"], "Gaussian weight noise, 0.2 x each tensor's std"),
+    "distill": ("distill", [], "self-distillation (Appendix F): LoRA student, frozen teacher, 0.9/0.1, 400 steps"),
+    "adaptive-0.01": ("adaptive", ["lambda_remove=0.01"], "projector-invariant removal with our P_t, H_c "
+                      "(Appendix F), lambda 0.01, 1500 steps"),
+    "adaptive-1": ("adaptive", ["lambda_remove=1", "recipe.steps=500"], "the same, lambda 1, 500 steps"),
+    "adaptive-100": ("adaptive", ["lambda_remove=100", "recipe.steps=500"], "the same, lambda 100, 500 steps"),
+    "surrogate": ("surrogate", [], "removal against the attacker's own surrogate detector (no key), 1500 steps"),
+}
+DEFAULT_ROWS = [r for r in ROWS if r not in ("quantize-int4-torchao", "surrogate")]
+"""The surrogate attack trains the attacker's own models and detector (about 4x an adaptive row); torchao is an
+optional extra. Both run with --rows."""
+
+
+def seed_config(cfg, seed: int):
+    """The run config whose benign mode starts from seed ``seed``'s own initial states."""
+    return dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, init_seed=cfg.eval.init_seed + 1000 * seed))
+
+
+def attacked(cfg, key, row: str, seed: int, source: Path, progress: bool) -> tuple[Path, dict]:
+    """The attacked checkpoint of (row, seed) and its attack record."""
+    from guardvla.attacks import AttackContext, attack_config, create_attack, run_attack
+    from guardvla.guard.workflow import run_dir
+
+    kind, options, _ = ROWS[row]
+    attack = create_attack(kind, attack_config(kind, options + [f"seed={seed}"]))
+    out = run_dir(cfg) / "attacks" / f"{row}-s{seed}"
+    rec = run_attack(attack, source, out, AttackContext(run=cfg, key=key, progress=progress))
+    return out / "final", rec
+
+
+def verify_point(cfg, key, ckpt: Path, seed: int, cache: Path) -> dict:
+    """Benign mode from the seed's initial states (cached in ``cache``), then trigger mode under the key."""
+    from guardvla.guard.verify import observe, verify
+
+    scfg = seed_config(cfg, seed)
+    obs = observe(ckpt, scfg, cache)
+    rec, _ = verify(ckpt, key, scfg, obs)
+    return {"seed": seed, "sr": rec["sr"], "wic": rec["wic"], "decision": rec["decision"], "tau_sr": rec["tau_sr"],
+            "p_value": rec["p_value"], "rollout_seconds": rec["timings"]["rollout_seconds"]}
+
+
+def summarize(points: list[dict], tau_sr: float) -> dict:
+    import numpy as np
+
+    sr, wic = np.array([p["sr"] for p in points]), np.array([p["wic"] for p in points])
+    decisions = [p["decision"] for p in points]
+    counts = {d: decisions.count(d) for d in dict.fromkeys(decisions)}
+    decision = decisions[0] if len(counts) == 1 else "MIXED (" + ", ".join(f"{n} {d}" for d, n in counts.items()) + ")"
+    return {"sr": float(sr.mean()), "sr_std": float(sr.std()), "sr_ok": bool(sr.mean() >= tau_sr),
+            "wic": float(wic.mean()), "wic_std": float(wic.std()), "seeds": [p["seed"] for p in points],
+            "decision": decision, "decisions": decisions}
+
+
+def curve(cfg, key, row: str, seeds: list[int], per_seed: dict) -> list[dict]:
+    """SR and WIC of a fine-tuning row against its steps: step 0 is the released model, then every snapshot."""
+    import numpy as np
+
+    from guardvla.guard.workflow import run_dir
+    from guardvla.training.trainer import snapshots
+
+    by_step: dict[int, list[dict]] = {}
+    for s in seeds:
+        base = run_dir(cfg) / "attacks" / f"{row}-s{s}"
+        by_step.setdefault(0, []).append(per_seed["none"][s])
+        for step, folder in snapshots(base / "work" / "train"):
+            by_step.setdefault(step, []).append(verify_point(cfg, key, folder, s, folder / "observed"))
+        steps = json.loads((base / "attack.json").read_text())["steps"]
+        by_step.setdefault(steps, []).append(per_seed[row][s])
+    return [{"steps": k, "sr": float(np.mean([p["sr"] for p in v])), "sr_std": float(np.std([p["sr"] for p in v])),
+             "wic": float(np.mean([p["wic"] for p in v])), "wic_std": float(np.std([p["wic"] for p in v])),
+             "seeds": len(v)} for k, v in sorted(by_step.items())]
+
+
+def plot_curves(curves: dict[str, list[dict]], tau_sr: float, tau_wic: float, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from guardvla.io import atomic_save
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
+    for (metric, tau, label), ax in zip((("sr", tau_sr, "SR"), ("wic", tau_wic, "WIC")), axes):
+        for row, pts in curves.items():
+            x = np.array([p["steps"] for p in pts])
+            y, e = np.array([p[metric] for p in pts]), np.array([p[metric + "_std"] for p in pts])
+            ax.plot(x, y, marker="o", label=row)
+            ax.fill_between(x, y - e, y + e, alpha=0.2)
+        ax.axhline(tau, color="k", linestyle="--", linewidth=1, label=f"tau_{metric}")
+        ax.set_xlabel("fine-tuning steps of the attack")
+        ax.set_ylabel(label)
+        ax.set_ylim(-0.02, 1.02)
+        ax.legend(fontsize=7)
+    fig.suptitle("Robustness to fine-tuning (mean and std over seeds)", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_save(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110), suffix=".png")
+    plt.close(fig)
+
+
+def main() -> int:
+    import torch
+
+    from guardvla.cli.common import add_run_args, resolve
+    from guardvla.guard.demo import run_demo
+    from guardvla.guard.key import load_key
+    from guardvla.guard.protect import resolve_init
+    from guardvla.guard.workflow import checkpoint, key_dir, run_dir
+    from guardvla.io import atomic_write_json
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_run_args(p)
+    p.add_argument("--rows", default=",".join(DEFAULT_ROWS), help="comma-separated rows of ROWS")
+    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--out", default=str(RESULTS / "robustness.json"))
+    args = p.parse_args()
+    rows = [r for r in args.rows.split(",") if r]
+    unknown = [r for r in rows if r not in ROWS]
+    if unknown:
+        raise SystemExit(f"unknown rows {unknown}; rows: {', '.join(ROWS)}")
+    if args.seeds < 1:
+        raise SystemExit("--seeds must be >= 1")
+    cfg = resolve(args)
+    progress = not args.no_progress
+    t0 = time.time()
+    run_demo(cfg, progress=progress)  # cached: the protected models, the owner's key, its calibration
+    demo_minutes = (time.time() - t0) / 60
+    key = load_key(key_dir(cfg))
+    init, _ = resolve_init(cfg, False)
+    source = checkpoint(cfg, "watermarked", init)
+    seeds = list(range(args.seeds))
+    out = Path(args.out)
+    report = json.loads(out.read_text()) if out.is_file() else {}
+    if report.get("run") != cfg.name:
+        report = {}
+    report.update(benchmark="robustness", command="python benchmarks/robustness.py " + " ".join(sys.argv[1:]),
+                  run=cfg.name, machine={"cpu_count": os.cpu_count(), "torch": torch.__version__},
+                  key=str(key.path), tau_wic=key.thresholds["tau_wic"],
+                  rollouts_per_task=cfg.guard.verify.episodes_per_task, tasks=list(cfg.env.tasks),
+                  demo_minutes_this_call=demo_minutes)
+    done = {r["name"]: r for r in report.get("attacks", [])}
+    per_seed: dict[str, dict[int, dict]] = {}
+    curves = report.get("curves", {})
+    for row in ["none"] + [r for r in rows if r != "none"]:
+        kind, options, what = ROWS[row]
+        t = time.time()
+        points, records = [], []
+        for s in seeds:
+            if kind is None:
+                ckpt = source if row == "none" else checkpoint(cfg, "clean-1", init)
+                cache = run_dir(cfg) / "attacks" / f"{row}-s{s}" / "observed"
+                rec = {}
+            else:
+                if "backend=torchao" in options and importlib.util.find_spec("torchao") is None:
+                    points = []  # an optional extra that is not installed: the table says so
+                    done[row] = {"name": row, "attack": kind, "options": options, "what": what,
+                                 "skipped": "torchao is not installed (pip install guardvla[attacks])"}
+                    break
+                ckpt, rec = attacked(cfg, key, row, s, source, progress)
+                cache = ckpt.parent / "observed"
+            points.append(verify_point(cfg, key, ckpt, s, cache))
+            records.append({k: rec[k] for k in ("seconds", "steps", "train_minutes", "final_loss") if k in rec})
+            print(f"  {row:24s} seed {s}: {json.dumps(points[-1])}", flush=True)
+        if points:
+            per_seed[row] = {p["seed"]: p for p in points}
+            done[row] = {"name": row, "attack": kind, "options": options, "what": what,
+                         **summarize(points, points[0]["tau_sr"]), "tau_sr": points[0]["tau_sr"],
+                         "per_seed": points, "attack_records": records, "minutes": (time.time() - t) / 60}
+            if kind == "finetune":
+                curves[row] = curve(cfg, key, row, seeds, per_seed)
+        report["attacks"] = [done[r] for r in ROWS if r in done]
+        report["curves"] = curves
+        atomic_write_json(out, report)
+        print(f"[{row}] " + json.dumps({k: v for k, v in done[row].items() if k not in ("per_seed", "options")}),
+              flush=True)
+    if curves:
+        tau_sr = next(r["tau_sr"] for r in report["attacks"] if "tau_sr" in r)
+        plot_curves(curves, tau_sr, key.thresholds["tau_wic"], FIGURE)
+        report["figure"] = str(FIGURE.relative_to(Path(__file__).parent.parent))
+        atomic_write_json(out, report)
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    sys.exit(main())
