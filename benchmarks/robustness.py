@@ -1,6 +1,7 @@
 """Robustness benchmark: post-release attacks on the protected model, each verified with the owner's key.
 
     python benchmarks/robustness.py [--preset default] [--rows none,quantize-int4,...] [--seeds 3]
+                                    [--option ROW:FIELD=VALUE ...]
 
 Builds (or reuses, every stage is cached) the preset's demo run: its protected models, the owner's key and its
 calibration. Then, for each row of ROWS and each seed s, attacks the watermarked model (guardvla.attacks, attack
@@ -12,7 +13,8 @@ and standard deviation over the seeds), sr_ok (mean SR >= tau_sr) and the decisi
 clean model of the plan, unattacked: the scale against which the attacked rows read. The fine-tuning rows keep
 snapshots along the way, from which the curves of SR and WIC against fine-tuning steps are measured (paper
 Figure 4). The attacked models live in runs/<run>/attacks/<row>-s<seed> and are reused when the same attack was
-run. Writes benchmarks/results/robustness.json after every seed and the figure docs/img/robustness_curves.png.
+run. Writes benchmarks/results/robustness.json after every seed and the figure docs/img/robustness_curves.png
+(another --out: the figure beside it).
 """
 
 from __future__ import annotations
@@ -38,6 +40,8 @@ ROWS = {  # name -> (attack kind or None, its options, what it is)
                       "full fine-tuning on clean data of the same tasks, 1000 steps, lr 1e-4"),
     "finetune-lora": ("finetune", ["recipe.lora=true", "recipe.lr=5e-4", "recipe.steps=1000"] + SNAP,
                       "cross-method: LoRA (rank 16) on the LLM, lr 5e-4, same tasks, 1000 steps"),
+    "finetune-one-view": ("finetune", ["views=1", "recipe.steps=1000"] + SNAP,
+                          "cross-method: two views reduced to the third-person one, full fine-tuning, 1000 steps"),
     "finetune-high-lr": ("finetune", ["recipe.lr=1e-3", "recipe.steps=1000", "recipe.schedule=constant"] + SNAP,
                          "cross-method: full fine-tuning at a constant lr 1e-3 (10x), same tasks, 1000 steps"),
     "quantize-int8": ("quantize", ["bits=8", "group_size=32"], "INT8 weight-only, per group of 32, every linear"),
@@ -66,12 +70,12 @@ def seed_config(cfg, seed: int):
     return dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, init_seed=cfg.eval.init_seed + 1000 * seed))
 
 
-def attacked(cfg, key, row: str, seed: int, source: Path, progress: bool) -> tuple[Path, dict]:
+def attacked(cfg, key, row: str, options: list[str], seed: int, source: Path, progress: bool) -> tuple[Path, dict]:
     """The attacked checkpoint of (row, seed) and its attack record."""
     from guardvla.attacks import AttackContext, attack_config, create_attack, run_attack
     from guardvla.guard.workflow import run_dir
 
-    kind, options, _ = ROWS[row]
+    kind = ROWS[row][0]
     attack = create_attack(kind, attack_config(kind, options + [f"seed={seed}"]))
     out = run_dir(cfg) / "attacks" / f"{row}-s{seed}"
     rec = run_attack(attack, source, out, AttackContext(run=cfg, key=key, progress=progress))
@@ -163,8 +167,16 @@ def main() -> int:
     add_run_args(p)
     p.add_argument("--rows", default=",".join(DEFAULT_ROWS), help="comma-separated rows of ROWS")
     p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--option", dest="row_options", action="append", default=[], metavar="ROW:FIELD=VALUE",
+                   help="change one attack option of a row, e.g. finetune-same:recipe.steps=200")
     p.add_argument("--out", default=str(RESULTS / "robustness.json"))
     args = p.parse_args()
+    extra: dict[str, list[str]] = {}
+    for o in args.row_options:
+        row, sep, opt = o.partition(":")
+        if not sep or row not in ROWS or ROWS[row][0] is None or "=" not in opt:
+            raise SystemExit(f"--option {o!r}: expected ROW:FIELD=VALUE with ROW an attack row of {', '.join(ROWS)}")
+        extra.setdefault(row, []).append(opt)
     rows = [r for r in args.rows.split(",") if r]
     unknown = [r for r in rows if r not in ROWS]
     if unknown:
@@ -194,6 +206,7 @@ def main() -> int:
     curves = report.get("curves", {})
     for row in ["none"] + [r for r in rows if r != "none"]:
         kind, options, what = ROWS[row]
+        options = options + extra.get(row, [])
         t = time.time()
         points, records = [], []
         for s in seeds:
@@ -207,7 +220,7 @@ def main() -> int:
                     done[row] = {"name": row, "attack": kind, "options": options, "what": what,
                                  "skipped": "torchao is not installed (pip install guardvla[attacks])"}
                     break
-                ckpt, rec = attacked(cfg, key, row, s, source, progress)
+                ckpt, rec = attacked(cfg, key, row, options, s, source, progress)
                 cache = ckpt.parent / "observed"
             points.append(verify_point(cfg, key, ckpt, s, cache))
             records.append({k: rec[k] for k in ("seconds", "steps", "train_minutes", "final_loss") if k in rec})
@@ -226,8 +239,9 @@ def main() -> int:
               flush=True)
     if curves:
         tau_sr = next(r["tau_sr"] for r in report["attacks"] if "tau_sr" in r)
-        plot_curves(curves, tau_sr, key.thresholds["tau_wic"], FIGURE)
-        report["figure"] = str(FIGURE.relative_to(Path(__file__).parent.parent))
+        figure = FIGURE if out.resolve() == (RESULTS / "robustness.json").resolve() else out.with_suffix(".png")
+        plot_curves(curves, tau_sr, key.thresholds["tau_wic"], figure)
+        report["figure"] = os.path.relpath(figure, Path(__file__).parent.parent)
         atomic_write_json(out, report)
     return 0
 

@@ -134,6 +134,27 @@ def test_finetune_attack_trains_from_the_source_on_clean_data(quick_cfg, tiny_da
     assert any(not torch.equal(before[k], after[k]) for k in before)
 
 
+def test_one_view_finetune_leaves_a_model_that_reads_the_third_person_view_alone(quick_cfg, tiny_dataset, tmp_path):
+    from guardvla.models import create_model, from_pretrained
+    from guardvla.training.pipeline import backend_corpus
+
+    src = create_model(quick_cfg.model, backend_corpus("metaworld"))
+    src.save_pretrained(tmp_path / "src")
+    attack = create_attack("finetune", attack_config("finetune", ["views=1", "recipe.steps=2", "recipe.batch_size=4",
+                                                                  "recipe.warmup_steps=1", "recipe.save_every=2"]))
+    rec = run_attack(attack, tmp_path / "src", tmp_path / "ft", AttackContext(run=quick_cfg))
+    one = from_pretrained(tmp_path / "ft" / "final").eval()
+    assert rec["views"] == 1 and one.cfg.views == 1 and src.cfg.views == 2
+    g = torch.Generator().manual_seed(0)
+    size = quick_cfg.model.image_size
+    a = torch.randint(0, 256, (2, 2, 3, size, size), generator=g, dtype=torch.uint8)
+    b = a.clone()
+    b[:, 1] = torch.randint(0, 256, (2, 3, size, size), generator=g, dtype=torch.uint8)  # another wrist view
+    with torch.no_grad():
+        assert torch.equal(one.encode_images(a), one.encode_images(b))
+        assert not torch.equal(src.eval().encode_images(a), src.encode_images(b))
+
+
 def test_distill_attack_trains_a_lora_student_against_the_frozen_source(quick_cfg, tiny_dataset, tmp_path):
     from guardvla.models import create_model, from_pretrained
     from guardvla.training.pipeline import backend_corpus

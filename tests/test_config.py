@@ -52,3 +52,14 @@ def test_presets_round_trip(name, tmp_path):
 def test_unknown_preset():
     with pytest.raises(ConfigError, match="did you mean 'quick'"):
         get_preset("quik")
+
+
+def test_fields_added_later_keep_cache_names_at_their_default():
+    import dataclasses
+
+    from guardvla.configs import hash_view, config_hash
+    from guardvla.training.config import TrainConfig
+
+    a = TrainConfig()
+    assert "snapshot_every" not in hash_view(a.to_dict())  # the shipped base and task models keep their names
+    assert config_hash(a) != config_hash(dataclasses.replace(a, snapshot_every=100))

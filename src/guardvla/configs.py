@@ -114,7 +114,21 @@ class RunConfig(Config):
                     f"tasks must be disjoint from env.tasks (shared: {sorted(overlap)})")
 
 
+HASH_NEUTRAL = {"TrainConfig": {"snapshot_every": 0}, "ModelConfig": {"views": 2}}
+"""Fields added after cache names (and the shipped base and task models' names) were fixed, which do not change
+what is computed: left out of the hash at their default, so that those names stay the same."""
+
+
+def hash_view(x):
+    if isinstance(x, dict):
+        drop = HASH_NEUTRAL.get(x.get("_type"), {})
+        return {k: hash_view(v) for k, v in x.items() if not (k in drop and v == drop[k])}
+    if isinstance(x, list):
+        return [hash_view(v) for v in x]
+    return x
+
+
 def config_hash(*parts: Config) -> str:
     """Short stable hash of configs: names cache entries so a changed config never reuses stale data."""
-    blob = json.dumps([p.to_dict() for p in parts], sort_keys=True).encode()
+    blob = json.dumps([hash_view(p.to_dict()) for p in parts], sort_keys=True).encode()
     return hashlib.sha256(blob).hexdigest()[:10]

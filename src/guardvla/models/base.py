@@ -82,6 +82,7 @@ class VLA(nn.Module, abc.ABC):
     def encode_images(self, images: torch.Tensor, vision: nn.Module | None = None) -> torch.Tensor:
         """V: (B, NV, 3, H, W) uint8 or [0, 1] float -> h (B, N, D_v) (``vision``: another encoder of V's shape,
         e.g. a frozen copy of the starting checkpoint's)."""
+        images = images[:, : self.cfg.views]
         if images.dtype == torch.uint8:
             images = images.float() / 255.0
         s = self.cfg.image_size

@@ -41,6 +41,9 @@ class ModelConfig(Config):
     dropout: float = 0.0
     crop_scale: float = 0.9
     """Training takes random crops of this area fraction (OpenVLA-OFT: 0.9); inference the centre crop."""
+    views: int = 2
+    """How many of the observation's views V reads, in IMAGE_KEYS order: 2 (third-person and wrist) or 1
+    (third-person only, what the one-view fine-tuning attack reduces a released model to)."""
 
     def validate(self) -> None:
         self._check(self.image_size >= 32, "image_size", "must be >= 32")
@@ -55,3 +58,4 @@ class ModelConfig(Config):
         self._check(0 <= self.bridge_layers <= self.num_layers, "bridge_layers", "must be in [0, num_layers]")
         self._check(0.0 <= self.dropout < 1.0, "dropout", "must be in [0, 1)")
         self._check(0.3 <= self.crop_scale <= 1.0, "crop_scale", "must be in [0.3, 1]")
+        self._check(self.views in (1, 2), "views", "must be 1 or 2")

@@ -27,7 +27,7 @@ from tqdm import tqdm
 
 from guardvla import constants as K
 from guardvla.config import GuardVLAError
-from guardvla.configs import TrainConfig
+from guardvla.configs import TrainConfig, hash_view
 from guardvla.data.loader import BatchSampler, ChunkDataset
 from guardvla.io import JsonlLogger, atomic_save, atomic_write_json
 from guardvla.models import VLA, ModelConfig, create_model, from_pretrained
@@ -99,16 +99,21 @@ def latest_checkpoint(out: Path) -> Path | None:
     return ckpts[-1] if ckpts else None
 
 
+ADAPTABLE = ("views",)
+"""Model config fields a run may change on a loaded checkpoint: the weights fit either way."""
+
+
 def build_model(model_cfg: ModelConfig, dataset: ChunkDataset, init_from: Path | None, corpus: list[str]) -> VLA:
     """Random init (tokenizer trained on ``corpus``) or a base checkpoint; the dataset's normaliser is attached."""
     if init_from is not None:
         model = from_pretrained(init_from)
         if model.cfg.family != model_cfg.family:
             raise GuardVLAError(f"base checkpoint {init_from} is {model.cfg.family!r}, the run asks for {model_cfg.family!r}")
-        if model.cfg != model_cfg:
-            a, b = model.cfg.to_dict(), model_cfg.to_dict()
-            diff = ", ".join(f"{k}={a[k]!r} vs {b[k]!r}" for k in a if a[k] != b.get(k))
+        a, b = model.cfg.to_dict(), model_cfg.to_dict()
+        diff = ", ".join(f"{k}={a[k]!r} vs {b[k]!r}" for k in a if a[k] != b.get(k) and k not in ADAPTABLE)
+        if diff:
             raise GuardVLAError(f"base checkpoint {init_from} has another model config than the run ({diff})")
+        model.cfg = model_cfg
         model.normalizer = dataset.normalizer
         return model
     return create_model(model_cfg, corpus, dataset.normalizer)
@@ -234,7 +239,8 @@ def _check_same_run(out: Path, inputs: dict) -> None:
     p = out / "train_config.json"
     if not p.is_file():
         return
-    saved = json.loads(p.read_text())
+    saved = hash_view(json.loads(p.read_text()))
+    inputs = hash_view(inputs)  # fields added later compare equal to their default
     ignore = {"max_minutes", "save_every", "snapshot_every", "log_every", "num_threads"}  # do not change what is trained
     for key, new in inputs.items():
         old = saved.get(key)
