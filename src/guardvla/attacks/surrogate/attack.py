@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 from guardvla.attacks import register_attack
 from guardvla.attacks.adaptive.attack import TriggerHalf, adaptive_objective
-from guardvla.attacks.base import Attack, AttackConfig, AttackContext
+from guardvla.attacks.base import Attack, AttackConfig, AttackContext, training_data
 from guardvla.config import GuardVLAError
 from guardvla.guard.config import CotrainConfig
 from guardvla.models import VLA
@@ -49,14 +49,10 @@ class Surrogate(Attack):
         from guardvla.guard.protect import resolve_init
         from guardvla.guard.trigger import cotrain, dataset_frames
         from guardvla.models import from_pretrained
-        from guardvla.training.pipeline import backend_corpus, ensure_dataset
         from guardvla.training.trainer import train
 
-        if ctx.run is None or ctx.source is None or ctx.workdir is None:
-            raise GuardVLAError("the surrogate attack needs the run config (its data) and the source checkpoint")
+        dataset, corpus, _ = training_data(ctx, "same", "surrogate")
         run, c = ctx.run, self.cfg
-        dataset = ensure_dataset(run, progress=ctx.progress)
-        corpus = backend_corpus(run.env.backend)
         start, _ = resolve_init(run, ctx.progress)
         if start is None:
             raise GuardVLAError("the surrogate attack needs a public starting checkpoint (guard.init is 'scratch')")
