@@ -228,6 +228,7 @@ def main() -> int:
         if points:
             per_seed[row] = {p["seed"]: p for p in points}
             done[row] = {"name": row, "attack": kind, "options": options, "what": what,
+                         "changed_options": extra.get(row, []),  # --option changes: "what" describes the defaults
                          **summarize(points, points[0]["tau_sr"]), "tau_sr": points[0]["tau_sr"],
                          "per_seed": points, "attack_records": records, "minutes": (time.time() - t) / 60}
             if kind == "finetune":

@@ -239,3 +239,21 @@ def test_surrogate_attack_builds_its_own_detector_and_suppresses_it(quick_cfg, t
     assert (tmp_path / "s" / "work" / "negative-1" / "final").is_dir()
     with pytest.raises(ConfigError, match="ordinary"):
         attack_config("surrogate", ["cotrain.trigger_input=secret"])
+
+
+def test_every_robustness_row_names_a_registered_attack_with_valid_options():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "benchmarks" / "robustness.py"
+    spec = importlib.util.spec_from_file_location("robustness_bench", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    kinds = set()
+    for name, (kind, options, what) in bench.ROWS.items():
+        assert what, name
+        if kind is not None:
+            attack_config(kind, options + ["seed=2"])  # raises on an unknown field or a bad value
+            kinds.add(kind)
+    assert kinds == set(available_attacks())  # every attack has a row
+    assert set(bench.DEFAULT_ROWS) <= set(bench.ROWS)
