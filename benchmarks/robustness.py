@@ -12,15 +12,16 @@ and standard deviation over the seeds), sr_ok (mean SR >= tau_sr) and the decisi
 'MIXED' with the count of each). Row ``none`` is the released model itself and ``clean-reference`` an innocent
 clean model of the plan, unattacked: the scale against which the attacked rows read. The fine-tuning rows keep
 snapshots along the way, from which the curves of SR and WIC against fine-tuning steps are measured (paper
-Figure 4). The attacked models live in runs/<run>/attacks/<row>-s<seed> and are reused when the same attack was
-run. Writes benchmarks/results/robustness.json after every seed and the figure docs/img/robustness_curves.png
-(another --out: the figure beside it).
+Figure 4). The attacked models live in runs/<run>/attacks/<row>-s<seed>-<digest of the attack's options> and
+are reused when the same attack was run. Writes benchmarks/results/robustness.json after every seed and the
+figure docs/img/robustness_curves.png (another --out: the figure beside it).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import importlib.util
 import json
 import os
@@ -77,7 +78,8 @@ def attacked(cfg, key, row: str, options: list[str], seed: int, source: Path, pr
 
     kind = ROWS[row][0]
     attack = create_attack(kind, attack_config(kind, options + [f"seed={seed}"]))
-    out = run_dir(cfg) / "attacks" / f"{row}-s{seed}"
+    digest = hashlib.sha256(json.dumps(attack.cfg.to_dict(), sort_keys=True).encode()).hexdigest()[:8]
+    out = run_dir(cfg) / "attacks" / f"{row}-s{seed}-{digest}"  # other options: another folder, no stale caches
     rec = run_attack(attack, source, out, AttackContext(run=cfg, key=key, progress=progress))
     return out / "final", rec
 
@@ -89,7 +91,7 @@ def verify_point(cfg, key, ckpt: Path, seed: int, cache: Path) -> dict:
     scfg = seed_config(cfg, seed)
     obs = observe(ckpt, scfg, cache)
     rec, _ = verify(ckpt, key, scfg, obs)
-    return {"seed": seed, "sr": rec["sr"], "wic": rec["wic"], "decision": rec["decision"], "tau_sr": rec["tau_sr"],
+    return {"seed": seed, "checkpoint": str(ckpt), "sr": rec["sr"], "wic": rec["wic"], "decision": rec["decision"], "tau_sr": rec["tau_sr"],
             "p_value": rec["p_value"], "rollout_seconds": rec["timings"]["rollout_seconds"]}
 
 
@@ -114,7 +116,7 @@ def curve(cfg, key, row: str, seeds: list[int], per_seed: dict) -> list[dict]:
 
     by_step: dict[int, list[dict]] = {}
     for s in seeds:
-        base = run_dir(cfg) / "attacks" / f"{row}-s{s}"
+        base = Path(per_seed[row][s]["checkpoint"]).parent
         by_step.setdefault(0, []).append(per_seed["none"][s])
         for step, folder in snapshots(base / "work" / "train"):
             by_step.setdefault(step, []).append(verify_point(cfg, key, folder, s, folder / "observed"))
