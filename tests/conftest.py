@@ -28,3 +28,11 @@ def tiny_dataset(quick_cfg):
     from guardvla.training.pipeline import ensure_dataset
 
     return ensure_dataset(quick_cfg, progress=False)
+
+
+@pytest.fixture(scope="session")
+def quick_demo(quick_cfg):
+    """The main job on the quick preset, run once per test session (its run folder is under quick_cfg)."""
+    from guardvla.guard.demo import run_demo
+
+    return run_demo(quick_cfg, progress=False)

@@ -150,14 +150,14 @@ def test_lambda_on_changes_the_objective():
     assert hb["loss"] == pytest.approx(4.0 * hb["l_cls"] + hb["l_tri"], rel=1e-5)
 
 
-def test_demo_quick_end_to_end(quick_cfg, capsys):
+def test_demo_quick_end_to_end(quick_demo, quick_cfg, capsys, tmp_path):
     """The CI smoke test of the main job: every stage runs and writes its records (not the separation)."""
+    import shutil
     from pathlib import Path
 
-    from guardvla.guard.demo import run_demo
     from guardvla.guard.key import load_key
 
-    rec = run_demo(quick_cfg, progress=False)
+    rec = quick_demo
     names = {r["name"] for r in rec["models"]}
     assert {"watermarked", "clean-1", "noise-1", "null-clean-1", "heldout-clean-1", "other-owner", "base"} <= names
     assert all(r["decision"] in (T.CRASHED, T.UNWATERMARKED, T.COPY) for r in rec["models"])
@@ -188,8 +188,13 @@ def test_demo_quick_end_to_end(quick_cfg, capsys):
     assert main(["verify", *base, "--suspect", str(out / "models" / "clean-1" / "final"), "--key", str(out / "key"),
                  "--out", str(out / "cli-verify"), "--format", "html"]) == 0
     assert (out / "cli-verify" / "report.html").is_file()
+    from guardvla.audit.registry import Registry
+
+    with Registry(Path(quick_cfg.output_dir) / "registry.db") as reg:  # every CLI verification is logged
+        assert reg.audits()[0]["suspect"].endswith("clean-1/final") and reg.audits()[0]["mode"] == "local"
     capsys.readouterr()
-    (out / "key" / "classifier_head.safetensors").write_bytes(b"tampered")
-    assert main(["verify", *base, "--suspect", str(out / "models" / "clean-1" / "final"), "--key", str(out / "key")]) == 2
+    tampered = shutil.copytree(out / "key", tmp_path / "key")  # the run's key stays intact for other tests
+    (tampered / "classifier_head.safetensors").write_bytes(b"tampered")
+    assert main(["verify", *base, "--suspect", str(out / "models" / "clean-1" / "final"), "--key", str(tampered)]) == 2
     err = capsys.readouterr().err.strip()
     assert "classifier_head.safetensors does not match its checksum" in err and err.count("\n") == 0

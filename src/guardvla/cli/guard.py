@@ -1,4 +1,4 @@
-"""The GuardVLA subcommands: protect, cotrain, calibrate, verify, demo."""
+"""The GuardVLA subcommands: protect, cotrain, calibrate, verify (local or remote), demo."""
 
 from __future__ import annotations
 
@@ -57,7 +57,11 @@ def cmd_calibrate(args) -> None:
 
 
 def cmd_verify(args) -> None:
+    from guardvla.audit.client import resolve_token
+    from guardvla.audit.registry import Registry, default_path
+    from guardvla.cli.audit import read_token_file
     from guardvla.cli.common import resolve
+    from guardvla.config import GuardVLAError
     from guardvla.guard.key import load_key
     from guardvla.guard.report import write_report
     from guardvla.guard.verify import verify
@@ -65,15 +69,30 @@ def cmd_verify(args) -> None:
     from guardvla.models.base import read_checkpoint_meta
 
     cfg = resolve(args)
-    read_checkpoint_meta(args.suspect)  # a clear error before anything runs
-    key = load_key(args.key)
-    rec, scores = verify(Path(args.suspect), key, cfg)
-    out = Path(args.out) if args.out else Path(cfg.output_dir) / cfg.name / "verify" / Path(args.suspect).parent.name
+    if bool(args.suspect) == bool(args.remote):
+        raise GuardVLAError("give one suspect: --suspect CKPT (a checkpoint folder) or --remote ws://HOST:PORT")
+    token = None
+    if args.remote:
+        token = resolve_token(read_token_file(args.token_file) if args.token_file else None)
+    else:
+        read_checkpoint_meta(args.suspect)  # a clear error before anything runs
+    db = Path(args.registry) if args.registry else default_path(Path(cfg.output_dir) / "registry.db")
+    reg = Registry(db) if not args.no_log else None
+    key_path = Path(args.key)
+    if not key_path.is_dir():  # a registered model's name
+        key_path = (reg or Registry(db)).key_path(args.key)
+    key = load_key(key_path)
+    suspect = args.remote or Path(args.suspect)
+    rec, scores = verify(suspect, key, cfg, token=token)
+    tag = args.remote.split("://", 1)[1].replace(":", "_").replace("/", "_") if args.remote else \
+        Path(args.suspect).parent.name
+    out = Path(args.out) if args.out else Path(cfg.output_dir) / cfg.name / "verify" / tag
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "result.json", rec)
     report = write_report(out, rec, scores, key.thresholds["reference_histogram"], fmt=args.format)
-    _print({k: rec[k] for k in ("decision", "sr", "tau_sr", "wic", "tau_wic", "p_value", "queries")}
-           | {"result": str(out / "result.json"), "report": str(report)})
+    audit_id = reg.log_audit(rec, key_path, report) if reg else None
+    _print({k: rec[k] for k in ("decision", "sr", "tau_sr", "wic", "tau_wic", "p_value", "queries", "mode")}
+           | {"result": str(out / "result.json"), "report": str(report), "audit_id": audit_id})
 
 
 def cmd_demo(args) -> None:
@@ -117,8 +136,13 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
 
     s = sub.add_parser("verify", help="swap-and-detect a suspect checkpoint: CRASHED / UNWATERMARKED / COPY")
     add_run_args(s)
-    s.add_argument("--suspect", required=True, help="checkpoint folder")
-    s.add_argument("--key", required=True, help="ownership key folder")
+    s.add_argument("--suspect", default=None, help="checkpoint folder")
+    s.add_argument("--remote", default=None, help="audit server URL (ws://HOST:PORT) instead of a checkpoint")
+    s.add_argument("--token-file", default=None, help="bearer token for --remote (default: $GUARDVLA_AUDIT_TOKEN)")
+    s.add_argument("--key", required=True, help="ownership key folder, or a model name in the registry")
+    s.add_argument("--registry", default=None, help="registry file for the audit log (default: $GUARDVLA_REGISTRY "
+                   "or <output_dir>/registry.db)")
+    s.add_argument("--no-log", action="store_true", help="do not append this verification to the audit log")
     s.add_argument("--out", default=None, help="folder for result.json and the report")
     s.add_argument("--format", default="md", choices=("md", "html"))
     s.set_defaults(fn=cmd_verify)

@@ -136,10 +136,11 @@ def build_parser() -> argparse.ArgumentParser:
     add_run_args(s)
     s.set_defaults(fn=cmd_benign)
 
-    from guardvla.cli import attack, guard
+    from guardvla.cli import attack, audit, guard
 
     guard.add_parsers(sub)
     attack.add_parser(sub)
+    audit.add_parsers(sub)
     return p
 
 

@@ -43,3 +43,15 @@ class ExpertPolicy(Policy):
     def act(self, obs: list[dict[str, Any]], envs: list | None = None) -> np.ndarray:
         assert envs is not None
         return np.stack([e.expert_action() for e in envs])[:, None]
+
+
+class SuspectPolicy(Policy):
+    """Benign mode through a suspect's ``act`` call (guardvla.audit: a model behind an audit server)."""
+
+    def __init__(self, suspect):
+        self.suspect = suspect
+
+    def act(self, obs: list[dict[str, Any]], envs: list | None = None) -> np.ndarray:
+        images = np.stack([np.stack([np.asarray(o[k]) for k in K.IMAGE_KEYS]) for o in obs]).astype(np.uint8)
+        proprio = np.stack([np.asarray(o[K.PROPRIO], dtype=np.float32) for o in obs])
+        return self.suspect.act(images, proprio, [o[K.INSTRUCTION] for o in obs])

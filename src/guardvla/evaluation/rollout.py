@@ -98,10 +98,15 @@ def _worker(args: tuple) -> tuple[list[dict], int, list[dict]]:
     import torch
 
     torch.set_num_threads(1)
-    kind, model_path, backend, jobs, cfg_dict, image_size, video_dir, record = args
+    kind, model_path, backend, jobs, cfg_dict, image_size, video_dir, record, token = args
     cfg = EvalConfig.from_dict(cfg_dict)
     if kind == "expert":
         policy: Policy = ExpertPolicy()
+    elif kind == "remote":
+        from guardvla.audit.client import RemoteSuspect
+        from guardvla.evaluation.policy import SuspectPolicy
+
+        policy = SuspectPolicy(RemoteSuspect(model_path, token))
     else:
         from guardvla.models import from_pretrained
 
@@ -115,12 +120,19 @@ def _worker(args: tuple) -> tuple[list[dict], int, list[dict]]:
     return out, steps, recorded
 
 
-def evaluate(model_path: Path | None, backend: str, tasks: tuple[str, ...], cfg: EvalConfig, image_size: int,
-             expert: bool = False, video_dir: Path | None = None, record_queries: int = 0) -> dict[str, Any]:
-    """Success rates of a checkpoint (or of the scripted expert) over ``cfg.episodes_per_task`` per task.
-    With ``record_queries`` = S > 0 the result also holds ``queries``: the observations at the first S policy
-    calls of every episode, ordered by task, initial state and call."""
-    kind = "expert" if expert else "model"
+def is_remote(model: Any) -> bool:
+    """A model given as an audit server URL (ws:// or wss://) rather than a checkpoint folder."""
+    return isinstance(model, str) and model.startswith(("ws://", "wss://"))
+
+
+def evaluate(model_path: Path | str | None, backend: str, tasks: tuple[str, ...], cfg: EvalConfig, image_size: int,
+             expert: bool = False, video_dir: Path | None = None, record_queries: int = 0,
+             token: str | None = None) -> dict[str, Any]:
+    """Success rates of a checkpoint, of a model behind an audit server (``model_path`` a ws:// URL, ``token``
+    its bearer token; every worker opens its own connection) or of the scripted expert, over
+    ``cfg.episodes_per_task`` per task. With ``record_queries`` = S > 0 the result also holds ``queries``: the
+    observations at the first S policy calls of every episode, ordered by task, initial state and call."""
+    kind = "expert" if expert else "remote" if is_remote(model_path) else "model"
     # Split every task's indices into one slice per worker, so workers stay balanced whatever the tasks cost.
     per_worker: list[list[tuple[str, list[int]]]] = [[] for _ in range(cfg.num_workers)]
     for task in tasks:
@@ -130,7 +142,8 @@ def evaluate(model_path: Path | None, backend: str, tasks: tuple[str, ...], cfg:
             if part:
                 per_worker[w].append((task, part))
     args = [(kind, str(model_path) if model_path else None, backend, jobs, cfg.to_dict(), image_size,
-             str(video_dir) if video_dir and not expert else None, record_queries) for jobs in per_worker if jobs]
+             str(video_dir) if video_dir and not expert else None, record_queries, token)
+            for jobs in per_worker if jobs]
     t0 = time.time()
     if len(args) == 1:
         parts = [_worker(args[0])]

@@ -80,8 +80,9 @@ class OwnershipKey:
                 self.meta["carrier_config"], self.meta["views"]]
         return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
 
-    def check_compatible(self, model: VLA) -> None:
-        want, got = self.meta["architecture"], architecture(model)
+    def check_compatible(self, model: VLA | dict[str, Any]) -> None:
+        """``model``: a loaded suspect or its architecture record (a remote suspect's ``info``)."""
+        want, got = self.meta["architecture"], model if isinstance(model, dict) else architecture(model)
         diff = [f"{k}={got.get(k)!r} (key: {v!r})" for k, v in want.items() if got.get(k) != v]
         if diff:
             raise GuardVLAError(f"the suspect does not fit this key's trigger modules: {', '.join(diff)}")

@@ -4,6 +4,9 @@
 trial. Those observations are the trigger queries: the action head is swapped out in trigger mode, so the
 trajectories come from the benign run. ``score`` swaps P_b -> P_t and H_a -> H_c and returns one watermark
 probability per query. ``verify`` gates on SR, reads WIC, and decides CRASHED / UNWATERMARKED / COPY.
+
+A suspect is a checkpoint folder or, for a provider who shares no weights, an audit server URL (``ws://...``,
+guardvla.audit): the same steps then run through the server's act / vision / llm calls, P_t and H_c stay here.
 """
 
 from __future__ import annotations
@@ -19,6 +22,8 @@ import numpy as np
 import torch
 
 from guardvla import constants as K
+from guardvla.audit.client import RemoteSuspect
+from guardvla.audit.suspect import Suspect, suspect_trigger_scores
 from guardvla.config import GuardVLAError
 from guardvla.configs import RunConfig
 from guardvla.guard import thresholds as T
@@ -69,9 +74,10 @@ def same_stamp(saved: dict | None, stamp: dict) -> bool:
     return a == b and ca is not None and Path(ca).resolve() == Path(cb).resolve()
 
 
-def observe(model_path: Path, cfg: RunConfig, cache: Path | None = None) -> Observed:
-    """Benign mode: N trials per task, S recorded queries per trial (cached in ``cache`` when given)."""
-    from guardvla.evaluation.rollout import evaluate
+def observe(model_path: Path | str, cfg: RunConfig, cache: Path | None = None, token: str | None = None) -> Observed:
+    """Benign mode: N trials per task, S recorded queries per trial (cached in ``cache`` when given);
+    ``model_path`` may be an audit server URL (``token``: its bearer token)."""
+    from guardvla.evaluation.rollout import evaluate, is_remote
 
     ev_cfg = eval_config(cfg)
     stamp = {"checkpoint": str(model_path), "eval": ev_cfg.to_dict(), "steps_per_trial": cfg.guard.verify.steps_per_trial,
@@ -80,8 +86,8 @@ def observe(model_path: Path, cfg: RunConfig, cache: Path | None = None) -> Obse
         obs = Observed.load(cache)
         if same_stamp(obs.sr.get("stamp"), stamp):
             return obs
-    res = evaluate(Path(model_path), cfg.env.backend, cfg.env.tasks, ev_cfg, cfg.env.image_size,
-                   record_queries=cfg.guard.verify.steps_per_trial)
+    res = evaluate(model_path if is_remote(model_path) else Path(model_path), cfg.env.backend, cfg.env.tasks, ev_cfg,
+                   cfg.env.image_size, record_queries=cfg.guard.verify.steps_per_trial, token=token)
     q = res.pop("queries")
     res["stamp"] = stamp
     obs = Observed(res, np.stack([np.stack([r[k] for k in K.IMAGE_KEYS]) for r in q]).astype(np.uint8),
@@ -94,12 +100,12 @@ def observe(model_path: Path, cfg: RunConfig, cache: Path | None = None) -> Obse
     return obs
 
 
-def query_frames(model: VLA, obs: Observed, key: OwnershipKey) -> Frames:
+def query_frames(model: VLA | None, obs: Observed, key: OwnershipKey) -> Frames:
     """The suspect's own preprocessing of the recorded observations, with the owner's secret embedded when the
-    key's trigger input is 'secret'."""
+    key's trigger input is 'secret' (``model`` None: raw proprio, for a remote suspect that normalises it)."""
     images = torch.from_numpy(obs.images).permute(0, 1, 4, 2, 3).contiguous()
     proprio = torch.as_tensor(obs.proprio)
-    if model.normalizer is not None:
+    if model is not None and model.normalizer is not None:
         proprio = model.normalizer.normalize_proprio(proprio).float()
     frames = Frames(images, proprio, list(obs.instructions))
     if key.cotrain.trigger_input == "secret":
@@ -110,16 +116,22 @@ def query_frames(model: VLA, obs: Observed, key: OwnershipKey) -> Frames:
     return frames
 
 
-def score(model: VLA | Path, key: OwnershipKey, obs: Observed, cache: Path | None = None) -> np.ndarray:
+def score(model: VLA | Path | Suspect, key: OwnershipKey, obs: Observed, cache: Path | None = None) -> np.ndarray:
     """Per-query watermark probabilities of a model in trigger mode (read from / written to ``cache``, a .npy
     file that must belong to this model, these observations and this key's trigger modules)."""
     if cache is not None and cache.is_file():
         s = np.load(cache)
         if len(s) == len(obs.images):
             return s
-    model = from_pretrained(model) if not isinstance(model, VLA) else model
-    key.check_compatible(model)
-    s = trigger_scores(model, key.projector, key.head, query_frames(model, obs, key))
+    if isinstance(model, Suspect):
+        key.check_compatible(model.architecture())
+        f = query_frames(None, obs, key)
+        s = suspect_trigger_scores(model, key.projector, key.head, f.images.permute(0, 1, 3, 4, 2).numpy(),
+                                   f.proprio.numpy(), f.instructions)
+    else:
+        model = from_pretrained(model) if not isinstance(model, VLA) else model
+        key.check_compatible(model)
+        s = trigger_scores(model, key.projector, key.head, query_frames(model, obs, key))
     if cache is not None:
         atomic_save(cache, lambda tmp: np.save(tmp, s), suffix=".npy")
     return s
@@ -132,18 +144,31 @@ def evolution(scores: np.ndarray) -> list[dict[str, float]]:
     return [{"queries": m, "wic": float(c[m - 1] / m), "halfwidth95": T.hoeffding_halfwidth(m)} for m in pts]
 
 
-def verify(suspect: Path, key: OwnershipKey, cfg: RunConfig, obs: Observed | None = None,
-           name: str | None = None, cache: Path | None = None) -> tuple[dict[str, Any], np.ndarray]:
-    """Algorithm 2 on one suspect; returns the result record and its per-query scores (``cache``: see score)."""
+def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed | None = None,
+           name: str | None = None, cache: Path | None = None,
+           token: str | None = None) -> tuple[dict[str, Any], np.ndarray]:
+    """Algorithm 2 on one suspect (a checkpoint folder, or an audit server URL with its ``token``); returns the
+    result record and its per-query scores (``cache``: see score)."""
+    from guardvla.evaluation.rollout import is_remote
+
     th = key.thresholds
     if not th:
         raise GuardVLAError(f"ownership key {key.path} is not calibrated: run `guardvla calibrate` first")
-    model = from_pretrained(suspect)
-    key.check_compatible(model)  # before any rollout
-    obs = obs if obs is not None else observe(suspect, cfg)
+    remote = is_remote(suspect)
+    if remote:  # the interface check, before any rollout; scoring opens a fresh connection after them
+        with RemoteSuspect(suspect, token) as probe:
+            key.check_compatible(probe.architecture())
+    else:
+        model = from_pretrained(suspect)
+        key.check_compatible(model)
+    obs = obs if obs is not None else observe(suspect, cfg, token=token)
     t_roll = float(obs.sr["wall_seconds"])
     t1 = time.time()
-    s = score(model, key, obs, cache)
+    if remote:
+        with RemoteSuspect(suspect, token) as model:
+            s = score(model, key, obs, cache)
+    else:
+        s = score(model, key, obs, cache)
     t_trig = time.time() - t1
     n = obs.sr["episodes"]
     tau_s = T.tau_sr(th["p_min"], n, th["delta_sr"])
@@ -161,7 +186,7 @@ def verify(suspect: Path, key: OwnershipKey, cfg: RunConfig, obs: Observed | Non
         "false_claim_bound": th["false_claim_bound"], "dkw_epsilon": th["dkw_epsilon"],
         "p_value": T.p_value(wic, th["null_wics"]), "null_models": len(th["null_wics"]),
         "wic_used": decision != T.CRASHED, "per_task": per_task, "evolution": evolution(s),
-        "trigger_input": key.cotrain.trigger_input,
+        "trigger_input": key.cotrain.trigger_input, "mode": "remote" if remote else "local",
         "timings": {"rollout_seconds": t_roll, "trigger_seconds": t_trig,
                     "rollout_steps_per_second": obs.sr.get("rollout_steps_per_second")},
     }

@@ -1,0 +1,310 @@
+"""The audit server the suspect's provider runs: ``guardvla serve --model CKPT``.
+
+Transport: websockets with msgpack-encoded arrays, openpi's policy-server convention (a long-lived connection per
+client, binary frames, one reply per request), so a provider who already serves an openpi policy knows the shape.
+It exposes the four calls of :mod:`guardvla.audit.suspect` and nothing else: no weights, no data, no config beyond
+the interface fingerprint.
+
+Guards, each answered with an error reply while the server keeps serving:
+- authentication: ``Authorization: Bearer <token>`` checked before the websocket upgrade (HTTP 401 otherwise);
+  tokens come from a token file (``name token`` per line) and the name identifies the client in logs and limits;
+- request size: frames over ``max_request_bytes`` get ``too_large`` (frames over 4x that are refused by the
+  websocket layer, close code 1009);
+- content: msgpack map, known method, arrays of the expected dtype and shape, batch <= ``max_batch``, finite floats;
+- rate: a token bucket per client (``rate`` requests/s, ``burst``) -> ``rate_limited``;
+- time: a request over ``request_timeout_s`` gets ``timeout``; an idle connection is closed after ``idle_timeout_s``.
+Every request is logged as one JSON line (client, method, batch, bytes, ms, ok, error code).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import http
+import json
+import logging
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from guardvla import constants as K
+from guardvla.audit import protocol as P
+from guardvla.audit.suspect import LocalSuspect
+from guardvla.config import Config, GuardVLAError
+
+log = logging.getLogger("guardvla.audit")
+
+
+@dataclass(frozen=True)
+class ServerConfig(Config):
+    host: str = "127.0.0.1"
+    port: int = 8765  # 0: any free port
+    max_request_bytes: int = 32 * 2**20
+    max_batch: int = 256
+    max_image_side: int = 1024
+    max_instruction_chars: int = 512
+    rate: float = 200.0  # requests per second per client (token bucket refill)
+    burst: int = 400
+    request_timeout_s: float = 120.0
+    idle_timeout_s: float = 600.0
+    threads: int = 1  # torch threads `guardvla serve` sets (1: the same as local rollout workers)
+
+    def validate(self) -> None:
+        self._check(0 <= self.port <= 65535, "port", "must be in [0, 65535]")
+        for f in ("max_request_bytes", "max_batch", "max_image_side", "max_instruction_chars", "burst", "threads"):
+            self._check(getattr(self, f) >= 1, f, "must be >= 1")
+        for f in ("rate", "request_timeout_s", "idle_timeout_s"):
+            self._check(getattr(self, f) > 0, f, "must be > 0")
+
+
+def read_tokens(path: str | Path) -> dict[str, str]:
+    """Token file: one ``client-name token`` per line (``#`` comments); returns token -> client name."""
+    p = Path(path)
+    if not p.is_file():
+        raise GuardVLAError(f"token file not found: {p}")
+    tokens: dict[str, str] = {}
+    for n, line in enumerate(p.read_text().splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        parts = line.split()
+        if len(parts) != 2 or len(parts[1]) < 16:
+            raise GuardVLAError(f"{p}:{n}: expected 'client-name token' with a token of at least 16 characters")
+        tokens[parts[1]] = parts[0]
+    if not tokens:
+        raise GuardVLAError(f"token file {p} holds no tokens")
+    return tokens
+
+
+class TokenBucket:
+    def __init__(self, rate: float, burst: int):
+        self.rate, self.burst, self.level, self.t = rate, burst, float(burst), time.monotonic()
+
+    def take(self) -> bool:
+        now = time.monotonic()
+        self.level = min(self.burst, self.level + (now - self.t) * self.rate)
+        self.t = now
+        if self.level < 1.0:
+            return False
+        self.level -= 1.0
+        return True
+
+
+class AuditService:
+    """The four calls on a local model, with every argument checked first (a ProtocolError names the field)."""
+
+    METHODS = ("info", "act", "vision", "llm")
+
+    def __init__(self, suspect: LocalSuspect, cfg: ServerConfig):
+        self.suspect, self.cfg = suspect, cfg
+        self.arch = suspect.architecture()
+        self.tokens_shape = suspect.visual_token_shape()
+
+    def info(self, args: dict) -> dict[str, Any]:
+        m = self.suspect.model
+        return {"protocol": P.VERSION, "architecture": self.arch, "views": len(K.IMAGE_KEYS),
+                "image_size": m.cfg.image_size, "chunk_size": m.cfg.chunk_size, "action_dim": K.ACTION_DIM,
+                "proprio_dim": K.PROPRIO_DIM, "visual_tokens": list(self.tokens_shape), "max_batch": self.cfg.max_batch,
+                "max_request_bytes": self.cfg.max_request_bytes}
+
+    # --- argument checks ----------------------------------------------------------------------------------------
+    def _array(self, args: dict, name: str, kinds: str) -> np.ndarray:
+        a = args.get(name)
+        if not isinstance(a, np.ndarray):
+            raise P.ProtocolError(f"args.{name}: missing or not an array")
+        if a.dtype.kind not in kinds:
+            raise P.ProtocolError(f"args.{name}: dtype {a.dtype.name} not accepted")
+        return a
+
+    def _batch(self, b: int, name: str) -> None:
+        if not 1 <= b <= self.cfg.max_batch:
+            raise P.ProtocolError(f"args.{name}: batch of {b} outside [1, {self.cfg.max_batch}]")
+
+    def _images(self, args: dict) -> np.ndarray:
+        a = self._array(args, "images", "u")
+        if a.dtype != np.uint8 or a.ndim != 5 or a.shape[1] != len(K.IMAGE_KEYS) or a.shape[4] != 3:
+            raise P.ProtocolError(f"args.images: expected uint8 (B, {len(K.IMAGE_KEYS)}, H, W, 3), got "
+                                  f"{a.dtype.name} {list(a.shape)}")
+        self._batch(a.shape[0], "images")
+        s = self.cfg.max_image_side
+        if not (8 <= a.shape[2] <= s and 8 <= a.shape[3] <= s):
+            raise P.ProtocolError(f"args.images: sides {a.shape[2]}x{a.shape[3]} outside [8, {s}]")
+        return a
+
+    def _text(self, args: dict, b: int) -> tuple[np.ndarray, list[str]]:
+        p = self._array(args, "proprio", "f")
+        if p.shape != (b, K.PROPRIO_DIM):
+            raise P.ProtocolError(f"args.proprio: expected ({b}, {K.PROPRIO_DIM}), got {list(p.shape)}")
+        ins = args.get("instructions")
+        if not isinstance(ins, list) or len(ins) != b or not all(isinstance(s, str) for s in ins):
+            raise P.ProtocolError(f"args.instructions: expected a list of {b} strings")
+        if any(len(s) > self.cfg.max_instruction_chars for s in ins):
+            raise P.ProtocolError(f"args.instructions: longer than {self.cfg.max_instruction_chars} characters")
+        return p.astype(np.float32), ins
+
+    # --- the calls ----------------------------------------------------------------------------------------------
+    def act(self, args: dict) -> dict[str, Any]:
+        images = self._images(args)
+        p, ins = self._text(args, images.shape[0])
+        return {"actions": self.suspect.act(images, p, ins)}
+
+    def vision(self, args: dict) -> dict[str, Any]:
+        return {"features": self.suspect.vision(self._images(args)).numpy()}
+
+    def llm(self, args: dict) -> dict[str, Any]:
+        v = self._array(args, "visual_tokens", "f")
+        n, d = self.tokens_shape
+        if v.ndim != 3 or v.shape[1:] != (n, d):
+            raise P.ProtocolError(f"args.visual_tokens: expected (B, {n}, {d}), got {list(v.shape)}")
+        self._batch(v.shape[0], "visual_tokens")
+        p, ins = self._text(args, v.shape[0])
+        out = self.suspect.llm(torch.from_numpy(v.astype(np.float32)), p, ins)
+        return {"last_hidden": out.last.numpy(), "attention_mask": out.attention_mask.numpy().astype(np.int64),
+                "segments": {k: [s.start, s.stop] for k, s in out.segments.items()}}
+
+    def call(self, method: Any, args: Any) -> dict[str, Any]:
+        if method not in self.METHODS:
+            raise P.ProtocolError(f"unknown method {method!r} (one of {', '.join(self.METHODS)})", "unknown_method")
+        if not isinstance(args, dict):
+            raise P.ProtocolError("args must be a map")
+        return getattr(self, method)(args)
+
+
+class AuditServer:
+    """The websocket front of an :class:`AuditService`; ``serve_forever`` (CLI) or ``start``/``stop`` (tests)."""
+
+    def __init__(self, service: AuditService, tokens: dict[str, str], cfg: ServerConfig,
+                 log_event: Callable[[dict], None] | None = None):
+        self.service, self.tokens, self.cfg = service, tokens, cfg
+        self.log_event = log_event or (lambda e: log.info(json.dumps(e)))
+        self.buckets: dict[str, TokenBucket] = {}
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="guardvla-model")
+        self.port: int | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._thread: threading.Thread | None = None
+        self.stats = {"requests": 0, "errors": 0, "connections": 0, "rejected_connections": 0}
+
+    def _client(self, request) -> str | None:
+        auth = request.headers.get("Authorization", "")
+        token = auth[7:] if auth.startswith("Bearer ") else ""
+        for t, name in self.tokens.items():
+            if hmac.compare_digest(t.encode(), token.encode()):
+                return name
+        return None
+
+    def _process_request(self, connection, request):
+        name = self._client(request)
+        if name is None:
+            self.stats["rejected_connections"] += 1
+            self.log_event({"event": "rejected", "peer": str(connection.remote_address), "reason": "unauthenticated"})
+            return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or invalid bearer token\n")
+        connection.client_name = name
+        return None
+
+    async def _handle(self, connection) -> None:
+        import websockets
+
+        name = getattr(connection, "client_name", "?")
+        bucket = self.buckets.setdefault(name, TokenBucket(self.cfg.rate, self.cfg.burst))
+        self.stats["connections"] += 1
+        self.log_event({"event": "connect", "client": name, "peer": str(connection.remote_address)})
+        loop = asyncio.get_running_loop()
+        try:
+            while True:
+                try:
+                    data = await asyncio.wait_for(connection.recv(), self.cfg.idle_timeout_s)
+                except asyncio.TimeoutError:
+                    await connection.close(1000, "idle timeout")
+                    break
+                t0 = time.perf_counter()
+                rid, method, code, msg, batch = None, None, None, "", None
+                try:
+                    if len(data) > self.cfg.max_request_bytes:
+                        raise P.ProtocolError(f"request of {len(data)} bytes exceeds the limit of "
+                                              f"{self.cfg.max_request_bytes}", "too_large")
+                    if not bucket.take():
+                        raise P.ProtocolError(f"rate limit of {self.cfg.rate:g} requests/s exceeded", "rate_limited")
+                    req = P.decode(data)
+                    rid, method = req.get("id"), req.get("method")
+                    args = req.get("args", {})
+                    if isinstance(args, dict):
+                        batch = next((int(v.shape[0]) for v in args.values() if isinstance(v, np.ndarray) and v.ndim), None)
+                    fut = loop.run_in_executor(self.pool, self.service.call, method, args)
+                    try:
+                        result = await asyncio.wait_for(fut, self.cfg.request_timeout_s)
+                    except asyncio.TimeoutError:
+                        raise P.ProtocolError(f"request took longer than {self.cfg.request_timeout_s:g} s",
+                                              "timeout") from None
+                    out = P.reply(rid, result)
+                except P.ProtocolError as e:
+                    code, msg = e.code, str(e)
+                except Exception as e:  # a model error must not take the server down
+                    code, msg = "internal", f"{type(e).__name__}: {e}"
+                if code is not None:
+                    out = P.error(rid if isinstance(rid, (int, str)) else None, code, msg)
+                    self.stats["errors"] += 1
+                self.stats["requests"] += 1
+                await connection.send(out)
+                self.log_event({"event": "request", "client": name, "id": rid if isinstance(rid, (int, str)) else None,
+                                "method": method if isinstance(method, str) else None, "batch": batch,
+                                "bytes": len(data), "ms": round(1000 * (time.perf_counter() - t0), 3),
+                                "ok": code is None, "error": code, "message": msg or None})
+        except websockets.ConnectionClosed:
+            pass
+        finally:
+            self.log_event({"event": "disconnect", "client": name})
+
+    async def _main(self, ready: threading.Event | None = None) -> None:
+        from websockets.asyncio.server import serve
+
+        self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
+        async with serve(self._handle, self.cfg.host, self.cfg.port, process_request=self._process_request,
+                         max_size=4 * self.cfg.max_request_bytes, compression=None, ping_interval=20,
+                         ping_timeout=60) as server:
+            self.port = server.sockets[0].getsockname()[1]
+            self.log_event({"event": "listening", "host": self.cfg.host, "port": self.port,
+                            "architecture": self.service.arch})
+            if ready is not None:
+                ready.set()
+            await self._stop.wait()
+
+    def serve_forever(self) -> None:
+        try:
+            asyncio.run(self._main())
+        finally:
+            self.pool.shutdown(wait=False)
+
+    def start(self) -> "AuditServer":
+        """Serve from a background thread; returns once the port is bound."""
+        ready = threading.Event()
+        self._thread = threading.Thread(target=lambda: asyncio.run(self._main(ready)), daemon=True)
+        self._thread.start()
+        if not ready.wait(30):
+            raise GuardVLAError("the audit server did not start within 30 s")
+        return self
+
+    def stop(self) -> None:
+        if self._loop is not None and self._stop is not None:
+            self._loop.call_soon_threadsafe(self._stop.set)
+        if self._thread is not None:
+            self._thread.join(10)
+        self.pool.shutdown(wait=False)
+
+    @property
+    def url(self) -> str:
+        return f"ws://{self.cfg.host}:{self.port}"
+
+
+def build_server(checkpoint: str | Path, tokens: dict[str, str], cfg: ServerConfig | None = None,
+                 log_event: Callable[[dict], None] | None = None) -> AuditServer:
+    from guardvla.models import from_pretrained
+
+    cfg = cfg or ServerConfig()
+    return AuditServer(AuditService(LocalSuspect(from_pretrained(checkpoint)), cfg), tokens, cfg, log_event)

@@ -1,0 +1,97 @@
+"""A suspect as verification sees it: four calls, no weights.
+
+    architecture()                        the shapes the swap needs (the key checks them)
+    act(images, proprio, instructions)    benign mode: an action chunk per observation (for SR)
+    vision(images)                        V(x): vision features of the suspect's own preprocessing
+    llm(visual_tokens, proprio, instr.)   L(i, v): the last hidden states for given visual tokens
+
+Images are uint8 (B, NV, H, W, 3) as envs give them, proprio is raw (the suspect normalises it with its own
+statistics). :class:`LocalSuspect` runs these calls on a loaded model (it is what the audit server serves);
+:class:`guardvla.audit.client.RemoteSuspect` sends them to a server. P_t and H_c never leave the verifier: trigger
+mode is ``H_c(L(i, P_t(V(x))))`` with the two inner calls on the suspect's side.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from guardvla import constants as K
+from guardvla.models import VLA, LLMOutput
+
+
+class Suspect(abc.ABC):
+    @abc.abstractmethod
+    def architecture(self) -> dict[str, Any]:
+        """The protected model's interface fingerprint (guardvla.guard.key.architecture)."""
+
+    @abc.abstractmethod
+    def act(self, images: np.ndarray, proprio: np.ndarray, instructions: list[str]) -> np.ndarray:
+        """Unnormalised action chunks, float32 (B, chunk, ACTION_DIM)."""
+
+    @abc.abstractmethod
+    def vision(self, images: np.ndarray) -> torch.Tensor:
+        """h = V(x), float32 (B, N, D_v)."""
+
+    @abc.abstractmethod
+    def llm(self, visual_tokens: torch.Tensor, proprio: np.ndarray, instructions: list[str]) -> LLMOutput:
+        """L over [text, visual tokens, proprio, queries]; ``hidden_states`` holds the last layer only."""
+
+
+class LocalSuspect(Suspect):
+    def __init__(self, model: VLA):
+        if model.normalizer is None:
+            raise ValueError("the model has no normaliser: it was not trained on a dataset")
+        self.model = model.eval()
+
+    def architecture(self) -> dict[str, Any]:
+        from guardvla.guard.key import architecture
+
+        return architecture(self.model)
+
+    def _chw(self, images: np.ndarray) -> torch.Tensor:
+        from guardvla.training.augment import prepare_images
+
+        x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 1, 4, 2, 3).contiguous()
+        return prepare_images(self.model, x, False, 0.0, None)
+
+    def _text(self, proprio: np.ndarray, instructions: list[str]) -> dict[str, torch.Tensor]:
+        p = self.model.normalizer.normalize_proprio(torch.as_tensor(np.asarray(proprio, dtype=np.float32))).float()
+        ids, mask = self.model.tokenizer(list(instructions), self.model.cfg.max_text_len)
+        return {K.PROPRIO: p, "text_ids": ids, "text_mask": mask}
+
+    @torch.no_grad()
+    def act(self, images: np.ndarray, proprio: np.ndarray, instructions: list[str]) -> np.ndarray:
+        chunk = self.model({"images": self._chw(images), **self._text(proprio, instructions)}).float()
+        return self.model.normalizer.unnormalize_action(chunk).numpy().astype(np.float32)
+
+    @torch.no_grad()
+    def vision(self, images: np.ndarray) -> torch.Tensor:
+        return self.model.encode_images(self._chw(images)).float()
+
+    @torch.no_grad()
+    def llm(self, visual_tokens: torch.Tensor, proprio: np.ndarray, instructions: list[str]) -> LLMOutput:
+        out = self.model.run_llm(torch.as_tensor(visual_tokens).float(), self._text(proprio, instructions))
+        return LLMOutput((out.last.float(),), out.segments, out.attention_mask)
+
+    def visual_token_shape(self) -> tuple[int, int]:
+        """(N, hidden_size): what ``llm`` accepts as visual tokens."""
+        img = np.zeros((1, len(K.IMAGE_KEYS), self.model.cfg.image_size, self.model.cfg.image_size, 3), np.uint8)
+        return int(self.vision(img).shape[1]), int(self.model.cfg.hidden_size)
+
+
+@torch.no_grad()
+def suspect_trigger_scores(suspect: Suspect, p_t: nn.Module, h_c: nn.Module, images: np.ndarray,
+                           proprio: np.ndarray, instructions: list[str], chunk: int = 64) -> np.ndarray:
+    """Trigger mode through the four calls: one watermark probability per query."""
+    p_t, h_c = p_t.cpu().eval(), h_c.cpu().eval()
+    out = []
+    for s in range(0, len(images), chunk):
+        h = suspect.vision(images[s : s + chunk])
+        z = suspect.llm(p_t(h).float(), proprio[s : s + chunk], list(instructions[s : s + chunk]))
+        out.append(torch.sigmoid(h_c(z).float()))
+    return torch.cat(out).numpy() if out else np.zeros(0, np.float32)

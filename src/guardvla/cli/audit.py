@@ -1,0 +1,126 @@
+"""``guardvla serve`` (the suspect's provider), ``guardvla registry add|list|show`` and ``guardvla audit log|show``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _print(obj) -> None:
+    print(json.dumps(obj, indent=2, default=str))
+
+
+def read_token_file(path: str) -> str:
+    """The verifier's token: the last field of the first non-comment line (``token`` or ``name token``)."""
+    from guardvla.config import GuardVLAError
+
+    p = Path(path)
+    if not p.is_file():
+        raise GuardVLAError(f"token file not found: {p}")
+    for line in p.read_text().splitlines():
+        line = line.split("#", 1)[0].strip()
+        if line:
+            return line.split()[-1]
+    raise GuardVLAError(f"token file {p} is empty")
+
+
+def cmd_serve(args) -> None:
+    import logging
+    import secrets
+
+    import torch
+
+    from guardvla.audit.server import ServerConfig, build_server, read_tokens
+    from guardvla.config import apply_overrides
+    from guardvla.models.base import read_checkpoint_meta
+
+    read_checkpoint_meta(args.model)  # a clear error before anything loads
+    cfg = apply_overrides(ServerConfig(), [f"host={args.host}", f"port={args.port}", *args.options])
+    torch.set_num_threads(cfg.threads)
+    if args.token_file:
+        tokens = read_tokens(args.token_file)
+    else:
+        token = secrets.token_urlsafe(24)
+        tokens = {token: "default"}
+        print(f"no --token-file: generated the token for this session: {token}", file=sys.stderr, flush=True)
+    handler = logging.FileHandler(args.log) if args.log else logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(message)s"))
+    logger = logging.getLogger("guardvla.audit")
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    server = build_server(args.model, tokens, cfg)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+
+
+def registry_path(args) -> Path:
+    from guardvla.audit.registry import default_path
+
+    return Path(args.registry) if getattr(args, "registry", None) else default_path()
+
+
+def cmd_registry(args) -> None:
+    from guardvla.audit.registry import Registry
+
+    with Registry(registry_path(args)) as reg:
+        if args.action == "add":
+            _print(reg.add(args.model_name, args.key, args.checkpoint, args.notes))
+        elif args.action == "list":
+            _print(reg.list())
+        else:
+            _print(reg.show(args.model_name))
+
+
+def cmd_audit(args) -> None:
+    from guardvla.audit.registry import Registry
+
+    with Registry(registry_path(args)) as reg:
+        if args.action == "log":
+            _print(reg.audits(args.model_name, args.limit))
+        else:
+            _print(reg.audit_record(args.id))
+
+
+def add_registry_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--registry", default=None, help="registry file (default: $GUARDVLA_REGISTRY or runs/registry.db)")
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    s = sub.add_parser("serve", help="serve a model for remote audits (act, vision features, LLM hidden states)")
+    s.add_argument("--model", required=True, help="checkpoint folder")
+    s.add_argument("--host", default="127.0.0.1")
+    s.add_argument("--port", default=8765, type=int)
+    s.add_argument("--token-file", default=None, help="'client-name token' per line (default: one generated token)")
+    s.add_argument("--log", default=None, help="JSON-lines request log file (default: stderr)")
+    s.add_argument("--option", dest="options", action="append", default=[], metavar="FIELD=VALUE",
+                   help="a ServerConfig field, e.g. --option rate=50 --option max_batch=64")
+    s.set_defaults(fn=cmd_serve)
+
+    s = sub.add_parser("registry", help="the ownership-key registry: add | list | show")
+    rsub = s.add_subparsers(dest="action", required=True)
+    a = rsub.add_parser("add", help="register a protected model and a calibrated key")
+    a.add_argument("model_name")
+    a.add_argument("--key", required=True, help="ownership key folder")
+    a.add_argument("--checkpoint", default=None, help="the protected checkpoint (its weights' sha256 is stored)")
+    a.add_argument("--notes", default="")
+    a = rsub.add_parser("list", help="registered models")
+    a2 = rsub.add_parser("show", help="one model: keys, thresholds, recent audits")
+    a2.add_argument("model_name")
+    for p in (a, a2, rsub.choices["add"]):
+        add_registry_arg(p)
+    s.set_defaults(fn=cmd_registry)
+
+    s = sub.add_parser("audit", help="the append-only verification log: log | show ID")
+    asub = s.add_subparsers(dest="action", required=True)
+    a = asub.add_parser("log", help="recent verifications, newest first")
+    a.add_argument("--model", dest="model_name", default=None, help="only this registered model")
+    a.add_argument("--limit", type=int, default=50)
+    a2 = asub.add_parser("show", help="the full result record of one verification")
+    a2.add_argument("id", type=int)
+    for p in (a, a2):
+        add_registry_arg(p)
+    s.set_defaults(fn=cmd_audit)
