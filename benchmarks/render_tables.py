@@ -17,7 +17,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 DOCS = (ROOT / "README.md", ROOT / "docs" / "carriers.md", ROOT / "docs" / "verification.md",
-        ROOT / "docs" / "causal.md", ROOT / "docs" / "robustness.md")
+        ROOT / "docs" / "causal.md", ROOT / "docs" / "robustness.md", ROOT / "docs" / "audit.md")
 
 
 def _pct(x: float | None) -> str:
@@ -283,10 +283,29 @@ def robustness_table() -> str | None:
     return "\n".join(lines)
 
 
+def audit_load_table() -> str | None:
+    p = RESULTS / "audit_load.json"
+    if not p.is_file():
+        return None
+    r = json.loads(p.read_text())
+    lines = ["| clients | requests | errors | requests/s | p50 ms | p90 ms | p99 ms | max ms |",
+             "|---|---|---|---|---|---|---|---|",
+             f"| {r['clients']} | {r['requests']} | {r['errors']} | {r['rps']:.1f} | {r['p50_ms']:.1f} | "
+             f"{r['p90_ms']:.1f} | {r['p99_ms']:.1f} | {r['max_ms']:.1f} |", "",
+             "| call | requests | p50 ms | p99 ms |", "|---|---|---|---|"]
+    for m, v in r["per_method"].items():
+        lines.append(f"| `{m}` | {v['requests']} | {v['p50_ms']:.1f} | {v['p99_ms']:.1f} |")
+    lines.append("")
+    lines.append(f"Batches of {r['batch']} observations ({r['image_side']} px, two views), one model thread, "
+                 f"{r['cpu_count']} CPU cores shared by server and clients; server-side median "
+                 f"{r['server_p50_ms']:.1f} ms per request (latency above includes queueing). `{r['command']}`")
+    return "\n".join(lines)
+
+
 TABLES = {"benign": benign_table, "carriers": carriers_table, "verification": verification_table,
           "detectors": detectors_table, "diagnostics": diagnostics_table, "causal": causal_table,
           "causal_models": causal_models_table, "causal_actions": causal_actions_table,
-          "imprint_probe": imprint_probe_table, "robustness": robustness_table}
+          "imprint_probe": imprint_probe_table, "robustness": robustness_table, "audit_load": audit_load_table}
 
 
 def render(text: str) -> str:
