@@ -77,10 +77,10 @@ def cmd_verify(args) -> None:
     else:
         read_checkpoint_meta(args.suspect)  # a clear error before anything runs
     db = Path(args.registry) if args.registry else default_path(Path(cfg.output_dir) / "registry.db")
-    reg = Registry(db) if not args.no_log else None
     key_path = Path(args.key)
-    if not key_path.is_dir():  # a registered model's name
-        key_path = (reg or Registry(db)).key_path(args.key)
+    if not key_path.is_dir() and "/" not in args.key:  # a registered model's name
+        with Registry(db) as reg:
+            key_path = reg.key_path(args.key)
     key = load_key(key_path)
     suspect = args.remote or Path(args.suspect)
     rec, scores = verify(suspect, key, cfg, token=token)
@@ -90,7 +90,10 @@ def cmd_verify(args) -> None:
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "result.json", rec)
     report = write_report(out, rec, scores, key.thresholds["reference_histogram"], fmt=args.format)
-    audit_id = reg.log_audit(rec, key_path, report) if reg else None
+    audit_id = None
+    if not args.no_log:
+        with Registry(db) as reg:
+            audit_id = reg.log_audit(rec, key_path, report)
     _print({k: rec[k] for k in ("decision", "sr", "tau_sr", "wic", "tau_wic", "p_value", "queries", "mode")}
            | {"result": str(out / "result.json"), "report": str(report), "audit_id": audit_id})
 
