@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import hashlib
-import importlib.util
 import json
 import os
 import sys
@@ -158,6 +157,7 @@ def plot_curves(curves: dict[str, list[dict]], tau_sr: float, tau_wic: float, pa
 def main() -> int:
     import torch
 
+    from guardvla.attacks import attack_config, create_attack
     from guardvla.cli.common import add_run_args, resolve
     from guardvla.guard.demo import run_demo
     from guardvla.guard.key import load_key
@@ -217,10 +217,10 @@ def main() -> int:
                 cache = run_dir(cfg) / "attacks" / f"{row}-s{s}" / "observed"
                 rec = {}
             else:
-                if "backend=torchao" in options and importlib.util.find_spec("torchao") is None:
-                    points = []  # an optional extra that is not installed: the table says so
-                    done[row] = {"name": row, "attack": kind, "options": options, "what": what,
-                                 "skipped": "torchao is not installed (pip install guardvla[attacks])"}
+                missing = create_attack(kind, attack_config(kind, options)).unavailable()
+                if missing:
+                    points = []  # an optional dependency that is not installed: the table says so
+                    done[row] = {"name": row, "attack": kind, "options": options, "what": what, "skipped": missing}
                     break
                 ckpt, rec = attacked(cfg, key, row, options, s, source, progress)
                 cache = ckpt.parent / "observed"

@@ -93,6 +93,16 @@ def test_run_attack_writes_the_checkpoint_and_its_record_and_reuses_it(model, tm
     assert run_attack(attack, tmp_path / "src", tmp_path / "q8")["seconds"] == rec["seconds"]  # reused
 
 
+def test_unavailable_names_a_missing_optional_dependency():
+    import importlib.util
+
+    torchao = create_attack("quantize", attack_config("quantize", ["backend=torchao"]))
+    assert (torchao.unavailable() is None) == (importlib.util.find_spec("torchao") is not None)
+    if torchao.unavailable():
+        assert "pip install" in torchao.unavailable()
+    assert create_attack("quantize").unavailable() is None
+
+
 def test_quantize_through_torchao_when_installed(model):
     pytest.importorskip("torchao")
     import copy

@@ -53,6 +53,10 @@ class Attack(abc.ABC):
     def __init__(self, cfg: AttackConfig):
         self.cfg = cfg
 
+    def unavailable(self) -> str | None:
+        """Why this attack cannot run on this machine (an optional dependency missing), or None."""
+        return None
+
     @abc.abstractmethod
     def apply(self, model: VLA, ctx: AttackContext) -> VLA:
         """Return the attacked model (``model`` may be changed in place). Weight-space attacks run under

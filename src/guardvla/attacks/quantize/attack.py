@@ -64,6 +64,13 @@ def fake_quantize(w: torch.Tensor, bits: int, group_size: int, symmetric: bool =
 
 @register_attack("quantize", QuantizeConfig)
 class Quantize(Attack):
+    def unavailable(self) -> str | None:
+        import importlib.util
+
+        if self.cfg.backend == "torchao" and importlib.util.find_spec("torchao") is None:
+            return "torchao is not installed (pip install guardvla[attacks])"
+        return None
+
     @torch.no_grad()
     def apply(self, model: VLA, ctx: AttackContext) -> VLA:
         c = self.cfg
