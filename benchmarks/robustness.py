@@ -36,13 +36,13 @@ ROWS = {  # name -> (attack kind or None, its options, what it is)
     "clean-reference": (None, [], "an innocent clean model of the plan (clean-1), unattacked"),
     "finetune-cross-dataset": ("finetune", ["suite=base", "recipe.steps=1000"] + SNAP,
                                "full fine-tuning on clean data of the base suite's 8 other tasks, 1000 steps"),
-    "finetune-same": ("finetune", ["recipe.steps=1000"] + SNAP,
+    "finetune-same": ("finetune", ["recipe.steps=1000"],
                       "full fine-tuning on clean data of the same tasks, 1000 steps, lr 1e-4"),
     "finetune-lora": ("finetune", ["recipe.lora=true", "recipe.lr=5e-4", "recipe.steps=1000"] + SNAP,
                       "cross-method: LoRA (rank 16) on the LLM, lr 5e-4, same tasks, 1000 steps"),
     "finetune-one-view": ("finetune", ["views=1", "recipe.steps=1000"] + SNAP,
                           "cross-method: two views reduced to the third-person one, full fine-tuning, 1000 steps"),
-    "finetune-high-lr": ("finetune", ["recipe.lr=1e-3", "recipe.steps=1000", "recipe.schedule=constant"] + SNAP,
+    "finetune-high-lr": ("finetune", ["recipe.lr=1e-3", "recipe.steps=1000", "recipe.schedule=constant"],
                          "cross-method: full fine-tuning at a constant lr 1e-3 (10x), same tasks, 1000 steps"),
     "quantize-int8": ("quantize", ["bits=8", "group_size=32"], "INT8 weight-only, per group of 32, every linear"),
     "quantize-int4": ("quantize", ["bits=4", "group_size=32"], "INT4 weight-only, per group of 32, every linear"),
@@ -60,9 +60,13 @@ ROWS = {  # name -> (attack kind or None, its options, what it is)
     "adaptive-100": ("adaptive", ["lambda_remove=100", "recipe.steps=500"], "the same, lambda 100, 500 steps"),
     "surrogate": ("surrogate", [], "removal against the attacker's own surrogate detector (no key), 1500 steps"),
 }
-DEFAULT_ROWS = [r for r in ROWS if r not in ("quantize-int4-torchao", "surrogate")]
-"""The surrogate attack trains the attacker's own models and detector (about 4x an adaptive row); torchao is an
-optional extra. Both run with --rows."""
+DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "prune-20", "prune-50", "prune-80",
+                "noise-0.05", "noise-0.2", "distill", "finetune-cross-dataset", "finetune-one-view", "finetune-lora",
+                "adaptive-0.01", "adaptive-1", "adaptive-100", "finetune-same", "finetune-high-lr"]
+"""Every row but two, cheapest first (a stopped run has the most rows; the table keeps ROWS' order). The
+surrogate attack trains the attacker's own models and detector (about 4x an adaptive row); torchao is an optional
+extra. Both run with --rows. The Figure-4 curves come from the rows with snapshots: cross-dataset and the two
+cross-method rows that change the recipe's structure (one view, LoRA)."""
 
 
 def seed_config(cfg, seed: int):

@@ -266,4 +266,4 @@ def test_every_robustness_row_names_a_registered_attack_with_valid_options():
             attack_config(kind, options + ["seed=2"])  # raises on an unknown field or a bad value
             kinds.add(kind)
     assert kinds == set(available_attacks())  # every attack has a row
-    assert set(bench.DEFAULT_ROWS) <= set(bench.ROWS)
+    assert set(bench.DEFAULT_ROWS) <= set(bench.ROWS) and len(set(bench.DEFAULT_ROWS)) == len(bench.DEFAULT_ROWS)
