@@ -1,6 +1,6 @@
 """Bounded load on the audit server over loopback: concurrent verifier clients against `guardvla serve`.
 
-    python benchmarks/audit_load.py [--clients 8] [--requests 40] [--batch 4] [--checkpoint CKPT]
+    python benchmarks/audit_load.py [--clients 8] [--requests 100] [--batch 4] [--checkpoint CKPT]
 
 Starts `guardvla serve` on a free port in a subprocess (the shipped task model by default), then runs --clients
 threads, each with its own connection, each sending --requests requests that cycle act / vision / llm on batches
@@ -76,15 +76,19 @@ def main() -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clients", type=int, default=8)
-    ap.add_argument("--requests", type=int, default=40, help="per client")
+    ap.add_argument("--requests", type=int, default=100, help="per client")
     ap.add_argument("--batch", type=int, default=4)
-    ap.add_argument("--image-side", type=int, default=128, help="the env's render size (default preset: 128)")
+    ap.add_argument("--image-side", type=int, default=None, help="default: the default preset's render size")
     ap.add_argument("--checkpoint", default=None, help="default: the shipped task model")
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "audit_load.json"))
     args = ap.parse_args()
     if args.clients < 1 or args.requests < 1 or args.batch < 1:
         raise SystemExit("--clients, --requests and --batch must be >= 1")
     import guardvla.models
+    from guardvla.presets import get_preset
+
+    if args.image_side is None:
+        args.image_side = get_preset("default").env.image_size
 
     ck = Path(args.checkpoint) if args.checkpoint else next(
         (Path(guardvla.models.__file__).parents[1] / "assets" / "task").glob("*/final"))
@@ -114,7 +118,7 @@ def main() -> int:
                       "p99_ms": float(np.percentile([x for k, x in lat if k == m], 99))}
                   for m in ("act", "vision", "llm") if any(k == m for k, _ in lat)}
     server_ms = np.array([e["ms"] for e in served if e.get("event") == "request" and e["ok"]])
-    rec = {"benchmark": "audit_load", "command": "python benchmarks/audit_load.py " + " ".join(sys.argv[1:]),
+    rec = {"benchmark": "audit_load", "command": " ".join(["python benchmarks/audit_load.py", *sys.argv[1:]]),
            "clients": args.clients, "requests": int(len(lat) + len(errors)), "errors": len(errors),
            "error_samples": errors[:5], "rps": float(len(lat) / wall), "wall_seconds": wall,
            "p50_ms": float(np.percentile(ms, 50)) if len(ms) else None,

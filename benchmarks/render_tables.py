@@ -296,9 +296,10 @@ def audit_load_table() -> str | None:
     for m, v in r["per_method"].items():
         lines.append(f"| `{m}` | {v['requests']} | {v['p50_ms']:.1f} | {v['p99_ms']:.1f} |")
     lines.append("")
-    lines.append(f"Batches of {r['batch']} observations ({r['image_side']} px, two views), one model thread, "
-                 f"{r['cpu_count']} CPU cores shared by server and clients; server-side median "
-                 f"{r['server_p50_ms']:.1f} ms per request (latency above includes queueing). `{r['command']}`")
+    lines.append(f"Batches of {r['batch']} observations ({r['image_side']} px, two views); {r['cpu_count']} CPU cores "
+                 f"shared by the server and the clients. The server's one model thread answers one request at a "
+                 f"time, about {1000 / r['rps']:.0f} ms each, so with {r['clients']} clients most of the latency is "
+                 f"queueing (median from receipt to reply on the server {r['server_p50_ms']:.1f} ms). `{r['command']}`")
     return "\n".join(lines)
 
 
