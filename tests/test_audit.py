@@ -284,7 +284,7 @@ def test_registry_is_safe_under_concurrent_writers(tmp_path):
     assert {r["suspect"] for r in rows} == {f"w{w}-{i}" for w in range(4) for i in range(25)}
 
 
-def test_registry_add_show_and_key_checks(tmp_path):
+def test_registry_add_show_and_key_checks(tmp_path, capsys):
     from guardvla.audit.registry import Registry
     from guardvla.guard.config import CotrainConfig
     from guardvla.guard.key import OwnershipKey, architecture
@@ -311,6 +311,53 @@ def test_registry_add_show_and_key_checks(tmp_path):
         assert reg.key_path("m") == cal.resolve()
         with pytest.raises(GuardVLAError, match="no protected model 'x'.*registered: m"):
             reg.show("x")
-        (cal / "checksums.json").write_text((cal / "checksums.json").read_text() + " ")
-        with pytest.raises(GuardVLAError, match="missing or was changed"):
-            reg.key_path("m")
+
+    # the CLI over the same file: list, show, the audit log and one record
+    from guardvla.cli.main import main
+
+    db = ["--registry", str(tmp_path / "r.db")]
+    with Registry(tmp_path / "r.db") as reg:
+        aid = reg.log_audit({"suspect": "s1", "decision": "COPY", "sr": 0.9, "wic": 0.8}, cal, tmp_path / "rep.md")
+    capsys.readouterr()
+    assert main(["registry", "list", *db]) == 0 and json.loads(capsys.readouterr().out)[0]["audits"] == 1
+    assert main(["registry", "show", "m", *db]) == 0
+    assert json.loads(capsys.readouterr().out)["audits"][0]["suspect"] == "s1"
+    assert main(["audit", "log", "--model", "m", *db]) == 0 and json.loads(capsys.readouterr().out)[0]["id"] == aid
+    assert main(["audit", "show", str(aid), *db]) == 0 and json.loads(capsys.readouterr().out)["wic"] == 0.8
+    assert main(["registry", "show", "nope", *db]) == 2 and "no protected model 'nope'" in capsys.readouterr().err
+
+    (cal / "checksums.json").write_text((cal / "checksums.json").read_text() + " ")
+    with Registry(tmp_path / "r.db") as reg, pytest.raises(GuardVLAError, match="missing or was changed"):
+        reg.key_path("m")
+
+
+def test_serve_cli_starts_authenticates_and_logs(tmp_path):
+    import time
+
+    from guardvla.audit.client import AuditClient
+
+    tok, log = tmp_path / "tokens", tmp_path / "log.jsonl"
+    tok.write_text(f"# who may audit\nalice {TOKEN}\n")
+    proc = subprocess.Popen([sys.executable, "-m", "guardvla.cli.main", "serve", "--model", str(_task_checkpoint()),
+                             "--port", "0", "--token-file", str(tok), "--log", str(log)], stderr=subprocess.PIPE)
+    try:
+        port, t0 = None, time.time()
+        while port is None and time.time() - t0 < 120 and proc.poll() is None:
+            time.sleep(0.2)
+            events = [json.loads(x) for x in log.read_text().splitlines()] if log.is_file() else []
+            port = next((e["port"] for e in events if e["event"] == "listening"), None)
+        assert port, proc.stderr.read() if proc.poll() is not None else "no listening event"
+        with AuditClient(f"ws://127.0.0.1:{port}", TOKEN) as c:
+            assert c.call("info")["visual_tokens"]
+        events = [json.loads(x) for x in log.read_text().splitlines()]
+        assert any(e["event"] == "request" and e["client"] == "alice" and e["method"] == "info" for e in events)
+    finally:
+        proc.terminate()
+        proc.wait(30)
+    bad = subprocess.run([sys.executable, "-m", "guardvla.cli.main", "serve", "--model", str(tmp_path)],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "no GuardVLA checkpoint" in bad.stderr
+    tok.write_text("alice short\n")
+    bad = subprocess.run([sys.executable, "-m", "guardvla.cli.main", "serve", "--model", str(_task_checkpoint()),
+                          "--token-file", str(tok)], capture_output=True, text=True)
+    assert bad.returncode == 2 and "at least 16 characters" in bad.stderr
