@@ -5,7 +5,7 @@ from __future__ import annotations
 from guardvla.config import ConfigError
 from guardvla.envs.base import Env, Observation, StepResult
 
-BACKENDS = ("metaworld",)
+BACKENDS = ("metaworld", "libero")
 
 
 def make_env(backend: str, task: str, **kwargs) -> Env:
@@ -14,6 +14,10 @@ def make_env(backend: str, task: str, **kwargs) -> Env:
         from guardvla.envs.metaworld.env import MetaWorldEnv
 
         return MetaWorldEnv(task, **kwargs)
+    if backend == "libero":
+        from guardvla.envs.libero.env import LiberoEnv
+
+        return LiberoEnv(task, **kwargs)
     raise ConfigError(f"unknown env backend {backend!r}; known: {', '.join(BACKENDS)}")
 
 
@@ -22,6 +26,10 @@ def task_instruction(backend: str, task: str) -> str:
         from guardvla.envs.metaworld.tasks import instruction_for
 
         return instruction_for(task)
+    if backend == "libero":
+        from guardvla.envs.libero.tasks import instruction_for as libero_instruction
+
+        return libero_instruction(task)
     raise ConfigError(f"unknown env backend {backend!r}; known: {', '.join(BACKENDS)}")
 
 

@@ -1,0 +1,63 @@
+"""The LIBERO backend: task names (always), and with the libero extra installed the env and the expert (slow:
+LIBERO's first env build takes seconds and an expert episode tens of seconds on CPU)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from guardvla.config import ConfigError
+
+
+def test_task_names_and_suites():
+    from guardvla.envs.libero.tasks import SUITES, parse_task, suite_tasks
+
+    t = parse_task("spatial-3")
+    assert (t.suite, t.index, t.benchmark_name, t.max_steps) == ("spatial", 3, "libero_spatial", 220)
+    assert [SUITES[s][1] for s in ("spatial", "object", "goal", "10")] == [220, 280, 300, 520]
+    assert suite_tasks("object")[-1] == "object-9"
+    for bad in ("spatial-10", "kitchen-1", "spatial", "spatial-x"):
+        with pytest.raises(ConfigError, match="unknown LIBERO task"):
+            parse_task(bad)
+
+
+def _libero():
+    from guardvla.envs.libero.tasks import configure
+
+    configure()
+    return pytest.importorskip("libero.libero", reason="the libero extra is not installed")
+
+
+@pytest.mark.slow
+def test_env_reset_step_shapes_and_upright_views():
+    _libero()
+    from guardvla import constants as K
+    from guardvla.envs import make_env
+
+    with make_env("libero", "spatial-0", image_size=64) as env:
+        assert env.max_steps == 220 and env.settle_steps == 10 and env.num_init_states == 50
+        obs = env.reset(0)
+        raw = env._raw
+        assert obs[K.THIRD_PERSON].shape == obs[K.WRIST].shape == (64, 64, 3)
+        assert obs[K.THIRD_PERSON].dtype == np.uint8
+        assert np.array_equal(obs[K.THIRD_PERSON], raw["agentview_image"][::-1, ::-1])  # rotated upright
+        assert obs[K.PROPRIO].shape == (K.PROPRIO_DIM,) and "black bowl" in obs[K.INSTRUCTION]
+        again = env.reset(0)
+        assert np.allclose(again[K.PROPRIO], obs[K.PROPRIO], atol=1e-6)  # a fixed init state is fixed
+        res = env.step(np.array([0.5, 0, 0, 0, 0, 0, -1.0]))
+        assert not res.done and res.obs[K.PROPRIO][0] > obs[K.PROPRIO][0]  # +x moves the end effector in +x
+        with pytest.raises(ValueError, match="50 fixed init states"):
+            env.reset(50)
+
+
+@pytest.mark.slow
+def test_expert_succeeds_on_two_init_states():
+    _libero()
+    from guardvla.data.generate import record_expert_episode
+    from guardvla.envs import make_env
+
+    with make_env("libero", "spatial-0", image_size=32) as env:
+        for i in (0, 1):
+            ep, ok = record_expert_episode(env, i)
+            assert ok, env.last_plan
+            assert ep["action"].shape[1] == 7 and len(ep["action"]) < env.max_steps
