@@ -61,3 +61,16 @@ def test_expert_succeeds_on_two_init_states():
             ep, ok = record_expert_episode(env, i)
             assert ok, env.last_plan
             assert ep["action"].shape[1] == 7 and len(ep["action"]) < env.max_steps
+
+
+@pytest.mark.slow
+def test_sampled_init_states_are_seeded_and_differ_from_the_fixed_ones():
+    _libero()
+    from guardvla.envs import make_env
+
+    with make_env("libero", "spatial-0", render=False, init_seed=0) as env:
+        pos = lambda i: env.reset(i) and env._raw["akita_black_bowl_1_pos"].copy()  # noqa: E731
+        a, b, a2 = pos(0), pos(1), pos(0)
+    with make_env("libero", "spatial-0", render=False) as fixed:
+        f = fixed.reset(0) and fixed._raw["akita_black_bowl_1_pos"].copy()
+    assert np.array_equal(a, a2) and not np.allclose(a, b) and not np.allclose(a, f)
