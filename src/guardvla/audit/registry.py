@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import datetime as dt
 import getpass
-import hashlib
 import json
 import os
 import socket
@@ -23,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from guardvla.config import GuardVLAError
+from guardvla.io import sha256_file
 
 REGISTRY_ENV = "GUARDVLA_REGISTRY"
 DEFAULT_PATH = Path("runs") / "registry.db"
@@ -60,19 +60,11 @@ def _now() -> str:
     return dt.datetime.now(dt.timezone.utc).isoformat(timespec="milliseconds")
 
 
-def _sha256_file(p: Path) -> str:
-    h = hashlib.sha256()
-    with p.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def key_digest(key_path: str | Path) -> str:
     p = Path(key_path) / "checksums.json"
     if not p.is_file():
         raise GuardVLAError(f"no ownership key at {key_path} (checksums.json missing)")
-    return _sha256_file(p)
+    return sha256_file(p)
 
 
 class Registry:
@@ -144,7 +136,7 @@ class Registry:
             w = Path(checkpoint) / "model.safetensors"
             if not w.is_file():
                 raise GuardVLAError(f"no checkpoint weights at {w}")
-            ck_sha = _sha256_file(w)
+            ck_sha = sha256_file(w)
         checksums = (Path(key_path) / "checksums.json").read_text()
         th = {k: v for k, v in key.thresholds.items() if k != "reference_histogram"}
         with self._write():

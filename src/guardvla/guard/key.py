@@ -23,6 +23,7 @@ from typing import Any
 import torch.nn as nn
 
 from guardvla.config import GuardVLAError
+from guardvla.io import sha256_file
 from guardvla.guard.config import CotrainConfig
 from guardvla.guard.trigger import ClassifierHead, new_trigger_modules
 from guardvla.models import VLA
@@ -37,14 +38,6 @@ def architecture(model: VLA) -> dict[str, Any]:
             "hidden_size": int(model.cfg.hidden_size), "num_layers": int(model.cfg.num_layers),
             "projector_hidden": int(model.cfg.projector_hidden), "image_size": int(model.cfg.image_size),
             "vision": model.cfg.vision, "vision_grid": int(model.cfg.vision_grid)}
-
-
-def _sha256(p: Path) -> str:
-    h = hashlib.sha256()
-    with p.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 @dataclass
@@ -100,7 +93,7 @@ class OwnershipKey:
                       str(tmp / "trigger_projector.safetensors"))
             save_file({k: v.contiguous() for k, v in self.head.state_dict().items()},
                       str(tmp / "classifier_head.safetensors"))
-            (tmp / "checksums.json").write_text(json.dumps({f: _sha256(tmp / f) for f in FILES}, indent=2) + "\n")
+            (tmp / "checksums.json").write_text(json.dumps({f: sha256_file(tmp / f) for f in FILES}, indent=2) + "\n")
             tmp.chmod(0o755)
             if folder.exists():
                 shutil.rmtree(folder)
@@ -122,7 +115,7 @@ def load_key(folder: str | Path) -> OwnershipKey:
     for f in FILES:
         if not (folder / f).is_file():
             raise GuardVLAError(f"ownership key {folder} is incomplete: {f} is missing")
-        if sums.get(f) != _sha256(folder / f):
+        if sums.get(f) != sha256_file(folder / f):
             raise GuardVLAError(f"ownership key {folder} was modified: {f} does not match its checksum")
     meta = json.loads((folder / "key.json").read_text())
     if meta.pop("format", None) != FORMAT:
