@@ -113,31 +113,38 @@ class LiberoEnv(Env):
             for cam in CAMERAS:
                 self._env.env.modify_observable(f"{cam}_image", "enabled", on)
 
-    def _restore(self, state: np.ndarray, timestep: int) -> None:
-        """Back to a saved simulator state, with the arm controller's cached pose and goal brought along (it
-        would otherwise steer toward where the last attempt ended)."""
+    def _snapshot(self) -> tuple:
+        grippers = [np.copy(getattr(r.gripper, "current_action", 0.0)) for r in self._env.env.robots]
+        return self._env.get_sim_state(), self._env.env.timestep, grippers
+
+    def _restore(self, snap: tuple) -> None:
+        """Back to a snapshot: the simulator state, the step counter, the gripper's speed-limited command, and the
+        arm controller's cached pose and goal (it would otherwise steer toward where the last attempt ended)."""
+        state, timestep, grippers = snap
         env = self._env.env
         self._raw = self._env.regenerate_obs_from_state(state)
         env.timestep, env.done = timestep, False
-        self._sync_controllers()
+        self._sync_controllers(grippers)
 
-    def _sync_controllers(self) -> None:
-        for robot in self._env.env.robots:  # controller state is not part of the simulator's saved state
+    def _sync_controllers(self, grippers: list | None = None) -> None:
+        """Controller state is not part of the simulator's saved state: bring it in line (a fresh episode's
+        gripper command is zero)."""
+        for i, robot in enumerate(self._env.env.robots):
             robot.controller.update(force=True)
             robot.controller.reset_goal()
-            if hasattr(robot.gripper, "current_action"):  # the gripper's speed-limited command
-                robot.gripper.current_action = np.zeros_like(robot.gripper.current_action)
+            if hasattr(robot.gripper, "current_action"):
+                robot.gripper.current_action = np.copy(grippers[i]) if grippers else \
+                    np.zeros_like(robot.gripper.current_action)
 
     def plan_expert(self) -> dict:
         """Try the expert's candidate grasps from the current state in simulation (cameras off) and keep the
         first that succeeds within the step limit; the state is restored. Returns what was tried."""
-        env = self._env.env
-        state, timestep = self._env.get_sim_state(), env.timestep
+        snap = self._snapshot()
         tried, chosen = [], None
         self._cameras(False)
         try:
             for g in self._expert.candidates(self._raw):
-                self._restore(state, timestep)
+                self._restore(snap)
                 self._expert.start(self._raw, g, self._yaw())
                 ok = False
                 for _ in range(self.max_steps - self._t):
@@ -151,7 +158,7 @@ class LiberoEnv(Env):
                     break
         finally:
             self._cameras(True)
-            self._restore(state, timestep)
+            self._restore(snap)
         self._expert.start(self._raw, chosen or self._expert.candidates(self._raw)[0], self._yaw())
         self._planned = True
         return {"tried": tried, "found": chosen is not None}

@@ -71,9 +71,10 @@ class PickPlaceExpert:
         b, p = raw[f"{self.obj}_pos"].copy(), raw[f"{self.target}_pos"].copy()
         off = grasp.radius * np.array([np.cos(grasp.theta), np.sin(grasp.theta), 0.0])
         up = np.array([0.0, 0.0, 1.0])
+        carry = (max(b[2], p[2]) + APPROACH + 0.03) - p[2]  # carry at the higher of the two heights, then descend
         self.waypoints = [("move", b + off + APPROACH * up, -1.0, 120), ("move", b + off + GRASP_DEPTH * up, -1.0, 120),
                           ("hold", None, 1.0, 15), ("move", b + off + (APPROACH + 0.03) * up, 1.0, 120),
-                          ("move", p + off + (APPROACH + 0.03) * up, 1.0, 120), ("move", p + off + RELEASE * up, 1.0, 120),
+                          ("move", p + off + carry * up, 1.0, 120), ("move", p + off + RELEASE * up, 1.0, 120),
                           ("hold", None, -1.0, 10), ("move", p + off + (APPROACH + 0.03) * up, -1.0, 120)]
         self.base_z = float(b[2])
         self.yaw_target = min((grasp.theta, grasp.theta + np.pi, grasp.theta - np.pi), key=lambda t: abs(_wrap(t - yaw)))
