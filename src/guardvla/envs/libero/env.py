@@ -113,6 +113,17 @@ class LiberoEnv(Env):
             for cam in CAMERAS:
                 self._env.env.modify_observable(f"{cam}_image", "enabled", on)
 
+    def _heights(self) -> tuple[float, float]:
+        """How far the object's and the target's tops stand above their base positions."""
+        from guardvla.envs.libero.expert import body_top
+
+        m = self._env.sim.model
+        out = []
+        for name in (self._expert.obj, self._expert.target):
+            body = f"{name}_main" if f"{name}_main" in [m.body_id2name(i) for i in range(m.nbody)] else name
+            out.append(body_top(self._env.sim, body) - float(self._raw[f"{name}_pos"][2]))
+        return out[0], out[1]
+
     def _snapshot(self) -> tuple:
         grippers = [np.copy(getattr(r.gripper, "current_action", 0.0)) for r in self._env.env.robots]
         return self._env.get_sim_state(), self._env.env.timestep, grippers
@@ -139,6 +150,7 @@ class LiberoEnv(Env):
     def plan_expert(self) -> dict:
         """Try the expert's candidate grasps from the current state in simulation (cameras off) and keep the
         first that succeeds within the step limit; the state is restored. Returns what was tried."""
+        self._expert.heights = self._heights()
         snap = self._snapshot()
         tried, chosen = [], None
         self._cameras(False)

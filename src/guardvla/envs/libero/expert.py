@@ -26,6 +26,7 @@ GRASP_DEPTH = 0.025  # grip-site height above the object's base at the grasp
 RELEASE = 0.08  # grip-site height above the target's base when opening
 GAIN = 15.0  # action per metre of position error (1.0 = the controller's 5 cm step limit)
 YAW_GAIN = 2.0
+CENTRE_GRIP = 0.03  # how far below an object's top the fingers close in a centre grasp
 
 
 @dataclass(frozen=True)
@@ -44,10 +45,35 @@ def object_category(name: str) -> str:
     return head if tail.isdigit() else name
 
 
+def body_top(sim, body: str) -> float:
+    """World height of the highest point of a body's collision geoms and those of its descendants
+    (the geoms' axis-aligned boxes, rotated into the world)."""
+    m, d = sim.model, sim.data
+    root = m.body_name2id(body)
+
+    def under(b: int) -> bool:
+        while b > 0:
+            if b == root:
+                return True
+            b = int(m.body_parentid[b])
+        return False
+
+    top = -np.inf
+    for g in range(m.ngeom):
+        if not under(int(m.geom_bodyid[g])):
+            continue
+        c, h = m.geom_aabb[g][:3], m.geom_aabb[g][3:]
+        rot = d.geom_xmat[g].reshape(3, 3)
+        top = max(top, float(d.geom_xpos[g][2] + rot[2] @ c + np.abs(rot[2]) @ h))
+    return top
+
+
 class PickPlaceExpert:
     def __init__(self, obj: str, target: str):
         self.obj, self.target = obj, target
         self.radius = RIM_RADIUS.get(object_category(obj), 0.0)
+        self.heights: tuple[float, float] | None = None
+        """(object top, target top) above their bases, from the simulator (set by LiberoEnv); None: bowl defaults."""
         self.waypoints: list[tuple[str, np.ndarray | None, float, int]] = []
         self.phase = 0
         self.count = 0
@@ -71,11 +97,18 @@ class PickPlaceExpert:
         b, p = raw[f"{self.obj}_pos"].copy(), raw[f"{self.target}_pos"].copy()
         off = grasp.radius * np.array([np.cos(grasp.theta), np.sin(grasp.theta), 0.0])
         up = np.array([0.0, 0.0, 1.0])
-        carry = (max(b[2], p[2]) + APPROACH + 0.03) - p[2]  # carry at the higher of the two heights, then descend
-        self.waypoints = [("move", b + off + APPROACH * up, -1.0, 120), ("move", b + off + GRASP_DEPTH * up, -1.0, 120),
-                          ("hold", None, 1.0, 15), ("move", b + off + (APPROACH + 0.03) * up, 1.0, 120),
-                          ("move", p + off + carry * up, 1.0, 120), ("move", p + off + RELEASE * up, 1.0, 120),
-                          ("hold", None, -1.0, 10), ("move", p + off + (APPROACH + 0.03) * up, -1.0, 120)]
+        g_h, r_h, approach = GRASP_DEPTH, RELEASE, APPROACH  # grip-site heights above the object's / target's base
+        if self.heights is not None and grasp.radius == 0:  # a centre grasp: close a little below the top
+            obj_h, tgt_h = self.heights
+            g_h = max(obj_h - CENTRE_GRIP, 0.01)
+            r_h = tgt_h + obj_h - g_h + 0.02  # the object's bottom just above the target's top
+            approach = g_h + APPROACH
+        lift = approach + 0.03
+        carry = max(b[2], p[2] + r_h - RELEASE) + lift - p[2]  # carry high over both, then descend
+        self.waypoints = [("move", b + off + approach * up, -1.0, 120), ("move", b + off + g_h * up, -1.0, 120),
+                          ("hold", None, 1.0, 15), ("move", b + off + lift * up, 1.0, 120),
+                          ("move", p + off + carry * up, 1.0, 120), ("move", p + off + r_h * up, 1.0, 120),
+                          ("hold", None, -1.0, 10), ("move", p + off + (r_h + 0.10) * up, -1.0, 120)]
         self.base_z = float(b[2])
         self.yaw_target = min((grasp.theta, grasp.theta + np.pi, grasp.theta - np.pi), key=lambda t: abs(_wrap(t - yaw)))
         self.phase, self.count = 0, 0
