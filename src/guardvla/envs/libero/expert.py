@@ -100,7 +100,7 @@ class PickPlaceExpert:
         g_h, r_h, approach = GRASP_DEPTH, RELEASE, APPROACH  # grip-site heights above the object's / target's base
         if self.heights is not None and grasp.radius == 0:  # a centre grasp: close a little below the top
             obj_h, tgt_h = self.heights
-            g_h = max(obj_h - CENTRE_GRIP, 0.01)
+            g_h = max(obj_h - CENTRE_GRIP, 0.0)  # flat objects (a cream cheese box): at their centre
             r_h = tgt_h + obj_h - g_h + 0.02  # the object's bottom just above the target's top
             approach = g_h + APPROACH
         lift = approach + 0.03
