@@ -12,6 +12,7 @@ trigger modules): a recalibrated key is a new key version of the same model.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import getpass
 import json
@@ -101,17 +102,16 @@ class Registry:
                     self.db.execute(stmt)
                 self.db.execute(f"PRAGMA user_version = {n + 1}")
 
+    @contextlib.contextmanager
     def _write(self):
-        reg = self
-
-        class _Tx:
-            def __enter__(self):
-                reg.db.execute("BEGIN IMMEDIATE")
-
-            def __exit__(self, exc_type, *rest):
-                reg.db.execute("ROLLBACK" if exc_type else "COMMIT")
-
-        return _Tx()
+        """One write transaction, holding the write lock from its start."""
+        self.db.execute("BEGIN IMMEDIATE")
+        try:
+            yield
+        except BaseException:
+            self.db.execute("ROLLBACK")
+            raise
+        self.db.execute("COMMIT")
 
     def close(self) -> None:
         self.db.close()

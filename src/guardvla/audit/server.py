@@ -189,7 +189,6 @@ class AuditServer:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
         self._thread: threading.Thread | None = None
-        self.stats = {"requests": 0, "errors": 0, "connections": 0, "rejected_connections": 0}
 
     def _client(self, request) -> str | None:
         auth = request.headers.get("Authorization", "")
@@ -202,7 +201,6 @@ class AuditServer:
     def _process_request(self, connection, request):
         name = self._client(request)
         if name is None:
-            self.stats["rejected_connections"] += 1
             self.log_event({"event": "rejected", "peer": str(connection.remote_address), "reason": "unauthenticated"})
             return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or invalid bearer token\n")
         connection.client_name = name
@@ -213,7 +211,6 @@ class AuditServer:
 
         name = getattr(connection, "client_name", "?")
         bucket = self.buckets.setdefault(name, TokenBucket(self.cfg.rate, self.cfg.burst))
-        self.stats["connections"] += 1
         self.log_event({"event": "connect", "client": name, "peer": str(connection.remote_address)})
         loop = asyncio.get_running_loop()
         try:
@@ -249,8 +246,6 @@ class AuditServer:
                     code, msg = "internal", f"{type(e).__name__}: {e}"
                 if code is not None:
                     out = P.error(rid if isinstance(rid, (int, str)) else None, code, msg)
-                    self.stats["errors"] += 1
-                self.stats["requests"] += 1
                 await connection.send(out)
                 self.log_event({"event": "request", "client": name, "id": rid if isinstance(rid, (int, str)) else None,
                                 "method": method if isinstance(method, str) else None, "batch": batch,

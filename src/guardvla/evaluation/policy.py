@@ -6,7 +6,6 @@ import abc
 from typing import Any
 
 import numpy as np
-import torch
 
 from guardvla import constants as K
 from guardvla.models import VLA
@@ -20,23 +19,6 @@ class Policy(abc.ABC):
         """One action chunk per observation."""
 
 
-class VLAPolicy(Policy):
-    def __init__(self, model: VLA):
-        self.model = model.eval()
-        if model.normalizer is None:
-            raise ValueError("the model has no normaliser: it was not trained on a dataset")
-
-    @torch.no_grad()
-    def act(self, obs: list[dict[str, Any]], envs: list | None = None) -> np.ndarray:
-        from guardvla.training.augment import prepare_images
-
-        stacked = {k: [o[k] for o in obs] for k in (*K.IMAGE_KEYS, K.PROPRIO, K.INSTRUCTION)}
-        batch = self.model.prepare(stacked)
-        batch["images"] = prepare_images(self.model, batch["images"], False, 0.0, None)
-        chunk = self.model(batch).float()
-        return self.model.normalizer.unnormalize_action(chunk).numpy()
-
-
 class ExpertPolicy(Policy):
     """The env's scripted expert, one step at a time (needs the envs, it reads privileged state)."""
 
@@ -46,7 +28,8 @@ class ExpertPolicy(Policy):
 
 
 class SuspectPolicy(Policy):
-    """Benign mode through a suspect's ``act`` call (guardvla.audit: a model behind an audit server)."""
+    """Benign mode through a suspect's ``act`` call: a loaded model (:class:`VLAPolicy`) or one behind an audit
+    server (guardvla.audit.client.RemoteSuspect)."""
 
     def __init__(self, suspect):
         self.suspect = suspect
@@ -55,3 +38,13 @@ class SuspectPolicy(Policy):
         images = np.stack([np.stack([np.asarray(o[k]) for k in K.IMAGE_KEYS]) for o in obs]).astype(np.uint8)
         proprio = np.stack([np.asarray(o[K.PROPRIO], dtype=np.float32) for o in obs])
         return self.suspect.act(images, proprio, [o[K.INSTRUCTION] for o in obs])
+
+
+class VLAPolicy(SuspectPolicy):
+    """A loaded VLA in benign mode (the same four-call suspect the audit server serves)."""
+
+    def __init__(self, model: VLA):
+        from guardvla.audit.suspect import LocalSuspect
+
+        super().__init__(LocalSuspect(model))
+        self.model = self.suspect.model

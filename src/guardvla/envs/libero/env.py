@@ -117,10 +117,10 @@ class LiberoEnv(Env):
         """How far the object's and the target's tops stand above their base positions."""
         from guardvla.envs.libero.expert import body_top
 
-        m = self._env.sim.model
+        bodies = set(self._env.sim.model.body_names)
         out = []
         for name in (self._expert.obj, self._expert.target):
-            body = f"{name}_main" if f"{name}_main" in [m.body_id2name(i) for i in range(m.nbody)] else name
+            body = f"{name}_main" if f"{name}_main" in bodies else name
             out.append(body_top(self._env.sim, body) - float(self._raw[f"{name}_pos"][2]))
         return out[0], out[1]
 
