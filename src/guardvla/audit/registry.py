@@ -19,6 +19,7 @@ import json
 import os
 import socket
 import sqlite3
+import time
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +53,22 @@ MIGRATIONS: tuple[str, ...] = (
 SCHEMA_VERSION = len(MIGRATIONS)
 
 
+BUSY_TIMEOUT_S = 60.0
+
+
+def _retry_locked(fn, timeout_s: float = BUSY_TIMEOUT_S):
+    """Call ``fn`` again (with a short growing sleep) while SQLite says the file is locked or busy."""
+    deadline, pause = time.monotonic() + timeout_s, 0.005
+    while True:
+        try:
+            return fn()
+        except sqlite3.OperationalError as e:
+            if not any(w in str(e) for w in ("locked", "busy")) or time.monotonic() > deadline:
+                raise
+            time.sleep(pause)
+            pause = min(pause * 2, 0.2)
+
+
 def default_path(fallback: Path = DEFAULT_PATH) -> Path:
     """$GUARDVLA_REGISTRY, else ``fallback`` (``guardvla verify`` passes <output_dir>/registry.db)."""
     return Path(os.environ.get(REGISTRY_ENV) or fallback)
@@ -74,14 +91,16 @@ class Registry:
         self.path = Path(path) if path is not None else default_path()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
-            self.db = sqlite3.connect(str(self.path), timeout=60.0, isolation_level=None)
+            self.db = sqlite3.connect(str(self.path), timeout=BUSY_TIMEOUT_S, isolation_level=None)
             self.db.row_factory = sqlite3.Row
-            self.db.execute("PRAGMA busy_timeout = 60000")
-            self.db.execute("PRAGMA journal_mode = WAL")
+            self.db.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
             self.db.execute("PRAGMA foreign_keys = ON")
+            # Switching a new file to WAL needs an exclusive lock, and SQLite answers "database is locked" there
+            # at once, without its busy handler, when another process is opening the same new file: retry.
+            _retry_locked(lambda: self.db.execute("PRAGMA journal_mode = WAL").fetchone())
+            _retry_locked(lambda: self._migrate(upto))
         except sqlite3.DatabaseError as e:
             raise GuardVLAError(f"registry {self.path} cannot be opened: {e}") from None
-        self._migrate(upto)
 
     # --- schema ---------------------------------------------------------------------------------------------
     @property
