@@ -36,6 +36,13 @@ FULL = ["guard.imprint.pairs=full"]
 """Every frame of the batch in both halves of the imprint's pairs (twice the compute): with pairs='half' the policy
 saw half as many distinct samples per step, and the imprinted models' benign actions drifted (imprint_probe.json:
 a8-w0.5-an10-full has action L1 0.0053 against 0.0056 for the half-batch recipe, and a stronger imprint)."""
+FLOOR = ["guard.calibrate.wic_floor=0.5", "guard.plan.heldout_decoy=4"]
+"""tau_wic at least 0.5 (H_c's own boundary), fixed before the three new held-out decoys were trained: under
+keyed-head-anchor-full the null models scored 2e-5..6e-5, the 99% quantile fell to 0.00023, and heldout-decoy-1
+(2 bits from the owner's secret) was called a COPY at a WIC of 0.0005. That decoy informed the rule, so the test of
+the rule is on heldout-decoy-2..4 (secrets 4, 2 and 3 bits from the owner's), trained after it was fixed."""
+FRESH = {"keyed-head-anchor-full-floor": ("heldout-decoy-2", "heldout-decoy-3", "heldout-decoy-4")}
+"""Per variant, the held-out models trained after its rule was fixed (the acceptance is also reported on them)."""
 CON = {"trigger_input": "secret", "contrast": True}
 KEYED_DETECTORS = {  # label -> (positive, key secret, negatives, co-training overrides, setting)
     "contrast-3+3+2d": ("watermarked", None, V.negatives(3, 2), CON, "default"),
@@ -44,7 +51,8 @@ KEYED_DETECTORS = {  # label -> (positive, key secret, negatives, co-training ov
     "secret-3+3+2d": ("watermarked", None, V.negatives(3, 2), V.SEC, "default"),
 }
 SKIP_ROLES = {"keyed-head-anchor": ("clean", "noise", "decoy", "placebo"),
-              "keyed-head-anchor-full": ("clean", "noise", "decoy", "placebo")}
+              "keyed-head-anchor-full": ("clean", "noise", "decoy", "placebo"),
+              "keyed-head-anchor-full-floor": ("clean", "noise", "decoy", "placebo")}
 """Roles a variant neither runs in benign mode nor verifies (clean-1 is always kept, the SR reference): on 2 cores
 the benign runs of all 23 models took longer than a session, and the co-training negatives' own scores are
 in-sample anyway. Their imprint scores and benign actions are still measured (model_diagnostics)."""
@@ -54,8 +62,10 @@ VARIANTS = {  # name -> (run name, extra overrides, detectors, default detector)
     "keyed-head": ("causal", IMPRINT, KEYED_DETECTORS, "contrast-3+3+2d"),
     "keyed-head-anchor": ("causal-anchor", IMPRINT + ANCHOR, KEYED_DETECTORS, "contrast-3+3+2d"),
     "keyed-head-anchor-full": ("causal-anchor-full", IMPRINT + ANCHOR + FULL, KEYED_DETECTORS, "contrast-3+3+2d"),
+    "keyed-head-anchor-full-floor": ("causal-anchor-full", IMPRINT + ANCHOR + FULL + FLOOR, KEYED_DETECTORS,
+                                     "contrast-3+3+2d"),
 }
-LINK_FROM = {"keyed-head-anchor-full": "keyed-head-anchor"}
+LINK_FROM = {"keyed-head-anchor-full": "keyed-head-anchor", "keyed-head-anchor-full-floor": "keyed-head-anchor"}
 """Variants whose models without the owner's recipe (noise models at the same carrier amplitude) are the very
 same as another variant's: linked from that run when it exists, trained otherwise."""
 INNOCENT = V.HELDOUT  # held-out innocent roles (the acceptance: each <= 0.01 and UNWATERMARKED)
@@ -130,7 +140,7 @@ def model_diagnostics(cfg, names: list[str], frames: int = 256) -> dict[str, dic
     return out
 
 
-def run_variant(name: str, base_overrides: tuple, progress: bool, save) -> dict:
+def run_variant(name: str, base_overrides: tuple, progress: bool, save, only: list[str] | None = None) -> dict:
     from guardvla.cli.common import resolve
     from guardvla.config import apply_overrides
     from guardvla.guard.plan import model_plan
@@ -138,6 +148,8 @@ def run_variant(name: str, base_overrides: tuple, progress: bool, save) -> dict:
     from guardvla.guard.workflow import observed, run_dir
 
     run, extra, detectors, default = VARIANTS[name]
+    if only:
+        detectors = {k: v for k, v in detectors.items() if k in only or k == default}
     cfg = apply_overrides(base_overrides[0], V.PLAN + [f"name={run}"] + extra + base_overrides[1])
     if run != "verification":
         paper = apply_overrides(base_overrides[0], V.PLAN + base_overrides[1])
@@ -175,7 +187,9 @@ def run_variant(name: str, base_overrides: tuple, progress: bool, save) -> dict:
                                       + key.meta["cotrain_record"]["feature_seconds"],
                                       "tau_wic": key.thresholds["tau_wic"],
                                       "false_claim_bound": key.thresholds["false_claim_bound"], "rows": rows,
-                                      **V.summarize(rows, positive), **acceptance(rows, positive)}
+                                      "tau_wic_quantile": key.thresholds.get("tau_wic_quantile"),
+                                      "wic_floor": key.thresholds.get("wic_floor", 0.0),
+                                      **V.summarize(rows, positive), **acceptance(rows, positive, FRESH.get(name))}
         print(f"[{name}/{label}] " + json.dumps({k: v for k, v in result["detectors"][label].items()
                                                  if k not in ("rows", "cotrain")}), flush=True)
         main = result["detectors"][default]
@@ -248,19 +262,27 @@ def stage_minutes(cfg, trained: list[str], names: list[str], roles: dict, detect
     return {"train": train, "benign_runs": benign, "cotrain": cotrain, "calibration_and_scoring": scoring}
 
 
-def acceptance(rows: list[dict], positive: str) -> dict:
+def acceptance(rows: list[dict], positive: str, fresh: tuple[str, ...] | None = None) -> dict:
     """The causal issue's test: the held-out watermarked model is a COPY with WIC >= 0.9, and every held-out
-    innocent model is UNWATERMARKED with WIC <= 0.01."""
+    innocent model is UNWATERMARKED with WIC <= 0.01. With ``fresh`` (held-out models trained after the variant's
+    rule was fixed), the same test on those innocents alone is reported beside it."""
     if positive != "watermarked":
         return {}
     hw = next((r for r in rows if r["role"] == "heldout-watermarked"), None)
     innocent = [r for r in rows if r["role"] in INNOCENT]
-    return {"heldout_watermarked_wic": hw["wic"] if hw else None,
-            "heldout_watermarked_decision": hw["decision"] if hw else None,
-            "innocent_max_wic": max(r["wic"] for r in innocent),
-            "causal_test_passed": bool(hw and hw["decision"] == "COPY" and hw["wic"] >= 0.9
-                                       and all(r["decision"] == "UNWATERMARKED" and r["wic"] <= 0.01
-                                               for r in innocent))}
+
+    def passed(models):
+        return bool(hw and hw["decision"] == "COPY" and hw["wic"] >= 0.9
+                    and all(r["decision"] == "UNWATERMARKED" and r["wic"] <= 0.01 for r in models))
+
+    out = {"heldout_watermarked_wic": hw["wic"] if hw else None,
+           "heldout_watermarked_decision": hw["decision"] if hw else None,
+           "innocent_max_wic": max(r["wic"] for r in innocent), "causal_test_passed": passed(innocent)}
+    if fresh:
+        new = [r for r in innocent if r["name"] in fresh]
+        out.update(fresh_heldout=list(fresh), fresh_max_wic=max(r["wic"] for r in new),
+                   fresh_causal_test_passed=passed(new))
+    return out
 
 
 def main() -> int:
@@ -272,6 +294,7 @@ def main() -> int:
     add_run_args(p)
     p.add_argument("--out", default=str(RESULTS / "causal.json"))
     p.add_argument("--variants", default=",".join(VARIANTS))
+    p.add_argument("--detectors", default="", help="comma-separated detector labels (the default one always runs)")
     args = p.parse_args()
     from guardvla.cli.common import resolve
 
@@ -290,7 +313,7 @@ def main() -> int:
                 res["benign_actions"] = benign_actions(res)
             atomic_write_json(out, report)
 
-        run_variant(name, base, not args.no_progress, save)
+        run_variant(name, base, not args.no_progress, save, [d for d in args.detectors.split(",") if d])
     return 0
 
 

@@ -83,7 +83,8 @@ def ensure_key(cfg, label: str, progress: bool, detectors: dict | None = None):
         COTRAIN_THIS_RUN.append(time.time() - t)
         print(f"[{label}] co-trained in {(time.time() - t) / 60:.1f} min", flush=True)
         key = load_key(path)
-    if not key.thresholds or key.thresholds["null_models"] != sorted(reference_names(dcfg, key)):
+    if (not key.thresholds or key.thresholds["null_models"] != sorted(reference_names(dcfg, key))
+            or key.thresholds.get("wic_floor", 0.0) != dcfg.guard.calibrate.wic_floor):
         calibrate(dcfg, path, progress=progress)
         key = load_key(path)
     return dcfg, key

@@ -83,6 +83,16 @@ def test_tau_wic_quantile_dkw_and_p_value():
         T.tau_wic([], 0.01, 0.05)
 
 
+def test_tau_wic_floor_only_raises_the_threshold():
+    tiny = np.full(500, 2e-5)  # a detector so sure of its nulls that the quantile rule alone claims WIC 5e-4
+    r = T.tau_wic(tiny, 0.01, 0.05, floor=0.5)
+    assert r["tau_wic_quantile"] == pytest.approx(2e-5) and r["tau_wic"] == 0.5 and r["wic_floor"] == 0.5
+    assert T.decide(0.9, 0.5, 5e-4, r["tau_wic"]) == T.UNWATERMARKED
+    assert T.decide(0.9, 0.5, 5e-4, T.tau_wic(tiny, 0.01, 0.05)["tau_wic"]) == T.COPY
+    s = np.linspace(0, 1, 1001)  # a floor below the quantile changes nothing
+    assert T.tau_wic(s, 0.01, 0.05, floor=0.5)["tau_wic"] == pytest.approx(0.99)
+
+
 def _tiny(seed):
     from guardvla.models import create_model
     from guardvla.presets import get_preset

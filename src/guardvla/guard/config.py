@@ -91,9 +91,12 @@ class CalibrateConfig(Config):
     delta_wic: float = 0.01
     beta: float = 0.05
     """Confidence 1 - beta of the DKW bound."""
+    wic_floor: float = 0.0
+    """tau_wic is at least this (0: the paper's quantile alone; the causal preset: 0.5, H_c's own boundary)."""
 
     def validate(self) -> None:
         self._check(self.rule in ("null", "paper"), "rule", "must be 'null' or 'paper'")
+        self._check(0 <= self.wic_floor < 1, "wic_floor", "must be in [0, 1)")
         self._check(self.sr_floor in ("relative", "absolute"), "sr_floor", "must be 'relative' or 'absolute'")
         for f in ("p_min", "kappa", "delta_sr", "delta_wic", "beta"):
             self._check(0 < getattr(self, f) < 1, f, "must be in (0, 1)")

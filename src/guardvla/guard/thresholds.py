@@ -6,6 +6,9 @@
   probability 1 - beta an unwatermarked model's per-query score exceeds it with probability at most
   delta_wic + eps, eps = sqrt(ln(2 / beta) / (2 N0)) (Dvoretzky-Kiefer-Wolfowitz). The bound treats queries as
   independent draws; queries of one model are correlated, so the model-level p-value is reported beside it.
+  An optional floor (``guard.calibrate.wic_floor``) raises tau_wic to at least that value: the bound still holds (a
+  higher threshold only lowers the rate), and a detector so sure of its null models that their 99% quantile is
+  1e-4 no longer calls a model a copy at a WIC its own classifier reads as "not watermarked".
 - p-value of a suspect against K null models: (1 + #{null WIC >= suspect WIC}) / (K + 1).
 """
 
@@ -39,13 +42,15 @@ def dkw_epsilon(n0: int, beta: float) -> float:
     return math.sqrt(math.log(2.0 / beta) / (2 * n0))
 
 
-def tau_wic(null_scores: Sequence[float], delta_wic: float, beta: float) -> dict[str, float]:
+def tau_wic(null_scores: Sequence[float], delta_wic: float, beta: float, floor: float = 0.0) -> dict[str, float]:
     s = np.asarray(null_scores, dtype=np.float64)
     if s.size == 0:
         raise GuardVLAError("tau_wic needs reference scores (no null model was scored)")
-    tau = float(np.quantile(s, 1.0 - delta_wic, method="higher"))
+    quantile = float(np.quantile(s, 1.0 - delta_wic, method="higher"))
+    tau = max(quantile, floor)
     eps = dkw_epsilon(s.size, beta)
-    return {"tau_wic": tau, "n0": int(s.size), "delta_wic": delta_wic, "dkw_epsilon": eps,
+    return {"tau_wic": tau, "tau_wic_quantile": quantile, "wic_floor": floor, "n0": int(s.size),
+            "delta_wic": delta_wic, "dkw_epsilon": eps,
             "false_claim_bound": min(1.0, delta_wic + eps), "beta": beta,
             "per_query_fpr": float((s >= tau).mean())}
 

@@ -125,7 +125,7 @@ def calibrate_key(key: OwnershipKey, references: dict[str, np.ndarray], n: int, 
     if not references:
         raise GuardVLAError("calibration needs at least one reference model")
     pooled = np.concatenate(list(references.values()))
-    wic = T.tau_wic(pooled, c.delta_wic, c.beta)
+    wic = T.tau_wic(pooled, c.delta_wic, c.beta, c.wic_floor)
     p_min = T.sr_floor(c.sr_floor, c.p_min, c.kappa, clean_sr)
     used = set(key.meta["cotrain_models"]["negatives"]) | {key.meta["cotrain_models"]["positive"]}
     overlap = sorted(set(references) & used)
