@@ -38,6 +38,22 @@ def cmd_data(args) -> None:
     print(root)
 
 
+def cmd_data_import(args) -> None:
+    from guardvla.config import GuardVLAError
+    from guardvla.data.lerobot import COLUMNS, import_lerobot, libero_task_names
+
+    columns = {}
+    for item in args.map:
+        field, sep, col = item.partition("=")
+        if not sep or field not in COLUMNS or not col:
+            raise GuardVLAError(f"--map {item!r}: expected FIELD=COLUMN with FIELD one of {', '.join(COLUMNS)}")
+        columns[field] = col
+    names = libero_task_names(args.suite) if args.suite else None
+    out = import_lerobot(args.source, args.out, image_size=args.image_size, task_names=names, columns=columns,
+                         rotate180=args.rotate180, max_episodes=args.max_episodes)
+    print(out)
+
+
 def cmd_base(args) -> None:
     from guardvla.cli.common import resolve
     from guardvla.training.pipeline import ensure_base
@@ -105,6 +121,19 @@ def build_parser() -> argparse.ArgumentParser:
     add_run_args(s)
     s.add_argument("--base", action="store_true", help="the base model's pretraining suite instead")
     s.set_defaults(fn=cmd_data)
+
+    s = sub.add_parser("data-import", help="convert a LeRobot-format data set (e.g. the LIBERO parquet release) "
+                                           "into the episode dataset format (resumable); train on it with --dataset")
+    s.add_argument("source", help="the LeRobot data set folder (meta/info.json, data/)")
+    s.add_argument("--out", required=True, help="the dataset folder to write")
+    s.add_argument("--image-size", type=int, default=224)
+    s.add_argument("--suite", default=None, help="LIBERO suite: name the tasks spatial-0.. by their instruction "
+                                                 "(needs the libero extra), so the data evaluate in the LIBERO env")
+    s.add_argument("--map", action="append", default=[], metavar="FIELD=COLUMN",
+                   help="the column of a field (image_third, image_wrist, state, action) when not the usual name")
+    s.add_argument("--rotate180", action="store_true", help="turn images by 180 degrees (raw LIBERO renders)")
+    s.add_argument("--max-episodes", type=int, default=None)
+    s.set_defaults(fn=cmd_data_import)
 
     s = sub.add_parser("base", help="pretrain (or reuse) the base checkpoint on the base suite")
     add_run_args(s)
