@@ -74,3 +74,38 @@ def test_sampled_init_states_are_seeded_and_differ_from_the_fixed_ones():
     with make_env("libero", "spatial-0", render=False) as fixed:
         f = fixed.reset(0) and fixed._raw["akita_black_bowl_1_pos"].copy()
     assert np.array_equal(a, a2) and not np.allclose(a, b) and not np.allclose(a, f)
+
+
+def test_env_shortcuts_and_backend_switch_in_one_override_list():
+    from guardvla.cli.common import resolve
+    from guardvla.cli.main import build_parser
+    from guardvla.config import apply_overrides
+    from guardvla.presets import get_preset
+
+    cfg = resolve(build_parser().parse_args(["demo", "--env", "libero", "--tasks", "spatial-1", "--trials", "3"]))
+    assert (cfg.name, cfg.env.backend, cfg.env.tasks) == ("libero", "libero", ("spatial-1",))
+    assert cfg.guard.verify.episodes_per_task == cfg.eval.episodes_per_task == 3
+    assert cfg.base.tasks == tuple(f"object-{i}" for i in range(10))
+    # fields that must agree change together; the result is still validated
+    q = apply_overrides(get_preset("quick"), ["env.backend=libero", "env.tasks=spatial-0", "base.tasks=object-0"])
+    assert q.env.tasks == ("spatial-0",)
+    with pytest.raises(ConfigError, match="unknown LIBERO task"):
+        apply_overrides(get_preset("quick"), ["env.backend=libero"])
+    assert resolve(build_parser().parse_args(["demo"])).name == "default"
+
+
+@pytest.mark.slow
+def test_demo_runs_end_to_end_on_libero(tmp_path):
+    """Every GuardVLA stage on LIBERO at smoke scale: expert demos, base, the variants, keys, verification."""
+    _libero()
+    import json
+
+    from guardvla.cli.main import main
+
+    rc = main(["demo", "--preset", "quick", "--env", "libero", "--tasks", "spatial-0", "--set", "base.tasks=object-0",
+               "--set", f"output_dir={tmp_path / 'runs'}", "--set", f"cache_dir={tmp_path / 'cache'}",
+               "--no-progress"])
+    assert rc == 0
+    rec = json.loads((tmp_path / "runs" / "quick" / "demo.json").read_text())
+    assert {r["name"] for r in rec["models"]} >= {"watermarked", "clean-1", "noise-1"}
+    assert all(r["decision"] in ("CRASHED", "UNWATERMARKED", "COPY") for r in rec["models"])

@@ -27,6 +27,7 @@ class GuardVLAError(RuntimeError):
 
 C = TypeVar("C", bound="Config")
 _REGISTRY: dict[str, type["Config"]] = {}
+_DEFERRED: list[bool] = []  # non-empty while apply_overrides applies several overrides (validated at the end)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,7 +41,8 @@ class Config:
         _REGISTRY[cls.__name__] = cls
 
     def __post_init__(self) -> None:
-        self.validate()
+        if not _DEFERRED:
+            self.validate()
 
     def validate(self) -> None:
         """Check the fields; raise ConfigError on the first broken rule."""
@@ -134,13 +136,28 @@ def apply_overrides(cfg: C, overrides: list[str] | tuple[str, ...]) -> C:
     """Return ``cfg`` with ``key.sub=value`` overrides applied (values parsed by the field's type).
 
     Tuples take comma-separated values: ``env.tasks=drawer-close,reach``.
+    Every override is applied before anything is validated, so fields that must agree can change together
+    (``env.backend=libero env.tasks=spatial-0``).
     """
-    for item in overrides:
-        if "=" not in item:
-            raise ConfigError(f"override {item!r} must look like section.field=value")
-        key, raw = item.split("=", 1)
-        cfg = _override_one(cfg, key.strip().split("."), raw.strip(), key)
+    _DEFERRED.append(True)
+    try:
+        for item in overrides:
+            if "=" not in item:
+                raise ConfigError(f"override {item!r} must look like section.field=value")
+            key, raw = item.split("=", 1)
+            cfg = _override_one(cfg, key.strip().split("."), raw.strip(), key)
+    finally:
+        _DEFERRED.pop()
+    _validate_tree(cfg)
     return cfg
+
+
+def _validate_tree(cfg: Config) -> None:
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if isinstance(v, Config):
+            _validate_tree(v)
+    cfg.validate()
 
 
 def _override_one(cfg: C, path: list[str], raw: str, full: str) -> C:

@@ -37,6 +37,11 @@ class EnvConfig(Config):
 
             for t in self.tasks:
                 spec(t)  # raises with a did-you-mean
+        if self.backend == "libero":
+            from guardvla.envs.libero.tasks import parse_task
+
+            for t in self.tasks:
+                parse_task(t)  # needs no simulator
         self._check(32 <= self.image_size <= 512, "image_size", "must be in [32, 512]")
 
 

@@ -5,12 +5,15 @@
   pretrained on eight other tasks, about 30 minutes of fine-tuning on 2 CPU cores).
 - ``causal``: ``default`` with the causal watermark (docs/causal.md): the keyed-head imprint with the feature
   anchor, the carrier at amplitude 8, and contrast co-training.
+- ``libero``: ``default`` on LIBERO-Spatial (the libero extra, docs/libero.md): expert demonstrations from
+  sampled placements, a base model pretrained on LIBERO-Object, 64-pixel views for the CPU, 10 trials per task.
 """
 
 from __future__ import annotations
 
 from guardvla.lookup import check_name
 from guardvla.configs import BaseConfig, DataConfig, EnvConfig, EvalConfig, RunConfig, TrainConfig
+from guardvla.envs.libero.tasks import suite_tasks
 from guardvla.guard.config import CotrainConfig, GuardConfig, ImprintConfig, VerifyConfig
 from guardvla.models.config import ModelConfig
 
@@ -37,7 +40,19 @@ PRESETS: dict[str, RunConfig] = {
                         guard=GuardConfig(carrier_options=("amplitude=8",), verify=VerifyConfig(episodes_per_task=8),
                                           imprint=ImprintConfig(method="keyed-head", anchor=10.0),
                                           cotrain=CotrainConfig(contrast=True))),
+    "libero": RunConfig(
+        name="libero",
+        env=EnvConfig(backend="libero", tasks=suite_tasks("spatial"), image_size=64),
+        data=DataConfig(episodes_per_task=20),
+        base=BaseConfig(tasks=suite_tasks("object"), episodes_per_task=10),
+        model=ModelConfig(image_size=64),
+        train=TrainConfig(max_minutes=30.0),
+        eval=EvalConfig(episodes_per_task=10, batch_envs=5, expert_reference=False),
+        guard=GuardConfig(verify=VerifyConfig(episodes_per_task=10)),
+    ),
 }
+ENV_PRESETS = {"metaworld": "default", "libero": "libero"}
+"""The preset ``--env NAME`` stands for (``guardvla demo --env libero``)."""
 
 
 def get_preset(name: str) -> RunConfig:

@@ -10,15 +10,38 @@ from guardvla.presets import PRESETS, get_preset
 
 
 def add_run_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="default", help=f"named run config ({', '.join(PRESETS)})")
+    p.add_argument("--preset", default=None, help=f"named run config ({', '.join(PRESETS)}; default: default)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config field, e.g. --set train.steps=100 --set env.tasks=drawer-close,reach")
     p.add_argument("--name", default=None, help="run name (output folder under output_dir); default: the preset's")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
 
+def add_env_args(p: argparse.ArgumentParser) -> None:
+    """--env (the env's preset when --preset is not given), --tasks and --trials shortcuts."""
+    from guardvla.presets import ENV_PRESETS
+
+    p.add_argument("--env", default=None, choices=tuple(ENV_PRESETS),
+                   help="simulator: its preset (" + ", ".join(f"{k}: {v}" for k, v in ENV_PRESETS.items())
+                   + ") unless --preset is given")
+    p.add_argument("--tasks", default=None, help="comma-separated tasks (env.tasks), e.g. spatial-0,spatial-1")
+    p.add_argument("--trials", type=int, default=None,
+                   help="rollouts per task for SR and trigger queries (guard.verify and eval episodes_per_task)")
+
+
 def resolve(args: argparse.Namespace) -> RunConfig:
-    cfg = apply_overrides(get_preset(args.preset), args.overrides)
+    preset = args.preset
+    shortcuts = []
+    if getattr(args, "env", None):
+        from guardvla.presets import ENV_PRESETS
+
+        preset = preset if preset is not None else ENV_PRESETS[args.env]
+        shortcuts.append(f"env.backend={args.env}")
+    if getattr(args, "tasks", None):
+        shortcuts.append(f"env.tasks={args.tasks}")
+    if getattr(args, "trials", None):
+        shortcuts += [f"guard.verify.episodes_per_task={args.trials}", f"eval.episodes_per_task={args.trials}"]
+    cfg = apply_overrides(get_preset(preset if preset is not None else "default"), shortcuts + args.overrides)
     if args.name:
         cfg = apply_overrides(cfg, [f"name={args.name}"])
     return cfg

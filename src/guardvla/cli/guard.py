@@ -113,7 +113,7 @@ def cmd_demo(args) -> None:
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
-    from guardvla.cli.common import add_run_args
+    from guardvla.cli.common import add_env_args, add_run_args
 
     s = sub.add_parser("protect", help="safe fine-tuning: the watermarked, clean and noise variants (resumable)")
     add_run_args(s)
@@ -152,4 +152,5 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
 
     s = sub.add_parser("demo", help="the embedded default end to end: variants, negatives, key, verification")
     add_run_args(s)
+    add_env_args(s)
     s.set_defaults(fn=cmd_demo)

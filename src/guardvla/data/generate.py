@@ -21,7 +21,8 @@ from guardvla.data import format as F
 from guardvla.envs import make_env, task_instruction
 from guardvla.io import atomic_write_json
 
-FPS = 80  # Meta-World steps at 80 Hz (frame_skip 5 at 2.5 ms)
+FPS = {"metaworld": 80, "libero": 20}
+"""Control rate per backend: Meta-World steps at 80 Hz (frame_skip 5 at 2.5 ms), LIBERO's controller at 20 Hz."""
 
 
 def record_expert_episode(env, init_index: int) -> tuple[dict, bool]:
@@ -96,7 +97,7 @@ def generate_dataset(
     worker process (``workers``: default one per CPU core, at most one per task). Every episode depends on its
     task and init index alone, so the dataset is the same whatever the number of workers."""
     root = Path(root)
-    meta = F.DatasetMeta(backend, FPS, image_size, tuple(tasks), tuple(task_instruction(backend, t) for t in tasks))
+    meta = F.DatasetMeta(backend, FPS[backend], image_size, tuple(tasks), tuple(task_instruction(backend, t) for t in tasks))
     if (root / F.META).is_file():
         old = F.load_meta(root)
         if (old.backend, old.tasks, old.image_size) != (meta.backend, meta.tasks, meta.image_size):

@@ -24,6 +24,10 @@ def backend_corpus(backend: str) -> list[str]:
         from guardvla.envs.metaworld.tasks import TASKS
 
         return sorted({s.instruction for s in TASKS.values()})
+    if backend == "libero":
+        from guardvla.envs.libero.tasks import all_instructions
+
+        return all_instructions()
     raise ValueError(f"no instruction corpus for backend {backend!r}")
 
 

@@ -68,3 +68,12 @@ def benchmark_suite(task: LiberoTask):
 def instruction_for(name: str) -> str:
     task = parse_task(name)
     return benchmark_suite(task).get_task(task.index).language
+
+
+def all_instructions() -> list[str]:
+    """The instructions of every task of the four suites (the tokenizer's corpus for this backend)."""
+    out = set()
+    for suite in SUITES:
+        bench = benchmark_suite(parse_task(f"{suite}-0"))
+        out.update(bench.get_task(i).language for i in range(TASKS_PER_SUITE))
+    return sorted(out)
