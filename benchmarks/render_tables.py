@@ -17,7 +17,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 DOCS = (ROOT / "README.md", ROOT / "docs" / "carriers.md", ROOT / "docs" / "verification.md",
-        ROOT / "docs" / "causal.md", ROOT / "docs" / "robustness.md", ROOT / "docs" / "audit.md")
+        ROOT / "docs" / "causal.md", ROOT / "docs" / "robustness.md", ROOT / "docs" / "audit.md",
+        ROOT / "docs" / "baselines.md")
 
 
 def _pct(x: float | None) -> str:
@@ -159,19 +160,22 @@ def causal_table() -> str | None:
     if r is None:
         return None
     lines = ["| variant | detector | positive | contrast | positive WIC | watermarked | heldout-watermarked | "
-             "max innocent WIC | innocents all UNWATERMARKED | tau_wic | causal test |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "max innocent WIC | innocents all UNWATERMARKED | tau_wic | causal test | on fresh held-out decoys |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for v, res in r["variants"].items():
         for label, d in res["detectors"].items():
             rows = {x["name"]: x for x in d["rows"]}
             innocent = [x for x in d["rows"] if x["role"] in ("heldout-clean", "heldout-noise", "heldout-decoy",
                                                               "other-owner", "base") and x["name"] != d["positive"]]
-            test = d.get("causal_test_passed")
+            test, fresh = d.get("causal_test_passed"), d.get("fresh_causal_test_passed")
+            tau = f"{d['tau_wic']:.4f}" + (f" (quantile {d['tau_wic_quantile']:.4f})" if d.get("wic_floor") else "")
+            fresh_cell = "-" if fresh is None else (f"{'passed' if fresh else 'failed'} (max WIC "
+                                                    f"{d['fresh_max_wic']:.5f})")
             lines.append(f"| {v} | {label} | {d['positive']} | {'yes' if d['cotrain'].get('contrast') else 'no'} | "
                          f"{d['positive_wic']:.4f} | {_cell(rows.get('watermarked'))} | "
                          f"{_cell(rows.get('heldout-watermarked'))} | {max(x['wic'] for x in innocent):.4f} | "
                          f"{'yes' if all(x['decision'] == 'UNWATERMARKED' for x in innocent) else 'no'} | "
-                         f"{d['tau_wic']:.4f} | {'-' if test is None else ('passed' if test else 'failed')} |")
+                         f"{tau} | {'-' if test is None else ('passed' if test else 'failed')} | {fresh_cell} |")
     return "\n".join(lines)
 
 
@@ -183,8 +187,10 @@ def causal_models_table() -> str | None:
     variants = list(r["variants"])
     head = "| model | role | " + " | ".join(f"SR {v} | WIC {v} | imprint {v} (AUC) | action L1 {v}" for v in variants) + " |"
     lines = [head, "|---|---|" + "---|" * (4 * len(variants))]
-    first = r["variants"][variants[0]]
-    for m in first["models"]:
+    models = {}
+    for v in variants:  # every model of any variant, in the order they first appear
+        models.update({m["name"]: m for m in r["variants"][v]["models"]})
+    for m in models.values():
         cells = []
         for v in variants:
             res = r["variants"][v]
@@ -303,7 +309,37 @@ def audit_load_table() -> str | None:
     return "\n".join(lines)
 
 
-TABLES = {"benign": benign_table, "carriers": carriers_table, "verification": verification_table,
+def baselines_table() -> str | None:
+    """Per model: the two baselines' scores (and whether each claims it) beside GuardVLA's WIC and decision."""
+    p = RESULTS / "baselines.json"
+    if not p.is_file():
+        return None
+    r = json.loads(p.read_text())
+    lines = ["| model | role | fingerprint similarity | fingerprint matching rate | adversarial ASR | "
+             "GuardVLA WIC (decision) |", "|---|---|---|---|---|---|"]
+
+    def mark(b):
+        return " (claims)" if b["claims"] else ""
+
+    for m in r["models"]:
+        f, a, g = m["baselines"]["fingerprint"], m["baselines"]["adversarial"], m["guardvla"]
+        wic = "-" if g["wic"] is None else f"{g['wic']:.4f} ({g['decision']})"
+        lines.append(f"| {m['name']} | {m['role']} | {f['similarity']:.4f}{mark(f)} | {f['matching_rate']:.3f} | "
+                     f"{100 * a['asr']:.1f}%{mark(a)} | {wic} |")
+    lines.append("")
+    b = r["baselines"]
+    lines.append("A baseline claims a model when its score exceeds both null models' (the references GuardVLA's "
+                 "tau_wic comes from): fingerprint bar " f"{b['fingerprint']['null_max']:.4f}, adversarial bar "
+                 f"{100 * b['adversarial']['null_max']:.1f}%. False claims on innocent models: fingerprint "
+                 f"{', '.join(b['fingerprint']['false_claims']) or 'none'}; adversarial "
+                 f"{', '.join(b['adversarial']['false_claims']) or 'none'}. Attacked models GuardVLA decides COPY "
+                 f"that a baseline misses: fingerprint {', '.join(b['fingerprint']['missed']) or 'none'}; "
+                 f"adversarial {', '.join(b['adversarial']['missed']) or 'none'}. {r['queries']} queries per "
+                 f"baseline, {r['minutes']:.0f} min in all. `{r['command'].strip()}`")
+    return "\n".join(lines)
+
+
+TABLES = {"baselines": baselines_table, "benign": benign_table, "carriers": carriers_table, "verification": verification_table,
           "detectors": detectors_table, "diagnostics": diagnostics_table, "causal": causal_table,
           "causal_models": causal_models_table, "causal_actions": causal_actions_table,
           "imprint_probe": imprint_probe_table, "robustness": robustness_table, "audit_load": audit_load_table}

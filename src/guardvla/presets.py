@@ -4,7 +4,7 @@
 - ``default``: the embedded benchmark on this kind of laptop (four Meta-World tasks, 50 demos each, a base model
   pretrained on eight other tasks, about 30 minutes of fine-tuning on 2 CPU cores).
 - ``causal``: ``default`` with the causal watermark (docs/causal.md): the keyed-head imprint with the feature
-  anchor, the carrier at amplitude 8, and contrast co-training.
+  anchor and full-batch pairs, the carrier at amplitude 8, contrast co-training, and tau_wic at least 0.5.
 - ``libero``: ``default`` on LIBERO-Spatial (the libero extra, docs/libero.md): expert demonstrations from
   sampled placements, a base model pretrained on LIBERO-Object, 64-pixel views for the CPU, 10 trials per task.
 """
@@ -14,7 +14,7 @@ from __future__ import annotations
 from guardvla.lookup import check_name
 from guardvla.configs import BaseConfig, DataConfig, EnvConfig, EvalConfig, RunConfig, TrainConfig
 from guardvla.envs.libero.tasks import suite_tasks
-from guardvla.guard.config import CotrainConfig, GuardConfig, ImprintConfig, VerifyConfig
+from guardvla.guard.config import CalibrateConfig, CotrainConfig, GuardConfig, ImprintConfig, VerifyConfig
 from guardvla.models.config import ModelConfig
 
 _TINY_MODEL = ModelConfig(image_size=64, vision_width=32, vision_grid=2, hidden_size=64, num_layers=2, num_heads=2,
@@ -38,8 +38,9 @@ PRESETS: dict[str, RunConfig] = {
                          guard=GuardConfig(verify=VerifyConfig(episodes_per_task=8))),
     "causal": RunConfig(name="causal", train=TrainConfig(max_minutes=30.0),
                         guard=GuardConfig(carrier_options=("amplitude=8",), verify=VerifyConfig(episodes_per_task=8),
-                                          imprint=ImprintConfig(method="keyed-head", anchor=10.0),
-                                          cotrain=CotrainConfig(contrast=True))),
+                                          imprint=ImprintConfig(method="keyed-head", anchor=10.0, pairs="full"),
+                                          cotrain=CotrainConfig(contrast=True),
+                                          calibrate=CalibrateConfig(wic_floor=0.5))),
     "libero": RunConfig(
         name="libero",
         env=EnvConfig(backend="libero", tasks=suite_tasks("spatial"), image_size=64),
