@@ -1,0 +1,114 @@
+"""Conventional baselines against GuardVLA (the paper's Table 8): fingerprinting and adversarial examples.
+
+    python benchmarks/baselines.py [--preset default] [--queries 128] [--option fingerprint:eps=0.05 ...]
+
+Both baselines (guardvla/baselines/) are built on the released watermarked model of the demo run
+(runs/<preset>, made by ``guardvla demo`` if missing) and score every model of the demo's plan plus the
+post-release attacks of the robustness benchmark found in runs/<preset>/attacks (post fine-tuning and the
+others, seed 0). GuardVLA's WIC and decision for the same models come from their verification records. A
+baseline "claims" a suspect when its score exceeds every null model's (the models calibration uses), the
+same references GuardVLA's tau_wic comes from. Writes benchmarks/results/baselines.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+RESULTS = Path(__file__).parent / "results"
+ROBUSTNESS = RESULTS / "robustness.json"
+INNOCENT_ROLES = ("clean", "noise", "decoy", "heldout-clean", "other-owner", "base", "null-clean", "null-noise")
+
+
+def suspects(cfg) -> list[dict]:
+    """name, role, checkpoint and GuardVLA's record for every model to score."""
+    from guardvla.guard.plan import model_plan
+    from guardvla.guard.protect import model_path, resolve_init
+    from guardvla.guard.workflow import run_dir
+
+    init, _ = resolve_init(cfg, False)
+    out = []
+    for m in model_plan(cfg.guard, cfg.seed):
+        rec = run_dir(cfg) / "verify" / m.name / "result.json"
+        r = json.loads(rec.read_text()) if rec.is_file() else {}
+        out.append({"name": m.name, "role": m.role, "checkpoint": str(model_path(cfg, m, init)),
+                    "guardvla": {"sr": r.get("sr"), "wic": r.get("wic"), "decision": r.get("decision")}})
+    rows = json.loads(ROBUSTNESS.read_text())["attacks"] if ROBUSTNESS.is_file() else []
+    for row in rows:
+        if not row.get("attack"):
+            continue
+        s0 = next((s for s in row["per_seed"] if s["seed"] == 0), None)
+        if s0 and Path(s0["checkpoint"]).is_dir():
+            out.append({"name": row["name"], "role": "attacked", "checkpoint": s0["checkpoint"],
+                        "guardvla": {"sr": s0["sr"], "wic": s0["wic"], "decision": s0["decision"]}})
+    return out
+
+
+def main() -> int:
+    import torch
+
+    from guardvla.baselines import available_baselines, create_baseline, query_frames
+    from guardvla.cli.common import resolve
+    from guardvla.guard.demo import run_demo
+    from guardvla.guard.workflow import run_dir
+    from guardvla.io import atomic_write_json
+    from guardvla.models import from_pretrained
+    from guardvla.training.pipeline import ensure_dataset
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--preset", default="default")
+    p.add_argument("--set", dest="overrides", action="append", default=[])
+    p.add_argument("--name", default=None)
+    p.add_argument("--queries", type=int, default=128)
+    p.add_argument("--option", action="append", default=[], help="BASELINE:FIELD=VALUE")
+    p.add_argument("--out", default=str(RESULTS / "baselines.json"))
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args()
+    cfg = resolve(args)
+    t0 = time.time()
+    if not (run_dir(cfg) / "demo.json").is_file():
+        run_demo(cfg, progress=not args.no_progress)
+    rows = suspects(cfg)
+    protected = next(r for r in rows if r["role"] == "watermarked")
+    craft, score = query_frames(ensure_dataset(cfg, progress=False), args.queries, cfg.seed, cfg.model.chunk_size)
+    options: dict[str, list[str]] = {}
+    for o in args.option:
+        name, sep, kv = o.partition(":")
+        options.setdefault(name, []).append(kv)
+    report = {"benchmark": "baselines", "command": "python benchmarks/baselines.py " + " ".join(sys.argv[1:]),
+              "run": str(run_dir(cfg)), "protected": protected["name"], "queries": args.queries,
+              "machine": {"cpu_count": os.cpu_count(), "torch": torch.__version__}, "baselines": {}}
+    for name in available_baselines():
+        b = create_baseline(name, [f"queries={args.queries}", f"seed={cfg.seed}"] + options.get(name, []))
+        t = time.time()
+        b.build(from_pretrained(protected["checkpoint"]), craft, score)
+        build_s = time.time() - t
+        for r in rows:
+            r.setdefault("baselines", {})[name] = b.score(from_pretrained(r["checkpoint"]))
+        nulls = [r["baselines"][name][b.metric] for r in rows if r["role"].startswith("null-")]
+        bar = max(nulls)
+        for r in rows:
+            r["baselines"][name]["claims"] = bool(r["baselines"][name][b.metric] > bar)
+        innocent = [r["baselines"][name][b.metric] for r in rows if r["role"] in INNOCENT_ROLES]
+        report["baselines"][name] = {"metric": b.metric, "config": b.cfg.to_dict(), "build_seconds": build_s,
+                                     "null_max": bar, "innocent_max": max(innocent),
+                                     "watermarked": protected["baselines"][name][b.metric],
+                                     "false_claims": [r["name"] for r in rows if r["role"] in INNOCENT_ROLES
+                                                      and r["baselines"][name]["claims"]],
+                                     "missed": [r["name"] for r in rows if r["role"] == "attacked"
+                                                and r["guardvla"]["decision"] == "COPY"
+                                                and not r["baselines"][name]["claims"]]}
+        print(f"[{name}] " + json.dumps({k: v for k, v in report["baselines"][name].items() if k != "config"}),
+              flush=True)
+    report["models"] = rows
+    report["minutes"] = (time.time() - t0) / 60
+    atomic_write_json(Path(args.out), report)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
