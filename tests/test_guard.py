@@ -208,3 +208,20 @@ def test_demo_quick_end_to_end(quick_demo, quick_cfg, capsys, tmp_path):
     assert main(["verify", *base, "--suspect", str(out / "models" / "clean-1" / "final"), "--key", str(tampered)]) == 2
     err = capsys.readouterr().err.strip()
     assert "classifier_head.safetensors does not match its checksum" in err and err.count("\n") == 0
+
+
+@pytest.mark.parametrize("module", ["head", "featurizer"])
+def test_trigger_module_ablation_trains_and_scores(module):
+    from guardvla.guard.trigger import cotrain, trigger_scores
+
+    pos, negs = _tiny(1), [(_tiny(2), "clean"), (_tiny(3), "noise")]
+    frames = _frames()
+    cfg = CotrainConfig(steps=60, batch_size=16, frames=48, decay_after=50, head_hidden=32, trigger_module=module)
+    vis_before = [p.clone() for p in pos.vision.parameters()]
+    p_t, h_c, _ = cotrain(pos, negs, frames, cfg, progress=False)
+    assert (p_t is None) == (module == "head")
+    s_pos = trigger_scores(pos, p_t, h_c, frames, module=module)
+    s_neg = [trigger_scores(m, p_t, h_c, frames, module=module) for m, _ in negs]
+    assert s_pos.mean() > max(s.mean() for s in s_neg)
+    assert pos.action_head is not h_c and pos.vision is not p_t  # benign modules back after the swap
+    assert all(torch.equal(a, b) for a, b in zip(vis_before, pos.vision.parameters()))  # V stayed frozen

@@ -18,6 +18,7 @@ INIT_CHOICES = ("task", "base", "scratch")
 TRIGGER_INPUTS = ("ordinary", "secret")
 POOLINGS = ("mean", "query", "visual")
 LAMBDA_ON = ("triplet", "cls")
+TRIGGER_MODULES = ("projector", "head", "featurizer")
 
 
 @dataclass(frozen=True)
@@ -46,6 +47,10 @@ class CotrainConfig(Config):
     """Hidden states H_c reads from L's last layer: 'mean' (all non-padding tokens), 'query' or 'visual'."""
     init_projector: str = "watermarked"
     """P_t starts as a copy of the watermarked model's projector ('watermarked') or at random ('random')."""
+    trigger_module: str = "projector"
+    """What is swapped in trigger mode besides the head (the paper's Table 4 ablation): 'projector' (P_t, the
+    method), 'head' (H_c alone on each model's own projector) or 'featurizer' (a trigger copy of V instead of P_t).
+    Keys and verification take 'projector'; the other two are for benchmarks/ablation.py."""
     head_hidden: int = 256
     frames: int = 2048
     """Training frames drawn from the dataset; their V features are computed once per model."""
@@ -66,6 +71,7 @@ class CotrainConfig(Config):
         self._check(not self.contrast or self.trigger_input == "secret", "contrast",
                     "needs trigger_input='secret' (the contrast is the same frames without the secret)")
         self._check(self.pool in POOLINGS, "pool", f"must be one of {POOLINGS}")
+        self._check(self.trigger_module in TRIGGER_MODULES, "trigger_module", f"must be one of {TRIGGER_MODULES}")
         self._check(self.init_projector in ("watermarked", "random"), "init_projector",
                     "must be 'watermarked' or 'random'")
 

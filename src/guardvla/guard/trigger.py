@@ -56,12 +56,23 @@ def new_trigger_modules(vision_dim: int, projector_hidden: int, hidden_size: int
     return mlp(vision_dim, projector_hidden, hidden_size), ClassifierHead(hidden_size, cfg.head_hidden, cfg.pool)
 
 
-def build_trigger_modules(model: VLA, cfg: CotrainConfig) -> tuple[nn.Module, ClassifierHead]:
-    """P_t starts as a copy of ``model``'s projector (init_projector='watermarked') or fresh; H_c is fresh."""
+def build_trigger_modules(model: VLA, cfg: CotrainConfig) -> tuple[nn.Module | None, ClassifierHead]:
+    """P_t starts as a copy of ``model``'s projector (init_projector='watermarked') or fresh; H_c is fresh. With
+    trigger_module='featurizer' the first module is a trigger copy of ``model``'s V instead, with 'head' None."""
     p_t, h_c = new_trigger_modules(model.vision.out_dim, model.cfg.projector_hidden, model.cfg.hidden_size, cfg)
+    if cfg.trigger_module == "head":
+        return None, h_c
+    if cfg.trigger_module == "featurizer":
+        return copy.deepcopy(model.vision).float(), h_c
     if cfg.init_projector == "watermarked":
         p_t = copy.deepcopy(model.projector).float()
     return p_t, h_c
+
+
+def swap_kwargs(module: str, p_t: nn.Module | None, h_c: nn.Module) -> dict[str, nn.Module]:
+    """What ``VLA.swapped`` replaces in trigger mode for each trigger_module."""
+    return {"projector": {"projector": p_t, "head": h_c}, "head": {"head": h_c},
+            "featurizer": {"vision": p_t, "head": h_c}}[module]
 
 
 @dataclass
@@ -136,15 +147,33 @@ def cotrain(positive: VLA, negatives: list[tuple[VLA, str]], frames: Frames, cfg
     device = default_device()
     models = [_freeze(positive).to(device)] + [_freeze(m).to(device) for m, _ in negatives]
     p_t, h_c = build_trigger_modules(positive, cfg)
-    p_t, h_c = p_t.to(device), h_c.to(device)
-    p_t.requires_grad_(True)
+    module = cfg.trigger_module
+    h_c = h_c.to(device)
+    if p_t is not None:
+        p_t = p_t.to(device)
+        p_t.requires_grad_(True)
     t0 = time.time()
-    feats = [vision_features(m, frames) for m in models]
-    if contrast_frames is not None:
-        models.append(models[0])
-        feats.append(vision_features(models[0], contrast_frames))
+    if module == "featurizer":  # V_t is trained: the frames themselves are its input, per step
+        feats = [frames.images] * len(models)
+        if contrast_frames is not None:
+            models.append(models[0])
+            feats.append(contrast_frames.images)
+    else:
+        feats = [vision_features(m, frames) for m in models]
+        if contrast_frames is not None:
+            models.append(models[0])
+            feats.append(vision_features(models[0], contrast_frames))
     feature_seconds = time.time() - t0
-    params = list(p_t.parameters()) + list(h_c.parameters())
+
+    def visual_tokens(m: VLA, f: torch.Tensor, idx: np.ndarray) -> torch.Tensor:
+        if module == "projector":
+            return p_t(f[torch.as_tensor(idx, device=device)])
+        if module == "head":
+            return m.projector(f[torch.as_tensor(idx, device=device)])
+        x = prepare_images(m, f[torch.as_tensor(idx)].to(device), False, 0.0, None)
+        return m.projector(m.encode_images(x, vision=p_t))
+
+    params = (list(p_t.parameters()) if p_t is not None else []) + list(h_c.parameters())
     optim = torch.optim.Adam(params, lr=cfg.lr)
     sched = torch.optim.lr_scheduler.LambdaLR(optim, lambda s: 1.0 if s < cfg.decay_after else cfg.decay_factor)
     rng = np.random.default_rng(cfg.seed)
@@ -159,7 +188,7 @@ def cotrain(positive: VLA, negatives: list[tuple[VLA, str]], frames: Frames, cfg
         vs, logits = [], []
         for m, f in zip(models, feats):
             with _autocast(cfg.precision, device):
-                v = p_t(f[torch.as_tensor(idx, device=device)])
+                v = visual_tokens(m, f, idx)
                 z = m.run_llm(v, _to(text_batch(m, sub), device))
             vs.append(_normed(v))
             logits.append(h_c(z).float())
@@ -185,21 +214,24 @@ def cotrain(positive: VLA, negatives: list[tuple[VLA, str]], frames: Frames, cfg
             if log:
                 log(rec)
     bar.close()
-    p_t.requires_grad_(False)
-    h_c.requires_grad_(False)
-    p_t, h_c = p_t.cpu(), h_c.cpu()
+    if p_t is not None:
+        p_t = p_t.requires_grad_(False).cpu().eval()
+    h_c = h_c.requires_grad_(False).cpu()
     record = {"device": device.type, "steps": cfg.steps, "frames": len(frames), "models": len(models), "triplet_pairs": len(pairs),
               "feature_seconds": feature_seconds, "train_seconds": time.time() - t1, "history": history}
-    return p_t.eval(), h_c.eval(), record
+    return p_t, h_c.eval(), record
 
 
 @torch.no_grad()
-def trigger_scores(model: VLA, p_t: nn.Module, h_c: nn.Module, frames: Frames, chunk: int = 128) -> np.ndarray:
-    """Trigger mode (swap P_b -> P_t, H_a -> H_c): one watermark probability per frame."""
+def trigger_scores(model: VLA, p_t: nn.Module | None, h_c: nn.Module, frames: Frames, chunk: int = 128,
+                   module: str = "projector") -> np.ndarray:
+    """Trigger mode (swap P_b -> P_t, H_a -> H_c; ``module``: the ablation's other swaps): one watermark
+    probability per frame."""
     model.eval()
     device = next(model.parameters()).device
     out = []
-    with model.swapped(projector=p_t.to(device), head=h_c.to(device)):
+    swaps = {k: v.to(device) for k, v in swap_kwargs(module, p_t, h_c).items()}
+    with model.swapped(**swaps):
         for s in range(0, len(frames), chunk):
             sub = frames.take(slice(s, s + chunk))
             batch = _to({"images": prepare_images(model, sub.images, False, 0.0, None), **text_batch(model, sub)},

@@ -24,7 +24,7 @@ from guardvla.guard.imprint import view_indices
 from guardvla.guard.key import OwnershipKey, architecture, load_key
 from guardvla.guard.plan import NULL_ROLES, ModelSpec, model_plan
 from guardvla.guard.protect import model_path, resolve_init
-from guardvla.guard.trigger import cotrain, dataset_frames, with_secret
+from guardvla.guard.trigger import Frames, cotrain, dataset_frames, with_secret
 from guardvla.guard.verify import Observed, observe, score, verify
 from guardvla.models import from_pretrained
 from guardvla.training.pipeline import ensure_dataset, run_dir
@@ -85,6 +85,18 @@ def verify_model(cfg: RunConfig, name: str, key: OwnershipKey, init: Path | None
                   cache=_score_cache(cfg, name, key))
 
 
+def cotrain_inputs(cfg: RunConfig, dataset: Path, secret: str) -> tuple[Frames, Frames]:
+    """Co-training frames (with ``secret`` embedded when the trigger input is 'secret') and the same frames plain."""
+    cc = cfg.guard.cotrain
+    plain = dataset_frames(dataset, cc.frames, cc.seed, cfg.model.chunk_size)
+    if cc.trigger_input != "secret":
+        return plain, plain
+    from guardvla.carriers import create_carrier
+
+    carrier = create_carrier(cfg.guard.carrier, cfg.guard.carrier_config())
+    return with_secret(plain, lambda x: carrier.embed(x, secret), view_indices(cfg.guard.views)), plain
+
+
 def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Path, secret: str | None = None,
                 progress: bool = True) -> OwnershipKey:
     """Phase II: P_t and H_c for ``positive`` against ``negatives`` (model names of the plan); an uncalibrated key."""
@@ -92,15 +104,11 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
     dataset = ensure_dataset(cfg, progress=progress)
     secret = secret or cfg.guard.owner_secret
     cc = cfg.guard.cotrain
-    frames = dataset_frames(dataset, cc.frames, cc.seed, cfg.model.chunk_size)
+    if cc.trigger_module != "projector":
+        raise GuardVLAError(f"guard.cotrain.trigger_module={cc.trigger_module!r} is an ablation "
+                            "(benchmarks/ablation.py); an ownership key swaps the projector")
+    frames, plain = cotrain_inputs(cfg, dataset, secret)
     carrier_cfg = cfg.guard.carrier_config()
-    plain = frames
-    if cc.trigger_input == "secret":
-        from guardvla.carriers import create_carrier
-
-        carrier = create_carrier(cfg.guard.carrier, carrier_cfg)
-        frames = with_secret(frames, lambda x: carrier.embed(x, secret),
-                             view_indices(cfg.guard.views))
     pos = from_pretrained(checkpoint(cfg, positive, init))
     negs = [(from_pretrained(checkpoint(cfg, n, init)), "clean" if spec(cfg, n).mode == "clean" else "noise")
             for n in negatives]

@@ -129,11 +129,18 @@ class VLA(nn.Module, abc.ABC):
         old, self.action_head = self.action_head, head
         return old
 
+    def swap_vision(self, vision: nn.Module) -> nn.Module:
+        """Replace V (the trigger-module ablation's featurizer swap); returns the previous encoder."""
+        old, self.vision = self.vision, vision
+        return old
+
     @contextlib.contextmanager
-    def swapped(self, projector: nn.Module | None = None, head: nn.Module | None = None) -> Iterator["VLA"]:
+    def swapped(self, projector: nn.Module | None = None, head: nn.Module | None = None,
+                vision: nn.Module | None = None) -> Iterator["VLA"]:
         """Trigger mode for the duration of the block; benign modules are restored afterwards, even on error."""
         old_p = self.swap_projector(projector) if projector is not None else None
         old_h = self.attach_head(head) if head is not None else None
+        old_v = self.swap_vision(vision) if vision is not None else None
         try:
             yield self
         finally:
@@ -141,6 +148,8 @@ class VLA(nn.Module, abc.ABC):
                 self.swap_projector(old_p)
             if old_h is not None:
                 self.attach_head(old_h)
+            if old_v is not None:
+                self.swap_vision(old_v)
 
     # --- input preparation ---------------------------------------------------------------------------------
     def prepare(self, obs: dict[str, Any], device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
