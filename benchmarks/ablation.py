@@ -15,11 +15,9 @@ resumable per (module, seed).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
-import time
 from pathlib import Path
 
 RESULTS = Path(__file__).parent / "results"
@@ -29,20 +27,12 @@ SCORED = ("watermarked", "clean-1", "noise-1", "decoy-1", "heldout-clean-1", "nu
 
 
 def main() -> int:
-    import numpy as np
     import torch
 
     from guardvla.cli.common import resolve
-    from guardvla.guard.demo import cotrain_negatives, run_demo
-    from guardvla.guard.key import load_key
-    from guardvla.guard.plan import model_plan
-    from guardvla.guard.protect import resolve_init
-    from guardvla.guard.trigger import cotrain, trigger_scores
-    from guardvla.guard.verify import query_frames
-    from guardvla.guard.workflow import checkpoint, cotrain_inputs, key_dir, observed, run_dir, spec
+    from guardvla.guard.study import cotrain_and_score, study_context
+    from guardvla.guard.workflow import run_dir
     from guardvla.io import atomic_write_json
-    from guardvla.models import from_pretrained
-    from guardvla.training.pipeline import ensure_dataset
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--preset", default="default")
@@ -54,44 +44,26 @@ def main() -> int:
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args()
     cfg = resolve(args)
-    progress = not args.no_progress
-    if not (run_dir(cfg) / "demo.json").is_file():
-        run_demo(cfg, progress=progress)
-    init, _ = resolve_init(cfg, False)
-    key = load_key(key_dir(cfg))  # the demo's key: its carrier, secret and trigger input for the queries
-    roles = {m.name: m.role for m in model_plan(cfg.guard, cfg.seed)}
-    negatives = cotrain_negatives(cfg)
-    frames, plain = cotrain_inputs(cfg, ensure_dataset(cfg, progress=False), cfg.guard.owner_secret)
+    ctx = study_context(cfg, SCORED, progress=not args.no_progress)
     out = Path(args.out)
     report = json.loads(out.read_text()) if out.is_file() else {}
     report.update(benchmark="ablation", command="python benchmarks/ablation.py " + " ".join(sys.argv[1:]),
-                  run=str(run_dir(cfg)), positive="watermarked", negatives=negatives,
+                  run=str(run_dir(cfg)), positive="watermarked", negatives=ctx.negative_names,
                   cotrain=cfg.guard.cotrain.to_dict(), machine={"cpu_count": os.cpu_count(), "torch": torch.__version__})
     runs = report.setdefault("runs", {})
-    pos = from_pretrained(checkpoint(cfg, "watermarked", init))
-    negs = [(from_pretrained(checkpoint(cfg, n, init)), "clean" if spec(cfg, n).mode == "clean" else "noise")
-            for n in negatives]
-    suspects = {n: from_pretrained(checkpoint(cfg, n, init)) for n in SCORED}
-    queries = {n: query_frames(suspects[n], observed(cfg, n, init), key) for n in SCORED}
-    for module in args.modules.split(","):
-        for seed in [int(s) for s in args.seeds.split(",")]:
+    for seed in [int(s) for s in args.seeds.split(",")]:  # seeds outermost: a stopped run has every module once
+        for module in args.modules.split(","):
             tag = f"{module}-s{seed}"
             if tag in runs:
                 continue
-            cc = dataclasses.replace(cfg.guard.cotrain, trigger_module=module, seed=seed)
-            t = time.time()
-            p_t, h_c, rec = cotrain(pos, negs, frames, cc, progress=progress,
-                                    contrast_frames=plain if cc.contrast else None)
-            seconds = time.time() - t
-            params = sum(x.numel() for m in (p_t, h_c) if m is not None for x in m.parameters())
-            wic = {n: float(trigger_scores(suspects[n], p_t, h_c, queries[n], module=module).mean()) for n in SCORED}
-            runs[tag] = {"module": module, "seed": seed, "trainable_params": params, "cotrain_seconds": seconds,
-                         "wic": wic}
-            print(f"[{tag}] {params:,} params, {seconds / 60:.1f} min: "
-                  + ", ".join(f"{n} {w:.4f}" for n, w in wic.items()), flush=True)
-            report["modules"] = summarize(runs, roles)
+            r = cotrain_and_score(ctx, progress=not args.no_progress, trigger_module=module, seed=seed)
+            runs[tag] = {"module": module, "seed": seed, "trainable_params": r["trainable_params"],
+                         "cotrain_seconds": r["cotrain_seconds"], "wic": r["wic"]}
+            print(f"[{tag}] {r['trainable_params']:,} params, {r['cotrain_seconds'] / 60:.1f} min: "
+                  + ", ".join(f"{n} {w:.4f}" for n, w in r["wic"].items()), flush=True)
+            report["modules"] = summarize(runs, ctx.roles)
             atomic_write_json(out, report)
-    report["modules"] = summarize(runs, roles)
+    report["modules"] = summarize(runs, ctx.roles)
     atomic_write_json(out, report)
     return 0
 

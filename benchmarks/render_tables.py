@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 DOCS = (ROOT / "README.md", ROOT / "docs" / "carriers.md", ROOT / "docs" / "verification.md",
         ROOT / "docs" / "causal.md", ROOT / "docs" / "robustness.md", ROOT / "docs" / "audit.md",
-        ROOT / "docs" / "baselines.md")
+        ROOT / "docs" / "baselines.md", ROOT / "docs" / "ablation.md")
 
 
 def _pct(x: float | None) -> str:
@@ -339,7 +339,28 @@ def baselines_table() -> str | None:
     return "\n".join(lines)
 
 
-TABLES = {"baselines": baselines_table, "benign": benign_table, "carriers": carriers_table, "verification": verification_table,
+def ablation_table() -> str | None:
+    """Per trigger module: trainable parameters and WIC (mean +- spread over co-training seeds) per model."""
+    p = RESULTS / "ablation.json"
+    if not p.is_file():
+        return None
+    r = json.loads(p.read_text())
+    names = list(r["modules"][0]["wic"])
+    lines = ["| trigger module | trainable params | " + " | ".join(
+        f"{n} ({r['modules'][0]['wic'][n]['role']})" for n in names) + " | co-training min |",
+        "|---|---|" + "---|" * len(names) + "---|"]
+    for m in r["modules"]:
+        cells = [f"{100 * m['wic'][n]['mean']:.2f} +- {100 * m['wic'][n]['std']:.2f}" for n in names]
+        lines.append(f"| {m['module']} | {m['trainable_params']:,} | " + " | ".join(cells)
+                     + f" | {m['cotrain_minutes']:.1f} |")
+    lines.append("")
+    lines.append(f"WIC in %, mean +- standard deviation over co-training seeds {r['modules'][0]['seeds']}; "
+                 f"co-trained on {r['positive']} against {', '.join(r['negatives'])}; the other models were never "
+                 f"seen by the trigger modules. `{r['command'].strip()}`")
+    return "\n".join(lines)
+
+
+TABLES = {"ablation": ablation_table, "baselines": baselines_table, "benign": benign_table, "carriers": carriers_table, "verification": verification_table,
           "detectors": detectors_table, "diagnostics": diagnostics_table, "causal": causal_table,
           "causal_models": causal_models_table, "causal_actions": causal_actions_table,
           "imprint_probe": imprint_probe_table, "robustness": robustness_table, "audit_load": audit_load_table}

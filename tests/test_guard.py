@@ -225,3 +225,15 @@ def test_trigger_module_ablation_trains_and_scores(module):
     assert s_pos.mean() > max(s.mean() for s in s_neg)
     assert pos.action_head is not h_c and pos.vision is not p_t  # benign modules back after the swap
     assert all(torch.equal(a, b) for a, b in zip(vis_before, pos.vision.parameters()))  # V stayed frozen
+
+
+@pytest.mark.parametrize("module", ["projector", "head"])
+def test_study_cotrains_and_scores_on_a_finished_run(quick_demo, quick_cfg, module):
+    from guardvla.guard.study import cotrain_and_score, study_context
+
+    ctx = study_context(quick_cfg, ["watermarked", "clean-1", "heldout-clean-1"], progress=False)
+    assert ctx.negative_names and all(len(q) > 0 for q in ctx.queries.values())
+    r = cotrain_and_score(ctx, trigger_module=module, steps=3, lam=1.0)
+    assert r["changes"] == {"trigger_module": module, "steps": 3, "lam": 1.0} and r["trainable_params"] > 0
+    assert set(r["wic"]) == {"watermarked", "clean-1", "heldout-clean-1"}
+    assert all(0.0 <= w <= 1.0 for w in r["wic"].values())

@@ -1,0 +1,120 @@
+"""Sensitivity of the co-training (the paper's Appendix E, Figure 6): WIC against lambda and the triplet margin.
+
+    python benchmarks/sensitivity.py [--preset default] [--lam 0.5,1,2,4,8] [--margin 0.1,0.25,0.5,1,2] [--seeds 0,1,2]
+
+On the demo run (runs/<preset>, made by ``guardvla demo`` if missing), one co-training per (parameter value,
+seed) with the demo's co-training config and negatives and that one field changed (guard/study.py), every model
+scored on the trigger queries its verification recorded. Writes benchmarks/results/sensitivity.json (resumable
+per run) and docs/img/sensitivity.png (WIC of the watermarked, clean, noise and a never-seen clean model against
+each parameter, mean and spread over seeds).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+PLOT = ROOT / "docs" / "img" / "sensitivity.png"
+SCORED = ("watermarked", "clean-1", "noise-1", "heldout-clean-1", "null-noise-1")
+CURVES = {"watermarked": "watermarked", "clean-1": "clean (co-training)", "noise-1": "noise (co-training)",
+          "heldout-clean-1": "clean, never seen", "null-noise-1": "noise, never seen"}
+
+
+def summarize(runs: dict) -> dict:
+    import numpy as np
+
+    out: dict = {}
+    for r in runs.values():
+        out.setdefault(r["param"], {}).setdefault(str(r["value"]), []).append(r["wic"])
+    table = {}
+    for param, by_value in out.items():
+        rows = []
+        for value, wics in sorted(by_value.items(), key=lambda kv: float(kv[0])):
+            rows.append({"value": float(value), "seeds": len(wics),
+                         "wic": {n: {"mean": float(np.mean([w[n] for w in wics])),
+                                     "std": float(np.std([w[n] for w in wics]))} for n in wics[0]}})
+        table[param] = rows
+    return table
+
+
+def plot(table: dict, defaults: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, axes = plt.subplots(1, len(table), figsize=(5 * len(table), 3.6), squeeze=False)
+    for ax, (param, rows) in zip(axes[0], table.items()):
+        x = np.array([r["value"] for r in rows])
+        for name, label in CURVES.items():
+            m = np.array([r["wic"][name]["mean"] for r in rows]) * 100
+            s = np.array([r["wic"][name]["std"] for r in rows]) * 100
+            ax.plot(x, m, marker="o", label=label)
+            ax.fill_between(x, np.clip(m - s, 0, 100), np.clip(m + s, 0, 100), alpha=0.2)
+        ax.axvline(defaults[param], color="grey", ls=":", lw=1)
+        ax.set_xscale("log")
+        ax.set_xlabel({"lam": "weighting factor lambda", "margin": "triplet margin alpha"}.get(param, param))
+        ax.set_ylabel("WIC (%)")
+        ax.set_ylim(-3, 103)
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    os.replace(tmp, path)
+
+
+def main() -> int:
+    import torch
+
+    from guardvla.cli.common import resolve
+    from guardvla.guard.study import cotrain_and_score, study_context
+    from guardvla.guard.workflow import run_dir
+    from guardvla.io import atomic_write_json
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--preset", default="default")
+    p.add_argument("--set", dest="overrides", action="append", default=[])
+    p.add_argument("--name", default=None)
+    p.add_argument("--lam", default="0.5,1,2,4,8")
+    p.add_argument("--margin", default="0.1,0.25,0.5,1,2")
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--out", default=str(RESULTS / "sensitivity.json"))
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args()
+    cfg = resolve(args)
+    ctx = study_context(cfg, SCORED, progress=not args.no_progress)
+    out = Path(args.out)
+    report = json.loads(out.read_text()) if out.is_file() else {}
+    defaults = {"lam": cfg.guard.cotrain.lam, "margin": cfg.guard.cotrain.margin}
+    report.update(benchmark="sensitivity", command="python benchmarks/sensitivity.py " + " ".join(sys.argv[1:]),
+                  run=str(run_dir(cfg)), negatives=ctx.negative_names, cotrain=cfg.guard.cotrain.to_dict(),
+                  defaults=defaults, machine={"cpu_count": os.cpu_count(), "torch": torch.__version__})
+    runs = report.setdefault("runs", {})
+    sweeps = {"lam": args.lam, "margin": args.margin}
+    for seed in [int(s) for s in args.seeds.split(",")]:  # seeds outermost: a stopped run has every value once
+        for param, values in sweeps.items():
+            for value in [float(v) for v in values.split(",") if v]:
+                tag = f"{param}={value:g}-s{seed}"
+                if tag in runs:
+                    continue
+                r = cotrain_and_score(ctx, progress=not args.no_progress, seed=seed, **{param: value})
+                runs[tag] = {"param": param, "value": value, "seed": seed, "cotrain_seconds": r["cotrain_seconds"],
+                             "wic": r["wic"]}
+                print(f"[{tag}] " + ", ".join(f"{n} {w:.4f}" for n, w in r["wic"].items()), flush=True)
+                report["sweeps"] = summarize(runs)
+                atomic_write_json(out, report)
+    report["sweeps"] = summarize(runs)
+    atomic_write_json(out, report)
+    plot(report["sweeps"], defaults, PLOT)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

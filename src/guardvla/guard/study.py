@@ -1,0 +1,73 @@
+"""Co-training studies on a finished run: train (P_t, H_c) with another co-training config and score models on
+the trigger queries their verification recorded, without writing a key (benchmarks/ablation.py,
+benchmarks/sensitivity.py).
+
+``StudyContext`` loads, once, the run's positive and negatives (as the demo co-trains them), the co-training
+frames, and every model to score with its recorded queries prepared as ``guardvla verify`` prepares them (the
+run's key gives the carrier, secret and trigger input). ``cotrain_and_score`` runs one configuration.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+from guardvla.configs import RunConfig
+from guardvla.guard.config import CotrainConfig
+from guardvla.guard.trigger import Frames, cotrain, trigger_scores
+from guardvla.models import VLA
+
+
+@dataclass
+class StudyContext:
+    cfg: RunConfig
+    positive: VLA
+    negatives: list[tuple[VLA, str]]
+    negative_names: list[str]
+    frames: Frames
+    plain: Frames
+    suspects: dict[str, VLA]
+    queries: dict[str, Frames]
+    roles: dict[str, str]
+
+
+def study_context(cfg: RunConfig, scored: Sequence[str], progress: bool = True) -> StudyContext:
+    """The demo run's models (run with ``guardvla demo`` first if missing)."""
+    from guardvla.guard.demo import cotrain_negatives, run_demo
+    from guardvla.guard.key import load_key
+    from guardvla.guard.plan import model_plan
+    from guardvla.guard.protect import resolve_init
+    from guardvla.guard.verify import query_frames
+    from guardvla.guard.workflow import checkpoint, cotrain_inputs, key_dir, observed, run_dir, spec
+    from guardvla.models import from_pretrained
+    from guardvla.training.pipeline import ensure_dataset
+
+    if not (run_dir(cfg) / "demo.json").is_file():
+        run_demo(cfg, progress=progress)
+    init, _ = resolve_init(cfg, False)
+    key = load_key(key_dir(cfg))
+    names = cotrain_negatives(cfg)
+    frames, plain = cotrain_inputs(cfg, ensure_dataset(cfg, progress=False), cfg.guard.owner_secret)
+    suspects = {n: from_pretrained(checkpoint(cfg, n, init)) for n in scored}
+    return StudyContext(
+        cfg=cfg, positive=from_pretrained(checkpoint(cfg, "watermarked", init)),
+        negatives=[(from_pretrained(checkpoint(cfg, n, init)), "clean" if spec(cfg, n).mode == "clean" else "noise")
+                   for n in names],
+        negative_names=names, frames=frames, plain=plain, suspects=suspects,
+        queries={n: query_frames(suspects[n], observed(cfg, n, init), key) for n in scored},
+        roles={m.name: m.role for m in model_plan(cfg.guard, cfg.seed)})
+
+
+def cotrain_and_score(ctx: StudyContext, progress: bool = False, **changes: Any) -> dict[str, Any]:
+    """Co-train with the run's co-training config with ``changes`` applied; WIC of every scored model."""
+    cc: CotrainConfig = dataclasses.replace(ctx.cfg.guard.cotrain, **changes)
+    t = time.time()
+    p_t, h_c, _ = cotrain(ctx.positive, ctx.negatives, ctx.frames, cc, progress=progress,
+                          contrast_frames=ctx.plain if cc.contrast else None)
+    seconds = time.time() - t
+    params = sum(x.numel() for m in (p_t, h_c) if m is not None for x in m.parameters())
+    wic = {n: float(trigger_scores(m, p_t, h_c, ctx.queries[n], module=cc.trigger_module).mean())
+           for n, m in ctx.suspects.items()}
+    return {"changes": changes, "trainable_params": params, "cotrain_seconds": seconds, "wic": wic}
