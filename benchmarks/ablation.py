@@ -15,8 +15,6 @@ resumable per (module, seed).
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import sys
 from pathlib import Path
 
@@ -27,30 +25,18 @@ SCORED = ("watermarked", "clean-1", "noise-1", "decoy-1", "heldout-clean-1", "nu
 
 
 def main() -> int:
-    import torch
-
     from guardvla.cli.common import resolve
-    from guardvla.guard.study import cotrain_and_score, study_context
-    from guardvla.guard.workflow import run_dir
+    from guardvla.guard.study import add_study_args, cotrain_and_score, open_report, study_context
     from guardvla.io import atomic_write_json
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--preset", default="default")
-    p.add_argument("--set", dest="overrides", action="append", default=[])
-    p.add_argument("--name", default=None)
-    p.add_argument("--seeds", default="0,1,2")
+    add_study_args(p, RESULTS / "ablation.json")
     p.add_argument("--modules", default="head,featurizer,projector")
-    p.add_argument("--out", default=str(RESULTS / "ablation.json"))
-    p.add_argument("--no-progress", action="store_true")
     args = p.parse_args()
-    cfg = resolve(args)
-    ctx = study_context(cfg, SCORED, progress=not args.no_progress)
+    ctx = study_context(resolve(args), SCORED, progress=not args.no_progress)
     out = Path(args.out)
-    report = json.loads(out.read_text()) if out.is_file() else {}
-    report.update(benchmark="ablation", command="python benchmarks/ablation.py " + " ".join(sys.argv[1:]),
-                  run=str(run_dir(cfg)), positive="watermarked", negatives=ctx.negative_names,
-                  cotrain=cfg.guard.cotrain.to_dict(), machine={"cpu_count": os.cpu_count(), "torch": torch.__version__})
-    runs = report.setdefault("runs", {})
+    report = open_report(out, "ablation", sys.argv[1:], ctx)
+    runs = report["runs"]
     for seed in [int(s) for s in args.seeds.split(",")]:  # seeds outermost: a stopped run has every module once
         for module in args.modules.split(","):
             tag = f"{module}-s{seed}"

@@ -12,7 +12,6 @@ each parameter, mean and spread over seeds).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from pathlib import Path
@@ -71,32 +70,22 @@ def plot(table: dict, defaults: dict, path: Path) -> None:
 
 
 def main() -> int:
-    import torch
-
     from guardvla.cli.common import resolve
-    from guardvla.guard.study import cotrain_and_score, study_context
-    from guardvla.guard.workflow import run_dir
+    from guardvla.guard.study import add_study_args, cotrain_and_score, open_report, study_context
     from guardvla.io import atomic_write_json
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--preset", default="default")
-    p.add_argument("--set", dest="overrides", action="append", default=[])
-    p.add_argument("--name", default=None)
+    add_study_args(p, RESULTS / "sensitivity.json")
     p.add_argument("--lam", default="0.5,1,2,4,8")
     p.add_argument("--margin", default="0.1,0.25,0.5,1,2")
-    p.add_argument("--seeds", default="0,1,2")
-    p.add_argument("--out", default=str(RESULTS / "sensitivity.json"))
-    p.add_argument("--no-progress", action="store_true")
     args = p.parse_args()
     cfg = resolve(args)
     ctx = study_context(cfg, SCORED, progress=not args.no_progress)
     out = Path(args.out)
-    report = json.loads(out.read_text()) if out.is_file() else {}
+    report = open_report(out, "sensitivity", sys.argv[1:], ctx)
     defaults = {"lam": cfg.guard.cotrain.lam, "margin": cfg.guard.cotrain.margin}
-    report.update(benchmark="sensitivity", command="python benchmarks/sensitivity.py " + " ".join(sys.argv[1:]),
-                  run=str(run_dir(cfg)), negatives=ctx.negative_names, cotrain=cfg.guard.cotrain.to_dict(),
-                  defaults=defaults, machine={"cpu_count": os.cpu_count(), "torch": torch.__version__})
-    runs = report.setdefault("runs", {})
+    report["defaults"] = defaults
+    runs = report["runs"]
     sweeps = {"lam": args.lam, "margin": args.margin}
     for seed in [int(s) for s in args.seeds.split(",")]:  # seeds outermost: a stopped run has every value once
         for param, values in sweeps.items():

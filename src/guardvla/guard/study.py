@@ -9,8 +9,12 @@ run's key gives the carrier, secret and trigger input). ``cotrain_and_score`` ru
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+import json
+import os
 import time
+from pathlib import Path
 from dataclasses import dataclass
 from typing import Any, Sequence
 
@@ -71,3 +75,29 @@ def cotrain_and_score(ctx: StudyContext, progress: bool = False, **changes: Any)
     wic = {n: float(trigger_scores(m, p_t, h_c, ctx.queries[n], module=cc.trigger_module).mean())
            for n, m in ctx.suspects.items()}
     return {"changes": changes, "trainable_params": params, "cotrain_seconds": seconds, "wic": wic}
+
+
+def add_study_args(p: argparse.ArgumentParser, out: Path) -> None:
+    """The options every study benchmark takes (the run as ``guardvla`` resolves it, seeds, output)."""
+    p.add_argument("--preset", default="default")
+    p.add_argument("--set", dest="overrides", action="append", default=[])
+    p.add_argument("--name", default=None)
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--out", default=str(out))
+    p.add_argument("--no-progress", action="store_true")
+
+
+def open_report(path: str | Path, benchmark: str, argv: Sequence[str], ctx: StudyContext) -> dict[str, Any]:
+    """The results file so far (studies resume from it), with this call's command and context recorded."""
+    import torch
+
+    from guardvla.guard.workflow import run_dir
+
+    path = Path(path)
+    report = json.loads(path.read_text()) if path.is_file() else {}
+    report.update(benchmark=benchmark, command=f"python benchmarks/{benchmark}.py " + " ".join(argv),
+                  run=str(run_dir(ctx.cfg)), positive="watermarked", negatives=ctx.negative_names,
+                  cotrain=ctx.cfg.guard.cotrain.to_dict(),
+                  machine={"cpu_count": os.cpu_count(), "torch": torch.__version__})
+    report.setdefault("runs", {})
+    return report
