@@ -165,13 +165,17 @@ def cotrain(positive: VLA, negatives: list[tuple[VLA, str]], frames: Frames, cfg
             feats.append(vision_features(models[0], contrast_frames))
     feature_seconds = time.time() - t0
 
-    def visual_tokens(m: VLA, f: torch.Tensor, idx: np.ndarray) -> torch.Tensor:
+    def visual_tokens(m: VLA, f: torch.Tensor, idx: np.ndarray, memo: dict) -> torch.Tensor:
         if module == "projector":
             return p_t(f[torch.as_tensor(idx, device=device)])
         if module == "head":
             return m.projector(f[torch.as_tensor(idx, device=device)])
-        x = prepare_images(m, f[torch.as_tensor(idx)].to(device), False, 0.0, None)
-        return m.projector(m.encode_images(x, vision=p_t))
+        # V_t(x) once per step for every model that preprocesses the same frames the same way
+        k = (id(f), m.cfg.crop_scale, m.cfg.image_size, m.cfg.views)
+        if k not in memo:
+            memo[k] = m.encode_images(prepare_images(m, f[torch.as_tensor(idx)].to(device), False, 0.0, None),
+                                      vision=p_t)
+        return m.projector(memo[k])
 
     params = (list(p_t.parameters()) if p_t is not None else []) + list(h_c.parameters())
     optim = torch.optim.Adam(params, lr=cfg.lr)
@@ -185,10 +189,10 @@ def cotrain(positive: VLA, negatives: list[tuple[VLA, str]], frames: Frames, cfg
     for step in bar:
         idx = rng.choice(len(frames), size=min(cfg.batch_size, len(frames)), replace=False)
         sub = frames.take(idx)
-        vs, logits = [], []
+        vs, logits, memo = [], [], {}
         for m, f in zip(models, feats):
             with _autocast(cfg.precision, device):
-                v = visual_tokens(m, f, idx)
+                v = visual_tokens(m, f, idx, memo)
                 z = m.run_llm(v, _to(text_batch(m, sub), device))
             vs.append(_normed(v))
             logits.append(h_c(z).float())
