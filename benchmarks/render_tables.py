@@ -279,7 +279,8 @@ def robustness_table() -> str | None:
         if "skipped" in a:
             lines.append(f"| `{a['name']}` | {a['what']} | - | - | - | not run: {a['skipped']} | - |")
             continue
-        lines.append(f"| `{a['name']}` | {a['what']} | {a['sr']:.3f} ({a['sr_std']:.3f}) | "
+        where = "; verified on the base suite (the attacker's)" if a.get("verified_on") == "base suite" else ""
+        lines.append(f"| `{a['name']}` | {a['what']}{where} | {a['sr']:.3f} ({a['sr_std']:.3f}) | "
                      f"{'yes' if a['sr_ok'] else '**no**'} | {a['wic']:.4f} ({a['wic_std']:.4f}) | {a['decision']} | "
                      f"{len(a['seeds'])} |")
     tau_sr = next((a["tau_sr"] for a in r["attacks"] if "tau_sr" in a), float("nan"))

@@ -69,6 +69,20 @@ extra. Both run with --rows. The Figure-4 curves come from the rows with snapsho
 cross-method rows that change the recipe's structure (one view, LoRA)."""
 
 
+VERIFY_ON_BASE_SUITE = ("finetune-cross-dataset",)
+"""Rows verified on the attacker's suite (the base suite the attack fine-tuned on), as the paper's Figure 4a
+measures cross-dataset fine-tuning: SR on the new suite, trigger queries from its rollouts."""
+
+
+def verification_suite(cfg, row: str):
+    """(the run config whose benign mode runs the row's verification suite, a name for its caches)."""
+    from guardvla.config import apply_overrides
+
+    if row not in VERIFY_ON_BASE_SUITE:
+        return cfg, "observed"
+    return apply_overrides(cfg, ["base.enabled=false", "env.tasks=" + ",".join(cfg.base.tasks)]), "observed-base-suite"
+
+
 def seed_config(cfg, seed: int):
     """The run config whose benign mode starts from seed ``seed``'s own initial states."""
     return dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, init_seed=cfg.eval.init_seed + 1000 * seed))
@@ -117,12 +131,18 @@ def curve(cfg, key, row: str, seeds: list[int], per_seed: dict) -> list[dict]:
     from guardvla.guard.workflow import run_dir
     from guardvla.training.trainer import snapshots
 
+    vcfg, obs_name = verification_suite(cfg, row)
     by_step: dict[int, list[dict]] = {}
     for s in seeds:
         base = Path(per_seed[row][s]["checkpoint"]).parent
-        by_step.setdefault(0, []).append(per_seed["none"][s])
+        if vcfg is cfg:
+            by_step.setdefault(0, []).append(per_seed["none"][s])
+        else:  # the released model on the attacker's suite
+            released = Path(per_seed["none"][s]["checkpoint"])
+            by_step.setdefault(0, []).append(verify_point(vcfg, key, released, s, run_dir(cfg) / "attacks"
+                                                          / f"none-s{s}" / obs_name))
         for step, folder in snapshots(base / "work" / "train"):
-            by_step.setdefault(step, []).append(verify_point(cfg, key, folder, s, folder / "observed"))
+            by_step.setdefault(step, []).append(verify_point(vcfg, key, folder, s, folder / obs_name))
         steps = json.loads((base / "attack.json").read_text())["steps"]
         by_step.setdefault(steps, []).append(per_seed[row][s])
     return [{"steps": k, "sr": float(np.mean([p["sr"] for p in v])), "sr_std": float(np.std([p["sr"] for p in v])),
@@ -224,11 +244,12 @@ def main() -> int:
                 missing = create_attack(kind, attack_config(kind, options)).unavailable()
                 if missing:
                     points = []  # an optional dependency that is not installed: the table says so
-                    done[row] = {"name": row, "attack": kind, "options": options, "what": what, "skipped": missing}
+                    done[row] = {"name": row, "attack": kind, "options": options, "what": what,
+                         "verified_on": "base suite" if row in VERIFY_ON_BASE_SUITE else "protected suite", "skipped": missing}
                     break
                 ckpt, rec = attacked(cfg, key, row, options, s, source, progress)
-                cache = ckpt.parent / "observed"
-            points.append(verify_point(cfg, key, ckpt, s, cache))
+                cache = ckpt.parent / verification_suite(cfg, row)[1]
+            points.append(verify_point(verification_suite(cfg, row)[0], key, ckpt, s, cache))
             records.append({k: rec[k] for k in ("seconds", "steps", "train_minutes", "final_loss") if k in rec})
             print(f"  {row:24s} seed {s}: {json.dumps(points[-1])}", flush=True)
         if points:
