@@ -244,8 +244,7 @@ def main() -> int:
                 missing = create_attack(kind, attack_config(kind, options)).unavailable()
                 if missing:
                     points = []  # an optional dependency that is not installed: the table says so
-                    done[row] = {"name": row, "attack": kind, "options": options, "what": what,
-                         "verified_on": "base suite" if row in VERIFY_ON_BASE_SUITE else "protected suite", "skipped": missing}
+                    done[row] = {"name": row, "attack": kind, "options": options, "what": what, "skipped": missing}
                     break
                 ckpt, rec = attacked(cfg, key, row, options, s, source, progress)
                 cache = ckpt.parent / verification_suite(cfg, row)[1]
@@ -255,6 +254,7 @@ def main() -> int:
         if points:
             per_seed[row] = {p["seed"]: p for p in points}
             done[row] = {"name": row, "attack": kind, "options": options, "what": what,
+                         "verified_on": "base suite" if row in VERIFY_ON_BASE_SUITE else "protected suite",
                          "changed_options": extra.get(row, []),  # --option changes: "what" describes the defaults
                          **summarize(points, points[0]["tau_sr"]), "tau_sr": points[0]["tau_sr"],
                          "per_seed": points, "attack_records": records, "minutes": (time.time() - t) / 60}
