@@ -82,13 +82,14 @@ def main() -> int:
     report = {"benchmark": "baselines", "command": "python benchmarks/baselines.py " + " ".join(sys.argv[1:]),
               "run": str(run_dir(cfg)), "protected": protected["name"], "queries": args.queries,
               "machine": {"cpu_count": os.cpu_count(), "torch": torch.__version__}, "baselines": {}}
+    models = {r["name"]: from_pretrained(r["checkpoint"]) for r in rows}  # loaded once, scored by every baseline
     for name in available_baselines():
         b = create_baseline(name, [f"queries={args.queries}", f"seed={cfg.seed}"] + options.get(name, []))
         t = time.time()
-        b.build(from_pretrained(protected["checkpoint"]), craft, score)
+        b.build(models[protected["name"]], craft, score)
         build_s = time.time() - t
         for r in rows:
-            r.setdefault("baselines", {})[name] = b.score(from_pretrained(r["checkpoint"]))
+            r.setdefault("baselines", {})[name] = b.score(models[r["name"]])
         nulls = [r["baselines"][name][b.metric] for r in rows if r["role"].startswith("null-")]
         bar = max(nulls)
         for r in rows:
