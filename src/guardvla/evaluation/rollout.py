@@ -32,10 +32,13 @@ class EpisodeResult:
 
 def run_episodes(policy: Policy, backend: str, task: str, init_indices: list[int], cfg: EvalConfig,
                  image_size: int, render: bool = True, video_dir: Path | None = None,
-                 record: int = 0, recorded: list | None = None) -> tuple[list[EpisodeResult], int]:
+                 record: int = 0, recorded: list | None = None,
+                 trajectories: list | None = None) -> tuple[list[EpisodeResult], int]:
     """Run the episodes of one task; returns their results and the number of env steps taken. With ``record``
     > 0, the observations at each episode's first ``record`` policy calls are appended to ``recorded`` (as
-    dicts with the observation keys plus ``task``, ``init_index`` and ``query``): verification's trigger queries."""
+    dicts with the observation keys plus ``task``, ``init_index`` and ``query``): verification's trigger queries.
+    With ``trajectories`` a list, each episode's end-effector path (steps + 1, 3), from proprio, is appended to it
+    as ``{"task", "init_index", "ee"}`` (the behaviour-level watermark's evidence)."""
     results: list[EpisodeResult] = []
     n_env = min(cfg.batch_envs, len(init_indices))
     env_steps = 0
@@ -54,6 +57,7 @@ def run_episodes(policy: Policy, backend: str, task: str, init_indices: list[int
             frames: dict[int, list] = {j: [obs[j][K.THIRD_PERSON]] for j in range(len(group))
                                        if video_dir is not None and group[j] < cfg.videos}
             calls = [0] * len(group)
+            ee = {j: [np.asarray(obs[j][K.PROPRIO][:3], dtype=np.float32)] for j in range(len(group))}
             while active:
                 if record and recorded is not None:
                     for j in active:
@@ -68,6 +72,7 @@ def run_episodes(policy: Policy, backend: str, task: str, init_indices: list[int
                         res = envs[j].step(chunk[row, k])
                         obs[j], steps[j] = res.obs, steps[j] + 1
                         env_steps += 1
+                        ee[j].append(np.asarray(obs[j][K.PROPRIO][:3], dtype=np.float32))
                         if j in frames:
                             frames[j].append(obs[j][K.THIRD_PERSON])
                         if res.done:
@@ -78,6 +83,8 @@ def run_episodes(policy: Policy, backend: str, task: str, init_indices: list[int
                 active = still
             for j, idx in enumerate(group):
                 results.append(EpisodeResult(task, idx, success[j], steps[j]))
+                if trajectories is not None:
+                    trajectories.append({"task": task, "init_index": idx, "ee": np.stack(ee[j])})
                 if j in frames:
                     _save_gif(video_dir / f"{task}_{idx:03d}_{'ok' if success[j] else 'fail'}.gif", frames[j])
     finally:
