@@ -80,7 +80,7 @@ def test_keyed_head_training_records_its_objective_and_contrast_cotrains(quick_c
 
 
 class _TinyVLA(torch.nn.Module):
-    """Just the four calls the imprint objective makes, on 2 views of 3x4x4 frames."""
+    """Just the five calls the imprint objective makes, on 2 views of 3x4x4 frames."""
 
     def __init__(self):
         super().__init__()
@@ -102,6 +102,9 @@ class _TinyVLA(torch.nn.Module):
 
     def action_head(self, out):
         return self.head(out).view(-1, 2, 3)
+
+    def task_loss(self, out, actions):
+        return torch.nn.functional.l1_loss(self.action_head(out), actions.float())
 
 
 class _Const(torch.nn.Module):

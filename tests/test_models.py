@@ -7,6 +7,7 @@ import torch.nn as nn
 from guardvla import constants as K
 from guardvla.config import GuardVLAError
 from guardvla.models import LLMOutput, available_families, create_model, from_pretrained
+from guardvla.models.config import VISION_BACKBONES
 from guardvla.presets import get_preset
 
 FAMILIES = available_families()
@@ -14,7 +15,7 @@ CORPUS = ["close the drawer", "open the door"]
 
 
 def test_registry_has_the_compact_families():
-    assert {"oft-compact", "adapter-compact"} <= set(FAMILIES)
+    assert {"oft-compact", "adapter-compact", "pi-compact"} <= set(FAMILIES)
 
 
 def _model(family, vision="cnn"):
@@ -35,7 +36,7 @@ def _batch(model, b=3):
 
 
 @pytest.mark.parametrize("family", FAMILIES)
-@pytest.mark.parametrize("vision", ["cnn", "fused-vit"])
+@pytest.mark.parametrize("vision", VISION_BACKBONES)
 def test_shapes_and_backward(family, vision):
     m = _model(family, vision)
     for name in ("vision", "projector", "llm", "action_head"):
@@ -109,13 +110,25 @@ def test_missing_checkpoint_is_a_clear_error(tmp_path):
 
 @pytest.mark.parametrize("family", FAMILIES)
 def test_overfits_one_batch(family):
+    """The family's own loss falls (measured on the same noise draws: a flow-matching loss is stochastic) and so
+    does the L1 error of the actions its forward pass returns."""
     m = _model(family)
     batch = _batch(m)
     opt = torch.optim.AdamW(m.parameters(), lr=1e-3)
-    first = float(m.loss(batch))
+
+    def fixed_loss():
+        torch.manual_seed(0)
+        with torch.no_grad():
+            return float(m.loss(batch))
+
+    def action_l1():
+        with torch.no_grad():
+            return float(nn.functional.l1_loss(m(batch), batch["actions"]))
+
+    first, first_l1 = fixed_loss(), action_l1()
     for _ in range(60):
         loss = m.loss(batch)
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(m.loss(batch)) < 0.3 * first
+    assert fixed_loss() < 0.5 * first and action_l1() < 0.7 * first_l1

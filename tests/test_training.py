@@ -79,3 +79,39 @@ def test_snapshots_are_kept_loadable_and_merged(quick_cfg, tiny_dataset, tmp_pat
     q = lambda m: m.llm.layers[0].self_attn.q_proj.weight  # noqa: E731
     b, f = from_pretrained(base.checkpoint), from_pretrained(res.checkpoint)
     assert not torch.equal(q(mid), q(b)) and not torch.equal(q(mid), q(f))
+
+
+def test_ema_weights_are_saved_and_survive_a_resume(quick_cfg, tiny_dataset, tmp_path):
+    """With ema_decay the final model is the average, not the last weights, and a resumed run keeps the average."""
+    from guardvla.training.trainer import WeightEMA
+
+    raw_cfg = dataclasses.replace(quick_cfg, train=dataclasses.replace(quick_cfg.train, steps=4, save_every=2))
+    ema_cfg = dataclasses.replace(raw_cfg, train=dataclasses.replace(raw_cfg.train, ema_decay=0.9))
+    raw = from_pretrained(_train(raw_cfg, tiny_dataset, tmp_path / "raw").checkpoint)
+    full = from_pretrained(_train(ema_cfg, tiny_dataset, tmp_path / "ema").checkpoint)
+    differs = [n for (n, p), (_, q) in zip(raw.state_dict().items(), full.state_dict().items()) if not torch.equal(p, q)]
+    assert differs  # same seed and data: only the averaging differs
+
+    calls = {"n": 0}
+
+    def crash_at_step_3(batch, gen):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise _Stop()
+        return batch
+
+    with pytest.raises(_Stop):
+        _train(ema_cfg, tiny_dataset, tmp_path / "resumed", batch_transform=crash_at_step_3)
+    resumed = from_pretrained(_train(ema_cfg, tiny_dataset, tmp_path / "resumed").checkpoint)
+    for (n, p), (_, q) in zip(full.state_dict().items(), resumed.state_dict().items()):
+        torch.testing.assert_close(p, q, msg=n)
+
+    m = torch.nn.Linear(2, 1)
+    ema = WeightEMA(m, 0.5)
+    start = m.weight.detach().clone()
+    with torch.no_grad():
+        m.weight.add_(1.0)
+    ema.update(m, step=100)  # decay min(0.5, 101/110) = 0.5: halfway
+    with ema.applied(m):
+        torch.testing.assert_close(m.weight, start + 0.5)
+    torch.testing.assert_close(m.weight, start + 1.0)  # restored after the block

@@ -5,6 +5,9 @@
   pretrained on eight other tasks, about 30 minutes of fine-tuning on 2 CPU cores).
 - ``causal``: ``default`` with the causal watermark (docs/causal.md): the keyed-head imprint with the feature
   anchor and full-batch pairs, the carrier at amplitude 8, contrast co-training, and tau_wic at least 0.5.
+- ``adapter-compact``: ``default`` with the VLA-Adapter-like family (Qwen2 decoder, bridge-attention head).
+- ``pi-compact``: ``default`` with the pi0.5-like family (SigLIP ViT, Gemma decoder, flow-matching action expert
+  with horizon 10, EMA weights) and the warp carrier, as the paper protects pi0.5.
 - ``libero``: ``default`` on LIBERO-Spatial (the libero extra, docs/libero.md): expert demonstrations from
   sampled placements, a base model pretrained on LIBERO-Object, 64-pixel views for the CPU, 10 trials per task.
 """
@@ -41,6 +44,18 @@ PRESETS: dict[str, RunConfig] = {
                                           imprint=ImprintConfig(method="keyed-head", anchor=10.0, pairs="full"),
                                           cotrain=CotrainConfig(contrast=True),
                                           calibrate=CalibrateConfig(wic_floor=0.5))),
+    "adapter-compact": RunConfig(name="adapter-compact", model=ModelConfig(family="adapter-compact"),
+                                 train=TrainConfig(max_minutes=30.0),
+                                 guard=GuardConfig(verify=VerifyConfig(episodes_per_task=8))),
+    "pi-compact": RunConfig(
+        name="pi-compact",
+        model=ModelConfig(family="pi-compact", vision="siglip", chunk_size=10, flow_steps=10, expert_layers=2,
+                          expert_width=128),
+        base=BaseConfig(train=TrainConfig(steps=4000, ema_decay=0.999)),
+        train=TrainConfig(max_minutes=30.0, ema_decay=0.999),
+        guard=GuardConfig(carrier="warp", verify=VerifyConfig(episodes_per_task=8),
+                          recipe=TrainConfig(steps=500, lr=1e-4, warmup_steps=25, save_every=250, ema_decay=0.99)),
+    ),
     "libero": RunConfig(
         name="libero",
         env=EnvConfig(backend="libero", tasks=suite_tasks("spatial"), image_size=64),

@@ -102,8 +102,7 @@ def imprint_objective(head: nn.Module, weight: float, margin: float = 0.0, ancho
     def loss(model: VLA, batch: dict) -> torch.Tensor:
         labels = batch.pop(IMPRINT_LABEL).float()
         h = model.encode_images(batch["images"])
-        actions = model.action_head(model.run_llm(model.projector(h), batch))
-        total = F.l1_loss(actions.float(), batch["actions"].float())
+        total = model.task_loss(model.run_llm(model.projector(h), batch), batch["actions"])
         d = head.to(h.device)
         logits = d(h.float().mean(1)).squeeze(-1)
         labels = labels.to(logits.device)

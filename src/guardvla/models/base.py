@@ -114,9 +114,15 @@ class VLA(nn.Module, abc.ABC):
         v = self.projector(h)
         return self.action_head(self.run_llm(v, batch))
 
+    def task_loss(self, out: LLMOutput, actions: torch.Tensor) -> torch.Tensor:
+        """The family's action objective on L's output: L1 regression of the benign head's normalised action
+        chunk (OpenVLA-OFT's; a flow-matching family overrides it with its velocity loss)."""
+        return F.l1_loss(self.action_head(out).float(), actions.float())
+
     def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        """L1 regression on the normalised action chunk (OpenVLA-OFT's objective)."""
-        return F.l1_loss(self(batch).float(), batch["actions"].float())
+        """The task loss of a batch with ``actions`` (training's objective)."""
+        out = self.run_llm(self.projector(self.encode_images(batch["images"])), batch)
+        return self.task_loss(out, batch["actions"])
 
     # --- the swap API ----------------------------------------------------------------------------------------
     def swap_projector(self, projector: nn.Module) -> nn.Module:

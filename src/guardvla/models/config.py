@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 from guardvla.config import Config
 
-VISION_BACKBONES = ("cnn", "fused-vit")
+VISION_BACKBONES = ("cnn", "fused-vit", "siglip")
 
 
 @dataclass(frozen=True)
@@ -16,13 +16,14 @@ class ModelConfig(Config):
     image_size: int = 96
     """Side of the square input views; frames of another size are resized."""
     vision: str = "cnn"
-    """Vision backbone V: 'cnn' (small conv net) or 'fused-vit' (DINOv2 + SigLIP patch features, channel-fused)."""
+    """Vision backbone V: 'cnn' (small conv net), 'fused-vit' (DINOv2 + SigLIP patch features, channel-fused,
+    Prismatic's) or 'siglip' (one SigLIP ViT, PaliGemma's)."""
     vision_width: int = 128
     """Channels of the CNN's last stage, or the hidden size of each ViT."""
     vision_grid: int = 4
     """Visual tokens per view are pooled to a grid x grid map (CNN only)."""
     vision_layers: int = 4
-    """Transformer layers of each ViT (fused-vit only)."""
+    """Transformer layers of each ViT (fused-vit, siglip)."""
     patch_size: int = 16
     hidden_size: int = 256
     """Width of the LLM L."""
@@ -41,6 +42,12 @@ class ModelConfig(Config):
     dropout: float = 0.0
     crop_scale: float = 0.9
     """Training takes random crops of this area fraction (OpenVLA-OFT: 0.9); inference the centre crop."""
+    flow_steps: int = 10
+    """pi-compact: Euler steps of the flow-matching action expert from noise to actions."""
+    expert_layers: int = 2
+    """pi-compact: transformer blocks of the action expert."""
+    expert_width: int = 0
+    """pi-compact: width of the action expert (0 = hidden_size; pi0's expert is narrower than its LLM)."""
     views: int = 2
     """How many of the observation's views V reads, in IMAGE_KEYS order: 2 (third-person and wrist) or 1
     (third-person only, what the one-view fine-tuning attack reduces a released model to)."""
@@ -48,10 +55,11 @@ class ModelConfig(Config):
     def validate(self) -> None:
         self._check(self.image_size >= 32, "image_size", "must be >= 32")
         self._check(self.vision in VISION_BACKBONES, "vision", f"must be one of {VISION_BACKBONES}")
-        self._check(self.image_size % self.patch_size == 0 or self.vision != "fused-vit", "image_size",
-                    f"must be a multiple of patch_size={self.patch_size} for fused-vit")
+        self._check(self.image_size % self.patch_size == 0 or self.vision == "cnn", "image_size",
+                    f"must be a multiple of patch_size={self.patch_size} for a ViT backbone")
         for f in ("vision_width", "vision_grid", "vision_layers", "hidden_size", "num_layers", "num_heads",
-                  "intermediate_size", "max_text_len", "chunk_size", "projector_hidden", "head_hidden"):
+                  "intermediate_size", "max_text_len", "chunk_size", "projector_hidden", "head_hidden", "flow_steps",
+                  "expert_layers"):
             self._check(getattr(self, f) > 0, f, "must be > 0")
         self._check(self.hidden_size % self.num_heads == 0, "hidden_size", f"must be divisible by num_heads={self.num_heads}")
         self._check(self.vocab_size >= 260, "vocab_size", "must be >= 260 (byte alphabet + PAD)")
@@ -59,3 +67,4 @@ class ModelConfig(Config):
         self._check(0.0 <= self.dropout < 1.0, "dropout", "must be in [0, 1)")
         self._check(0.3 <= self.crop_scale <= 1.0, "crop_scale", "must be in [0.3, 1]")
         self._check(self.views in (1, 2), "views", "must be 1 or 2")
+        self._check(self.expert_width >= 0, "expert_width", "must be >= 0 (0 = hidden_size)")

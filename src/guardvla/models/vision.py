@@ -60,9 +60,7 @@ class FusedViT(nn.Module):
         super().__init__()
         from transformers import Dinov2Config, Dinov2Model, SiglipVisionConfig, SiglipVisionModel
 
-        common = dict(hidden_size=cfg.vision_width, num_hidden_layers=cfg.vision_layers,
-                      num_attention_heads=max(1, cfg.vision_width // 64), intermediate_size=cfg.vision_width * 4,
-                      image_size=cfg.image_size, patch_size=cfg.patch_size)
+        common = _vit_kwargs(cfg)
         self.dino = Dinov2Model(Dinov2Config(**common))
         self.siglip = SiglipVisionModel(SiglipVisionConfig(**common, vision_use_head=False))
         self.dino.embeddings.mask_token.requires_grad_(False)  # only used for masked-image pretraining
@@ -80,8 +78,35 @@ class FusedViT(nn.Module):
         return h.flatten(1, 2)
 
 
+class SigLIPViT(nn.Module):
+    """One SigLIP ViT (random init from a transformers config), PaliGemma's vision tower: patch features per view."""
+
+    def __init__(self, cfg: ModelConfig, num_views: int = 2):
+        super().__init__()
+        from transformers import SiglipVisionConfig, SiglipVisionModel
+
+        self.siglip = SiglipVisionModel(SiglipVisionConfig(**_vit_kwargs(cfg), vision_use_head=False))
+        self.view_embed = nn.Parameter(torch.zeros(num_views, 1, cfg.vision_width))
+        self.out_dim = cfg.vision_width
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        b, nv = images.shape[:2]
+        s = self.siglip(pixel_values=images.flatten(0, 1) * 2 - 1).last_hidden_state
+        h = s.reshape(b, nv, s.shape[1], -1) + self.view_embed[:nv].unsqueeze(0)
+        return h.flatten(1, 2)
+
+
+def _vit_kwargs(cfg: ModelConfig) -> dict:
+    return dict(hidden_size=cfg.vision_width, num_hidden_layers=cfg.vision_layers,
+                num_attention_heads=max(1, cfg.vision_width // 64), intermediate_size=cfg.vision_width * 4,
+                image_size=cfg.image_size, patch_size=cfg.patch_size)
+
+
+VISION = {"cnn": SmallCNN, "fused-vit": FusedViT, "siglip": SigLIPViT}
+
+
 def build_vision(cfg: ModelConfig, num_views: int = 2) -> nn.Module:
-    return SmallCNN(cfg, num_views) if cfg.vision == "cnn" else FusedViT(cfg, num_views)
+    return VISION[cfg.vision](cfg, num_views)
 
 
 def mlp(din: int, dhidden: int, dout: int, layers: int = 2) -> nn.Sequential:

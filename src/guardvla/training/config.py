@@ -37,6 +37,9 @@ class TrainConfig(Config):
     """Stop early after this much training time (0 = no limit); the step reached is recorded."""
     num_threads: int = 0
     """torch CPU threads (0 = torch's default)."""
+    ema_decay: float = 0.0
+    """Keep an exponential moving average of the trainable weights with this decay and save it (snapshots and
+    the final model) instead of the raw weights; 0 = off. pi0's recipe trains with an EMA."""
 
     def validate(self) -> None:
         for f in ("steps", "batch_size", "save_every", "log_every", "lora_rank", "lora_alpha"):
@@ -50,3 +53,4 @@ class TrainConfig(Config):
         self._check(0 <= self.jitter < 1, "jitter", "must be in [0, 1)")
         self._check(self.max_minutes >= 0, "max_minutes", "must be >= 0")
         self._check(self.snapshot_every >= 0, "snapshot_every", "must be >= 0")
+        self._check(0 <= self.ema_decay < 1, "ema_decay", "must be in [0, 1)")

@@ -13,6 +13,7 @@ The same command uses every GPU Accelerate is launched with (``accelerate launch
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import shutil
@@ -20,7 +21,7 @@ import time
 from copy import deepcopy
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import torch
 from tqdm import tqdm
@@ -78,10 +79,43 @@ def _merge_lora(model: VLA) -> None:
         model.llm = model.llm.merge_and_unload()
 
 
-def save_snapshot(model: VLA, folder: Path) -> None:
-    """The model as training left it at this step, LoRA merged into a copy, saved loadable (atomically)."""
+class WeightEMA:
+    """Exponential moving average of the trainable weights (``TrainConfig.ema_decay``), with the usual warm-up
+    ``min(decay, (1 + step) / (10 + step))`` so that early weights fade quickly."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        self.decay = decay
+        self.shadow = {n: p.detach().float().clone() for n, p in model.named_parameters() if p.requires_grad}
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module, step: int) -> None:
+        d = min(self.decay, (1 + step) / (10 + step))
+        for n, p in model.named_parameters():
+            if n in self.shadow:
+                self.shadow[n].mul_(d).add_(p.detach().float(), alpha=1 - d)
+
+    @contextlib.contextmanager
+    def applied(self, model: torch.nn.Module) -> Iterator[None]:
+        """The averaged weights in ``model`` for the block; its own weights afterwards."""
+        params = dict(model.named_parameters())
+        saved = {n: params[n].detach().clone() for n in self.shadow}
+        with torch.no_grad():
+            for n, v in self.shadow.items():
+                params[n].copy_(v)
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                for n, v in saved.items():
+                    params[n].copy_(v)
+
+
+def save_snapshot(model: VLA, folder: Path, ema: WeightEMA | None = None) -> None:
+    """The model as training left it at this step (its EMA weights when kept), LoRA merged into a copy, saved
+    loadable (atomically)."""
     if not (folder / "config.json").is_file():
-        copy = deepcopy(model)
+        with ema.applied(model) if ema is not None else contextlib.nullcontext():
+            copy = deepcopy(model)
         _merge_lora(copy)
         copy.save_pretrained(folder)
 
@@ -156,10 +190,13 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
     sampler = BatchSampler(len(dataset), cfg.batch_size, seed + accel.process_index)
     gen = torch.Generator().manual_seed(seed + 7919 * accel.process_index)
     start, elapsed = 0, 0.0
+    ema = WeightEMA(model, cfg.ema_decay) if cfg.ema_decay else None
     ckpt = latest_checkpoint(out)
     if ckpt is not None:
         state = torch.load(ckpt / STATE_FILE, weights_only=False)
         model.load_state_dict(state["model"])
+        if ema is not None:
+            ema.shadow = state["ema"]
         optim.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
         sampler.load_state(state["sampler"])
@@ -199,6 +236,8 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
                 accel.clip_grad_norm_(params, cfg.grad_clip)
             optim.step()
             sched.step()
+            if ema is not None:
+                ema.update(raw, step)
             step += 1
             lv = float(loss.detach())
             loss_ema = lv if loss_ema is None else 0.98 * loss_ema + 0.02 * lv
@@ -210,9 +249,9 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
                            steps_per_second=cfg.log_every / max(now - t_last, 1e-9))
                 t_last = now
             if step % cfg.save_every == 0 and step < cfg.steps and accel.is_main_process:
-                _save_checkpoint(out, raw, optim, sched, sampler, gen, step, elapsed + time.time() - t_run)
+                _save_checkpoint(out, raw, optim, sched, sampler, gen, step, elapsed + time.time() - t_run, ema)
             if cfg.snapshot_every and step % cfg.snapshot_every == 0 and step < cfg.steps and accel.is_main_process:
-                save_snapshot(raw, out / SNAPSHOTS / f"step_{step}")
+                save_snapshot(raw, out / SNAPSHOTS / f"step_{step}", ema)
     finally:
         bar.close()
         if logger:
@@ -225,6 +264,11 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
     result = TrainResult(out / FINAL, step, elapsed / 60, trained / max(time.time() - t_run, 1e-9) if trained else 0.0,
                          float(loss_ema or 0.0))
     if accel.is_main_process:
+        if ema is not None:  # the final model is the average (training ends here)
+            with torch.no_grad():
+                params = dict(raw.named_parameters())
+                for n, v in ema.shadow.items():
+                    params[n].copy_(v)
         _merge_lora(raw)
         raw.save_pretrained(out / FINAL)
         atomic_write_json(out / "result.json", {"steps": result.steps, "minutes": result.minutes,
@@ -254,12 +298,14 @@ def _check_same_run(out: Path, inputs: dict) -> None:
 
 
 def _save_checkpoint(out: Path, model: VLA, optim, sched, sampler: BatchSampler, gen: torch.Generator, step: int,
-                     elapsed: float) -> None:
+                     elapsed: float, ema: WeightEMA | None = None) -> None:
     folder = out / "checkpoints" / f"step_{step}"
     folder.mkdir(parents=True, exist_ok=True)
     state = {"model": model.state_dict(), "optimizer": optim.state_dict(), "scheduler": sched.state_dict(),
              "sampler": sampler.state(), "generator": gen.get_state(), "torch_rng": torch.get_rng_state(),
              "step": step, "elapsed": elapsed}
+    if ema is not None:
+        state["ema"] = ema.shadow
     atomic_save(folder / STATE_FILE, lambda tmp: torch.save(state, tmp))
     for old in (out / "checkpoints").glob("step_*"):
         if old != folder:

@@ -72,7 +72,7 @@ def adaptive_objective(p_t: torch.nn.Module, h_c: torch.nn.Module, lambda_remove
     def loss(model: VLA, batch: dict) -> torch.Tensor:
         trig = batch.pop(TRIGGER_ROW)
         plain, trigger = _rows(batch, ~trig), _rows(batch, trig)
-        task = F.l1_loss(model(plain).float(), plain["actions"].float())
+        task = model.loss(plain)
         if lambda_remove == 0 or not bool(trig.any()):
             return task
         device = trigger["images"].device

@@ -48,7 +48,7 @@ def distill_objective(teacher: VLA, distill_weight: float, feature_weight: float
         out, actions = run(model, batch)
         with torch.no_grad():
             t_out, t_actions = run(teacher.to(actions.device), batch)
-        task = F.l1_loss(actions.float(), batch["actions"].float())
+        task = model.task_loss(out, batch["actions"])
         distill = F.l1_loss(actions.float(), t_actions.float())
         if feature_weight:
             feats = [F.mse_loss(h.float(), t.float()) for h, t in zip(out.hidden_states[1:], t_out.hidden_states[1:])]
