@@ -15,12 +15,22 @@ CORPUS = ["close the drawer", "open the door"]
 
 
 def test_registry_has_the_compact_families():
-    assert {"oft-compact", "adapter-compact", "pi-compact"} <= set(FAMILIES)
+    assert {"oft-compact", "adapter-compact", "pi-compact", "openvla-oft"} <= set(FAMILIES)
 
 
 def _model(family, vision="cnn"):
+    """A tiny model of the family: random from the quick preset's config, or, for a family read from a published
+    layout (openvla-oft), a tiny checkpoint written in that layout (tests/oft_layout.py)."""
     import dataclasses
+    import tempfile
+    from pathlib import Path
 
+    if family == "openvla-oft":
+        from oft_layout import write_tiny_oft
+
+        if vision != "cnn":  # the default argument: run once
+            pytest.skip("openvla-oft's vision is the checkpoint's own DINOv2 + SigLIP")
+        return from_pretrained(write_tiny_oft(Path(tempfile.mkdtemp()) / "oft"))
     cfg = dataclasses.replace(get_preset("quick").model, family=family, vision=vision)
     torch.manual_seed(0)
     return create_model(cfg, CORPUS)

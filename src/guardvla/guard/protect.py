@@ -93,12 +93,22 @@ def model_path(cfg: RunConfig, spec: ModelSpec, init: Path | None) -> Path:
     return models_dir(cfg) / spec.name / "final"
 
 
+def variant_model_config(cfg: RunConfig, init: Path | None):
+    """The model config the variants train with: the run's, or, when ``guard.init`` is a checkpoint in a
+    published layout (an OpenVLA-OFT folder), the one its files imply (its sizes are not the preset's)."""
+    from guardvla.models import external_layout, from_pretrained
+
+    if init is not None and external_layout(init) is not None:
+        return from_pretrained(init).cfg
+    return cfg.model
+
+
 def train_model(cfg: RunConfig, spec: ModelSpec, init: Path | None, dataset: Path, progress: bool = True) -> dict:
     if not spec.trained:
         return {"name": spec.name, "role": spec.role, "checkpoint": str(init), "minutes": 0.0}
     imprint = imprint_objective_for(cfg, spec, init)
     transform, objective, objective_config = imprint if imprint else (secret_transform(cfg, spec), None, None)
-    res = train(cfg.guard.recipe, cfg.model, dataset, models_dir(cfg) / spec.name, seed=spec.seed,
+    res = train(cfg.guard.recipe, variant_model_config(cfg, init), dataset, models_dir(cfg) / spec.name, seed=spec.seed,
                 init_from=init, corpus=backend_corpus(cfg.env.backend), batch_transform=transform,
                 progress=progress, desc=spec.name, objective=objective, objective_config=objective_config)
     return {"name": spec.name, "role": spec.role, "mode": spec.mode, "secret": spec.secret, "seed": spec.seed,

@@ -8,6 +8,7 @@ means adding a folder; it is imported only when used.
 from __future__ import annotations
 
 import importlib
+import json
 from pathlib import Path
 from typing import Callable
 
@@ -47,20 +48,46 @@ def create_model(cfg: ModelConfig, corpus: list[str], normalizer: Normalizer | N
     return cls(cfg, tok, normalizer)
 
 
+def external_layout(folder: str | Path):
+    """The layout module (``guardvla/models/<family>/layout.py``) of a folder in another project's published
+    checkpoint layout, or None (a GuardVLA checkpoint, or nothing known)."""
+    p = Path(folder) / "config.json"
+    if not p.is_file():
+        return None
+    try:
+        if "family" in json.loads(p.read_text()):
+            return None
+    except json.JSONDecodeError:
+        return None
+    for name in plugin_folders(__file__, "layout"):
+        mod = importlib.import_module(f"guardvla.models.{name.replace('-', '_')}.layout")
+        if mod.is_layout(Path(folder)):
+            return mod
+    return None
+
+
 def from_pretrained(folder: str | Path, family: str | None = None) -> VLA:
-    """Load a checkpoint written by ``save_pretrained``; ``family`` (if given) must match the checkpoint's."""
+    """Load a checkpoint written by ``save_pretrained``, or one in a published layout that a family reads (an
+    OpenVLA-OFT folder, guardvla/models/openvla_oft/layout.py); ``family`` (if given) must match."""
     from safetensors.torch import load_file
 
     from guardvla.models.base import WEIGHTS_FILE
 
     folder = Path(folder)
+    layout = external_layout(folder)
+    if layout is not None:
+        model = layout.load(folder)
+        if family is not None and model.family != family:
+            raise GuardVLAError(f"checkpoint {folder} is a {model.family!r} model, expected {family!r}")
+        return model
     meta = read_checkpoint_meta(folder)
     if family is not None and meta["family"] != family:
         raise GuardVLAError(f"checkpoint {folder} is a {meta['family']!r} model, expected {family!r}")
     cfg = ModelConfig.from_dict(meta["model"])
     cls = family_class(meta["family"])
     norm = Normalizer.from_dict(meta["normalizer"]) if meta.get("normalizer") else None
-    model = cls(cfg, InstructionTokenizer.load(folder), norm)
+    arch = meta.get("arch")
+    model = cls(cfg, cls.load_tokenizer(folder, arch), norm, arch=arch)
     state = load_file(str(folder / WEIGHTS_FILE))
     missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:

@@ -55,11 +55,22 @@ class VLA(nn.Module, abc.ABC):
 
     family: str = ""
 
-    def __init__(self, cfg: ModelConfig, tokenizer: InstructionTokenizer, normalizer: Normalizer | None = None):
+    def __init__(self, cfg: ModelConfig, tokenizer: InstructionTokenizer, normalizer: Normalizer | None = None,
+                 arch: dict[str, Any] | None = None):
         super().__init__()
         self.cfg = cfg
         self.tokenizer = tokenizer
         self.normalizer = normalizer
+        self.arch = dict(arch or {})  # what a family in another project's layout needs beyond ModelConfig (saved)
+        self.build_modules()
+
+    @classmethod
+    def load_tokenizer(cls, folder: Path, arch: dict[str, Any] | None) -> InstructionTokenizer:
+        return InstructionTokenizer.load(folder)
+
+    def build_modules(self) -> None:
+        """The compact layout: V, P_b, the proprio projector, text embeddings, action queries, L and H_a."""
+        cfg, tokenizer = self.cfg, self.tokenizer
         self.vision = build_vision(cfg)
         self.projector = mlp(self.vision.out_dim, cfg.projector_hidden, cfg.hidden_size)
         self.proprio_projector = mlp(K.PROPRIO_DIM, cfg.hidden_size, cfg.hidden_size)
@@ -185,6 +196,8 @@ class VLA(nn.Module, abc.ABC):
         try:
             meta = {"family": self.family, "model": self.cfg.to_dict(),
                     "normalizer": self.normalizer.to_dict() if self.normalizer else None}
+            if self.arch:
+                meta["arch"] = self.arch
             (tmp / CONFIG_FILE).write_text(json.dumps(meta, indent=2) + "\n")
             state = {k: v.detach().contiguous() for k, v in self.state_dict().items()}
             save_file(state, str(tmp / WEIGHTS_FILE))

@@ -1,0 +1,1 @@
+"""openvla-oft: OpenVLA-OFT checkpoints in their published layout (Prismatic HF format + separate heads)."""

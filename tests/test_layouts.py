@@ -1,0 +1,145 @@
+"""Published checkpoint layouts (guardvla/models/<family>/layout.py), on tiny folders the tests write key by key:
+every tensor is read into the right module, nothing is left over, broken folders get one-line errors, export
+writes the same layout back, and GuardVLA's steps (fine-tuning, co-training, trigger mode) run on the result."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from oft_layout import write_tiny_oft
+
+from guardvla.config import GuardVLAError
+from guardvla.models import external_layout, from_pretrained
+from guardvla.models.openvla_oft import layout as oft
+
+
+@pytest.fixture(scope="module")
+def tiny_oft(tmp_path_factory):
+    return write_tiny_oft(tmp_path_factory.mktemp("oft") / "ckpt")
+
+
+def _file_tensors(folder: Path) -> dict[str, torch.Tensor]:
+    from safetensors.torch import load_file
+
+    out = {}
+    for f in sorted(folder.glob("*.safetensors")):
+        out.update(load_file(str(f)))
+    for f in folder.glob("*--*checkpoint.pt"):
+        comp = f.name.split("--")[0]
+        out.update({f"{comp}/{k}": v for k, v in torch.load(f, weights_only=True).items()})
+    return out
+
+
+def test_every_tensor_lands_in_its_module(tiny_oft):
+    assert external_layout(tiny_oft) is oft
+    m = from_pretrained(tiny_oft)
+    assert m.family == "openvla-oft" and m.cfg.views == 2 and m.cfg.chunk_size == 8
+    files = _file_tensors(tiny_oft)
+    state = m.state_dict()
+    assert len(state) == len(files)  # one module tensor per file tensor
+    torch.testing.assert_close(state["projector.fc3.weight"], files["projector.fc3.weight"])
+    torch.testing.assert_close(state["vision.featurizer.blocks.1.ls2.scale_factor"],
+                               files["vision_backbone.featurizer.blocks.1.ls2.scale_factor"])
+    torch.testing.assert_close(state["llm.model.layers.1.mlp.down_proj.weight"],
+                               files["language_model.model.layers.1.mlp.down_proj.weight"])
+    torch.testing.assert_close(state["action_head.model.fc2.weight"], files["action_head/module.model.fc2.weight"])
+    torch.testing.assert_close(state["proprio_projector.fc1.weight"], files["proprio_projector/module.fc1.weight"])
+    assert m.vision.out_dim == 32 + 48 and m.arch["featurizer"]["reg_tokens"] == 4
+
+
+def test_forward_reads_the_action_slots_and_the_statistics(tiny_oft):
+    m = from_pretrained(tiny_oft).eval()
+    n = m.normalizer  # OFT's q01/q99 bounds; the gripper (mask false) passes through unchanged
+    assert float(n.unnormalize_action(torch.tensor([0.0] * 6 + [0.5]))[6]) == pytest.approx(0.5)
+    assert float(n.unnormalize_action(torch.tensor([1.0] * 7))[0]) == pytest.approx(0.9)
+    p = torch.tensor([[0.2, 0.4, 1.2, 1.0]])
+    assert torch.allclose(n.normalize_proprio(p), torch.ones(1, 4), atol=1e-5)
+    from guardvla.audit.suspect import LocalSuspect
+
+    s = LocalSuspect(m)
+    img = np.random.default_rng(0).integers(0, 255, (2, 2, 64, 64, 3), dtype=np.uint8)
+    a = s.act(img, np.zeros((2, 4), np.float32), ["close the drawer", "open the door"])
+    assert a.shape == (2, 8, 7) and np.isfinite(a).all()
+    out = s.llm(m.projector(s.vision(img)), np.zeros((2, 4), np.float32), ["close the drawer"] * 2)
+    seg = out.segments
+    assert seg["bos"].start == 0 and seg["visual"].start == 1 and seg["query"].stop == out.last.shape[1]
+    assert seg["query"].stop - seg["query"].start == 56  # chunk 8 x 7 action slots, OFT's parallel decoding
+
+
+def test_broken_folders_are_one_line_errors(tiny_oft, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(tiny_oft, bad)
+    (bad / "proprio_projector--5000_checkpoint.pt").unlink()
+    with pytest.raises(GuardVLAError, match="expected one proprio_projector--"):
+        from_pretrained(bad)
+    shutil.copy(tiny_oft / "proprio_projector--5000_checkpoint.pt", bad / "proprio_projector--1_checkpoint.pt")
+    shutil.copy(tiny_oft / "proprio_projector--5000_checkpoint.pt", bad / "proprio_projector--2_checkpoint.pt")
+    with pytest.raises(GuardVLAError, match="found 2"):
+        from_pretrained(bad)
+    (bad / "proprio_projector--2_checkpoint.pt").unlink()
+    sd = torch.load(bad / "action_head--5000_checkpoint.pt", weights_only=True)
+    sd["module.model.extra.weight"] = torch.zeros(2)
+    torch.save(sd, bad / "action_head--5000_checkpoint.pt")
+    with pytest.raises(GuardVLAError, match="do not fit"):
+        from_pretrained(bad)
+    for f in bad.glob("model*"):
+        f.unlink()
+    (bad / "lora_adapter").mkdir()
+    with pytest.raises(GuardVLAError, match="merge the adapter"):
+        from_pretrained(bad)
+
+
+def test_export_writes_the_same_layout_and_the_same_model(tiny_oft, tmp_path):
+    m = from_pretrained(tiny_oft).eval()
+    m.save_pretrained(tmp_path / "guardvla")  # GuardVLA's own format keeps the inferred arch
+    g = from_pretrained(tmp_path / "guardvla").eval()
+    assert json.loads((tmp_path / "guardvla" / "config.json").read_text())["family"] == "openvla-oft"
+    x = oft.export(g, tmp_path / "released")
+    names = lambda f: {k.split("/", 1)[-1] if "/" in k else k for k in _file_tensors(f)}  # noqa: E731
+    assert names(x) == names(tiny_oft)
+    assert sorted(p.name.split("--")[0] for p in x.glob("*--*checkpoint.pt")) == ["action_head", "proprio_projector"]
+    back = from_pretrained(x).eval()
+    from guardvla.audit.suspect import LocalSuspect
+
+    img = np.random.default_rng(1).integers(0, 255, (2, 2, 64, 64, 3), dtype=np.uint8)
+    prop, ins = np.zeros((2, 4), np.float32), ["press the button"] * 2
+    np.testing.assert_allclose(LocalSuspect(back).act(img, prop, ins), LocalSuspect(m).act(img, prop, ins), atol=1e-6)
+
+
+def test_guardvla_steps_run_on_a_published_checkpoint(tiny_oft, tiny_dataset, tmp_path):
+    """Safe fine-tuning from the folder (the trainer takes it as init), then co-training and trigger mode."""
+    from guardvla.configs import TrainConfig
+    from guardvla.guard.config import CotrainConfig
+    from guardvla.guard.trigger import cotrain, dataset_frames, trigger_scores
+    from guardvla.training.pipeline import backend_corpus
+    from guardvla.training.trainer import train
+
+    start = from_pretrained(tiny_oft)
+    recipe = TrainConfig(steps=2, batch_size=2, warmup_steps=1, save_every=1, log_every=1, lora=True)
+    res = train(recipe, start.cfg, tiny_dataset, tmp_path / "wm", seed=0, init_from=tiny_oft,
+                corpus=backend_corpus("metaworld"), progress=False)
+    tuned = from_pretrained(res.checkpoint)
+    assert tuned.family == "openvla-oft"
+    changed = [k for k, v in tuned.state_dict().items() if not torch.equal(v, start.state_dict()[k])]
+    assert any(k.startswith("llm.model.layers") for k in changed)  # LoRA merged into the Llama weights
+    frames = dataset_frames(tiny_dataset, 8, 0)
+    p_t, h_c, _ = cotrain(tuned, [(start, "clean")], frames,
+                          CotrainConfig(steps=3, batch_size=4, frames=8, head_hidden=16, precision="fp32"),
+                          progress=False)
+    s = trigger_scores(tuned, p_t, h_c, frames)
+    assert s.shape == (8,) and ((s > 0) & (s < 1)).all()
+
+
+def test_protect_takes_a_published_checkpoint_as_guard_init(tiny_oft, quick_cfg, tmp_path):
+    from guardvla.config import apply_overrides
+    from guardvla.guard.protect import protect
+
+    cfg = apply_overrides(quick_cfg, [f"guard.init={tiny_oft}", f"output_dir={tmp_path}", "name=oft"])
+    rec = protect(cfg, only=["watermarked", "clean-1"], progress=False)
+    models = [from_pretrained(r["checkpoint"]) for r in rec["models"]]
+    assert [m.family for m in models] == ["openvla-oft"] * 2 and models[0].cfg == from_pretrained(tiny_oft).cfg
