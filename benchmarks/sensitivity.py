@@ -1,12 +1,16 @@
-"""Sensitivity of the co-training (the paper's Appendix E, Figure 6): WIC against lambda and the triplet margin.
+"""Sensitivity (the paper's Appendix E, Figure 6): WIC against lambda, the triplet margin and the message length.
 
-    python benchmarks/sensitivity.py [--preset default] [--lam 0.5,1,2,4,8] [--margin 0.1,0.25,0.5,1,2] [--seeds 0,1,2]
+    python benchmarks/sensitivity.py [--preset default] [--lam 0.5,1,2,4,8] [--margin 0.1,0.25,0.5,1,2]
+                                     [--message-bits 4,6,8,12] [--seeds 0,1,2]
 
 On the demo run (runs/<preset>, made by ``guardvla demo`` if missing), one co-training per (parameter value,
 seed) with the demo's co-training config and negatives and that one field changed (guard/study.py), every model
-scored on the trigger queries its verification recorded. Writes benchmarks/results/sensitivity.json (resumable
-per run) and docs/img/sensitivity.png (WIC of the watermarked, clean, noise and a never-seen clean model against
-each parameter, mean and spread over seeds).
+scored on the trigger queries its verification recorded. The message length changes the data, not the
+co-training: each other length is a demo of its own (runs/<preset>-msg<L>: the owner's secret and the noise
+secrets (and the decoy's) have L bits; the clean models, which no secret touches, are linked from the preset's
+run; no other owner), then co-trained per seed the same way. Writes benchmarks/results/sensitivity.json (resumable per run)
+and docs/img/sensitivity.png (WIC of the watermarked, clean, noise and never-seen models against each
+parameter, mean and spread over seeds).
 """
 
 from __future__ import annotations
@@ -57,8 +61,10 @@ def plot(table: dict, defaults: dict, path: Path) -> None:
             ax.plot(x, m, marker="o", label=label)
             ax.fill_between(x, np.clip(m - s, 0, 100), np.clip(m + s, 0, 100), alpha=0.2)
         ax.axvline(defaults[param], color="grey", ls=":", lw=1)
-        ax.set_xscale("log")
-        ax.set_xlabel({"lam": "weighting factor lambda", "margin": "triplet margin alpha"}.get(param, param))
+        if param != "message_bits":
+            ax.set_xscale("log")
+        ax.set_xlabel({"lam": "weighting factor lambda", "margin": "triplet margin alpha",
+                       "message_bits": "message length (bits)"}.get(param, param))
         ax.set_ylabel("WIC (%)")
         ax.set_ylim(-3, 103)
     axes[0][0].legend(fontsize=7)
@@ -67,6 +73,26 @@ def plot(table: dict, defaults: dict, path: Path) -> None:
     tmp = path.with_suffix(".tmp.png")
     fig.savefig(tmp, dpi=120)
     os.replace(tmp, path)
+
+
+def message_context(cfg, length: int, progress: bool):
+    """The study context of a demo whose secrets have ``length`` bits (clean models linked from ``cfg``'s run)."""
+    from guardvla.config import apply_overrides
+    from guardvla.guard.study import study_context
+    from guardvla.guard.workflow import run_dir
+
+    secret = ("01" * length)[:length]
+    options = [o for o in cfg.guard.carrier_options if not o.startswith("message_bits=")] + [f"message_bits={length}"]
+    run = apply_overrides(cfg, [f"name={cfg.name}-msg{length}", f"guard.owner_secret={secret}",
+                                f"guard.carrier_options={','.join(options)}", "guard.plan.other_owner="])
+    src, dst = run_dir(cfg), run_dir(run)
+    for name in ("clean-1", "null-clean-1", "heldout-clean-1"):
+        for sub in ("models", "observed"):
+            a, b = src / sub / name, dst / sub / name
+            if a.exists() and not b.exists():
+                b.parent.mkdir(parents=True, exist_ok=True)
+                b.symlink_to(os.path.relpath(a, b.parent))
+    return study_context(run, SCORED, progress=progress)
 
 
 def main() -> int:
@@ -78,22 +104,32 @@ def main() -> int:
     add_study_args(p, RESULTS / "sensitivity.json")
     p.add_argument("--lam", default="0.5,1,2,4,8")
     p.add_argument("--margin", default="0.1,0.25,0.5,1,2")
+    p.add_argument("--message-bits", default="4,6,8,12")
+    p.add_argument("--plot", default=str(PLOT))
     args = p.parse_args()
     cfg = resolve(args)
     ctx = study_context(cfg, SCORED, progress=not args.no_progress)
     out = Path(args.out)
     report = open_report(out, "sensitivity", sys.argv[1:], ctx)
-    defaults = {"lam": cfg.guard.cotrain.lam, "margin": cfg.guard.cotrain.margin}
+    bits = cfg.guard.carrier_config().message_bits
+    defaults = {"lam": cfg.guard.cotrain.lam, "margin": cfg.guard.cotrain.margin, "message_bits": bits}
     report["defaults"] = defaults
     runs = report["runs"]
-    sweeps = {"lam": args.lam, "margin": args.margin}
+    sweeps = {"lam": args.lam, "margin": args.margin, "message_bits": args.message_bits}
+    contexts = {bits: ctx}
     for seed in [int(s) for s in args.seeds.split(",")]:  # seeds outermost: a stopped run has every value once
         for param, values in sweeps.items():
             for value in [float(v) for v in values.split(",") if v]:
                 tag = f"{param}={value:g}-s{seed}"
                 if tag in runs:
                     continue
-                r = cotrain_and_score(ctx, progress=not args.no_progress, seed=seed, **{param: value})
+                if param == "message_bits":
+                    length = int(value)
+                    if length not in contexts:
+                        contexts[length] = message_context(cfg, length, progress=not args.no_progress)
+                    r = cotrain_and_score(contexts[length], progress=not args.no_progress, seed=seed)
+                else:
+                    r = cotrain_and_score(ctx, progress=not args.no_progress, seed=seed, **{param: value})
                 runs[tag] = {"param": param, "value": value, "seed": seed, "cotrain_seconds": r["cotrain_seconds"],
                              "wic": r["wic"]}
                 print(f"[{tag}] " + ", ".join(f"{n} {w:.4f}" for n, w in r["wic"].items()), flush=True)
@@ -101,7 +137,7 @@ def main() -> int:
                 atomic_write_json(out, report)
     report["sweeps"] = summarize(runs)
     atomic_write_json(out, report)
-    plot(report["sweeps"], defaults, PLOT)
+    plot(report["sweeps"], defaults, Path(args.plot))
     return 0
 
 
