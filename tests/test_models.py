@@ -142,3 +142,31 @@ def test_overfits_one_batch(family):
         loss.backward()
         opt.step()
     assert fixed_loss() < 0.5 * first and action_l1() < 0.7 * first_l1
+
+
+@pytest.mark.parametrize("preset,low,high", [("oft-paper-size", 6.5e9, 8e9), ("adapter-paper-size", 0.8e9, 1.5e9),
+                                             ("pi-paper-size", 2.2e9, 3.5e9)])
+def test_paper_size_presets_build_at_their_scale(preset, low, high):
+    """Built on the meta device (no memory): the paper's sizes, grouped-query attention where the LLM has it."""
+    cfg = get_preset(preset)
+    with torch.device("meta"):
+        m = create_model(cfg.model, CORPUS)
+    assert low < sum(p.numel() for p in m.parameters()) < high
+    assert cfg.guard.recipe.gradient_checkpointing and cfg.guard.recipe.precision == "bf16"
+    if cfg.model.num_kv_heads:
+        assert m.llm.config.num_key_value_heads == cfg.model.num_kv_heads
+
+
+def test_gradient_checkpointing_gives_the_same_gradients():
+    m = _model("oft-compact")
+    batch = _batch(m)
+    m.train()
+    m.loss(batch).backward()
+    ref = {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None}
+    m.zero_grad()
+    m.llm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+    assert m.llm.is_gradient_checkpointing
+    m.loss(batch).backward()
+    for n, p in m.named_parameters():
+        if n in ref:
+            torch.testing.assert_close(p.grad, ref[n], msg=n)

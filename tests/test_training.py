@@ -115,3 +115,9 @@ def test_ema_weights_are_saved_and_survive_a_resume(quick_cfg, tiny_dataset, tmp
     with ema.applied(m):
         torch.testing.assert_close(m.weight, start + 0.5)
     torch.testing.assert_close(m.weight, start + 1.0)  # restored after the block
+
+
+def test_gradient_checkpointing_trains(quick_cfg, tiny_dataset, tmp_path):
+    cfg = dataclasses.replace(quick_cfg, train=dataclasses.replace(quick_cfg.train, steps=2, gradient_checkpointing=True))
+    res = _train(cfg, tiny_dataset, tmp_path / "gc")
+    assert res.steps == 2 and res.final_loss > 0

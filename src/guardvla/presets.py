@@ -8,11 +8,16 @@
 - ``adapter-compact``: ``default`` with the VLA-Adapter-like family (Qwen2 decoder, bridge-attention head).
 - ``pi-compact``: ``default`` with the pi0.5-like family (SigLIP ViT, Gemma decoder, flow-matching action expert
   with horizon 10, EMA weights) and the warp carrier, as the paper protects pi0.5.
+- ``oft-paper-size``, ``adapter-paper-size``, ``pi-paper-size``: the three families at the paper's sizes (7B, 0.5B
+  and 2B+0.3B LLMs, 224-pixel ViT towers), LoRA rank 32 in bf16 with gradient checkpointing; for GPUs (random
+  initialisation: nothing is downloaded, so they are trained here from the base up).
 - ``libero``: ``default`` on LIBERO-Spatial (the libero extra, docs/libero.md): expert demonstrations from
   sampled placements, a base model pretrained on LIBERO-Object, 64-pixel views for the CPU, 10 trials per task.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 from guardvla.lookup import check_name
 from guardvla.configs import BaseConfig, DataConfig, EnvConfig, EvalConfig, RunConfig, TrainConfig
@@ -22,6 +27,26 @@ from guardvla.models.config import ModelConfig
 
 _TINY_MODEL = ModelConfig(image_size=64, vision_width=32, vision_grid=2, hidden_size=64, num_layers=2, num_heads=2,
                           intermediate_size=128, projector_hidden=64, head_hidden=64, max_text_len=12)
+
+_VIT_L = dict(image_size=224, patch_size=14, vision="fused-vit", vision_width=1024, vision_layers=24)
+_PAPER_MODELS = {
+    # Llama-2 7B sizes behind DINOv2-L + SigLIP-L-sized towers, OFT's 8 x 7 chunk
+    "oft-paper-size": ModelConfig(family="oft-compact", **_VIT_L, hidden_size=4096, num_layers=32, num_heads=32,
+                                  intermediate_size=11008, projector_hidden=8192, head_hidden=4096, max_text_len=32),
+    # Qwen2.5-0.5B sizes (grouped-query attention, 2 KV heads), the bridge head on all 24 layers
+    "adapter-paper-size": ModelConfig(family="adapter-compact", **_VIT_L, hidden_size=896, num_layers=24,
+                                      num_heads=14, num_kv_heads=2, intermediate_size=4864, projector_hidden=3584,
+                                      head_hidden=896, max_text_len=32),
+    # PaliGemma's Gemma 2B (1 KV head) and SigLIP so400m-sized tower, a 1024-wide 18-block flow expert, horizon 10
+    "pi-paper-size": ModelConfig(family="pi-compact", image_size=224, patch_size=14, vision="siglip",
+                                 vision_width=1152, vision_layers=27, hidden_size=2048, num_layers=18, num_heads=8,
+                                 num_kv_heads=1, intermediate_size=16384, projector_hidden=2048, head_hidden=4096,
+                                 chunk_size=10, expert_layers=18, expert_width=1024, max_text_len=48),
+}
+"""The paper's sizes for the three compact families (random init: no weights are downloaded); GPU presets."""
+_PAPER_RECIPE = TrainConfig(steps=20000, batch_size=8, lr=5e-4, warmup_steps=500, lora=True, lora_rank=32,
+                            lora_alpha=16, precision="bf16", gradient_checkpointing=True, save_every=2000)
+"""OpenVLA-OFT's fine-tuning recipe (LoRA rank 32, batch 8, lr 5e-4), bf16 with gradient checkpointing."""
 
 PRESETS: dict[str, RunConfig] = {
     "quick": RunConfig(
@@ -56,6 +81,14 @@ PRESETS: dict[str, RunConfig] = {
         guard=GuardConfig(carrier="warp", verify=VerifyConfig(episodes_per_task=8),
                           recipe=TrainConfig(steps=500, lr=1e-4, warmup_steps=25, save_every=250, ema_decay=0.99)),
     ),
+    **{name: RunConfig(
+        name=name, model=model, train=_PAPER_RECIPE,
+        base=BaseConfig(train=dataclasses.replace(_PAPER_RECIPE, steps=4000, lora=False)),
+        eval=EvalConfig(batch_envs=10, num_workers=4),
+        guard=GuardConfig(carrier="warp" if model.family == "pi-compact" else "stego-residual",
+                          recipe=dataclasses.replace(_PAPER_RECIPE, steps=2000),
+                          cotrain=CotrainConfig(steps=2000, decay_after=1000, batch_size=8),
+                          verify=VerifyConfig(episodes_per_task=50))) for name, model in _PAPER_MODELS.items()},
     "libero": RunConfig(
         name="libero",
         env=EnvConfig(backend="libero", tasks=suite_tasks("spatial"), image_size=64),

@@ -221,7 +221,7 @@ class VLA(nn.Module, abc.ABC):
 def decoder_config_kwargs(cfg: ModelConfig) -> dict[str, Any]:
     """The transformers decoder config fields every family sets the same way (text enters via text_embed)."""
     return dict(vocab_size=8, hidden_size=cfg.hidden_size, num_hidden_layers=cfg.num_layers,
-                num_attention_heads=cfg.num_heads, num_key_value_heads=cfg.num_heads,
+                num_attention_heads=cfg.num_heads, num_key_value_heads=cfg.num_kv_heads or cfg.num_heads,
                 intermediate_size=cfg.intermediate_size, max_position_embeddings=512, attention_dropout=cfg.dropout,
                 pad_token_id=0)
 

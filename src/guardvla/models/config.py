@@ -29,6 +29,8 @@ class ModelConfig(Config):
     """Width of the LLM L."""
     num_layers: int = 4
     num_heads: int = 4
+    num_kv_heads: int = 0
+    """Key/value heads of L (grouped-query attention: Qwen2.5-0.5B has 2, Gemma 2B 1); 0 = num_heads."""
     intermediate_size: int = 512
     max_text_len: int = 16
     vocab_size: int = 512
@@ -68,3 +70,5 @@ class ModelConfig(Config):
         self._check(0.3 <= self.crop_scale <= 1.0, "crop_scale", "must be in [0.3, 1]")
         self._check(self.views in (1, 2), "views", "must be 1 or 2")
         self._check(self.expert_width >= 0, "expert_width", "must be >= 0 (0 = hidden_size)")
+        self._check(self.num_kv_heads >= 0 and (self.num_kv_heads == 0 or self.num_heads % self.num_kv_heads == 0),
+                    "num_kv_heads", f"must be 0 or divide num_heads={self.num_heads}")

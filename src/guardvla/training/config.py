@@ -37,6 +37,9 @@ class TrainConfig(Config):
     """Stop early after this much training time (0 = no limit); the step reached is recorded."""
     num_threads: int = 0
     """torch CPU threads (0 = torch's default)."""
+    gradient_checkpointing: bool = False
+    """Recompute L's activations in the backward pass (transformers' gradient checkpointing): less memory for the
+    large presets, more compute."""
     ema_decay: float = 0.0
     """Keep an exponential moving average of the trainable weights with this decay and save it (snapshots and
     the final model) instead of the raw weights; 0 = off. pi0's recipe trains with an EMA."""

@@ -182,6 +182,8 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
     model = build_model(model_cfg, dataset, init_from, corpus or dataset.corpus)
     if cfg.freeze_vision:
         model.vision.requires_grad_(False)
+    if cfg.gradient_checkpointing:
+        model.llm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
     if cfg.lora:
         _apply_lora(model, cfg)
     params = [p for p in model.parameters() if p.requires_grad]
