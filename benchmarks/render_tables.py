@@ -18,7 +18,8 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 DOCS = (ROOT / "README.md", ROOT / "docs" / "carriers.md", ROOT / "docs" / "verification.md",
         ROOT / "docs" / "causal.md", ROOT / "docs" / "robustness.md", ROOT / "docs" / "audit.md",
-        ROOT / "docs" / "baselines.md", ROOT / "docs" / "ablation.md")
+        ROOT / "docs" / "baselines.md", ROOT / "docs" / "ablation.md", ROOT / "docs" / "behavior.md",
+        ROOT / "docs" / "families.md")
 
 
 def _pct(x: float | None) -> str:
@@ -361,7 +362,43 @@ def ablation_table() -> str | None:
     return "\n".join(lines)
 
 
-TABLES = {"ablation": ablation_table, "baselines": baselines_table, "benign": benign_table, "carriers": carriers_table, "verification": verification_table,
+def behavior_table() -> str | None:
+    """Per model: what it is used for, benign SR, the behaviour score in trigger mode and its decision."""
+    p = RESULTS / "behavior.json"
+    if not p.is_file():
+        return None
+    r = json.loads(p.read_text())
+    lines = ["| model | role | used for | SR (benign) | behaviour score | mean distance (cm) | decision |",
+             "|---|---|---|---|---|---|---|"]
+    for m in r["models"]:
+        lines.append(f"| {m['name']} | {m['role']} | {m['used_for']} | {_pct(m['sr'])} | {m['wic']:.3f} | "
+                     f"{100 * m['distance_m_mean']:.1f} | {m['decision']} |")
+    t, b = r["threshold"], r["behavior"]
+    lines.append("")
+    lines.append(f"Threshold {t['tau_wic']:.3f} (the {100 * (1 - t['delta_wic']):.0f}% quantile of {t['n0']} "
+                 f"per-rollout scores of {len(r['null_models'])} null models is {t['tau_wic_quantile']:.3f}, floor "
+                 f"{t['wic_floor']}); {r['rollouts_per_model']} trigger-mode rollouts per model of {b['horizon']} "
+                 f"steps, score exp(-d / {100 * b['scale']:.0f} cm); {r['minutes']:.0f} min. `{r['command'].strip()}`")
+    return "\n".join(lines)
+
+
+def families_table() -> str | None:
+    p = RESULTS / "families.json"
+    if not p.is_file():
+        return None
+    r = json.loads(p.read_text())
+    lines = ["| family | model | role | SR | WIC | decision |", "|---|---|---|---|---|---|"]
+    for row in r["families"]:
+        lines.append(f"| {row['family']} | {row['name']} | {row['role']} | {_pct(row['sr'])} | {row['wic']:.4f} | "
+                     f"{row['decision']} |")
+    lines.append("")
+    lines.append("; ".join(f"{run['family']}: {run['parameters'] / 1e6:.1f}M parameters, carrier {run['carrier']}, "
+                           f"tau_wic {run['tau_wic']:.4f}, {run['first_minutes']:.0f} min" for run in r["runs"])
+                 + f". `{r['command'].strip()}`")
+    return "\n".join(lines)
+
+
+TABLES = {"behavior": behavior_table, "families": families_table, "ablation": ablation_table, "baselines": baselines_table, "benign": benign_table, "carriers": carriers_table, "verification": verification_table,
           "detectors": detectors_table, "diagnostics": diagnostics_table, "causal": causal_table,
           "causal_models": causal_models_table, "causal_actions": causal_actions_table,
           "imprint_probe": imprint_probe_table, "robustness": robustness_table, "audit_load": audit_load_table}
