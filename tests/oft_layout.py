@@ -126,3 +126,68 @@ def write_tiny_oft(folder: Path, seed: int = 0) -> Path:
         "num_transitions": 100, "num_trajectories": 4}}
     (folder / "dataset_statistics.json").write_text(json.dumps(stats))
     return folder
+
+
+def _qwen(vocab: int, kv: int = 2, heads: int = 4) -> dict[str, tuple[int, ...]]:
+    hd = D_LLM // heads
+    keys = {"language_model.model.embed_tokens.weight": (vocab, D_LLM), "language_model.model.norm.weight": (D_LLM,)}
+    for i in range(LAYERS):
+        b = f"language_model.model.layers.{i}."
+        keys.update({b + "self_attn.q_proj.weight": (D_LLM, D_LLM), b + "self_attn.q_proj.bias": (D_LLM,),
+                     b + "self_attn.k_proj.weight": (kv * hd, D_LLM), b + "self_attn.k_proj.bias": (kv * hd,),
+                     b + "self_attn.v_proj.weight": (kv * hd, D_LLM), b + "self_attn.v_proj.bias": (kv * hd,),
+                     b + "self_attn.o_proj.weight": (D_LLM, D_LLM), b + "mlp.gate_proj.weight": (128, D_LLM),
+                     b + "mlp.up_proj.weight": (128, D_LLM), b + "mlp.down_proj.weight": (D_LLM, 128),
+                     b + "input_layernorm.weight": (D_LLM,), b + "post_attention_layernorm.weight": (D_LLM,)})
+    return keys
+
+
+def write_tiny_vla_adapter(folder: Path, seed: int = 0, queries: int = 64) -> Path:
+    """VLA-Adapter's layout: the Prismatic folder with a Qwen2 LLM (tied, no lm_head), action_queries and the Pro
+    head (one block per LLM layer), single model.safetensors, head files without a step in their names."""
+    from safetensors.torch import save_file
+    from tokenizers import ByteLevelBPETokenizer
+
+    folder.mkdir(parents=True, exist_ok=True)
+    tok = ByteLevelBPETokenizer()
+    tok.train_from_iterator([f"<|im_start|>user\nWhat action should the robot take to {t}?<|im_end|>" for t in VOCAB_TEXT],
+                            vocab_size=300, min_frequency=1, special_tokens=["<|im_start|>", "<|im_end|>", "<|endoftext|>"],
+                            show_progress=False)
+    tok.save(str(folder / "tokenizer.json"))
+    vocab, pad = tok.get_vocab_size(), tok.token_to_id("<|endoftext|>")
+    shapes = {**_vit("vision_backbone.featurizer.", D_DINO, 3, 4 * D_DINO, True),
+              **_vit("vision_backbone.fused_featurizer.", D_SIG, 3, 4 * D_SIG, False)}
+    vis = D_DINO + D_SIG
+    shapes.update({"projector.fc1.weight": (4 * vis, vis), "projector.fc1.bias": (4 * vis,),
+                   "projector.fc2.weight": (D_LLM, 4 * vis), "projector.fc2.bias": (D_LLM,),
+                   "projector.fc3.weight": (D_LLM, D_LLM), "projector.fc3.bias": (D_LLM,),
+                   "action_queries.weight": (queries, D_LLM)})
+    shapes.update(_qwen(vocab))
+    save_file(_tensors(shapes, seed), str(folder / "model.safetensors"))
+    d = D_LLM
+    head = {"model.layer_norm1.weight": (7 * d,), "model.layer_norm1.bias": (7 * d,), "model.fc1.weight": (d, 7 * d),
+            "model.fc1.bias": (d,), "model.layer_norm2.weight": (d,), "model.layer_norm2.bias": (d,),
+            "model.fc2.weight": (7, d), "model.fc2.bias": (7,)}
+    for i in range(LAYERS):
+        b = f"model.mlp_resnet_blocks.{i}."
+        for p in ("q_proj", "k_self", "v_self", "k_adapter", "v_adapter", "k_task", "v_task", "o_proj"):
+            head.update({b + p + ".weight": (d, d), b + p + ".bias": (d,)})
+        head.update({b + "ffn.0.weight": (d,), b + "ffn.0.bias": (d,), b + "ffn.1.weight": (d, d), b + "ffn.1.bias": (d,),
+                     b + "film_gen.0.weight": (2 * d, d), b + "film_gen.0.bias": (2 * d,), b + "gating_factor": (1,)})
+    torch.save({"module." + k: v for k, v in _tensors(head, seed + 1).items()}, folder / "action_head--checkpoint.pt")
+    proprio = {"fc1.weight": (d, PROPRIO), "fc1.bias": (d,), "fc2.weight": (d, d), "fc2.bias": (d,)}
+    torch.save({"module." + k: v for k, v in _tensors(proprio, seed + 2).items()}, folder / "proprio_projector--checkpoint.pt")
+    config = {"model_type": "openvla", "vision_backbone_id": "dinosiglip-vit-so-224px",
+              "llm_backbone_id": "qwen25-0_5b-extra", "arch_specifier": "no-align+fused-gelu-mlp",
+              "use_fused_vision_backbone": True, "image_resize_strategy": "resize-naive", "image_sizes": [IMG, IMG],
+              "n_action_bins": 256, "pad_token_id": pad,
+              "text_config": {"model_type": "qwen2", "hidden_size": D_LLM, "num_hidden_layers": LAYERS,
+                              "num_attention_heads": 4, "num_key_value_heads": 2, "intermediate_size": 128,
+                              "vocab_size": vocab, "max_position_embeddings": 512, "rms_norm_eps": 1e-6,
+                              "rope_theta": 1000000.0, "tie_word_embeddings": True}}
+    (folder / "config.json").write_text(json.dumps(config, indent=2))
+    stats = {"libero_spatial_no_noops": {
+        "action": {"q01": [-0.9] * 6 + [-1.0], "q99": [0.9] * 6 + [1.0], "mask": [True] * 6 + [False]},
+        "proprio": {"q01": [-0.2, 0.0, 0.0, -1.0, -1.0, -1.0, 0.0, -0.04], "q99": [0.2, 0.4, 1.2, 1.0, 1.0, 1.0, 0.04, 0.0]}}}
+    (folder / "dataset_statistics.json").write_text(json.dumps(stats))
+    return folder

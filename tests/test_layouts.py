@@ -143,3 +143,62 @@ def test_protect_takes_a_published_checkpoint_as_guard_init(tiny_oft, quick_cfg,
     rec = protect(cfg, only=["watermarked", "clean-1"], progress=False)
     models = [from_pretrained(r["checkpoint"]) for r in rec["models"]]
     assert [m.family for m in models] == ["openvla-oft"] * 2 and models[0].cfg == from_pretrained(tiny_oft).cfg
+
+
+@pytest.fixture(scope="module")
+def tiny_va(tmp_path_factory):
+    from oft_layout import write_tiny_vla_adapter
+
+    return write_tiny_vla_adapter(tmp_path_factory.mktemp("va") / "ckpt")
+
+
+def test_vla_adapter_folder_is_read_whole_and_exported_back(tiny_va, tmp_path):
+    from guardvla.models.vla_adapter import layout as va
+
+    assert external_layout(tiny_va) is va and not oft.is_layout(tiny_va)
+    m = from_pretrained(tiny_va).eval()
+    assert m.family == "vla-adapter" and m.cfg.num_kv_heads == 2 and m.arch["num_queries"] == 64
+    files = _file_tensors(tiny_va)
+    state = m.state_dict()
+    assert len(state) == len(files)
+    torch.testing.assert_close(state["action_queries.weight"], files["action_queries.weight"])
+    torch.testing.assert_close(state["llm.layers.1.self_attn.k_proj.bias"],
+                               files["language_model.model.layers.1.self_attn.k_proj.bias"])
+    torch.testing.assert_close(state["action_head.model.mlp_resnet_blocks.1.gating_factor"],
+                               files["action_head/module.model.mlp_resnet_blocks.1.gating_factor"])
+    from guardvla.audit.suspect import LocalSuspect
+
+    img = np.random.default_rng(2).integers(0, 255, (2, 2, 64, 64, 3), dtype=np.uint8)
+    prop, ins = np.random.default_rng(3).normal(size=(2, 4)).astype(np.float32), ["open the door", "close the drawer"]
+    a = LocalSuspect(m).act(img, prop, ins)
+    assert a.shape == (2, 8, 7) and np.isfinite(a).all()
+    b = LocalSuspect(m).act(img, prop * 0, ins)
+    assert not np.allclose(a, b)  # proprio reaches the head (it never enters the LLM)
+    one = LocalSuspect(m).act(img[:1], prop[:1], ins[:1])  # left padding + position ids: batch-independent
+    np.testing.assert_allclose(one[0], a[0], atol=1e-5)
+    x = va.export(m, tmp_path / "released")
+    names = lambda f: {k.split("/", 1)[-1] if "/" in k else k for k in _file_tensors(f)}  # noqa: E731
+    assert names(x) == names(tiny_va)
+    np.testing.assert_allclose(LocalSuspect(from_pretrained(x)).act(img, prop, ins), a, atol=1e-6)
+
+
+def test_vla_adapter_head_reads_layer_i_plus_1_at_the_shifted_slices(tiny_va):
+    """Block i reads hidden layer i + 1: the first V positions and the 64 ending one before the last query."""
+    m = from_pretrained(tiny_va).eval()
+    from guardvla.audit.suspect import LocalSuspect
+
+    s = LocalSuspect(m)
+    img = np.zeros((1, 2, 64, 64, 3), np.uint8)
+    with torch.no_grad():
+        feats = m.projector(s.vision(img))
+        out = m.run_llm(feats, s._text(np.zeros((1, 4), np.float32), ["open the door"]))
+        base = m.action_head(out)
+        last_q = out.segments["query"].stop - 1
+        hs = [h.clone() for h in out.hidden_states]
+        hs[-1][:, last_q] += 100.0  # the last query's state is not read
+        hs[0][:, :] += 100.0  # nor is layer 0
+        same = m.action_head(type(out)(tuple(hs), out.segments, out.attention_mask, out.extras))
+        hs[1][:, out.segments["query"].start - 1] += 1.0  # the last prompt token of layer 1 is
+        moved = m.action_head(type(out)(tuple(hs), out.segments, out.attention_mask, out.extras))
+    torch.testing.assert_close(same, base)
+    assert not torch.allclose(moved, base)

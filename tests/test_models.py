@@ -15,22 +15,23 @@ CORPUS = ["close the drawer", "open the door"]
 
 
 def test_registry_has_the_compact_families():
-    assert {"oft-compact", "adapter-compact", "pi-compact", "openvla-oft"} <= set(FAMILIES)
+    assert {"oft-compact", "adapter-compact", "pi-compact", "openvla-oft", "vla-adapter"} <= set(FAMILIES)
 
 
 def _model(family, vision="cnn"):
     """A tiny model of the family: random from the quick preset's config, or, for a family read from a published
-    layout (openvla-oft), a tiny checkpoint written in that layout (tests/oft_layout.py)."""
+    layout (openvla-oft, vla-adapter), a tiny checkpoint written in that layout (tests/oft_layout.py)."""
     import dataclasses
     import tempfile
     from pathlib import Path
 
-    if family == "openvla-oft":
-        from oft_layout import write_tiny_oft
+    if family in ("openvla-oft", "vla-adapter"):
+        from oft_layout import write_tiny_oft, write_tiny_vla_adapter
 
         if vision != "cnn":  # the default argument: run once
-            pytest.skip("openvla-oft's vision is the checkpoint's own DINOv2 + SigLIP")
-        return from_pretrained(write_tiny_oft(Path(tempfile.mkdtemp()) / "oft"))
+            pytest.skip(f"{family}'s vision is the checkpoint's own DINOv2 + SigLIP")
+        write = write_tiny_oft if family == "openvla-oft" else write_tiny_vla_adapter
+        return from_pretrained(write(Path(tempfile.mkdtemp()) / family))
     cfg = dataclasses.replace(get_preset("quick").model, family=family, vision=vision)
     torch.manual_seed(0)
     return create_model(cfg, CORPUS)
@@ -136,7 +137,8 @@ def test_overfits_one_batch(family):
             return float(nn.functional.l1_loss(m(batch), batch["actions"]))
 
     first, first_l1 = fixed_loss(), action_l1()
-    for _ in range(60):
+    # VLA-Adapter's head starts every row of the chunk from the same zero latents (only RoPE tells them apart)
+    for _ in range(150 if family == "vla-adapter" else 60):
         loss = m.loss(batch)
         opt.zero_grad()
         loss.backward()

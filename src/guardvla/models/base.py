@@ -18,7 +18,7 @@ import contextlib
 import json
 import shutil
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -44,6 +44,7 @@ class LLMOutput:
     hidden_states: tuple[torch.Tensor, ...]  # (num_layers + 1) x (B, T, D); [0] = input embeddings
     segments: dict[str, slice]  # "text", "visual", "proprio", "query"
     attention_mask: torch.Tensor  # (B, T)
+    extras: dict[str, torch.Tensor] = field(default_factory=dict)  # what a family's head reads besides L's states
 
     @property
     def last(self) -> torch.Tensor:

@@ -36,14 +36,22 @@ COMPONENTS = (("action_head", "action_head."), ("proprio_projector", "proprio_pr
 STATS = "dataset_statistics.json"
 
 
-def is_layout(folder: Path) -> bool:
+def prismatic_config(folder: Path) -> dict[str, Any] | None:
+    """The config.json of a Prismatic-format folder (model_type 'openvla'), else None."""
     p = Path(folder) / "config.json"
     if not p.is_file():
-        return False
+        return None
     try:
-        return json.loads(p.read_text()).get("model_type") == "openvla"
+        hf = json.loads(p.read_text())
     except json.JSONDecodeError:
-        return False
+        return None
+    return hf if hf.get("model_type") == "openvla" else None
+
+
+def is_layout(folder: Path) -> bool:
+    """OpenVLA-OFT: a Prismatic folder whose LLM is a Llama (VLA-Adapter's Qwen ones are vla_adapter's)."""
+    hf = prismatic_config(folder)
+    return hf is not None and not str(hf.get("llm_backbone_id", "")).startswith("qwen")
 
 
 def _read_safetensors(folder: Path) -> dict[str, torch.Tensor]:
@@ -78,16 +86,16 @@ def _strip_module(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {k[len("module."):] if k.startswith("module.") else k: v for k, v in state.items()}
 
 
-def read_state(folder: Path) -> dict[str, torch.Tensor]:
+def read_state(folder: Path, prefixes=PREFIXES) -> dict[str, torch.Tensor]:
     """Every tensor of the folder under GuardVLA's module names."""
     out: dict[str, torch.Tensor] = {}
     for k, v in _read_safetensors(folder).items():
-        for src, dst in PREFIXES:
+        for src, dst in prefixes:
             if k.startswith(src):
                 out[dst + k[len(src):]] = v
                 break
         else:
-            raise GuardVLAError(f"{folder}: unexpected tensor {k!r} (not vision_backbone, projector or language_model)")
+            raise GuardVLAError(f"{folder}: unexpected tensor {k!r} (expected {', '.join(s for s, _ in prefixes)})")
     for name, dst in COMPONENTS:
         sd = torch.load(component_file(folder, name), map_location="cpu", weights_only=True)
         out.update({dst + k: v for k, v in _strip_module(sd).items()})
@@ -120,7 +128,8 @@ def infer_arch(hf: dict[str, Any], state: dict[str, torch.Tensor]) -> dict[str, 
     if "hidden_size" not in text:
         raise GuardVLAError("config.json has no text_config with the LLM's sizes (hidden_size, num_hidden_layers, ...)")
     text.pop("architectures", None)
-    text["vocab_size"] = int(state["llm.model.embed_tokens.weight"].shape[0])
+    embed = "llm.model.embed_tokens.weight" if "llm.model.embed_tokens.weight" in state else "llm.embed_tokens.weight"
+    text["vocab_size"] = int(state[embed].shape[0])
     arch["text_config"] = {k: v for k, v in text.items() if not k.startswith("_")}
     arch["pad_token_id"] = int(hf.get("pad_token_id", 32000))
     arch["image_size"] = image_size
@@ -185,13 +194,13 @@ def load(folder: str | Path, views: int = 2, chunk_size: int = 8, max_text_len: 
     return model
 
 
-def export(model, folder: str | Path, step: str = "guardvla") -> Path:
+def export(model, folder: str | Path, step: str = "guardvla", prefixes=PREFIXES, family: str = "openvla-oft") -> Path:
     """Write ``model`` (an openvla-oft VLA) in OFT's layout: config.json, model.safetensors, the two component
     files with DDP's ``module.`` prefix, dataset_statistics.json and tokenizer.json. Returns the folder."""
     from safetensors.torch import save_file
 
-    if model.family != "openvla-oft":
-        raise GuardVLAError(f"only openvla-oft models export to OFT's layout (this one is {model.family!r})")
+    if model.family != family:
+        raise GuardVLAError(f"only {family} models export to this layout (this one is {model.family!r})")
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     tensors: dict[str, torch.Tensor] = {}
@@ -202,7 +211,7 @@ def export(model, folder: str | Path, step: str = "guardvla") -> Path:
         if comp is not None:
             parts[comp]["module." + k[len(comp) + 1:]] = v
             continue
-        src, dst = next((s, d) for s, d in PREFIXES if k.startswith(d))
+        src, dst = next((s, d) for s, d in prefixes if k.startswith(d))
         tensors[src + k[len(dst):]] = v
     atomic_save(folder / "model.safetensors", lambda tmp: save_file(tensors, str(tmp)), suffix=".safetensors")
     for name, sd in parts.items():

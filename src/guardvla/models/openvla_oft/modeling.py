@@ -293,5 +293,11 @@ class OpenVLAOFT(VLA):
         mask = torch.ones(b, embeds.shape[1], dtype=torch.long, device=embeds.device)
         mask[:, segments["bos"]] = batch["text_mask"][:, :1]
         mask[:, segments["text"]] = batch["text_mask"][:, 1:]
-        out = self.llm.model(inputs_embeds=embeds, attention_mask=mask, output_hidden_states=True, use_cache=False)
+        out = self.llm.model(inputs_embeds=embeds, attention_mask=mask, position_ids=positions(mask),
+                             output_hidden_states=True, use_cache=False)
         return LLMOutput(tuple(out.hidden_states), segments, mask)
+
+
+def positions(mask: torch.Tensor) -> torch.Tensor:
+    """Position ids that padding does not advance (each sample sees the positions of its unpadded sequence)."""
+    return (mask.cumsum(1) - 1).clamp_min(0)
