@@ -191,3 +191,74 @@ def write_tiny_vla_adapter(folder: Path, seed: int = 0, queries: int = 64) -> Pa
         "proprio": {"q01": [-0.2, 0.0, 0.0, -1.0, -1.0, -1.0, 0.0, -0.04], "q99": [0.2, 0.4, 1.2, 1.0, 1.0, 1.0, 0.04, 0.0]}}}
     (folder / "dataset_statistics.json").write_text(json.dumps(stats))
     return folder
+
+
+def write_tiny_pi05(folder: Path, seed: int = 0, lm_head_name: bool = True, lerobot: bool = False) -> Path:
+    """openpi's converted pi0.5 folder: model.safetensors (PaliGemma + Gemma expert with adaptive norms), config.json,
+    assets/<id>/norm_stats.json, and a fast tokenizer."""
+    from safetensors.torch import save_file
+    from tokenizers import ByteLevelBPETokenizer
+
+    folder.mkdir(parents=True, exist_ok=True)
+    tok = ByteLevelBPETokenizer()
+    tok.train_from_iterator([f"Task: {t}, State: 12 200 5 7;\nAction: " for t in VOCAB_TEXT] + [" ".join(map(str, range(256)))],
+                            vocab_size=400, min_frequency=1, special_tokens=["<pad>", "<bos>"], show_progress=False)
+    tok.save(str(folder / "tokenizer.json"))
+    vocab = tok.get_vocab_size()
+    W, HD, E, VW = 64, 16, 32, 48  # VLM width (2 heads x 16, 1 KV head), expert width, SigLIP width
+    P = "paligemma_with_expert."
+    v = P + "paligemma.model.vision_tower.vision_model."
+    n = (IMG // PATCH) ** 2
+    shapes = {v + "embeddings.patch_embedding.weight": (VW, 3, PATCH, PATCH), v + "embeddings.patch_embedding.bias": (VW,),
+              v + "embeddings.position_embedding.weight": (n, VW), v + "post_layernorm.weight": (VW,),
+              v + "post_layernorm.bias": (VW,)}
+    for i in range(2):
+        b = v + f"encoder.layers.{i}."
+        for ln in ("layer_norm1", "layer_norm2"):
+            shapes.update({b + ln + ".weight": (VW,), b + ln + ".bias": (VW,)})
+        for p in ("q_proj", "k_proj", "v_proj", "out_proj"):
+            shapes.update({b + f"self_attn.{p}.weight": (VW, VW), b + f"self_attn.{p}.bias": (VW,)})
+        shapes.update({b + "mlp.fc1.weight": (2 * VW, VW), b + "mlp.fc1.bias": (2 * VW,), b + "mlp.fc2.weight": (VW, 2 * VW),
+                       b + "mlp.fc2.bias": (VW,)})
+    shapes.update({P + "paligemma.model.multi_modal_projector.linear.weight": (W, VW),
+                   P + "paligemma.model.multi_modal_projector.linear.bias": (W,)})
+
+    def gemma(prefix: str, d: int, adaptive: bool) -> None:
+        for i in range(LAYERS):
+            b = f"{prefix}layers.{i}."
+            shapes.update({b + "self_attn.q_proj.weight": (2 * HD, d), b + "self_attn.k_proj.weight": (HD, d),
+                           b + "self_attn.v_proj.weight": (HD, d), b + "self_attn.o_proj.weight": (d, 2 * HD),
+                           b + "mlp.gate_proj.weight": (2 * d, d), b + "mlp.up_proj.weight": (2 * d, d),
+                           b + "mlp.down_proj.weight": (d, 2 * d)})
+            for norm in ("input_layernorm", "post_attention_layernorm"):
+                if adaptive:
+                    shapes.update({b + norm + ".dense.weight": (3 * d, d), b + norm + ".dense.bias": (3 * d,)})
+                else:
+                    shapes[b + norm + ".weight"] = (d,)
+        if adaptive:
+            shapes.update({prefix + "norm.dense.weight": (3 * d, d), prefix + "norm.dense.bias": (3 * d,)})
+        else:
+            shapes[prefix + "norm.weight"] = (d,)
+
+    gemma(P + "paligemma.model.language_model.", W, False)
+    gemma(P + "gemma_expert.model.", E, True)
+    shapes[P + ("paligemma.lm_head.weight" if lm_head_name else "paligemma.model.language_model.embed_tokens.weight")] = (vocab, W)
+    shapes.update({"action_in_proj.weight": (E, 32), "action_in_proj.bias": (E,), "action_out_proj.weight": (32, E),
+                   "action_out_proj.bias": (32,), "time_mlp_in.weight": (E, E), "time_mlp_in.bias": (E,),
+                   "time_mlp_out.weight": (E, E), "time_mlp_out.bias": (E,)})
+    tensors = _tensors(shapes, seed)
+    for k in tensors:  # Gemma's RMSNorm weights are offsets from 1: zero is the identity
+        if k.endswith(("layernorm.weight", "norm.weight")) and "vision_tower" not in k:
+            tensors[k] = torch.zeros_like(tensors[k])
+    if lerobot:
+        tensors = {"model." + k: t for k, t in tensors.items()}
+    save_file(tensors, str(folder / "model.safetensors"))
+    cfg = {"action_dim": 32, "action_horizon": 10, "paligemma_variant": "dummy", "action_expert_variant": "dummy",
+           "precision": "float32", "num_heads": 2, "num_kv_heads": 1, "expert_num_kv_heads": 1}
+    (folder / "config.json").write_text(json.dumps(cfg))
+    (folder / "assets" / "libero").mkdir(parents=True, exist_ok=True)
+    (folder / "assets" / "libero" / "norm_stats.json").write_text(json.dumps({"norm_stats": {
+        "state": {"mean": [0.0] * 8, "std": [1.0] * 8, "q01": [-0.2, 0.0, 0.0, -1.0, -1, -1, 0, -0.04],
+                  "q99": [0.2, 0.4, 1.2, 1.0, 1, 1, 0.04, 0]},
+        "actions": {"mean": [0.0] * 7, "std": [1.0] * 7, "q01": [-0.9] * 6 + [-1.0], "q99": [0.9] * 6 + [1.0]}}}))
+    return folder

@@ -135,14 +135,18 @@ def test_guardvla_steps_run_on_a_published_checkpoint(tiny_oft, tiny_dataset, tm
     assert s.shape == (8,) and ((s > 0) & (s < 1)).all()
 
 
-def test_protect_takes_a_published_checkpoint_as_guard_init(tiny_oft, quick_cfg, tmp_path):
+@pytest.mark.parametrize("layout", ["openvla-oft", "pi05"])
+def test_protect_takes_a_published_checkpoint_as_guard_init(layout, tiny_oft, quick_cfg, tmp_path):
+    from oft_layout import write_tiny_pi05
+
     from guardvla.config import apply_overrides
     from guardvla.guard.protect import protect
 
-    cfg = apply_overrides(quick_cfg, [f"guard.init={tiny_oft}", f"output_dir={tmp_path}", "name=oft"])
+    init = tiny_oft if layout == "openvla-oft" else write_tiny_pi05(tmp_path / "pi05")
+    cfg = apply_overrides(quick_cfg, [f"guard.init={init}", f"output_dir={tmp_path}", "name=run"])
     rec = protect(cfg, only=["watermarked", "clean-1"], progress=False)
     models = [from_pretrained(r["checkpoint"]) for r in rec["models"]]
-    assert [m.family for m in models] == ["openvla-oft"] * 2 and models[0].cfg == from_pretrained(tiny_oft).cfg
+    assert [m.family for m in models] == [layout] * 2 and models[0].cfg == from_pretrained(init).cfg
 
 
 @pytest.fixture(scope="module")
@@ -202,3 +206,65 @@ def test_vla_adapter_head_reads_layer_i_plus_1_at_the_shifted_slices(tiny_va):
         moved = m.action_head(type(out)(tuple(hs), out.segments, out.attention_mask, out.extras))
     torch.testing.assert_close(same, base)
     assert not torch.allclose(moved, base)
+
+
+@pytest.mark.parametrize("variant", ["openpi", "openpi-embed-tokens", "lerobot"])
+def test_pi05_folder_is_read_whole_and_exported_back(variant, tmp_path):
+    from oft_layout import write_tiny_pi05
+
+    from guardvla.audit.suspect import LocalSuspect
+    from guardvla.models.pi05 import layout as pi
+
+    src = write_tiny_pi05(tmp_path / "ckpt", lm_head_name=variant != "openpi-embed-tokens", lerobot=variant == "lerobot")
+    assert external_layout(src) is pi
+    m = from_pretrained(src).eval()
+    assert m.family == "pi05" and m.cfg.chunk_size == 10 and m.arch["action_dim"] == 32
+    from safetensors.torch import load_file
+
+    files = load_file(str(src / "model.safetensors"))
+    assert len(m.state_dict()) == len(files)
+    img = np.random.default_rng(4).integers(0, 255, (2, 2, 64, 64, 3), dtype=np.uint8)
+    prop = np.array([[0.1, 0.2, 0.5, 0.0], [-0.1, 0.1, 0.9, 1.0]], np.float32)
+    ins = ["close the drawer", "press the button"]
+    a = LocalSuspect(m).act(img, prop, ins)
+    assert a.shape == (2, 10, 7) and np.isfinite(a).all()
+    assert not np.allclose(a, LocalSuspect(m).act(img, prop[::-1].copy(), ins))  # the state enters as prompt bins
+    one = LocalSuspect(m).act(img[:1], prop[:1], ins[:1])
+    np.testing.assert_allclose(one[0], a[0], atol=1e-4)  # padding changes neither positions nor attention
+    x = pi.export(m, tmp_path / "released")
+    back = load_file(str(x / "model.safetensors"))
+    strip = (lambda k: k[len("model."):]) if variant == "lerobot" else (lambda k: k)  # noqa: E731
+    assert set(back) == {strip(k) for k in files}  # openpi's names (LeRobot's prefix dropped)
+    np.testing.assert_allclose(LocalSuspect(from_pretrained(x)).act(img, prop, ins), a, atol=1e-5)
+
+
+def test_pi05_prefix_never_sees_the_actions(tmp_path):
+    """The VLM's keys and values do not depend on the noisy chunk; the expert's velocity depends on both."""
+    from oft_layout import write_tiny_pi05
+
+    m = from_pretrained(write_tiny_pi05(tmp_path / "ckpt")).eval()
+    from guardvla.audit.suspect import LocalSuspect
+
+    s = LocalSuspect(m)
+    img = np.zeros((1, 2, 64, 64, 3), np.uint8)
+    with torch.no_grad():
+        out = m.run_llm(m.projector(s.vision(img)), s._text(np.zeros((1, 4), np.float32), ["open the door"]))
+        x1, x2 = torch.zeros(1, 10, 32), torch.ones(1, 10, 32)
+        t = torch.full((1,), 0.5)
+        v1, v2 = m.action_head.velocity(out, x1, t), m.action_head.velocity(out, x2, t)
+        k_before = [k.clone() for k, _ in out.extras["kv"]]
+        m.action_head.velocity(out, x2, torch.full((1,), 0.9))
+    assert not torch.allclose(v1, v2)
+    assert all(torch.equal(a, b) for a, b in zip(k_before, [k for k, _ in out.extras["kv"]]))
+
+
+def test_a_pi0_checkpoint_is_refused(tmp_path):
+    from oft_layout import write_tiny_pi05
+    from safetensors.torch import load_file, save_file
+
+    src = write_tiny_pi05(tmp_path / "ckpt")
+    t = load_file(str(src / "model.safetensors"))
+    t["state_proj.weight"] = torch.zeros(32, 32)
+    save_file(t, str(src / "model.safetensors"))
+    with pytest.raises(GuardVLAError, match="pi0 checkpoint"):
+        from_pretrained(src)

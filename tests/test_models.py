@@ -15,22 +15,22 @@ CORPUS = ["close the drawer", "open the door"]
 
 
 def test_registry_has_the_compact_families():
-    assert {"oft-compact", "adapter-compact", "pi-compact", "openvla-oft", "vla-adapter"} <= set(FAMILIES)
+    assert {"oft-compact", "adapter-compact", "pi-compact", "openvla-oft", "vla-adapter", "pi05"} <= set(FAMILIES)
 
 
 def _model(family, vision="cnn"):
     """A tiny model of the family: random from the quick preset's config, or, for a family read from a published
-    layout (openvla-oft, vla-adapter), a tiny checkpoint written in that layout (tests/oft_layout.py)."""
+    layout (openvla-oft, vla-adapter, pi05), a tiny checkpoint written in that layout (tests/oft_layout.py)."""
     import dataclasses
     import tempfile
     from pathlib import Path
 
-    if family in ("openvla-oft", "vla-adapter"):
-        from oft_layout import write_tiny_oft, write_tiny_vla_adapter
+    if family in ("openvla-oft", "vla-adapter", "pi05"):
+        from oft_layout import write_tiny_oft, write_tiny_pi05, write_tiny_vla_adapter
 
         if vision != "cnn":  # the default argument: run once
-            pytest.skip(f"{family}'s vision is the checkpoint's own DINOv2 + SigLIP")
-        write = write_tiny_oft if family == "openvla-oft" else write_tiny_vla_adapter
+            pytest.skip(f"{family}'s vision is the checkpoint's own")
+        write = {"openvla-oft": write_tiny_oft, "vla-adapter": write_tiny_vla_adapter, "pi05": write_tiny_pi05}[family]
         return from_pretrained(write(Path(tempfile.mkdtemp()) / family))
     cfg = dataclasses.replace(get_preset("quick").model, family=family, vision=vision)
     torch.manual_seed(0)
@@ -137,13 +137,15 @@ def test_overfits_one_batch(family):
             return float(nn.functional.l1_loss(m(batch), batch["actions"]))
 
     first, first_l1 = fixed_loss(), action_l1()
-    # VLA-Adapter's head starts every row of the chunk from the same zero latents (only RoPE tells them apart)
-    for _ in range(150 if family == "vla-adapter" else 60):
+    # (steps, action-L1 ratio): VLA-Adapter's head starts every row of the chunk from the same zero latents (only
+    # RoPE tells them apart); pi0.5's velocity loss spreads over 32 padded action dimensions, 7 of them real
+    steps, ratio = {"vla-adapter": (150, 0.7), "pi05": (150, 0.9)}.get(family, (60, 0.7))
+    for _ in range(steps):
         loss = m.loss(batch)
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert fixed_loss() < 0.5 * first and action_l1() < 0.7 * first_l1
+    assert fixed_loss() < 0.5 * first and action_l1() < ratio * first_l1
 
 
 @pytest.mark.parametrize("preset,low,high", [("oft-paper-size", 6.5e9, 8e9), ("adapter-paper-size", 0.8e9, 1.5e9),
