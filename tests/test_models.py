@@ -138,8 +138,9 @@ def test_overfits_one_batch(family):
 
     first, first_l1 = fixed_loss(), action_l1()
     # (steps, action-L1 ratio): VLA-Adapter's head starts every row of the chunk from the same zero latents (only
-    # RoPE tells them apart); pi0.5's velocity loss spreads over 32 padded action dimensions, 7 of them real
-    steps, ratio = {"vla-adapter": (150, 0.7), "pi05": (150, 0.9)}.get(family, (60, 0.7))
+    # RoPE tells them apart); pi0.5's velocity loss spreads over 32 padded action dimensions, 7 of them real; OFT reads
+    # 56 action slots whose input embeddings are all zero
+    steps, ratio = {"vla-adapter": (150, 0.7), "pi05": (150, 0.9), "openvla-oft": (100, 0.7)}.get(family, (60, 0.7))
     for _ in range(steps):
         loss = m.loss(batch)
         opt.zero_grad()
