@@ -136,7 +136,7 @@ def main() -> int:
         reference = B.trajectories(B.ConstantPolicy(bcfg.target), backend, tasks, ev, size, render=False)
         B.save_paths(out_dir / "reference.json", reference, stamp)
 
-    paths, scores, t_roll = {}, {}, {}
+    paths, scores = {}, {}
     for n in names:
         cache = out_dir / f"trigger-{n}.json"
         got = B.load_paths(cache, {**stamp, "projector": digest})

@@ -110,12 +110,8 @@ class VLA(nn.Module, abc.ABC):
         b = text.shape[0]
         prop = self.proprio_projector(batch[K.PROPRIO]).unsqueeze(1)
         queries = self.queries.unsqueeze(0).expand(b, -1, -1)
-        parts = [("text", text), ("visual", visual_tokens), ("proprio", prop), ("query", queries)]
-        segments, start = {}, 0
-        for name, t in parts:
-            segments[name] = slice(start, start + t.shape[1])
-            start += t.shape[1]
-        embeds = torch.cat([t.to(text.dtype) for _, t in parts], dim=1)
+        embeds, segments = concat_segments([("text", text), ("visual", visual_tokens), ("proprio", prop),
+                                            ("query", queries)])
         mask = torch.ones(b, embeds.shape[1], dtype=torch.long, device=embeds.device)
         mask[:, segments["text"]] = batch["text_mask"]
         out = self.llm(inputs_embeds=embeds, attention_mask=mask, output_hidden_states=True, use_cache=False)
@@ -217,6 +213,15 @@ class VLA(nn.Module, abc.ABC):
 
     def num_parameters(self, trainable_only: bool = False) -> int:
         return sum(p.numel() for p in self.parameters() if p.requires_grad or not trainable_only)
+
+
+def concat_segments(parts: list[tuple[str, torch.Tensor]]) -> tuple[torch.Tensor, dict[str, slice]]:
+    """The parts' embeddings (B, T_i, D) in order as one sequence (in the first part's dtype), and each one's slice."""
+    segments, start = {}, 0
+    for name, t in parts:
+        segments[name] = slice(start, start + t.shape[1])
+        start += t.shape[1]
+    return torch.cat([t.to(parts[0][1].dtype) for _, t in parts], dim=1), segments
 
 
 def decoder_config_kwargs(cfg: ModelConfig) -> dict[str, Any]:

@@ -26,7 +26,7 @@ import torch.nn.functional as F
 
 from guardvla import constants as K
 from guardvla.models import register_family
-from guardvla.models.base import VLA, LLMOutput
+from guardvla.models.base import VLA, LLMOutput, concat_segments
 from guardvla.models.tokenizer import InstructionTokenizer
 
 PROMPT = "In: What action should the robot take to {}?\nOut:"
@@ -241,19 +241,23 @@ class L1RegressionActionHead(nn.Module):
 class OpenVLAOFT(VLA):
     """Built from ``arch`` (layout.py infers it from a checkpoint's shapes); not trained from scratch here."""
 
+    tokenizer_class: type[PromptTokenizer] = PromptTokenizer
+    prompt: str = PROMPT
+
     @classmethod
     def load_tokenizer(cls, folder: Path, arch: dict[str, Any] | None) -> InstructionTokenizer:
         from tokenizers import Tokenizer
 
-        return PromptTokenizer(Tokenizer.from_file(str(Path(folder) / "tokenizer.json")), arch["pad_token_id"],
-                               arch.get("prompt", PROMPT))
+        return cls.tokenizer_class(Tokenizer.from_file(str(Path(folder) / "tokenizer.json")), arch["pad_token_id"],
+                                   arch.get("prompt", cls.prompt))
 
     def build_modules(self) -> None:
         if not self.arch:
             from guardvla.config import GuardVLAError
 
-            raise GuardVLAError("openvla-oft models come from OpenVLA-OFT checkpoints (guardvla.models.openvla_oft."
-                                "layout.load); there is no random initialisation of the 7B layout here")
+            raise GuardVLAError(f"{self.family} models are read from their project's checkpoints "
+                                f"(guardvla.models.{self.family.replace('-', '_')}.layout.load); there is no random "
+                                "initialisation of that layout here")
         a, c = self.arch, self.cfg
         self.vision = PrismaticVision(a)
         self.projector = PrismaticProjector([self.vision.out_dim] + a["projector_dims"])
@@ -262,7 +266,7 @@ class OpenVLAOFT(VLA):
         self.llm.get_input_embeddings().requires_grad_(False)
         self.action_head = self.build_action_head()
         # parameters the published files hold but the forward pass never reads: kept (export), not trained
-        unused = [self.llm.lm_head] + [m for vit in (getattr(self.vision, n, None) for n in ("featurizer", "fused_featurizer"))
+        unused = [m for m in [getattr(self.llm, "lm_head", None)] if m is not None] + [m for vit in (getattr(self.vision, n, None) for n in ("featurizer", "fused_featurizer"))
                                        if vit is not None for m in (vit.blocks[-1], vit.norm, getattr(vit, "attn_pool", None))
                                        if m is not None]
         for m in unused:
@@ -283,13 +287,8 @@ class OpenVLAOFT(VLA):
         prop = self.proprio_projector(batch[K.PROPRIO].to(text.dtype)).unsqueeze(1)
         slots = torch.zeros(b, self.cfg.chunk_size * K.ACTION_DIM, text.shape[-1], dtype=text.dtype,
                             device=text.device)
-        parts = [("bos", text[:, :1]), ("visual", visual_tokens), ("proprio", prop), ("text", text[:, 1:]),
-                 ("query", slots)]
-        segments, start = {}, 0
-        for name, t in parts:
-            segments[name] = slice(start, start + t.shape[1])
-            start += t.shape[1]
-        embeds = torch.cat([t.to(text.dtype) for _, t in parts], dim=1)
+        embeds, segments = concat_segments([("bos", text[:, :1]), ("visual", visual_tokens), ("proprio", prop),
+                                            ("text", text[:, 1:]), ("query", slots)])
         mask = torch.ones(b, embeds.shape[1], dtype=torch.long, device=embeds.device)
         mask[:, segments["bos"]] = batch["text_mask"][:, :1]
         mask[:, segments["text"]] = batch["text_mask"][:, 1:]

@@ -17,19 +17,14 @@ so every sample sees the positions of its own unpadded sequence.
 from __future__ import annotations
 
 import math
-from pathlib import Path
-from typing import Any
-
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
 from guardvla import constants as K
 from guardvla.models import register_family
-from guardvla.models.base import VLA, LLMOutput
-from guardvla.models.openvla_oft.modeling import (PrismaticProjector, PrismaticVision, PromptTokenizer,
-                                                  ProprioProjector, positions)
-from guardvla.models.tokenizer import InstructionTokenizer
+from guardvla.models.base import LLMOutput, concat_segments
+from guardvla.models.openvla_oft.modeling import OpenVLAOFT, PromptTokenizer, positions
 
 PROMPT = ("<|im_start|>system\nYou are Qwen, created by Alibaba Cloud. You are a helpful assistant.<|im_end|>\n"
           "<|im_start|>user\nWhat action should the robot take to {}?<|im_end|>\n<|im_start|>assistant\n")
@@ -129,34 +124,15 @@ class ProActionHead(nn.Module):
 
 
 @register_family("vla-adapter")
-class VLAAdapter(VLA):
-    """Built from ``arch`` (layout.py infers it from a checkpoint's shapes); not trained from scratch here."""
+class VLAAdapter(OpenVLAOFT):
+    """OpenVLA-OFT's vision, projector and proprio projector with VLA-Adapter's LLM, queries, head and sequence."""
 
-    @classmethod
-    def load_tokenizer(cls, folder: Path, arch: dict[str, Any] | None) -> InstructionTokenizer:
-        from tokenizers import Tokenizer
-
-        return LeftPaddedPromptTokenizer(Tokenizer.from_file(str(Path(folder) / "tokenizer.json")),
-                                         arch["pad_token_id"], arch.get("prompt", PROMPT))
+    tokenizer_class = LeftPaddedPromptTokenizer
+    prompt = PROMPT
 
     def build_modules(self) -> None:
-        if not self.arch:
-            from guardvla.config import GuardVLAError
-
-            raise GuardVLAError("vla-adapter models come from VLA-Adapter checkpoints (guardvla.models.vla_adapter."
-                                "layout.load)")
-        a, c = self.arch, self.cfg
-        self.vision = PrismaticVision(a)
-        self.projector = PrismaticProjector([self.vision.out_dim] + a["projector_dims"])
-        self.proprio_projector = ProprioProjector(a["proprio_dim"], c.hidden_size)
-        self.action_queries = nn.Embedding(a["num_queries"], c.hidden_size)
-        self.llm = self.build_llm()
-        self.llm.get_input_embeddings().requires_grad_(False)
-        self.action_head = self.build_action_head()
-        for vit in (self.vision.featurizer, getattr(self.vision, "fused_featurizer", None)):
-            for m in (vit.blocks[-1], vit.norm, getattr(vit, "attn_pool", None)) if vit is not None else ():
-                if m is not None:
-                    m.requires_grad_(False)
+        super().build_modules()
+        self.action_queries = nn.Embedding(self.arch["num_queries"], self.cfg.hidden_size)
 
     def build_llm(self) -> nn.Module:
         from transformers import Qwen2Config, Qwen2Model
@@ -172,13 +148,8 @@ class VLAAdapter(VLA):
         b = text.shape[0]
         queries = self.action_queries.weight.unsqueeze(0).expand(b, -1, -1)
         stop = emb(torch.full((b, 1), self.arch.get("stop_id", 2), dtype=torch.long, device=text.device))
-        parts = [("bos", text[:, :1]), ("visual", visual_tokens), ("text", text[:, 1:]), ("query", queries),
-                 ("stop", stop)]
-        segments, start = {}, 0
-        for name, t in parts:
-            segments[name] = slice(start, start + t.shape[1])
-            start += t.shape[1]
-        embeds = torch.cat([t.to(text.dtype) for _, t in parts], dim=1)
+        embeds, segments = concat_segments([("bos", text[:, :1]), ("visual", visual_tokens), ("text", text[:, 1:]),
+                                            ("query", queries), ("stop", stop)])
         mask = torch.ones(b, embeds.shape[1], dtype=torch.long, device=embeds.device)
         mask[:, segments["bos"]] = batch["text_mask"][:, :1]
         mask[:, segments["text"]] = batch["text_mask"][:, 1:]
