@@ -36,6 +36,8 @@ ROWS = {  # name -> (attack kind or None, its options, what it is)
     "clean-reference": (None, [], "an innocent clean model of the plan (clean-1), unattacked"),
     "finetune-cross-dataset": ("finetune", ["suite=base", "recipe.steps=1000"] + SNAP,
                                "full fine-tuning on clean data of the base suite's 8 other tasks, 1000 steps"),
+    "finetune-cross-dataset-clean": ("finetune", ["suite=base", "recipe.steps=1000"] + SNAP,
+                                     "control: the same cross-dataset fine-tuning of an innocent clean model (clean-1)"),
     "finetune-same": ("finetune", ["recipe.steps=1000"],
                       "full fine-tuning on clean data of the same tasks, 1000 steps, lr 1e-4"),
     "finetune-lora": ("finetune", ["recipe.lora=true", "recipe.lr=5e-4", "recipe.steps=1000"] + SNAP,
@@ -61,7 +63,8 @@ ROWS = {  # name -> (attack kind or None, its options, what it is)
     "surrogate": ("surrogate", [], "removal against the attacker's own surrogate detector (no key), 1500 steps"),
 }
 DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "prune-20", "prune-50", "prune-80",
-                "noise-0.05", "noise-0.2", "distill", "finetune-cross-dataset", "finetune-one-view", "finetune-lora",
+                "noise-0.05", "noise-0.2", "distill", "finetune-cross-dataset", "finetune-cross-dataset-clean",
+                "finetune-one-view", "finetune-lora",
                 "adaptive-0.01", "adaptive-1", "adaptive-100", "finetune-same", "finetune-high-lr"]
 """Every row but two, cheapest first (a stopped run has the most rows; the table keeps ROWS' order). The
 surrogate attack trains the attacker's own models and detector (about 4x an adaptive row); torchao is an optional
@@ -69,9 +72,12 @@ extra. Both run with --rows. The Figure-4 curves come from the rows with snapsho
 cross-method rows that change the recipe's structure (one view, LoRA)."""
 
 
-VERIFY_ON_BASE_SUITE = ("finetune-cross-dataset",)
+VERIFY_ON_BASE_SUITE = ("finetune-cross-dataset", "finetune-cross-dataset-clean")
 """Rows verified on the attacker's suite (the base suite the attack fine-tuned on), as the paper's Figure 4a
 measures cross-dataset fine-tuning: SR on the new suite, trigger queries from its rollouts."""
+SOURCE = {"finetune-cross-dataset-clean": "clean-1"}
+"""Rows that attack another model of the plan than the watermarked one: the controls (what the same attack makes
+of an innocent model, verified the same way, since tau_wic was calibrated on the protected suite's queries)."""
 
 
 def verification_suite(cfg, row: str):
@@ -137,10 +143,12 @@ def curve(cfg, key, row: str, seeds: list[int], per_seed: dict) -> list[dict]:
         base = Path(per_seed[row][s]["checkpoint"]).parent
         if vcfg is cfg:
             by_step.setdefault(0, []).append(per_seed["none"][s])
-        else:  # the released model on the attacker's suite
-            released = Path(per_seed["none"][s]["checkpoint"])
-            by_step.setdefault(0, []).append(verify_point(vcfg, key, released, s, run_dir(cfg) / "attacks"
-                                                          / f"none-s{s}" / obs_name))
+        else:  # the attacked model before the attack (the released one, or a control's innocent) on that suite
+            start_row = "clean-reference" if row in SOURCE else "none"
+            start = Path(per_seed[start_row][s]["checkpoint"]) if start_row in per_seed else \
+                Path(json.loads((base / "attack.json").read_text())["source"])
+            by_step.setdefault(0, []).append(verify_point(vcfg, key, start, s, run_dir(cfg) / "attacks"
+                                                          / f"{start_row}-s{s}" / obs_name))
         for step, folder in snapshots(base / "work" / "train"):
             by_step.setdefault(step, []).append(verify_point(vcfg, key, folder, s, folder / obs_name))
         steps = json.loads((base / "attack.json").read_text())["steps"]
@@ -246,7 +254,8 @@ def main() -> int:
                     points = []  # an optional dependency that is not installed: the table says so
                     done[row] = {"name": row, "attack": kind, "options": options, "what": what, "skipped": missing}
                     break
-                ckpt, rec = attacked(cfg, key, row, options, s, source, progress)
+                src = checkpoint(cfg, SOURCE[row], init) if row in SOURCE else source
+                ckpt, rec = attacked(cfg, key, row, options, s, src, progress)
                 cache = ckpt.parent / verification_suite(cfg, row)[1]
             points.append(verify_point(verification_suite(cfg, row)[0], key, ckpt, s, cache))
             records.append({k: rec[k] for k in ("seconds", "steps", "train_minutes", "final_loss") if k in rec})
