@@ -131,6 +131,10 @@ def test_server_calls_match_the_local_model(server):
         p_t, h_c = new_trigger_modules(model.vision.out_dim, model.cfg.projector_hidden, model.cfg.hidden_size,
                                        CotrainConfig())
         remote = suspect_trigger_scores(rs, p_t, h_c, images, proprio, ins)
+        with torch.no_grad():  # the behaviour-level trigger mode: the suspect's own head on P_t's tokens
+            tokens = p_t(rs.vision(images)).float()
+            np.testing.assert_allclose(rs.act_tokens(tokens, proprio, ins),
+                                       LocalSuspect(model).act_tokens(tokens, proprio, ins), atol=1e-5)
     frames = Frames(torch.from_numpy(images).permute(0, 1, 4, 2, 3).contiguous(),
                     model.normalizer.normalize_proprio(torch.from_numpy(proprio)).float(), ins)
     assert np.allclose(remote, trigger_scores(model, p_t, h_c, frames), atol=1e-6)
@@ -155,6 +159,8 @@ def test_server_rejects_bad_requests_and_keeps_serving(server):
         P.request(7, "llm", visual_tokens=np.zeros((2, 3, 5), np.float32), proprio=proprio, instructions=ins):
             "visual_tokens: expected",
         P.request(8, "vision", images=np.zeros((1, 2, 300, 300, 3), np.uint8)): "exceeds the limit of 400000",
+        P.request(9, "act_tokens", visual_tokens=np.zeros((2, 3, 5), np.float32), proprio=proprio,
+                  instructions=ins): "visual_tokens: expected",
     }
     for data, match in bad.items():
         rep = c.send_raw(data)

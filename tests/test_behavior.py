@@ -126,6 +126,12 @@ def test_trigger_policy_swaps_only_inside_the_call(tmp_path):
     from guardvla.evaluation.policy import VLAPolicy
 
     assert not np.allclose(a, VLAPolicy(m).act(obs))
+    # the same as the swapped model's own forward pass on the embedded frames
+    images = np.stack([np.stack([o[k] for k in K.IMAGE_KEYS]) for o in obs]).astype(np.uint8)
+    images[:, 0] = np.clip(images[:, 0].astype(int) + 7, 0, 255).astype(np.uint8)
+    with m.swapped(projector=p_t):
+        swapped = VLAPolicy(m).suspect.act(images, np.zeros((1, 4), np.float32), [INSTRUCTIONS[0]])
+    np.testing.assert_allclose(a, swapped, atol=1e-5)
     B.save_behavior_key(tmp_path / "key", p_t, {"x": 1})
     back = B.load_behavior_projector(tmp_path / "key", benign)
     assert all(torch.equal(x, y) for x, y in zip(back.state_dict().values(), p_t.state_dict().values()))

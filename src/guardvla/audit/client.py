@@ -115,6 +115,12 @@ class RemoteSuspect(Suspect):
         return LLMOutput((torch.from_numpy(np.concatenate([p["last_hidden"] for p in parts])),), segments,
                          torch.from_numpy(np.concatenate([p["attention_mask"] for p in parts])))
 
+    def act_tokens(self, visual_tokens: torch.Tensor, proprio: np.ndarray, instructions: list[str]) -> np.ndarray:
+        v = visual_tokens.detach().cpu().float().numpy()
+        parts = self._split("act_tokens", len(v), lambda sl: dict(
+            visual_tokens=v[sl], proprio=np.asarray(proprio[sl], np.float32), instructions=list(instructions[sl])))
+        return np.concatenate([p["actions"] for p in parts])
+
     def close(self) -> None:
         self.client.close()
 

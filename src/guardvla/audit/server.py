@@ -97,9 +97,9 @@ class TokenBucket:
 
 
 class AuditService:
-    """The four calls on a local model, with every argument checked first (a ProtocolError names the field)."""
+    """The calls on a local model, with every argument checked first (a ProtocolError names the field)."""
 
-    METHODS = ("info", "act", "vision", "llm")
+    METHODS = ("info", "act", "vision", "llm", "act_tokens")
 
     def __init__(self, suspect: LocalSuspect, cfg: ServerConfig):
         self.suspect, self.cfg = suspect, cfg
@@ -157,14 +157,20 @@ class AuditService:
     def vision(self, args: dict) -> dict[str, Any]:
         return {"features": self.suspect.vision(self._images(args)).numpy()}
 
-    def llm(self, args: dict) -> dict[str, Any]:
+    def _tokens(self, args: dict) -> tuple[torch.Tensor, np.ndarray, list[str]]:
         v = self._array(args, "visual_tokens", "f")
         n, d = self.tokens_shape
         if v.ndim != 3 or v.shape[1:] != (n, d):
             raise P.ProtocolError(f"args.visual_tokens: expected (B, {n}, {d}), got {list(v.shape)}")
         self._batch(v.shape[0], "visual_tokens")
         p, ins = self._text(args, v.shape[0])
-        out = self.suspect.llm(torch.from_numpy(v.astype(np.float32)), p, ins)
+        return torch.from_numpy(v.astype(np.float32)), p, ins
+
+    def act_tokens(self, args: dict) -> dict[str, Any]:
+        return {"actions": self.suspect.act_tokens(*self._tokens(args))}
+
+    def llm(self, args: dict) -> dict[str, Any]:
+        out = self.suspect.llm(*self._tokens(args))
         return {"last_hidden": out.last.numpy(), "attention_mask": out.attention_mask.numpy().astype(np.int64),
                 "segments": {k: [s.start, s.stop] for k, s in out.segments.items()}}
 

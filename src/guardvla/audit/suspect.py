@@ -4,6 +4,8 @@
     act(images, proprio, instructions)    benign mode: an action chunk per observation (for SR)
     vision(images)                        V(x): vision features of the suspect's own preprocessing
     llm(visual_tokens, proprio, instr.)   L(i, v): the last hidden states for given visual tokens
+    act_tokens(visual_tokens, proprio, instr.)   H_a(L(i, v)): the suspect's own actions for given visual tokens
+                                          (the behaviour-level watermark's trigger mode, guard/behavior.py)
 
 Images are uint8 (B, NV, H, W, 3) as envs give them, proprio is raw (the suspect normalises it with its own
 statistics). :class:`LocalSuspect` runs these calls on a loaded model (it is what the audit server serves);
@@ -41,6 +43,10 @@ class Suspect(abc.ABC):
     def llm(self, visual_tokens: torch.Tensor, proprio: np.ndarray, instructions: list[str]) -> LLMOutput:
         """L over [text, visual tokens, proprio, queries]; ``hidden_states`` holds the last layer only."""
 
+    @abc.abstractmethod
+    def act_tokens(self, visual_tokens: torch.Tensor, proprio: np.ndarray, instructions: list[str]) -> np.ndarray:
+        """Unnormalised action chunks of the suspect's own head on L(i, v) for given visual tokens."""
+
 
 class LocalSuspect(Suspect):
     def __init__(self, model: VLA):
@@ -77,6 +83,12 @@ class LocalSuspect(Suspect):
     def llm(self, visual_tokens: torch.Tensor, proprio: np.ndarray, instructions: list[str]) -> LLMOutput:
         out = self.model.run_llm(torch.as_tensor(visual_tokens).float(), self._text(proprio, instructions))
         return LLMOutput((out.last.float(),), out.segments, out.attention_mask)
+
+    @torch.no_grad()
+    def act_tokens(self, visual_tokens: torch.Tensor, proprio: np.ndarray, instructions: list[str]) -> np.ndarray:
+        out = self.model.run_llm(torch.as_tensor(visual_tokens).float(), self._text(proprio, instructions))
+        chunk = self.model.action_head(out).float()
+        return self.model.normalizer.unnormalize_action(chunk).numpy().astype(np.float32)
 
     def visual_token_shape(self) -> tuple[int, int]:
         """(N, hidden_size): what ``llm`` accepts as visual tokens."""

@@ -213,24 +213,26 @@ def load_behavior_projector(folder: Path, like: nn.Module) -> nn.Module | None:
 
 # --- trigger-mode rollouts ----------------------------------------------------------------------------------
 class TriggerPolicy(Policy):
-    """A loaded VLA in behaviour trigger mode: the owner's secret embedded in the chosen views, P_t swapped in,
-    the model's own action head kept."""
+    """Behaviour trigger mode through the suspect's calls: the owner's secret embedded in the chosen views,
+    ``h = V(x_s)`` (its ``vision`` call), ``v = P_t(h)`` here, and the suspect's own head on ``L(i, v)`` (its
+    ``act_tokens`` call). ``suspect``: a loaded VLA, or any Suspect (an audit server's, P_t never leaves here)."""
 
-    def __init__(self, model: VLA, projector: nn.Module, embed: Callable[[np.ndarray], np.ndarray] | None,
+    def __init__(self, suspect, projector: nn.Module, embed: Callable[[np.ndarray], np.ndarray] | None,
                  views: Sequence[int]):
         from guardvla.audit.suspect import LocalSuspect
 
-        self.suspect = LocalSuspect(model)
-        self.projector, self.embed, self.views = projector, embed, list(views)
+        self.suspect = LocalSuspect(suspect) if isinstance(suspect, VLA) else suspect
+        self.projector, self.embed, self.views = projector.cpu().eval(), embed, list(views)
 
+    @torch.no_grad()
     def act(self, obs: list[dict[str, Any]], envs: list | None = None) -> np.ndarray:
         images = np.stack([np.stack([np.asarray(o[k]) for k in K.IMAGE_KEYS]) for o in obs]).astype(np.uint8)
         if self.embed is not None:
             for v in self.views:
                 images[:, v] = self.embed(images[:, v])
         proprio = np.stack([np.asarray(o[K.PROPRIO], dtype=np.float32) for o in obs])
-        with self.suspect.model.swapped(projector=self.projector):
-            return self.suspect.act(images, proprio, [o[K.INSTRUCTION] for o in obs])
+        tokens = self.projector(self.suspect.vision(images).float())
+        return self.suspect.act_tokens(tokens, proprio, [o[K.INSTRUCTION] for o in obs])
 
 
 class ConstantPolicy(Policy):
