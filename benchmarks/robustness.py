@@ -101,7 +101,10 @@ def attacked(cfg, key, row: str, options: list[str], seed: int, source: Path, pr
 
     kind = ROWS[row][0]
     attack = create_attack(kind, attack_config(kind, options + [f"seed={seed}"]))
-    digest = hashlib.sha256(json.dumps(attack.cfg.to_dict(), sort_keys=True).encode()).hexdigest()[:8]
+    from guardvla.configs import hash_view
+
+    # fields added to the configs later, at their neutral default, leave the folder name (and the cache) as it was
+    digest = hashlib.sha256(json.dumps(hash_view(attack.cfg.to_dict()), sort_keys=True).encode()).hexdigest()[:8]
     out = run_dir(cfg) / "attacks" / f"{row}-s{seed}-{digest}"  # other options: another folder, no stale caches
     rec = run_attack(attack, source, out, AttackContext(run=cfg, key=key, progress=progress))
     return out / "final", rec
