@@ -270,7 +270,7 @@ def main() -> int:
                          "changed_options": extra.get(row, []),  # --option changes: "what" describes the defaults
                          **summarize(points, points[0]["tau_sr"]), "tau_sr": points[0]["tau_sr"],
                          "per_seed": points, "attack_records": records, "minutes": (time.time() - t) / 60}
-            if kind == "finetune":
+            if kind == "finetune" and row not in SOURCE:  # controls: their end points (curves: a later option)
                 curves[row] = curve(cfg, key, row, seeds, per_seed)
         report["attacks"] = [done[r] for r in ROWS if r in done]
         report["curves"] = curves
