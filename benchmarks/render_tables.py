@@ -281,6 +281,8 @@ def robustness_table() -> str | None:
             lines.append(f"| `{a['name']}` | {a['what']} | - | - | - | not run: {a['skipped']} | - |")
             continue
         where = "; verified on the base suite (the attacker's)" if a.get("verified_on") == "base suite" else ""
+        if where and a.get("tau_wic") is not None and a["tau_wic"] != r["tau_wic"]:
+            where += f", tau_wic {a['tau_wic']:.4f} calibrated there"
         lines.append(f"| `{a['name']}` | {a['what']}{where} | {a['sr']:.3f} ({a['sr_std']:.3f}) | "
                      f"{'yes' if a['sr_ok'] else '**no**'} | {a['wic']:.4f} ({a['wic_std']:.4f}) | {a['decision']} | "
                      f"{len(a['seeds'])} |")

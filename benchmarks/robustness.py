@@ -82,11 +82,28 @@ of an innocent model, verified the same way, since tau_wic was calibrated on the
 
 def verification_suite(cfg, row: str):
     """(the run config whose benign mode runs the row's verification suite, a name for its caches)."""
-    from guardvla.config import apply_overrides
+    from guardvla.guard.workflow import suite_config
 
     if row not in VERIFY_ON_BASE_SUITE:
         return cfg, "observed"
-    return apply_overrides(cfg, ["base.enabled=false", "env.tasks=" + ",".join(cfg.base.tasks)]), "observed-base-suite"
+    return suite_config(cfg, cfg.base.tasks), "observed-base-suite"
+
+
+def calibrate_base_suite(cfg, key, progress: bool):
+    """The key with thresholds for the base suite too: the null models' benign mode and trigger queries there
+    (cached; a key that has them is returned as it is)."""
+    from guardvla.guard.key import load_key, suite_id
+    from guardvla.guard.workflow import calibrate
+
+    vcfg = suite_config_of(cfg)
+    if suite_id(vcfg.env) in key.meta.get("suite_thresholds", {}):
+        return key
+    calibrate(cfg, key.path, progress=progress, suite_tasks=list(cfg.base.tasks))
+    return load_key(key.path)
+
+
+def suite_config_of(cfg):
+    return verification_suite(cfg, VERIFY_ON_BASE_SUITE[0])[0]
 
 
 def seed_config(cfg, seed: int):
@@ -117,7 +134,8 @@ def verify_point(cfg, key, ckpt: Path, seed: int, cache: Path) -> dict:
     scfg = seed_config(cfg, seed)
     obs = observe(ckpt, scfg, cache)
     rec, _ = verify(ckpt, key, scfg, obs)
-    return {"seed": seed, "checkpoint": str(ckpt), "sr": rec["sr"], "wic": rec["wic"], "decision": rec["decision"], "tau_sr": rec["tau_sr"],
+    return {"seed": seed, "checkpoint": str(ckpt), "sr": rec["sr"], "wic": rec["wic"], "decision": rec["decision"],
+            "tau_sr": rec["tau_sr"], "tau_wic": rec["tau_wic"], "calibration_suite": rec["calibration_suite"],
             "p_value": rec["p_value"], "rollout_seconds": rec["timings"]["rollout_seconds"]}
 
 
@@ -161,7 +179,8 @@ def curve(cfg, key, row: str, seeds: list[int], per_seed: dict) -> list[dict]:
              "seeds": len(v)} for k, v in sorted(by_step.items())]
 
 
-def plot_curves(curves: dict[str, list[dict]], tau_sr: float, tau_wic: float, path: Path) -> None:
+def plot_curves(curves: dict[str, list[dict]], tau_sr: float, tau_wic: float, path: Path,
+                tau_wic_base: float | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -178,6 +197,8 @@ def plot_curves(curves: dict[str, list[dict]], tau_sr: float, tau_wic: float, pa
             ax.plot(x, y, marker="o", label=row)
             ax.fill_between(x, y - e, y + e, alpha=0.2)
         ax.axhline(tau, color="k", linestyle="--", linewidth=1, label=f"tau_{metric}")
+        if metric == "wic" and tau_wic_base is not None and any(r in VERIFY_ON_BASE_SUITE for r in curves):
+            ax.axhline(tau_wic_base, color="k", linestyle=":", linewidth=1, label="tau_wic (base suite)")
         ax.set_xlabel("fine-tuning steps of the attack")
         ax.set_ylabel(label)
         ax.set_ylim(-0.02, 1.02)
@@ -195,7 +216,7 @@ def main() -> int:
     from guardvla.attacks import attack_config, create_attack
     from guardvla.cli.common import add_run_args, resolve
     from guardvla.guard.demo import run_demo
-    from guardvla.guard.key import load_key
+    from guardvla.guard.key import load_key, suite_id
     from guardvla.guard.protect import resolve_init
     from guardvla.guard.workflow import checkpoint, key_dir, run_dir
     from guardvla.io import atomic_write_json
@@ -238,6 +259,9 @@ def main() -> int:
                   key=str(key.path), tau_wic=key.thresholds["tau_wic"],
                   rollouts_per_task=cfg.guard.verify.episodes_per_task, tasks=list(cfg.env.tasks),
                   demo_minutes_this_call=demo_minutes)
+    if any(r in VERIFY_ON_BASE_SUITE for r in rows):  # their own suite's tau_wic (null models run there)
+        key = calibrate_base_suite(cfg, key, progress)
+        report["tau_wic_base_suite"] = key.thresholds_for(suite_id(suite_config_of(cfg).env))["tau_wic"]
     done = {r["name"]: r for r in report.get("attacks", [])}
     per_seed: dict[str, dict[int, dict]] = {}
     curves = report.get("curves", {})
@@ -269,6 +293,7 @@ def main() -> int:
                          "verified_on": "base suite" if row in VERIFY_ON_BASE_SUITE else "protected suite",
                          "changed_options": extra.get(row, []),  # --option changes: "what" describes the defaults
                          **summarize(points, points[0]["tau_sr"]), "tau_sr": points[0]["tau_sr"],
+                         "tau_wic": points[0]["tau_wic"],
                          "per_seed": points, "attack_records": records, "minutes": (time.time() - t) / 60}
             if kind == "finetune" and row not in SOURCE:  # controls: their end points (curves: a later option)
                 curves[row] = curve(cfg, key, row, seeds, per_seed)
@@ -280,7 +305,7 @@ def main() -> int:
     if curves:
         tau_sr = next(r["tau_sr"] for r in report["attacks"] if "tau_sr" in r)
         figure = FIGURE if out.resolve() == (RESULTS / "robustness.json").resolve() else out.with_suffix(".png")
-        plot_curves(curves, tau_sr, key.thresholds["tau_wic"], figure)
+        plot_curves(curves, tau_sr, key.thresholds["tau_wic"], figure, report.get("tau_wic_base_suite"))
         report["figure"] = os.path.relpath(figure, Path(__file__).parent.parent)
         atomic_write_json(out, report)
     return 0

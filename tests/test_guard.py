@@ -237,3 +237,35 @@ def test_study_cotrains_and_scores_on_a_finished_run(quick_demo, quick_cfg, modu
     assert r["changes"] == {"trigger_module": module, "steps": 3, "lam": 1.0} and r["trainable_params"] > 0
     assert set(r["wic"]) == {"watermarked", "clean-1", "heldout-clean-1"}
     assert all(0.0 <= w <= 1.0 for w in r["wic"].values())
+
+
+def test_calibration_per_verification_suite(quick_demo, quick_cfg, tmp_path):
+    """A key calibrated on another suite keeps its first thresholds and verifies on that suite with the new
+    ones; verification on a suite it was never calibrated on says so in the record."""
+    import shutil
+    from pathlib import Path
+
+    from guardvla.guard.key import load_key, suite_id
+    from guardvla.guard.protect import resolve_init
+    from guardvla.guard.verify import verify
+    from guardvla.guard.workflow import calibrate, checkpoint, suite_config
+
+    out = Path(quick_cfg.output_dir) / quick_cfg.name
+    key_path = shutil.copytree(out / "key", tmp_path / "key")
+    main = dict(load_key(key_path).thresholds)
+    assert main["suite"] == suite_id(quick_cfg.env)
+    th = calibrate(quick_cfg, key_path, progress=False, suite_tasks=list(quick_cfg.base.tasks))
+    key = load_key(key_path)
+    base = suite_config(quick_cfg, quick_cfg.base.tasks)
+    assert th["suite"] == suite_id(base.env) != main["suite"]
+    assert key.thresholds["tau_wic"] == main["tau_wic"]  # the first calibration stays the key's main one
+    assert key.thresholds_for(suite_id(base.env))["n0"] == 2 * 2 * len(base.env.tasks) * 2  # 2 nulls x queries
+    assert any((out / "observed" / "null-clean-1").glob("suite-*/queries.npz"))
+
+    init, _ = resolve_init(quick_cfg, False)
+    rec, _ = verify(checkpoint(quick_cfg, "clean-1", init), key, base)
+    assert rec["tau_wic"] == th["tau_wic"] and rec["calibration_suite"] == rec["verification_suite"]
+    assert rec["warnings"] == []
+    other = suite_config(quick_cfg, ["drawer-close"])
+    rec, _ = verify(checkpoint(quick_cfg, "clean-1", init), key, other)
+    assert rec["tau_wic"] == main["tau_wic"] and "not on the verification suite" in rec["warnings"][0]

@@ -51,8 +51,9 @@ def cmd_calibrate(args) -> None:
     from guardvla.guard.workflow import calibrate, key_dir
 
     cfg = resolve(args)
+    tasks = [t for t in args.suite_tasks.split(",") if t] if args.suite_tasks else None
     th = calibrate(cfg, Path(args.key) if args.key else key_dir(cfg), clean_reference=args.clean_reference,
-                   progress=not args.no_progress)
+                   progress=not args.no_progress, suite_tasks=tasks)
     _print({k: v for k, v in th.items() if k != "reference_histogram"})
 
 
@@ -89,7 +90,8 @@ def cmd_verify(args) -> None:
     out = Path(args.out) if args.out else Path(cfg.output_dir) / cfg.name / "verify" / tag
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "result.json", rec)
-    report = write_report(out, rec, scores, key.thresholds["reference_histogram"], fmt=args.format)
+    report = write_report(out, rec, scores, key.thresholds_for(rec["verification_suite"])["reference_histogram"],
+                          fmt=args.format)
     audit_id = None
     if not args.no_log:
         with Registry(db) as reg:
@@ -135,6 +137,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     add_run_args(s)
     s.add_argument("--key", default=None)
     s.add_argument("--clean-reference", default="clean-1", help="model whose SR sets a relative floor")
+    s.add_argument("--suite-tasks", default=None, metavar="T1,T2,...",
+                   help="calibrate for verification on these tasks (another suite than the run's): the reference "
+                        "models run there, and verify on those tasks uses these thresholds")
     s.set_defaults(fn=cmd_calibrate)
 
     s = sub.add_parser("verify", help="swap-and-detect a suspect checkpoint: CRASHED / UNWATERMARKED / COPY")

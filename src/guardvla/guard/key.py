@@ -32,6 +32,11 @@ FORMAT = "guardvla-key/1"
 FILES = ("key.json", "trigger_projector.safetensors", "classifier_head.safetensors")
 
 
+def suite_id(env) -> str:
+    """Names a verification suite (an EnvConfig's backend and tasks) in a key's thresholds."""
+    return f"{env.backend}:{','.join(env.tasks)}"
+
+
 def architecture(model: VLA) -> dict[str, Any]:
     """What a suspect must share with the protected model for P_t and H_c to plug in."""
     return {"family": model.family, "vision_out_dim": int(model.vision.out_dim),
@@ -49,7 +54,13 @@ class OwnershipKey:
 
     @property
     def thresholds(self) -> dict[str, Any]:
+        """The thresholds of the suite the key was calibrated on first (its ``suite`` field)."""
         return self.meta["thresholds"]
+
+    def thresholds_for(self, suite: str) -> dict[str, Any]:
+        """The thresholds calibrated on ``suite`` (see suite_id) when the key has them, else the first ones:
+        per-query scores depend on the scenes, so a threshold holds on the suite its null models ran on."""
+        return self.meta.get("suite_thresholds", {}).get(suite, self.thresholds)
 
     @property
     def cotrain(self) -> CotrainConfig:

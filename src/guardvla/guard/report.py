@@ -80,6 +80,7 @@ def write_report(folder: Path, record: dict[str, Any], scores: np.ndarray, refer
         f"- false-claim bound per query {record['false_claim_bound']:.4f} (DKW epsilon {record['dkw_epsilon']:.4f}); "
         f"model-level p-value {record['p_value']:.3f} against {record['null_models']} null models",
         f"- rollouts {record['timings']['rollout_seconds']:.1f} s, trigger mode {record['timings']['trigger_seconds']:.1f} s",
+        *[f"- warning: {w}" for w in record.get("warnings", [])],
         "", "![scores](scores.png)", "", "![sr](sr.png)", "",
         "| task | SR | WIC |", "|---|---|---|",
         *[f"| {t} | {v['sr']:.3f} | {v['wic']:.4f} |" for t, v in record["per_task"].items()],

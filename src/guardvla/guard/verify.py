@@ -28,7 +28,7 @@ from guardvla.config import GuardVLAError
 from guardvla.configs import RunConfig
 from guardvla.guard import thresholds as T
 from guardvla.guard.imprint import view_indices
-from guardvla.guard.key import OwnershipKey
+from guardvla.guard.key import OwnershipKey, suite_id
 from guardvla.guard.trigger import Frames, trigger_scores, with_secret
 from guardvla.io import atomic_save, atomic_write_json
 from guardvla.models import VLA, from_pretrained
@@ -151,9 +151,15 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
     result record and its per-query scores (``cache``: see score)."""
     from guardvla.evaluation.rollout import is_remote
 
-    th = key.thresholds
-    if not th:
+    if not key.thresholds:
         raise GuardVLAError(f"ownership key {key.path} is not calibrated: run `guardvla calibrate` first")
+    suite = suite_id(cfg.env)
+    th = key.thresholds_for(suite)
+    warn = []
+    if th.get("suite", suite) != suite:  # keys calibrated before suites were recorded: their run's suite
+        warn.append(f"tau_wic was calibrated on {th['suite']}, not on the verification suite {suite}: scores "
+                    "depend on the scenes, so the false-claim bound does not hold here; calibrate the key on this "
+                    "suite (guardvla calibrate --suite-tasks ...)")
     remote = is_remote(suspect)
     if remote:  # the interface check, before any rollout; scoring opens a fresh connection after them
         with RemoteSuspect(suspect, token) as probe:
@@ -187,6 +193,7 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
         "p_value": T.p_value(wic, th["null_wics"]), "null_models": len(th["null_wics"]),
         "wic_used": decision != T.CRASHED, "per_task": per_task, "evolution": evolution(s),
         "trigger_input": key.cotrain.trigger_input, "mode": "remote" if remote else "local",
+        "verification_suite": suite, "calibration_suite": th.get("suite", suite), "warnings": warn,
         "timings": {"rollout_seconds": t_roll, "trigger_seconds": t_trig,
                     "rollout_steps_per_second": obs.sr.get("rollout_steps_per_second")},
     }

@@ -10,6 +10,7 @@ Run folder layout (``<output_dir>/<name>/``)::
 
 from __future__ import annotations
 
+import hashlib
 import time
 import warnings
 from pathlib import Path
@@ -21,7 +22,7 @@ from guardvla.config import GuardVLAError
 from guardvla.configs import RunConfig
 from guardvla.guard import thresholds as T
 from guardvla.guard.imprint import view_indices
-from guardvla.guard.key import OwnershipKey, architecture, load_key
+from guardvla.guard.key import OwnershipKey, architecture, load_key, suite_id
 from guardvla.guard.plan import NULL_ROLES, ModelSpec, model_plan
 from guardvla.guard.protect import model_path, resolve_init
 from guardvla.guard.trigger import Frames, cotrain, dataset_frames, with_secret
@@ -126,9 +127,11 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
 
 
 def calibrate_key(key: OwnershipKey, references: dict[str, np.ndarray], n: int, clean_sr: float,
-                  cfg: RunConfig) -> dict[str, Any]:
+                  cfg: RunConfig, suite_cfg: RunConfig | None = None) -> dict[str, Any]:
     """Thresholds from reference models' per-query scores (``references``: name -> scores); ``n`` is the number
-    of benign trials of the SR reference."""
+    of benign trials of the SR reference. The scores come from the run's suite (``cfg.env``): the key's main
+    thresholds; or from another suite (``suite_cfg.env``): they go beside them (``suite_thresholds``), and
+    verification on that suite uses them."""
     c = cfg.guard.calibrate
     if not references:
         raise GuardVLAError("calibration needs at least one reference model")
@@ -146,7 +149,15 @@ def calibrate_key(key: OwnershipKey, references: dict[str, np.ndarray], n: int, 
           "null_wics": [float(s.mean()) for s in references.values()],
           "null_wic_by_model": {k: float(v.mean()) for k, v in references.items()}, "warnings": warn,
           "reference_histogram": np.histogram(pooled, bins=20, range=(0, 1))[0].tolist()}
-    key.meta["thresholds"] = th
+    suite, own = suite_id((suite_cfg or cfg).env), suite_id(cfg.env)
+    th["suite"] = suite
+    if suite == own:
+        key.meta["thresholds"] = th
+    else:
+        if not key.meta.get("thresholds"):
+            raise GuardVLAError("calibrate the key on its run's own suite before another suite's")
+        key.meta["thresholds"].setdefault("suite", own)  # keys from before suites were recorded: the run's
+        key.meta.setdefault("suite_thresholds", {})[suite] = th
     key.save(key.path)
     return th
 
@@ -161,9 +172,41 @@ def reference_names(cfg: RunConfig, key: OwnershipKey) -> list[str]:
     return names
 
 
-def calibrate(cfg: RunConfig, key_path: Path, clean_reference: str = "clean-1", progress: bool = True) -> dict:
+def suite_config(cfg: RunConfig, tasks: Sequence[str]) -> RunConfig:
+    """The run config whose benign mode runs ``tasks`` (another suite than the one the models were trained on:
+    its base checkpoint's, or an attacker's); models and caches stay where ``cfg`` has them."""
+    from guardvla.config import apply_overrides
+
+    if tuple(tasks) == tuple(cfg.env.tasks):
+        return cfg
+    return apply_overrides(cfg, ["base.enabled=false", "env.tasks=" + ",".join(tasks)])
+
+
+def suite_cache(cfg: RunConfig, vcfg: RunConfig, name: str) -> Path:
+    """Where a plan model's benign mode on ``vcfg``'s suite is cached: beside its own observations."""
+    folder = run_dir(cfg) / "observed" / name
+    if vcfg is cfg:
+        return folder
+    return folder / ("suite-" + hashlib.sha256(suite_id(vcfg.env).encode()).hexdigest()[:8])
+
+
+def calibrate(cfg: RunConfig, key_path: Path, clean_reference: str = "clean-1", progress: bool = True,
+              suite_tasks: Sequence[str] | None = None) -> dict:
+    """Calibrate the key on the run's suite, or (``suite_tasks``) on another one: tau_wic from the reference
+    models' trigger queries recorded in their benign mode on those tasks (the SR floor stays the run suite's)."""
     init, _ = resolve_init(cfg, progress)
     key = load_key(key_path)
-    refs = {n: scores(cfg, n, key, init) for n in reference_names(cfg, key)}
-    clean = observed(cfg, clean_reference, init).sr
-    return calibrate_key(key, refs, clean["episodes"], clean["sr"], cfg)
+    vcfg = suite_config(cfg, suite_tasks) if suite_tasks else cfg
+    refs = {}
+    for n in reference_names(cfg, key):
+        folder = suite_cache(cfg, vcfg, n)
+        obs = observe(checkpoint(cfg, n, init), vcfg, cache=folder)
+        refs[n] = score(checkpoint(cfg, n, init), key, obs, cache=folder / f"scores-{key.trigger_digest}.npy")
+    if vcfg is cfg:
+        clean = observed(cfg, clean_reference, init).sr
+        return calibrate_key(key, refs, clean["episodes"], clean["sr"], cfg)
+    if not key.thresholds:
+        raise GuardVLAError("calibrate the key on its run's own suite before another suite's")
+    # the SR floor stays the run suite's: the plan's clean models were not trained on the other suite's tasks
+    main = key.thresholds
+    return calibrate_key(key, refs, main["calibration_n"], main["clean_reference_sr"], cfg, suite_cfg=vcfg)
