@@ -36,21 +36,6 @@ NULL_ROLES = ("null-clean", "null-noise")
 PLOTTED = ("watermarked", "clean-1", "noise-1")
 
 
-def link_models(cfg, source) -> None:
-    """Link the source run's trained models and their benign-mode observations (the same recipe and seeds)."""
-    from guardvla.guard.workflow import run_dir
-
-    out, src = run_dir(cfg), run_dir(source)
-    for sub in ("models", "observed"):
-        if not (src / sub).is_dir():
-            continue
-        for d in (src / sub).iterdir():
-            dst = out / sub / d.name
-            if d.is_dir() and not dst.exists():
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                dst.symlink_to(os.path.relpath(d, dst.parent))
-
-
 def parse_behavior(overrides: list[str]):
     from guardvla.config import apply_overrides
     from guardvla.guard.behavior import BehaviorConfig
@@ -70,7 +55,7 @@ def main() -> int:
     from guardvla.guard.plan import model_plan
     from guardvla.guard.protect import protect, resolve_init
     from guardvla.guard.thresholds import tau_sr
-    from guardvla.guard.workflow import checkpoint, cotrain_inputs, key_dir, observed, run_dir
+    from guardvla.guard.workflow import checkpoint, cotrain_inputs, key_dir, link_models, observed, run_dir
     from guardvla.io import atomic_write_json
     from guardvla.models import from_pretrained
     from guardvla.training.pipeline import ensure_dataset
@@ -93,7 +78,7 @@ def main() -> int:
     if not (run_dir(source) / "demo.json").is_file():
         run_demo(source, progress=progress)
     cfg = apply_overrides(source, PLAN + [f"name={source.name}-behavior"])
-    link_models(cfg, source)
+    link_models(source, cfg)
     protect(cfg, progress=progress)  # the held-out models the demo has not trained
     init, _ = resolve_init(cfg, False)
     plan = model_plan(cfg.guard, cfg.seed)
@@ -207,8 +192,8 @@ def benign_trajectories(cfg, init, bcfg, out_dir, embed, views, p_t, gif_dir: Pa
     for n in PLOTTED:
         cache = out_dir / f"benign-{n}.json"
         got = B.load_paths(cache, stamp)
-        model = from_pretrained(checkpoint(cfg, n, init))
         if got is None:
+            model = from_pretrained(checkpoint(cfg, n, init))
             ev = B.rollout_config(bcfg, cfg.eval.execute_steps, episodes=1, max_steps=0, videos=1)
             vids = out_dir / "videos" / f"{n}-benign"
             got = B.trajectories(VLAPolicy(model), backend, tasks, ev, size, video_dir=vids)

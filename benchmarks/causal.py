@@ -75,18 +75,12 @@ def link_plain_models(cfg, paper) -> None:
     """Link the models that neither the imprint nor the carrier changes (clean models, and noise models when the
     carrier is the paper run's), with their benign-mode observations, from the paper run."""
     from guardvla.guard.plan import model_plan
-    from guardvla.guard.workflow import run_dir
+    from guardvla.guard.workflow import link_models
 
-    out, source = run_dir(cfg), run_dir(paper)
     same_carrier = cfg.guard.carrier_config() == paper.guard.carrier_config()
-    for m in model_plan(cfg.guard, cfg.seed):
-        if m.mode == "owner" or (m.mode == "noise" and not same_carrier):
-            continue
-        for sub in (["models"] if m.role != "base" else []) + ["observed"]:
-            src, dst = source / sub / m.name, out / sub / m.name
-            if src.exists() and not dst.exists():
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                dst.symlink_to(os.path.relpath(src, dst.parent))
+    plain = [m for m in model_plan(cfg.guard, cfg.seed) if not (m.mode == "owner" or (m.mode == "noise" and not same_carrier))]
+    link_models(paper, cfg, [m.name for m in plain if m.role != "base"], subs=("models",))
+    link_models(paper, cfg, [m.name for m in plain], subs=("observed",))
 
 
 def model_diagnostics(cfg, names: list[str], frames: int = 256) -> dict[str, dict]:
@@ -141,11 +135,10 @@ def model_diagnostics(cfg, names: list[str], frames: int = 256) -> dict[str, dic
 
 
 def run_variant(name: str, base_overrides: tuple, progress: bool, save, only: list[str] | None = None) -> dict:
-    from guardvla.cli.common import resolve
     from guardvla.config import apply_overrides
     from guardvla.guard.plan import model_plan
     from guardvla.guard.protect import protect, resolve_init
-    from guardvla.guard.workflow import observed, run_dir
+    from guardvla.guard.workflow import observed
 
     run, extra, detectors, default = VARIANTS[name]
     if only:

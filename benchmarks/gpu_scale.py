@@ -75,7 +75,7 @@ def throughput(preset: str, steps: int, smoke: bool) -> dict:
     from guardvla.presets import get_preset
     from guardvla.training.augment import prepare_images
     from guardvla.training.pipeline import ensure_dataset
-    from guardvla.training.trainer import _apply_lora
+    from guardvla.training.trainer import apply_lora
 
     cfg = get_preset(preset)
     if smoke:
@@ -94,7 +94,7 @@ def throughput(preset: str, steps: int, smoke: bool) -> dict:
     if recipe.gradient_checkpointing:
         model.llm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
     if recipe.lora:
-        _apply_lora(model, recipe)
+        apply_lora(model, recipe)
     model.to(device)
     build_s = time.time() - t0
     trainable = [p for p in model.parameters() if p.requires_grad]
@@ -124,9 +124,9 @@ def throughput(preset: str, steps: int, smoke: bool) -> dict:
         if i >= 2:
             times.append(time.time() - t)
     train_peak = _peak_gib()
-    from guardvla.training.trainer import _merge_lora
+    from guardvla.training.trainer import merge_lora
 
-    _merge_lora(model)
+    merge_lora(model)
     model.eval().requires_grad_(False)
     other = copy.deepcopy(model)
     with torch.no_grad():

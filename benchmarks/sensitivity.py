@@ -79,19 +79,13 @@ def message_context(cfg, length: int, progress: bool):
     """The study context of a demo whose secrets have ``length`` bits (clean models linked from ``cfg``'s run)."""
     from guardvla.config import apply_overrides
     from guardvla.guard.study import study_context
-    from guardvla.guard.workflow import run_dir
+    from guardvla.guard.workflow import link_models
 
     secret = ("01" * length)[:length]
     options = [o for o in cfg.guard.carrier_options if not o.startswith("message_bits=")] + [f"message_bits={length}"]
     run = apply_overrides(cfg, [f"name={cfg.name}-msg{length}", f"guard.owner_secret={secret}",
                                 f"guard.carrier_options={','.join(options)}", "guard.plan.other_owner="])
-    src, dst = run_dir(cfg), run_dir(run)
-    for name in ("clean-1", "null-clean-1", "heldout-clean-1"):
-        for sub in ("models", "observed"):
-            a, b = src / sub / name, dst / sub / name
-            if a.exists() and not b.exists():
-                b.parent.mkdir(parents=True, exist_ok=True)
-                b.symlink_to(os.path.relpath(a, b.parent))
+    link_models(cfg, run, ("clean-1", "null-clean-1", "heldout-clean-1"))
     return study_context(run, SCORED, progress=progress)
 
 

@@ -17,21 +17,26 @@ def _train(cfg, ds, out, **kw):
     return train(cfg.train, cfg.model, ds, out, seed=0, corpus=backend_corpus("metaworld"), progress=False, **kw)
 
 
-def test_two_steps_then_resume_matches_uninterrupted(quick_cfg, tiny_dataset, tmp_path):
-    cfg = dataclasses.replace(quick_cfg, train=dataclasses.replace(quick_cfg.train, steps=4, save_every=2))
-    full = _train(cfg, tiny_dataset, tmp_path / "full")
-    assert full.steps == 4
-
+def _crash_at_step_3(cfg, ds, out):
+    """A training run in ``out`` that dies on its third batch (after the step-2 checkpoint)."""
     calls = {"n": 0}
 
-    def crash_at_step_3(batch, gen):
+    def crash(batch, gen):
         calls["n"] += 1
         if calls["n"] == 3:
             raise _Stop()
         return batch
 
     with pytest.raises(_Stop):
-        _train(cfg, tiny_dataset, tmp_path / "resumed", batch_transform=crash_at_step_3)
+        _train(cfg, ds, out, batch_transform=crash)
+
+
+def test_two_steps_then_resume_matches_uninterrupted(quick_cfg, tiny_dataset, tmp_path):
+    cfg = dataclasses.replace(quick_cfg, train=dataclasses.replace(quick_cfg.train, steps=4, save_every=2))
+    full = _train(cfg, tiny_dataset, tmp_path / "full")
+    assert full.steps == 4
+
+    _crash_at_step_3(cfg, tiny_dataset, tmp_path / "resumed")
     ckpt = latest_checkpoint(tmp_path / "resumed")
     assert ckpt is not None and ckpt.name == "step_2"
     resumed = _train(cfg, tiny_dataset, tmp_path / "resumed")
@@ -92,16 +97,7 @@ def test_ema_weights_are_saved_and_survive_a_resume(quick_cfg, tiny_dataset, tmp
     differs = [n for (n, p), (_, q) in zip(raw.state_dict().items(), full.state_dict().items()) if not torch.equal(p, q)]
     assert differs  # same seed and data: only the averaging differs
 
-    calls = {"n": 0}
-
-    def crash_at_step_3(batch, gen):
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise _Stop()
-        return batch
-
-    with pytest.raises(_Stop):
-        _train(ema_cfg, tiny_dataset, tmp_path / "resumed", batch_transform=crash_at_step_3)
+    _crash_at_step_3(ema_cfg, tiny_dataset, tmp_path / "resumed")
     resumed = from_pretrained(_train(ema_cfg, tiny_dataset, tmp_path / "resumed").checkpoint)
     for (n, p), (_, q) in zip(full.state_dict().items(), resumed.state_dict().items()):
         torch.testing.assert_close(p, q, msg=n)

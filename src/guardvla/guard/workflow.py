@@ -86,6 +86,27 @@ def verify_model(cfg: RunConfig, name: str, key: OwnershipKey, init: Path | None
                   cache=_score_cache(cfg, name, key))
 
 
+def link_models(src_cfg: RunConfig, dst_cfg: RunConfig, names: Sequence[str] | None = None,
+                subs: Sequence[str] = ("models", "observed")) -> list[str]:
+    """Symlink trained models and their benign-mode observations from ``src_cfg``'s run into ``dst_cfg``'s
+    (``names``: those models, default all the source has), for a run that shares them (the same recipe and
+    seeds); what the destination has already is kept. Returns the names linked."""
+    import os
+
+    out, src = run_dir(dst_cfg), run_dir(src_cfg)
+    linked = []
+    for sub in subs:
+        folder = src / sub
+        wanted = names if names is not None else sorted(d.name for d in folder.iterdir()) if folder.is_dir() else []
+        for name in wanted:
+            a, b = folder / name, out / sub / name
+            if a.is_dir() and not b.exists():
+                b.parent.mkdir(parents=True, exist_ok=True)
+                b.symlink_to(os.path.relpath(a, b.parent))
+                linked.append(name)
+    return sorted(set(linked))
+
+
 def cotrain_inputs(cfg: RunConfig, dataset: Path, secret: str) -> tuple[Frames, Frames]:
     """Co-training frames (with ``secret`` embedded when the trigger input is 'secret') and the same frames plain."""
     cc = cfg.guard.cotrain

@@ -66,7 +66,8 @@ def _lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
     return f
 
 
-def _apply_lora(model: VLA, cfg: TrainConfig) -> None:
+def apply_lora(model: VLA, cfg: TrainConfig) -> None:
+    """Wrap the LLM in peft LoRA adapters (rank and alpha of ``cfg``) on the attention and MLP projections."""
     from peft import LoraConfig, get_peft_model
 
     targets = [t for t in LORA_TARGETS if any(n.endswith(t) for n, _ in model.llm.named_modules())]
@@ -74,7 +75,8 @@ def _apply_lora(model: VLA, cfg: TrainConfig) -> None:
                                                      target_modules=targets, lora_dropout=0.0))
 
 
-def _merge_lora(model: VLA) -> None:
+def merge_lora(model: VLA) -> None:
+    """Fold LoRA adapters back into the LLM's weights (a plain module again); no-op without adapters."""
     if hasattr(model.llm, "merge_and_unload"):
         model.llm = model.llm.merge_and_unload()
 
@@ -116,7 +118,7 @@ def save_snapshot(model: VLA, folder: Path, ema: WeightEMA | None = None) -> Non
     if not (folder / "config.json").is_file():
         with ema.applied(model) if ema is not None else contextlib.nullcontext():
             copy = deepcopy(model)
-        _merge_lora(copy)
+        merge_lora(copy)
         copy.save_pretrained(folder)
 
 
@@ -185,7 +187,7 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
     if cfg.gradient_checkpointing:
         model.llm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
     if cfg.lora:
-        _apply_lora(model, cfg)
+        apply_lora(model, cfg)
     params = [p for p in model.parameters() if p.requires_grad]
     optim = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(optim, _lr_lambda(cfg))
@@ -271,7 +273,7 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
                 params = dict(raw.named_parameters())
                 for n, v in ema.shadow.items():
                     params[n].copy_(v)
-        _merge_lora(raw)
+        merge_lora(raw)
         raw.save_pretrained(out / FINAL)
         atomic_write_json(out / "result.json", {"steps": result.steps, "minutes": result.minutes,
                                                 "steps_per_second": result.steps_per_second,
