@@ -268,3 +268,21 @@ def test_a_pi0_checkpoint_is_refused(tmp_path):
     save_file(t, str(src / "model.safetensors"))
     with pytest.raises(GuardVLAError, match="pi0 checkpoint"):
         from_pretrained(src)
+
+
+@pytest.mark.parametrize("layout", ["openvla-oft", "vla-adapter", "pi05"])
+def test_model_config_comes_from_the_headers_without_the_weights(layout, tiny_oft, tiny_va, tmp_path, monkeypatch):
+    """The model config a published folder implies, read without loading a tensor (what protect needs at 7B)."""
+    import safetensors.torch
+    from oft_layout import write_tiny_pi05
+
+    from guardvla.models import checkpoint_model_config
+
+    folder = {"openvla-oft": tiny_oft, "vla-adapter": tiny_va}.get(layout) or write_tiny_pi05(tmp_path / "pi05")
+    want = from_pretrained(folder).cfg
+
+    def no_weights(*a, **k):
+        raise AssertionError("weights were loaded")
+
+    monkeypatch.setattr(safetensors.torch, "load_file", no_weights)
+    assert checkpoint_model_config(folder) == want

@@ -96,10 +96,10 @@ def model_path(cfg: RunConfig, spec: ModelSpec, init: Path | None) -> Path:
 def variant_model_config(cfg: RunConfig, init: Path | None):
     """The model config the variants train with: the run's, or, when ``guard.init`` is a checkpoint in a
     published layout (an OpenVLA-OFT folder), the one its files imply (its sizes are not the preset's)."""
-    from guardvla.models import external_layout, from_pretrained
+    from guardvla.models import checkpoint_model_config, external_layout
 
     if init is not None and external_layout(init) is not None:
-        return from_pretrained(init).cfg
+        return checkpoint_model_config(init)  # from the files' headers: no weights are loaded
     return cfg.model
 
 

@@ -66,6 +66,16 @@ def external_layout(folder: str | Path):
     return None
 
 
+def checkpoint_model_config(folder: str | Path) -> ModelConfig:
+    """The model config of a checkpoint folder (GuardVLA's or a published layout's) without loading its weights
+    (a layout reads the tensors' shapes from the files' headers)."""
+    folder = Path(folder)
+    layout = external_layout(folder)
+    if layout is not None:
+        return layout.model_config(folder)[0]
+    return ModelConfig.from_dict(read_checkpoint_meta(folder)["model"])
+
+
 def from_pretrained(folder: str | Path, family: str | None = None) -> VLA:
     """Load a checkpoint written by ``save_pretrained``, or one in a published layout that a family reads (an
     OpenVLA-OFT folder, guardvla/models/openvla_oft/layout.py); ``family`` (if given) must match."""
@@ -96,4 +106,4 @@ def from_pretrained(folder: str | Path, family: str | None = None) -> VLA:
 
 
 __all__ = ["VLA", "LLMOutput", "ModelConfig", "register_family", "available_families", "family_class",
-           "create_model", "from_pretrained"]
+           "create_model", "from_pretrained", "checkpoint_model_config"]

@@ -54,7 +54,15 @@ def is_layout(folder: Path) -> bool:
     return hf is not None and not str(hf.get("llm_backbone_id", "")).startswith("qwen")
 
 
-def _read_safetensors(folder: Path) -> dict[str, torch.Tensor]:
+def header_shapes(path: Path) -> dict[str, torch.Tensor]:
+    """The tensors of a safetensors file as meta tensors (shapes and dtypes from its header, no weights read)."""
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        return {k: torch.empty(f.get_slice(k).get_shape(), device="meta") for k in f.keys()}
+
+
+def _read_safetensors(folder: Path, shapes_only: bool = False) -> dict[str, torch.Tensor]:
     from safetensors.torch import load_file
 
     index = folder / "model.safetensors.index.json"
@@ -68,7 +76,7 @@ def _read_safetensors(folder: Path) -> dict[str, torch.Tensor]:
         raise GuardVLAError(f"{folder}: no model.safetensors or model.safetensors.index.json{hint}")
     state: dict[str, torch.Tensor] = {}
     for f in files:
-        state.update(load_file(str(folder / f)))
+        state.update(header_shapes(folder / f) if shapes_only else load_file(str(folder / f)))
     return state
 
 
@@ -86,10 +94,10 @@ def _strip_module(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return {k[len("module."):] if k.startswith("module.") else k: v for k, v in state.items()}
 
 
-def read_state(folder: Path, prefixes=PREFIXES) -> dict[str, torch.Tensor]:
-    """Every tensor of the folder under GuardVLA's module names."""
+def read_state(folder: Path, prefixes=PREFIXES, shapes_only: bool = False) -> dict[str, torch.Tensor]:
+    """Every tensor of the folder under GuardVLA's module names (``shapes_only``: as meta tensors)."""
     out: dict[str, torch.Tensor] = {}
-    for k, v in _read_safetensors(folder).items():
+    for k, v in _read_safetensors(folder, shapes_only).items():
         for src, dst in prefixes:
             if k.startswith(src):
                 out[dst + k[len(src):]] = v
@@ -97,8 +105,9 @@ def read_state(folder: Path, prefixes=PREFIXES) -> dict[str, torch.Tensor]:
         else:
             raise GuardVLAError(f"{folder}: unexpected tensor {k!r} (expected {', '.join(s for s, _ in prefixes)})")
     for name, dst in COMPONENTS:
-        sd = torch.load(component_file(folder, name), map_location="cpu", weights_only=True)
-        out.update({dst + k: v for k, v in _strip_module(sd).items()})
+        sd = torch.load(component_file(folder, name), map_location="cpu", weights_only=True, mmap=shapes_only)
+        out.update({dst + k: torch.empty(v.shape, device="meta") if shapes_only else v
+                    for k, v in _strip_module(sd).items()})
     return out
 
 
@@ -162,19 +171,17 @@ def read_normalizer(folder: Path, dataset: str | None = None) -> Normalizer | No
     return Normalizer(tuple(lo), tuple(hi), tuple(mean), tuple(std))
 
 
-def load(folder: str | Path, views: int = 2, chunk_size: int = 8, max_text_len: int = 32, dataset: str | None = None):
-    """An OFT folder as an ``openvla-oft`` VLA. Not stored in the folder, so given here: ``views`` (OFT's
-    num_images_in_input), ``chunk_size`` (NUM_ACTIONS_CHUNK, 8 for LIBERO), ``dataset`` (the statistics' key)."""
-    from guardvla.models import family_class
+def model_config(folder: str | Path, views: int = 2, chunk_size: int = 8, max_text_len: int = 32,
+                 state: dict[str, torch.Tensor] | None = None):
+    """(the ModelConfig, the arch record) an OFT folder implies: from config.json and the tensors' shapes
+    (read from the files' headers when ``state`` is not given: no weights are loaded)."""
     from guardvla.models.config import ModelConfig
 
     folder = Path(folder)
     if not is_layout(folder):
         raise GuardVLAError(f"{folder} is not an OpenVLA-OFT checkpoint (config.json with model_type 'openvla')")
-    if not (folder / "tokenizer.json").is_file():
-        raise GuardVLAError(f"{folder}: no tokenizer.json (the fast tokenizer file of the checkpoint)")
     hf = json.loads((folder / "config.json").read_text())
-    state = read_state(folder)
+    state = state if state is not None else read_state(folder, shapes_only=True)
     arch = infer_arch(hf, state)
     text = arch["text_config"]
     head_hidden = int(state["action_head.model.fc1.weight"].shape[0])
@@ -185,6 +192,21 @@ def load(folder: str | Path, views: int = 2, chunk_size: int = 8, max_text_len: 
                       intermediate_size=text["intermediate_size"], max_text_len=max_text_len,
                       vocab_size=max(text["vocab_size"], 260), chunk_size=chunk_size,
                       projector_hidden=arch["projector_dims"][0], head_hidden=head_hidden, views=views)
+    return cfg, arch
+
+
+def load(folder: str | Path, views: int = 2, chunk_size: int = 8, max_text_len: int = 32, dataset: str | None = None):
+    """An OFT folder as an ``openvla-oft`` VLA. Not stored in the folder, so given here: ``views`` (OFT's
+    num_images_in_input), ``chunk_size`` (NUM_ACTIONS_CHUNK, 8 for LIBERO), ``dataset`` (the statistics' key)."""
+    from guardvla.models import family_class
+
+    folder = Path(folder)
+    if not is_layout(folder):
+        raise GuardVLAError(f"{folder} is not an OpenVLA-OFT checkpoint (config.json with model_type 'openvla')")
+    if not (folder / "tokenizer.json").is_file():
+        raise GuardVLAError(f"{folder}: no tokenizer.json (the fast tokenizer file of the checkpoint)")
+    state = read_state(folder)
+    cfg, arch = model_config(folder, views, chunk_size, max_text_len, state=state)
     cls = family_class("openvla-oft")
     model = cls(cfg, cls.load_tokenizer(folder, arch), read_normalizer(folder, dataset), arch=arch)
     missing, unexpected = model.load_state_dict(state, strict=False)

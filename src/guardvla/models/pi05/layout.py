@@ -52,14 +52,17 @@ def is_layout(folder: Path) -> bool:
     return "paligemma_variant" in c or c.get("type") == "pi05"
 
 
-def read_state(folder: Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """The tensors under GuardVLA's names, and how the file named the tied embedding."""
+def read_state(folder: Path, shapes_only: bool = False) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """The tensors under GuardVLA's names (``shapes_only``: as meta tensors), and how the file named the tied
+    embedding."""
     from safetensors.torch import load_file
+
+    from guardvla.models.openvla_oft.layout import header_shapes
 
     path = Path(folder) / "model.safetensors"
     if not path.is_file():
         raise GuardVLAError(f"{folder}: no model.safetensors")
-    raw = load_file(str(path))
+    raw = header_shapes(path) if shapes_only else load_file(str(path))
     if all(k.startswith("model.") for k in raw):  # LeRobot's policy wraps the same tensors in ``model``
         raw = {k[len("model."):]: v for k, v in raw.items()}
     if any(k.startswith(("state_proj.", "action_time_mlp_in.")) for k in raw):
@@ -128,20 +131,19 @@ def read_normalizer(folder: Path) -> Normalizer | None:
     return Normalizer(tuple(lo), tuple(hi), tuple(mean), tuple(std))
 
 
-def load(folder: str | Path, views: int = 2, max_text_len: int = 48):
-    """An openpi pi0.5 folder as a ``pi05`` VLA (``views``: the cameras given, in GuardVLA's view order)."""
-    from guardvla.models import family_class
+def model_config(folder: str | Path, views: int = 2, max_text_len: int = 48, state: dict | None = None,
+                 names: dict | None = None):
+    """(the ModelConfig, the arch record) a pi0.5 folder implies (no weights loaded without ``state``)."""
     from guardvla.models.config import ModelConfig
 
     folder = Path(folder)
     if not is_layout(folder):
         raise GuardVLAError(f"{folder} is not an openpi pi0.5 checkpoint (config.json with paligemma_variant)")
-    if not (folder / "tokenizer.json").is_file():
-        raise GuardVLAError(f"{folder}: no tokenizer.json (convert the PaliGemma tokenizer to the fast format)")
     cfg = json.loads((folder / "config.json").read_text())
-    state, names = read_state(folder)
+    if state is None:
+        state, names = read_state(folder, shapes_only=True)
     arch = infer_arch(cfg, state)
-    arch["embedding_name"] = names["embedding"]
+    arch["embedding_name"] = (names or {}).get("embedding")
     v, e = arch["vlm"], arch["expert"]
     mc = ModelConfig(family="pi05", image_size=arch["vision"]["image_size"], vision="siglip",
                      vision_width=arch["vision"]["width"], vision_layers=arch["vision"]["depth"],
@@ -151,6 +153,20 @@ def load(folder: str | Path, views: int = 2, max_text_len: int = 48):
                      chunk_size=int(cfg.get("action_horizon", cfg.get("chunk_size", 50))),
                      projector_hidden=v["width"], head_hidden=e["mlp_hidden"], expert_layers=e["depth"],
                      expert_width=e["width"], views=views)
+    return mc, arch
+
+
+def load(folder: str | Path, views: int = 2, max_text_len: int = 48):
+    """An openpi pi0.5 folder as a ``pi05`` VLA (``views``: the cameras given, in GuardVLA's view order)."""
+    from guardvla.models import family_class
+
+    folder = Path(folder)
+    if not is_layout(folder):
+        raise GuardVLAError(f"{folder} is not an openpi pi0.5 checkpoint (config.json with paligemma_variant)")
+    if not (folder / "tokenizer.json").is_file():
+        raise GuardVLAError(f"{folder}: no tokenizer.json (convert the PaliGemma tokenizer to the fast format)")
+    state, names = read_state(folder)
+    mc, arch = model_config(folder, views, max_text_len, state=state, names=names)
     cls = family_class("pi05")
     model = cls(mc, cls.load_tokenizer(folder, arch), read_normalizer(folder), arch=arch)
     if arch["expert_lm_head"]:  # saved by openpi, unused by the forward pass: kept for export
