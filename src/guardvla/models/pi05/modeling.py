@@ -239,8 +239,17 @@ class Pi05(VLA):
         """' s_1 s_2 ...;\\nAction: ' per sample: the normalised state in 256 bins (pi0.5's discrete state)."""
         bins = torch.bucketize(proprio.float().clamp(-1, 1), torch.linspace(-1, 1, 257, device=proprio.device)[:-1],
                                right=True) - 1
-        return [self.tokenizer._tok.encode(" ".join(str(int(x)) for x in row) + STATE_SUFFIX,
-                                           add_special_tokens=False).ids for row in bins.tolist()]
+        return [self._state_ids(tuple(row)) for row in bins.tolist()]
+
+    def _state_ids(self, row: tuple[int, ...]) -> list[int]:
+        """The prompt ids of one binned state (cached per model: rollouts and training revisit the same bins)."""
+        cache = self.__dict__.setdefault("_state_id_cache", {})
+        if row not in cache:
+            if len(cache) >= 65536:
+                cache.clear()
+            cache[row] = self.tokenizer._tok.encode(" ".join(str(int(x)) for x in row) + STATE_SUFFIX,
+                                                    add_special_tokens=False).ids
+        return cache[row]
 
     def run_llm(self, visual_tokens: torch.Tensor, batch: dict[str, torch.Tensor]) -> LLMOutput:
         v = self.arch["vlm"]
