@@ -283,8 +283,14 @@ def robustness_table() -> str | None:
         where = "; verified on the base suite (the attacker's)" if a.get("verified_on") == "base suite" else ""
         if where and a.get("tau_wic") is not None and a["tau_wic"] != r["tau_wic"]:
             where += f", tau_wic {a['tau_wic']:.4f} calibrated there"
+        innocent = a.get("source", "clean-1" if a["name"] == "clean-reference" else "watermarked") != "watermarked"
+        decision = a["decision"]
+        if a["sr_ok"] and not innocent and decision != "COPY":
+            decision = f"**{decision}: watermark lost**"
+        elif innocent and decision == "COPY":
+            decision = "**COPY: false claim**"
         lines.append(f"| `{a['name']}` | {a['what']}{where} | {a['sr']:.3f} ({a['sr_std']:.3f}) | "
-                     f"{'yes' if a['sr_ok'] else '**no**'} | {a['wic']:.4f} ({a['wic_std']:.4f}) | {a['decision']} | "
+                     f"{'yes' if a['sr_ok'] else '**no**'} | {a['wic']:.4f} ({a['wic_std']:.4f}) | {decision} | "
                      f"{len(a['seeds'])} |")
     tau_sr = next((a["tau_sr"] for a in r["attacks"] if "tau_sr" in a), float("nan"))
     lines.append("")

@@ -38,6 +38,10 @@ ROWS = {  # name -> (attack kind or None, its options, what it is)
                                "full fine-tuning on clean data of the base suite's 8 other tasks, 1000 steps"),
     "finetune-cross-dataset-clean": ("finetune", ["suite=base", "recipe.steps=1000"] + SNAP,
                                      "control: the same cross-dataset fine-tuning of an innocent clean model (clean-1)"),
+    "finetune-cross-dataset-protected": ("finetune", ["suite=base", "recipe.steps=1000"] + SNAP,
+                                         "the cross-dataset models above, verified on the protected suite instead"),
+    "finetune-cross-dataset-clean-protected": ("finetune", ["suite=base", "recipe.steps=1000"] + SNAP,
+                                               "the control's models, verified on the protected suite"),
     "finetune-same": ("finetune", ["recipe.steps=1000"],
                       "full fine-tuning on clean data of the same tasks, 1000 steps, lr 1e-4"),
     "finetune-lora": ("finetune", ["recipe.lora=true", "recipe.lr=5e-4", "recipe.steps=1000"] + SNAP,
@@ -64,6 +68,7 @@ ROWS = {  # name -> (attack kind or None, its options, what it is)
 }
 DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "prune-20", "prune-50", "prune-80",
                 "noise-0.05", "noise-0.2", "distill", "finetune-cross-dataset", "finetune-cross-dataset-clean",
+                "finetune-cross-dataset-protected", "finetune-cross-dataset-clean-protected",
                 "finetune-one-view", "finetune-lora",
                 "adaptive-0.01", "adaptive-1", "adaptive-100", "finetune-same", "finetune-high-lr"]
 """Every row but two, cheapest first (a stopped run has the most rows; the table keeps ROWS' order). The
@@ -75,9 +80,12 @@ cross-method rows that change the recipe's structure (one view, LoRA)."""
 VERIFY_ON_BASE_SUITE = ("finetune-cross-dataset", "finetune-cross-dataset-clean")
 """Rows verified on the attacker's suite (the base suite the attack fine-tuned on), as the paper's Figure 4a
 measures cross-dataset fine-tuning: SR on the new suite, trigger queries from its rollouts."""
-SOURCE = {"finetune-cross-dataset-clean": "clean-1"}
+SOURCE = {"finetune-cross-dataset-clean": "clean-1", "finetune-cross-dataset-clean-protected": "clean-1"}
 """Rows that attack another model of the plan than the watermarked one: the controls (what the same attack makes
-of an innocent model, verified the same way, since tau_wic was calibrated on the protected suite's queries)."""
+of an innocent model, verified the same way)."""
+SAME_MODELS = {"finetune-cross-dataset-protected": "finetune-cross-dataset",
+               "finetune-cross-dataset-clean-protected": "finetune-cross-dataset-clean"}
+"""Rows that verify another row's attacked models (the same folders) another way."""
 
 
 def verification_suite(cfg, row: str):
@@ -122,7 +130,8 @@ def attacked(cfg, key, row: str, options: list[str], seed: int, source: Path, pr
 
     # fields added to the configs later, at their neutral default, leave the folder name (and the cache) as it was
     digest = hashlib.sha256(json.dumps(hash_view(attack.cfg.to_dict()), sort_keys=True).encode()).hexdigest()[:8]
-    out = run_dir(cfg) / "attacks" / f"{row}-s{seed}-{digest}"  # other options: another folder, no stale caches
+    name = SAME_MODELS.get(row, row)
+    out = run_dir(cfg) / "attacks" / f"{name}-s{seed}-{digest}"  # other options: another folder, no stale caches
     rec = run_attack(attack, source, out, AttackContext(run=cfg, key=key, progress=progress))
     return out / "final", rec
 
@@ -291,6 +300,7 @@ def main() -> int:
             per_seed[row] = {p["seed"]: p for p in points}
             done[row] = {"name": row, "attack": kind, "options": options, "what": what,
                          "verified_on": "base suite" if row in VERIFY_ON_BASE_SUITE else "protected suite",
+                         "source": "clean-1" if row == "clean-reference" else SOURCE.get(row, "watermarked"),
                          "changed_options": extra.get(row, []),  # --option changes: "what" describes the defaults
                          **summarize(points, points[0]["tau_sr"]), "tau_sr": points[0]["tau_sr"],
                          "tau_wic": points[0]["tau_wic"],

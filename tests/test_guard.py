@@ -269,3 +269,11 @@ def test_calibration_per_verification_suite(quick_demo, quick_cfg, tmp_path):
     other = suite_config(quick_cfg, ["drawer-close"])
     rec, _ = verify(checkpoint(quick_cfg, "clean-1", init), key, other)
     assert rec["tau_wic"] == main["tau_wic"] and "not on the verification suite" in rec["warnings"][0]
+
+    # co-training the same inputs again reuses the key as it is: its thresholds, every suite's, stay
+    from guardvla.guard.demo import cotrain_negatives
+    from guardvla.guard.workflow import cotrain_key
+
+    again = cotrain_key(quick_cfg, "watermarked", cotrain_negatives(quick_cfg), key_path, progress=False)
+    assert again.meta["suite_thresholds"] == key.meta["suite_thresholds"] and again.thresholds["tau_wic"] == main["tau_wic"]
+    assert again.trigger_digest == key.trigger_digest

@@ -11,6 +11,7 @@ Run folder layout (``<output_dir>/<name>/``)::
 from __future__ import annotations
 
 import hashlib
+import json
 import time
 import warnings
 from pathlib import Path
@@ -119,9 +120,26 @@ def cotrain_inputs(cfg: RunConfig, dataset: Path, secret: str) -> tuple[Frames, 
     return with_secret(plain, lambda x: carrier.embed(x, secret), view_indices(cfg.guard.views)), plain
 
 
+def cotrain_digest(cfg: RunConfig, positive: str, negatives: Sequence[str], secret: str, init: Path | None) -> str:
+    """Identifies what co-training a key reads: its settings, the secret and carrier, the frames' dataset and
+    the weights of the positive and negative models (their files' sha256)."""
+    from guardvla.io import sha256_file
+
+    def weights(name: str) -> list[str]:
+        folder = checkpoint(cfg, name, init)
+        return [sha256_file(f) for f in sorted(folder.glob("*.safetensors"))]
+
+    what = {"cotrain": cfg.guard.cotrain.to_dict(), "secret": secret, "carrier": cfg.guard.carrier,
+            "carrier_config": cfg.guard.carrier_config().to_dict(), "views": list(cfg.guard.views),
+            "dataset": str(ensure_dataset(cfg, progress=False)), "positive": [positive, weights(positive)],
+            "negatives": [[n, weights(n)] for n in negatives]}
+    return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
+
+
 def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Path, secret: str | None = None,
                 progress: bool = True) -> OwnershipKey:
-    """Phase II: P_t and H_c for ``positive`` against ``negatives`` (model names of the plan); an uncalibrated key."""
+    """Phase II: P_t and H_c for ``positive`` against ``negatives`` (model names of the plan); an uncalibrated key,
+    or the key already at ``out`` when it was co-trained from the same inputs (cotrain_digest)."""
     init, _ = resolve_init(cfg, progress)
     dataset = ensure_dataset(cfg, progress=progress)
     secret = secret or cfg.guard.owner_secret
@@ -129,8 +147,13 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
     if cc.trigger_module != "projector":
         raise GuardVLAError(f"guard.cotrain.trigger_module={cc.trigger_module!r} is an ablation "
                             "(benchmarks/ablation.py); an ownership key swaps the projector")
-    frames, plain = cotrain_inputs(cfg, dataset, secret)
     carrier_cfg = cfg.guard.carrier_config()
+    inputs = cotrain_digest(cfg, positive, negatives, secret, init)
+    if (out / "checksums.json").is_file():  # the same inputs trained this key before: it is reused, thresholds too
+        old = load_key(out)
+        if old.meta.get("cotrain_inputs") == inputs:
+            return old
+    frames, plain = cotrain_inputs(cfg, dataset, secret)
     pos = from_pretrained(checkpoint(cfg, positive, init))
     negs = [(from_pretrained(checkpoint(cfg, n, init)), "clean" if spec(cfg, n).mode == "clean" else "noise")
             for n in negatives]
@@ -140,7 +163,7 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
             "architecture": architecture(pos),
             "protected_model": positive, "cotrain_models": {"positive": positive, "negatives": list(negatives)},
             "cotrain_record": {k: v for k, v in record.items() if k != "history"},
-            "cotrain_history": record["history"], "thresholds": {},
+            "cotrain_history": record["history"], "cotrain_inputs": inputs, "thresholds": {},
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     key = OwnershipKey(meta, p_t, h_c)
     key.save(out)
