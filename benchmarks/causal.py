@@ -121,10 +121,13 @@ def model_diagnostics(cfg, names: list[str], frames: int = 256) -> dict[str, dic
         batch = {"images": prepare_images(model, plain.images, False, 0.0, None), **text_batch(model, plain)}
         return model(batch).float()
 
-    out, ref = {}, None
+    out, ref, heads = {}, None, {}
     for n in ["clean-1"] + [n for n in names if n != "clean-1"]:
         model = from_pretrained(checkpoint(cfg, n, init))
-        head = keyed_head(cfg.guard.owner_secret, imp.seed, model.vision.out_dim, imp.hidden)
+        dim = model.vision.out_dim  # one keyed head per feature width (every model of a run shares it)
+        if dim not in heads:
+            heads[dim] = keyed_head(cfg.guard.owner_secret, imp.seed, dim, imp.hidden)
+        head = heads[dim]
         a = actions(model)
         ref = a if ref is None else ref
         out[n] = {**imprint_score(model, head, secret.images, plain.images),
