@@ -269,6 +269,13 @@ def imprint_probe_table() -> str | None:
     return "\n".join(lines)
 
 
+def innocent_source(row: str) -> str:
+    """The model a robustness row attacks, for rows written before the rows recorded it (robustness.SOURCE)."""
+    from robustness import SOURCE
+
+    return "clean-1" if row == "clean-reference" else SOURCE.get(row, "watermarked")
+
+
 def robustness_table() -> str | None:
     p = RESULTS / "robustness.json"
     if not p.is_file():
@@ -282,8 +289,8 @@ def robustness_table() -> str | None:
             continue
         where = "; verified on the base suite (the attacker's)" if a.get("verified_on") == "base suite" else ""
         if where and a.get("tau_wic") is not None and a["tau_wic"] != r["tau_wic"]:
-            where += f", tau_wic {a['tau_wic']:.4f} calibrated there"
-        innocent = a.get("source", "clean-1" if a["name"] == "clean-reference" else "watermarked") != "watermarked"
+            where += f", tau_wic {a['tau_wic']:.4f} calibrated there (tau_sr {a['tau_sr']:.3f} for its rollouts)"
+        innocent = a.get("source", innocent_source(a["name"])) != "watermarked"
         decision = a["decision"]
         if a["sr_ok"] and not innocent and decision != "COPY":
             decision = f"**{decision}: watermark lost**"
