@@ -277,3 +277,27 @@ def test_calibration_per_verification_suite(quick_demo, quick_cfg, tmp_path):
     again = cotrain_key(quick_cfg, "watermarked", cotrain_negatives(quick_cfg), key_path, progress=False)
     assert again.meta["suite_thresholds"] == key.meta["suite_thresholds"] and again.thresholds["tau_wic"] == main["tau_wic"]
     assert again.trigger_digest == key.trigger_digest
+
+
+def test_cotrain_frames_from_the_base_suite_too(quick_demo, quick_cfg):
+    """guard.cotrain.base_frames adds the base suite's scenes, their proprio normalised as the run's models do."""
+    from guardvla.config import apply_overrides
+    from guardvla.data import format as F
+    from guardvla.data.loader import ChunkDataset
+    from guardvla.data.normalize import Normalizer
+    from guardvla.guard.workflow import cotrain_inputs
+    from guardvla.training.pipeline import base_env_data, ensure_dataset
+
+    cfg = apply_overrides(quick_cfg, ["guard.cotrain.frames=16", "guard.cotrain.base_frames=8"])
+    ds = ensure_dataset(cfg, progress=False)
+    secret, plain = cotrain_inputs(cfg, ds, cfg.guard.owner_secret)
+    assert len(plain.instructions) == 24 and plain.images.shape[0] == 24 == secret.images.shape[0]
+    base = ChunkDataset(ensure_dataset(cfg, *base_env_data(cfg), progress=False))
+    assert set(plain.instructions[16:]) <= set(base.instructions) and not set(plain.instructions[16:]) & set(plain.instructions[:16])
+    raw = base.normalizer.proprio_std, base.normalizer.proprio_mean  # back to raw, then the run's statistics
+    run = Normalizer.from_stats(F.load_stats(ds))
+    i = next(j for j in range(len(base)) if torch.equal(torch.from_numpy(base.images[j]).permute(0, 3, 1, 2), plain.images[16]))
+    expect = run.normalize_proprio(base.proprio[i] * (np.asarray(raw[0]) + 1e-6) + np.asarray(raw[1]))
+    np.testing.assert_allclose(plain.proprio[16].numpy(), expect, atol=1e-4)
+    with pytest.raises(ConfigError, match="base_frames"):
+        apply_overrides(quick_cfg, ["guard.cotrain.base_frames=-1"])

@@ -54,6 +54,10 @@ class CotrainConfig(Config):
     head_hidden: int = 256
     frames: int = 2048
     """Training frames drawn from the dataset; their V features are computed once per model."""
+    base_frames: int = 0
+    """Frames also drawn from the base suite's demonstrations (other tasks' scenes; proprio normalised with the
+    run's statistics), so that the detector is anchored on scenes beyond the protected suite's (per-query scores
+    of innocent models on another suite spread up to 1 otherwise: docs/robustness.md). 0: the paper's setting."""
     precision: str = "bf16"
     """'bf16' (autocast through the frozen models, as in training) or 'fp32'."""
     seed: int = 0
@@ -62,6 +66,7 @@ class CotrainConfig(Config):
         self._check(self.precision in ("bf16", "fp32"), "precision", "must be 'bf16' or 'fp32'")
         for f in ("steps", "batch_size", "frames", "head_hidden"):
             self._check(getattr(self, f) > 0, f, "must be > 0")
+        self._check(self.base_frames >= 0, "base_frames", "must be >= 0")
         self._check(self.lr > 0, "lr", "must be > 0")
         self._check(0 < self.decay_factor <= 1, "decay_factor", "must be in (0, 1]")
         self._check(self.margin >= 0, "margin", "must be >= 0")

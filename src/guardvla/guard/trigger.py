@@ -244,14 +244,27 @@ def trigger_scores(model: VLA, p_t: nn.Module | None, h_c: nn.Module, frames: Fr
     return torch.cat(out).numpy()
 
 
-def dataset_frames(dataset_root, n: int, seed: int, chunk_size: int = 8) -> Frames:
-    """``n`` frames drawn without replacement from a training dataset (proprio normalised with its stats)."""
+def dataset_frames(dataset_root, n: int, seed: int, chunk_size: int = 8, normalizer=None) -> Frames:
+    """``n`` frames drawn without replacement from a training dataset (proprio normalised with its stats, or
+    with ``normalizer``'s: another dataset's frames as the run's models see them)."""
     from guardvla.data.loader import ChunkDataset
 
     ds = ChunkDataset(dataset_root, chunk_size=chunk_size)
     idx = np.sort(np.random.default_rng(seed).choice(len(ds), size=min(n, len(ds)), replace=False))
     b = ds.batch(idx)
-    return Frames(b["images"], b[K.PROPRIO], b[K.INSTRUCTION])
+    proprio = b[K.PROPRIO]
+    if normalizer is not None:
+        from guardvla.data.normalize import _EPS
+
+        std = torch.as_tensor(ds.normalizer.proprio_std, dtype=torch.float32) + _EPS  # normalize_proprio's
+        raw = proprio.float() * std + torch.as_tensor(ds.normalizer.proprio_mean, dtype=torch.float32)
+        proprio = normalizer.normalize_proprio(raw).float()
+    return Frames(b["images"], proprio, b[K.INSTRUCTION])
+
+
+def concat_frames(a: Frames, b: Frames) -> Frames:
+    return Frames(torch.cat([a.images, b.images]), torch.cat([a.proprio, b.proprio]),
+                  list(a.instructions) + list(b.instructions))
 
 
 def with_secret(frames: Frames, embed: Callable[[torch.Tensor], torch.Tensor], view_index: list[int]) -> Frames:

@@ -112,6 +112,16 @@ def cotrain_inputs(cfg: RunConfig, dataset: Path, secret: str) -> tuple[Frames, 
     """Co-training frames (with ``secret`` embedded when the trigger input is 'secret') and the same frames plain."""
     cc = cfg.guard.cotrain
     plain = dataset_frames(dataset, cc.frames, cc.seed, cfg.model.chunk_size)
+    if cc.base_frames:  # other scenes too: the base suite's demonstrations, as the run's models normalise them
+        from guardvla.data import format as F
+        from guardvla.data.normalize import Normalizer
+        from guardvla.guard.trigger import concat_frames
+        from guardvla.training.pipeline import base_env_data
+
+        env, data = base_env_data(cfg)
+        norm = Normalizer.from_stats(F.load_stats(dataset))
+        other = dataset_frames(ensure_dataset(cfg, env, data), cc.base_frames, cc.seed + 1, cfg.model.chunk_size, norm)
+        plain = concat_frames(plain, other)
     if cc.trigger_input != "secret":
         return plain, plain
     from guardvla.carriers import create_carrier
