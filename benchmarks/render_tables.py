@@ -291,11 +291,12 @@ def robustness_table() -> str | None:
         if where and a.get("tau_wic") is not None and a["tau_wic"] != r["tau_wic"]:
             where += f", tau_wic {a['tau_wic']:.4f} calibrated there (tau_sr {a['tau_sr']:.3f} for its rollouts)"
         innocent = a.get("source", innocent_source(a["name"])) != "watermarked"
-        decision = a["decision"]
-        if a["sr_ok"] and not innocent and decision != "COPY":
-            decision = f"**{decision}: watermark lost**"
-        elif innocent and decision == "COPY":
-            decision = "**COPY: false claim**"
+        decision, ds = a["decision"], a.get("decisions", [a["decision"]])
+        if innocent and "COPY" in ds:
+            decision = f"**{decision}: false claim**"
+        elif a["sr_ok"] and not innocent and ds.count("COPY") < len(ds):
+            lost = "" if "COPY" not in ds else f" in {len(ds) - ds.count('COPY')} of {len(ds)} seeds"
+            decision = f"**{decision}: watermark lost{lost}**"
         lines.append(f"| `{a['name']}` | {a['what']}{where} | {a['sr']:.3f} ({a['sr_std']:.3f}) | "
                      f"{'yes' if a['sr_ok'] else '**no**'} | {a['wic']:.4f} ({a['wic_std']:.4f}) | {decision} | "
                      f"{len(a['seeds'])} |")

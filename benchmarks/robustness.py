@@ -98,14 +98,11 @@ def verification_suite(cfg, row: str):
 
 
 def calibrate_base_suite(cfg, key, progress: bool):
-    """The key with thresholds for the base suite too: the null models' benign mode and trigger queries there
-    (cached; a key that has them is returned as it is)."""
-    from guardvla.guard.key import load_key, suite_id
+    """The key with thresholds for the base suite too, from the null models' benign mode and trigger queries
+    there (both cached, so recalibrating on every call is cheap and follows the run's calibration settings)."""
+    from guardvla.guard.key import load_key
     from guardvla.guard.workflow import calibrate
 
-    vcfg = suite_config_of(cfg)
-    if suite_id(vcfg.env) in key.meta.get("suite_thresholds", {}):
-        return key
     calibrate(cfg, key.path, progress=progress, suite_tasks=list(cfg.base.tasks))
     return load_key(key.path)
 

@@ -301,3 +301,40 @@ def test_cotrain_frames_from_the_base_suite_too(quick_demo, quick_cfg):
     np.testing.assert_allclose(plain.proprio[16].numpy(), expect, atol=1e-4)
     with pytest.raises(ConfigError, match="base_frames"):
         apply_overrides(quick_cfg, ["guard.cotrain.base_frames=-1"])
+
+
+def test_calibrate_key_files_other_suites_beside_the_main_thresholds(quick_demo, quick_cfg, tmp_path):
+    """Calibrating with a run config that names another suite (env.tasks=...) never replaces the key's main
+    thresholds; a legacy key (no suite recorded) verifies with a warning; changed inputs change the co-training
+    digest, so the key is trained again."""
+    import shutil
+    from pathlib import Path
+
+    from guardvla.config import apply_overrides
+    from guardvla.guard.demo import cotrain_negatives
+    from guardvla.guard.key import load_key, suite_id
+    from guardvla.guard.protect import resolve_init
+    from guardvla.guard.verify import verify
+    from guardvla.guard.workflow import calibrate_key, checkpoint, cotrain_digest, observed
+
+    out = Path(quick_cfg.output_dir) / quick_cfg.name
+    key = load_key(shutil.copytree(out / "key", tmp_path / "key"))
+    main = dict(key.thresholds)
+    other = apply_overrides(quick_cfg, ["base.enabled=false", "env.tasks=drawer-open"])
+    refs = {"a": np.linspace(0, 0.5, 50), "b": np.linspace(0, 0.2, 50)}
+    th = calibrate_key(key, refs, 8, 1.0, other)
+    assert th["suite"] == suite_id(other.env) and key.thresholds == main
+    assert load_key(key.path).meta["suite_thresholds"][suite_id(other.env)]["n0"] == 100
+
+    init, _ = resolve_init(quick_cfg, False)
+    del key.meta["thresholds"]["suite"]  # as a key calibrated before suites were recorded
+    rec, _ = verify(checkpoint(quick_cfg, "clean-1", init), key, quick_cfg, obs=observed(quick_cfg, "clean-1", init))
+    assert rec["calibration_suite"] is None and "do not record the suite" in rec["warnings"][0]
+
+    negs = cotrain_negatives(quick_cfg)
+    d = cotrain_digest(quick_cfg, "watermarked", negs, quick_cfg.guard.owner_secret, init)
+    assert d == load_key(out / "key").meta["cotrain_inputs"]
+    for change in (["guard.cotrain.steps=3"], ["guard.cotrain.base_frames=4"]):
+        assert cotrain_digest(apply_overrides(quick_cfg, change), "watermarked", negs, quick_cfg.guard.owner_secret,
+                              init) != d
+    assert cotrain_digest(quick_cfg, "watermarked", negs[:-1], quick_cfg.guard.owner_secret, init) != d

@@ -43,15 +43,20 @@ def cmd_cotrain(args) -> None:
     negatives = [n for s in args.negatives for n in s.split(",") if n] if args.negatives else cotrain_negatives(cfg)
     out = Path(args.out) if args.out else key_dir(cfg)
     key = cotrain_key(cfg, args.positive, negatives, out, secret=args.secret, progress=not args.no_progress)
-    _print({"key": str(out), **key.meta["cotrain_record"], "negatives": negatives})
+    _print({"key": str(out), "reused": key.reused, **key.meta["cotrain_record"], "negatives": negatives})
 
 
 def cmd_calibrate(args) -> None:
     from guardvla.cli.common import resolve
+    from guardvla.config import GuardVLAError
     from guardvla.guard.workflow import calibrate, key_dir
 
     cfg = resolve(args)
-    tasks = [t for t in args.suite_tasks.split(",") if t] if args.suite_tasks else None
+    tasks = None
+    if args.suite_tasks is not None:
+        tasks = [t.strip() for t in args.suite_tasks.split(",") if t.strip()]
+        if not tasks:
+            raise GuardVLAError(f"--suite-tasks {args.suite_tasks!r}: name at least one task")
     th = calibrate(cfg, Path(args.key) if args.key else key_dir(cfg), clean_reference=args.clean_reference,
                    progress=not args.no_progress, suite_tasks=tasks)
     _print({k: v for k, v in th.items() if k != "reference_histogram"})

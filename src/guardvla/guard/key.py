@@ -51,6 +51,8 @@ class OwnershipKey:
     projector: nn.Module
     head: ClassifierHead
     path: Path | None = None
+    reused: bool = False
+    """Set by cotrain_key when it returned the key already trained from the same inputs (not saved)."""
 
     @property
     def thresholds(self) -> dict[str, Any]:

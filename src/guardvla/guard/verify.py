@@ -156,7 +156,10 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
     suite = suite_id(cfg.env)
     th = key.thresholds_for(suite)
     warn = []
-    if th.get("suite", suite) != suite:  # keys calibrated before suites were recorded: their run's suite
+    if "suite" not in th:
+        warn.append("this key's thresholds do not record the suite they were calibrated on (a key from before "
+                    "suites were recorded): recalibrate it (guardvla calibrate) to have them checked")
+    elif th["suite"] != suite:
         warn.append(f"tau_wic was calibrated on {th['suite']}, not on the verification suite {suite}: scores "
                     "depend on the scenes, so the false-claim bound does not hold here; calibrate the key on this "
                     "suite (guardvla calibrate --suite-tasks ...)")
@@ -193,7 +196,7 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
         "p_value": T.p_value(wic, th["null_wics"]), "null_models": len(th["null_wics"]),
         "wic_used": decision != T.CRASHED, "per_task": per_task, "evolution": evolution(s),
         "trigger_input": key.cotrain.trigger_input, "mode": "remote" if remote else "local",
-        "verification_suite": suite, "calibration_suite": th.get("suite", suite), "warnings": warn,
+        "verification_suite": suite, "calibration_suite": th.get("suite"), "warnings": warn,
         "timings": {"rollout_seconds": t_roll, "trigger_seconds": t_trig,
                     "rollout_steps_per_second": obs.sr.get("rollout_steps_per_second")},
     }

@@ -135,14 +135,25 @@ def cotrain_digest(cfg: RunConfig, positive: str, negatives: Sequence[str], secr
     the weights of the positive and negative models (their files' sha256)."""
     from guardvla.io import sha256_file
 
-    def weights(name: str) -> list[str]:
-        folder = checkpoint(cfg, name, init)
-        return [sha256_file(f) for f in sorted(folder.glob("*.safetensors"))]
+    from guardvla.configs import hash_view
+    from guardvla.training.pipeline import base_env_data
 
-    what = {"cotrain": cfg.guard.cotrain.to_dict(), "secret": secret, "carrier": cfg.guard.carrier,
+    def weights(name: str) -> list:
+        """Each weight file's identity: its size and modification time (checkpoints are written atomically, so
+        a rewritten model changes them), cheap at any size; content digests for small files."""
+        out = []
+        for f in sorted(checkpoint(cfg, name, init).resolve().glob("*.safetensors")):
+            st = f.stat()
+            out.append(sha256_file(f) if st.st_size < (1 << 28) else [f.name, st.st_size, st.st_mtime_ns])
+        return out
+
+    cc = cfg.guard.cotrain
+    what = {"cotrain": hash_view(cc.to_dict()), "secret": secret, "carrier": cfg.guard.carrier,
             "carrier_config": cfg.guard.carrier_config().to_dict(), "views": list(cfg.guard.views),
-            "dataset": str(ensure_dataset(cfg, progress=False)), "positive": [positive, weights(positive)],
-            "negatives": [[n, weights(n)] for n in negatives]}
+            "dataset": str(ensure_dataset(cfg, progress=False)), "chunk_size": cfg.model.chunk_size,
+            "positive": [positive, weights(positive)], "negatives": [[n, weights(n)] for n in negatives]}
+    if cc.base_frames:
+        what["base_dataset"] = str(ensure_dataset(cfg, *base_env_data(cfg), progress=False))
     return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -160,8 +171,12 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
     carrier_cfg = cfg.guard.carrier_config()
     inputs = cotrain_digest(cfg, positive, negatives, secret, init)
     if (out / "checksums.json").is_file():  # the same inputs trained this key before: it is reused, thresholds too
-        old = load_key(out)
-        if old.meta.get("cotrain_inputs") == inputs:
+        try:
+            old = load_key(out)
+        except GuardVLAError:  # a damaged or incomplete key is co-trained again
+            old = None
+        if old is not None and old.meta.get("cotrain_inputs") == inputs:
+            old.reused = True
             return old
     frames, plain = cotrain_inputs(cfg, dataset, secret)
     pos = from_pretrained(checkpoint(cfg, positive, init))
@@ -205,6 +220,9 @@ def calibrate_key(key: OwnershipKey, references: dict[str, np.ndarray], n: int, 
           "reference_histogram": np.histogram(pooled, bins=20, range=(0, 1))[0].tolist()}
     suite, own = suite_id((suite_cfg or cfg).env), suite_id(cfg.env)
     th["suite"] = suite
+    main = key.meta.get("thresholds") or {}
+    if suite == own and main.get("suite", own) != own:  # the run config names another suite than the key's first
+        own = main["suite"]
     if suite == own:
         key.meta["thresholds"] = th
     else:
@@ -251,6 +269,8 @@ def calibrate(cfg: RunConfig, key_path: Path, clean_reference: str = "clean-1", 
     init, _ = resolve_init(cfg, progress)
     key = load_key(key_path)
     vcfg = suite_config(cfg, suite_tasks) if suite_tasks else cfg
+    if vcfg is not cfg and not key.thresholds:
+        raise GuardVLAError("calibrate the key on its run's own suite before another suite's")
     refs = {}
     for n in reference_names(cfg, key):
         folder = suite_cache(cfg, vcfg, n)
@@ -259,8 +279,6 @@ def calibrate(cfg: RunConfig, key_path: Path, clean_reference: str = "clean-1", 
     if vcfg is cfg:
         clean = observed(cfg, clean_reference, init).sr
         return calibrate_key(key, refs, clean["episodes"], clean["sr"], cfg)
-    if not key.thresholds:
-        raise GuardVLAError("calibrate the key on its run's own suite before another suite's")
     # the SR floor stays the run suite's: the plan's clean models were not trained on the other suite's tasks
     main = key.thresholds
     return calibrate_key(key, refs, main["calibration_n"], main["clean_reference_sr"], cfg, suite_cfg=vcfg)

@@ -55,7 +55,7 @@ def is_layout(folder: Path) -> bool:
 
 
 def header_shapes(path: Path) -> dict[str, torch.Tensor]:
-    """The tensors of a safetensors file as meta tensors (shapes and dtypes from its header, no weights read)."""
+    """The tensors of a safetensors file as meta tensors (shapes from its header, no weights read)."""
     from safetensors import safe_open
 
     with safe_open(str(path), framework="pt") as f:
@@ -105,7 +105,16 @@ def read_state(folder: Path, prefixes=PREFIXES, shapes_only: bool = False) -> di
         else:
             raise GuardVLAError(f"{folder}: unexpected tensor {k!r} (expected {', '.join(s for s, _ in prefixes)})")
     for name, dst in COMPONENTS:
-        sd = torch.load(component_file(folder, name), map_location="cpu", weights_only=True, mmap=shapes_only)
+        path = component_file(folder, name)
+        sd = None
+        for mmap in dict.fromkeys((shapes_only, False)):  # mmap needs the zip format; older files load whole
+            try:
+                sd = torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
+                break
+            except (RuntimeError, OSError, ValueError, EOFError) as e:
+                err = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if sd is None:
+            raise GuardVLAError(f"{path}: not a readable torch state dict ({err})")
         out.update({dst + k: torch.empty(v.shape, device="meta") if shapes_only else v
                     for k, v in _strip_module(sd).items()})
     return out
