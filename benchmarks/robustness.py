@@ -110,10 +110,6 @@ def calibrate_base_suite(cfg, key, progress: bool):
     return load_key(key.path)
 
 
-def suite_config_of(cfg):
-    return verification_suite(cfg, VERIFY_ON_BASE_SUITE[0])[0]
-
-
 def seed_config(cfg, seed: int):
     """The run config whose benign mode starts from seed ``seed``'s own initial states."""
     return dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, init_seed=cfg.eval.init_seed + 1000 * seed))
@@ -227,7 +223,7 @@ def main() -> int:
     from guardvla.guard.demo import run_demo
     from guardvla.guard.key import load_key, suite_id
     from guardvla.guard.protect import resolve_init
-    from guardvla.guard.workflow import checkpoint, key_dir, run_dir
+    from guardvla.guard.workflow import checkpoint, key_dir, run_dir, suite_config
     from guardvla.io import atomic_write_json
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -270,13 +266,14 @@ def main() -> int:
                   demo_minutes_this_call=demo_minutes)
     if any(r in VERIFY_ON_BASE_SUITE for r in rows):  # their own suite's tau_wic (null models run there)
         key = calibrate_base_suite(cfg, key, progress)
-        report["tau_wic_base_suite"] = key.thresholds_for(suite_id(suite_config_of(cfg).env))["tau_wic"]
+        report["tau_wic_base_suite"] = key.thresholds_for(suite_id(suite_config(cfg, cfg.base.tasks).env))["tau_wic"]
     done = {r["name"]: r for r in report.get("attacks", [])}
     per_seed: dict[str, dict[int, dict]] = {}
     curves = report.get("curves", {})
     for row in ["none"] + [r for r in rows if r != "none"]:
         kind, options, what = ROWS[row]
         options = options + extra.get(row, [])
+        vcfg, obs_name = verification_suite(cfg, row)
         t = time.time()
         points, records = [], []
         for s in seeds:
@@ -292,8 +289,8 @@ def main() -> int:
                     break
                 src = checkpoint(cfg, SOURCE[row], init) if row in SOURCE else source
                 ckpt, rec = attacked(cfg, key, row, options, s, src, progress)
-                cache = ckpt.parent / verification_suite(cfg, row)[1]
-            points.append(verify_point(verification_suite(cfg, row)[0], key, ckpt, s, cache))
+                cache = ckpt.parent / obs_name
+            points.append(verify_point(vcfg, key, ckpt, s, cache))
             records.append({k: rec[k] for k in ("seconds", "steps", "train_minutes", "final_loss") if k in rec})
             print(f"  {row:24s} seed {s}: {json.dumps(points[-1])}", flush=True)
         if points:

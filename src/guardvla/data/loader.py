@@ -20,10 +20,12 @@ from guardvla.data.normalize import Normalizer
 
 class ChunkDataset:
     def __init__(self, root: str | Path, chunk_size: int = 8, tasks: tuple[str, ...] | None = None,
-                 max_episodes_per_task: int | None = None):
+                 max_episodes_per_task: int | None = None, normalizer: Normalizer | None = None):
+        """``normalizer``: the statistics to normalise with (default: the dataset's own; another dataset's to
+        read these episodes as models trained on that one see them)."""
         self.root = Path(root)
         self.meta = F.load_meta(self.root)
-        self.normalizer = Normalizer.from_stats(F.load_stats(self.root))
+        self.normalizer = normalizer or Normalizer.from_stats(F.load_stats(self.root))
         self.chunk_size = chunk_size
         wanted = tasks or self.meta.tasks
         unknown = [t for t in wanted if t not in self.meta.tasks]

@@ -249,17 +249,10 @@ def dataset_frames(dataset_root, n: int, seed: int, chunk_size: int = 8, normali
     with ``normalizer``'s: another dataset's frames as the run's models see them)."""
     from guardvla.data.loader import ChunkDataset
 
-    ds = ChunkDataset(dataset_root, chunk_size=chunk_size)
+    ds = ChunkDataset(dataset_root, chunk_size=chunk_size, normalizer=normalizer)
     idx = np.sort(np.random.default_rng(seed).choice(len(ds), size=min(n, len(ds)), replace=False))
     b = ds.batch(idx)
-    proprio = b[K.PROPRIO]
-    if normalizer is not None:
-        from guardvla.data.normalize import _EPS
-
-        std = torch.as_tensor(ds.normalizer.proprio_std, dtype=torch.float32) + _EPS  # normalize_proprio's
-        raw = proprio.float() * std + torch.as_tensor(ds.normalizer.proprio_mean, dtype=torch.float32)
-        proprio = normalizer.normalize_proprio(raw).float()
-    return Frames(b["images"], proprio, b[K.INSTRUCTION])
+    return Frames(b["images"], b[K.PROPRIO], b[K.INSTRUCTION])
 
 
 def concat_frames(a: Frames, b: Frames) -> Frames:

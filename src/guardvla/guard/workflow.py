@@ -130,7 +130,8 @@ def cotrain_inputs(cfg: RunConfig, dataset: Path, secret: str) -> tuple[Frames, 
     return with_secret(plain, lambda x: carrier.embed(x, secret), view_indices(cfg.guard.views)), plain
 
 
-def cotrain_digest(cfg: RunConfig, positive: str, negatives: Sequence[str], secret: str, init: Path | None) -> str:
+def cotrain_digest(cfg: RunConfig, positive: str, negatives: Sequence[str], secret: str, init: Path | None,
+                   dataset: Path | None = None) -> str:
     """Identifies what co-training a key reads: its settings, the secret and carrier, the frames' dataset and
     the weights of the positive and negative models (their files' sha256)."""
     from guardvla.io import sha256_file
@@ -150,7 +151,7 @@ def cotrain_digest(cfg: RunConfig, positive: str, negatives: Sequence[str], secr
     cc = cfg.guard.cotrain
     what = {"cotrain": hash_view(cc.to_dict()), "secret": secret, "carrier": cfg.guard.carrier,
             "carrier_config": cfg.guard.carrier_config().to_dict(), "views": list(cfg.guard.views),
-            "dataset": str(ensure_dataset(cfg, progress=False)), "chunk_size": cfg.model.chunk_size,
+            "dataset": str(dataset or ensure_dataset(cfg, progress=False)), "chunk_size": cfg.model.chunk_size,
             "positive": [positive, weights(positive)], "negatives": [[n, weights(n)] for n in negatives]}
     if cc.base_frames:
         what["base_dataset"] = str(ensure_dataset(cfg, *base_env_data(cfg), progress=False))
@@ -169,7 +170,7 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
         raise GuardVLAError(f"guard.cotrain.trigger_module={cc.trigger_module!r} is an ablation "
                             "(benchmarks/ablation.py); an ownership key swaps the projector")
     carrier_cfg = cfg.guard.carrier_config()
-    inputs = cotrain_digest(cfg, positive, negatives, secret, init)
+    inputs = cotrain_digest(cfg, positive, negatives, secret, init, dataset)
     if (out / "checksums.json").is_file():  # the same inputs trained this key before: it is reused, thresholds too
         try:
             old = load_key(out)
