@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import os
 import sys
@@ -117,17 +116,13 @@ def seed_config(cfg, seed: int):
 
 def attacked(cfg, key, row: str, options: list[str], seed: int, source: Path, progress: bool) -> tuple[Path, dict]:
     """The attacked checkpoint of (row, seed) and its attack record."""
-    from guardvla.attacks import AttackContext, attack_config, create_attack, run_attack
+    from guardvla.attacks import AttackContext, attack_config, attack_digest, create_attack, run_attack
     from guardvla.guard.workflow import run_dir
 
     kind = ROWS[row][0]
     attack = create_attack(kind, attack_config(kind, options + [f"seed={seed}"]))
-    from guardvla.configs import hash_view
-
-    # fields added to the configs later, at their neutral default, leave the folder name (and the cache) as it was
-    digest = hashlib.sha256(json.dumps(hash_view(attack.cfg.to_dict()), sort_keys=True).encode()).hexdigest()[:8]
     name = SAME_MODELS.get(row, row)
-    out = run_dir(cfg) / "attacks" / f"{name}-s{seed}-{digest}"  # other options: another folder, no stale caches
+    out = run_dir(cfg) / "attacks" / f"{name}-s{seed}-{attack_digest(attack)}"  # other options: another folder, no stale caches
     rec = run_attack(attack, source, out, AttackContext(run=cfg, key=key, progress=progress))
     return out / "final", rec
 

@@ -221,6 +221,7 @@ def test_remote_and_local_verification_agree(quick_demo, quick_cfg, tmp_path, ca
         remote, s_remote = verify(srv.url, key, quick_cfg, token=TOKEN)
         assert remote["mode"] == "remote" and local["mode"] == "local"
         assert remote["decision"] == local["decision"] and remote["sr"] == local["sr"]
+        assert remote["suspect_views"] == local["suspect_views"] == 2  # the thresholds for what it reads
         assert abs(remote["wic"] - local["wic"]) < 1e-4 and np.allclose(s_remote, s_local, atol=1e-4)
 
         # the CLI: register the key, verify remotely by the model's name, read the audit log

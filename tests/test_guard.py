@@ -338,3 +338,46 @@ def test_calibrate_key_files_other_suites_beside_the_main_thresholds(quick_demo,
         assert cotrain_digest(apply_overrides(quick_cfg, change), "watermarked", negs, quick_cfg.guard.owner_secret,
                               init) != d
     assert cotrain_digest(quick_cfg, "watermarked", negs[:-1], quick_cfg.guard.owner_secret, init) != d
+
+
+def test_calibration_on_null_models_put_through_an_attack(quick_demo, quick_cfg, tmp_path):
+    """--null-attack: the null models fine-tuned to one view give thresholds beside the main ones, and a one-view
+    suspect verifies with them; before that calibration its record warns that the nulls read two views. An
+    attack that leaves the views as they were is refused before the other null models are attacked."""
+    import shutil
+    from pathlib import Path
+
+    from guardvla.attacks import AttackContext, attack_config, create_attack, run_attack
+    from guardvla.config import GuardVLAError
+    from guardvla.guard.key import load_key, suite_id
+    from guardvla.guard.protect import resolve_init
+    from guardvla.guard.verify import verify
+    from guardvla.guard.workflow import calibrate, checkpoint, run_dir
+
+    out = Path(quick_cfg.output_dir) / quick_cfg.name
+    key_path = shutil.copytree(out / "key", tmp_path / "key")
+    main = dict(load_key(key_path).thresholds)
+    tiny = ["views=1", "recipe.steps=2", "recipe.batch_size=4", "recipe.warmup_steps=1", "recipe.save_every=2"]
+    init, _ = resolve_init(quick_cfg, False)
+    suspect = tmp_path / "one-view"
+    run_attack(create_attack("finetune", attack_config("finetune", tiny + ["seed=7"])),
+               checkpoint(quick_cfg, "clean-1", init), suspect, AttackContext(run=quick_cfg))
+    rec, _ = verify(suspect / "final", load_key(key_path), quick_cfg)
+    assert rec["suspect_views"] == 1 and rec["tau_wic"] == main["tau_wic"]
+    assert any("read 2 camera view(s)" in w for w in rec["warnings"])
+
+    th = calibrate(quick_cfg, key_path, progress=False, null_attack=("finetune", tiny))
+    key = load_key(key_path)
+    cond = suite_id(quick_cfg.env, 1)
+    assert th["views"] == 1 and th["null_attack"] == {"kind": "finetune", "options": tiny} and th["suite"] == cond
+    assert key.thresholds == main and key.meta["suite_thresholds"][cond]["tau_wic"] == th["tau_wic"]
+    attacked = sorted(p.name for p in (run_dir(quick_cfg) / "calibration-attacks").iterdir())
+    assert len(attacked) == 2 and all(n.startswith(("null-clean-1-finetune-", "null-noise-1-finetune-")) for n in attacked)
+    rec, _ = verify(suspect / "final", key, quick_cfg)
+    assert rec["tau_wic"] == th["tau_wic"] and rec["verification_suite"] == cond and rec["warnings"] == []
+    rec, _ = verify(checkpoint(quick_cfg, "clean-1", init), key, quick_cfg)  # two views: the main thresholds
+    assert rec["tau_wic"] == main["tau_wic"] and rec["verification_suite"] == suite_id(quick_cfg.env)
+
+    with pytest.raises(GuardVLAError, match="leaves the views"):
+        calibrate(quick_cfg, key_path, progress=False, null_attack=("noise", ["std=0.01"]))
+    assert len(list((run_dir(quick_cfg) / "calibration-attacks").glob("*-1-noise-*"))) == 1

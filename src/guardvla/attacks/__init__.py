@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import importlib
 import json
 from pathlib import Path
@@ -48,6 +49,14 @@ def create_attack(name: str, cfg: AttackConfig | None = None) -> Attack:
     return cls(cfg)
 
 
+def attack_digest(attack: Attack) -> str:
+    """Names an attack's settings in folder names (fields added later, at their neutral default, leave it as it
+    was, so earlier attacked folders and their caches keep their names)."""
+    from guardvla.configs import hash_view
+
+    return hashlib.sha256(json.dumps(hash_view(attack.cfg.to_dict()), sort_keys=True).encode()).hexdigest()[:8]
+
+
 def run_attack(attack: Attack, source: str | Path, out: str | Path, ctx: AttackContext | None = None) -> dict:
     """Attack the checkpoint ``source`` into ``out/final`` with ``out/attack.json``; reuse a finished one."""
     from guardvla.models import from_pretrained
@@ -69,4 +78,4 @@ def run_attack(attack: Attack, source: str | Path, out: str | Path, ctx: AttackC
 
 
 __all__ = ["Attack", "AttackConfig", "AttackContext", "register_attack", "available_attacks", "attack_config",
-           "create_attack", "run_attack"]
+           "create_attack", "run_attack", "attack_digest"]

@@ -91,6 +91,10 @@ class RemoteSuspect(Suspect):
     def architecture(self) -> dict[str, Any]:
         return dict(self.meta["architecture"])
 
+    def reads_views(self) -> int | None:
+        v = self.meta.get("reads_views")  # servers from before it was served do not say
+        return None if v is None else int(v)
+
     def _split(self, method: str, n: int, args_of) -> list[dict[str, Any]]:
         """One call per part, each within the server's batch and request-size limits."""
         one = len(P.request(0, method, **args_of(slice(0, 1))))

@@ -109,6 +109,7 @@ class AuditService:
     def info(self, args: dict) -> dict[str, Any]:
         m = self.suspect.model
         return {"protocol": P.VERSION, "architecture": self.arch, "views": len(K.IMAGE_KEYS),
+                "reads_views": self.suspect.reads_views(),
                 "image_size": m.cfg.image_size, "chunk_size": m.cfg.chunk_size, "action_dim": K.ACTION_DIM,
                 "proprio_dim": K.PROPRIO_DIM, "visual_tokens": list(self.tokens_shape), "max_batch": self.cfg.max_batch,
                 "max_request_bytes": self.cfg.max_request_bytes}

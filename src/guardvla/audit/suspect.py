@@ -1,6 +1,7 @@
 """A suspect as verification sees it: four calls, no weights.
 
     architecture()                        the shapes the swap needs (the key checks them)
+    reads_views()                         how many of the observation's camera views it reads (None: not said)
     act(images, proprio, instructions)    benign mode: an action chunk per observation (for SR)
     vision(images)                        V(x): vision features of the suspect's own preprocessing
     llm(visual_tokens, proprio, instr.)   L(i, v): the last hidden states for given visual tokens
@@ -31,6 +32,11 @@ class Suspect(abc.ABC):
     def architecture(self) -> dict[str, Any]:
         """The protected model's interface fingerprint (guardvla.guard.key.architecture)."""
 
+    def reads_views(self) -> int | None:
+        """How many of the observation's views (IMAGE_KEYS order) the suspect reads; the key's thresholds for
+        that input (guard.key.suite_id) apply to it."""
+        return None
+
     @abc.abstractmethod
     def act(self, images: np.ndarray, proprio: np.ndarray, instructions: list[str]) -> np.ndarray:
         """Unnormalised action chunks, float32 (B, chunk, ACTION_DIM)."""
@@ -58,6 +64,9 @@ class LocalSuspect(Suspect):
         from guardvla.guard.key import architecture
 
         return architecture(self.model)
+
+    def reads_views(self) -> int:
+        return int(self.model.cfg.views)
 
     def _chw(self, images: np.ndarray) -> torch.Tensor:
         from guardvla.training.augment import prepare_images

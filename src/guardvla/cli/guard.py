@@ -57,8 +57,16 @@ def cmd_calibrate(args) -> None:
         tasks = [t.strip() for t in args.suite_tasks.split(",") if t.strip()]
         if not tasks:
             raise GuardVLAError(f"--suite-tasks {args.suite_tasks!r}: name at least one task")
+    if args.null_option and not args.null_attack:
+        raise GuardVLAError("--null-option needs --null-attack KIND")
+    null_attack = None
+    if args.null_attack:
+        from guardvla.attacks import attack_config
+
+        attack_config(args.null_attack, args.null_option)  # a clear error before anything runs
+        null_attack = (args.null_attack, list(args.null_option))
     th = calibrate(cfg, Path(args.key) if args.key else key_dir(cfg), clean_reference=args.clean_reference,
-                   progress=not args.no_progress, suite_tasks=tasks)
+                   progress=not args.no_progress, suite_tasks=tasks, null_attack=null_attack)
     _print({k: v for k, v in th.items() if k != "reference_histogram"})
 
 
@@ -145,6 +153,11 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--suite-tasks", default=None, metavar="T1,T2,...",
                    help="calibrate for verification on these tasks (another suite than the run's): the reference "
                         "models run there, and verify on those tasks uses these thresholds")
+    s.add_argument("--null-attack", default=None, metavar="KIND",
+                   help="put the reference models through this attack first (e.g. finetune with --null-option "
+                        "views=1): thresholds for suspects that read what the attacked models read")
+    s.add_argument("--null-option", action="append", default=[], metavar="FIELD=VALUE",
+                   help="an option of --null-attack (repeatable)")
     s.set_defaults(fn=cmd_calibrate)
 
     s = sub.add_parser("verify", help="swap-and-detect a suspect checkpoint: CRASHED / UNWATERMARKED / COPY")

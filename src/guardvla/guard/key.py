@@ -32,9 +32,11 @@ FORMAT = "guardvla-key/1"
 FILES = ("key.json", "trigger_projector.safetensors", "classifier_head.safetensors")
 
 
-def suite_id(env) -> str:
-    """Names a verification suite (an EnvConfig's backend and tasks) in a key's thresholds."""
-    return f"{env.backend}:{','.join(env.tasks)}"
+def suite_id(env, views: int | None = None) -> str:
+    """Names a verification condition in a key's thresholds: a suite (an EnvConfig's backend and tasks) and, when
+    the suspect reads another number of camera views than the protected model (``views``), that number."""
+    suite = f"{env.backend}:{','.join(env.tasks)}"
+    return suite if views is None else f"{suite}|views={views}"
 
 
 def architecture(model: VLA) -> dict[str, Any]:
@@ -60,9 +62,11 @@ class OwnershipKey:
         return self.meta["thresholds"]
 
     def thresholds_for(self, suite: str) -> dict[str, Any]:
-        """The thresholds calibrated on ``suite`` (see suite_id) when the key has them, else the first ones:
-        per-query scores depend on the scenes, so a threshold holds on the suite its null models ran on."""
-        return self.meta.get("suite_thresholds", {}).get(suite, self.thresholds)
+        """The thresholds calibrated for ``suite`` (see suite_id) when the key has them, else those of its suite
+        without the views condition, else the first ones: per-query scores depend on the scenes and on what the
+        model reads, so a threshold holds where its null models ran."""
+        own = self.meta.get("suite_thresholds", {})
+        return own.get(suite) or own.get(suite.split("|")[0], self.thresholds)
 
     @property
     def cotrain(self) -> CotrainConfig:

@@ -144,6 +144,28 @@ def evolution(scores: np.ndarray) -> list[dict[str, float]]:
     return [{"queries": m, "wic": float(c[m - 1] / m), "halfwidth95": T.hoeffding_halfwidth(m)} for m in pts]
 
 
+def thresholds_for_suspect(key: OwnershipKey, cfg: RunConfig, views: int | None) -> tuple[str, dict, list[str]]:
+    """(the verification condition, the key's thresholds for it, warnings where they were calibrated otherwise):
+    the run's suite, and the number of views the suspect reads when it is not the run's models' (``views``)."""
+    own = int(cfg.model.views)
+    suite = suite_id(cfg.env, None if views in (None, own) else views)
+    th = key.thresholds_for(suite)
+    warn = []
+    if "suite" not in th:
+        warn.append("this key's thresholds do not record the suite they were calibrated on (a key from before "
+                    "suites were recorded): recalibrate it (guardvla calibrate) to have them checked")
+    elif th["suite"].split("|")[0] != suite.split("|")[0]:
+        warn.append(f"tau_wic was calibrated on {th['suite']}, not on the verification suite {suite}: scores "
+                    "depend on the scenes, so the false-claim bound does not hold here; calibrate the key on this "
+                    "suite (guardvla calibrate --suite-tasks ...)")
+    if views is not None and th.get("views", own) != views:
+        warn.append(f"tau_wic was calibrated on null models that read {th.get('views', own)} camera view(s); this "
+                    f"suspect reads {views}, and innocent scores differ with the input: calibrate the key on null "
+                    f"models changed the same way (guardvla calibrate --null-attack finetune "
+                    f"--null-option views={views})")
+    return suite, th, warn
+
+
 def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed | None = None,
            name: str | None = None, cache: Path | None = None,
            token: str | None = None) -> tuple[dict[str, Any], np.ndarray]:
@@ -153,23 +175,16 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
 
     if not key.thresholds:
         raise GuardVLAError(f"ownership key {key.path} is not calibrated: run `guardvla calibrate` first")
-    suite = suite_id(cfg.env)
-    th = key.thresholds_for(suite)
-    warn = []
-    if "suite" not in th:
-        warn.append("this key's thresholds do not record the suite they were calibrated on (a key from before "
-                    "suites were recorded): recalibrate it (guardvla calibrate) to have them checked")
-    elif th["suite"] != suite:
-        warn.append(f"tau_wic was calibrated on {th['suite']}, not on the verification suite {suite}: scores "
-                    "depend on the scenes, so the false-claim bound does not hold here; calibrate the key on this "
-                    "suite (guardvla calibrate --suite-tasks ...)")
     remote = is_remote(suspect)
     if remote:  # the interface check, before any rollout; scoring opens a fresh connection after them
         with RemoteSuspect(suspect, token) as probe:
             key.check_compatible(probe.architecture())
+            views = probe.reads_views()
     else:
         model = from_pretrained(suspect)
         key.check_compatible(model)
+        views = int(model.cfg.views)
+    suite, th, warn = thresholds_for_suspect(key, cfg, views)
     obs = obs if obs is not None else observe(suspect, cfg, token=token)
     t_roll = float(obs.sr["wall_seconds"])
     t1 = time.time()
@@ -196,7 +211,8 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
         "p_value": T.p_value(wic, th["null_wics"]), "null_models": len(th["null_wics"]),
         "wic_used": decision != T.CRASHED, "per_task": per_task, "evolution": evolution(s),
         "trigger_input": key.cotrain.trigger_input, "mode": "remote" if remote else "local",
-        "verification_suite": suite, "calibration_suite": th.get("suite"), "warnings": warn,
+        "verification_suite": suite, "calibration_suite": th.get("suite"), "suspect_views": views,
+        "null_attack": th.get("null_attack"), "warnings": warn,
         "timings": {"rollout_seconds": t_roll, "trigger_seconds": t_trig,
                     "rollout_steps_per_second": obs.sr.get("rollout_steps_per_second")},
     }

@@ -6,6 +6,9 @@ Run folder layout (``<output_dir>/<name>/``)::
     observed/<model>/         its benign-mode run: benign.json (SR) and queries.npz (trigger queries), and
                               scores-<digest>.npy, its per-query scores under each key that scored it
     key/                      the owner's ownership key (``key-<label>/`` for others, e.g. key-other-owner)
+    calibration-attacks/<model>-<attack>-<digest>/
+                              a null model the owner put through an attack (calibrate --null-attack): final/,
+                              attack.json, observed/
 """
 
 from __future__ import annotations
@@ -197,11 +200,13 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
 
 
 def calibrate_key(key: OwnershipKey, references: dict[str, np.ndarray], n: int, clean_sr: float,
-                  cfg: RunConfig, suite_cfg: RunConfig | None = None) -> dict[str, Any]:
+                  cfg: RunConfig, suite_cfg: RunConfig | None = None, views: int | None = None,
+                  null_attack: dict[str, Any] | None = None) -> dict[str, Any]:
     """Thresholds from reference models' per-query scores (``references``: name -> scores); ``n`` is the number
     of benign trials of the SR reference. The scores come from the run's suite (``cfg.env``): the key's main
-    thresholds; or from another suite (``suite_cfg.env``): they go beside them (``suite_thresholds``), and
-    verification on that suite uses them."""
+    thresholds; or from another suite (``suite_cfg.env``), or from null models that read another number of views
+    (``views``, e.g. put through ``null_attack``): they go beside them (``suite_thresholds``), and verification
+    there, or of a suspect that reads that many views, uses them."""
     c = cfg.guard.calibrate
     if not references:
         raise GuardVLAError("calibration needs at least one reference model")
@@ -218,8 +223,14 @@ def calibrate_key(key: OwnershipKey, references: dict[str, np.ndarray], n: int, 
           **wic, "null_models": sorted(references),
           "null_wics": [float(s.mean()) for s in references.values()],
           "null_wic_by_model": {k: float(v.mean()) for k, v in references.items()}, "warnings": warn,
-          "reference_histogram": np.histogram(pooled, bins=20, range=(0, 1))[0].tolist()}
-    suite, own = suite_id((suite_cfg or cfg).env), suite_id(cfg.env)
+          "reference_histogram": np.histogram(pooled, bins=20, range=(0, 1))[0].tolist(),
+          "views": int(cfg.model.views if views is None else views)}
+    if null_attack:
+        th["null_attack"] = null_attack
+    views = None if views in (None, cfg.model.views) else views
+    if null_attack and views is None:
+        raise GuardVLAError(NULL_ATTACK_VIEWS)
+    suite, own = suite_id((suite_cfg or cfg).env, views), suite_id(cfg.env)
     th["suite"] = suite
     main = key.meta.get("thresholds") or {}
     if suite == own and main.get("suite", own) != own:  # the run config names another suite than the key's first
@@ -263,23 +274,59 @@ def suite_cache(cfg: RunConfig, vcfg: RunConfig, name: str) -> Path:
     return folder / ("suite-" + hashlib.sha256(suite_id(vcfg.env).encode()).hexdigest()[:8])
 
 
+NULL_ATTACK_VIEWS = ("--null-attack: the attack leaves the views the null models read as they were, so verification "
+                     "could not tell which suspects its thresholds are for; use an attack that changes them "
+                     "(finetune views=1)")
+
+
+def calibration_attack(cfg: RunConfig, name: str, index: int, null_attack: tuple[str, Sequence[str]],
+                       init: Path | None, progress: bool) -> Path:
+    """The folder of null model ``name`` put through ``null_attack`` (kind, options) by the owner, with seed
+    ``index`` (a finished one is reused)."""
+    from guardvla.attacks import AttackContext, attack_config, attack_digest, create_attack, run_attack
+
+    kind, options = null_attack
+    attack = create_attack(kind, attack_config(kind, list(options) + [f"seed={index}"]))
+    if attack.unavailable():
+        raise GuardVLAError(f"--null-attack {kind}: {attack.unavailable()}")
+    out = run_dir(cfg) / "calibration-attacks" / f"{name}-{kind}-{attack_digest(attack)}"
+    run_attack(attack, checkpoint(cfg, name, init), out, AttackContext(run=cfg, progress=progress))
+    return out
+
+
 def calibrate(cfg: RunConfig, key_path: Path, clean_reference: str = "clean-1", progress: bool = True,
-              suite_tasks: Sequence[str] | None = None) -> dict:
+              suite_tasks: Sequence[str] | None = None,
+              null_attack: tuple[str, Sequence[str]] | None = None) -> dict:
     """Calibrate the key on the run's suite, or (``suite_tasks``) on another one: tau_wic from the reference
-    models' trigger queries recorded in their benign mode on those tasks (the SR floor stays the run suite's)."""
+    models' trigger queries recorded in their benign mode on those tasks (the SR floor stays the run suite's).
+    ``null_attack`` (attack kind, its options): the reference models go through that attack first (the owner
+    makes innocent models changed as a suspect was, e.g. fine-tuned to read one view), and the thresholds apply
+    to suspects that read what those models read."""
+    from guardvla.models import checkpoint_model_config
+
     init, _ = resolve_init(cfg, progress)
     key = load_key(key_path)
     vcfg = suite_config(cfg, suite_tasks) if suite_tasks else cfg
-    if vcfg is not cfg and not key.thresholds:
+    if (vcfg is not cfg or null_attack) and not key.thresholds:
         raise GuardVLAError("calibrate the key on its run's own suite before another suite's")
-    refs = {}
-    for n in reference_names(cfg, key):
-        folder = suite_cache(cfg, vcfg, n)
-        obs = observe(checkpoint(cfg, n, init), vcfg, cache=folder)
-        refs[n] = score(checkpoint(cfg, n, init), key, obs, cache=folder / f"scores-{key.trigger_digest}.npy")
-    if vcfg is cfg:
+    refs, views = {}, set()
+    for i, n in enumerate(reference_names(cfg, key)):
+        ckpt, folder = checkpoint(cfg, n, init), suite_cache(cfg, vcfg, n)
+        if null_attack:
+            out = calibration_attack(cfg, n, i, null_attack, init, progress)
+            ckpt = out / "final"
+            folder = out / "observed" / folder.relative_to(run_dir(cfg) / "observed" / n)
+            views.add(checkpoint_model_config(ckpt).views)
+            if views == {cfg.model.views}:  # before the other null models are attacked too
+                raise GuardVLAError(NULL_ATTACK_VIEWS)
+        obs = observe(ckpt, vcfg, cache=folder)
+        refs[n] = score(ckpt, key, obs, cache=folder / f"scores-{key.trigger_digest}.npy")
+    attack = {"kind": null_attack[0], "options": list(null_attack[1])} if null_attack else None
+    if vcfg is cfg and not null_attack:
         clean = observed(cfg, clean_reference, init).sr
         return calibrate_key(key, refs, clean["episodes"], clean["sr"], cfg)
     # the SR floor stays the run suite's: the plan's clean models were not trained on the other suite's tasks
     main = key.thresholds
-    return calibrate_key(key, refs, main["calibration_n"], main["clean_reference_sr"], cfg, suite_cfg=vcfg)
+    return calibrate_key(key, refs, main["calibration_n"], main["clean_reference_sr"], cfg,
+                         suite_cfg=None if vcfg is cfg else vcfg, views=views.pop() if views else None,
+                         null_attack=attack)
