@@ -269,13 +269,6 @@ def imprint_probe_table() -> str | None:
     return "\n".join(lines)
 
 
-def innocent_source(row: str) -> str:
-    """The model a robustness row attacks, for rows written before the rows recorded it (robustness.SOURCE)."""
-    from robustness import SOURCE
-
-    return "clean-1" if row == "clean-reference" else SOURCE.get(row, "watermarked")
-
-
 def robustness_table() -> str | None:
     p = RESULTS / "robustness.json"
     if not p.is_file():
@@ -290,7 +283,10 @@ def robustness_table() -> str | None:
         where = "; verified on the base suite (the attacker's)" if a.get("verified_on") == "base suite" else ""
         if where and a.get("tau_wic") is not None and a["tau_wic"] != r["tau_wic"]:
             where += f", tau_wic {a['tau_wic']:.4f} calibrated there (tau_sr {a['tau_sr']:.3f} for its rollouts)"
-        innocent = a.get("source", innocent_source(a["name"])) != "watermarked"
+        if a.get("null_attack"):
+            where += (f"; tau_wic {a['tau_wic']:.4f} from the null models put through the same attack (with the "
+                      f"two-view nulls' {r['tau_wic']:.4f}: {a['decision_suite_thresholds']})")
+        innocent = a["source"] != "watermarked"
         decision, ds = a["decision"], a.get("decisions", [a["decision"]])
         if innocent and "COPY" in ds:
             decision = f"**{decision}: false claim**"

@@ -88,6 +88,11 @@ of an innocent model, verified the same way)."""
 SAME_MODELS = {"finetune-cross-dataset-protected": "finetune-cross-dataset",
                "finetune-cross-dataset-clean-protected": "finetune-cross-dataset-clean"}
 """Rows that verify another row's attacked models (the same folders) another way."""
+NULL_ATTACK = {"finetune-one-view": ("finetune", ["views=1", "recipe.steps=1000"]),
+               "finetune-one-view-clean": ("finetune", ["views=1", "recipe.steps=1000"])}
+"""Rows whose attacked models read another input (one view) than the null models: the key is calibrated for
+that input on the null models put through the same attack by the owner (guardvla calibrate --null-attack), and
+verify uses those thresholds for one-view suspects; each row also records its decision under the main ones."""
 
 
 def verification_suite(cfg, row: str):
@@ -107,6 +112,22 @@ def calibrate_base_suite(cfg, key, progress: bool):
 
     calibrate(cfg, key.path, progress=progress, suite_tasks=list(cfg.base.tasks))
     return load_key(key.path)
+
+
+def calibrate_null_attacks(cfg, key, rows: list[str], progress: bool):
+    """The key with thresholds for every input the rows' NULL_ATTACK changes to (the attacked null models and
+    their benign mode cached, so recalibrating on every call is cheap)."""
+    from guardvla.guard.key import load_key
+    from guardvla.guard.workflow import calibrate
+
+    for kind, options in {json.dumps(NULL_ATTACK[r]): NULL_ATTACK[r] for r in rows if r in NULL_ATTACK}.values():
+        calibrate(cfg, key.path, progress=progress, null_attack=(kind, options))
+    return load_key(key.path)
+
+
+def null_attack_thresholds(key, row: str) -> dict:
+    want = {"kind": NULL_ATTACK[row][0], "options": NULL_ATTACK[row][1]}
+    return next(th for th in key.meta.get("suite_thresholds", {}).values() if th.get("null_attack") == want)
 
 
 def seed_config(cfg, seed: int):
@@ -134,8 +155,12 @@ def verify_point(cfg, key, ckpt: Path, seed: int, cache: Path) -> dict:
     scfg = seed_config(cfg, seed)
     obs = observe(ckpt, scfg, cache)
     rec, _ = verify(ckpt, key, scfg, obs)
+    from guardvla.guard import thresholds as T
+
+    main = key.thresholds_for(rec["verification_suite"].split("|")[0])["tau_wic"]  # without the input condition
     return {"seed": seed, "checkpoint": str(ckpt), "sr": rec["sr"], "wic": rec["wic"], "decision": rec["decision"],
             "tau_sr": rec["tau_sr"], "tau_wic": rec["tau_wic"], "calibration_suite": rec["calibration_suite"],
+            "decision_suite_thresholds": T.decide(rec["sr"], rec["tau_sr"], rec["wic"], main),
             "p_value": rec["p_value"], "rollout_seconds": rec["timings"]["rollout_seconds"]}
 
 
@@ -180,7 +205,8 @@ def curve(cfg, key, row: str, seeds: list[int], per_seed: dict) -> list[dict]:
 
 
 def plot_curves(curves: dict[str, list[dict]], tau_sr: float, tau_wic: float, path: Path,
-                tau_wic_base: float | None = None) -> None:
+                extra_tau: dict[str, float] | None = None) -> None:
+    """``extra_tau``: more tau_wic lines (label -> value), e.g. the base suite's and the one-view input's."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -197,8 +223,8 @@ def plot_curves(curves: dict[str, list[dict]], tau_sr: float, tau_wic: float, pa
             ax.plot(x, y, marker="o", label=row)
             ax.fill_between(x, y - e, y + e, alpha=0.2)
         ax.axhline(tau, color="k", linestyle="--", linewidth=1, label=f"tau_{metric}")
-        if metric == "wic" and tau_wic_base is not None and any(r in VERIFY_ON_BASE_SUITE for r in curves):
-            ax.axhline(tau_wic_base, color="k", linestyle=":", linewidth=1, label="tau_wic (base suite)")
+        for (lab, value), style in zip((extra_tau or {}).items() if metric == "wic" else [], (":", "-.", (0, (1, 3)))):
+            ax.axhline(value, color="k", linestyle=style, linewidth=1, label=lab)
         ax.set_xlabel("fine-tuning steps of the attack")
         ax.set_ylabel(label)
         ax.set_ylim(-0.02, 1.02)
@@ -262,6 +288,10 @@ def main() -> int:
     if any(r in VERIFY_ON_BASE_SUITE for r in rows):  # their own suite's tau_wic (null models run there)
         key = calibrate_base_suite(cfg, key, progress)
         report["tau_wic_base_suite"] = key.thresholds_for(suite_id(suite_config(cfg, cfg.base.tasks).env))["tau_wic"]
+    if any(r in NULL_ATTACK for r in rows):
+        key = calibrate_null_attacks(cfg, key, rows, progress)
+        report["tau_wic_null_attacks"] = {r: null_attack_thresholds(key, r)["tau_wic"] for r in rows
+                                          if r in NULL_ATTACK}
     done = {r["name"]: r for r in report.get("attacks", [])}
     per_seed: dict[str, dict[int, dict]] = {}
     curves = report.get("curves", {})
@@ -296,6 +326,10 @@ def main() -> int:
                          "changed_options": extra.get(row, []),  # --option changes: "what" describes the defaults
                          **summarize(points, points[0]["tau_sr"]), "tau_sr": points[0]["tau_sr"],
                          "tau_wic": points[0]["tau_wic"],
+                         **({"null_attack": {"kind": NULL_ATTACK[row][0], "options": NULL_ATTACK[row][1]},
+                             "decision_suite_thresholds": summarize(
+                                 [dict(p, decision=p["decision_suite_thresholds"]) for p in points],
+                                 points[0]["tau_sr"])["decision"]} if row in NULL_ATTACK else {}),
                          "per_seed": points, "attack_records": records, "minutes": (time.time() - t) / 60}
             if kind == "finetune" and row not in SOURCE:  # controls: their end points (curves: a later option)
                 curves[row] = curve(cfg, key, row, seeds, per_seed)
@@ -307,7 +341,13 @@ def main() -> int:
     if curves:
         tau_sr = next(r["tau_sr"] for r in report["attacks"] if "tau_sr" in r)
         figure = FIGURE if out.resolve() == (RESULTS / "robustness.json").resolve() else out.with_suffix(".png")
-        plot_curves(curves, tau_sr, key.thresholds["tau_wic"], figure, report.get("tau_wic_base_suite"))
+        extra = {}
+        if "tau_wic_base_suite" in report and any(r in VERIFY_ON_BASE_SUITE for r in curves):
+            extra["tau_wic (base suite)"] = report["tau_wic_base_suite"]
+        for r, tau in report.get("tau_wic_null_attacks", {}).items():
+            if r in curves and r not in SOURCE:
+                extra[f"tau_wic ({r}: null models through the same attack)"] = tau
+        plot_curves(curves, tau_sr, key.thresholds["tau_wic"], figure, extra)
         report["figure"] = os.path.relpath(figure, Path(__file__).parent.parent)
         atomic_write_json(out, report)
     return 0

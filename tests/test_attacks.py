@@ -267,3 +267,8 @@ def test_every_robustness_row_names_a_registered_attack_with_valid_options():
             kinds.add(kind)
     assert kinds == set(available_attacks())  # every attack has a row
     assert set(bench.DEFAULT_ROWS) <= set(bench.ROWS) and len(set(bench.DEFAULT_ROWS)) == len(bench.DEFAULT_ROWS)
+    for row, (kind, options) in bench.NULL_ATTACK.items():  # the owner's attack is the row's, snapshots aside
+        assert kind == bench.ROWS[row][0] and attack_config(kind, options) == attack_config(
+            kind, [o for o in bench.ROWS[row][1] if not o.startswith("recipe.snapshot_every")])
+    for row in list(bench.SOURCE) + list(bench.SAME_MODELS):
+        assert row in bench.ROWS and bench.SAME_MODELS.get(row, row) in bench.ROWS
