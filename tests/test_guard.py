@@ -381,3 +381,24 @@ def test_calibration_on_null_models_put_through_an_attack(quick_demo, quick_cfg,
     with pytest.raises(GuardVLAError, match="leaves the views"):
         calibrate(quick_cfg, key_path, progress=False, null_attack=("noise", ["std=0.01"]))
     assert len(list((run_dir(quick_cfg) / "calibration-attacks").glob("*-1-noise-*"))) == 1
+
+
+def test_link_models_links_what_the_destination_lacks(tmp_path):
+    """link_models symlinks the source run's model and observation folders (relative links), keeps what the
+    destination has, and links only the names asked for."""
+    import os
+    from pathlib import Path
+
+    from guardvla.configs import RunConfig
+    from guardvla.guard.workflow import link_models, run_dir
+
+    src, dst = RunConfig(name="a", output_dir=str(tmp_path)), RunConfig(name="b", output_dir=str(tmp_path))
+    for sub, name in [("models", "clean-1"), ("models", "watermarked"), ("observed", "clean-1")]:
+        (run_dir(src) / sub / name).mkdir(parents=True)
+        (run_dir(src) / sub / name / "x").write_text(f"{sub}/{name}")
+    (run_dir(dst) / "models" / "watermarked").mkdir(parents=True)  # the destination's own stays
+    assert link_models(src, dst, names=["clean-1", "missing"]) == ["clean-1"]
+    link = run_dir(dst) / "models" / "clean-1"
+    assert link.is_symlink() and not Path(os.readlink(link)).is_absolute()
+    assert (link / "x").read_text() == "models/clean-1" and (run_dir(dst) / "observed" / "clean-1" / "x").is_file()
+    assert link_models(src, dst) == [] and not (run_dir(dst) / "models" / "watermarked").is_symlink()
