@@ -223,6 +223,15 @@ def test_adaptive_attack_pushes_the_frozen_detector_down(quick_cfg, tiny_dataset
                      AttackContext(run=quick_cfg, key=key))
     assert rec["steps"] == 6 and rec["secret_embedded"]
     assert all(torch.equal(v, frozen[k]) for k, v in key.head.state_dict().items())  # H_c stays frozen
+    again = run_attack(create_attack("adaptive", attack_config("adaptive", opts)), tmp_path / "src", tmp_path / "a",
+                       AttackContext(run=quick_cfg, key=key))
+    assert again == rec  # the same key: reused; against another key it is not (nor for key-blind attacks)
+    from guardvla.attacks.base import attack_record
+
+    other = _key_for(src)
+    adaptive, finetune = create_attack("adaptive"), create_attack("finetune")
+    assert attack_record(adaptive, tmp_path / "src", key) != attack_record(adaptive, tmp_path / "src", other)
+    assert attack_record(finetune, tmp_path / "src", key) == attack_record(finetune, tmp_path / "src", other)
     carrier = key.carrier()
     frames = with_secret(dataset_frames(tiny_dataset, 16, 0, quick_cfg.model.chunk_size),
                          lambda x: carrier.embed(x, "010101"), [0, 1])

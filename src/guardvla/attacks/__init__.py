@@ -62,7 +62,7 @@ def run_attack(attack: Attack, source: str | Path, out: str | Path, ctx: AttackC
     from guardvla.models import from_pretrained
 
     out = Path(out)
-    record = attack_record(attack, Path(source))
+    record = attack_record(attack, Path(source), ctx.key if ctx else None)
     done = out / "attack.json"
     if done.is_file() and (out / "final").is_dir():
         old = json.loads(done.read_text())

@@ -9,6 +9,7 @@ source checkpoint, applies the attack with the config's seed, and writes ``<out>
 from __future__ import annotations
 
 import abc
+import hashlib
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,6 +50,9 @@ class Attack(abc.ABC):
     name: ClassVar[str] = ""
     trains: ClassVar[bool] = False
     """Whether the attack trains (needs ``ctx.run``'s data); weight-space attacks do not."""
+    uses_key: ClassVar[bool] = False
+    """Whether the attack reads the owner's key (white-box): its record names the key's trigger digest, so an
+    attacked model made against another key is not reused."""
 
     def __init__(self, cfg: AttackConfig):
         self.cfg = cfg
@@ -78,8 +82,23 @@ def timed_apply(attack: Attack, model: VLA, ctx: AttackContext) -> tuple[VLA, fl
     return out, time.time() - t0
 
 
-def attack_record(attack: Attack, source: Path) -> dict[str, Any]:
-    return {"kind": attack.name, "config": attack.cfg.to_dict(), "source": str(Path(source).resolve())}
+def attack_record(attack: Attack, source: Path, key: Any = None) -> dict[str, Any]:
+    rec = {"kind": attack.name, "config": attack.cfg.to_dict(), "source": str(Path(source).resolve())}
+    if attack.uses_key and key is not None:
+        rec["key"] = key_id(key)
+    return rec
+
+
+def key_id(key: Any) -> str:
+    """A saved key's trigger digest; an unsaved one's, from its modules' tensors."""
+    if key.path is not None:
+        return key.trigger_digest
+    h = hashlib.sha256()
+    for module in (key.projector, key.head):
+        for name, t in module.state_dict().items():
+            h.update(name.encode())
+            h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
 
 
 def training_data(ctx: AttackContext, suite: str, what: str):

@@ -86,6 +86,7 @@ def adaptive_objective(p_t: torch.nn.Module, h_c: torch.nn.Module, lambda_remove
 @register_attack("adaptive", AdaptiveConfig)
 class Adaptive(Attack):
     trains = True
+    uses_key = True
 
     def apply(self, model: VLA, ctx: AttackContext) -> VLA:
         from guardvla.guard.imprint import view_indices
