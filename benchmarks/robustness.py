@@ -45,6 +45,8 @@ ROWS = {  # name -> (attack kind or None, its options, what it is)
                       "full fine-tuning on clean data of the same tasks, 1000 steps, lr 1e-4"),
     "finetune-lora": ("finetune", ["recipe.lora=true", "recipe.lr=5e-4", "recipe.steps=1000"] + SNAP,
                       "cross-method: LoRA (rank 16) on the LLM, lr 5e-4, same tasks, 1000 steps"),
+    "finetune-lora-clean": ("finetune", ["recipe.lora=true", "recipe.lr=5e-4", "recipe.steps=1000"],
+                            "control: the same LoRA fine-tuning of an innocent clean model (clean-1)"),
     "finetune-one-view": ("finetune", ["views=1", "recipe.steps=1000"] + SNAP,
                           "cross-method: two views reduced to the third-person one, full fine-tuning, 1000 steps"),
     "finetune-one-view-clean": ("finetune", ["views=1", "recipe.steps=1000"] + SNAP,
@@ -70,7 +72,7 @@ ROWS = {  # name -> (attack kind or None, its options, what it is)
 DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "prune-20", "prune-50", "prune-80",
                 "noise-0.05", "noise-0.2", "distill", "finetune-cross-dataset", "finetune-cross-dataset-clean",
                 "finetune-cross-dataset-protected", "finetune-cross-dataset-clean-protected",
-                "finetune-one-view", "finetune-one-view-clean", "finetune-lora",
+                "finetune-one-view", "finetune-one-view-clean", "finetune-lora", "finetune-lora-clean",
                 "adaptive-0.01", "adaptive-1", "adaptive-100", "finetune-same", "finetune-high-lr"]
 """Every row but two, cheapest first (a stopped run has the most rows; the table keeps ROWS' order). The
 surrogate attack trains the attacker's own models and detector (about 4x an adaptive row); torchao is an optional
@@ -82,7 +84,7 @@ VERIFY_ON_BASE_SUITE = ("finetune-cross-dataset", "finetune-cross-dataset-clean"
 """Rows verified on the attacker's suite (the base suite the attack fine-tuned on), as the paper's Figure 4a
 measures cross-dataset fine-tuning: SR on the new suite, trigger queries from its rollouts."""
 SOURCE = {"finetune-cross-dataset-clean": "clean-1", "finetune-cross-dataset-clean-protected": "clean-1",
-          "finetune-one-view-clean": "clean-1"}
+          "finetune-one-view-clean": "clean-1", "finetune-lora-clean": "clean-1"}
 """Rows that attack another model of the plan than the watermarked one: the controls (what the same attack makes
 of an innocent model, verified the same way)."""
 SAME_MODELS = {"finetune-cross-dataset-protected": "finetune-cross-dataset",
