@@ -402,3 +402,16 @@ def test_link_models_links_what_the_destination_lacks(tmp_path):
     assert link.is_symlink() and not Path(os.readlink(link)).is_absolute()
     assert (link / "x").read_text() == "models/clean-1" and (run_dir(dst) / "observed" / "clean-1" / "x").is_file()
     assert link_models(src, dst) == [] and not (run_dir(dst) / "models" / "watermarked").is_symlink()
+
+
+def test_a_loaded_key_builds_its_carrier_in_a_fresh_process(quick_demo, quick_cfg):
+    """key.carrier() works before anything else imported the carrier's module (a script that only loads a key)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    key = Path(quick_cfg.output_dir) / quick_cfg.name / "key"
+    code = f"from guardvla.guard.key import load_key; print(type(load_key({str(key)!r}).carrier()).__name__)"
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip()

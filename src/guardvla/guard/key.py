@@ -73,10 +73,11 @@ class OwnershipKey:
         return CotrainConfig.from_dict(self.meta["cotrain"])
 
     def carrier(self):
-        from guardvla.carriers import create_carrier
-        from guardvla.carriers.base import CarrierConfig
+        from guardvla.carriers import carrier_config, create_carrier
 
-        return create_carrier(self.meta["carrier"], CarrierConfig.from_dict(self.meta["carrier_config"]))
+        name = self.meta["carrier"]
+        cfg = type(carrier_config(name)).from_dict(self.meta["carrier_config"])  # registers the carrier's config
+        return create_carrier(name, cfg)
 
     @property
     def trigger_digest(self) -> str:
