@@ -303,6 +303,28 @@ def robustness_table() -> str | None:
     return "\n".join(lines)
 
 
+def robustness_parts_table() -> str | None:
+    p = RESULTS / "robustness_parts.json"
+    if not p.is_file() or "summary" not in p.read_text():
+        return None
+    r = json.loads(p.read_text())
+    parts = list(r["parts"])
+    lines = ["| attack | WIC attacked | WIC released | " + " | ".join(f"{k} put back" for k in parts) + " | "
+             + " | ".join(f"only {k} attacked" for k in parts) + " | " + " | ".join(f"{k} change" for k in parts)
+             + " |", "|---|---|---|" + "---|" * (3 * len(parts))]
+    for row, v in r["summary"].items():
+        lines.append(f"| `{row}` | {v['wic_attacked']:.4f} | {v['wic_released']:.4f} | "
+                     + " | ".join(f"{v['restored'][k]:.4f}" for k in parts) + " | "
+                     + " | ".join(f"{v['transplanted'][k]:.4f}" for k in parts) + " | "
+                     + " | ".join(f"{100 * v['relative_change'][k]:.1f}%" for k in parts) + " |")
+    seeds = {row: sum(1 for x in r["rows"] if x["row"] == row) for row in r["summary"]}
+    lines.append("")
+    lines.append(f"Means over {min(seeds.values())}-{max(seeds.values())} seeds, on the trigger queries each "
+                 f"row was verified on. Parts: " + "; ".join(f"{k} = {', '.join(v)}" for k, v in r["parts"].items())
+                 + f". Change: relative L2 distance of the part's weights. `{r['command'].strip()}`")
+    return "\n".join(lines)
+
+
 def audit_load_table() -> str | None:
     p = RESULTS / "audit_load.json"
     if not p.is_file():
@@ -413,7 +435,8 @@ def families_table() -> str | None:
 TABLES = {"behavior": behavior_table, "families": families_table, "ablation": ablation_table, "baselines": baselines_table, "benign": benign_table, "carriers": carriers_table, "verification": verification_table,
           "detectors": detectors_table, "diagnostics": diagnostics_table, "causal": causal_table,
           "causal_models": causal_models_table, "causal_actions": causal_actions_table,
-          "imprint_probe": imprint_probe_table, "robustness": robustness_table, "audit_load": audit_load_table}
+          "imprint_probe": imprint_probe_table, "robustness": robustness_table,
+          "robustness_parts": robustness_parts_table, "audit_load": audit_load_table}
 
 
 def render(text: str) -> str:

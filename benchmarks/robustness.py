@@ -44,7 +44,8 @@ ROWS = {  # name -> (attack kind or None, its options, what it is)
     "finetune-same": ("finetune", ["recipe.steps=1000"],
                       "full fine-tuning on clean data of the same tasks, 1000 steps, lr 1e-4"),
     "finetune-lora": ("finetune", ["recipe.lora=true", "recipe.lr=5e-4", "recipe.steps=1000"] + SNAP,
-                      "cross-method: LoRA (rank 16) on the LLM, lr 5e-4, same tasks, 1000 steps"),
+                      "cross-method: LoRA (rank 16) on the LLM, the vision encoder, projector and heads fully "
+                      "trained (this recipe's LoRA mode), lr 5e-4, same tasks, 1000 steps"),
     "finetune-lora-clean": ("finetune", ["recipe.lora=true", "recipe.lr=5e-4", "recipe.steps=1000"],
                             "control: the same LoRA fine-tuning of an innocent clean model (clean-1)"),
     "finetune-one-view": ("finetune", ["views=1", "recipe.steps=1000"] + SNAP,
