@@ -48,6 +48,10 @@ ROWS = {  # name -> (attack kind or None, its options, what it is)
                       "trained (this recipe's LoRA mode), lr 5e-4, same tasks, 1000 steps"),
     "finetune-lora-clean": ("finetune", ["recipe.lora=true", "recipe.lr=5e-4", "recipe.steps=1000"],
                             "control: the same LoRA fine-tuning of an innocent clean model (clean-1)"),
+    "finetune-lora-frozen-vision": ("finetune", ["recipe.lora=true", "recipe.lr=5e-4", "recipe.steps=1000",
+                                                 "recipe.freeze_vision=true"],
+                                    "cross-method: the LoRA row with the vision encoder frozen (LoRA on the LLM, "
+                                    "projector and heads trained), lr 5e-4, same tasks, 1000 steps"),
     "finetune-one-view": ("finetune", ["views=1", "recipe.steps=1000"] + SNAP,
                           "cross-method: two views reduced to the third-person one, full fine-tuning, 1000 steps"),
     "finetune-one-view-clean": ("finetune", ["views=1", "recipe.steps=1000"] + SNAP,
@@ -74,7 +78,8 @@ DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "pr
                 "noise-0.05", "noise-0.2", "distill", "finetune-cross-dataset", "finetune-cross-dataset-clean",
                 "finetune-cross-dataset-protected", "finetune-cross-dataset-clean-protected",
                 "finetune-one-view", "finetune-one-view-clean", "finetune-lora", "finetune-lora-clean",
-                "adaptive-0.01", "adaptive-1", "adaptive-100", "finetune-same", "finetune-high-lr"]
+                "adaptive-0.01", "adaptive-1", "adaptive-100", "finetune-same", "finetune-high-lr",
+                "finetune-lora-frozen-vision"]
 """Every row but two, cheapest first (a stopped run has the most rows; the table keeps ROWS' order). The
 surrogate attack trains the attacker's own models and detector (about 4x an adaptive row); torchao is an optional
 extra. Both run with --rows. The Figure-4 curves come from the rows with snapshots: cross-dataset and the two
