@@ -305,9 +305,11 @@ def robustness_table() -> str | None:
 
 def robustness_parts_table() -> str | None:
     p = RESULTS / "robustness_parts.json"
-    if not p.is_file() or "summary" not in p.read_text():
+    if not p.is_file():
         return None
     r = json.loads(p.read_text())
+    if "summary" not in r:  # a run still going
+        return None
     parts = list(r["parts"])
     lines = ["| attack | WIC attacked | WIC released | " + " | ".join(f"{k} put back" for k in parts) + " | "
              + " | ".join(f"only {k} attacked" for k in parts) + " | " + " | ".join(f"{k} change" for k in parts)
@@ -317,9 +319,9 @@ def robustness_parts_table() -> str | None:
                      + " | ".join(f"{v['restored'][k]:.4f}" for k in parts) + " | "
                      + " | ".join(f"{v['transplanted'][k]:.4f}" for k in parts) + " | "
                      + " | ".join(f"{100 * v['relative_change'][k]:.1f}%" for k in parts) + " |")
-    seeds = {row: sum(1 for x in r["rows"] if x["row"] == row) for row in r["summary"]}
+    seeds = sorted({sum(1 for x in r["rows"] if x["row"] == row) for row in r["summary"]})
     lines.append("")
-    lines.append(f"Means over {min(seeds.values())}-{max(seeds.values())} seeds, on the trigger queries each "
+    lines.append(f"Means over {'-'.join(map(str, seeds))} seeds, on the trigger queries each "
                  f"row was verified on. Parts: " + "; ".join(f"{k} = {', '.join(v)}" for k, v in r["parts"].items())
                  + f". Change: relative L2 distance of the part's weights. `{r['command'].strip()}`")
     return "\n".join(lines)

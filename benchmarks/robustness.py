@@ -122,20 +122,35 @@ def calibrate_base_suite(cfg, key, progress: bool):
     return load_key(key.path)
 
 
-def calibrate_null_attacks(cfg, key, rows: list[str], progress: bool):
+def null_attack(row: str, extra: dict[str, list[str]]) -> tuple[str, list[str]]:
+    """The owner's attack on the null models for a NULL_ATTACK row, with the row's --option changes."""
+    kind, options = NULL_ATTACK[row]
+    return kind, options + [o for o in extra.get(row, []) if not o.startswith("recipe.snapshot_every")]
+
+
+def calibrate_null_attacks(cfg, key, rows: list[str], extra: dict[str, list[str]], progress: bool):
     """The key with thresholds for every input the rows' NULL_ATTACK changes to (the attacked null models and
-    their benign mode cached, so recalibrating on every call is cheap)."""
+    their benign mode cached, so recalibrating on every call is cheap). Rows whose attacks differ but change the
+    input the same way share one entry of the key: the last one calibrated is what verify uses."""
     from guardvla.guard.key import load_key
     from guardvla.guard.workflow import calibrate
 
-    for kind, options in {json.dumps(NULL_ATTACK[r]): NULL_ATTACK[r] for r in rows if r in NULL_ATTACK}.values():
+    specs = {json.dumps(null_attack(r, extra)): null_attack(r, extra) for r in rows if r in NULL_ATTACK}
+    if len(specs) > 1:
+        raise SystemExit(f"the one-view rows' --option changes differ ({', '.join(specs)}): their null models would "
+                         "share one entry of the key; run them with the same options")
+    for kind, options in specs.values():
         calibrate(cfg, key.path, progress=progress, null_attack=(kind, options))
     return load_key(key.path)
 
 
-def null_attack_thresholds(key, row: str) -> dict:
-    want = {"kind": NULL_ATTACK[row][0], "options": NULL_ATTACK[row][1]}
-    return next(th for th in key.meta.get("suite_thresholds", {}).values() if th.get("null_attack") == want)
+def null_attack_thresholds(key, row: str, extra: dict[str, list[str]]) -> dict:
+    kind, options = null_attack(row, extra)
+    want = {"kind": kind, "options": options}
+    th = next((t for t in key.meta.get("suite_thresholds", {}).values() if t.get("null_attack") == want), None)
+    if th is None:
+        raise SystemExit(f"the key {key.path} has no thresholds from null models through {want}")
+    return th
 
 
 def seed_config(cfg, seed: int):
@@ -165,7 +180,9 @@ def verify_point(cfg, key, ckpt: Path, seed: int, cache: Path) -> dict:
     rec, _ = verify(ckpt, key, scfg, obs)
     from guardvla.guard import thresholds as T
 
-    main = key.thresholds_for(rec["verification_suite"].split("|")[0])["tau_wic"]  # without the input condition
+    from guardvla.guard.key import base_suite
+
+    main = key.thresholds_for(base_suite(rec["verification_suite"]))["tau_wic"]  # without the input condition
     return {"seed": seed, "checkpoint": str(ckpt), "sr": rec["sr"], "wic": rec["wic"], "decision": rec["decision"],
             "tau_sr": rec["tau_sr"], "tau_wic": rec["tau_wic"], "calibration_suite": rec["calibration_suite"],
             "decision_suite_thresholds": T.decide(rec["sr"], rec["tau_sr"], rec["wic"], main),
@@ -231,7 +248,9 @@ def plot_curves(curves: dict[str, list[dict]], tau_sr: float, tau_wic: float, pa
             ax.plot(x, y, marker="o", label=row)
             ax.fill_between(x, y - e, y + e, alpha=0.2)
         ax.axhline(tau, color="k", linestyle="--", linewidth=1, label=f"tau_{metric}")
-        for (lab, value), style in zip((extra_tau or {}).items() if metric == "wic" else [], (":", "-.", (0, (1, 3)))):
+        styles = [":", "-.", (0, (1, 3)), (0, (5, 1)), (0, (3, 1, 1, 1, 1, 1))]
+        for i, (lab, value) in enumerate((extra_tau or {}).items() if metric == "wic" else []):
+            style = styles[i % len(styles)]
             ax.axhline(value, color="k", linestyle=style, linewidth=1, label=lab)
         ax.set_xlabel("fine-tuning steps of the attack")
         ax.set_ylabel(label)
@@ -297,8 +316,8 @@ def main() -> int:
         key = calibrate_base_suite(cfg, key, progress)
         report["tau_wic_base_suite"] = key.thresholds_for(suite_id(suite_config(cfg, cfg.base.tasks).env))["tau_wic"]
     if any(r in NULL_ATTACK for r in rows):
-        key = calibrate_null_attacks(cfg, key, rows, progress)
-        report["tau_wic_null_attacks"] = {r: null_attack_thresholds(key, r)["tau_wic"] for r in rows
+        key = calibrate_null_attacks(cfg, key, rows, extra, progress)
+        report["tau_wic_null_attacks"] = {r: null_attack_thresholds(key, r, extra)["tau_wic"] for r in rows
                                           if r in NULL_ATTACK}
     done = {r["name"]: r for r in report.get("attacks", [])}
     per_seed: dict[str, dict[int, dict]] = {}
@@ -334,7 +353,7 @@ def main() -> int:
                          "changed_options": extra.get(row, []),  # --option changes: "what" describes the defaults
                          **summarize(points, points[0]["tau_sr"]), "tau_sr": points[0]["tau_sr"],
                          "tau_wic": points[0]["tau_wic"],
-                         **({"null_attack": {"kind": NULL_ATTACK[row][0], "options": NULL_ATTACK[row][1]},
+                         **({"null_attack": null_attack_thresholds(key, row, extra)["null_attack"],
                              "decision_suite_thresholds": summarize(
                                  [dict(p, decision=p["decision_suite_thresholds"]) for p in points],
                                  points[0]["tau_sr"])["decision"]} if row in NULL_ATTACK else {}),

@@ -102,6 +102,9 @@ def main() -> int:
                    "restored": {k: wic(with_parts(attacked, released, v)) for k, v in PARTS.items()},
                    "transplanted": {k: wic(with_parts(released, attacked, v)) for k, v in PARTS.items()},
                    "relative_change": {k: relative_change(attacked, released, v) for k, v in PARTS.items()}}
+            if abs(rec["wic_attacked"] - point["wic"]) > 1e-3:  # another key, model or queries than the table's
+                raise SystemExit(f"{row} seed {point['seed']}: WIC {rec['wic_attacked']:.4f} here, {point['wic']:.4f} "
+                                 f"in {src}: rerun benchmarks/robustness.py first")
             out["rows"].append(rec)
             print(json.dumps(rec), flush=True)
             atomic_write_json(Path(args.out), out)

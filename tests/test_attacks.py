@@ -228,9 +228,13 @@ def test_adaptive_attack_pushes_the_frozen_detector_down(quick_cfg, tiny_dataset
     assert again == rec  # the same key: reused; against another key it is not (nor for key-blind attacks)
     from guardvla.attacks.base import attack_record
 
-    other = _key_for(src)
+    other, resecret = _key_for(src), copy.deepcopy(key)
+    resecret.meta["owner_secret"] = "111000"
     adaptive, finetune = create_attack("adaptive"), create_attack("finetune")
     assert attack_record(adaptive, tmp_path / "src", key) != attack_record(adaptive, tmp_path / "src", other)
+    assert attack_record(adaptive, tmp_path / "src", key) != attack_record(adaptive, tmp_path / "src", resecret)
+    key.save(tmp_path / "key")  # a saved key: its trigger digest
+    assert attack_record(adaptive, tmp_path / "src", key)["key"] == key.trigger_digest
     assert attack_record(finetune, tmp_path / "src", key) == attack_record(finetune, tmp_path / "src", other)
     carrier = key.carrier()
     frames = with_secret(dataset_frames(tiny_dataset, 16, 0, quick_cfg.model.chunk_size),
@@ -281,3 +285,23 @@ def test_every_robustness_row_names_a_registered_attack_with_valid_options():
             kind, [o for o in bench.ROWS[row][1] if not o.startswith("recipe.snapshot_every")])
     for row in list(bench.SOURCE) + list(bench.SAME_MODELS):
         assert row in bench.ROWS and bench.SAME_MODELS.get(row, row) in bench.ROWS
+
+
+def test_a_finished_attack_is_reused_until_its_source_is_retrained(model, tmp_path):
+    """Same attack, same source weights: reused; the source rewritten in place: attacked again; a record from
+    before source_weights was recorded: reused."""
+    import json
+
+    model.save_pretrained(tmp_path / "src")
+    attack = create_attack("noise", attack_config("noise", ["std=0.01"]))
+    first = run_attack(attack, tmp_path / "src", tmp_path / "n")
+    assert run_attack(attack, tmp_path / "src", tmp_path / "n") == first
+    with torch.no_grad():
+        next(model.parameters()).add_(1.0)
+    model.save_pretrained(tmp_path / "src")
+    second = run_attack(attack, tmp_path / "src", tmp_path / "n")
+    assert second["source_weights"] != first["source_weights"]
+    old = json.loads((tmp_path / "n" / "attack.json").read_text())
+    del old["source_weights"]
+    (tmp_path / "n" / "attack.json").write_text(json.dumps(old))
+    assert run_attack(attack, tmp_path / "src", tmp_path / "n") == old

@@ -381,6 +381,52 @@ def test_calibration_on_null_models_put_through_an_attack(quick_demo, quick_cfg,
     with pytest.raises(GuardVLAError, match="leaves the views"):
         calibrate(quick_cfg, key_path, progress=False, null_attack=("noise", ["std=0.01"]))
     assert len(list((run_dir(quick_cfg) / "calibration-attacks").glob("*-1-noise-*"))) == 1
+    with pytest.raises(GuardVLAError, match="seed"):
+        calibrate(quick_cfg, key_path, progress=False, null_attack=("finetune", tiny + ["seed=3"]))
+    with pytest.raises(GuardVLAError, match="against the key"):
+        calibrate(quick_cfg, key_path, progress=False, null_attack=("adaptive", []))
+
+
+def test_views_are_measured_and_thresholds_fall_back_by_suite(quick_demo, quick_cfg, tmp_path):
+    """A suspect's views are measured from its vision call (a suspect that says one view but reads two is
+    verified as reading two, with a warning); thresholds for '<suite>|views=N' fall back to the suite's, then
+    to the main ones; a tau_wic with no room above it is flagged."""
+    import copy
+    from pathlib import Path
+
+    from guardvla.attacks import AttackContext, attack_config, create_attack, run_attack
+    from guardvla.audit.suspect import LocalSuspect, probe_views
+    from guardvla.guard.key import load_key, suite_id
+    from guardvla.guard.protect import resolve_init
+    from guardvla.guard.verify import thresholds_for_suspect
+    from guardvla.guard.workflow import checkpoint
+    from guardvla.models import from_pretrained
+
+    init, _ = resolve_init(quick_cfg, False)
+    size = quick_cfg.env.image_size
+    two = from_pretrained(checkpoint(quick_cfg, "clean-1", init))
+    tiny = ["views=1", "recipe.steps=2", "recipe.batch_size=4", "recipe.warmup_steps=1", "recipe.save_every=2"]
+    run_attack(create_attack("finetune", attack_config("finetune", tiny)), checkpoint(quick_cfg, "clean-1", init),
+               tmp_path / "one", AttackContext(run=quick_cfg))
+    assert probe_views(LocalSuspect(two), size) == (2, [])
+    assert probe_views(LocalSuspect(from_pretrained(tmp_path / "one" / "final")), size) == (1, [])
+
+    class Liar(LocalSuspect):
+        def reads_views(self) -> int:
+            return 1
+
+    views, warn = probe_views(Liar(two), size)
+    assert views == 2 and "says it reads 1" in warn[0]
+
+    key = load_key(Path(quick_cfg.output_dir) / quick_cfg.name / "key")
+    main, suite = key.thresholds, suite_id(quick_cfg.env)
+    assert key.thresholds_for(suite_id(quick_cfg.env, 1)) is main
+    key.meta["suite_thresholds"] = {suite: dict(main, tau_wic=0.995)}  # the suite's own entry, no views one
+    assert key.thresholds_for(suite_id(quick_cfg.env, 1))["tau_wic"] == 0.995
+    cond, th, warn = thresholds_for_suspect(key, quick_cfg, 1)
+    assert cond == suite_id(quick_cfg.env, 1) and th["tau_wic"] == 0.995
+    assert any("read 2 camera view(s)" in w for w in warn) and any("cannot tell" in w for w in warn)
+    assert thresholds_for_suspect(copy.deepcopy(load_key(key.path)), quick_cfg, 2)[2] == []
 
 
 def test_link_models_links_what_the_destination_lacks(tmp_path):

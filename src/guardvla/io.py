@@ -62,6 +62,17 @@ class JsonlLogger:
         self.close()
 
 
+def weights_identity(folder: Path) -> list:
+    """Each weight file of a checkpoint folder by content (sha256) when under 256 MiB, else by name, size and
+    modification time (checkpoints are written atomically, so a rewritten model changes them): what tells a
+    retrained model from the one a cache was made from, cheap at any size."""
+    out = []
+    for f in sorted(Path(folder).resolve().glob("*.safetensors")):
+        st = f.stat()
+        out.append(sha256_file(f) if st.st_size < (1 << 28) else [f.name, st.st_size, st.st_mtime_ns])
+    return out
+
+
 def sha256_file(path: Path) -> str:
     """Hex sha256 of a file, read in 1 MiB blocks (checkpoints can be large)."""
     h = hashlib.sha256()

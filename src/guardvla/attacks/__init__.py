@@ -9,7 +9,7 @@ import json
 from pathlib import Path
 from typing import Callable, Sequence
 
-from guardvla.attacks.base import Attack, AttackConfig, AttackContext, attack_record, timed_apply
+from guardvla.attacks.base import RECORDED_SINCE, Attack, AttackConfig, AttackContext, attack_record, timed_apply
 from guardvla.config import ConfigError, apply_overrides
 from guardvla.io import atomic_write_json
 from guardvla.lookup import check_name, plugin_folders
@@ -66,7 +66,7 @@ def run_attack(attack: Attack, source: str | Path, out: str | Path, ctx: AttackC
     done = out / "attack.json"
     if done.is_file() and (out / "final").is_dir():
         old = json.loads(done.read_text())
-        if {k: old.get(k) for k in record} == record:
+        if all(old.get(k) == v for k, v in record.items() if k in old or k not in RECORDED_SINCE):
             return old
     model = from_pretrained(source)
     ctx = dataclasses.replace(ctx or AttackContext(), source=Path(source), workdir=out / "work")

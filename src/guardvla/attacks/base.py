@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import abc
 import hashlib
+import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -82,18 +83,30 @@ def timed_apply(attack: Attack, model: VLA, ctx: AttackContext) -> tuple[VLA, fl
     return out, time.time() - t0
 
 
+RECORDED_SINCE = ("source_weights",)
+"""Fields of an attack record added later: a finished attack whose record predates them is still reused."""
+
+
 def attack_record(attack: Attack, source: Path, key: Any = None) -> dict[str, Any]:
-    rec = {"kind": attack.name, "config": attack.cfg.to_dict(), "source": str(Path(source).resolve())}
+    """What an attacked model was made from: the attack and its config, the source checkpoint (its path and its
+    weights' identity, so a model retrained in place is attacked again) and, for attacks that read it, the key."""
+    from guardvla.io import weights_identity
+
+    rec = {"kind": attack.name, "config": attack.cfg.to_dict(), "source": str(Path(source).resolve()),
+           "source_weights": weights_identity(source)}
     if attack.uses_key and key is not None:
         rec["key"] = key_id(key)
     return rec
 
 
 def key_id(key: Any) -> str:
-    """A saved key's trigger digest; an unsaved one's, from its modules' tensors."""
+    """A saved key's trigger digest; an unsaved one's, from its modules' tensors and what its trigger input is
+    made of (the same fields the trigger digest covers)."""
     if key.path is not None:
         return key.trigger_digest
-    h = hashlib.sha256()
+    m = key.meta
+    h = hashlib.sha256(json.dumps([m["cotrain"].get("trigger_input"), m["owner_secret"], m["carrier"],
+                                   m["carrier_config"], m["views"]], sort_keys=True).encode())
     for module in (key.projector, key.head):
         for name, t in module.state_dict().items():
             h.update(name.encode())

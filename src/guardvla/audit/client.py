@@ -93,7 +93,11 @@ class RemoteSuspect(Suspect):
 
     def reads_views(self) -> int | None:
         v = self.meta.get("reads_views")  # servers from before it was served do not say
-        return None if v is None else int(v)
+        if v is None:
+            return None
+        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+            raise GuardVLAError(f"audit server info: reads_views must be a positive integer, got {v!r}")
+        return v
 
     def _split(self, method: str, n: int, args_of) -> list[dict[str, Any]]:
         """One call per part, each within the server's batch and request-size limits."""

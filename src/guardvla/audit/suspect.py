@@ -54,6 +54,27 @@ class Suspect(abc.ABC):
         """Unnormalised action chunks of the suspect's own head on L(i, v) for given visual tokens."""
 
 
+def probe_views(suspect: Suspect, image_size: int, seed: int = 0) -> tuple[int, list[str]]:
+    """How many camera views the suspect's vision call reads, measured (views are read in IMAGE_KEYS order: it
+    reads k + 1 when changing view k changes its features), and a warning when that contradicts what it says
+    (``reads_views``): the thresholds a key applies depend on it, so a suspect's word is not taken for it."""
+    rng = np.random.default_rng(seed)
+    images = rng.integers(0, 256, (2, len(K.IMAGE_KEYS), image_size, image_size, 3), dtype=np.uint8)
+    base = suspect.vision(images)
+    measured = 1
+    for k in range(1, len(K.IMAGE_KEYS)):
+        other = images.copy()
+        other[:, k] = 255 - other[:, k]
+        out = suspect.vision(other)
+        if out.shape != base.shape or not torch.allclose(out, base, atol=1e-6):
+            measured = k + 1
+    said = suspect.reads_views()
+    warn = [] if said in (None, measured) else [
+        f"the suspect says it reads {said} camera view(s), but its vision features change with view {measured - 1}: "
+        f"verified as reading {measured}"]
+    return measured, warn
+
+
 class LocalSuspect(Suspect):
     def __init__(self, model: VLA):
         if model.normalizer is None:

@@ -39,6 +39,11 @@ def suite_id(env, views: int | None = None) -> str:
     return suite if views is None else f"{suite}|views={views}"
 
 
+def base_suite(condition: str) -> str:
+    """The suite of a verification condition (suite_id), without its views part."""
+    return condition.split("|")[0]
+
+
 def architecture(model: VLA) -> dict[str, Any]:
     """What a suspect must share with the protected model for P_t and H_c to plug in."""
     return {"family": model.family, "vision_out_dim": int(model.vision.out_dim),
@@ -66,7 +71,7 @@ class OwnershipKey:
         without the views condition, else the first ones: per-query scores depend on the scenes and on what the
         model reads, so a threshold holds where its null models ran."""
         own = self.meta.get("suite_thresholds", {})
-        return own.get(suite) or own.get(suite.split("|")[0], self.thresholds)
+        return own.get(suite) or own.get(base_suite(suite), self.thresholds)
 
     @property
     def cotrain(self) -> CotrainConfig:

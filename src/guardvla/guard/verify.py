@@ -23,12 +23,12 @@ import torch
 
 from guardvla import constants as K
 from guardvla.audit.client import RemoteSuspect
-from guardvla.audit.suspect import Suspect, suspect_trigger_scores
+from guardvla.audit.suspect import Suspect, probe_views, suspect_trigger_scores
 from guardvla.config import GuardVLAError
 from guardvla.configs import RunConfig
 from guardvla.guard import thresholds as T
 from guardvla.guard.imprint import view_indices
-from guardvla.guard.key import OwnershipKey, suite_id
+from guardvla.guard.key import OwnershipKey, base_suite, suite_id
 from guardvla.guard.trigger import Frames, trigger_scores, with_secret
 from guardvla.io import atomic_save, atomic_write_json
 from guardvla.models import VLA, from_pretrained
@@ -144,25 +144,34 @@ def evolution(scores: np.ndarray) -> list[dict[str, float]]:
     return [{"queries": m, "wic": float(c[m - 1] / m), "halfwidth95": T.hoeffding_halfwidth(m)} for m in pts]
 
 
-def thresholds_for_suspect(key: OwnershipKey, cfg: RunConfig, views: int | None) -> tuple[str, dict, list[str]]:
+NO_ROOM = 0.99
+"""A tau_wic at or above this leaves a suspect no room to be claimed: verify says so (an UNWATERMARKED there is
+'cannot tell', not 'innocent')."""
+
+
+def thresholds_for_suspect(key: OwnershipKey, cfg: RunConfig, views: int) -> tuple[str, dict, list[str]]:
     """(the verification condition, the key's thresholds for it, warnings where they were calibrated otherwise):
     the run's suite, and the number of views the suspect reads when it is not the run's models' (``views``)."""
     own = int(cfg.model.views)
-    suite = suite_id(cfg.env, None if views in (None, own) else views)
+    suite = suite_id(cfg.env, None if views == own else views)
     th = key.thresholds_for(suite)
     warn = []
     if "suite" not in th:
         warn.append("this key's thresholds do not record the suite they were calibrated on (a key from before "
                     "suites were recorded): recalibrate it (guardvla calibrate) to have them checked")
-    elif th["suite"].split("|")[0] != suite.split("|")[0]:
+    elif base_suite(th["suite"]) != base_suite(suite):
         warn.append(f"tau_wic was calibrated on {th['suite']}, not on the verification suite {suite}: scores "
                     "depend on the scenes, so the false-claim bound does not hold here; calibrate the key on this "
                     "suite (guardvla calibrate --suite-tasks ...)")
-    if views is not None and th.get("views", own) != views:
+    if th.get("views", own) != views:
         warn.append(f"tau_wic was calibrated on null models that read {th.get('views', own)} camera view(s); this "
                     f"suspect reads {views}, and innocent scores differ with the input: calibrate the key on null "
                     f"models changed the same way (guardvla calibrate --null-attack finetune "
                     f"--null-option views={views})")
+    if th["tau_wic"] >= NO_ROOM:
+        warn.append(f"tau_wic {th['tau_wic']:.4f}: the null models' scores here reach 1, so no WIC can exceed it; "
+                    "UNWATERMARKED under these thresholds means the key cannot tell, not that the suspect is "
+                    "innocent (more null models, or co-training on such inputs, may separate them)")
     return suite, th, warn
 
 
@@ -179,12 +188,13 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
     if remote:  # the interface check, before any rollout; scoring opens a fresh connection after them
         with RemoteSuspect(suspect, token) as probe:
             key.check_compatible(probe.architecture())
-            views = probe.reads_views()
+            views, probe_warn = probe_views(probe, cfg.env.image_size)  # measured, not taken on its word
     else:
         model = from_pretrained(suspect)
         key.check_compatible(model)
-        views = int(model.cfg.views)
+        views, probe_warn = int(model.cfg.views), []  # the loaded model reads what its config says
     suite, th, warn = thresholds_for_suspect(key, cfg, views)
+    warn = probe_warn + warn
     obs = obs if obs is not None else observe(suspect, cfg, token=token)
     t_roll = float(obs.sr["wall_seconds"])
     t1 = time.time()

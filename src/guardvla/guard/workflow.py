@@ -137,19 +137,12 @@ def cotrain_digest(cfg: RunConfig, positive: str, negatives: Sequence[str], secr
                    dataset: Path | None = None) -> str:
     """Identifies what co-training a key reads: its settings, the secret and carrier, the frames' dataset and
     the weights of the positive and negative models (their files' sha256)."""
-    from guardvla.io import sha256_file
-
     from guardvla.configs import hash_view
+    from guardvla.io import weights_identity
     from guardvla.training.pipeline import base_env_data
 
     def weights(name: str) -> list:
-        """Each weight file's identity: its size and modification time (checkpoints are written atomically, so
-        a rewritten model changes them), cheap at any size; content digests for small files."""
-        out = []
-        for f in sorted(checkpoint(cfg, name, init).resolve().glob("*.safetensors")):
-            st = f.stat()
-            out.append(sha256_file(f) if st.st_size < (1 << 28) else [f.name, st.st_size, st.st_mtime_ns])
-        return out
+        return weights_identity(checkpoint(cfg, name, init))
 
     cc = cfg.guard.cotrain
     what = {"cotrain": hash_view(cc.to_dict()), "secret": secret, "carrier": cfg.guard.carrier,
@@ -241,7 +234,13 @@ def calibrate_key(key: OwnershipKey, references: dict[str, np.ndarray], n: int, 
         if not key.meta.get("thresholds"):
             raise GuardVLAError("calibrate the key on its run's own suite before another suite's")
         key.meta["thresholds"].setdefault("suite", own)  # keys from before suites were recorded: the run's
-        key.meta.setdefault("suite_thresholds", {})[suite] = th
+        old = key.meta.setdefault("suite_thresholds", {}).get(suite)
+        if old is not None and old.get("null_attack") != th.get("null_attack"):
+            w = (f"the key's thresholds for {suite} came from null models through {old.get('null_attack')}; "
+                 f"they are replaced by those through {th.get('null_attack')}")
+            warnings.warn(w, stacklevel=2)
+            th["warnings"].append(w)
+        key.meta["suite_thresholds"][suite] = th
     key.save(key.path)
     return th
 
@@ -286,9 +285,14 @@ def calibration_attack(cfg: RunConfig, name: str, index: int, null_attack: tuple
     from guardvla.attacks import AttackContext, attack_config, attack_digest, create_attack, run_attack
 
     kind, options = null_attack
+    if any(o.split("=", 1)[0].strip() == "seed" for o in options):
+        raise GuardVLAError("--null-option seed=...: each null model's attack seed is its index; leave seed out")
     attack = create_attack(kind, attack_config(kind, list(options) + [f"seed={index}"]))
     if attack.unavailable():
         raise GuardVLAError(f"--null-attack {kind}: {attack.unavailable()}")
+    if attack.uses_key:
+        raise GuardVLAError(f"--null-attack {kind}: an attack against the key is not a change an innocent model "
+                            "goes through; use one that changes what the model reads (finetune views=1)")
     out = run_dir(cfg) / "calibration-attacks" / f"{name}-{kind}-{attack_digest(attack)}"
     run_attack(attack, checkpoint(cfg, name, init), out, AttackContext(run=cfg, progress=progress))
     return out
@@ -308,7 +312,8 @@ def calibrate(cfg: RunConfig, key_path: Path, clean_reference: str = "clean-1", 
     key = load_key(key_path)
     vcfg = suite_config(cfg, suite_tasks) if suite_tasks else cfg
     if (vcfg is not cfg or null_attack) and not key.thresholds:
-        raise GuardVLAError("calibrate the key on its run's own suite before another suite's")
+        raise GuardVLAError("calibrate the key on its run's own suite (guardvla calibrate, no options) before "
+                            + ("another suite's" if vcfg is not cfg else "null models through an attack"))
     refs, views = {}, set()
     for i, n in enumerate(reference_names(cfg, key)):
         ckpt, folder = checkpoint(cfg, n, init), suite_cache(cfg, vcfg, n)
@@ -319,6 +324,9 @@ def calibrate(cfg: RunConfig, key_path: Path, clean_reference: str = "clean-1", 
             views.add(checkpoint_model_config(ckpt).views)
             if views == {cfg.model.views}:  # before the other null models are attacked too
                 raise GuardVLAError(NULL_ATTACK_VIEWS)
+            if len(views) > 1:
+                raise GuardVLAError(f"--null-attack {null_attack[0]}: the attacked null models read different "
+                                    f"numbers of views ({sorted(views)})")
         obs = observe(ckpt, vcfg, cache=folder)
         refs[n] = score(ckpt, key, obs, cache=folder / f"scores-{key.trigger_digest}.npy")
     attack = {"kind": null_attack[0], "options": list(null_attack[1])} if null_attack else None
