@@ -74,15 +74,16 @@ ROWS = {  # name -> (attack kind or None, its options, what it is)
     "adaptive-100": ("adaptive", ["lambda_remove=100", "recipe.steps=500"], "the same, lambda 100, 500 steps"),
     "surrogate": ("surrogate", [], "removal against the attacker's own surrogate detector (no key), 1500 steps"),
 }
-DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "prune-20", "prune-50", "prune-80",
+DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "quantize-int4-torchao", "prune-20",
+                "prune-50", "prune-80",
                 "noise-0.05", "noise-0.2", "distill", "finetune-cross-dataset", "finetune-cross-dataset-clean",
                 "finetune-cross-dataset-protected", "finetune-cross-dataset-clean-protected",
                 "finetune-one-view", "finetune-one-view-clean", "finetune-lora", "finetune-lora-clean",
                 "adaptive-0.01", "adaptive-1", "adaptive-100", "finetune-same", "finetune-high-lr",
                 "finetune-lora-frozen-vision"]
-"""Every row but two, cheapest first (a stopped run has the most rows; the table keeps ROWS' order). The
-surrogate attack trains the attacker's own models and detector (about 4x an adaptive row); torchao is an optional
-extra. Both run with --rows. The Figure-4 curves come from the rows with snapshots: cross-dataset and the two
+"""Every row but one, cheapest first (a stopped run has the most rows; the table keeps ROWS' order). The
+surrogate attack trains the attacker's own models and detector (about 4x an adaptive row); it runs with --rows.
+torchao is an optional extra: without it its row says it was not run. The Figure-4 curves come from the rows with snapshots: cross-dataset and the two
 cross-method rows that change the recipe's structure (one view, LoRA)."""
 
 
