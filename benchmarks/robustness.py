@@ -241,7 +241,7 @@ def plot_curves(curves: dict[str, list[dict]], tau_sr: float, tau_wic: float, pa
 
     from guardvla.io import atomic_save
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.4))
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5))
     for (metric, tau, label), ax in zip((("sr", tau_sr, "SR"), ("wic", tau_wic, "WIC")), axes):
         for row, pts in curves.items():
             x = np.array([p["steps"] for p in pts])
@@ -256,7 +256,7 @@ def plot_curves(curves: dict[str, list[dict]], tau_sr: float, tau_wic: float, pa
         ax.set_xlabel("fine-tuning steps of the attack")
         ax.set_ylabel(label)
         ax.set_ylim(-0.02, 1.02)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2, frameon=False)
     fig.suptitle("Robustness to fine-tuning (mean and std over seeds)", fontsize=10)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -282,7 +282,13 @@ def main() -> int:
     p.add_argument("--option", dest="row_options", action="append", default=[], metavar="ROW:FIELD=VALUE",
                    help="change one attack option of a row, e.g. finetune-same:recipe.steps=200")
     p.add_argument("--out", default=str(RESULTS / "robustness.json"))
+    p.add_argument("--plot-only", action="store_true", help="redraw the curves figure from --out and stop")
     args = p.parse_args()
+    if args.plot_only:
+        if not Path(args.out).is_file():
+            raise SystemExit(f"--plot-only: {args.out} does not exist")
+        draw(json.loads(Path(args.out).read_text()), Path(args.out))
+        return 0
     extra: dict[str, list[str]] = {}
     for o in args.row_options:
         row, sep, opt = o.partition(":")
@@ -366,19 +372,28 @@ def main() -> int:
         atomic_write_json(out, report)
         print(f"[{row}] " + json.dumps({k: v for k, v in done[row].items() if k not in ("per_seed", "options")}),
               flush=True)
-    if curves:
-        tau_sr = next(r["tau_sr"] for r in report["attacks"] if "tau_sr" in r)
-        figure = FIGURE if out.resolve() == (RESULTS / "robustness.json").resolve() else out.with_suffix(".png")
-        extra = {}
-        if "tau_wic_base_suite" in report and any(r in VERIFY_ON_BASE_SUITE for r in curves):
-            extra["tau_wic (base suite)"] = report["tau_wic_base_suite"]
-        for r, tau in report.get("tau_wic_null_attacks", {}).items():
-            if r in curves and r not in SOURCE:
-                extra[f"tau_wic ({r}: null models through the same attack)"] = tau
-        plot_curves(curves, tau_sr, key.thresholds["tau_wic"], figure, extra)
-        report["figure"] = os.path.relpath(figure, Path(__file__).parent.parent)
-        atomic_write_json(out, report)
+    draw(report, out)
     return 0
+
+
+def draw(report: dict, out: Path) -> None:
+    """The curves figure of a report (written beside ``out`` unless it is the committed robustness.json)."""
+    from guardvla.io import atomic_write_json
+
+    curves = report.get("curves") or {}
+    if not curves:
+        return
+    tau_sr = next(r["tau_sr"] for r in report["attacks"] if "tau_sr" in r)
+    figure = FIGURE if out.resolve() == (RESULTS / "robustness.json").resolve() else out.with_suffix(".png")
+    extra = {}
+    if "tau_wic_base_suite" in report and any(r in VERIFY_ON_BASE_SUITE for r in curves):
+        extra["tau_wic (base suite)"] = report["tau_wic_base_suite"]
+    for r, tau in report.get("tau_wic_null_attacks", {}).items():
+        if r in curves and r not in SOURCE:
+            extra[f"tau_wic ({r}: null models through the same attack)"] = tau
+    plot_curves(curves, tau_sr, report["tau_wic"], figure, extra)
+    report["figure"] = os.path.relpath(figure, Path(__file__).parent.parent)
+    atomic_write_json(out, report)
 
 
 if __name__ == "__main__":
