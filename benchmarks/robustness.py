@@ -83,8 +83,8 @@ DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "qu
                 "finetune-lora-frozen-vision"]
 """Every row but one, cheapest first (a stopped run has the most rows; the table keeps ROWS' order). The
 surrogate attack trains the attacker's own models and detector (about 4x an adaptive row); it runs with --rows.
-torchao is an optional extra: without it its row says it was not run. The Figure-4 curves come from the rows with snapshots: cross-dataset and the two
-cross-method rows that change the recipe's structure (one view, LoRA)."""
+torchao is an optional extra: without it its row says it was not run. The Figure-4 curves come from the rows
+with snapshots: cross-dataset and the two cross-method rows that change the recipe's structure (one view, LoRA)."""
 
 
 VERIFY_ON_BASE_SUITE = ("finetune-cross-dataset", "finetune-cross-dataset-clean")
@@ -97,8 +97,8 @@ of an innocent model, verified the same way)."""
 SAME_MODELS = {"finetune-cross-dataset-protected": "finetune-cross-dataset",
                "finetune-cross-dataset-clean-protected": "finetune-cross-dataset-clean"}
 """Rows that verify another row's attacked models (the same folders) another way."""
-NULL_ATTACK = {"finetune-one-view": ("finetune", ["views=1", "recipe.steps=1000"]),
-               "finetune-one-view-clean": ("finetune", ["views=1", "recipe.steps=1000"])}
+NULL_ATTACK = {r: (ROWS[r][0], [o for o in ROWS[r][1] if not o.startswith("recipe.snapshot_every")])
+               for r in ("finetune-one-view", "finetune-one-view-clean")}
 """Rows whose attacked models read another input (one view) than the null models: the key is calibrated for
 that input on the null models put through the same attack by the owner (guardvla calibrate --null-attack), and
 verify uses those thresholds for one-view suspects; each row also records its decision under the main ones."""
@@ -167,22 +167,21 @@ def attacked(cfg, key, row: str, options: list[str], seed: int, source: Path, pr
     kind = ROWS[row][0]
     attack = create_attack(kind, attack_config(kind, options + [f"seed={seed}"]))
     name = SAME_MODELS.get(row, row)
-    out = run_dir(cfg) / "attacks" / f"{name}-s{seed}-{attack_digest(attack)}"  # other options: another folder, no stale caches
+    # other options: another folder, no stale caches
+    out = run_dir(cfg) / "attacks" / f"{name}-s{seed}-{attack_digest(attack)}"
     rec = run_attack(attack, source, out, AttackContext(run=cfg, key=key, progress=progress))
     return out / "final", rec
 
 
 def verify_point(cfg, key, ckpt: Path, seed: int, cache: Path) -> dict:
     """Benign mode from the seed's initial states (cached in ``cache``), then trigger mode under the key."""
+    from guardvla.guard import thresholds as T
+    from guardvla.guard.key import base_suite
     from guardvla.guard.verify import observe, verify
 
     scfg = seed_config(cfg, seed)
     obs = observe(ckpt, scfg, cache)
     rec, _ = verify(ckpt, key, scfg, obs)
-    from guardvla.guard import thresholds as T
-
-    from guardvla.guard.key import base_suite
-
     main = key.thresholds_for(base_suite(rec["verification_suite"]))["tau_wic"]  # without the input condition
     return {"seed": seed, "checkpoint": str(ckpt), "sr": rec["sr"], "wic": rec["wic"], "decision": rec["decision"],
             "tau_sr": rec["tau_sr"], "tau_wic": rec["tau_wic"], "calibration_suite": rec["calibration_suite"],

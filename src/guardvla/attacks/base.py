@@ -104,9 +104,7 @@ def key_id(key: Any) -> str:
     made of (the same fields the trigger digest covers)."""
     if key.path is not None:
         return key.trigger_digest
-    m = key.meta
-    h = hashlib.sha256(json.dumps([m["cotrain"].get("trigger_input"), m["owner_secret"], m["carrier"],
-                                   m["carrier_config"], m["views"]], sort_keys=True).encode())
+    h = hashlib.sha256(json.dumps(key.trigger_input_spec, sort_keys=True).encode())
     for module in (key.projector, key.head):
         for name, t in module.state_dict().items():
             h.update(name.encode())

@@ -91,10 +91,14 @@ class OwnershipKey:
         if self.path is None:
             raise GuardVLAError("an unsaved ownership key has no digest")
         sums = json.loads((self.path / "checksums.json").read_text())
-        what = [sums["trigger_projector.safetensors"], sums["classifier_head.safetensors"],
-                self.meta["cotrain"]["trigger_input"], self.meta["owner_secret"], self.meta["carrier"],
-                self.meta["carrier_config"], self.meta["views"]]
+        what = [sums["trigger_projector.safetensors"], sums["classifier_head.safetensors"], *self.trigger_input_spec]
         return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
+
+    @property
+    def trigger_input_spec(self) -> list:
+        """What the trigger queries are made of besides the modules: input kind, secret, carrier, views."""
+        m = self.meta
+        return [m["cotrain"]["trigger_input"], m["owner_secret"], m["carrier"], m["carrier_config"], m["views"]]
 
     def check_compatible(self, model: VLA | dict[str, Any]) -> None:
         """``model``: a loaded suspect or its architecture record (a remote suspect's ``info``)."""

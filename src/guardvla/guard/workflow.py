@@ -141,14 +141,12 @@ def cotrain_digest(cfg: RunConfig, positive: str, negatives: Sequence[str], secr
     from guardvla.io import weights_identity
     from guardvla.training.pipeline import base_env_data
 
-    def weights(name: str) -> list:
-        return weights_identity(checkpoint(cfg, name, init))
-
     cc = cfg.guard.cotrain
     what = {"cotrain": hash_view(cc.to_dict()), "secret": secret, "carrier": cfg.guard.carrier,
             "carrier_config": cfg.guard.carrier_config().to_dict(), "views": list(cfg.guard.views),
             "dataset": str(dataset or ensure_dataset(cfg, progress=False)), "chunk_size": cfg.model.chunk_size,
-            "positive": [positive, weights(positive)], "negatives": [[n, weights(n)] for n in negatives]}
+            "positive": [positive, weights_identity(checkpoint(cfg, positive, init))],
+            "negatives": [[n, weights_identity(checkpoint(cfg, n, init))] for n in negatives]}
     if cc.base_frames:
         what["base_dataset"] = str(ensure_dataset(cfg, *base_env_data(cfg), progress=False))
     return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
