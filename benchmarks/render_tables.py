@@ -269,8 +269,8 @@ def imprint_probe_table() -> str | None:
     return "\n".join(lines)
 
 
-def robustness_table() -> str | None:
-    p = RESULTS / "robustness.json"
+def robustness_table(file: str = "robustness.json") -> str | None:
+    p = RESULTS / file
     if not p.is_file():
         return None
     r = json.loads(p.read_text())
@@ -283,6 +283,8 @@ def robustness_table() -> str | None:
         where = "; verified on the base suite (the attacker's)" if a.get("verified_on") == "base suite" else ""
         if where and a.get("tau_wic") is not None and a["tau_wic"] != r["tau_wic"]:
             where += f", tau_wic {a['tau_wic']:.4f} calibrated there (tau_sr {a['tau_sr']:.3f} for its rollouts)"
+        if a.get("key_variant"):
+            where += f"; under the key `{a['key_variant']['label']}` ({', '.join(a['key_variant']['overrides'])})"
         if a.get("null_attack"):
             where += (f"; tau_wic {a['tau_wic']:.4f} from the null models put through the same attack (with the "
                       f"two-view nulls' {r['tau_wic']:.4f}: {a['decision_suite_thresholds']})")
@@ -438,7 +440,8 @@ TABLES = {"behavior": behavior_table, "families": families_table, "ablation": ab
           "detectors": detectors_table, "diagnostics": diagnostics_table, "causal": causal_table,
           "causal_models": causal_models_table, "causal_actions": causal_actions_table,
           "imprint_probe": imprint_probe_table, "robustness": robustness_table,
-          "robustness_parts": robustness_parts_table, "audit_load": audit_load_table}
+          "robustness_parts": robustness_parts_table,
+          "robustness_causal": lambda: robustness_table("robustness_causal.json"), "audit_load": audit_load_table}
 
 
 def render(text: str) -> str:

@@ -1,10 +1,12 @@
 """Robustness benchmark: post-release attacks on the protected model, each verified with the owner's key.
 
     python benchmarks/robustness.py [--preset default] [--rows none,quantize-int4,...] [--seeds 3]
-                                    [--option ROW:FIELD=VALUE ...]
+                                    [--option ROW:FIELD=VALUE ...] [--link-from RUN] [--out FILE]
 
-Builds (or reuses, every stage is cached) the preset's demo run: its protected models, the owner's key and its
-calibration. Then, for each row of ROWS and each seed s, attacks the watermarked model (guardvla.attacks, attack
+Builds (or reuses, every stage is cached) the preset's models, the owner's key and its calibration
+(guard.demo.prepare_keys; ``--link-from RUN`` links the models of another run trained with the same recipe, so
+that ``--preset causal --link-from causal-anchor-full`` reuses that run's models: each is checked to be the same
+training run, or refused). Then, for each row of ROWS and each seed s, attacks the watermarked model (guardvla.attacks, attack
 seed s; the weight-space attacks without randomness are the same model for every seed), runs the attacked model in
 benign mode from the seed's own initial states (eval.init_seed + 1000 s: the SR and the recorded trigger-mode
 queries differ per seed) and verifies it with the owner's key (swap-and-detect). A row reports SR and WIC (mean
@@ -14,7 +16,9 @@ clean model of the plan, unattacked: the scale against which the attacked rows r
 snapshots along the way, from which the curves of SR and WIC against fine-tuning steps are measured (paper
 Figure 4). The attacked models live in runs/<run>/attacks/<row>-s<seed>-<digest of the attack's options> and
 are reused when the same attack was run. Writes benchmarks/results/robustness.json after every seed and the
-figure docs/img/robustness_curves.png (another --out: the figure beside it).
+figure docs/img/robustness_curves.png (another --out under benchmarks/results: docs/img/<its stem>_curves.png;
+elsewhere: the figure beside it). A report holds one run: another --preset needs another --out, e.g.
+``--preset causal --out benchmarks/results/robustness_causal.json``.
 """
 
 from __future__ import annotations
@@ -73,6 +77,11 @@ ROWS = {  # name -> (attack kind or None, its options, what it is)
     "adaptive-1": ("adaptive", ["lambda_remove=1", "recipe.steps=500"], "the same, lambda 1, 500 steps"),
     "adaptive-100": ("adaptive", ["lambda_remove=100", "recipe.steps=500"], "the same, lambda 100, 500 steps"),
     "surrogate": ("surrogate", [], "removal against the attacker's own surrogate detector (no key), 1500 steps"),
+    "finetune-cross-dataset-base-key": ("finetune", ["suite=base", "recipe.steps=1000"] + SNAP,
+                                        "the cross-dataset models, verified on the base suite under a key "
+                                        "co-trained on base-suite frames too"),
+    "finetune-cross-dataset-clean-base-key": ("finetune", ["suite=base", "recipe.steps=1000"] + SNAP,
+                                              "the control's models, verified the same way"),
 }
 DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "quantize-int4-torchao", "prune-20",
                 "prune-50", "prune-80",
@@ -80,23 +89,34 @@ DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "qu
                 "finetune-cross-dataset-protected", "finetune-cross-dataset-clean-protected",
                 "finetune-one-view", "finetune-one-view-clean", "finetune-lora", "finetune-lora-clean",
                 "adaptive-0.01", "adaptive-1", "adaptive-100", "finetune-same", "finetune-high-lr",
-                "finetune-lora-frozen-vision"]
+                "finetune-lora-frozen-vision", "finetune-cross-dataset-base-key",
+                "finetune-cross-dataset-clean-base-key"]
 """Every row but one, cheapest first (a stopped run has the most rows; the table keeps ROWS' order). The
 surrogate attack trains the attacker's own models and detector (about 4x an adaptive row); it runs with --rows.
 torchao is an optional extra: without it its row says it was not run. The Figure-4 curves come from the rows
 with snapshots: cross-dataset and the two cross-method rows that change the recipe's structure (one view, LoRA)."""
 
 
-VERIFY_ON_BASE_SUITE = ("finetune-cross-dataset", "finetune-cross-dataset-clean")
+VERIFY_ON_BASE_SUITE = ("finetune-cross-dataset", "finetune-cross-dataset-clean", "finetune-cross-dataset-base-key",
+                        "finetune-cross-dataset-clean-base-key")
 """Rows verified on the attacker's suite (the base suite the attack fine-tuned on), as the paper's Figure 4a
 measures cross-dataset fine-tuning: SR on the new suite, trigger queries from its rollouts."""
 SOURCE = {"finetune-cross-dataset-clean": "clean-1", "finetune-cross-dataset-clean-protected": "clean-1",
-          "finetune-one-view-clean": "clean-1", "finetune-lora-clean": "clean-1"}
+          "finetune-one-view-clean": "clean-1", "finetune-lora-clean": "clean-1",
+          "finetune-cross-dataset-clean-base-key": "clean-1"}
 """Rows that attack another model of the plan than the watermarked one: the controls (what the same attack makes
 of an innocent model, verified the same way)."""
 SAME_MODELS = {"finetune-cross-dataset-protected": "finetune-cross-dataset",
-               "finetune-cross-dataset-clean-protected": "finetune-cross-dataset-clean"}
+               "finetune-cross-dataset-clean-protected": "finetune-cross-dataset-clean",
+               "finetune-cross-dataset-base-key": "finetune-cross-dataset",
+               "finetune-cross-dataset-clean-base-key": "finetune-cross-dataset-clean"}
 """Rows that verify another row's attacked models (the same folders) another way."""
+KEY_VARIANTS = {"base-frames": ["guard.cotrain.base_frames=1024"]}
+"""Keys the owner co-trains another way (label -> run overrides), each calibrated like the main key (and on the
+base suite): ``guard.cotrain.base_frames`` adds frames of the base suite's scenes to the co-training, so that the
+detector's scores on other scenes are anchored for innocent models too."""
+ROW_KEY = {"finetune-cross-dataset-base-key": "base-frames", "finetune-cross-dataset-clean-base-key": "base-frames"}
+"""Rows verified under a KEY_VARIANTS key instead of the main one."""
 NULL_ATTACK = {r: (ROWS[r][0], [o for o in ROWS[r][1] if not o.startswith("recipe.snapshot_every")])
                for r in ("finetune-one-view", "finetune-one-view-clean")}
 """Rows whose attacked models read another input (one view) than the null models: the key is calibrated for
@@ -121,6 +141,20 @@ def calibrate_base_suite(cfg, key, progress: bool):
 
     calibrate(cfg, key.path, progress=progress, suite_tasks=list(cfg.base.tasks))
     return load_key(key.path)
+
+
+def variant_key(cfg, label: str, progress: bool):
+    """The KEY_VARIANTS key ``label``: co-trained with its overrides (cached by its inputs) and calibrated on the
+    protected suite and the base suite; it lives in runs/<run>/key-<label>."""
+    from guardvla.config import apply_overrides
+    from guardvla.guard.demo import cotrain_negatives
+    from guardvla.guard.key import load_key
+    from guardvla.guard.workflow import calibrate, cotrain_key, key_dir
+
+    kcfg, path = apply_overrides(cfg, KEY_VARIANTS[label]), key_dir(cfg, label)
+    cotrain_key(kcfg, "watermarked", cotrain_negatives(kcfg), path, progress=progress)
+    calibrate(kcfg, path, progress=progress)
+    return calibrate_base_suite(kcfg, load_key(path), progress)
 
 
 def null_attack(row: str, extra: dict[str, list[str]]) -> tuple[str, list[str]]:
@@ -268,10 +302,11 @@ def main() -> int:
 
     from guardvla.attacks import attack_config, create_attack
     from guardvla.cli.common import add_run_args, resolve
-    from guardvla.guard.demo import run_demo
+    from guardvla.configs import RunConfig
+    from guardvla.guard.demo import prepare_keys
     from guardvla.guard.key import load_key, suite_id
     from guardvla.guard.protect import resolve_init
-    from guardvla.guard.workflow import checkpoint, key_dir, run_dir, suite_config
+    from guardvla.guard.workflow import checkpoint, key_dir, link_models, run_dir, suite_config
     from guardvla.io import atomic_write_json
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -282,6 +317,7 @@ def main() -> int:
                    help="change one attack option of a row, e.g. finetune-same:recipe.steps=200")
     p.add_argument("--out", default=str(RESULTS / "robustness.json"))
     p.add_argument("--plot-only", action="store_true", help="redraw the curves figure from --out and stop")
+    p.add_argument("--link-from", metavar="RUN", help="link the trained models of runs/RUN (the same recipe) first")
     args = p.parse_args()
     if args.plot_only:
         if not Path(args.out).is_file():
@@ -302,22 +338,29 @@ def main() -> int:
         raise SystemExit("--seeds must be >= 1")
     cfg = resolve(args)
     progress = not args.no_progress
+    if args.link_from:
+        src = Path(cfg.output_dir) / args.link_from / "config.json"
+        if not src.is_file():
+            raise SystemExit(f"--link-from {args.link_from}: {src} does not exist")
+        linked = link_models(RunConfig.load(src), cfg, subs=("models",))  # protect() checks each is the same run
+        print(f"linked {len(linked)} models from {args.link_from}", flush=True)
     t0 = time.time()
-    run_demo(cfg, progress=progress)  # cached: the protected models, the owner's key, its calibration
-    demo_minutes = (time.time() - t0) / 60
+    prepare_keys(cfg, progress=progress, other_owner=False)  # cached: the models, the owner's key, calibration
+    prepare_minutes = (time.time() - t0) / 60
     key = load_key(key_dir(cfg))
     init, _ = resolve_init(cfg, False)
     source = checkpoint(cfg, "watermarked", init)
     seeds = list(range(args.seeds))
     out = Path(args.out)
     report = json.loads(out.read_text()) if out.is_file() else {}
-    if report.get("run") != cfg.name:
-        report = {}
+    if report and report.get("run") != cfg.name:
+        raise SystemExit(f"{out} holds run {report.get('run')!r}, not {cfg.name!r}: name another --out")
+    report.pop("demo_minutes_this_call", None)
     report.update(benchmark="robustness", command="python benchmarks/robustness.py " + " ".join(sys.argv[1:]),
                   run=cfg.name, machine={"cpu_count": os.cpu_count(), "torch": torch.__version__},
                   key=str(key.path), tau_wic=key.thresholds["tau_wic"],
                   rollouts_per_task=cfg.guard.verify.episodes_per_task, tasks=list(cfg.env.tasks),
-                  demo_minutes_this_call=demo_minutes)
+                  prepare_minutes_this_call=prepare_minutes)
     if any(r in VERIFY_ON_BASE_SUITE for r in rows):  # their own suite's tau_wic (null models run there)
         key = calibrate_base_suite(cfg, key, progress)
         report["tau_wic_base_suite"] = key.thresholds_for(suite_id(suite_config(cfg, cfg.base.tasks).env))["tau_wic"]
@@ -325,6 +368,7 @@ def main() -> int:
         key = calibrate_null_attacks(cfg, key, rows, extra, progress)
         report["tau_wic_null_attacks"] = {r: null_attack_thresholds(key, r, extra)["tau_wic"] for r in rows
                                           if r in NULL_ATTACK}
+    keys = {label: variant_key(cfg, label, progress) for label in dict.fromkeys(ROW_KEY.get(r) for r in rows) if label}
     done = {r["name"]: r for r in report.get("attacks", [])}
     per_seed: dict[str, dict[int, dict]] = {}
     curves = report.get("curves", {})
@@ -332,6 +376,7 @@ def main() -> int:
         kind, options, what = ROWS[row]
         options = options + extra.get(row, [])
         vcfg, obs_name = verification_suite(cfg, row)
+        rkey = keys[ROW_KEY[row]] if row in ROW_KEY else key
         t = time.time()
         points, records = [], []
         for s in seeds:
@@ -348,7 +393,7 @@ def main() -> int:
                 src = checkpoint(cfg, SOURCE[row], init) if row in SOURCE else source
                 ckpt, rec = attacked(cfg, key, row, options, s, src, progress)
                 cache = ckpt.parent / obs_name
-            points.append(verify_point(vcfg, key, ckpt, s, cache))
+            points.append(verify_point(vcfg, rkey, ckpt, s, cache))
             records.append({k: rec[k] for k in ("seconds", "steps", "train_minutes", "final_loss") if k in rec})
             print(f"  {row:24s} seed {s}: {json.dumps(points[-1])}", flush=True)
         if points:
@@ -359,13 +404,15 @@ def main() -> int:
                          "changed_options": extra.get(row, []),  # --option changes: "what" describes the defaults
                          **summarize(points, points[0]["tau_sr"]), "tau_sr": points[0]["tau_sr"],
                          "tau_wic": points[0]["tau_wic"],
+                         **({"key_variant": {"label": ROW_KEY[row], "overrides": KEY_VARIANTS[ROW_KEY[row]],
+                                             "key": str(rkey.path)}} if row in ROW_KEY else {}),
                          **({"null_attack": null_attack_thresholds(key, row, extra)["null_attack"],
                              "decision_suite_thresholds": summarize(
                                  [dict(p, decision=p["decision_suite_thresholds"]) for p in points],
                                  points[0]["tau_sr"])["decision"]} if row in NULL_ATTACK else {}),
                          "per_seed": points, "attack_records": records, "minutes": (time.time() - t) / 60}
             if kind == "finetune" and row not in SOURCE:  # controls: their end points (curves: a later option)
-                curves[row] = curve(cfg, key, row, seeds, per_seed)
+                curves[row] = curve(cfg, rkey, row, seeds, per_seed)
         report["attacks"] = [done[r] for r in ROWS if r in done]
         report["curves"] = curves
         atomic_write_json(out, report)
@@ -383,13 +430,17 @@ def draw(report: dict, out: Path) -> None:
     if not curves:
         return
     tau_sr = next(r["tau_sr"] for r in report["attacks"] if "tau_sr" in r)
-    figure = FIGURE if out.resolve() == (RESULTS / "robustness.json").resolve() else out.with_suffix(".png")
+    committed = out.resolve().parent == RESULTS.resolve()
+    figure = FIGURE.with_name(f"{out.stem}_curves.png") if committed else out.with_suffix(".png")
     extra = {}
     if "tau_wic_base_suite" in report and any(r in VERIFY_ON_BASE_SUITE for r in curves):
         extra["tau_wic (base suite)"] = report["tau_wic_base_suite"]
     for r, tau in report.get("tau_wic_null_attacks", {}).items():
         if r in curves and r not in SOURCE:
             extra[f"tau_wic ({r}: null models through the same attack)"] = tau
+    for a in report["attacks"]:
+        if a.get("key_variant") and a["name"] in curves:
+            extra[f"tau_wic ({a['name']}: key {a['key_variant']['label']}, base suite)"] = a["tau_wic"]
     plot_curves(curves, tau_sr, report["tau_wic"], figure, extra)
     report["figure"] = os.path.relpath(figure, Path(__file__).parent.parent)
     atomic_write_json(out, report)

@@ -285,6 +285,12 @@ def test_every_robustness_row_names_a_registered_attack_with_valid_options():
             kind, [o for o in bench.ROWS[row][1] if not o.startswith("recipe.snapshot_every")])
     for row in list(bench.SOURCE) + list(bench.SAME_MODELS):
         assert row in bench.ROWS and bench.SAME_MODELS.get(row, row) in bench.ROWS
+    from guardvla.config import apply_overrides
+    from guardvla.presets import get_preset
+
+    for row, label in bench.ROW_KEY.items():  # a key variant's overrides are valid run settings
+        assert row in bench.ROWS and row in bench.SAME_MODELS
+        apply_overrides(get_preset("default"), bench.KEY_VARIANTS[label])
 
 
 def test_a_finished_attack_is_reused_until_its_source_is_retrained(model, tmp_path):

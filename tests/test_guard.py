@@ -450,6 +450,24 @@ def test_link_models_links_what_the_destination_lacks(tmp_path):
     assert link_models(src, dst) == [] and not (run_dir(dst) / "models" / "watermarked").is_symlink()
 
 
+def test_linked_models_are_reused_only_under_the_same_recipe(quick_demo, quick_cfg):
+    """Models linked from another run (robustness --link-from) are reused by protect when the recipe is the
+    same, and refused with an error naming the setting when it is not (never silently mixed)."""
+    from guardvla.guard.protect import protect
+    from guardvla.guard.workflow import link_models
+
+    same = dataclasses.replace(quick_cfg, name="quick-linked")
+    assert "clean-1" in link_models(quick_cfg, same, names=["clean-1"], subs=("models",))
+    rec = protect(same, only=["clean-1"], progress=False)
+    assert rec["models"][0]["steps"] == quick_cfg.guard.recipe.steps  # the finished result, not retrained
+    other = dataclasses.replace(quick_cfg, name="quick-linked-lr",
+                                guard=dataclasses.replace(quick_cfg.guard, recipe=dataclasses.replace(
+                                    quick_cfg.guard.recipe, lr=quick_cfg.guard.recipe.lr * 2)))
+    link_models(quick_cfg, other, names=["clean-1"], subs=("models",))
+    with pytest.raises(GuardVLAError, match="other settings.*lr"):
+        protect(other, only=["clean-1"], progress=False)
+
+
 def test_a_loaded_key_builds_its_carrier_in_a_fresh_process(quick_demo, quick_cfg):
     """key.carrier() works before anything else imported the carrier's module (a script that only loads a key)."""
     import subprocess

@@ -42,9 +42,12 @@ def verify_all(cfg: RunConfig, key_path: Path, names: list[str], out: Path, prog
     return rows
 
 
-def run_demo(cfg: RunConfig, progress: bool = True) -> dict[str, Any]:
+def prepare_keys(cfg: RunConfig, progress: bool = True, other_owner: bool = True
+                 ) -> tuple[dict[str, Path], dict[str, dict], dict[str, float]]:
+    """Every model of the plan, the owner's key (and the other owner's, when the plan has one and
+    ``other_owner``) co-trained and calibrated on the null models; each stage reused when done. Returns the
+    keys' folders, their thresholds and the minutes of each stage."""
     t0 = time.time()
-    out = run_dir(cfg)
     timings: dict[str, float] = {}
     protect(cfg, progress=progress)
     timings["protect_minutes"] = (time.time() - t0) / 60
@@ -52,7 +55,7 @@ def run_demo(cfg: RunConfig, progress: bool = True) -> dict[str, Any]:
     t = time.time()
     cotrain_key(cfg, "watermarked", negatives, key_dir(cfg), progress=progress)
     keys = {"owner": key_dir(cfg)}
-    if cfg.guard.plan.other_owner:
+    if other_owner and cfg.guard.plan.other_owner:
         cotrain_key(cfg, "other-owner", negatives, key_dir(cfg, "other-owner"), secret=cfg.guard.plan.other_owner,
                     progress=progress)
         keys["other-owner"] = key_dir(cfg, "other-owner")
@@ -60,6 +63,13 @@ def run_demo(cfg: RunConfig, progress: bool = True) -> dict[str, Any]:
     t = time.time()
     thresholds = {label: calibrate(cfg, path, progress=progress) for label, path in keys.items()}
     timings["calibrate_minutes"] = (time.time() - t) / 60
+    return keys, thresholds, timings
+
+
+def run_demo(cfg: RunConfig, progress: bool = True) -> dict[str, Any]:
+    t0 = time.time()
+    out = run_dir(cfg)
+    keys, thresholds, timings = prepare_keys(cfg, progress)
     t = time.time()
     names = [m.name for m in model_plan(cfg.guard, cfg.seed)]
     rows = verify_all(cfg, keys["owner"], names, out / "verify", progress)
