@@ -291,7 +291,7 @@ def test_registry_is_safe_under_concurrent_writers(tmp_path):
     assert {r["suspect"] for r in rows} == {f"w{w}-{i}" for w in range(4) for i in range(25)}
 
 
-def test_registry_add_show_and_key_checks(tmp_path, capsys):
+def test_registry_add_show_and_key_checks(tmp_path, capsys, monkeypatch):
     from guardvla.audit.registry import Registry
     from guardvla.guard.config import CotrainConfig
     from guardvla.guard.key import OwnershipKey, architecture
@@ -332,6 +332,12 @@ def test_registry_add_show_and_key_checks(tmp_path, capsys):
     assert main(["audit", "log", "--model", "m", *db]) == 0 and json.loads(capsys.readouterr().out)[0]["id"] == aid
     assert main(["audit", "show", str(aid), *db]) == 0 and json.loads(capsys.readouterr().out)["wic"] == 0.8
     assert main(["registry", "show", "nope", *db]) == 2 and "no protected model 'nope'" in capsys.readouterr().err
+    (tmp_path / "out").mkdir()  # --output-dir: the registry verify --set output_dir=DIR logs to
+    (tmp_path / "r.db").rename(tmp_path / "out" / "registry.db")
+    monkeypatch.delenv("GUARDVLA_REGISTRY", raising=False)
+    assert main(["audit", "show", str(aid), "--output-dir", str(tmp_path / "out")]) == 0
+    assert json.loads(capsys.readouterr().out)["wic"] == 0.8
+    (tmp_path / "out" / "registry.db").rename(tmp_path / "r.db")
 
     (cal / "checksums.json").write_text((cal / "checksums.json").read_text() + " ")
     with Registry(tmp_path / "r.db") as reg, pytest.raises(GuardVLAError, match="missing or was changed"):

@@ -60,7 +60,9 @@ def cmd_serve(args) -> None:
 def registry_path(args) -> Path:
     from guardvla.audit.registry import default_path
 
-    return Path(args.registry) if getattr(args, "registry", None) else default_path()
+    if getattr(args, "registry", None):
+        return Path(args.registry)
+    return default_path(Path(args.output_dir) / "registry.db")  # where verify with that output_dir logs
 
 
 def cmd_registry(args) -> None:
@@ -86,7 +88,13 @@ def cmd_audit(args) -> None:
 
 
 def add_registry_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--registry", default=None, help="registry file (default: $GUARDVLA_REGISTRY or runs/registry.db)")
+    from guardvla.configs import RunConfig
+
+    p.add_argument("--registry", default=None,
+                   help="registry file (default: $GUARDVLA_REGISTRY, else <output-dir>/registry.db)")
+    p.add_argument("--output-dir", default=RunConfig.output_dir,
+                   help="the runs folder whose registry.db is meant, as verify's --set output_dir=DIR (default: "
+                        "%(default)s)")
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
