@@ -76,6 +76,9 @@ ROWS = {  # name -> (attack kind or None, its options, what it is)
                       "(Appendix F), lambda 0.01, 1500 steps"),
     "adaptive-1": ("adaptive", ["lambda_remove=1", "recipe.steps=500"], "the same, lambda 1, 500 steps"),
     "adaptive-100": ("adaptive", ["lambda_remove=100", "recipe.steps=500"], "the same, lambda 100, 500 steps"),
+    "adaptive-0.01-frozen-vision": ("adaptive", ["lambda_remove=0.01", "recipe.freeze_vision=true"],
+                                    "adaptive-0.01 with the vision encoder frozen (LoRA on the LLM only, as a "
+                                    "LoRA attacker who leaves the encoder alone)"),
     "surrogate": ("surrogate", [], "removal against the attacker's own surrogate detector (no key), 1500 steps"),
     "finetune-cross-dataset-base-key": ("finetune", ["suite=base", "recipe.steps=1000"] + SNAP,
                                         "the cross-dataset models, verified on the base suite under a key "
@@ -89,7 +92,7 @@ DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "qu
                 "finetune-cross-dataset-protected", "finetune-cross-dataset-clean-protected",
                 "finetune-one-view", "finetune-one-view-clean", "finetune-lora", "finetune-lora-clean",
                 "adaptive-0.01", "adaptive-1", "adaptive-100", "finetune-same", "finetune-high-lr",
-                "finetune-lora-frozen-vision", "finetune-cross-dataset-base-key",
+                "finetune-lora-frozen-vision", "adaptive-0.01-frozen-vision", "finetune-cross-dataset-base-key",
                 "finetune-cross-dataset-clean-base-key"]
 """Every row but one, cheapest first (a stopped run has the most rows; the table keeps ROWS' order). The
 surrogate attack trains the attacker's own models and detector (about 4x an adaptive row); it runs with --rows.
