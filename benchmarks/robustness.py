@@ -47,6 +47,8 @@ ROWS = {  # name -> (attack kind or None, its options, what it is)
                                                "the control's models, verified on the protected suite"),
     "finetune-same": ("finetune", ["recipe.steps=1000"],
                       "full fine-tuning on clean data of the same tasks, 1000 steps, lr 1e-4"),
+    "finetune-same-clean": ("finetune", ["recipe.steps=1000"],
+                            "control: the same fine-tuning of an innocent clean model (clean-1)"),
     "finetune-lora": ("finetune", ["recipe.lora=true", "recipe.lr=5e-4", "recipe.steps=1000"] + SNAP,
                       "cross-method: LoRA (rank 16) on the LLM, the vision encoder, projector and heads fully "
                       "trained (this recipe's LoRA mode), lr 5e-4, same tasks, 1000 steps"),
@@ -92,8 +94,8 @@ DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "qu
                 "finetune-cross-dataset-protected", "finetune-cross-dataset-clean-protected",
                 "finetune-one-view", "finetune-one-view-clean", "finetune-lora", "finetune-lora-clean",
                 "adaptive-0.01", "adaptive-1", "adaptive-100", "finetune-same", "finetune-high-lr",
-                "finetune-lora-frozen-vision", "adaptive-0.01-frozen-vision", "finetune-cross-dataset-base-key",
-                "finetune-cross-dataset-clean-base-key"]
+                "finetune-lora-frozen-vision", "finetune-same-clean", "finetune-cross-dataset-base-key",
+                "finetune-cross-dataset-clean-base-key", "adaptive-0.01-frozen-vision"]
 """Every row but one, cheapest first (a stopped run has the most rows; the table keeps ROWS' order). The
 surrogate attack trains the attacker's own models and detector (about 4x an adaptive row); it runs with --rows.
 torchao is an optional extra: without it its row says it was not run. The Figure-4 curves come from the rows
@@ -106,7 +108,7 @@ VERIFY_ON_BASE_SUITE = ("finetune-cross-dataset", "finetune-cross-dataset-clean"
 measures cross-dataset fine-tuning: SR on the new suite, trigger queries from its rollouts."""
 SOURCE = {"finetune-cross-dataset-clean": "clean-1", "finetune-cross-dataset-clean-protected": "clean-1",
           "finetune-one-view-clean": "clean-1", "finetune-lora-clean": "clean-1",
-          "finetune-cross-dataset-clean-base-key": "clean-1"}
+          "finetune-cross-dataset-clean-base-key": "clean-1", "finetune-same-clean": "clean-1"}
 """Rows that attack another model of the plan than the watermarked one: the controls (what the same attack makes
 of an innocent model, verified the same way)."""
 SAME_MODELS = {"finetune-cross-dataset-protected": "finetune-cross-dataset",
