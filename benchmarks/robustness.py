@@ -96,7 +96,8 @@ DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "qu
                 "adaptive-0.01", "adaptive-1", "adaptive-100", "finetune-same", "finetune-high-lr",
                 "finetune-lora-frozen-vision", "finetune-same-clean", "finetune-cross-dataset-base-key",
                 "finetune-cross-dataset-clean-base-key", "adaptive-0.01-frozen-vision"]
-"""Every row but one, cheapest first (a stopped run has the most rows; the table keeps ROWS' order). The
+"""Every row but one, cheapest first and rows added later at the end (a stopped run has the most rows; the
+table keeps ROWS' order). The
 surrogate attack trains the attacker's own models and detector (about 4x an adaptive row); it runs with --rows.
 torchao is an optional extra: without it its row says it was not run. The Figure-4 curves come from the rows
 with snapshots: cross-dataset and the two cross-method rows that change the recipe's structure (one view, LoRA)."""
