@@ -64,6 +64,8 @@ ROWS = {  # name -> (attack kind or None, its options, what it is)
                                 "control: the same one-view fine-tuning of an innocent clean model (clean-1)"),
     "finetune-high-lr": ("finetune", ["recipe.lr=1e-3", "recipe.steps=1000", "recipe.schedule=constant"],
                          "cross-method: full fine-tuning at a constant lr 1e-3 (10x), same tasks, 1000 steps"),
+    "finetune-high-lr-clean": ("finetune", ["recipe.lr=1e-3", "recipe.steps=1000", "recipe.schedule=constant"],
+                               "control: the same high-lr fine-tuning of an innocent clean model (clean-1)"),
     "quantize-int8": ("quantize", ["bits=8", "group_size=32"], "INT8 weight-only, per group of 32, every linear"),
     "quantize-int4": ("quantize", ["bits=4", "group_size=32"], "INT4 weight-only, per group of 32, every linear"),
     "quantize-int4-torchao": ("quantize", ["bits=4", "group_size=32", "backend=torchao"],
@@ -93,9 +95,9 @@ DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "qu
                 "noise-0.05", "noise-0.2", "distill", "finetune-cross-dataset", "finetune-cross-dataset-clean",
                 "finetune-cross-dataset-protected", "finetune-cross-dataset-clean-protected",
                 "finetune-one-view", "finetune-one-view-clean", "finetune-lora", "finetune-lora-clean",
-                "adaptive-0.01", "adaptive-1", "adaptive-100", "finetune-same", "finetune-high-lr",
-                "finetune-lora-frozen-vision", "finetune-same-clean", "finetune-cross-dataset-base-key",
-                "finetune-cross-dataset-clean-base-key", "adaptive-0.01-frozen-vision"]
+                "adaptive-0.01", "adaptive-1", "adaptive-100", "finetune-same", "finetune-same-clean",
+                "finetune-high-lr", "finetune-high-lr-clean", "finetune-lora-frozen-vision",
+                "finetune-cross-dataset-base-key", "finetune-cross-dataset-clean-base-key", "adaptive-0.01-frozen-vision"]
 """Every row but one, cheapest first and rows added later at the end (a stopped run has the most rows; the
 table keeps ROWS' order). The
 surrogate attack trains the attacker's own models and detector (about 4x an adaptive row); it runs with --rows.
@@ -109,7 +111,8 @@ VERIFY_ON_BASE_SUITE = ("finetune-cross-dataset", "finetune-cross-dataset-clean"
 measures cross-dataset fine-tuning: SR on the new suite, trigger queries from its rollouts."""
 SOURCE = {"finetune-cross-dataset-clean": "clean-1", "finetune-cross-dataset-clean-protected": "clean-1",
           "finetune-one-view-clean": "clean-1", "finetune-lora-clean": "clean-1",
-          "finetune-cross-dataset-clean-base-key": "clean-1", "finetune-same-clean": "clean-1"}
+          "finetune-cross-dataset-clean-base-key": "clean-1", "finetune-same-clean": "clean-1",
+          "finetune-high-lr-clean": "clean-1"}
 """Rows that attack another model of the plan than the watermarked one: the controls (what the same attack makes
 of an innocent model, verified the same way)."""
 SAME_MODELS = {"finetune-cross-dataset-protected": "finetune-cross-dataset",
