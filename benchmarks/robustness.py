@@ -95,9 +95,9 @@ DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "qu
                 "noise-0.05", "noise-0.2", "distill", "finetune-cross-dataset", "finetune-cross-dataset-clean",
                 "finetune-cross-dataset-protected", "finetune-cross-dataset-clean-protected",
                 "finetune-one-view", "finetune-one-view-clean", "finetune-lora", "finetune-lora-clean",
-                "adaptive-0.01", "adaptive-1", "adaptive-100", "finetune-same", "finetune-same-clean",
-                "finetune-high-lr", "finetune-high-lr-clean", "finetune-lora-frozen-vision",
-                "finetune-cross-dataset-base-key", "finetune-cross-dataset-clean-base-key", "adaptive-0.01-frozen-vision"]
+                "adaptive-0.01", "adaptive-1", "adaptive-100", "finetune-cross-dataset-base-key",
+                "finetune-cross-dataset-clean-base-key", "finetune-same", "finetune-same-clean", "finetune-high-lr",
+                "finetune-high-lr-clean", "finetune-lora-frozen-vision", "adaptive-0.01-frozen-vision"]
 """Every row but one, cheapest first and rows added later at the end (a stopped run has the most rows; the
 table keeps ROWS' order). The
 surrogate attack trains the attacker's own models and detector (about 4x an adaptive row); it runs with --rows.
