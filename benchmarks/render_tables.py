@@ -276,6 +276,10 @@ def robustness_table(file: str = "robustness.json") -> str | None:
     r = json.loads(p.read_text())
     lines = ["| attack | what it does | SR (std) | SR >= tau_sr | WIC (std) | decision | seeds |",
              "|---|---|---|---|---|---|---|"]
+    # a control (an innocent model through a row's attack, named like the row with "-clean") that is called a
+    # COPY makes the attacked row's COPY no evidence
+    false_controls = {a["name"].replace("-clean", "", 1): a["name"] for a in r["attacks"]
+                      if a.get("source", "watermarked") != "watermarked" and "COPY" in a.get("decisions", [])}
     for a in r["attacks"]:
         if "skipped" in a:
             lines.append(f"| `{a['name']}` | {a['what']} | - | - | - | not run: {a['skipped']} | - |")
@@ -295,6 +299,8 @@ def robustness_table(file: str = "robustness.json") -> str | None:
         elif a["sr_ok"] and not innocent and ds.count("COPY") < len(ds):
             lost = "" if "COPY" not in ds else f" in {len(ds) - ds.count('COPY')} of {len(ds)} seeds"
             decision = f"**{decision}: watermark lost{lost}**"
+        if not innocent and "COPY" in ds and a["name"] in false_controls:
+            decision = f"{decision}, **no evidence: its control `{false_controls[a['name']]}` is a COPY too**"
         lines.append(f"| `{a['name']}` | {a['what']}{where} | {a['sr']:.3f} ({a['sr_std']:.3f}) | "
                      f"{'yes' if a['sr_ok'] else '**no**'} | {a['wic']:.4f} ({a['wic_std']:.4f}) | {decision} | "
                      f"{len(a['seeds'])} |")
