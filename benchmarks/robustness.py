@@ -288,8 +288,11 @@ def plot_curves(curves: dict[str, list[dict]], tau_sr: float, tau_wic: float, pa
         for row, pts in curves.items():
             x = np.array([p["steps"] for p in pts])
             y, e = np.array([p[metric] for p in pts]), np.array([p[metric + "_std"] for p in pts])
-            ax.plot(x, y, marker="o", label=row)
-            ax.fill_between(x, y - e, y + e, alpha=0.2)
+            if len(pts) > 2:  # a curve from snapshots
+                ax.plot(x, y, marker="o", label=row)
+                ax.fill_between(x, y - e, y + e, alpha=0.2)
+            else:  # a row without snapshots: its two end points, not a line between them
+                ax.errorbar(x, y, yerr=e, marker="s", linestyle="none", capsize=3, label=f"{row} (end points)")
         ax.axhline(tau, color="k", linestyle="--", linewidth=1, label=f"tau_{metric}")
         styles = [":", "-.", (0, (1, 3)), (0, (5, 1)), (0, (3, 1, 1, 1, 1, 1))]
         for i, (lab, value) in enumerate((extra_tau or {}).items() if metric == "wic" else []):
