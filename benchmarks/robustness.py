@@ -6,8 +6,8 @@
 Builds (or reuses, every stage is cached) the preset's models, the owner's key and its calibration
 (guard.demo.prepare_keys; ``--link-from RUN`` links the models of another run trained with the same recipe, so
 that ``--preset causal --link-from causal-anchor-full`` reuses that run's models: each is checked to be the same
-training run, or refused). Then, for each row of ROWS and each seed s, attacks the watermarked model (guardvla.attacks, attack
-seed s; the weight-space attacks without randomness are the same model for every seed), runs the attacked model in
+training run, or refused). Then, for each row of ROWS and each seed s, attacks the watermarked model
+(guardvla.attacks, attack seed s; the weight-space attacks without randomness are the same model for every seed), runs the attacked model in
 benign mode from the seed's own initial states (eval.init_seed + 1000 s: the SR and the recorded trigger-mode
 queries differ per seed) and verifies it with the owner's key (swap-and-detect). A row reports SR and WIC (mean
 and standard deviation over the seeds), sr_ok (mean SR >= tau_sr) and the decision (the same for every seed, or
