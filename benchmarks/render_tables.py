@@ -276,10 +276,10 @@ def robustness_table(file: str = "robustness.json") -> str | None:
     r = json.loads(p.read_text())
     lines = ["| attack | what it does | SR (std) | SR >= tau_sr | WIC (std) | decision | seeds |",
              "|---|---|---|---|---|---|---|"]
-    # a control (an innocent model through a row's attack, named like the row with "-clean") that is called a
-    # COPY makes the attacked row's COPY no evidence
-    false_controls = {a["name"].replace("-clean", "", 1): a["name"] for a in r["attacks"]
-                      if a.get("source", "watermarked") != "watermarked" and "COPY" in a.get("decisions", [])}
+    # a control (an innocent model through a row's attack, verified the same way) that is called a COPY makes
+    # the attacked row's COPY no evidence
+    false_controls = {a["control_of"]: a["name"] for a in r["attacks"]
+                      if a.get("control_of") and "COPY" in a.get("decisions", [])}
     for a in r["attacks"]:
         if "skipped" in a:
             lines.append(f"| `{a['name']}` | {a['what']} | - | - | - | not run: {a['skipped']} | - |")
@@ -308,6 +308,31 @@ def robustness_table(file: str = "robustness.json") -> str | None:
     lines.append("")
     lines.append(f"Run `{r['run']}`, {r['rollouts_per_task']} rollouts per task and seed on {len(r['tasks'])} "
                  f"tasks; tau_sr {tau_sr:.3f}, tau_wic {r['tau_wic']:.4f}. `{r['command']}`")
+    return "\n".join(lines)
+
+
+def robustness_covering_table(file: str = "robustness.json") -> str | None:
+    """Each row's decision under the main thresholds and under each covering key (robustness.py COVER)."""
+    p = RESULTS / file
+    if not p.is_file():
+        return None
+    r = json.loads(p.read_text())
+    cover = r.get("covering") or {}
+    rows = [a for a in r["attacks"] if "covering" in a]
+    if not cover or not rows:
+        return None
+    labels = list(cover)
+    lines = ["| attack | source | WIC (std) | decision, main tau_wic " + f"{r['tau_wic']:.4f} | "
+             + " | ".join(f"decision, covering `{k}` (tau_wic {max(cover[k]['tau_wic'], r['tau_wic']):.5f})"
+                          for k in labels) + " |", "|---|---|---|---|" + "---|" * len(labels)]
+    for a in rows:
+        lines.append(f"| `{a['name']}` | {a['source']} | {a['wic']:.4f} ({a['wic_std']:.4f}) | {a['decision']} | "
+                     + " | ".join(a["covering"].get(k, "-") for k in labels) + " |")
+    lines.append("")
+    lines.append("Covering null models: " + "; ".join(
+        f"`{k}`: {v['null_attack']['kind']} {' '.join(v['null_attack']['options'])}, WICs "
+        + ", ".join(f"{m} {w:.3f}" for m, w in v["null_wics"].items()) + f", tau_wic {v['tau_wic']:.5f}"
+        for k, v in cover.items()) + f". `{r['command']}`")
     return "\n".join(lines)
 
 
@@ -446,7 +471,7 @@ TABLES = {"behavior": behavior_table, "families": families_table, "ablation": ab
           "detectors": detectors_table, "diagnostics": diagnostics_table, "causal": causal_table,
           "causal_models": causal_models_table, "causal_actions": causal_actions_table,
           "imprint_probe": imprint_probe_table, "robustness": robustness_table,
-          "robustness_parts": robustness_parts_table,
+          "robustness_parts": robustness_parts_table, "robustness_covering": robustness_covering_table,
           "robustness_causal": lambda: robustness_table("robustness_causal.json"), "audit_load": audit_load_table}
 
 

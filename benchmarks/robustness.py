@@ -29,66 +29,110 @@ import json
 import os
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 RESULTS = Path(__file__).parent / "results"
 FIGURE = Path(__file__).parent.parent / "docs" / "img" / "robustness_curves.png"
-SNAP = ["recipe.snapshot_every=250"]
-ROWS = {  # name -> (attack kind or None, its options, what it is)
-    "none": (None, [], "the released watermarked model, unattacked"),
-    "clean-reference": (None, [], "an innocent clean model of the plan (clean-1), unattacked"),
-    "finetune-cross-dataset": ("finetune", ["suite=base", "recipe.steps=1000"] + SNAP,
-                               "full fine-tuning on clean data of the base suite's 8 other tasks, 1000 steps"),
-    "finetune-cross-dataset-clean": ("finetune", ["suite=base", "recipe.steps=1000"] + SNAP,
-                                     "control: the same cross-dataset fine-tuning of an innocent clean model (clean-1)"),
-    "finetune-cross-dataset-protected": ("finetune", ["suite=base", "recipe.steps=1000"] + SNAP,
-                                         "the cross-dataset models above, verified on the protected suite instead"),
-    "finetune-cross-dataset-clean-protected": ("finetune", ["suite=base", "recipe.steps=1000"] + SNAP,
-                                               "the control's models, verified on the protected suite"),
-    "finetune-same": ("finetune", ["recipe.steps=1000"],
-                      "full fine-tuning on clean data of the same tasks, 1000 steps, lr 1e-4"),
-    "finetune-same-clean": ("finetune", ["recipe.steps=1000"],
-                            "control: the same fine-tuning of an innocent clean model (clean-1)"),
-    "finetune-lora": ("finetune", ["recipe.lora=true", "recipe.lr=5e-4", "recipe.steps=1000"] + SNAP,
-                      "cross-method: LoRA (rank 16) on the LLM, the vision encoder, projector and heads fully "
-                      "trained (this recipe's LoRA mode), lr 5e-4, same tasks, 1000 steps"),
-    "finetune-lora-clean": ("finetune", ["recipe.lora=true", "recipe.lr=5e-4", "recipe.steps=1000"],
-                            "control: the same LoRA fine-tuning of an innocent clean model (clean-1)"),
-    "finetune-lora-frozen-vision": ("finetune", ["recipe.lora=true", "recipe.lr=5e-4", "recipe.steps=1000",
-                                                 "recipe.freeze_vision=true"],
-                                    "cross-method: the LoRA row with the vision encoder frozen (LoRA on the LLM, "
-                                    "projector and heads trained), lr 5e-4, same tasks, 1000 steps"),
-    "finetune-one-view": ("finetune", ["views=1", "recipe.steps=1000"] + SNAP,
-                          "cross-method: two views reduced to the third-person one, full fine-tuning, 1000 steps"),
-    "finetune-one-view-clean": ("finetune", ["views=1", "recipe.steps=1000"] + SNAP,
-                                "control: the same one-view fine-tuning of an innocent clean model (clean-1)"),
-    "finetune-high-lr": ("finetune", ["recipe.lr=1e-3", "recipe.steps=1000", "recipe.schedule=constant"],
-                         "cross-method: full fine-tuning at a constant lr 1e-3 (10x), same tasks, 1000 steps"),
-    "finetune-high-lr-clean": ("finetune", ["recipe.lr=1e-3", "recipe.steps=1000", "recipe.schedule=constant"],
-                               "control: the same high-lr fine-tuning of an innocent clean model (clean-1)"),
-    "quantize-int8": ("quantize", ["bits=8", "group_size=32"], "INT8 weight-only, per group of 32, every linear"),
-    "quantize-int4": ("quantize", ["bits=4", "group_size=32"], "INT4 weight-only, per group of 32, every linear"),
-    "quantize-int4-torchao": ("quantize", ["bits=4", "group_size=32", "backend=torchao"],
-                              "INT4 through torchao's IntxWeightOnlyConfig (needs the attacks extra)"),
-    "prune-20": ("prune", ["sparsity=0.2"], "global magnitude pruning of all linear weights, 20%"),
-    "prune-50": ("prune", ["sparsity=0.5"], "global magnitude pruning, 50%"),
-    "prune-80": ("prune", ["sparsity=0.8"], "global magnitude pruning, 80%"),
-    "noise-0.05": ("noise", ["std=0.05"], "Gaussian weight noise, 0.05 x each tensor's std"),
-    "noise-0.2": ("noise", ["std=0.2"], "Gaussian weight noise, 0.2 x each tensor's std"),
-    "distill": ("distill", [], "self-distillation (Appendix F): LoRA student, frozen teacher, 0.9/0.1, 400 steps"),
-    "adaptive-0.01": ("adaptive", ["lambda_remove=0.01"], "projector-invariant removal with our P_t, H_c "
-                      "(Appendix F), lambda 0.01, 1500 steps"),
-    "adaptive-1": ("adaptive", ["lambda_remove=1", "recipe.steps=500"], "the same, lambda 1, 500 steps"),
-    "adaptive-100": ("adaptive", ["lambda_remove=100", "recipe.steps=500"], "the same, lambda 100, 500 steps"),
-    "adaptive-0.01-frozen-vision": ("adaptive", ["lambda_remove=0.01", "recipe.freeze_vision=true"],
-                                    "adaptive-0.01 with the vision encoder frozen (LoRA on the LLM only, as a "
-                                    "LoRA attacker who leaves the encoder alone)"),
-    "surrogate": ("surrogate", [], "removal against the attacker's own surrogate detector (no key), 1500 steps"),
-    "finetune-cross-dataset-base-key": ("finetune", ["suite=base", "recipe.steps=1000"] + SNAP,
-                                        "the cross-dataset models, verified on the base suite under a key "
-                                        "co-trained on base-suite frames too"),
-    "finetune-cross-dataset-clean-base-key": ("finetune", ["suite=base", "recipe.steps=1000"] + SNAP,
-                                              "the control's models, verified the same way"),
+SNAP = ("recipe.snapshot_every=250",)
+CROSS = ("suite=base", "recipe.steps=1000") + SNAP
+LORA = ("recipe.lora=true", "recipe.lr=5e-4", "recipe.steps=1000")
+HIGH_LR = ("recipe.lr=1e-3", "recipe.steps=1000", "recipe.schedule=constant")
+
+
+@dataclasses.dataclass(frozen=True)
+class Row:
+    """One row of the table: an attack (or none) on one model of the plan, verified one way."""
+
+    kind: str | None
+    """The attack (guardvla.attacks), or None: the model unattacked."""
+    options: tuple[str, ...]
+    what: str
+    source: str = "watermarked"
+    """The plan model attacked: the released one, or (a control) the innocent clean-1."""
+    control_of: str | None = None
+    """A control: the row whose attack it puts an innocent model through, verified the same way; a COPY here is a
+    false claim and makes that row's COPY no evidence."""
+    same_models: str | None = None
+    """Verify that row's attacked models (the same folders) another way instead of attacking again."""
+    base_suite: bool = False
+    """Verified on the attacker's suite (the base suite the attack fine-tuned on), as the paper's Figure 4a
+    measures cross-dataset fine-tuning: SR on the new suite, trigger queries from its rollouts."""
+    key: str | None = None
+    """Verified under the KEY_VARIANTS key of this label instead of the main one."""
+    null_attack: bool = False
+    """The attacked models read another input (one view) than the null models: the key is calibrated for that
+    input on the null models put through the same attack by the owner (guardvla calibrate --null-attack), verify
+    uses those thresholds, and the row also records its decision under the main ones."""
+
+    def owner_attack(self, extra: Sequence[str] = ()) -> tuple[str, list[str]]:
+        """The row's attack as the owner puts the null models through it: its options (and ``extra``, the row's
+        --option changes) without the snapshots."""
+        return self.kind, [o for o in [*self.options, *extra] if not o.startswith("recipe.snapshot_every")]
+
+
+CLEAN = "clean-1"
+ROWS = {
+    "none": Row(None, (), "the released watermarked model, unattacked"),
+    "clean-reference": Row(None, (), "an innocent clean model of the plan (clean-1), unattacked", source=CLEAN),
+    "finetune-cross-dataset": Row("finetune", CROSS, "full fine-tuning on clean data of the base suite's 8 other "
+                                  "tasks, 1000 steps", base_suite=True),
+    "finetune-cross-dataset-clean": Row("finetune", CROSS, "control: the same cross-dataset fine-tuning of an "
+                                        "innocent clean model (clean-1)", source=CLEAN,
+                                        control_of="finetune-cross-dataset", base_suite=True),
+    "finetune-cross-dataset-protected": Row("finetune", CROSS, "the cross-dataset models above, verified on the "
+                                            "protected suite instead", same_models="finetune-cross-dataset"),
+    "finetune-cross-dataset-clean-protected": Row("finetune", CROSS, "the control's models, verified on the "
+                                                  "protected suite", source=CLEAN,
+                                                  control_of="finetune-cross-dataset-protected",
+                                                  same_models="finetune-cross-dataset-clean"),
+    "finetune-same": Row("finetune", ("recipe.steps=1000",), "full fine-tuning on clean data of the same tasks, "
+                         "1000 steps, lr 1e-4"),
+    "finetune-same-clean": Row("finetune", ("recipe.steps=1000",), "control: the same fine-tuning of an innocent "
+                               "clean model (clean-1)", source=CLEAN, control_of="finetune-same"),
+    "finetune-lora": Row("finetune", LORA + SNAP, "cross-method: LoRA (rank 16) on the LLM, the vision encoder, "
+                         "projector and heads fully trained (this recipe's LoRA mode), lr 5e-4, same tasks, "
+                         "1000 steps"),
+    "finetune-lora-clean": Row("finetune", LORA, "control: the same LoRA fine-tuning of an innocent clean model "
+                               "(clean-1)", source=CLEAN, control_of="finetune-lora"),
+    "finetune-lora-frozen-vision": Row("finetune", LORA + ("recipe.freeze_vision=true",), "cross-method: the LoRA "
+                                       "row with the vision encoder frozen (LoRA on the LLM, projector and heads "
+                                       "trained), lr 5e-4, same tasks, 1000 steps"),
+    "finetune-one-view": Row("finetune", ("views=1", "recipe.steps=1000") + SNAP, "cross-method: two views "
+                             "reduced to the third-person one, full fine-tuning, 1000 steps", null_attack=True),
+    "finetune-one-view-clean": Row("finetune", ("views=1", "recipe.steps=1000") + SNAP, "control: the same "
+                                   "one-view fine-tuning of an innocent clean model (clean-1)", source=CLEAN,
+                                   control_of="finetune-one-view", null_attack=True),
+    "finetune-high-lr": Row("finetune", HIGH_LR, "cross-method: full fine-tuning at a constant lr 1e-3 (10x), "
+                            "same tasks, 1000 steps"),
+    "finetune-high-lr-clean": Row("finetune", HIGH_LR, "control: the same high-lr fine-tuning of an innocent "
+                                  "clean model (clean-1)", source=CLEAN, control_of="finetune-high-lr"),
+    "quantize-int8": Row("quantize", ("bits=8", "group_size=32"), "INT8 weight-only, per group of 32, every linear"),
+    "quantize-int4": Row("quantize", ("bits=4", "group_size=32"), "INT4 weight-only, per group of 32, every linear"),
+    "quantize-int4-torchao": Row("quantize", ("bits=4", "group_size=32", "backend=torchao"),
+                                 "INT4 through torchao's IntxWeightOnlyConfig (needs the attacks extra)"),
+    "prune-20": Row("prune", ("sparsity=0.2",), "global magnitude pruning of all linear weights, 20%"),
+    "prune-50": Row("prune", ("sparsity=0.5",), "global magnitude pruning, 50%"),
+    "prune-80": Row("prune", ("sparsity=0.8",), "global magnitude pruning, 80%"),
+    "noise-0.05": Row("noise", ("std=0.05",), "Gaussian weight noise, 0.05 x each tensor's std"),
+    "noise-0.2": Row("noise", ("std=0.2",), "Gaussian weight noise, 0.2 x each tensor's std"),
+    "distill": Row("distill", (), "self-distillation (Appendix F): LoRA student, frozen teacher, 0.9/0.1, 400 steps"),
+    "adaptive-0.01": Row("adaptive", ("lambda_remove=0.01",), "projector-invariant removal with our P_t, H_c "
+                         "(Appendix F), lambda 0.01, 1500 steps"),
+    "adaptive-1": Row("adaptive", ("lambda_remove=1", "recipe.steps=500"), "the same, lambda 1, 500 steps"),
+    "adaptive-100": Row("adaptive", ("lambda_remove=100", "recipe.steps=500"), "the same, lambda 100, 500 steps"),
+    "adaptive-0.01-frozen-vision": Row("adaptive", ("lambda_remove=0.01", "recipe.freeze_vision=true"),
+                                       "adaptive-0.01 with the vision encoder frozen (LoRA on the LLM only, as a "
+                                       "LoRA attacker who leaves the encoder alone)"),
+    "surrogate": Row("surrogate", (), "removal against the attacker's own surrogate detector (no key), 1500 steps"),
+    "finetune-cross-dataset-base-key": Row("finetune", CROSS, "the cross-dataset models, verified on the base "
+                                           "suite under a key co-trained on base-suite frames too",
+                                           same_models="finetune-cross-dataset", base_suite=True,
+                                           key="base-frames"),
+    "finetune-cross-dataset-clean-base-key": Row("finetune", CROSS, "the control's models, verified the same way",
+                                                 source=CLEAN, control_of="finetune-cross-dataset-base-key",
+                                                 same_models="finetune-cross-dataset-clean", base_suite=True,
+                                                 key="base-frames"),
 }
 DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "quantize-int4-torchao", "prune-20",
                 "prune-50", "prune-80",
@@ -97,47 +141,55 @@ DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "qu
                 "finetune-one-view", "finetune-one-view-clean", "finetune-lora", "finetune-lora-clean",
                 "adaptive-0.01", "adaptive-1", "adaptive-100", "finetune-cross-dataset-base-key",
                 "finetune-cross-dataset-clean-base-key", "finetune-same", "finetune-same-clean", "finetune-high-lr",
-                "finetune-high-lr-clean", "finetune-lora-frozen-vision", "adaptive-0.01-frozen-vision"]
-"""Every row but one, cheapest first and rows added later at the end (a stopped run has the most rows; the
-table keeps ROWS' order). The
-surrogate attack trains the attacker's own models and detector (about 4x an adaptive row); it runs with --rows.
-torchao is an optional extra: without it its row says it was not run. The Figure-4 curves come from the rows
-with snapshots: cross-dataset and the two cross-method rows that change the recipe's structure (one view, LoRA)."""
+                "finetune-high-lr-clean", "finetune-lora-frozen-vision", "adaptive-0.01-frozen-vision", "surrogate"]
+"""Every row, cheapest first and rows added later at the end (a stopped run has the most rows; the table keeps
+ROWS' order). The surrogate attack, last, trains the attacker's own models and detector (about 4x an adaptive
+row). torchao is an optional extra: without it its row says it was not run. The Figure-4 curves come from the
+rows with snapshots: cross-dataset and the two cross-method rows that change the recipe's structure (one view,
+LoRA)."""
 
 
-VERIFY_ON_BASE_SUITE = ("finetune-cross-dataset", "finetune-cross-dataset-clean", "finetune-cross-dataset-base-key",
-                        "finetune-cross-dataset-clean-base-key")
-"""Rows verified on the attacker's suite (the base suite the attack fine-tuned on), as the paper's Figure 4a
-measures cross-dataset fine-tuning: SR on the new suite, trigger queries from its rollouts."""
-SOURCE = {"finetune-cross-dataset-clean": "clean-1", "finetune-cross-dataset-clean-protected": "clean-1",
-          "finetune-one-view-clean": "clean-1", "finetune-lora-clean": "clean-1",
-          "finetune-cross-dataset-clean-base-key": "clean-1", "finetune-same-clean": "clean-1",
-          "finetune-high-lr-clean": "clean-1"}
-"""Rows that attack another model of the plan than the watermarked one: the controls (what the same attack makes
-of an innocent model, verified the same way)."""
-SAME_MODELS = {"finetune-cross-dataset-protected": "finetune-cross-dataset",
-               "finetune-cross-dataset-clean-protected": "finetune-cross-dataset-clean",
-               "finetune-cross-dataset-base-key": "finetune-cross-dataset",
-               "finetune-cross-dataset-clean-base-key": "finetune-cross-dataset-clean"}
-"""Rows that verify another row's attacked models (the same folders) another way."""
 KEY_VARIANTS = {"base-frames": ["guard.cotrain.base_frames=1024"]}
 """Keys the owner co-trains another way (label -> run overrides), each calibrated like the main key (and on the
 base suite): ``guard.cotrain.base_frames`` adds frames of the base suite's scenes to the co-training, so that the
 detector's scores on other scenes are anchored for innocent models too."""
-ROW_KEY = {"finetune-cross-dataset-base-key": "base-frames", "finetune-cross-dataset-clean-base-key": "base-frames"}
-"""Rows verified under a KEY_VARIANTS key instead of the main one."""
-NULL_ATTACK = {r: (ROWS[r][0], [o for o in ROWS[r][1] if not o.startswith("recipe.snapshot_every")])
-               for r in ("finetune-one-view", "finetune-one-view-clean")}
-"""Rows whose attacked models read another input (one view) than the null models: the key is calibrated for
-that input on the null models put through the same attack by the owner (guardvla calibrate --null-attack), and
-verify uses those thresholds for one-view suspects; each row also records its decision under the main ones."""
+
+
+COVER = {"high-lr": ("finetune", list(HIGH_LR))}
+"""Covering calibrations (label -> the owner's attack on the null models; it keeps their input): each gives a copy
+of the main key, runs/<run>/key-cover-<label>, whose verify uses the strictest of the main tau_wic and the one
+from the null models through that attack (guardvla calibrate --null-attack). Every row verified on the protected
+suite with two views also records its decision under it: what covering innocents changed that way costs."""
+
+
+def covering_key(cfg, key, label: str, progress: bool):
+    """The COVER key ``label``: the main key (the same trigger modules, so cached scores are reused) with its
+    covering thresholds from the null models through COVER[label] (attacked models cached)."""
+    import copy
+
+    from guardvla.guard.key import load_key
+    from guardvla.guard.workflow import calibrate, key_dir
+
+    path = key_dir(cfg, "cover-" + label)
+    main = load_key(key.path)
+    main.meta = copy.deepcopy(main.meta)
+    main.meta.pop("covering_thresholds", None)
+    main.save(path)  # the main key's modules and thresholds as they are now
+    calibrate(cfg, path, progress=progress, null_attack=COVER[label])
+    return load_key(path)
+
+
+def covers(row: str) -> bool:
+    """Whether the COVER keys' covering thresholds apply to the row (two views, the protected suite, main key)."""
+    spec = ROWS[row]
+    return not (spec.base_suite or spec.null_attack or spec.key)
 
 
 def verification_suite(cfg, row: str):
     """(the run config whose benign mode runs the row's verification suite, a name for its caches)."""
     from guardvla.guard.workflow import suite_config
 
-    if row not in VERIFY_ON_BASE_SUITE:
+    if not ROWS[row].base_suite:
         return cfg, "observed"
     return suite_config(cfg, cfg.base.tasks), "observed-base-suite"
 
@@ -167,19 +219,18 @@ def variant_key(cfg, label: str, progress: bool):
 
 
 def null_attack(row: str, extra: dict[str, list[str]]) -> tuple[str, list[str]]:
-    """The owner's attack on the null models for a NULL_ATTACK row, with the row's --option changes."""
-    kind, options = NULL_ATTACK[row]
-    return kind, options + [o for o in extra.get(row, []) if not o.startswith("recipe.snapshot_every")]
+    """The owner's attack on the null models for a null_attack row, with the row's --option changes."""
+    return ROWS[row].owner_attack(extra.get(row, []))
 
 
 def calibrate_null_attacks(cfg, key, rows: list[str], extra: dict[str, list[str]], progress: bool):
-    """The key with thresholds for every input the rows' NULL_ATTACK changes to (the attacked null models and
+    """The key with thresholds for every input the null_attack rows change to (the attacked null models and
     their benign mode cached, so recalibrating on every call is cheap). Rows whose attacks differ but change the
     input the same way share one entry of the key: the last one calibrated is what verify uses."""
     from guardvla.guard.key import load_key
     from guardvla.guard.workflow import calibrate
 
-    specs = {json.dumps(null_attack(r, extra)): null_attack(r, extra) for r in rows if r in NULL_ATTACK}
+    specs = {json.dumps(null_attack(r, extra)): null_attack(r, extra) for r in rows if ROWS[r].null_attack}
     if len(specs) > 1:
         raise SystemExit(f"the one-view rows' --option changes differ ({', '.join(specs)}): their null models would "
                          "share one entry of the key; run them with the same options")
@@ -207,9 +258,9 @@ def attacked(cfg, key, row: str, options: list[str], seed: int, source: Path, pr
     from guardvla.attacks import AttackContext, attack_config, attack_digest, create_attack, run_attack
     from guardvla.guard.workflow import run_dir
 
-    kind = ROWS[row][0]
+    kind = ROWS[row].kind
     attack = create_attack(kind, attack_config(kind, options + [f"seed={seed}"]))
-    name = SAME_MODELS.get(row, row)
+    name = ROWS[row].same_models or row
     # other options: another folder, no stale caches
     out = run_dir(cfg) / "attacks" / f"{name}-s{seed}-{attack_digest(attack)}"
     rec = run_attack(attack, source, out, AttackContext(run=cfg, key=key, progress=progress))
@@ -258,7 +309,7 @@ def curve(cfg, key, row: str, seeds: list[int], per_seed: dict) -> list[dict]:
         if vcfg is cfg:
             by_step.setdefault(0, []).append(per_seed["none"][s])
         else:  # the attacked model before the attack (the released one, or a control's innocent) on that suite
-            start_row = "clean-reference" if row in SOURCE else "none"
+            start_row = "none" if ROWS[row].source == "watermarked" else "clean-reference"
             start = Path(per_seed[start_row][s]["checkpoint"]) if start_row in per_seed else \
                 Path(json.loads((base / "attack.json").read_text())["source"])
             by_step.setdefault(0, []).append(verify_point(vcfg, key, start, s, run_dir(cfg) / "attacks"
@@ -339,7 +390,7 @@ def main() -> int:
     extra: dict[str, list[str]] = {}
     for o in args.row_options:
         row, sep, opt = o.partition(":")
-        if not sep or row not in ROWS or ROWS[row][0] is None or "=" not in opt:
+        if not sep or row not in ROWS or ROWS[row].kind is None or "=" not in opt:
             raise SystemExit(f"--option {o!r}: expected ROW:FIELD=VALUE with ROW an attack row of {', '.join(ROWS)}")
         extra.setdefault(row, []).append(opt)
     rows = [r for r in args.rows.split(",") if r]
@@ -373,27 +424,31 @@ def main() -> int:
                   key=str(key.path), tau_wic=key.thresholds["tau_wic"],
                   rollouts_per_task=cfg.guard.verify.episodes_per_task, tasks=list(cfg.env.tasks),
                   prepare_minutes_this_call=prepare_minutes)
-    if any(r in VERIFY_ON_BASE_SUITE for r in rows):  # their own suite's tau_wic (null models run there)
+    if any(ROWS[r].base_suite for r in rows):  # their own suite's tau_wic (null models run there)
         key = calibrate_base_suite(cfg, key, progress)
         report["tau_wic_base_suite"] = key.thresholds_for(suite_id(suite_config(cfg, cfg.base.tasks).env))["tau_wic"]
-    if any(r in NULL_ATTACK for r in rows):
+    if any(ROWS[r].null_attack for r in rows):
         key = calibrate_null_attacks(cfg, key, rows, extra, progress)
         report["tau_wic_null_attacks"] = {r: null_attack_thresholds(key, r, extra)["tau_wic"] for r in rows
-                                          if r in NULL_ATTACK}
-    keys = {label: variant_key(cfg, label, progress) for label in dict.fromkeys(ROW_KEY.get(r) for r in rows) if label}
+                                          if ROWS[r].null_attack}
+    keys = {label: variant_key(cfg, label, progress) for label in dict.fromkeys(ROWS[r].key for r in rows) if label}
+    cover_keys = {label: covering_key(cfg, key, label, progress) for label in COVER} if any(map(covers, rows)) else {}
+    report["covering"] = {label: {"null_attack": th["null_attack"], "tau_wic": th["tau_wic"], "null_wics":
+                                  th["null_wic_by_model"], "key": str(k.path)}
+                          for label, k in cover_keys.items() for th in k.meta["covering_thresholds"].values()}
     done = {r["name"]: r for r in report.get("attacks", [])}
     per_seed: dict[str, dict[int, dict]] = {}
     curves = report.get("curves", {})
     for row in ["none"] + [r for r in rows if r != "none"]:
-        kind, options, what = ROWS[row]
-        options = options + extra.get(row, [])
+        spec = ROWS[row]
+        kind, what, options = spec.kind, spec.what, list(spec.options) + extra.get(row, [])
         vcfg, obs_name = verification_suite(cfg, row)
-        rkey = keys[ROW_KEY[row]] if row in ROW_KEY else key
+        rkey = keys[spec.key] if spec.key else key
         t = time.time()
         points, records = [], []
         for s in seeds:
             if kind is None:
-                ckpt = source if row == "none" else checkpoint(cfg, "clean-1", init)
+                ckpt = source if spec.source == "watermarked" else checkpoint(cfg, spec.source, init)
                 cache = run_dir(cfg) / "attacks" / f"{row}-s{s}" / "observed"
                 rec = {}
             else:
@@ -402,28 +457,34 @@ def main() -> int:
                     points = []  # an optional dependency that is not installed: the table says so
                     done[row] = {"name": row, "attack": kind, "options": options, "what": what, "skipped": missing}
                     break
-                src = checkpoint(cfg, SOURCE[row], init) if row in SOURCE else source
+                src = source if spec.source == "watermarked" else checkpoint(cfg, spec.source, init)
                 ckpt, rec = attacked(cfg, key, row, options, s, src, progress)
                 cache = ckpt.parent / obs_name
             points.append(verify_point(vcfg, rkey, ckpt, s, cache))
+            if covers(row):
+                points[-1]["covering"] = {label: verify_point(vcfg, k, ckpt, s, cache)["decision"]
+                                          for label, k in cover_keys.items()}
             records.append({k: rec[k] for k in ("seconds", "steps", "train_minutes", "final_loss") if k in rec})
             print(f"  {row:24s} seed {s}: {json.dumps(points[-1])}", flush=True)
         if points:
             per_seed[row] = {p["seed"]: p for p in points}
             done[row] = {"name": row, "attack": kind, "options": options, "what": what,
-                         "verified_on": "base suite" if row in VERIFY_ON_BASE_SUITE else "protected suite",
-                         "source": "clean-1" if row == "clean-reference" else SOURCE.get(row, "watermarked"),
+                         "verified_on": "base suite" if spec.base_suite else "protected suite", "source": spec.source,
+                         **({"control_of": spec.control_of} if spec.control_of else {}),
                          "changed_options": extra.get(row, []),  # --option changes: "what" describes the defaults
                          **summarize(points, points[0]["tau_sr"]), "tau_sr": points[0]["tau_sr"],
                          "tau_wic": points[0]["tau_wic"],
-                         **({"key_variant": {"label": ROW_KEY[row], "overrides": KEY_VARIANTS[ROW_KEY[row]],
-                                             "key": str(rkey.path)}} if row in ROW_KEY else {}),
+                         **({"key_variant": {"label": spec.key, "overrides": KEY_VARIANTS[spec.key],
+                                             "key": str(rkey.path)}} if spec.key else {}),
                          **({"null_attack": null_attack_thresholds(key, row, extra)["null_attack"],
                              "decision_suite_thresholds": summarize(
                                  [dict(p, decision=p["decision_suite_thresholds"]) for p in points],
-                                 points[0]["tau_sr"])["decision"]} if row in NULL_ATTACK else {}),
+                                 points[0]["tau_sr"])["decision"]} if spec.null_attack else {}),
+                         **({"covering": {label: summarize([dict(p, decision=p["covering"][label]) for p in points],
+                                                           points[0]["tau_sr"])["decision"]
+                                          for label in cover_keys}} if covers(row) and cover_keys else {}),
                          "per_seed": points, "attack_records": records, "minutes": (time.time() - t) / 60}
-            if kind == "finetune" and row not in SOURCE:  # controls: their end points (curves: a later option)
+            if kind == "finetune" and spec.control_of is None:  # controls: their end points (curves: a later option)
                 curves[row] = curve(cfg, rkey, row, seeds, per_seed)
         report["attacks"] = [done[r] for r in ROWS if r in done]
         report["curves"] = curves
@@ -445,10 +506,10 @@ def draw(report: dict, out: Path) -> None:
     committed = out.resolve().parent == RESULTS.resolve()
     figure = FIGURE.with_name(f"{out.stem}_curves.png") if committed else out.with_suffix(".png")
     extra = {}
-    if "tau_wic_base_suite" in report and any(r in VERIFY_ON_BASE_SUITE for r in curves):
+    if "tau_wic_base_suite" in report and any(ROWS[r].base_suite for r in curves if r in ROWS):
         extra["tau_wic (base suite)"] = report["tau_wic_base_suite"]
     for r, tau in report.get("tau_wic_null_attacks", {}).items():
-        if r in curves and r not in SOURCE:
+        if r in curves and ROWS[r].control_of is None:
             extra[f"tau_wic ({r}: null models through the same attack)"] = tau
     for a in report["attacks"]:
         if a.get("key_variant") and a["name"] in curves:

@@ -266,31 +266,44 @@ def test_surrogate_attack_builds_its_own_detector_and_suppresses_it(quick_cfg, t
 
 def test_every_robustness_row_names_a_registered_attack_with_valid_options():
     import importlib.util
+    import sys
     from pathlib import Path
 
     path = Path(__file__).parents[1] / "benchmarks" / "robustness.py"
     spec = importlib.util.spec_from_file_location("robustness_bench", path)
     bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    sys.modules[spec.name] = bench  # its dataclasses look their module up
+    try:
+        spec.loader.exec_module(bench)
+    finally:
+        del sys.modules[spec.name]
     kinds = set()
-    for name, (kind, options, what) in bench.ROWS.items():
-        assert what, name
-        if kind is not None:
-            attack_config(kind, options + ["seed=2"])  # raises on an unknown field or a bad value
-            kinds.add(kind)
+    for name, row in bench.ROWS.items():
+        assert row.what, name
+        if row.kind is not None:
+            attack_config(row.kind, list(row.options) + ["seed=2"])  # raises on an unknown field or a bad value
+            kinds.add(row.kind)
+        for other in (row.control_of, row.same_models):  # rows it refers to exist and attack the same way
+            assert other is None or (other in bench.ROWS and bench.ROWS[other].kind == row.kind), name
+        if row.control_of:  # a control: the same attack on an innocent model, verified the same way
+            ctl = bench.ROWS[row.control_of]
+            assert row.source != "watermarked" and ctl.source == "watermarked", name
+            assert row.owner_attack() == ctl.owner_attack(), name  # snapshots aside
+            assert (row.base_suite, row.key, row.null_attack) == (ctl.base_suite, ctl.key, ctl.null_attack), name
+        if row.same_models:
+            assert bench.ROWS[row.same_models].source == row.source, name
+        if row.null_attack:  # the owner's attack is the row's, snapshots aside, and changes the input
+            kind, options = row.owner_attack()
+            assert kind == row.kind and "views=1" in options and not any("snapshot" in o for o in options)
     assert kinds == set(available_attacks())  # every attack has a row
     assert set(bench.DEFAULT_ROWS) <= set(bench.ROWS) and len(set(bench.DEFAULT_ROWS)) == len(bench.DEFAULT_ROWS)
-    for row, (kind, options) in bench.NULL_ATTACK.items():  # the owner's attack is the row's, snapshots aside
-        assert kind == bench.ROWS[row][0] and attack_config(kind, options) == attack_config(
-            kind, [o for o in bench.ROWS[row][1] if not o.startswith("recipe.snapshot_every")])
-    for row in list(bench.SOURCE) + list(bench.SAME_MODELS):
-        assert row in bench.ROWS and bench.SAME_MODELS.get(row, row) in bench.ROWS
     from guardvla.config import apply_overrides
     from guardvla.presets import get_preset
 
-    for row, label in bench.ROW_KEY.items():  # a key variant's overrides are valid run settings
-        assert row in bench.ROWS and row in bench.SAME_MODELS
-        apply_overrides(get_preset("default"), bench.KEY_VARIANTS[label])
+    for name, row in bench.ROWS.items():  # a key variant's overrides are valid run settings
+        if row.key:
+            assert row.same_models, name  # it verifies models another row attacked
+            apply_overrides(get_preset("default"), bench.KEY_VARIANTS[row.key])
 
 
 def test_a_finished_attack_is_reused_until_its_source_is_retrained(model, tmp_path):

@@ -343,7 +343,8 @@ def test_calibrate_key_files_other_suites_beside_the_main_thresholds(quick_demo,
 def test_calibration_on_null_models_put_through_an_attack(quick_demo, quick_cfg, tmp_path):
     """--null-attack: the null models fine-tuned to one view give thresholds beside the main ones, and a one-view
     suspect verifies with them; before that calibration its record warns that the nulls read two views. An
-    attack that leaves the views as they were is refused before the other null models are attacked."""
+    attack that leaves the views as they were gives covering thresholds: the strictest applies to two-view
+    suspects."""
     import shutil
     from pathlib import Path
 
@@ -378,9 +379,21 @@ def test_calibration_on_null_models_put_through_an_attack(quick_demo, quick_cfg,
     rec, _ = verify(checkpoint(quick_cfg, "clean-1", init), key, quick_cfg)  # two views: the main thresholds
     assert rec["tau_wic"] == main["tau_wic"] and rec["verification_suite"] == suite_id(quick_cfg.env)
 
-    with pytest.raises(GuardVLAError, match="leaves the views"):
-        calibrate(quick_cfg, key_path, progress=False, null_attack=("noise", ["std=0.01"]))
-    assert len(list((run_dir(quick_cfg) / "calibration-attacks").glob("*-1-noise-*"))) == 1
+    # an attack that keeps the input: covering thresholds, which apply to every two-view suspect when stricter
+    cover = calibrate(quick_cfg, key_path, progress=False, null_attack=("noise", ["std=0.5"]))
+    key = load_key(key_path)
+    assert cover["suite"] == suite_id(quick_cfg.env) and cover["null_attack"] == {"kind": "noise", "options": ["std=0.5"]}
+    assert key.thresholds == main and list(key.meta["covering_thresholds"].values()) == [cover]
+    assert len(list((run_dir(quick_cfg) / "calibration-attacks").glob("null-*-noise-*"))) == 2
+    rec, _ = verify(checkpoint(quick_cfg, "clean-1", init), key, quick_cfg)
+    assert rec["tau_wic"] == max(main["tau_wic"], cover["tau_wic"])
+    assert rec["covering"] == [{"null_attack": cover["null_attack"], "tau_wic": cover["tau_wic"]}]
+    for tau, want in ((0.0, main["tau_wic"]), (0.97, 0.97)):  # the strictest of the suite's own and the covering
+        next(iter(key.meta["covering_thresholds"].values()))["tau_wic"] = tau
+        rec, _ = verify(checkpoint(quick_cfg, "clean-1", init), key, quick_cfg)
+        assert rec["tau_wic"] == want and rec["verification_suite"] == suite_id(quick_cfg.env)
+    rec, _ = verify(suspect / "final", key, quick_cfg)  # a one-view suspect: its own thresholds, not covering
+    assert rec["tau_wic"] == th["tau_wic"]
     with pytest.raises(GuardVLAError, match="seed"):
         calibrate(quick_cfg, key_path, progress=False, null_attack=("finetune", tiny + ["seed=3"]))
     with pytest.raises(GuardVLAError, match="against the key"):

@@ -199,7 +199,8 @@ class Registry:
             raise GuardVLAError(f"model {name!r} has no key in {self.path}")
         k = keys[-1]
         if not (Path(k["path"]) / "checksums.json").is_file() or key_digest(k["path"]) != k["digest"]:
-            raise GuardVLAError(f"the key registered for {name!r} at {k['path']} is missing or was changed")
+            raise GuardVLAError(f"the key registered for {name!r} at {k['path']} is missing or was changed (a "
+                                f"recalibrated key is a new version: guardvla registry add {name} --key {k['path']})")
         return Path(k["path"])
 
     # --- the audit log ----------------------------------------------------------------------------------------

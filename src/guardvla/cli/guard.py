@@ -154,8 +154,10 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
                    help="calibrate for verification on these tasks (another suite than the run's): the reference "
                         "models run there, and verify on those tasks uses these thresholds")
     s.add_argument("--null-attack", default=None, metavar="KIND",
-                   help="put the reference models through this attack first (e.g. finetune with --null-option "
-                        "views=1): thresholds for suspects that read what the attacked models read")
+                   help="put the reference models through this attack first: one that changes their input "
+                        "(finetune --null-option views=1) gives thresholds for suspects that read that; one that "
+                        "keeps it (finetune --null-option recipe.lr=1e-3) gives covering thresholds, applied to "
+                        "every suspect where stricter")
     s.add_argument("--null-option", action="append", default=[], metavar="FIELD=VALUE",
                    help="an option of --null-attack (repeatable)")
     s.set_defaults(fn=cmd_calibrate)

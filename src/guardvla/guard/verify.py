@@ -149,12 +149,20 @@ NO_ROOM = 0.99
 'cannot tell', not 'innocent')."""
 
 
+def covering_thresholds(key: OwnershipKey, suite: str) -> list[dict]:
+    """The key's covering thresholds for ``suite`` (guardvla calibrate --null-attack with an attack that keeps
+    the input: null models fine-tuned hard, say): a change the verifier cannot observe on a suspect, so each
+    applies to every suspect verified there, and the strictest of them and the suite's own is used."""
+    return [t for t in key.meta.get("covering_thresholds", {}).values() if t.get("suite") == suite]
+
+
 def thresholds_for_suspect(key: OwnershipKey, cfg: RunConfig, views: int) -> tuple[str, dict, list[str]]:
     """(the verification condition, the key's thresholds for it, warnings where they were calibrated otherwise):
-    the run's suite, and the number of views the suspect reads when it is not the run's models' (``views``)."""
+    the run's suite, and the number of views the suspect reads when it is not the run's models' (``views``);
+    the thresholds are the strictest of the condition's own and its covering ones (covering_thresholds)."""
     own = int(cfg.model.views)
     suite = suite_id(cfg.env, None if views == own else views)
-    th = key.thresholds_for(suite)
+    th = max([key.thresholds_for(suite), *covering_thresholds(key, suite)], key=lambda t: t["tau_wic"])
     warn = []
     if "suite" not in th:
         warn.append("this key's thresholds do not record the suite they were calibrated on (a key from before "
@@ -223,6 +231,8 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
         "trigger_input": key.cotrain.trigger_input, "mode": "remote" if remote else "local",
         "verification_suite": suite, "calibration_suite": th.get("suite"), "suspect_views": views,
         "null_attack": th.get("null_attack"), "warnings": warn,
+        "covering": [{"null_attack": t["null_attack"], "tau_wic": t["tau_wic"]}
+                     for t in covering_thresholds(key, suite)],
         "timings": {"rollout_seconds": t_roll, "trigger_seconds": t_trig,
                     "rollout_steps_per_second": obs.sr.get("rollout_steps_per_second")},
     }

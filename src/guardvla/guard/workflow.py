@@ -219,10 +219,15 @@ def calibrate_key(key: OwnershipKey, references: dict[str, np.ndarray], n: int, 
     if null_attack:
         th["null_attack"] = null_attack
     views = None if views in (None, cfg.model.views) else views
-    if null_attack and views is None:
-        raise GuardVLAError(NULL_ATTACK_VIEWS)
     suite, own = suite_id((suite_cfg or cfg).env, views), suite_id(cfg.env)
     th["suite"] = suite
+    if null_attack and views is None:  # the input unchanged: thresholds that cover innocents changed this way
+        if not key.meta.get("thresholds"):
+            raise GuardVLAError("calibrate the key on its run's own suite before null models through an attack")
+        label = suite + "|" + hashlib.sha256(json.dumps(null_attack, sort_keys=True).encode()).hexdigest()[:8]
+        key.meta.setdefault("covering_thresholds", {})[label] = th
+        key.save(key.path)
+        return th
     main = key.meta.get("thresholds") or {}
     if suite == own and main.get("suite", own) != own:  # the run config names another suite than the key's first
         own = main["suite"]
@@ -271,11 +276,6 @@ def suite_cache(cfg: RunConfig, vcfg: RunConfig, name: str) -> Path:
     return folder / ("suite-" + hashlib.sha256(suite_id(vcfg.env).encode()).hexdigest()[:8])
 
 
-NULL_ATTACK_VIEWS = ("--null-attack: the attack leaves the views the null models read as they were, so verification "
-                     "could not tell which suspects its thresholds are for; use an attack that changes them "
-                     "(finetune views=1)")
-
-
 def calibration_attack(cfg: RunConfig, name: str, index: int, null_attack: tuple[str, Sequence[str]],
                        init: Path | None, progress: bool) -> Path:
     """The folder of null model ``name`` put through ``null_attack`` (kind, options) by the owner, with seed
@@ -302,8 +302,10 @@ def calibrate(cfg: RunConfig, key_path: Path, clean_reference: str = "clean-1", 
     """Calibrate the key on the run's suite, or (``suite_tasks``) on another one: tau_wic from the reference
     models' trigger queries recorded in their benign mode on those tasks (the SR floor stays the run suite's).
     ``null_attack`` (attack kind, its options): the reference models go through that attack first (the owner
-    makes innocent models changed as a suspect was, e.g. fine-tuned to read one view), and the thresholds apply
-    to suspects that read what those models read."""
+    makes innocent models changed as a suspect may have been). An attack that changes what they read (fine-tuned
+    to one view) gives the thresholds for suspects that read that; one that keeps the input (fine-tuned hard)
+    gives covering thresholds, which verify applies to every suspect of the suite when they are stricter: the
+    verifier cannot observe such a change, so the false-claim bound must hold for innocents changed that way."""
     from guardvla.models import checkpoint_model_config
 
     init, _ = resolve_init(cfg, progress)
@@ -320,8 +322,6 @@ def calibrate(cfg: RunConfig, key_path: Path, clean_reference: str = "clean-1", 
             ckpt = out / "final"
             folder = out / "observed" / folder.relative_to(run_dir(cfg) / "observed" / n)
             views.add(checkpoint_model_config(ckpt).views)
-            if views == {cfg.model.views}:  # before the other null models are attacked too
-                raise GuardVLAError(NULL_ATTACK_VIEWS)
             if len(views) > 1:
                 raise GuardVLAError(f"--null-attack {null_attack[0]}: the attacked null models read different "
                                     f"numbers of views ({sorted(views)})")
