@@ -424,26 +424,35 @@ def main() -> int:
                   key=str(key.path), tau_wic=key.thresholds["tau_wic"],
                   rollouts_per_task=cfg.guard.verify.episodes_per_task, tasks=list(cfg.env.tasks),
                   prepare_minutes_this_call=prepare_minutes)
-    if any(ROWS[r].base_suite for r in rows):  # their own suite's tau_wic (null models run there)
-        key = calibrate_base_suite(cfg, key, progress)
-        report["tau_wic_base_suite"] = key.thresholds_for(suite_id(suite_config(cfg, cfg.base.tasks).env))["tau_wic"]
-    if any(ROWS[r].null_attack for r in rows):
-        key = calibrate_null_attacks(cfg, key, rows, extra, progress)
-        report["tau_wic_null_attacks"] = {r: null_attack_thresholds(key, r, extra)["tau_wic"] for r in rows
-                                          if ROWS[r].null_attack}
-    keys = {label: variant_key(cfg, label, progress) for label in dict.fromkeys(ROWS[r].key for r in rows) if label}
-    cover_keys = {label: covering_key(cfg, key, label, progress) for label in COVER} if any(map(covers, rows)) else {}
-    report["covering"] = {label: {"null_attack": th["null_attack"], "tau_wic": th["tau_wic"], "null_wics":
-                                  th["null_wic_by_model"], "key": str(k.path)}
-                          for label, k in cover_keys.items() for th in k.meta["covering_thresholds"].values()}
+    keys: dict[str, object] = {}
+    calibrated: set[str] = set()
+
+    def keys_for(spec: Row):
+        """(the main key, the row's verification key), each calibrated for what the row needs on first need: a
+        stopped run has the most rows, not the most thresholds."""
+        nonlocal key
+        if spec.base_suite and "base" not in calibrated:  # their own suite's tau_wic (null models run there)
+            key = calibrate_base_suite(cfg, key, progress)
+            report["tau_wic_base_suite"] = key.thresholds_for(suite_id(suite_config(cfg, cfg.base.tasks).env))["tau_wic"]
+            calibrated.add("base")
+        if spec.null_attack and "null" not in calibrated:
+            key = calibrate_null_attacks(cfg, key, rows, extra, progress)
+            report["tau_wic_null_attacks"] = {r: null_attack_thresholds(key, r, extra)["tau_wic"] for r in rows
+                                              if ROWS[r].null_attack}
+            calibrated.add("null")
+        if spec.key and spec.key not in keys:
+            keys[spec.key] = variant_key(cfg, spec.key, progress)
+        return key, keys[spec.key] if spec.key else key
+
     done = {r["name"]: r for r in report.get("attacks", [])}
     per_seed: dict[str, dict[int, dict]] = {}
+    where: dict[str, dict[int, tuple[Path, Path]]] = {}  # row -> seed -> (attacked checkpoint, its caches)
     curves = report.get("curves", {})
     for row in ["none"] + [r for r in rows if r != "none"]:
         spec = ROWS[row]
         kind, what, options = spec.kind, spec.what, list(spec.options) + extra.get(row, [])
         vcfg, obs_name = verification_suite(cfg, row)
-        rkey = keys[spec.key] if spec.key else key
+        key, rkey = keys_for(spec)
         t = time.time()
         points, records = [], []
         for s in seeds:
@@ -461,9 +470,7 @@ def main() -> int:
                 ckpt, rec = attacked(cfg, key, row, options, s, src, progress)
                 cache = ckpt.parent / obs_name
             points.append(verify_point(vcfg, rkey, ckpt, s, cache))
-            if covers(row):
-                points[-1]["covering"] = {label: verify_point(vcfg, k, ckpt, s, cache)["decision"]
-                                          for label, k in cover_keys.items()}
+            where.setdefault(row, {})[s] = (ckpt, cache)
             records.append({k: rec[k] for k in ("seconds", "steps", "train_minutes", "final_loss") if k in rec})
             print(f"  {row:24s} seed {s}: {json.dumps(points[-1])}", flush=True)
         if points:
@@ -480,9 +487,6 @@ def main() -> int:
                              "decision_suite_thresholds": summarize(
                                  [dict(p, decision=p["decision_suite_thresholds"]) for p in points],
                                  points[0]["tau_sr"])["decision"]} if spec.null_attack else {}),
-                         **({"covering": {label: summarize([dict(p, decision=p["covering"][label]) for p in points],
-                                                           points[0]["tau_sr"])["decision"]
-                                          for label in cover_keys}} if covers(row) and cover_keys else {}),
                          "per_seed": points, "attack_records": records, "minutes": (time.time() - t) / 60}
             if kind == "finetune" and spec.control_of is None:  # controls: their end points (curves: a later option)
                 curves[row] = curve(cfg, rkey, row, seeds, per_seed)
@@ -491,6 +495,22 @@ def main() -> int:
         atomic_write_json(out, report)
         print(f"[{row}] " + json.dumps({k: v for k, v in done[row].items() if k not in ("per_seed", "options")}),
               flush=True)
+    covered = [r for r in per_seed if covers(r)]
+    if covered:  # last, so that a stopped run has the rows first: the covering keys' decisions on every row
+        cover_keys = {label: covering_key(cfg, key, label, progress) for label in COVER}
+        report["covering"] = {label: {"null_attack": th["null_attack"], "tau_wic": th["tau_wic"], "null_wics":
+                                      th["null_wic_by_model"], "key": str(k.path)}
+                              for label, k in cover_keys.items() for th in k.meta["covering_thresholds"].values()}
+        for row in covered:
+            points = [per_seed[row][s] for s in seeds]
+            for p in points:
+                ckpt, cache = where[row][p["seed"]]
+                p["covering"] = {label: verify_point(cfg, k, ckpt, p["seed"], cache)["decision"]
+                                 for label, k in cover_keys.items()}
+            done[row]["covering"] = {label: summarize([dict(p, decision=p["covering"][label]) for p in points],
+                                                      points[0]["tau_sr"])["decision"] for label in cover_keys}
+        report["attacks"] = [done[r] for r in ROWS if r in done]
+        atomic_write_json(out, report)
     draw(report, out)
     return 0
 
