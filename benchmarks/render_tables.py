@@ -288,7 +288,8 @@ def robustness_table(file: str = "robustness.json") -> str | None:
         if where and a.get("tau_wic") is not None and a["tau_wic"] != r["tau_wic"]:
             where += f", tau_wic {a['tau_wic']:.4f} calibrated there (tau_sr {a['tau_sr']:.3f} for its rollouts)"
         if a.get("key_variant"):
-            where += f"; under the key `{a['key_variant']['label']}` ({', '.join(a['key_variant']['overrides'])})"
+            kv = a["key_variant"]
+            where += f"; under the key `{kv['label']}` ({kv.get('about') or ', '.join(kv['overrides'])})"
         if a.get("null_attack"):
             where += (f"; tau_wic {a['tau_wic']:.4f} from the null models put through the same attack (with the "
                       f"two-view nulls' {r['tau_wic']:.4f}: {a['decision_suite_thresholds']})")
@@ -306,8 +307,10 @@ def robustness_table(file: str = "robustness.json") -> str | None:
                      f"{len(a['seeds'])} |")
     tau_sr = next((a["tau_sr"] for a in r["attacks"] if "tau_sr" in a), float("nan"))
     lines.append("")
+    under = f"; every row under the key `{r['main_key_variant']['label']}` ({r['main_key_variant']['about']})" \
+        if r.get("main_key_variant") else ""
     lines.append(f"Run `{r['run']}`, {r['rollouts_per_task']} rollouts per task and seed on {len(r['tasks'])} "
-                 f"tasks; tau_sr {tau_sr:.3f}, tau_wic {r['tau_wic']:.4f}. `{r['command']}`")
+                 f"tasks; tau_sr {tau_sr:.3f}, tau_wic {r['tau_wic']:.4f}{under}. `{r['command']}`")
     return "\n".join(lines)
 
 

@@ -149,10 +149,29 @@ rows with snapshots: cross-dataset and the two cross-method rows that change the
 LoRA)."""
 
 
-KEY_VARIANTS = {"base-frames": ["guard.cotrain.base_frames=1024"]}
-"""Keys the owner co-trains another way (label -> run overrides), each calibrated like the main key (and on the
-base suite): ``guard.cotrain.base_frames`` adds frames of the base suite's scenes to the co-training, so that the
-detector's scores on other scenes are anchored for innocent models too."""
+@dataclasses.dataclass(frozen=True)
+class KeyVariant:
+    """A key the owner co-trains another way, calibrated like the main key (and on the base suite)."""
+
+    about: str
+    overrides: tuple[str, ...] = ()
+    """Run settings changed for its co-training."""
+    hard_negatives: tuple[str, ...] = ()
+    """Co-training negatives of the plan the owner puts through ``hard_attack`` (attack seed: their index), added
+    to the usual negatives as non-anchor negatives (workflow.negative_checkpoint)."""
+    hard_attack: tuple[str, tuple[str, ...]] | None = None
+
+
+KEY_VARIANTS = {
+    "base-frames": KeyVariant("co-trained on base-suite frames too (guard.cotrain.base_frames=1024)",
+                              overrides=("guard.cotrain.base_frames=1024",)),
+    "high-lr-negatives": KeyVariant("co-trained with noise-1 and decoy-1 fine-tuned at lr 1e-3 as extra negatives",
+                                    hard_negatives=("noise-1", "decoy-1"), hard_attack=("finetune", HIGH_LR)),
+}
+"""``base-frames`` adds frames of the base suite's scenes to the co-training, so that the detector's scores on
+other scenes are anchored for innocent models too; ``high-lr-negatives`` adds innocent models fine-tuned hard, so
+that H_c learns to score such models low (clean-1, whose high-lr versions are the control rows, and the null
+models stay unseen). Rows with ``key`` use one; ``--key-variant`` verifies every row under one."""
 
 
 COVER = {"high-lr": ("finetune", list(HIGH_LR))}
@@ -162,15 +181,16 @@ from the null models through that attack (guardvla calibrate --null-attack). Eve
 suite with two views also records its decision under it: what covering innocents changed that way costs."""
 
 
-def covering_key(cfg, key, label: str, progress: bool):
+def covering_key(cfg, key, label: str, progress: bool, key_label: str = ""):
     """The COVER key ``label``: the main key (the same trigger modules, so cached scores are reused) with its
-    covering thresholds from the null models through COVER[label] (attacked models cached)."""
+    covering thresholds from the null models through COVER[label] (attacked models cached); ``key_label``: the
+    main key is that KEY_VARIANTS one."""
     import copy
 
     from guardvla.guard.key import load_key
     from guardvla.guard.workflow import calibrate, key_dir
 
-    path = key_dir(cfg, "cover-" + label)
+    path = key_dir(cfg, (key_label + "-" if key_label else "") + "cover-" + label)
     main = load_key(key.path)
     main.meta = copy.deepcopy(main.meta)
     main.meta.pop("covering_thresholds", None)
@@ -205,15 +225,28 @@ def calibrate_base_suite(cfg, key, progress: bool):
 
 
 def variant_key(cfg, label: str, progress: bool):
-    """The KEY_VARIANTS key ``label``: co-trained with its overrides (cached by its inputs) and calibrated on the
-    protected suite and the base suite; it lives in runs/<run>/key-<label>."""
+    """The KEY_VARIANTS key ``label``: co-trained its way (cached by its inputs; hard negatives attacked once, in
+    runs/<run>/cotrain-attacks/) and calibrated on the protected suite and the base suite; it lives in
+    runs/<run>/key-<label>."""
+    from guardvla.attacks import AttackContext, attack_config, attack_digest, create_attack, run_attack
     from guardvla.config import apply_overrides
     from guardvla.guard.demo import cotrain_negatives
     from guardvla.guard.key import load_key
-    from guardvla.guard.workflow import calibrate, cotrain_key, key_dir
+    from guardvla.guard.protect import resolve_init
+    from guardvla.guard.workflow import calibrate, checkpoint, cotrain_key, key_dir, run_dir
 
-    kcfg, path = apply_overrides(cfg, KEY_VARIANTS[label]), key_dir(cfg, label)
-    cotrain_key(kcfg, "watermarked", cotrain_negatives(kcfg), path, progress=progress)
+    v = KEY_VARIANTS[label]
+    kcfg, path = apply_overrides(cfg, list(v.overrides)), key_dir(cfg, label)
+    negatives = cotrain_negatives(kcfg)
+    if v.hard_negatives:
+        init, _ = resolve_init(cfg, False)
+        kind, options = v.hard_attack
+        for i, name in enumerate(v.hard_negatives):
+            attack = create_attack(kind, attack_config(kind, [*options, f"seed={i}"]))
+            out = run_dir(cfg) / "cotrain-attacks" / f"{name}-{kind}-{attack_digest(attack)}"
+            run_attack(attack, checkpoint(cfg, name, init), out, AttackContext(run=cfg, progress=progress))
+            negatives.append(str(out / "final"))
+    cotrain_key(kcfg, "watermarked", negatives, path, progress=progress)
     calibrate(kcfg, path, progress=progress)
     return calibrate_base_suite(kcfg, load_key(path), progress)
 
@@ -253,14 +286,22 @@ def seed_config(cfg, seed: int):
     return dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, init_seed=cfg.eval.init_seed + 1000 * seed))
 
 
-def attacked(cfg, key, row: str, options: list[str], seed: int, source: Path, progress: bool) -> tuple[Path, dict]:
-    """The attacked checkpoint of (row, seed) and its attack record."""
+def variant_record(label: str, key) -> dict:
+    v = KEY_VARIANTS[label]
+    return {"label": label, "about": v.about, "overrides": list(v.overrides), "hard_negatives": list(v.hard_negatives),
+            "hard_attack": v.hard_attack, "key": str(key.path)}
+
+
+def attacked(cfg, key, row: str, options: list[str], seed: int, source: Path, progress: bool,
+             key_label: str = "") -> tuple[Path, dict]:
+    """The attacked checkpoint of (row, seed) and its attack record; an attack that reads the key attacks
+    ``key_label``'s key (a KEY_VARIANTS one) into its own folders."""
     from guardvla.attacks import AttackContext, attack_config, attack_digest, create_attack, run_attack
     from guardvla.guard.workflow import run_dir
 
     kind = ROWS[row].kind
     attack = create_attack(kind, attack_config(kind, options + [f"seed={seed}"]))
-    name = ROWS[row].same_models or row
+    name = (ROWS[row].same_models or row) + (f"-key-{key_label}" if key_label and attack.uses_key else "")
     # other options: another folder, no stale caches
     out = run_dir(cfg) / "attacks" / f"{name}-s{seed}-{attack_digest(attack)}"
     rec = run_attack(attack, source, out, AttackContext(run=cfg, key=key, progress=progress))
@@ -381,6 +422,8 @@ def main() -> int:
     p.add_argument("--out", default=str(RESULTS / "robustness.json"))
     p.add_argument("--plot-only", action="store_true", help="redraw the curves figure from --out and stop")
     p.add_argument("--link-from", metavar="RUN", help="link the trained models of runs/RUN (the same recipe) first")
+    p.add_argument("--key-variant", choices=sorted(KEY_VARIANTS), default="",
+                   help="verify every row under this KEY_VARIANTS key instead of the main one (another --out)")
     args = p.parse_args()
     if args.plot_only:
         if not Path(args.out).is_file():
@@ -411,6 +454,8 @@ def main() -> int:
     prepare_keys(cfg, progress=progress, other_owner=False)  # cached: the models, the owner's key, calibration
     prepare_minutes = (time.time() - t0) / 60
     key = load_key(key_dir(cfg))
+    if args.key_variant:
+        key = variant_key(cfg, args.key_variant, progress)
     init, _ = resolve_init(cfg, False)
     source = checkpoint(cfg, "watermarked", init)
     seeds = list(range(args.seeds))
@@ -418,12 +463,17 @@ def main() -> int:
     report = json.loads(out.read_text()) if out.is_file() else {}
     if report and report.get("run") != cfg.name:
         raise SystemExit(f"{out} holds run {report.get('run')!r}, not {cfg.name!r}: name another --out")
+    held = (report.get("main_key_variant") or {}).get("label", "")
+    if report and held != args.key_variant:
+        raise SystemExit(f"{out} holds rows verified under the key {held or 'main'!r}, not "
+                         f"{args.key_variant or 'main'!r}: name another --out")
     report.pop("demo_minutes_this_call", None)
     report.update(benchmark="robustness", command="python benchmarks/robustness.py " + " ".join(sys.argv[1:]),
                   run=cfg.name, machine={"cpu_count": os.cpu_count(), "torch": torch.__version__},
                   key=str(key.path), tau_wic=key.thresholds["tau_wic"],
                   rollouts_per_task=cfg.guard.verify.episodes_per_task, tasks=list(cfg.env.tasks),
-                  prepare_minutes_this_call=prepare_minutes)
+                  prepare_minutes_this_call=prepare_minutes,
+                  main_key_variant=variant_record(args.key_variant, key) if args.key_variant else None)
     keys: dict[str, object] = {}
     calibrated: set[str] = set()
 
@@ -467,7 +517,7 @@ def main() -> int:
                     done[row] = {"name": row, "attack": kind, "options": options, "what": what, "skipped": missing}
                     break
                 src = source if spec.source == "watermarked" else checkpoint(cfg, spec.source, init)
-                ckpt, rec = attacked(cfg, key, row, options, s, src, progress)
+                ckpt, rec = attacked(cfg, key, row, options, s, src, progress, args.key_variant)
                 cache = ckpt.parent / obs_name
             points.append(verify_point(vcfg, rkey, ckpt, s, cache))
             where.setdefault(row, {})[s] = (ckpt, cache)
@@ -481,8 +531,7 @@ def main() -> int:
                          "changed_options": extra.get(row, []),  # --option changes: "what" describes the defaults
                          **summarize(points, points[0]["tau_sr"]), "tau_sr": points[0]["tau_sr"],
                          "tau_wic": points[0]["tau_wic"],
-                         **({"key_variant": {"label": spec.key, "overrides": KEY_VARIANTS[spec.key],
-                                             "key": str(rkey.path)}} if spec.key else {}),
+                         **({"key_variant": variant_record(spec.key, rkey)} if spec.key else {}),
                          **({"null_attack": null_attack_thresholds(key, row, extra)["null_attack"],
                              "decision_suite_thresholds": summarize(
                                  [dict(p, decision=p["decision_suite_thresholds"]) for p in points],
@@ -497,7 +546,7 @@ def main() -> int:
               flush=True)
     covered = [r for r in per_seed if covers(r)]
     if covered:  # last, so that a stopped run has the rows first: the covering keys' decisions on every row
-        cover_keys = {label: covering_key(cfg, key, label, progress) for label in COVER}
+        cover_keys = {label: covering_key(cfg, key, label, progress, args.key_variant) for label in COVER}
         report["covering"] = {label: {"null_attack": th["null_attack"], "tau_wic": th["tau_wic"], "null_wics":
                                       th["null_wic_by_model"], "key": str(k.path)}
                               for label, k in cover_keys.items() for th in k.meta["covering_thresholds"].values()}

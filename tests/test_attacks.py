@@ -300,10 +300,18 @@ def test_every_robustness_row_names_a_registered_attack_with_valid_options():
     from guardvla.config import apply_overrides
     from guardvla.presets import get_preset
 
-    for name, row in bench.ROWS.items():  # a key variant's overrides are valid run settings
+    for name, row in bench.ROWS.items():
         if row.key:
-            assert row.same_models, name  # it verifies models another row attacked
-            apply_overrides(get_preset("default"), bench.KEY_VARIANTS[row.key])
+            assert row.key in bench.KEY_VARIANTS and row.same_models, name  # it verifies models another row attacked
+    from guardvla.guard.demo import cotrain_negatives
+
+    cfg = get_preset("default")
+    controls = {row.source for row in bench.ROWS.values() if row.control_of}
+    for label, v in bench.KEY_VARIANTS.items():  # valid run settings and attacks; the controls' models unseen
+        apply_overrides(cfg, list(v.overrides))
+        assert set(v.hard_negatives) <= set(cotrain_negatives(cfg)) and not set(v.hard_negatives) & controls, label
+        if v.hard_negatives:
+            attack_config(v.hard_attack[0], list(v.hard_attack[1]) + ["seed=1"])
 
 
 def test_a_finished_attack_is_reused_until_its_source_is_retrained(model, tmp_path):

@@ -338,6 +338,14 @@ def test_calibrate_key_files_other_suites_beside_the_main_thresholds(quick_demo,
         assert cotrain_digest(apply_overrides(quick_cfg, change), "watermarked", negs, quick_cfg.guard.owner_secret,
                               init) != d
     assert cotrain_digest(quick_cfg, "watermarked", negs[:-1], quick_cfg.guard.owner_secret, init) != d
+    from guardvla.guard.workflow import negative_checkpoint  # a checkpoint folder as a negative: not an anchor
+
+    folder = checkpoint(quick_cfg, "null-clean-1", init)
+    assert negative_checkpoint(quick_cfg, "clean-1", init)[1] == "clean"
+    assert negative_checkpoint(quick_cfg, str(folder), init) == (folder, "noise")
+    assert cotrain_digest(quick_cfg, "watermarked", [*negs, str(folder)], quick_cfg.guard.owner_secret, init) != d
+    with pytest.raises(GuardVLAError, match="no checkpoint there"):
+        negative_checkpoint(quick_cfg, str(tmp_path / "nothing"), init)
 
 
 def test_calibration_on_null_models_put_through_an_attack(quick_demo, quick_cfg, tmp_path):

@@ -111,6 +111,18 @@ def link_models(src_cfg: RunConfig, dst_cfg: RunConfig, names: Sequence[str] | N
     return sorted(set(linked))
 
 
+def negative_checkpoint(cfg: RunConfig, name: str, init: Path | None) -> tuple[Path, str]:
+    """(checkpoint, kind) of a co-training negative: a model of the plan by name ('clean' ones are the triplet
+    anchors), or a checkpoint folder given as a path (an innocent model the owner changed some way, e.g. a clean
+    one fine-tuned hard: a negative, not an anchor)."""
+    if "/" not in name:
+        return checkpoint(cfg, name, init), "clean" if spec(cfg, name).mode == "clean" else "noise"
+    path = Path(name)
+    if not (path / "config.json").is_file():
+        raise GuardVLAError(f"co-training negative {name!r}: no checkpoint there (config.json missing)")
+    return path, "noise"
+
+
 def cotrain_inputs(cfg: RunConfig, dataset: Path, secret: str) -> tuple[Frames, Frames]:
     """Co-training frames (with ``secret`` embedded when the trigger input is 'secret') and the same frames plain."""
     cc = cfg.guard.cotrain
@@ -146,7 +158,7 @@ def cotrain_digest(cfg: RunConfig, positive: str, negatives: Sequence[str], secr
             "carrier_config": cfg.guard.carrier_config().to_dict(), "views": list(cfg.guard.views),
             "dataset": str(dataset or ensure_dataset(cfg, progress=False)), "chunk_size": cfg.model.chunk_size,
             "positive": [positive, weights_identity(checkpoint(cfg, positive, init))],
-            "negatives": [[n, weights_identity(checkpoint(cfg, n, init))] for n in negatives]}
+            "negatives": [[n, weights_identity(negative_checkpoint(cfg, n, init)[0])] for n in negatives]}
     if cc.base_frames:
         what["base_dataset"] = str(ensure_dataset(cfg, *base_env_data(cfg), progress=False))
     return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
@@ -154,8 +166,9 @@ def cotrain_digest(cfg: RunConfig, positive: str, negatives: Sequence[str], secr
 
 def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Path, secret: str | None = None,
                 progress: bool = True) -> OwnershipKey:
-    """Phase II: P_t and H_c for ``positive`` against ``negatives`` (model names of the plan); an uncalibrated key,
-    or the key already at ``out`` when it was co-trained from the same inputs (cotrain_digest)."""
+    """Phase II: P_t and H_c for ``positive`` against ``negatives`` (model names of the plan, or checkpoint
+    folders: negative_checkpoint); an uncalibrated key, or the key already at ``out`` when it was co-trained from
+    the same inputs (cotrain_digest)."""
     init, _ = resolve_init(cfg, progress)
     dataset = ensure_dataset(cfg, progress=progress)
     secret = secret or cfg.guard.owner_secret
@@ -175,8 +188,7 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
             return old
     frames, plain = cotrain_inputs(cfg, dataset, secret)
     pos = from_pretrained(checkpoint(cfg, positive, init))
-    negs = [(from_pretrained(checkpoint(cfg, n, init)), "clean" if spec(cfg, n).mode == "clean" else "noise")
-            for n in negatives]
+    negs = [(from_pretrained(ckpt), kind) for ckpt, kind in (negative_checkpoint(cfg, n, init) for n in negatives)]
     p_t, h_c, record = cotrain(pos, negs, frames, cc, progress=progress, contrast_frames=plain if cc.contrast else None)
     meta = {"owner_secret": secret, "carrier": cfg.guard.carrier, "carrier_config": carrier_cfg.to_dict(),
             "views": list(cfg.guard.views), "cotrain": cc.to_dict(), "imprint": cfg.guard.imprint.to_dict(),
