@@ -475,6 +475,8 @@ TABLES = {"behavior": behavior_table, "families": families_table, "ablation": ab
           "causal_models": causal_models_table, "causal_actions": causal_actions_table,
           "imprint_probe": imprint_probe_table, "robustness": robustness_table,
           "robustness_parts": robustness_parts_table, "robustness_covering": robustness_covering_table,
+          "robustness_high_lr_negatives": lambda: robustness_table("robustness_high_lr_negatives.json"),
+          "robustness_covering_high_lr_negatives": lambda: robustness_covering_table("robustness_high_lr_negatives.json"),
           "robustness_causal": lambda: robustness_table("robustness_causal.json"), "audit_load": audit_load_table}
 
 

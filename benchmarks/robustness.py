@@ -292,20 +292,33 @@ def variant_record(label: str, key) -> dict:
             "hard_attack": v.hard_attack, "key": str(key.path)}
 
 
-def attacked(cfg, key, row: str, options: list[str], seed: int, source: Path, progress: bool,
-             key_label: str = "") -> tuple[Path, dict]:
-    """The attacked checkpoint of (row, seed) and its attack record; an attack that reads the key attacks
-    ``key_label``'s key (a KEY_VARIANTS one) into its own folders."""
-    from guardvla.attacks import AttackContext, attack_config, attack_digest, create_attack, run_attack
+def attack_folder(cfg, row: str, options: list[str], seed: int, key_label: str = "") -> tuple[object, Path]:
+    """(the attack of (row, seed), the folder its attacked model lives in): other options, another folder (no
+    stale caches); an attack that reads the key attacks ``key_label``'s key (a KEY_VARIANTS one) into its own."""
+    from guardvla.attacks import attack_config, attack_digest, create_attack
     from guardvla.guard.workflow import run_dir
 
     kind = ROWS[row].kind
     attack = create_attack(kind, attack_config(kind, options + [f"seed={seed}"]))
     name = (ROWS[row].same_models or row) + (f"-key-{key_label}" if key_label and attack.uses_key else "")
-    # other options: another folder, no stale caches
-    out = run_dir(cfg) / "attacks" / f"{name}-s{seed}-{attack_digest(attack)}"
+    return attack, run_dir(cfg) / "attacks" / f"{name}-s{seed}-{attack_digest(attack)}"
+
+
+def attacked(cfg, key, row: str, options: list[str], seed: int, source: Path, progress: bool,
+             key_label: str = "") -> tuple[Path, dict]:
+    """The attacked checkpoint of (row, seed) and its attack record (a finished attack is reused)."""
+    from guardvla.attacks import AttackContext, run_attack
+
+    attack, out = attack_folder(cfg, row, options, seed, key_label)
     rec = run_attack(attack, source, out, AttackContext(run=cfg, key=key, progress=progress))
     return out / "final", rec
+
+
+def ready(cfg, row: str, options: list[str], seeds: list[int], key_label: str) -> bool:
+    """Whether every seed of the row has an attacked model already (or needs none): such rows run first."""
+    if ROWS[row].kind is None:
+        return True
+    return all((attack_folder(cfg, row, options, s, key_label)[1] / "attack.json").is_file() for s in seeds)
 
 
 def verify_point(cfg, key, ckpt: Path, seed: int, cache: Path) -> dict:
@@ -498,7 +511,9 @@ def main() -> int:
     per_seed: dict[str, dict[int, dict]] = {}
     where: dict[str, dict[int, tuple[Path, Path]]] = {}  # row -> seed -> (attacked checkpoint, its caches)
     curves = report.get("curves", {})
-    for row in ["none"] + [r for r in rows if r != "none"]:
+    order = ["none"] + [r for r in rows if r != "none"]
+    order.sort(key=lambda r: not ready(cfg, r, list(ROWS[r].options) + extra.get(r, []), seeds, args.key_variant))
+    for row in order:  # "none" first, then the rows whose attacks are done, each group in --rows order
         spec = ROWS[row]
         kind, what, options = spec.kind, spec.what, list(spec.options) + extra.get(row, [])
         vcfg, obs_name = verification_suite(cfg, row)
