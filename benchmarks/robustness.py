@@ -511,9 +511,38 @@ def main() -> int:
     per_seed: dict[str, dict[int, dict]] = {}
     where: dict[str, dict[int, tuple[Path, Path]]] = {}  # row -> seed -> (attacked checkpoint, its caches)
     curves = report.get("curves", {})
+    cover_keys: dict[str, object] = {}
+    covered: set[str] = set()
+
+    def cover() -> None:
+        """The covering keys' decisions (COVER) on the rows measured so far (cheap: the models and their benign
+        mode are cached), built on first need and written with the report."""
+        todo = [r for r in per_seed if covers(r) and r not in covered]
+        if not todo:
+            return
+        if not cover_keys:
+            cover_keys.update({label: covering_key(cfg, key, label, progress, args.key_variant) for label in COVER})
+            report["covering"] = {label: {"null_attack": th["null_attack"], "tau_wic": th["tau_wic"], "null_wics":
+                                          th["null_wic_by_model"], "key": str(k.path)}
+                                  for label, k in cover_keys.items() for th in k.meta["covering_thresholds"].values()}
+        for row in todo:
+            points = [per_seed[row][s] for s in seeds]
+            for p in points:
+                ckpt, cache = where[row][p["seed"]]
+                p["covering"] = {label: verify_point(cfg, k, ckpt, p["seed"], cache)["decision"]
+                                 for label, k in cover_keys.items()}
+            done[row]["covering"] = {label: summarize([dict(p, decision=p["covering"][label]) for p in points],
+                                                      points[0]["tau_sr"])["decision"] for label in cover_keys}
+            covered.add(row)
+        report["attacks"] = [done[r] for r in ROWS if r in done]
+        atomic_write_json(out, report)
+
     order = ["none"] + [r for r in rows if r != "none"]
-    order.sort(key=lambda r: not ready(cfg, r, list(ROWS[r].options) + extra.get(r, []), seeds, args.key_variant))
+    is_ready = {r: ready(cfg, r, list(ROWS[r].options) + extra.get(r, []), seeds, args.key_variant) for r in order}
+    order.sort(key=lambda r: not is_ready[r])
     for row in order:  # "none" first, then the rows whose attacks are done, each group in --rows order
+        if not is_ready[row]:
+            cover()  # before the first row that trains: the covering decisions of those done
         spec = ROWS[row]
         kind, what, options = spec.kind, spec.what, list(spec.options) + extra.get(row, [])
         vcfg, obs_name = verification_suite(cfg, row)
@@ -559,22 +588,7 @@ def main() -> int:
         atomic_write_json(out, report)
         print(f"[{row}] " + json.dumps({k: v for k, v in done[row].items() if k not in ("per_seed", "options")}),
               flush=True)
-    covered = [r for r in per_seed if covers(r)]
-    if covered:  # last, so that a stopped run has the rows first: the covering keys' decisions on every row
-        cover_keys = {label: covering_key(cfg, key, label, progress, args.key_variant) for label in COVER}
-        report["covering"] = {label: {"null_attack": th["null_attack"], "tau_wic": th["tau_wic"], "null_wics":
-                                      th["null_wic_by_model"], "key": str(k.path)}
-                              for label, k in cover_keys.items() for th in k.meta["covering_thresholds"].values()}
-        for row in covered:
-            points = [per_seed[row][s] for s in seeds]
-            for p in points:
-                ckpt, cache = where[row][p["seed"]]
-                p["covering"] = {label: verify_point(cfg, k, ckpt, p["seed"], cache)["decision"]
-                                 for label, k in cover_keys.items()}
-            done[row]["covering"] = {label: summarize([dict(p, decision=p["covering"][label]) for p in points],
-                                                      points[0]["tau_sr"])["decision"] for label in cover_keys}
-        report["attacks"] = [done[r] for r in ROWS if r in done]
-        atomic_write_json(out, report)
+    cover()  # the rows left
     draw(report, out)
     return 0
 
