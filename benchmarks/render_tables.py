@@ -269,11 +269,16 @@ def imprint_probe_table() -> str | None:
     return "\n".join(lines)
 
 
-def robustness_table(file: str = "robustness.json") -> str | None:
+def load(file: str) -> dict | None:
+    """A results file, or None when it was not made yet (its table stays as it is)."""
     p = RESULTS / file
-    if not p.is_file():
+    return json.loads(p.read_text()) if p.is_file() else None
+
+
+def robustness_table(file: str = "robustness.json") -> str | None:
+    r = load(file)
+    if r is None:
         return None
-    r = json.loads(p.read_text())
     lines = ["| attack | what it does | SR (std) | SR >= tau_sr | WIC (std) | decision | seeds |",
              "|---|---|---|---|---|---|---|"]
     # a control (an innocent model through a row's attack, verified the same way) that is called a COPY makes
@@ -316,10 +321,9 @@ def robustness_table(file: str = "robustness.json") -> str | None:
 
 def robustness_covering_table(file: str = "robustness.json") -> str | None:
     """Each row's decision under the main thresholds and under each covering key (robustness.py COVER)."""
-    p = RESULTS / file
-    if not p.is_file():
+    r = load(file)
+    if r is None:
         return None
-    r = json.loads(p.read_text())
     cover = r.get("covering") or {}
     rows = [a for a in r["attacks"] if "covering" in a]
     if not cover or not rows:
