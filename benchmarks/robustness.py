@@ -228,23 +228,19 @@ def variant_key(cfg, label: str, progress: bool):
     """The KEY_VARIANTS key ``label``: co-trained its way (cached by its inputs; hard negatives attacked once, in
     runs/<run>/cotrain-attacks/) and calibrated on the protected suite and the base suite; it lives in
     runs/<run>/key-<label>."""
-    from guardvla.attacks import AttackContext, attack_config, attack_digest, create_attack, run_attack
     from guardvla.config import apply_overrides
     from guardvla.guard.demo import cotrain_negatives
     from guardvla.guard.key import load_key
     from guardvla.guard.protect import resolve_init
-    from guardvla.guard.workflow import calibrate, checkpoint, cotrain_key, key_dir, run_dir
+    from guardvla.guard.workflow import calibrate, calibration_attack, cotrain_key, key_dir
 
     v = KEY_VARIANTS[label]
     kcfg, path = apply_overrides(cfg, list(v.overrides)), key_dir(cfg, label)
     negatives = cotrain_negatives(kcfg)
     if v.hard_negatives:
         init, _ = resolve_init(cfg, False)
-        kind, options = v.hard_attack
         for i, name in enumerate(v.hard_negatives):
-            attack = create_attack(kind, attack_config(kind, [*options, f"seed={i}"]))
-            out = run_dir(cfg) / "cotrain-attacks" / f"{name}-{kind}-{attack_digest(attack)}"
-            run_attack(attack, checkpoint(cfg, name, init), out, AttackContext(run=cfg, progress=progress))
+            out = calibration_attack(cfg, name, i, v.hard_attack, init, progress, folder="cotrain-attacks")
             negatives.append(str(out / "final"))
     cotrain_key(kcfg, "watermarked", negatives, path, progress=progress)
     calibrate(kcfg, path, progress=progress)
@@ -322,14 +318,14 @@ def ready(cfg, row: str, options: list[str], seeds: list[int], key_label: str) -
 
 
 def verify_point(cfg, key, ckpt: Path, seed: int, cache: Path) -> dict:
-    """Benign mode from the seed's initial states (cached in ``cache``), then trigger mode under the key."""
+    """Benign mode from the seed's initial states, then trigger mode under the key (both cached in ``cache``)."""
     from guardvla.guard import thresholds as T
     from guardvla.guard.key import base_suite
     from guardvla.guard.verify import observe, verify
 
     scfg = seed_config(cfg, seed)
     obs = observe(ckpt, scfg, cache)
-    rec, _ = verify(ckpt, key, scfg, obs)
+    rec, _ = verify(ckpt, key, scfg, obs, cache=cache / f"scores-{key.trigger_digest}.npy")  # covering keys share it
     main = key.thresholds_for(base_suite(rec["verification_suite"]))["tau_wic"]  # without the input condition
     return {"seed": seed, "checkpoint": str(ckpt), "sr": rec["sr"], "wic": rec["wic"], "decision": rec["decision"],
             "tau_sr": rec["tau_sr"], "tau_wic": rec["tau_wic"], "calibration_suite": rec["calibration_suite"],

@@ -289,9 +289,10 @@ def suite_cache(cfg: RunConfig, vcfg: RunConfig, name: str) -> Path:
 
 
 def calibration_attack(cfg: RunConfig, name: str, index: int, null_attack: tuple[str, Sequence[str]],
-                       init: Path | None, progress: bool) -> Path:
-    """The folder of null model ``name`` put through ``null_attack`` (kind, options) by the owner, with seed
-    ``index`` (a finished one is reused)."""
+                       init: Path | None, progress: bool, folder: str = "calibration-attacks") -> Path:
+    """The folder of plan model ``name`` (a null model; for a co-training negative, ``folder``
+    "cotrain-attacks") put through ``null_attack`` (kind, options) by the owner, with seed ``index`` (a finished
+    one is reused): runs/<run>/<folder>/<name>-<kind>-<digest of the attack>."""
     from guardvla.attacks import AttackContext, attack_config, attack_digest, create_attack, run_attack
 
     kind, options = null_attack
@@ -303,7 +304,7 @@ def calibration_attack(cfg: RunConfig, name: str, index: int, null_attack: tuple
     if attack.uses_key:
         raise GuardVLAError(f"--null-attack {kind}: an attack against the key is not a change an innocent model "
                             "goes through; use one that changes what the model reads (finetune views=1)")
-    out = run_dir(cfg) / "calibration-attacks" / f"{name}-{kind}-{attack_digest(attack)}"
+    out = run_dir(cfg) / folder / f"{name}-{kind}-{attack_digest(attack)}"
     run_attack(attack, checkpoint(cfg, name, init), out, AttackContext(run=cfg, progress=progress))
     return out
 
