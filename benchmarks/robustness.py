@@ -18,7 +18,9 @@ Figure 4). The attacked models live in runs/<run>/attacks/<row>-s<seed>-<digest 
 are reused when the same attack was run. Writes benchmarks/results/robustness.json after every seed and the
 figure docs/img/robustness_curves.png (another --out under benchmarks/results: docs/img/<its stem>_curves.png;
 elsewhere: the figure beside it). A report holds one run: another --preset needs another --out, e.g.
-``--preset causal --out benchmarks/results/robustness_causal.json``.
+``--preset causal --out benchmarks/results/robustness_causal.json``. Rows the report already holds under the same
+key (the digest of its trigger modules), options and seeds are kept, so a run that lost its caches (a new machine)
+trains again only what it needs for the rows it lacks; ``--rerun`` measures them again.
 """
 
 from __future__ import annotations
@@ -433,6 +435,8 @@ def main() -> int:
     p.add_argument("--link-from", metavar="RUN", help="link the trained models of runs/RUN (the same recipe) first")
     p.add_argument("--key-variant", choices=sorted(KEY_VARIANTS), default="",
                    help="verify every row under this KEY_VARIANTS key instead of the main one (another --out)")
+    p.add_argument("--rerun", action="store_true",
+                   help="measure every row again, also those --out holds under the same key, options and seeds")
     args = p.parse_args()
     if args.plot_only:
         if not Path(args.out).is_file():
@@ -477,9 +481,10 @@ def main() -> int:
         raise SystemExit(f"{out} holds rows verified under the key {held or 'main'!r}, not "
                          f"{args.key_variant or 'main'!r}: name another --out")
     report.pop("demo_minutes_this_call", None)
+    same_key = report.get("key_digest") == key.trigger_digest and not args.rerun
     report.update(benchmark="robustness", command="python benchmarks/robustness.py " + " ".join(sys.argv[1:]),
                   run=cfg.name, machine={"cpu_count": os.cpu_count(), "torch": torch.__version__},
-                  key=str(key.path), tau_wic=key.thresholds["tau_wic"],
+                  key=str(key.path), key_digest=key.trigger_digest, tau_wic=key.thresholds["tau_wic"],
                   rollouts_per_task=cfg.guard.verify.episodes_per_task, tasks=list(cfg.env.tasks),
                   prepare_minutes_this_call=prepare_minutes,
                   main_key_variant=variant_record(args.key_variant, key) if args.key_variant else None)
@@ -504,6 +509,14 @@ def main() -> int:
         return key, keys[spec.key] if spec.key else key
 
     done = {r["name"]: r for r in report.get("attacks", [])}
+
+    def kept(row: str) -> bool:
+        """Whether --out holds the row measured under this very key (its trigger modules: a run that trained
+        them again on another machine keeps its rows only when they came out the same), options and seeds, with
+        its covering decisions: a run that lost its caches resumes at the first row it lacks."""
+        r, spec = done.get(row), ROWS[row]
+        return (same_key and r is not None and "per_seed" in r and r.get("seeds") == seeds and not spec.key
+                and r.get("options") == list(spec.options) + extra.get(row, []) and (not covers(row) or "covering" in r))
     per_seed: dict[str, dict[int, dict]] = {}
     where: dict[str, dict[int, tuple[Path, Path]]] = {}  # row -> seed -> (attacked checkpoint, its caches)
     curves = report.get("curves", {})
@@ -537,6 +550,9 @@ def main() -> int:
     is_ready = {r: ready(cfg, r, list(ROWS[r].options) + extra.get(r, []), seeds, args.key_variant) for r in order}
     order.sort(key=lambda r: not is_ready[r])
     for row in order:  # "none" first, then the rows whose attacks are done, each group in --rows order
+        if kept(row):
+            print(f"[{row}] kept: {out} holds it under this key, with these options and seeds", flush=True)
+            continue
         if not is_ready[row]:
             cover()  # before the first row that trains: the covering decisions of those done
         spec = ROWS[row]

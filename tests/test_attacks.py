@@ -264,7 +264,7 @@ def test_surrogate_attack_builds_its_own_detector_and_suppresses_it(quick_cfg, t
         attack_config("surrogate", ["cotrain.trigger_input=secret"])
 
 
-def test_every_robustness_row_names_a_registered_attack_with_valid_options():
+def _robustness_bench():
     import importlib.util
     import sys
     from pathlib import Path
@@ -277,6 +277,11 @@ def test_every_robustness_row_names_a_registered_attack_with_valid_options():
         spec.loader.exec_module(bench)
     finally:
         del sys.modules[spec.name]
+    return bench
+
+
+def test_every_robustness_row_names_a_registered_attack_with_valid_options():
+    bench = _robustness_bench()
     kinds = set()
     for name, row in bench.ROWS.items():
         assert row.what, name
@@ -312,6 +317,46 @@ def test_every_robustness_row_names_a_registered_attack_with_valid_options():
         assert set(v.hard_negatives) <= set(cotrain_negatives(cfg)) and not set(v.hard_negatives) & controls, label
         if v.hard_negatives:
             attack_config(v.hard_attack[0], list(v.hard_attack[1]) + ["seed=1"])
+
+
+def test_robustness_report_keeps_rows_measured_under_the_same_key(quick_demo, quick_cfg, tmp_path, monkeypatch,
+                                                                     capsys):
+    """A rerun of the benchmark keeps the rows its report holds under the same key, options and seeds, also when
+    the attacked models are gone (a new machine); --rerun, other options or another key measure them again."""
+    import json
+    import shutil
+    import sys
+    from pathlib import Path
+
+    bench = _robustness_bench()
+    monkeypatch.setattr(bench, "COVER", {})  # the covering null models' 1000-step fine-tunes are not under test
+    out = tmp_path / "r.json"
+    args = ["robustness.py", "--preset", "quick", "--set", f"output_dir={quick_cfg.output_dir}", "--set",
+            f"cache_dir={quick_cfg.cache_dir}", "--rows", "none,noise-0.05", "--seeds", "1", "--out", str(out),
+            "--no-progress"]
+
+    def run(*more):
+        monkeypatch.setattr(sys, "argv", args + list(more))
+        capsys.readouterr()
+        assert bench.main() == 0
+        return json.loads(out.read_text()), capsys.readouterr().out
+
+    first, log = run()
+    assert [r["name"] for r in first["attacks"]] == ["none", "noise-0.05"] and "kept" not in log
+    attacks = Path(quick_cfg.output_dir) / "quick" / "attacks"
+    shutil.rmtree(attacks)  # the caches lost: the rows are kept, nothing is attacked or rolled out again
+    second, log = run()
+    assert "[none] kept" in log and "[noise-0.05] kept" in log and not attacks.exists()
+    assert second["attacks"] == first["attacks"] and second["key_digest"] == first["key_digest"]
+    _, log = run("--option", "noise-0.05:std=0.02")  # another option: that row is measured again
+    assert "[none] kept" in log and "[noise-0.05] kept" not in log
+    _, log = run("--rerun")
+    assert "kept" not in log and (attacks / "none-s0").is_dir()
+    report = json.loads(out.read_text())
+    report["key_digest"] = "another key"
+    out.write_text(json.dumps(report))
+    _, log = run()
+    assert "kept" not in log
 
 
 def test_a_finished_attack_is_reused_until_its_source_is_retrained(model, tmp_path):
