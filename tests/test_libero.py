@@ -21,6 +21,36 @@ def test_task_names_and_suites():
             parse_task(bad)
 
 
+def test_expert_benchmark_merges_shards_without_running_what_they_hold(tmp_path):
+    """libero_experts.py --merge: the shards' tasks join the report (more inits win) and are not run again (no
+    episode runs here: none is needed, and the libero extra may be missing)."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    def shard(name, task, inits, ok):
+        eps = [{"init": i, "success": ok, "steps": 9, "tried": 1, "planned": True} for i in range(inits)]
+        (tmp_path / name).write_text(json.dumps({"benchmark": "libero_experts", "command": name, "per_task": {
+            task: {"task": task, "success_rate": float(ok), "inits": inits, "episodes": eps}}}))
+        return str(tmp_path / name)
+
+    files = [shard("a", "spatial-0", 2, True), shard("b", "spatial-0", 1, False), shard("c", "object-1", 2, False)]
+    script = Path(__file__).parents[1] / "benchmarks" / "libero_experts.py"
+    out = tmp_path / "r.json"
+    subprocess.run([sys.executable, str(script), "--suites", "spatial", "--tasks", "0", "--inits", "2",
+                    "--out", str(out), "--merge", *files], check=True, capture_output=True, timeout=120)
+    rec = json.loads(out.read_text())
+    assert rec["overall"] == {"object": 0.0, "spatial": 1.0} and sorted(rec["per_task"]) == ["object-1", "spatial-0"]
+    assert rec["measured"]["spatial"] == {"tasks": 1, "of": 10, "episodes": 2}
+    assert [(m["command"], m["tasks"]) for m in rec["merged_from"]] == [("a", ["spatial-0"]), ("b", []),
+                                                                       ("c", ["object-1"])]
+    (tmp_path / "bad").write_text("{}")
+    bad = subprocess.run([sys.executable, str(script), "--out", str(out), "--merge", str(tmp_path / "bad")],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and "not a libero_experts report" in bad.stderr
+
+
 def _libero():
     from guardvla.envs.libero.tasks import configure
 
