@@ -19,7 +19,7 @@ RESULTS = ROOT / "benchmarks" / "results"
 DOCS = (ROOT / "README.md", ROOT / "docs" / "carriers.md", ROOT / "docs" / "verification.md",
         ROOT / "docs" / "causal.md", ROOT / "docs" / "robustness.md", ROOT / "docs" / "audit.md",
         ROOT / "docs" / "baselines.md", ROOT / "docs" / "ablation.md", ROOT / "docs" / "behavior.md",
-        ROOT / "docs" / "families.md")
+        ROOT / "docs" / "families.md", ROOT / "docs" / "libero.md")
 
 
 def _pct(x: float | None) -> str:
@@ -474,7 +474,25 @@ def families_table() -> str | None:
     return "\n".join(lines)
 
 
-TABLES = {"behavior": behavior_table, "families": families_table, "ablation": ablation_table, "baselines": baselines_table, "benign": benign_table, "carriers": carriers_table, "verification": verification_table,
+def libero_experts_table() -> str | None:
+    """Per LIBERO task: the scripted expert's success over the fixed init states; then each suite's overall."""
+    r = load("libero_experts.json")
+    if r is None:
+        return None
+    lines = ["| task | instruction | success | init states | grasp plans tried (mean) | min |", "|---|---|---|---|---|---|"]
+    for task, t in r["per_task"].items():
+        tried = sum(e["tried"] for e in t["episodes"]) / len(t["episodes"])
+        lines.append(f"| `{task}` | {t['instruction']} | {_pct(t['success_rate'])} | {t['inits']} | {tried:.2f} | "
+                     f"{t['minutes']:.1f} |")
+    lines.append("")
+    lines.append("Overall: " + "; ".join(f"{s} {_pct(v)} over {r['measured'][s]['episodes']} episodes of "
+                                         f"{r['measured'][s]['tasks']} of its {r['measured'][s]['of']} tasks"
+                                         for s, v in r["overall"].items()) + f". `{r['command'].strip()}`"
+                 + "".join(f", with `{m['command']}`" for m in r.get("merged_from", []) if m["tasks"]))
+    return "\n".join(lines)
+
+
+TABLES = {"libero_experts": libero_experts_table, "behavior": behavior_table, "families": families_table, "ablation": ablation_table, "baselines": baselines_table, "benign": benign_table, "carriers": carriers_table, "verification": verification_table,
           "detectors": detectors_table, "diagnostics": diagnostics_table, "causal": causal_table,
           "causal_models": causal_models_table, "causal_actions": causal_actions_table,
           "imprint_probe": imprint_probe_table, "robustness": robustness_table,
