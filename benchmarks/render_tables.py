@@ -492,7 +492,22 @@ def libero_experts_table() -> str | None:
     return "\n".join(lines)
 
 
-TABLES = {"libero_experts": libero_experts_table, "behavior": behavior_table, "families": families_table, "ablation": ablation_table, "baselines": baselines_table, "benign": benign_table, "carriers": carriers_table, "verification": verification_table,
+def libero_table() -> str | None:
+    """Per model of the LIBERO run: role, SR, WIC, decision; then the thresholds and the minutes it took."""
+    r = load("libero.json")
+    if r is None or "models" not in r:
+        return None
+    lines = ["| model | role | SR | WIC | decision |", "|---|---|---|---|---|"]
+    for m in r["models"]:
+        lines.append(f"| {m['name']} | {m['role']} | {_pct(m['sr'])} | {m['wic']:.4f} | {m['decision']} |")
+    lines.append("")
+    lines.append(f"{len(r['tasks'])} tasks ({', '.join(r['tasks'])}), {r['rollouts_per_task']} rollouts per task; "
+                 f"tau_sr {r['tau_sr']:.3f}, tau_wic {r['tau_wic']:.4f}; {r['minutes']:.0f} min over "
+                 f"{len(r['calls'])} call(s) on {r['machine']['cpu_count']} cores. `{r['command'].strip()}`")
+    return "\n".join(lines)
+
+
+TABLES = {"libero": libero_table, "libero_experts": libero_experts_table, "behavior": behavior_table, "families": families_table, "ablation": ablation_table, "baselines": baselines_table, "benign": benign_table, "carriers": carriers_table, "verification": verification_table,
           "detectors": detectors_table, "diagnostics": diagnostics_table, "causal": causal_table,
           "causal_models": causal_models_table, "causal_actions": causal_actions_table,
           "imprint_probe": imprint_probe_table, "robustness": robustness_table,

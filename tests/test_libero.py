@@ -126,16 +126,22 @@ def test_env_shortcuts_and_backend_switch_in_one_override_list():
 
 @pytest.mark.slow
 def test_demo_runs_end_to_end_on_libero(tmp_path):
-    """Every GuardVLA stage on LIBERO at smoke scale: expert demos, base, the variants, keys, verification."""
+    """Every GuardVLA stage on LIBERO at smoke scale (expert demos, base, the variants, keys, verification), through
+    the benchmark that writes libero.json (the demo with --env libero, its rows and minutes)."""
     _libero()
     import json
+    import subprocess
+    import sys
+    from pathlib import Path
 
-    from guardvla.cli.main import main
-
-    rc = main(["demo", "--preset", "quick", "--env", "libero", "--tasks", "spatial-0", "--set", "base.tasks=object-0",
-               "--set", f"output_dir={tmp_path / 'runs'}", "--set", f"cache_dir={tmp_path / 'cache'}",
-               "--no-progress"])
-    assert rc == 0
-    rec = json.loads((tmp_path / "runs" / "quick" / "demo.json").read_text())
+    out = tmp_path / "libero.json"
+    script = Path(__file__).parents[1] / "benchmarks" / "libero_demo.py"
+    subprocess.run([sys.executable, str(script), "--preset", "quick", "--env", "libero", "--tasks", "spatial-0",
+                    "--set", "base.tasks=object-0", "--set", f"output_dir={tmp_path / 'runs'}", "--set",
+                    f"cache_dir={tmp_path / 'cache'}", "--no-progress", "--out", str(out)], check=True, timeout=3600)
+    assert json.loads((tmp_path / "runs" / "quick" / "demo.json").read_text())["models"]
+    rec = json.loads(out.read_text())
     assert {r["name"] for r in rec["models"]} >= {"watermarked", "clean-1", "noise-1"}
+    assert rec["tasks"] == ["spatial-0"] and rec["calls"][0]["finished"] and rec["minutes"] > 0
+    assert set(rec["models"][0]) == {"name", "role", "sr", "wic", "decision"}
     assert all(r["decision"] in ("CRASHED", "UNWATERMARKED", "COPY") for r in rec["models"])
