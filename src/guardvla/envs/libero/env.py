@@ -10,6 +10,11 @@ Initial states: with ``init_seed`` = ``FIXED_INIT_SEED`` (1000, the evaluation d
 fixed init state (50 per task: LIBERO's evaluation protocol). Any other seed draws the objects' placement from
 the task's BDDL regions with the seed ``init_seed * 1000 + i``, so demonstrations (seed 0) never start from an
 evaluation state. Resets after the first are soft (``hard_reset=False``: 0.05-0.5 s instead of 4-5 s).
+
+Rendering: MuJoCo's costly visual settings are off, as on the Meta-World backend (offscreen multisampling,
+shadows, reflections; 2-3x faster steps with both views, benchmarks/libero_render.py). Demonstrations and rollouts made here look
+alike; data rendered elsewhere with the simulator's defaults (the LIBERO releases) have smoother edges and
+shadows.
 """
 
 from __future__ import annotations
@@ -29,6 +34,23 @@ FIXED_INIT_SEED = 1000
 SETTLE_STEPS = 10
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 NOOP = np.array([0, 0, 0, 0, 0, 0, -1.0])
+
+
+def fast_visuals(sim) -> None:
+    """Multisampling, shadows and reflections off; robosuite's render context, made before this could run, is
+    rebuilt when it still multisamples (the setting is read when a context is made). Idempotent."""
+    import mujoco
+
+    m = sim.model._model
+    m.vis.quality.offsamples = 0
+    m.light_castshadow[:] = 0
+    m.mat_reflectance[:] = 0
+    ctx = getattr(sim, "_render_context_offscreen", None)
+    if ctx is not None and ctx.con.offSamples != 0:
+        ctx.gl_ctx.make_current()
+        ctx.con.free()
+        ctx.con = mujoco.MjrContext(m, mujoco.mjtFontScale.mjFONTSCALE_150)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, ctx.con)
 
 
 def to_libero_action(action: np.ndarray) -> np.ndarray:
@@ -92,6 +114,8 @@ class LiberoEnv(Env):
         else:
             self._env.seed(self.init_seed * 1000 + init_index)
             self._raw = self._env.reset()
+        if self.render:
+            fast_visuals(self._env.sim)  # the sim of a hard reset is new
         self._sync_controllers()
         for _ in range(SETTLE_STEPS):
             self._raw, _, _, _ = self._env.step(NOOP)
