@@ -53,9 +53,9 @@ def main() -> int:
         raise SystemExit(f"--preset {args.preset}: env.backend is {cfg.env.backend!r}; this benchmark is on LIBERO")
     out = Path(args.out)
     report = json.loads(out.read_text()) if out.is_file() else {}
-    if report and (report.get("tasks") != list(cfg.env.tasks) or report.get("run") != str(run_dir(cfg))):
-        raise SystemExit(f"{out} holds another run ({report.get('run')}, tasks {report.get('tasks')}): name another "
-                         "--out")
+    held = (report.get("run"), report.get("tasks"), report.get("rollouts_per_task"))
+    if report and held != (str(run_dir(cfg)), list(cfg.env.tasks), cfg.guard.verify.episodes_per_task):
+        raise SystemExit(f"{out} holds another run (run, tasks, rollouts per task: {held}): name another --out")
     report.update(benchmark="libero", command="python benchmarks/libero_demo.py " + " ".join(sys.argv[1:]),
                   machine={"cpu_count": os.cpu_count()}, run=str(run_dir(cfg)), tasks=list(cfg.env.tasks),
                   rollouts_per_task=cfg.guard.verify.episodes_per_task)
@@ -67,17 +67,19 @@ def main() -> int:
     def stopped(signum, frame):  # SIGTERM (pkill) ends the call through the finally below
         raise SystemExit(128 + signum)
 
-    signal.signal(signal.SIGTERM, stopped)
+    previous = signal.signal(signal.SIGTERM, stopped)
     try:
         demo = run_demo(cfg, progress=not args.no_progress)
-        call["finished"] = True
         report.update(models=[{"name": m["name"], "role": m["role"], "sr": m["sr"], "wic": m["wic"],
                                "decision": m["decision"]} for m in demo["models"]],
                       tau_sr=demo["tau_sr"], tau_wic=demo["tau_wic"], timings_last_call=demo["timings"])
+        call["finished"] = True
     finally:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second one must not stop the write
         call["minutes"] = (time.time() - t0) / 60
         report["minutes"] = sum(c["minutes"] for c in calls)
         atomic_write_json(out, report)
+        signal.signal(signal.SIGTERM, previous)
     for m in report["models"]:
         print(f"{m['name']:24s} {m['role']:20s} SR {m['sr']:.2f} WIC {m['wic']:.4f} {m['decision']}", flush=True)
     return 0

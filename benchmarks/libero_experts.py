@@ -8,7 +8,8 @@ simulation (guardvla/envs/libero/expert.py) and runs one episode without cameras
 check within the suite's step limit. Writes benchmarks/results/libero_experts.json (``overall``: suite -> success
 rate over the tasks measured, ``measured``: suite -> tasks and episodes so far, ``per_task``: task -> rate and the
 grasp directions tried) after every task, and resumes from it. Shards in parallel processes: each with its own
---out (e.g. ``--suites object --out runs/experts-object.json``), then ``--merge`` them into the report.
+--out (e.g. ``--suites object --out runs/experts-object.json``), then ``--merge`` them into the report (that call
+then runs whatever of --suites, --tasks and --inits the report still lacks).
 """
 
 from __future__ import annotations

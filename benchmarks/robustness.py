@@ -19,8 +19,9 @@ are reused when the same attack was run. Writes benchmarks/results/robustness.js
 figure docs/img/robustness_curves.png (another --out under benchmarks/results: docs/img/<its stem>_curves.png;
 elsewhere: the figure beside it). A report holds one run: another --preset needs another --out, e.g.
 ``--preset causal --out benchmarks/results/robustness_causal.json``. Rows the report already holds under the same
-key (the digest of its trigger modules), options and seeds are kept, so a run that lost its caches (a new machine)
-trains again only what it needs for the rows it lacks; ``--rerun`` measures them again.
+key (the digest of its trigger modules and its threshold), suite, verification settings, options and seeds are
+kept, so a run that lost its caches (a new machine) trains again only what it needs for the rows it lacks (rows
+under a KEY_VARIANTS key are measured again); ``--rerun`` measures them again.
 """
 
 from __future__ import annotations
@@ -481,7 +482,11 @@ def main() -> int:
         raise SystemExit(f"{out} holds rows verified under the key {held or 'main'!r}, not "
                          f"{args.key_variant or 'main'!r}: name another --out")
     report.pop("demo_minutes_this_call", None)
-    same_key = report.get("key_digest") == key.trigger_digest and not args.rerun
+    stamp = {"key_digest": key.trigger_digest, "tau_wic": key.thresholds["tau_wic"], "tasks": list(cfg.env.tasks),
+             "eval": cfg.eval.to_dict(), "verify": cfg.guard.verify.to_dict(), "cover": sorted(COVER)}
+    stamp = json.loads(json.dumps(stamp))  # as the report holds it
+    """What a row's numbers depend on besides its own options and seeds: the key (its trigger modules' digest and
+    its main threshold), the suite and the verification settings."""
     report.update(benchmark="robustness", command="python benchmarks/robustness.py " + " ".join(sys.argv[1:]),
                   run=cfg.name, machine={"cpu_count": os.cpu_count(), "torch": torch.__version__},
                   key=str(key.path), key_digest=key.trigger_digest, tau_wic=key.thresholds["tau_wic"],
@@ -511,12 +516,15 @@ def main() -> int:
     done = {r["name"]: r for r in report.get("attacks", [])}
 
     def kept(row: str) -> bool:
-        """Whether --out holds the row measured under this very key (its trigger modules: a run that trained
-        them again on another machine keeps its rows only when they came out the same), options and seeds, with
-        its covering decisions: a run that lost its caches resumes at the first row it lacks."""
+        """Whether --out holds the row measured under this very stamp (a run that trained the key again on
+        another machine keeps its rows only when its trigger modules came out the same), options and seeds, with
+        its covering decisions: a run that lost its caches resumes at the first row it lacks. Rows verified under
+        a KEY_VARIANTS key are measured again (that key's digest is known only once it is trained)."""
         r, spec = done.get(row), ROWS[row]
-        return (same_key and r is not None and "per_seed" in r and r.get("seeds") == seeds and not spec.key
-                and r.get("options") == list(spec.options) + extra.get(row, []) and (not covers(row) or "covering" in r))
+        if args.rerun or r is None or r.get("measured_under") != stamp or spec.key:
+            return False
+        return (r.get("seeds") == seeds and r.get("options") == list(spec.options) + extra.get(row, [])
+                and (not covers(row) or set(r.get("covering", {})) == set(COVER)))
     per_seed: dict[str, dict[int, dict]] = {}
     where: dict[str, dict[int, tuple[Path, Path]]] = {}  # row -> seed -> (attacked checkpoint, its caches)
     curves = report.get("curves", {})
@@ -550,7 +558,9 @@ def main() -> int:
     is_ready = {r: ready(cfg, r, list(ROWS[r].options) + extra.get(r, []), seeds, args.key_variant) for r in order}
     order.sort(key=lambda r: not is_ready[r])
     for row in order:  # "none" first, then the rows whose attacks are done, each group in --rows order
-        if kept(row):
+        if kept(row):  # its points serve the curves (step 0 is row none) and its covering decisions are there
+            per_seed[row] = {p["seed"]: p for p in done[row]["per_seed"]}
+            covered.add(row)
             print(f"[{row}] kept: {out} holds it under this key, with these options and seeds", flush=True)
             continue
         if not is_ready[row]:
@@ -592,7 +602,8 @@ def main() -> int:
                              "decision_suite_thresholds": summarize(
                                  [dict(p, decision=p["decision_suite_thresholds"]) for p in points],
                                  points[0]["tau_sr"])["decision"]} if spec.null_attack else {}),
-                         "per_seed": points, "attack_records": records, "minutes": (time.time() - t) / 60}
+                         "per_seed": points, "attack_records": records, "minutes": (time.time() - t) / 60,
+                         "measured_under": stamp}
             if kind == "finetune" and spec.control_of is None:  # controls: their end points (curves: a later option)
                 curves[row] = curve(cfg, rkey, row, seeds, per_seed)
         report["attacks"] = [done[r] for r in ROWS if r in done]
@@ -601,6 +612,8 @@ def main() -> int:
         print(f"[{row}] " + json.dumps({k: v for k, v in done[row].items() if k not in ("per_seed", "options")}),
               flush=True)
     cover()  # the rows left
+    report["attacks"] = [done[r] for r in ROWS if r in done]
+    atomic_write_json(out, report)  # also when every row was kept: this call's command and minutes
     draw(report, out)
     return 0
 

@@ -91,6 +91,9 @@ def main() -> int:
         _, obs_name = verification_suite(cfg, row)
         for point in rows[row]["per_seed"]:
             ckpt = Path(point["checkpoint"])
+            if not ckpt.is_dir():  # a row the robustness report kept on another machine
+                raise SystemExit(f"{row} seed {point['seed']}: {ckpt} does not exist here: run benchmarks/robustness.py "
+                                 f"--rerun --rows {row} --out {src} first")
             attacked, released = from_pretrained(ckpt).eval(), from_pretrained(released_by_seed[point["seed"]]).eval()
             obs = Observed.load(ckpt.parent / obs_name)
 
@@ -104,7 +107,7 @@ def main() -> int:
                    "relative_change": {k: relative_change(attacked, released, v) for k, v in PARTS.items()}}
             if abs(rec["wic_attacked"] - point["wic"]) > 1e-3:  # another key, model or queries than the table's
                 raise SystemExit(f"{row} seed {point['seed']}: WIC {rec['wic_attacked']:.4f} here, {point['wic']:.4f} "
-                                 f"in {src}: rerun benchmarks/robustness.py first")
+                                 f"in {src}: run benchmarks/robustness.py --rerun --rows {row} --out {src} first")
             out["rows"].append(rec)
             print(json.dumps(rec), flush=True)
             atomic_write_json(Path(args.out), out)

@@ -321,8 +321,9 @@ def test_every_robustness_row_names_a_registered_attack_with_valid_options():
 
 def test_robustness_report_keeps_rows_measured_under_the_same_key(quick_demo, quick_cfg, tmp_path, monkeypatch,
                                                                      capsys):
-    """A rerun of the benchmark keeps the rows its report holds under the same key, options and seeds, also when
-    the attacked models are gone (a new machine); --rerun, other options or another key measure them again."""
+    """A rerun of the benchmark keeps the rows its report holds under the same key, settings, options and seeds,
+    also when the attacked models are gone (a new machine); --rerun, other options or a row measured under
+    another key are measured again, and a fine-tuning row measured beside a kept row 'none' still has its curve."""
     import json
     import shutil
     import sys
@@ -332,8 +333,8 @@ def test_robustness_report_keeps_rows_measured_under_the_same_key(quick_demo, qu
     monkeypatch.setattr(bench, "COVER", {})  # the covering null models' 1000-step fine-tunes are not under test
     out = tmp_path / "r.json"
     args = ["robustness.py", "--preset", "quick", "--set", f"output_dir={quick_cfg.output_dir}", "--set",
-            f"cache_dir={quick_cfg.cache_dir}", "--rows", "none,noise-0.05", "--seeds", "1", "--out", str(out),
-            "--no-progress"]
+            f"cache_dir={quick_cfg.cache_dir}", "--rows", "none,noise-0.05,finetune-same", "--seeds", "1",
+            "--option", "finetune-same:recipe.steps=2", "--out", str(out), "--no-progress"]
 
     def run(*more):
         monkeypatch.setattr(sys, "argv", args + list(more))
@@ -342,21 +343,24 @@ def test_robustness_report_keeps_rows_measured_under_the_same_key(quick_demo, qu
         return json.loads(out.read_text()), capsys.readouterr().out
 
     first, log = run()
-    assert [r["name"] for r in first["attacks"]] == ["none", "noise-0.05"] and "kept" not in log
+    assert [r["name"] for r in first["attacks"]] == ["none", "finetune-same", "noise-0.05"] and "kept" not in log
+    assert [p["steps"] for p in first["curves"]["finetune-same"]] == [0, 2]
     attacks = Path(quick_cfg.output_dir) / "quick" / "attacks"
     shutil.rmtree(attacks)  # the caches lost: the rows are kept, nothing is attacked or rolled out again
     second, log = run()
-    assert "[none] kept" in log and "[noise-0.05] kept" in log and not attacks.exists()
-    assert second["attacks"] == first["attacks"] and second["key_digest"] == first["key_digest"]
+    assert all(f"[{r}] kept" in log for r in ("none", "noise-0.05", "finetune-same")) and not attacks.exists()
+    assert second["attacks"] == first["attacks"] and second["curves"] == first["curves"]
+    report = json.loads(out.read_text())  # a row measured under another key (a stopped run of a retrained key)
+    report["attacks"][1]["measured_under"]["key_digest"] = "another key"
+    out.write_text(json.dumps(report))
+    third, log = run()
+    assert "[none] kept" in log and "[noise-0.05] kept" in log and "[finetune-same] kept" not in log
+    assert third["curves"]["finetune-same"][0] == first["curves"]["finetune-same"][0]  # step 0: the kept none
+    assert third["attacks"][1]["measured_under"] == first["attacks"][1]["measured_under"]
     _, log = run("--option", "noise-0.05:std=0.02")  # another option: that row is measured again
     assert "[none] kept" in log and "[noise-0.05] kept" not in log
     _, log = run("--rerun")
     assert "kept" not in log and (attacks / "none-s0").is_dir()
-    report = json.loads(out.read_text())
-    report["key_digest"] = "another key"
-    out.write_text(json.dumps(report))
-    _, log = run()
-    assert "kept" not in log
 
 
 def test_a_finished_attack_is_reused_until_its_source_is_retrained(model, tmp_path):
@@ -367,12 +371,15 @@ def test_a_finished_attack_is_reused_until_its_source_is_retrained(model, tmp_pa
     model.save_pretrained(tmp_path / "src")
     attack = create_attack("noise", attack_config("noise", ["std=0.01"]))
     first = run_attack(attack, tmp_path / "src", tmp_path / "n")
+    (tmp_path / "n" / "observed").mkdir()  # rollouts of the attacked model, cached beside it
     assert run_attack(attack, tmp_path / "src", tmp_path / "n") == first
+    assert (tmp_path / "n" / "observed").is_dir()
     with torch.no_grad():
         next(model.parameters()).add_(1.0)
     model.save_pretrained(tmp_path / "src")
     second = run_attack(attack, tmp_path / "src", tmp_path / "n")
     assert second["source_weights"] != first["source_weights"]
+    assert not (tmp_path / "n" / "observed").exists()  # they were the replaced model's
     old = json.loads((tmp_path / "n" / "attack.json").read_text())
     del old["source_weights"]
     (tmp_path / "n" / "attack.json").write_text(json.dumps(old))

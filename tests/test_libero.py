@@ -51,6 +51,40 @@ def test_expert_benchmark_merges_shards_without_running_what_they_hold(tmp_path)
     assert bad.returncode != 0 and "not a libero_experts report" in bad.stderr
 
 
+def test_libero_benchmark_records_a_stopped_call_and_refuses_another_run(tmp_path, monkeypatch):
+    """libero_demo.py: a call stopped part-way is recorded (its minutes, not finished, no rows) and the next call
+    adds its own; a report of other tasks or trials is refused (no LIBERO needed: the demo is replaced)."""
+    import importlib.util
+    import json
+    import sys
+    from pathlib import Path
+
+    import guardvla.guard.demo as demo
+
+    spec = importlib.util.spec_from_file_location("libero_demo", Path(__file__).parents[1] / "benchmarks" /
+                                                  "libero_demo.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    out = tmp_path / "l.json"
+    args = ["libero_demo.py", "--preset", "quick", "--env", "libero", "--tasks", "spatial-0", "--set",
+            f"output_dir={tmp_path / 'runs'}", "--no-progress", "--out", str(out)]
+
+    def stop(cfg, progress=True):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(demo, "run_demo", stop)
+    for _ in range(2):
+        monkeypatch.setattr(sys, "argv", args)
+        with pytest.raises(KeyboardInterrupt):
+            bench.main()
+    rec = json.loads(out.read_text())
+    assert [c["finished"] for c in rec["calls"]] == [False, False] and "models" not in rec
+    assert rec["minutes"] == sum(c["minutes"] for c in rec["calls"]) and rec["tasks"] == ["spatial-0"]
+    monkeypatch.setattr(sys, "argv", args + ["--trials", "3"])
+    with pytest.raises(SystemExit, match="holds another run"):
+        bench.main()
+
+
 def _libero():
     from guardvla.envs.libero.tasks import configure
 

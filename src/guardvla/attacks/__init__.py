@@ -6,6 +6,7 @@ import dataclasses
 import hashlib
 import importlib
 import json
+import shutil
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -71,6 +72,8 @@ def run_attack(attack: Attack, source: str | Path, out: str | Path, ctx: AttackC
     model = from_pretrained(source)
     ctx = dataclasses.replace(ctx or AttackContext(), source=Path(source), workdir=out / "work")
     model, seconds = timed_apply(attack, model, ctx)
+    for stale in out.glob("observed*"):  # rollouts and scores of the model this one replaces (cached by path)
+        shutil.rmtree(stale)
     model.save_pretrained(out / "final")
     record.update(checkpoint=str(out / "final"), seconds=seconds, **getattr(attack, "stats", {}))
     atomic_write_json(done, record)
