@@ -514,7 +514,8 @@ TABLES = {"libero": libero_table, "libero_experts": libero_experts_table, "behav
           "robustness_parts": robustness_parts_table, "robustness_covering": robustness_covering_table,
           "robustness_high_lr_negatives": lambda: robustness_table("robustness_high_lr_negatives.json"),
           "robustness_covering_high_lr_negatives": lambda: robustness_covering_table("robustness_high_lr_negatives.json"),
-          "robustness_causal": lambda: robustness_table("robustness_causal.json"), "audit_load": audit_load_table}
+          "robustness_causal": lambda: robustness_table("robustness_causal.json"),
+          "robustness_covering_causal": lambda: robustness_covering_table("robustness_causal.json"), "audit_load": audit_load_table}
 
 
 def render(text: str) -> str:
