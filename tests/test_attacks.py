@@ -265,19 +265,9 @@ def test_surrogate_attack_builds_its_own_detector_and_suppresses_it(quick_cfg, t
 
 
 def _robustness_bench():
-    import importlib.util
-    import sys
-    from pathlib import Path
+    from bench_module import load_benchmark
 
-    path = Path(__file__).parents[1] / "benchmarks" / "robustness.py"
-    spec = importlib.util.spec_from_file_location("robustness_bench", path)
-    bench = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = bench  # its dataclasses look their module up
-    try:
-        spec.loader.exec_module(bench)
-    finally:
-        del sys.modules[spec.name]
-    return bench
+    return load_benchmark("robustness")
 
 
 def test_every_robustness_row_names_a_registered_attack_with_valid_options():

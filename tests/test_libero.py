@@ -54,17 +54,14 @@ def test_expert_benchmark_merges_shards_without_running_what_they_hold(tmp_path)
 def test_libero_benchmark_records_a_stopped_call_and_refuses_another_run(tmp_path, monkeypatch):
     """libero_demo.py: a call stopped part-way is recorded (its minutes, not finished, no rows) and the next call
     adds its own; a report of other tasks or trials is refused (no LIBERO needed: the demo is replaced)."""
-    import importlib.util
     import json
     import sys
-    from pathlib import Path
+
+    from bench_module import load_benchmark
 
     import guardvla.guard.demo as demo
 
-    spec = importlib.util.spec_from_file_location("libero_demo", Path(__file__).parents[1] / "benchmarks" /
-                                                  "libero_demo.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_benchmark("libero_demo")
     out = tmp_path / "l.json"
     args = ["libero_demo.py", "--preset", "quick", "--env", "libero", "--tasks", "spatial-0", "--set",
             f"output_dir={tmp_path / 'runs'}", "--no-progress", "--out", str(out)]
