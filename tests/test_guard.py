@@ -58,6 +58,20 @@ def test_guard_config_errors():
     assert GuardConfig(carrier_options=("amplitude=3",)).carrier_config().amplitude == 3.0
 
 
+def test_calibration_attack_errors_name_the_option_in_use(tmp_path):
+    """An owner's attack on null models (--null-attack) and one on co-training negatives (the robustness
+    benchmark's folder) are refused before anything is trained, each message naming its own source."""
+    from guardvla.config import apply_overrides
+    from guardvla.guard.workflow import calibration_attack
+    from guardvla.presets import get_preset
+
+    cfg = apply_overrides(get_preset("quick"), [f"output_dir={tmp_path}"])
+    with pytest.raises(GuardVLAError, match="^--null-attack finetune with seed="):
+        calibration_attack(cfg, "null-clean-1", 0, ("finetune", ["seed=3"]), None, False)
+    with pytest.raises(GuardVLAError, match="^the attack for cotrain-attacks adaptive: an attack against the key"):
+        calibration_attack(cfg, "noise-1", 0, ("adaptive", []), None, False, folder="cotrain-attacks")
+
+
 def test_tau_sr_is_the_hoeffding_rule():
     assert T.tau_sr(0.4, 200, 0.05) == pytest.approx(0.4 + math.sqrt(math.log(20) / 400))
     # a model at the floor passes with probability <= delta: check by simulation

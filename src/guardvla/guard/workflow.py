@@ -296,13 +296,14 @@ def calibration_attack(cfg: RunConfig, name: str, index: int, null_attack: tuple
     from guardvla.attacks import AttackContext, attack_config, attack_digest, create_attack, run_attack
 
     kind, options = null_attack
+    what = "--null-attack" if folder == "calibration-attacks" else f"the attack for {folder}"
     if any(o.split("=", 1)[0].strip() == "seed" for o in options):
-        raise GuardVLAError("--null-option seed=...: each null model's attack seed is its index; leave seed out")
+        raise GuardVLAError(f"{what} {kind} with seed=...: each model's attack seed is its index; leave seed out")
     attack = create_attack(kind, attack_config(kind, list(options) + [f"seed={index}"]))
     if attack.unavailable():
-        raise GuardVLAError(f"--null-attack {kind}: {attack.unavailable()}")
+        raise GuardVLAError(f"{what} {kind}: {attack.unavailable()}")
     if attack.uses_key:
-        raise GuardVLAError(f"--null-attack {kind}: an attack against the key is not a change an innocent model "
+        raise GuardVLAError(f"{what} {kind}: an attack against the key is not a change an innocent model "
                             "goes through; use one that changes what the model reads (finetune views=1)")
     out = run_dir(cfg) / folder / f"{name}-{kind}-{attack_digest(attack)}"
     run_attack(attack, checkpoint(cfg, name, init), out, AttackContext(run=cfg, progress=progress))
