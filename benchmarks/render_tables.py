@@ -315,8 +315,34 @@ def robustness_table(file: str = "robustness.json") -> str | None:
     under = f"; every row under the key `{r['main_key_variant']['label']}` ({r['main_key_variant']['about']})" \
         if r.get("main_key_variant") else ""
     lines.append(f"Run `{r['run']}`, {r['rollouts_per_task']} rollouts per task and seed on {len(r['tasks'])} "
-                 f"tasks; tau_sr {tau_sr:.3f}, tau_wic {r['tau_wic']:.4f}{under}. `{r['command']}`")
+                 f"tasks; tau_sr {tau_sr:.3f}, tau_wic {r['tau_wic']:.4f}{under}. `{r['command']}`"
+                 + keys_note(r))
     return "\n".join(lines)
+
+
+def keys_note(r: dict, covering: bool = False) -> str:
+    """Which rows were measured under which key, when a report holds rows of several trainings of its recipe
+    (robustness.py keeps rows across machines whose CPUs train the same recipe into keys not bitwise the same)."""
+    by_key: dict[str, list[str]] = {}
+    for a in r["attacks"]:
+        if "measured_under" in a and (not covering or "covering" in a):
+            by_key.setdefault(a["measured_under"]["key_digest"], []).append(a["name"])
+    if len(by_key) < 2:
+        return ""
+    keys = r.get("keys", {})
+
+    def about(d: str) -> str:
+        k = keys.get(d, {})
+        what = [f"tau_wic {k['tau_wic']:.4f}"] if "tau_wic" in k else []
+        if covering:
+            what += [f"covering `{c}` tau_wic {v['tau_wic']:.5f}" for c, v in k.get("covering", {}).items()]
+        if k.get("machine", {}).get("cpu"):
+            what.append(f"trained on {k['machine']['cpu']}")
+        return f"key `{d}` ({', '.join(what) or 'no record'}): " + ", ".join(f"`{n}`" for n in by_key[d])
+
+    return (f" Rows measured under {len(by_key)} keys, each an own training of this recipe on another machine "
+            "(CPUs that compute floats differently train it into keys that are not bitwise the same; a row and "
+            "its control always share one): " + "; ".join(about(d) for d in by_key) + ".")
 
 
 def robustness_covering_table(file: str = "robustness.json") -> str | None:
@@ -339,7 +365,7 @@ def robustness_covering_table(file: str = "robustness.json") -> str | None:
     lines.append("Covering null models: " + "; ".join(
         f"`{k}`: {v['null_attack']['kind']} {' '.join(v['null_attack']['options'])}, WICs "
         + ", ".join(f"{m} {w:.3f}" for m, w in v["null_wics"].items()) + f", tau_wic {v['tau_wic']:.5f}"
-        for k, v in cover.items()) + f". `{r['command']}`")
+        for k, v in cover.items()) + f". `{r['command']}`" + keys_note(r, covering=True))
     return "\n".join(lines)
 
 

@@ -20,8 +20,12 @@ figure docs/img/robustness_curves.png (another --out under benchmarks/results: d
 elsewhere: the figure beside it). A report holds one run: another --preset needs another --out, e.g.
 ``--preset causal --out benchmarks/results/robustness_causal.json``. Rows the report already holds under the same
 key (the digest of its trigger modules and its threshold), suite, verification settings, options and seeds are
-kept, so a run that lost its caches (a new machine) trains again only what it needs for the rows it lacks (rows
-under a KEY_VARIANTS key are measured again); ``--rerun`` measures them again.
+kept, so a run that lost its caches trains again only what it needs for the rows it lacks (rows under a
+KEY_VARIANTS key are measured again); ``--rerun`` measures them again. A new machine whose CPU computes floats
+differently trains the same recipe into a key that is not bitwise the same: the attack rows measured under an
+earlier training of this very recipe (its config digest) are kept too, each with its own key's digest and
+thresholds (report field ``keys``), and only as a whole family (a row, its control and the rows verifying the same
+models: compared under one key or not at all); the unattacked rows are measured again under the new key.
 """
 
 from __future__ import annotations
@@ -413,12 +417,56 @@ def plot_curves(curves: dict[str, list[dict]], tau_sr: float, tau_wic: float, pa
     plt.close(fig)
 
 
+def family(row: str) -> set[str]:
+    """The rows kept or measured together: linked by control_of or same_models (a control is only read against
+    its row, a same_models row verifies that row's very models). Rows under a KEY_VARIANTS key are measured
+    again by every call, under their own key, so kept rows never share theirs: main() leaves them out."""
+    links = {r: {x for x in (ROWS[r].control_of, ROWS[r].same_models) if x} for r in ROWS}
+    group, todo = {row}, [row]
+    while todo:
+        r = todo.pop()
+        for other in ROWS:
+            if other not in group and (other in links[r] or r in links[other]):
+                group.add(other)
+                todo.append(other)
+    return group
+
+
+def held_under(record: dict | None, stamp: dict) -> str | None:
+    """How a held row's stamp relates to this call's: 'this key' (the same key and settings; a stamp from before
+    the recipe digest was recorded counts when everything else matches), the digest of an earlier training of the
+    same recipe whose key differs (other settings the same), or None."""
+    if not record:
+        return None
+    held = dict(record.get("measured_under") or {})
+    if held.get("key_digest") == stamp["key_digest"]:
+        held.setdefault("recipe", stamp["recipe"])
+    if held == stamp:
+        return "this key"
+    apart = ("key_digest", "tau_wic")  # what the key's training and calibration give
+    if held.get("recipe") == stamp["recipe"] and all(held.get(k) == v for k, v in stamp.items() if k not in apart):
+        return held.get("key_digest")
+    return None
+
+
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or platform.machine()
+
+
 def main() -> int:
     import torch
 
     from guardvla.attacks import attack_config, create_attack
     from guardvla.cli.common import add_run_args, resolve
-    from guardvla.configs import RunConfig
+    from guardvla.configs import RunConfig, config_hash
     from guardvla.guard.demo import prepare_keys
     from guardvla.guard.key import load_key, suite_id
     from guardvla.guard.protect import resolve_init
@@ -483,10 +531,17 @@ def main() -> int:
                          f"{args.key_variant or 'main'!r}: name another --out")
     report.pop("demo_minutes_this_call", None)
     stamp = {"key_digest": key.trigger_digest, "tau_wic": key.thresholds["tau_wic"], "tasks": list(cfg.env.tasks),
-             "eval": cfg.eval.to_dict(), "verify": cfg.guard.verify.to_dict(), "cover": sorted(COVER)}
+             "eval": cfg.eval.to_dict(), "verify": cfg.guard.verify.to_dict(), "cover": sorted(COVER),
+             "recipe": config_hash(dataclasses.replace(cfg, output_dir="", cache_dir=""))}  # where it lives: not
     stamp = json.loads(json.dumps(stamp))  # as the report holds it
     """What a row's numbers depend on besides its own options and seeds: the key (its trigger modules' digest and
-    its main threshold), the suite and the verification settings."""
+    its main threshold), the suite, the verification settings and the recipe (the run config's digest)."""
+    report.setdefault("keys", {})[key.trigger_digest] = {  # the machine that first measured rows under this key
+        "machine": {"cpu": cpu_model(), "cpu_count": os.cpu_count(), "torch": torch.__version__},
+        **report["keys"].get(key.trigger_digest, {}), "tau_wic": key.thresholds["tau_wic"], "recipe": stamp["recipe"]}
+    if report.get("key_digest") == key.trigger_digest and report.get("covering"):  # measured before "keys" existed
+        report["keys"][key.trigger_digest].setdefault("covering", {
+            label: {"tau_wic": c["tau_wic"], "null_wics": c["null_wics"]} for label, c in report["covering"].items()})
     report.update(benchmark="robustness", command="python benchmarks/robustness.py " + " ".join(sys.argv[1:]),
                   run=cfg.name, machine={"cpu_count": os.cpu_count(), "torch": torch.__version__},
                   key=str(key.path), key_digest=key.trigger_digest, tau_wic=key.thresholds["tau_wic"],
@@ -520,11 +575,21 @@ def main() -> int:
         another machine keeps its rows only when its trigger modules came out the same), options and seeds, with
         its covering decisions: a run that lost its caches resumes at the first row it lacks. Rows verified under
         a KEY_VARIANTS key are measured again (that key's digest is known only once it is trained)."""
-        r, spec = done.get(row), ROWS[row]
-        if args.rerun or r is None or r.get("measured_under") != stamp or spec.key:
+        def same(r: str) -> str | None:  # held_under, for a row with these options, seeds and covering labels
+            h, spec = done.get(r), ROWS[r]
+            if args.rerun or h is None or spec.key or h.get("seeds") != seeds \
+                    or h.get("options") != list(spec.options) + extra.get(r, []) \
+                    or (covers(r) and set(h.get("covering", {})) != set(COVER)):
+                return None
+            return held_under(h, stamp)
+
+        how = same(row)
+        if how == "this key":
+            done[row]["measured_under"] = stamp  # a stamp from before the recipe digest: recorded now
+            return True
+        if how is None or ROWS[row].kind is None:  # the unattacked rows: measured under each key
             return False
-        return (r.get("seeds") == seeds and r.get("options") == list(spec.options) + extra.get(row, [])
-                and (not covers(row) or set(r.get("covering", {})) == set(COVER)))
+        return all(same(r) == how for r in family(row) if (r in rows or r in done) and not ROWS[r].key)
     per_seed: dict[str, dict[int, dict]] = {}
     where: dict[str, dict[int, tuple[Path, Path]]] = {}  # row -> seed -> (attacked checkpoint, its caches)
     curves = report.get("curves", {})
@@ -542,6 +607,8 @@ def main() -> int:
             report["covering"] = {label: {"null_attack": th["null_attack"], "tau_wic": th["tau_wic"], "null_wics":
                                           th["null_wic_by_model"], "key": str(k.path)}
                                   for label, k in cover_keys.items() for th in k.meta["covering_thresholds"].values()}
+            report["keys"][stamp["key_digest"]]["covering"] = {
+                label: {"tau_wic": c["tau_wic"], "null_wics": c["null_wics"]} for label, c in report["covering"].items()}
         for row in todo:
             points = [per_seed[row][s] for s in seeds]
             for p in points:
@@ -561,7 +628,10 @@ def main() -> int:
         if kept(row):  # its points serve the curves (step 0 is row none) and its covering decisions are there
             per_seed[row] = {p["seed"]: p for p in done[row]["per_seed"]}
             covered.add(row)
-            print(f"[{row}] kept: {out} holds it under this key, with these options and seeds", flush=True)
+            under = done[row]["measured_under"]["key_digest"]
+            print(f"[{row}] kept: {out} holds it " + ("under this key" if under == stamp["key_digest"] else
+                  f"under key {under}, an earlier training of this recipe") + ", with these options and seeds",
+                  flush=True)
             continue
         if not is_ready[row]:
             cover()  # before the first row that trains: the covering decisions of those done
@@ -613,6 +683,8 @@ def main() -> int:
               flush=True)
     cover()  # the rows left
     report["attacks"] = [done[r] for r in ROWS if r in done]
+    used = {(a.get("measured_under") or {}).get("key_digest") for a in report["attacks"]}
+    report["keys"] = {d: v for d, v in report["keys"].items() if d in used}
     atomic_write_json(out, report)  # also when every row was kept: this call's command and minutes
     draw(report, out)
     return 0

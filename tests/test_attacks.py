@@ -312,8 +312,10 @@ def test_every_robustness_row_names_a_registered_attack_with_valid_options():
 def test_robustness_report_keeps_rows_measured_under_the_same_key(quick_demo, quick_cfg, tmp_path, monkeypatch,
                                                                      capsys):
     """A rerun of the benchmark keeps the rows its report holds under the same key, settings, options and seeds,
-    also when the attacked models are gone (a new machine); --rerun, other options or a row measured under
-    another key are measured again, and a fine-tuning row measured beside a kept row 'none' still has its curve."""
+    also when the attacked models are gone (a new machine). Under a retrained key of the same recipe (another
+    CPU) it keeps the attack rows whose whole family (a row and its control) was measured under one earlier key,
+    and measures the unattacked rows and split families again; another recipe, --rerun or other options are
+    measured again, and a fine-tuning row measured beside a kept row 'none' still has its curve."""
     import json
     import shutil
     import sys
@@ -323,8 +325,9 @@ def test_robustness_report_keeps_rows_measured_under_the_same_key(quick_demo, qu
     monkeypatch.setattr(bench, "COVER", {})  # the covering null models' 1000-step fine-tunes are not under test
     out = tmp_path / "r.json"
     args = ["robustness.py", "--preset", "quick", "--set", f"output_dir={quick_cfg.output_dir}", "--set",
-            f"cache_dir={quick_cfg.cache_dir}", "--rows", "none,noise-0.05,finetune-same", "--seeds", "1",
-            "--option", "finetune-same:recipe.steps=2", "--out", str(out), "--no-progress"]
+            f"cache_dir={quick_cfg.cache_dir}", "--rows", "none,noise-0.05,finetune-same,finetune-same-clean",
+            "--seeds", "1", "--option", "finetune-same:recipe.steps=2", "--option",
+            "finetune-same-clean:recipe.steps=2", "--out", str(out), "--no-progress"]
 
     def run(*more):
         monkeypatch.setattr(sys, "argv", args + list(more))
@@ -332,21 +335,46 @@ def test_robustness_report_keeps_rows_measured_under_the_same_key(quick_demo, qu
         assert bench.main() == 0
         return json.loads(out.read_text()), capsys.readouterr().out
 
+    def rewrite(change):
+        report = json.loads(out.read_text())
+        for a in report["attacks"]:
+            change(a["name"], a["measured_under"])
+        out.write_text(json.dumps(report))
+
     first, log = run()
-    assert [r["name"] for r in first["attacks"]] == ["none", "finetune-same", "noise-0.05"] and "kept" not in log
+    names = ["none", "finetune-same", "finetune-same-clean", "noise-0.05"]
+    assert [r["name"] for r in first["attacks"]] == names and "kept" not in log
     assert [p["steps"] for p in first["curves"]["finetune-same"]] == [0, 2]
+    digest = first["attacks"][0]["measured_under"]["key_digest"]
+    assert set(first["keys"]) == {digest} and first["keys"][digest]["machine"]["cpu"]
     attacks = Path(quick_cfg.output_dir) / "quick" / "attacks"
     shutil.rmtree(attacks)  # the caches lost: the rows are kept, nothing is attacked or rolled out again
     second, log = run()
-    assert all(f"[{r}] kept" in log for r in ("none", "noise-0.05", "finetune-same")) and not attacks.exists()
+    assert all(f"[{r}] kept: {out} holds it under this key" in log for r in names) and not attacks.exists()
     assert second["attacks"] == first["attacks"] and second["curves"] == first["curves"]
-    report = json.loads(out.read_text())  # a row measured under another key (a stopped run of a retrained key)
-    report["attacks"][1]["measured_under"]["key_digest"] = "another key"
-    out.write_text(json.dumps(report))
+
+    def retrained(name, stamp):  # earlier trainings of this recipe (other CPUs): the control under another one
+        stamp.update(key_digest="earliest" if name == "finetune-same-clean" else "earlier", tau_wic=0.25)
+    rewrite(retrained)
     third, log = run()
-    assert "[none] kept" in log and "[noise-0.05] kept" in log and "[finetune-same] kept" not in log
-    assert third["curves"]["finetune-same"][0] == first["curves"]["finetune-same"][0]  # step 0: the kept none
-    assert third["attacks"][1]["measured_under"] == first["attacks"][1]["measured_under"]
+    assert "[noise-0.05] kept: " + f"{out} holds it under key earlier, an earlier training" in log
+    assert not any(f"[{r}] kept" in log for r in ("none", "finetune-same", "finetune-same-clean"))
+    rows = {a["name"]: a for a in third["attacks"]}
+    assert rows["noise-0.05"]["measured_under"]["key_digest"] == "earlier"
+    assert {rows[r]["measured_under"]["key_digest"] for r in ("none", "finetune-same", "finetune-same-clean")} \
+        == {digest}
+    assert third["curves"]["finetune-same"][0] == first["curves"]["finetune-same"][0]  # step 0: the new none
+    assert set(third["keys"]) == {digest}  # the earlier key's record was not written by this (faked) report
+    from bench_module import load_benchmark
+
+    render = load_benchmark("render_tables")
+    monkeypatch.setattr(render, "RESULTS", tmp_path)
+    note = render.robustness_table(out.name).splitlines()[-1]
+    assert "Rows measured under 2 keys" in note and "key `earlier` (no record): `noise-0.05`" in note
+    assert f"key `{digest}` (tau_wic " in note and "`none`, `finetune-same`, `finetune-same-clean`" in note
+    rewrite(lambda name, stamp: stamp.update(recipe="another recipe") if name == "noise-0.05" else None)
+    _, log = run()
+    assert "[none] kept" in log and "[noise-0.05] kept" not in log  # another recipe: measured again
     _, log = run("--option", "noise-0.05:std=0.02")  # another option: that row is measured again
     assert "[none] kept" in log and "[noise-0.05] kept" not in log
     _, log = run("--rerun")
