@@ -419,8 +419,7 @@ def plot_curves(curves: dict[str, list[dict]], tau_sr: float, tau_wic: float, pa
 
 def family(row: str) -> set[str]:
     """The rows kept or measured together: linked by control_of or same_models (a control is only read against
-    its row, a same_models row verifies that row's very models). Rows under a KEY_VARIANTS key are measured
-    again by every call, under their own key, so kept rows never share theirs: main() leaves them out."""
+    its row, a same_models row verifies that row's very models)."""
     links = {r: {x for x in (ROWS[r].control_of, ROWS[r].same_models) if x} for r in ROWS}
     group, todo = {row}, [row]
     while todo:
@@ -439,10 +438,9 @@ def held_under(record: dict | None, stamp: dict) -> str | None:
     if not record:
         return None
     held = dict(record.get("measured_under") or {})
-    if held.get("key_digest") == stamp["key_digest"]:
+    if held.get("key_digest") == stamp["key_digest"]:  # the same trigger modules: the rest must match too
         held.setdefault("recipe", stamp["recipe"])
-    if held == stamp:
-        return "this key"
+        return "this key" if held == stamp else None
     apart = ("key_digest", "tau_wic")  # what the key's training and calibration give
     if held.get("recipe") == stamp["recipe"] and all(held.get(k) == v for k, v in stamp.items() if k not in apart):
         return held.get("key_digest")
@@ -536,7 +534,8 @@ def main() -> int:
     stamp = json.loads(json.dumps(stamp))  # as the report holds it
     """What a row's numbers depend on besides its own options and seeds: the key (its trigger modules' digest and
     its main threshold), the suite, the verification settings and the recipe (the run config's digest)."""
-    report.setdefault("keys", {})[key.trigger_digest] = {  # the machine that first measured rows under this key
+    report.setdefault("keys", {})
+    report["keys"][key.trigger_digest] = {  # the machine that first measured rows under this key
         "machine": {"cpu": cpu_model(), "cpu_count": os.cpu_count(), "torch": torch.__version__},
         **report["keys"].get(key.trigger_digest, {}), "tau_wic": key.thresholds["tau_wic"], "recipe": stamp["recipe"]}
     if report.get("key_digest") == key.trigger_digest and report.get("covering"):  # measured before "keys" existed
@@ -570,26 +569,32 @@ def main() -> int:
 
     done = {r["name"]: r for r in report.get("attacks", [])}
 
-    def kept(row: str) -> bool:
-        """Whether --out holds the row measured under this very stamp (a run that trained the key again on
-        another machine keeps its rows only when its trigger modules came out the same), options and seeds, with
-        its covering decisions: a run that lost its caches resumes at the first row it lacks. Rows verified under
-        a KEY_VARIANTS key are measured again (that key's digest is known only once it is trained)."""
-        def same(r: str) -> str | None:  # held_under, for a row with these options, seeds and covering labels
-            h, spec = done.get(r), ROWS[r]
-            if args.rerun or h is None or spec.key or h.get("seeds") != seeds \
-                    or h.get("options") != list(spec.options) + extra.get(r, []) \
-                    or (covers(r) and set(h.get("covering", {})) != set(COVER)):
-                return None
-            return held_under(h, stamp)
+    def same(r: str) -> str | None:  # held_under, for a row held with these options, seeds and covering labels
+        h, spec = done.get(r), ROWS[r]
+        if args.rerun or h is None or h.get("seeds") != seeds \
+                or h.get("options") != list(spec.options) + extra.get(r, []) \
+                or (covers(r) and set(h.get("covering", {})) != set(COVER)):
+            return None
+        how = held_under(h, stamp)
+        return None if spec.key and how == "this key" else how  # a variant key: trained again here, see kept
 
+    def kept(row: str) -> bool:
+        """Whether --out holds the row measured under this very stamp (the same key, settings and recipe), options
+        and seeds, with its covering decisions: a run that lost its caches resumes at the first row it lacks. Rows
+        verified under a KEY_VARIANTS key are measured again under this key (that key's digest is known only once
+        it is trained). Under an earlier training of the recipe (another CPU, another key) an attack row is kept
+        only with its whole family held under that same key, its KEY_VARIANTS rows included (they verify the
+        family's very models)."""
         how = same(row)
         if how == "this key":
-            done[row]["measured_under"] = stamp  # a stamp from before the recipe digest: recorded now
             return True
         if how is None or ROWS[row].kind is None:  # the unattacked rows: measured under each key
             return False
-        return all(same(r) == how for r in family(row) if (r in rows or r in done) and not ROWS[r].key)
+        return all(same(r) == how for r in family(row) if r in rows or r in done)
+
+    for r, held in done.items():  # a stamp from before the recipe digest, under this very key: recorded now
+        if held_under(held, stamp) == "this key":
+            held["measured_under"] = stamp
     per_seed: dict[str, dict[int, dict]] = {}
     where: dict[str, dict[int, tuple[Path, Path]]] = {}  # row -> seed -> (attacked checkpoint, its caches)
     curves = report.get("curves", {})
@@ -622,10 +627,17 @@ def main() -> int:
         atomic_write_json(out, report)
 
     order = ["none"] + [r for r in rows if r != "none"]
+    keep: dict[str, bool] = {}
+    while len(keep) < len(order):  # a row measured here takes its family held under another key along
+        for row in order[len(keep):]:
+            keep[row] = kept(row)
+            if not keep[row]:
+                order += sorted(r for r in family(row) - set(order) if r in done
+                                and done[r].get("measured_under", {}).get("key_digest") != stamp["key_digest"])
     is_ready = {r: ready(cfg, r, list(ROWS[r].options) + extra.get(r, []), seeds, args.key_variant) for r in order}
     order.sort(key=lambda r: not is_ready[r])
     for row in order:  # "none" first, then the rows whose attacks are done, each group in --rows order
-        if kept(row):  # its points serve the curves (step 0 is row none) and its covering decisions are there
+        if keep[row]:  # its points serve the curves (step 0 is row none) and its covering decisions are there
             per_seed[row] = {p["seed"]: p for p in done[row]["per_seed"]}
             covered.add(row)
             under = done[row]["measured_under"]["key_digest"]
@@ -700,15 +712,23 @@ def draw(report: dict, out: Path) -> None:
     tau_sr = next(r["tau_sr"] for r in report["attacks"] if "tau_sr" in r)
     committed = out.resolve().parent == RESULTS.resolve()
     figure = FIGURE.with_name(f"{out.stem}_curves.png") if committed else out.with_suffix(".png")
-    extra = {}
-    if "tau_wic_base_suite" in report and any(ROWS[r].base_suite for r in curves if r in ROWS):
-        extra["tau_wic (base suite)"] = report["tau_wic_base_suite"]
-    for r, tau in report.get("tau_wic_null_attacks", {}).items():
-        if r in curves and ROWS[r].control_of is None:
-            extra[f"tau_wic ({r}: null models through the same attack)"] = tau
+    extra = {}  # each curve's own threshold, from its row (a row kept from an earlier key has that key's)
     for a in report["attacks"]:
-        if a.get("key_variant") and a["name"] in curves:
-            extra[f"tau_wic ({a['name']}: key {a['key_variant']['label']}, base suite)"] = a["tau_wic"]
+        if a["name"] not in curves or a["name"] not in ROWS or "tau_wic" not in a:
+            continue
+        spec, held = ROWS[a["name"]], (a.get("measured_under") or {}).get("key_digest")
+        under = f", key {held}" if held and held != report.get("key_digest") else ""
+        if a.get("key_variant"):
+            label = f"tau_wic ({a['name']}: key {a['key_variant']['label']}, base suite{under})"
+        elif spec.base_suite:
+            label = f"tau_wic (base suite{under})"
+        elif spec.null_attack:
+            label = f"tau_wic ({a['name']}: null models through the same attack{under})"
+        elif under and a["tau_wic"] != report["tau_wic"]:
+            label = f"tau_wic ({under[2:]})"
+        else:
+            continue
+        extra[label] = a["tau_wic"]
     plot_curves(curves, tau_sr, report["tau_wic"], figure, extra)
     report["figure"] = os.path.relpath(figure, Path(__file__).parent.parent)
     atomic_write_json(out, report)

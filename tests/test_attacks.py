@@ -372,6 +372,18 @@ def test_robustness_report_keeps_rows_measured_under_the_same_key(quick_demo, qu
     note = render.robustness_table(out.name).splitlines()[-1]
     assert "Rows measured under 2 keys" in note and "key `earlier` (no record): `noise-0.05`" in note
     assert f"key `{digest}` (tau_wic " in note and "`none`, `finetune-same`, `finetune-same-clean`" in note
+    rewrite(lambda name, stamp: stamp.update(key_digest="earlier"))  # a whole family under one earlier key
+    fourth, log = run()
+    assert all(f"[{r}] kept: {out} holds it under key earlier" in log
+               for r in ("finetune-same", "finetune-same-clean", "noise-0.05")) and "[none] kept" not in log
+    assert fourth["curves"]["finetune-same"] == third["curves"]["finetune-same"]  # the kept row's own curve
+    _, log = run("--rows", "finetune-same", "--rerun")  # its control, held under the earlier key, comes along
+    assert "[finetune-same-clean] {" in log and "[finetune-same] {" in log
+    fifth = {a["name"]: a["measured_under"]["key_digest"] for a in json.loads(out.read_text())["attacks"]}
+    assert fifth == {"none": digest, "finetune-same": digest, "finetune-same-clean": digest, "noise-0.05": "earlier"}
+    rewrite(lambda name, stamp: stamp.update(tau_wic=0.25) if name == "finetune-same" else None)
+    _, log = run()  # the same trigger modules calibrated otherwise: not this key's row
+    assert "[finetune-same-clean] kept" in log and "[finetune-same] kept" not in log
     rewrite(lambda name, stamp: stamp.update(recipe="another recipe") if name == "noise-0.05" else None)
     _, log = run()
     assert "[none] kept" in log and "[noise-0.05] kept" not in log  # another recipe: measured again
