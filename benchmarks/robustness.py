@@ -145,12 +145,13 @@ DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "qu
                 "prune-50", "prune-80",
                 "noise-0.05", "noise-0.2", "distill", "finetune-cross-dataset", "finetune-cross-dataset-clean",
                 "finetune-cross-dataset-protected", "finetune-cross-dataset-clean-protected",
+                "finetune-cross-dataset-base-key", "finetune-cross-dataset-clean-base-key",
                 "finetune-one-view", "finetune-one-view-clean", "finetune-lora", "finetune-lora-clean",
-                "adaptive-0.01", "adaptive-1", "adaptive-100", "finetune-cross-dataset-base-key",
-                "finetune-cross-dataset-clean-base-key", "finetune-same", "finetune-same-clean", "finetune-high-lr",
-                "finetune-high-lr-clean", "finetune-lora-frozen-vision", "adaptive-0.01-frozen-vision", "surrogate"]
-"""Every row, cheapest first and rows added later at the end (a stopped run has the most rows; the table keeps
-ROWS' order). The surrogate attack, last, trains the attacker's own models and detector (about 4x an adaptive
+                "adaptive-0.01", "adaptive-1", "adaptive-100", "finetune-same", "finetune-same-clean",
+                "finetune-high-lr", "finetune-high-lr-clean", "finetune-lora-frozen-vision",
+                "adaptive-0.01-frozen-vision", "surrogate"]
+"""Every row, cheapest first, a family's rows (family()) one after the other: a stopped run has the most rows,
+and the most whole families, which another machine keeps (the table keeps ROWS' order). The surrogate attack, last, trains the attacker's own models and detector (about 4x an adaptive
 row). torchao is an optional extra: without it its row says it was not run. The Figure-4 curves come from the
 rows with snapshots: cross-dataset and the two cross-method rows that change the recipe's structure (one view,
 LoRA)."""

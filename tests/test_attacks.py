@@ -292,6 +292,10 @@ def test_every_robustness_row_names_a_registered_attack_with_valid_options():
             assert kind == row.kind and "views=1" in options and not any("snapshot" in o for o in options)
     assert kinds == set(available_attacks())  # every attack has a row
     assert set(bench.DEFAULT_ROWS) <= set(bench.ROWS) and len(set(bench.DEFAULT_ROWS)) == len(bench.DEFAULT_ROWS)
+    at = {r: i for i, r in enumerate(bench.DEFAULT_ROWS)}
+    for r in bench.DEFAULT_ROWS:  # a family one after the other: a stopped run leaves whole families to keep
+        where = sorted(at[m] for m in bench.family(r) if m in at)
+        assert where == list(range(where[0], where[-1] + 1)), r
     from guardvla.config import apply_overrides
     from guardvla.presets import get_preset
 
