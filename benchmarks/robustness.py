@@ -448,6 +448,11 @@ def held_under(record: dict | None, stamp: dict) -> str | None:
     return None
 
 
+def key_covering(report: dict) -> dict:
+    """The report's covering thresholds as its ``keys`` record keeps them per key."""
+    return {label: {"tau_wic": c["tau_wic"], "null_wics": c["null_wics"]} for label, c in report["covering"].items()}
+
+
 def cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -540,8 +545,7 @@ def main() -> int:
         "machine": {"cpu": cpu_model(), "cpu_count": os.cpu_count(), "torch": torch.__version__},
         **report["keys"].get(key.trigger_digest, {}), "tau_wic": key.thresholds["tau_wic"], "recipe": stamp["recipe"]}
     if report.get("key_digest") == key.trigger_digest and report.get("covering"):  # measured before "keys" existed
-        report["keys"][key.trigger_digest].setdefault("covering", {
-            label: {"tau_wic": c["tau_wic"], "null_wics": c["null_wics"]} for label, c in report["covering"].items()})
+        report["keys"][key.trigger_digest].setdefault("covering", key_covering(report))
     report.update(benchmark="robustness", command="python benchmarks/robustness.py " + " ".join(sys.argv[1:]),
                   run=cfg.name, machine={"cpu_count": os.cpu_count(), "torch": torch.__version__},
                   key=str(key.path), key_digest=key.trigger_digest, tau_wic=key.thresholds["tau_wic"],
@@ -613,8 +617,7 @@ def main() -> int:
             report["covering"] = {label: {"null_attack": th["null_attack"], "tau_wic": th["tau_wic"], "null_wics":
                                           th["null_wic_by_model"], "key": str(k.path)}
                                   for label, k in cover_keys.items() for th in k.meta["covering_thresholds"].values()}
-            report["keys"][stamp["key_digest"]]["covering"] = {
-                label: {"tau_wic": c["tau_wic"], "null_wics": c["null_wics"]} for label, c in report["covering"].items()}
+            report["keys"][stamp["key_digest"]]["covering"] = key_covering(report)
         for row in todo:
             points = [per_seed[row][s] for s in seeds]
             for p in points:
