@@ -382,8 +382,9 @@ def curve(cfg, key, row: str, seeds: list[int], per_seed: dict) -> list[dict]:
 
 
 def plot_curves(curves: dict[str, list[dict]], tau_sr: float, tau_wic: float, path: Path,
-                extra_tau: dict[str, float] | None = None) -> None:
-    """``extra_tau``: more tau_wic lines (label -> value), e.g. the base suite's and the one-view input's."""
+                extra_tau: dict[str, float] | None = None, extra_tau_sr: dict[str, float] | None = None) -> None:
+    """``extra_tau``: more tau_wic lines (label -> value), e.g. the base suite's and the one-view input's;
+    ``extra_tau_sr``: more tau_sr lines (the base suite's, for curves verified there)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -402,9 +403,11 @@ def plot_curves(curves: dict[str, list[dict]], tau_sr: float, tau_wic: float, pa
                 ax.fill_between(x, y - e, y + e, alpha=0.2)
             else:  # a row without snapshots: its two end points, not a line between them
                 ax.errorbar(x, y, yerr=e, marker="s", linestyle="none", capsize=3, label=f"{row} (end points)")
-        ax.axhline(tau, color="k", linestyle="--", linewidth=1, label=f"tau_{metric}")
+        more = (extra_tau if metric == "wic" else extra_tau_sr) or {}
+        ax.axhline(tau, color="k", linestyle="--", linewidth=1,
+                   label=f"tau_{metric} (protected suite)" if more else f"tau_{metric}")
         styles = [":", "-.", (0, (1, 3)), (0, (5, 1)), (0, (3, 1, 1, 1, 1, 1))]
-        for i, (lab, value) in enumerate((extra_tau or {}).items() if metric == "wic" else []):
+        for i, (lab, value) in enumerate(more.items()):
             style = styles[i % len(styles)]
             ax.axhline(value, color="k", linestyle=style, linewidth=1, label=lab)
         ax.set_xlabel("fine-tuning steps of the attack")
@@ -716,11 +719,13 @@ def draw(report: dict, out: Path) -> None:
     tau_sr = next(r["tau_sr"] for r in report["attacks"] if "tau_sr" in r)
     committed = out.resolve().parent == RESULTS.resolve()
     figure = FIGURE.with_name(f"{out.stem}_curves.png") if committed else out.with_suffix(".png")
-    extra = {}  # each curve's own threshold, from its row (a row kept from an earlier key has that key's)
+    extra, extra_sr = {}, {}  # each curve's own thresholds, from its row (one kept from an earlier key has that key's)
     for a in report["attacks"]:
         if a["name"] not in curves or a["name"] not in ROWS or "tau_wic" not in a:
             continue
         spec, held = ROWS[a["name"]], (a.get("measured_under") or {}).get("key_digest")
+        if spec.base_suite and a.get("tau_sr") is not None and a["tau_sr"] != tau_sr:
+            extra_sr["tau_sr (base suite)"] = a["tau_sr"]
         under = f", key {held}" if held and held != report.get("key_digest") else ""
         if a.get("key_variant"):
             label = f"tau_wic ({a['name']}: key {a['key_variant']['label']}, base suite{under})"
@@ -733,7 +738,7 @@ def draw(report: dict, out: Path) -> None:
         else:
             continue
         extra[label] = a["tau_wic"]
-    plot_curves(curves, tau_sr, report["tau_wic"], figure, extra)
+    plot_curves(curves, tau_sr, report["tau_wic"], figure, extra, extra_sr)
     report["figure"] = os.path.relpath(figure, Path(__file__).parent.parent)
     atomic_write_json(out, report)
 
