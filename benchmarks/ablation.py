@@ -9,7 +9,7 @@ trigger copy of V instead of P_t, 'projector' = the method), then score every mo
 verification recorded (the same queries ``guardvla verify`` uses). Reported per module: trainable parameters,
 and per model the WIC's mean and spread over seeds; the clean models the modules never saw (held-out and null
 clean models) are the paper's failure case for the head-only design. Writes benchmarks/results/ablation.json,
-resumable per (module, seed).
+resumable per (module, seed) measured on the same models (guard/study.py).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ SCORED = ("watermarked", "clean-1", "noise-1", "decoy-1", "heldout-clean-1", "nu
 
 def main() -> int:
     from guardvla.cli.common import resolve
-    from guardvla.guard.study import add_study_args, cotrain_and_score, open_report, study_context
+    from guardvla.guard.study import add_study_args, cotrain_and_score, held, open_report, study_context
     from guardvla.io import atomic_write_json
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -40,10 +40,11 @@ def main() -> int:
     for seed in [int(s) for s in args.seeds.split(",")]:  # seeds outermost: a stopped run has every module once
         for module in args.modules.split(","):
             tag = f"{module}-s{seed}"
-            if tag in runs:
+            if held(report, tag, ctx):
                 continue
             r = cotrain_and_score(ctx, progress=not args.no_progress, trigger_module=module, seed=seed)
-            runs[tag] = {"module": module, "seed": seed, "trainable_params": r["trainable_params"],
+            runs[tag] = {"module": module, "seed": seed, "models": ctx.models_digest,
+                         "trainable_params": r["trainable_params"],
                          "cotrain_seconds": r["cotrain_seconds"], "wic": r["wic"]}
             print(f"[{tag}] {r['trainable_params']:,} params, {r['cotrain_seconds'] / 60:.1f} min: "
                   + ", ".join(f"{n} {w:.4f}" for n, w in r["wic"].items()), flush=True)

@@ -8,8 +8,8 @@ seed) with the demo's co-training config and negatives and that one field change
 scored on the trigger queries its verification recorded. The message length changes the data, not the
 co-training: each other length is a demo of its own (runs/<preset>-msg<L>: the owner's secret and the noise
 secrets (and the decoy's) have L bits; the clean models, which no secret touches, are linked from the preset's
-run; no other owner), then co-trained per seed the same way. Writes benchmarks/results/sensitivity.json (resumable per run)
-and docs/img/sensitivity.png (WIC of the watermarked, clean, noise and never-seen models against each
+run; no other owner), then co-trained per seed the same way. Writes benchmarks/results/sensitivity.json
+(resumable per run measured on the same models, guard/study.py) and docs/img/sensitivity.png (WIC of the watermarked, clean, noise and never-seen models against each
 parameter, mean and spread over seeds).
 """
 
@@ -91,7 +91,7 @@ def message_context(cfg, length: int, progress: bool):
 
 def main() -> int:
     from guardvla.cli.common import resolve
-    from guardvla.guard.study import add_study_args, cotrain_and_score, open_report, study_context
+    from guardvla.guard.study import add_study_args, cotrain_and_score, held, open_report, study_context
     from guardvla.io import atomic_write_json
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -115,17 +115,17 @@ def main() -> int:
         for param, values in sweeps.items():
             for value in [float(v) for v in values.split(",") if v]:
                 tag = f"{param}={value:g}-s{seed}"
-                if tag in runs:
-                    continue
-                if param == "message_bits":
-                    length = int(value)
+                c, changes = ctx, {param: value}
+                if param == "message_bits":  # other models: the run's plan trained with that message length
+                    length, changes = int(value), {}
                     if length not in contexts:
                         contexts[length] = message_context(cfg, length, progress=not args.no_progress)
-                    r = cotrain_and_score(contexts[length], progress=not args.no_progress, seed=seed)
-                else:
-                    r = cotrain_and_score(ctx, progress=not args.no_progress, seed=seed, **{param: value})
-                runs[tag] = {"param": param, "value": value, "seed": seed, "cotrain_seconds": r["cotrain_seconds"],
-                             "wic": r["wic"]}
+                    c = contexts[length]
+                if held(report, tag, c):
+                    continue
+                r = cotrain_and_score(c, progress=not args.no_progress, seed=seed, **changes)
+                runs[tag] = {"param": param, "value": value, "seed": seed, "models": c.models_digest,
+                             "cotrain_seconds": r["cotrain_seconds"], "wic": r["wic"]}
                 print(f"[{tag}] " + ", ".join(f"{n} {w:.4f}" for n, w in r["wic"].items()), flush=True)
                 report["sweeps"] = summarize(runs)
                 atomic_write_json(out, report)

@@ -5,6 +5,10 @@ benchmarks/sensitivity.py).
 ``StudyContext`` loads, once, the run's positive and negatives (as the demo co-trains them), the co-training
 frames, and every model to score with its recorded queries prepared as ``guardvla verify`` prepares them (the
 run's key gives the carrier, secret and trigger input). ``cotrain_and_score`` runs one configuration.
+
+Trainings are bitwise reproducible on one machine, not across machines, so a study's results file records with
+each run the digest of the models it co-trained and scored (``models_digest``); a resumed study re-runs what was
+measured on other models (``held``) and keeps the earlier runs aside under ``earlier_models``.
 """
 
 from __future__ import annotations
@@ -35,6 +39,32 @@ class StudyContext:
     suspects: dict[str, VLA]
     queries: dict[str, Frames]
     roles: dict[str, str]
+    models_digest: str = ""
+    """The weights of the positive, the negatives and the scored models (their files' sha256)."""
+
+
+def models_digest(cfg: RunConfig, names: Sequence[str], init: Path | None) -> str:
+    """Identifies the run's models ``names`` by the content of their weight files."""
+    import hashlib
+
+    from guardvla.guard.workflow import checkpoint
+    from guardvla.io import weights_identity
+
+    what = [[n, weights_identity(checkpoint(cfg, n, init))] for n in dict.fromkeys(names)]
+    return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def held(report: dict[str, Any], tag: str, ctx: StudyContext) -> bool:
+    """Whether the report holds run ``tag`` measured on this context's models; one measured on other models
+    (another training, e.g. on another machine) is moved to ``earlier_models[digest]`` and must be re-run."""
+    r = report["runs"].get(tag)
+    if r is None:
+        return False
+    if r.get("models") == ctx.models_digest:
+        return True
+    report.setdefault("earlier_models", {}).setdefault(r.get("models", "unrecorded"), {})[tag] = \
+        report["runs"].pop(tag)
+    return False
 
 
 def study_context(cfg: RunConfig, scored: Sequence[str], progress: bool = True) -> StudyContext:
@@ -61,7 +91,8 @@ def study_context(cfg: RunConfig, scored: Sequence[str], progress: bool = True) 
                    for n in names],
         negative_names=names, frames=frames, plain=plain, suspects=suspects,
         queries={n: query_frames(suspects[n], observed(cfg, n, init), key) for n in scored},
-        roles={m.name: m.role for m in model_plan(cfg.guard, cfg.seed)})
+        roles={m.name: m.role for m in model_plan(cfg.guard, cfg.seed)},
+        models_digest=models_digest(cfg, ["watermarked", *names, *scored], init))
 
 
 def cotrain_and_score(ctx: StudyContext, progress: bool = False, **changes: Any) -> dict[str, Any]:
