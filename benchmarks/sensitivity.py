@@ -5,12 +5,13 @@
 
 On the demo run (runs/<preset>, made by ``guardvla demo`` if missing), one co-training per (parameter value,
 seed) with the demo's co-training config and negatives and that one field changed (guard/study.py), every model
-scored on the trigger queries its verification recorded. The message length changes the data, not the
-co-training: each other length is a demo of its own (runs/<preset>-msg<L>: the owner's secret and the noise
-secrets (and the decoy's) have L bits; the clean models, which no secret touches, are linked from the preset's
-run; no other owner), then co-trained per seed the same way. Writes benchmarks/results/sensitivity.json
-(resumable per run measured on the same models, guard/study.py) and docs/img/sensitivity.png (WIC of the watermarked, clean, noise and never-seen models against each
-parameter, mean and spread over seeds).
+scored on the trigger queries its verification recorded; a sweep's default value is the same co-training in
+every sweep, run once per seed (``same_run_as``). The message length changes the data, not the co-training:
+each other length is a demo of its own (runs/<preset>-msg<L>: the owner's secret and the noise secrets (and the
+decoy's) have L bits; the clean models, which no secret touches, are linked from the preset's run; no other
+owner), then co-trained per seed the same way. Writes benchmarks/results/sensitivity.json (resumable per run
+measured on the same models, guard/study.py) and docs/img/sensitivity.png (WIC of the watermarked, clean,
+noise and never-seen models against each parameter, mean and spread over seeds).
 """
 
 from __future__ import annotations
@@ -26,6 +27,15 @@ PLOT = ROOT / "docs" / "img" / "sensitivity.png"
 SCORED = ("watermarked", "clean-1", "noise-1", "heldout-clean-1", "null-noise-1")
 CURVES = {"watermarked": "watermarked", "clean-1": "clean (co-training)", "noise-1": "noise (co-training)",
           "heldout-clean-1": "clean, never seen", "null-noise-1": "noise, never seen"}
+
+
+def default_twin(runs: dict, param: str, value: float, seed: int, models: str, defaults: dict) -> str | None:
+    """The run already made of the default configuration with this seed on these models, when ``value`` is
+    ``param``'s default (every sweep's default is the same co-training)."""
+    if value != defaults[param]:
+        return None
+    return next((t for t, r in runs.items() if r["seed"] == seed and r.get("models") == models
+                 and r["value"] == defaults[r["param"]]), None)
 
 
 def summarize(runs: dict) -> dict:
@@ -122,6 +132,11 @@ def main() -> int:
                         contexts[length] = message_context(cfg, length, progress=not args.no_progress)
                     c = contexts[length]
                 if held(report, tag, c):
+                    continue
+                twin = default_twin(runs, param, value, seed, c.models_digest, defaults)
+                if twin is not None:  # the default configuration, co-trained already under another sweep
+                    runs[tag] = {**runs[twin], "param": param, "value": value, "same_run_as": twin}
+                    print(f"[{tag}] the same co-training as {twin}", flush=True)
                     continue
                 r = cotrain_and_score(c, progress=not args.no_progress, seed=seed, **changes)
                 runs[tag] = {"param": param, "value": value, "seed": seed, "models": c.models_digest,

@@ -268,6 +268,20 @@ def test_study_reruns_what_was_measured_on_other_models():
     assert report["earlier_models"] == {"d0": {"b": {"models": "d0", "wic": 2}}, "unrecorded": {"c": {"wic": 3}}}
 
 
+def test_sensitivity_runs_the_default_configuration_once_per_seed():
+    from bench_module import load_benchmark
+
+    twin = load_benchmark("sensitivity").default_twin
+    defaults = {"lam": 2.0, "margin": 0.5, "message_bits": 6}
+    runs = {"lam=2-s0": {"param": "lam", "value": 2.0, "seed": 0, "models": "d"},
+            "lam=8-s0": {"param": "lam", "value": 8.0, "seed": 0, "models": "d"}}
+    assert twin(runs, "margin", 0.5, 0, "d", defaults) == "lam=2-s0"
+    assert twin(runs, "message_bits", 6.0, 0, "d", defaults) == "lam=2-s0"
+    assert twin(runs, "margin", 1.0, 0, "d", defaults) is None  # not the default value
+    assert twin(runs, "margin", 0.5, 1, "d", defaults) is None  # another seed
+    assert twin(runs, "margin", 0.5, 0, "other", defaults) is None  # other models
+
+
 def test_calibration_per_verification_suite(quick_demo, quick_cfg, tmp_path):
     """A key calibrated on another suite keeps its first thresholds and verifies on that suite with the new
     ones; verification on a suite it was never calibrated on says so in the record."""
