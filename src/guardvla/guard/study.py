@@ -39,7 +39,7 @@ class StudyContext:
     suspects: dict[str, VLA]
     queries: dict[str, Frames]
     roles: dict[str, str]
-    models_digest: str = ""
+    models_digest: str
     """The weights of the positive, the negatives and the scored models (their files' sha256)."""
 
 
