@@ -40,7 +40,7 @@ def main() -> int:
     for seed in [int(s) for s in args.seeds.split(",")]:  # seeds outermost: a stopped run has every module once
         for module in args.modules.split(","):
             tag = f"{module}-s{seed}"
-            if held(report, tag, ctx):
+            if held(report, tag, ctx.models_digest):
                 continue
             r = cotrain_and_score(ctx, progress=not args.no_progress, trigger_module=module, seed=seed)
             runs[tag] = {"module": module, "seed": seed, "models": ctx.models_digest,

@@ -85,10 +85,9 @@ def plot(table: dict, defaults: dict, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def message_context(cfg, length: int, progress: bool):
-    """The study context of a demo whose secrets have ``length`` bits (clean models linked from ``cfg``'s run)."""
+def message_run(cfg, length: int):
+    """The run config of a demo whose secrets have ``length`` bits (clean models linked from ``cfg``'s run)."""
     from guardvla.config import apply_overrides
-    from guardvla.guard.study import study_context
     from guardvla.guard.workflow import link_models
 
     secret = ("01" * length)[:length]
@@ -96,12 +95,13 @@ def message_context(cfg, length: int, progress: bool):
     run = apply_overrides(cfg, [f"name={cfg.name}-msg{length}", f"guard.owner_secret={secret}",
                                 f"guard.carrier_options={','.join(options)}", "guard.plan.other_owner="])
     link_models(cfg, run, ("clean-1", "null-clean-1", "heldout-clean-1"))
-    return study_context(run, SCORED, progress=progress)
+    return run
 
 
 def main() -> int:
     from guardvla.cli.common import resolve
-    from guardvla.guard.study import add_study_args, cotrain_and_score, held, open_report, study_context
+    from guardvla.guard.study import (add_study_args, cotrain_and_score, held, open_report, run_models_digest,
+                                      study_context)
     from guardvla.io import atomic_write_json
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -120,18 +120,24 @@ def main() -> int:
     report["defaults"] = defaults
     runs = report["runs"]
     sweeps = {"lam": args.lam, "margin": args.margin, "message_bits": args.message_bits}
-    contexts = {bits: ctx}
+    contexts = {bits: ctx}  # a message length's context is loaded only when one of its runs is to be made
+    runs_of = {bits: cfg}
     for seed in [int(s) for s in args.seeds.split(",")]:  # seeds outermost: a stopped run has every value once
         for param, values in sweeps.items():
             for value in [float(v) for v in values.split(",") if v]:
                 tag = f"{param}={value:g}-s{seed}"
-                c, changes = ctx, {param: value}
+                length, changes = bits, {param: value}
                 if param == "message_bits":  # other models: the run's plan trained with that message length
                     length, changes = int(value), {}
-                    if length not in contexts:
-                        contexts[length] = message_context(cfg, length, progress=not args.no_progress)
-                    c = contexts[length]
-                if held(report, tag, c):
+                    runs_of.setdefault(length, message_run(cfg, length) if length != bits else cfg)
+                digest = contexts[length].models_digest if length in contexts else \
+                    run_models_digest(runs_of[length], SCORED)  # None: that length's demo is still to run
+                if digest is not None and held(report, tag, digest):
+                    continue
+                if length not in contexts:
+                    contexts[length] = study_context(runs_of[length], SCORED, progress=not args.no_progress)
+                c = contexts[length]
+                if digest is None and held(report, tag, c.models_digest):
                     continue
                 twin = default_twin(runs, param, value, seed, c.models_digest, defaults)
                 if twin is not None:  # the default configuration, co-trained already under another sweep

@@ -243,11 +243,13 @@ def test_trigger_module_ablation_trains_and_scores(module):
 
 @pytest.mark.parametrize("module", ["projector", "head"])
 def test_study_cotrains_and_scores_on_a_finished_run(quick_demo, quick_cfg, module):
-    from guardvla.guard.study import cotrain_and_score, study_context
+    from guardvla.guard.study import cotrain_and_score, run_models_digest, study_context
 
-    ctx = study_context(quick_cfg, ["watermarked", "clean-1", "heldout-clean-1"], progress=False)
+    scored = ["watermarked", "clean-1", "heldout-clean-1"]
+    ctx = study_context(quick_cfg, scored, progress=False)
     assert ctx.negative_names and all(len(q) > 0 for q in ctx.queries.values())
     assert len(ctx.models_digest) == 16  # the models' weights: a resumed study re-runs what other models gave
+    assert run_models_digest(quick_cfg, scored) == ctx.models_digest  # known without loading the models
     r = cotrain_and_score(ctx, trigger_module=module, steps=3, lam=1.0)
     assert r["changes"] == {"trigger_module": module, "steps": 3, "lam": 1.0} and r["trainable_params"] > 0
     assert set(r["wic"]) == {"watermarked", "clean-1", "heldout-clean-1"}
@@ -256,14 +258,12 @@ def test_study_cotrains_and_scores_on_a_finished_run(quick_demo, quick_cfg, modu
 
 def test_study_reruns_what_was_measured_on_other_models():
     """A study keeps a run only when it was measured on the same models (trainings differ across machines)."""
-    from types import SimpleNamespace
-
     from guardvla.guard.study import held
 
     report = {"runs": {"a": {"models": "d1", "wic": 1}, "b": {"models": "d0", "wic": 2}, "c": {"wic": 3}}}
-    ctx = SimpleNamespace(models_digest="d1")
-    assert held(report, "a", ctx) and not held(report, "z", ctx)
-    assert not held(report, "b", ctx) and not held(report, "c", ctx)
+    assert not held(report, "a", None)  # no digest yet (the models' demo is still to run): nothing moved
+    assert held(report, "a", "d1") and not held(report, "z", "d1")
+    assert not held(report, "b", "d1") and not held(report, "c", "d1")
     assert list(report["runs"]) == ["a"]
     assert report["earlier_models"] == {"d0": {"b": {"models": "d0", "wic": 2}}, "unrecorded": {"c": {"wic": 3}}}
 

@@ -54,13 +54,27 @@ def models_digest(cfg: RunConfig, names: Sequence[str], init: Path | None) -> st
     return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def held(report: dict[str, Any], tag: str, ctx: StudyContext) -> bool:
-    """Whether the report holds run ``tag`` measured on this context's models; one measured on other models
-    (another training, e.g. on another machine) is moved to ``earlier_models[digest]`` and must be re-run."""
+def run_models_digest(cfg: RunConfig, scored: Sequence[str]) -> str | None:
+    """``models_digest`` of the demo run's models as ``study_context`` would load them, without loading them;
+    None while the run has no demo yet."""
+    from guardvla.guard.demo import cotrain_negatives
+    from guardvla.guard.protect import resolve_init
+    from guardvla.guard.workflow import run_dir
+
+    if not (run_dir(cfg) / "demo.json").is_file():
+        return None
+    init, _ = resolve_init(cfg, False)
+    return models_digest(cfg, ["watermarked", *cotrain_negatives(cfg), *scored], init)
+
+
+def held(report: dict[str, Any], tag: str, digest: str | None) -> bool:
+    """Whether the report holds run ``tag`` measured on the models of ``digest`` (``models_digest``); one
+    measured on other models (another training, e.g. on another machine) is moved to
+    ``earlier_models[digest]`` and must be re-run."""
     r = report["runs"].get(tag)
-    if r is None:
+    if r is None or digest is None:
         return False
-    if r.get("models") == ctx.models_digest:
+    if r.get("models") == digest:
         return True
     report.setdefault("earlier_models", {}).setdefault(r.get("models", "unrecorded"), {})[tag] = \
         report["runs"].pop(tag)
@@ -92,7 +106,7 @@ def study_context(cfg: RunConfig, scored: Sequence[str], progress: bool = True) 
         negative_names=names, frames=frames, plain=plain, suspects=suspects,
         queries={n: query_frames(suspects[n], observed(cfg, n, init), key) for n in scored},
         roles={m.name: m.role for m in model_plan(cfg.guard, cfg.seed)},
-        models_digest=models_digest(cfg, ["watermarked", *names, *scored], init))
+        models_digest=run_models_digest(cfg, scored))
 
 
 def cotrain_and_score(ctx: StudyContext, progress: bool = False, **changes: Any) -> dict[str, Any]:
