@@ -260,6 +260,13 @@ def test_surrogate_attack_builds_its_own_detector_and_suppresses_it(quick_cfg, t
                      AttackContext(run=quick_cfg))
     assert rec["steps"] == 2 and 0 <= rec["surrogate_p_released"] <= 1
     assert (tmp_path / "s" / "work" / "negative-1" / "final").is_dir()
+    # the attacker's detector, not kept, is made again from the folder exactly (benchmarks/surrogate_check.py)
+    from bench_module import load_benchmark
+
+    check = load_benchmark("surrogate_check")
+    r = check.check_seed({"seed": 0, "checkpoint": str(tmp_path / "s" / "final"), "wic": 0.5, "decision": "-"}, 8)
+    assert r["remade_exactly"] and r["frames"] == 8
+    assert set(r["surrogate_scores"]) == {"released", "attacked", "attacker-clean-1"}
     with pytest.raises(ConfigError, match="ordinary"):
         attack_config("surrogate", ["cotrain.trigger_input=secret"])
 
