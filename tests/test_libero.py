@@ -137,6 +137,33 @@ def test_sampled_init_states_are_seeded_and_differ_from_the_fixed_ones():
     assert np.array_equal(a, a2) and not np.allclose(a, b) and not np.allclose(a, f)
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["spatial-4", "spatial-7"])
+def test_sampled_placements_on_or_in_another_object_land_in_their_region(task):
+    """The bowl in the drawer (spatial-4) and on the stove (spatial-7): a soft reset sampled them relative to where
+    the drawer and stove stood before it, up to 0.4 m away and out of the expert's reach; hard resets do not."""
+    _libero()
+    from guardvla.envs import make_env
+
+    with make_env("libero", task, render=False, init_seed=0) as env:
+        sampled = [env.reset(i) and env._raw["akita_black_bowl_1_pos"].copy() for i in (0, 1)]
+    with make_env("libero", task, render=False) as fixed:
+        ref = fixed.reset(0) and fixed._raw["akita_black_bowl_1_pos"].copy()
+    for p in sampled:
+        assert np.linalg.norm(p[:2] - ref[:2]) < 0.1 and abs(p[2] - ref[2]) < 0.02, (p, ref)
+
+
+def test_libero_data_and_base_keys_carry_the_data_version():
+    """Demonstrations made by older LIBERO code (soft-reset placements) are never reused; Meta-World keys, which
+    the shipped base is found by, stay as they were."""
+    from guardvla.presets import get_preset
+    from guardvla.training.pipeline import base_name, dataset_dir
+
+    lib, mw = get_preset("libero"), get_preset("default")
+    assert dataset_dir(lib, lib.env, lib.data).name.startswith("libero-v2-") and "-v2-" in base_name(lib)
+    assert dataset_dir(mw, mw.env, mw.data).name.startswith("metaworld-") and "-v" not in base_name(mw)
+
+
 def test_env_shortcuts_and_backend_switch_in_one_override_list():
     from guardvla.cli.common import resolve
     from guardvla.cli.main import build_parser

@@ -6,6 +6,17 @@ from guardvla.config import ConfigError
 from guardvla.envs.base import Env, Observation, StepResult
 
 BACKENDS = ("metaworld", "libero")
+DATA_VERSIONS = {"libero": 2}
+"""Version of a backend's demonstrations where the code, not the config, changed them: part of the cache keys of
+its datasets and base models, so that data made by older code is never reused (libero 2: sampled placements
+from hard resets, guardvla/envs/libero/env.py). A backend not named here is at version 1, which the keys leave
+out."""
+
+
+def data_version_tag(backend: str) -> str:
+    """``-v<N>`` for a backend in ``DATA_VERSIONS``, else empty: the cache-key part of its data's version."""
+    v = DATA_VERSIONS.get(backend)
+    return f"-v{v}" if v else ""
 
 
 def make_env(backend: str, task: str, **kwargs) -> Env:
@@ -33,4 +44,5 @@ def task_instruction(backend: str, task: str) -> str:
     raise ConfigError(f"unknown env backend {backend!r}; known: {', '.join(BACKENDS)}")
 
 
-__all__ = ["Env", "Observation", "StepResult", "make_env", "task_instruction", "BACKENDS"]
+__all__ = ["Env", "Observation", "StepResult", "make_env", "task_instruction", "BACKENDS", "DATA_VERSIONS",
+           "data_version_tag"]

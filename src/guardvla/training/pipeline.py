@@ -14,6 +14,7 @@ from typing import Any
 
 from guardvla.configs import DataConfig, EnvConfig, RunConfig, config_hash
 from guardvla.data.generate import generate_dataset
+from guardvla.envs import data_version_tag
 from guardvla.io import atomic_write_json
 from guardvla.training.trainer import TrainResult, train
 
@@ -32,7 +33,7 @@ def backend_corpus(backend: str) -> list[str]:
 
 
 def dataset_dir(cfg: RunConfig, env: EnvConfig, data: DataConfig) -> Path:
-    return Path(cfg.cache_dir) / "datasets" / f"{env.backend}-{config_hash(env, data)}"
+    return Path(cfg.cache_dir) / "datasets" / f"{env.backend}{data_version_tag(env.backend)}-{config_hash(env, data)}"
 
 
 def ensure_dataset(cfg: RunConfig, env: EnvConfig | None = None, data: DataConfig | None = None,
@@ -56,7 +57,7 @@ def base_env_data(cfg: RunConfig) -> tuple[EnvConfig, DataConfig]:
 
 def base_name(cfg: RunConfig) -> str:
     env, data = base_env_data(cfg)
-    return f"{cfg.model.family}-{config_hash(env, data, cfg.model, cfg.base.train)}"
+    return f"{cfg.model.family}{data_version_tag(env.backend)}-{config_hash(env, data, cfg.model, cfg.base.train)}"
 
 
 def shipped_base(name: str) -> Path | None:

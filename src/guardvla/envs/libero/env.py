@@ -9,7 +9,11 @@ steps of the LIBERO protocol (gripper open) before the first observation; the st
 Initial states: with ``init_seed`` = ``FIXED_INIT_SEED`` (1000, the evaluation default), index i is the task's i-th
 fixed init state (50 per task: LIBERO's evaluation protocol). Any other seed draws the objects' placement from
 the task's BDDL regions with the seed ``init_seed * 1000 + i``, so demonstrations (seed 0) never start from an
-evaluation state. Resets after the first are soft (``hard_reset=False``: 0.05-0.5 s instead of 4-5 s).
+evaluation state. Those resets are hard (the model rebuilt, about 4.4 s here): a soft reset samples an object
+placed on or in another one (the bowl on the stove of spatial-7, in the drawer of spatial-4) relative to where
+that one stood before the reset, which leaves it far from its region (0.4 m for spatial-7's bowl) and the task
+unsolvable. Resets to the fixed init states are soft (about 1.1 s with the stabilisation steps): the state is
+set whole.
 
 Rendering: MuJoCo's costly visual settings are off, as on the Meta-World backend (offscreen multisampling,
 shadows, reflections; 2-3x faster steps with both views, benchmarks/libero_render.py). Demonstrations and rollouts made here look
@@ -77,7 +81,8 @@ class LiberoEnv(Env):
         self.image_size, self.init_seed, self.render = int(image_size), int(init_seed), bool(render)
         bddl = os.path.join(get_libero_path("bddl_files"), t.problem_folder, t.bddl_file)
         self._env = ControlEnv(bddl_file_name=bddl, camera_heights=self.image_size, camera_widths=self.image_size,
-                               use_camera_obs=self.render, has_offscreen_renderer=self.render, hard_reset=False)
+                               use_camera_obs=self.render, has_offscreen_renderer=self.render,
+                               hard_reset=self.init_seed != FIXED_INIT_SEED)
         self._init_states = self._suite.get_task_init_states(self._task.index)
         obj, target = self._env.env.obj_of_interest[:2]
         self._expert = PickPlaceExpert(obj, target)
