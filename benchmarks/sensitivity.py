@@ -121,7 +121,13 @@ def main() -> int:
     runs = report["runs"]
     sweeps = {"lam": args.lam, "margin": args.margin, "message_bits": args.message_bits}
     contexts = {bits: ctx}  # a message length's context is loaded only when one of its runs is to be made
-    runs_of = {bits: cfg}
+    runs_of = {bits: cfg}  # and its run config made once
+
+    def context(length: int):
+        if length not in contexts:  # runs that length's demo first if it is missing
+            contexts[length] = study_context(runs_of[length], SCORED, progress=not args.no_progress)
+        return contexts[length]
+
     for seed in [int(s) for s in args.seeds.split(",")]:  # seeds outermost: a stopped run has every value once
         for param, values in sweeps.items():
             for value in [float(v) for v in values.split(",") if v]:
@@ -129,16 +135,13 @@ def main() -> int:
                 length, changes = bits, {param: value}
                 if param == "message_bits":  # other models: the run's plan trained with that message length
                     length, changes = int(value), {}
-                    runs_of.setdefault(length, message_run(cfg, length) if length != bits else cfg)
+                    if length not in runs_of:
+                        runs_of[length] = message_run(cfg, length)
                 digest = contexts[length].models_digest if length in contexts else \
                     run_models_digest(runs_of[length], SCORED)  # None: that length's demo is still to run
-                if digest is not None and held(report, tag, digest):
+                if held(report, tag, digest or context(length).models_digest):
                     continue
-                if length not in contexts:
-                    contexts[length] = study_context(runs_of[length], SCORED, progress=not args.no_progress)
-                c = contexts[length]
-                if digest is None and held(report, tag, c.models_digest):
-                    continue
+                c = context(length)
                 twin = default_twin(runs, param, value, seed, c.models_digest, defaults)
                 if twin is not None:  # the default configuration, co-trained already under another sweep
                     runs[tag] = {**runs[twin], "param": param, "value": value, "same_run_as": twin}

@@ -24,27 +24,9 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 
 
-def held_out_frames(dataset: str, n: int, drawn_seed: int, n_drawn: int, chunk_size: int):
-    """``n`` frames of ``dataset`` that ``dataset_frames(dataset, n_drawn, drawn_seed)`` does not draw."""
-    import numpy as np
-
-    from guardvla import constants as K
-    from guardvla.data.loader import ChunkDataset
-    from guardvla.guard.trigger import Frames
-
-    ds = ChunkDataset(dataset, chunk_size=chunk_size)
-    drawn = np.random.default_rng(drawn_seed).choice(len(ds), size=min(n_drawn, len(ds)), replace=False)
-    rest = np.setdiff1d(np.arange(len(ds)), drawn)
-    if len(rest) == 0:
-        raise SystemExit(f"{dataset}: every frame was drawn for the surrogate's co-training; none is left to score")
-    idx = np.sort(np.random.default_rng(drawn_seed + 1).choice(rest, size=min(n, len(rest)), replace=False))
-    b = ds.batch(idx)
-    return Frames(b["images"], b[K.PROPRIO], b[K.INSTRUCTION])
-
-
 def check_seed(entry: dict, n_frames: int) -> dict:
-    from guardvla.attacks.surrogate.attack import SurrogateConfig
-    from guardvla.guard.trigger import cotrain, dataset_frames, trigger_scores
+    from guardvla.attacks.surrogate.attack import SurrogateConfig, surrogate_detector
+    from guardvla.guard.trigger import dataset_frames, trigger_scores
     from guardvla.models import from_pretrained
 
     folder = Path(entry["checkpoint"]).parent
@@ -56,12 +38,12 @@ def check_seed(entry: dict, n_frames: int) -> dict:
     source = from_pretrained(rec["source"])
     negatives = {f"attacker-clean-{i + 1}": from_pretrained(folder / "work" / f"negative-{i + 1}" / "final")
                  for i in range(c.negatives)}
-    chunk = source.cfg.chunk_size
-    frames = dataset_frames(rec["dataset"], c.cotrain.frames, c.cotrain.seed + c.seed, chunk)
-    p_t, h_c, history = cotrain(source, [(m, "clean") for m in negatives.values()], frames, c.cotrain,
-                                progress=False)
+    p_t, h_c, history = surrogate_detector(c, source, list(negatives.values()), rec["dataset"])
     remade = history["history"][-1]["p_pos"]
-    test = held_out_frames(rec["dataset"], n_frames, c.cotrain.seed + c.seed, c.cotrain.frames, chunk)
+    test = dataset_frames(rec["dataset"], n_frames, c.frames_seed + 1, source.cfg.chunk_size,
+                          held_out_from=(c.cotrain.frames, c.frames_seed))
+    if len(test) == 0:
+        raise SystemExit(f"{rec['dataset']}: every frame was drawn for the surrogate's co-training; none is left")
     models = {"released": source, "attacked": from_pretrained(entry["checkpoint"]), **negatives}
     scores = {n: float(trigger_scores(m, p_t, h_c, test).mean()) for n, m in models.items()}
     return {"seed": entry["seed"], "attack_folder": str(folder), "owner_wic_attacked": entry["wic"],
@@ -94,7 +76,8 @@ def main() -> int:
         print(json.dumps(seeds[-1]), flush=True)
     atomic_write_json(args.out, {
         "benchmark": "surrogate_check", "command": " ".join(["python benchmarks/surrogate_check.py", *sys.argv[1:]]),
-        "report": os.path.relpath(Path(args.report).resolve(), ROOT), "row": args.row, "run": report.get("run"), "key_digest": report.get("key_digest"),
+        "report": os.path.relpath(Path(args.report).resolve(), ROOT), "row": args.row, "run": report.get("run"),
+        "key_digest": report.get("key_digest"),
         "machine": {"cpu_count": os.cpu_count()}, "seeds": seeds})
     return 0
 

@@ -106,7 +106,7 @@ def study_context(cfg: RunConfig, scored: Sequence[str], progress: bool = True) 
         negative_names=names, frames=frames, plain=plain, suspects=suspects,
         queries={n: query_frames(suspects[n], observed(cfg, n, init), key) for n in scored},
         roles={m.name: m.role for m in model_plan(cfg.guard, cfg.seed)},
-        models_digest=run_models_digest(cfg, scored))
+        models_digest=models_digest(cfg, ["watermarked", *names, *scored], init))
 
 
 def cotrain_and_score(ctx: StudyContext, progress: bool = False, **changes: Any) -> dict[str, Any]:

@@ -244,13 +244,24 @@ def trigger_scores(model: VLA, p_t: nn.Module | None, h_c: nn.Module, frames: Fr
     return torch.cat(out).numpy()
 
 
-def dataset_frames(dataset_root, n: int, seed: int, chunk_size: int = 8, normalizer=None) -> Frames:
+def _draw(length: int, n: int, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).choice(length, size=min(n, length), replace=False)
+
+
+def dataset_frames(dataset_root, n: int, seed: int, chunk_size: int = 8, normalizer=None,
+                   held_out_from: tuple[int, int] | None = None) -> Frames:
     """``n`` frames drawn without replacement from a training dataset (proprio normalised with its stats, or
-    with ``normalizer``'s: another dataset's frames as the run's models see them)."""
+    with ``normalizer``'s: another dataset's frames as the run's models see them). ``held_out_from=(n', seed')``:
+    only from the frames that the draw ``dataset_frames(dataset_root, n', seed')`` does not take (fewer than
+    ``n`` when too few are left)."""
     from guardvla.data.loader import ChunkDataset
 
     ds = ChunkDataset(dataset_root, chunk_size=chunk_size, normalizer=normalizer)
-    idx = np.sort(np.random.default_rng(seed).choice(len(ds), size=min(n, len(ds)), replace=False))
+    if held_out_from is None:
+        idx = np.sort(_draw(len(ds), n, seed))
+    else:
+        pool = np.setdiff1d(np.arange(len(ds)), _draw(len(ds), *held_out_from))
+        idx = np.sort(pool[_draw(len(pool), n, seed)])
     b = ds.batch(idx)
     return Frames(b["images"], b[K.PROPRIO], b[K.INSTRUCTION])
 

@@ -33,6 +33,11 @@ class SurrogateConfig(AttackConfig):
     recipe: TrainConfig = field(default_factory=lambda: TrainConfig(steps=1500, lr=1e-4, warmup_steps=50,
                                                                     lora=True, save_every=500))
 
+    @property
+    def frames_seed(self) -> int:
+        """Seed of the frames the surrogate is co-trained on (``dataset_frames``)."""
+        return self.cotrain.seed + self.seed
+
     def validate(self) -> None:
         super().validate()
         self._check(self.negatives >= 1, "negatives", "must be >= 1 (the surrogate's clean anchor)")
@@ -41,13 +46,21 @@ class SurrogateConfig(AttackConfig):
                     "must query with ordinary frames (trigger_input='ordinary': the attacker has no secret)")
 
 
+def surrogate_detector(c: SurrogateConfig, released: VLA, negatives: list[VLA], dataset, progress: bool = False):
+    """Step 2: the attacker's (P_t', H_c', co-training record), telling ``released`` from their ``negatives`` on
+    ordinary frames of ``dataset``."""
+    from guardvla.guard.trigger import cotrain, dataset_frames
+
+    frames = dataset_frames(dataset, c.cotrain.frames, c.frames_seed, released.cfg.chunk_size)
+    return cotrain(released, [(m, "clean") for m in negatives], frames, c.cotrain, progress=progress)
+
+
 @register_attack("surrogate", SurrogateConfig)
 class Surrogate(Attack):
     trains = True
 
     def apply(self, model: VLA, ctx: AttackContext) -> VLA:
         from guardvla.guard.protect import resolve_init
-        from guardvla.guard.trigger import cotrain, dataset_frames
         from guardvla.models import from_pretrained
         from guardvla.training.trainer import train
 
@@ -61,9 +74,8 @@ class Surrogate(Attack):
             res = train(c.negative_recipe, model.cfg, dataset, ctx.workdir / f"negative-{i + 1}",
                         seed=10_000 + 97 * c.seed + i, init_from=start, corpus=corpus, progress=ctx.progress,
                         desc=f"surrogate negative {i + 1}")
-            negs.append((from_pretrained(res.checkpoint), "clean"))
-        frames = dataset_frames(dataset, c.cotrain.frames, c.cotrain.seed + c.seed, model.cfg.chunk_size)
-        p_t, h_c, record = cotrain(from_pretrained(ctx.source), negs, frames, c.cotrain, progress=ctx.progress)
+            negs.append(from_pretrained(res.checkpoint))
+        p_t, h_c, record = surrogate_detector(c, from_pretrained(ctx.source), negs, dataset, progress=ctx.progress)
         res = train(c.recipe, model.cfg, dataset, ctx.workdir / "train", seed=c.seed, init_from=ctx.source,
                     corpus=corpus, progress=ctx.progress, desc="surrogate attack", batch_transform=TriggerHalf(),
                     objective=adaptive_objective(p_t, h_c, c.lambda_remove),
