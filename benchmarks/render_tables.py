@@ -464,6 +464,25 @@ def ablation_table() -> str | None:
     return "\n".join(lines)
 
 
+def sensitivity_table() -> str | None:
+    """Per swept parameter and value: WIC (mean +- spread over co-training seeds) of each scored model."""
+    r = load("sensitivity.json")
+    if r is None or not r.get("sweeps"):
+        return None
+    first = next(iter(r["sweeps"].values()))[0]
+    names = list(first["wic"])
+    lines = ["| parameter | value | seeds | " + " | ".join(names) + " |", "|---|---|---|" + "---|" * len(names)]
+    for param, rows in r["sweeps"].items():
+        for row in rows:
+            mark = " (default)" if row["value"] == r["defaults"][param] else ""
+            cells = [f"{100 * row['wic'][n]['mean']:.2f} +- {100 * row['wic'][n]['std']:.2f}" for n in names]
+            lines.append(f"| {param} | {row['value']:g}{mark} | {row['seeds']} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append(f"WIC in %, mean +- standard deviation over co-training seeds; heldout-clean-1 and null-noise-1 were "
+                 f"never seen by the trigger modules. `{r['command'].strip()}`")
+    return "\n".join(lines)
+
+
 def behavior_table() -> str | None:
     """Per model: what it is used for, benign SR, the behaviour score in trigger mode and its decision."""
     p = RESULTS / "behavior.json"
@@ -533,7 +552,7 @@ def libero_table() -> str | None:
     return "\n".join(lines)
 
 
-TABLES = {"libero": libero_table, "libero_experts": libero_experts_table, "behavior": behavior_table, "families": families_table, "ablation": ablation_table, "baselines": baselines_table, "benign": benign_table, "carriers": carriers_table, "verification": verification_table,
+TABLES = {"libero": libero_table, "libero_experts": libero_experts_table, "behavior": behavior_table, "families": families_table, "ablation": ablation_table, "sensitivity": sensitivity_table, "baselines": baselines_table, "benign": benign_table, "carriers": carriers_table, "verification": verification_table,
           "detectors": detectors_table, "diagnostics": diagnostics_table, "causal": causal_table,
           "causal_models": causal_models_table, "causal_actions": causal_actions_table,
           "imprint_probe": imprint_probe_table, "robustness": robustness_table,

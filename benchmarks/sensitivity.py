@@ -2,6 +2,7 @@
 
     python benchmarks/sensitivity.py [--preset default] [--lam 0.5,1,2,4,8] [--margin 0.1,0.25,0.5,1,2]
                                      [--message-bits 4,6,8,12] [--seeds 0,1,2]
+    python benchmarks/sensitivity.py --replot     (the summary and the plot again from the results file)
 
 On the demo run (runs/<preset>, made by ``guardvla demo`` if missing), one co-training per (parameter value,
 seed) with the demo's co-training config and negatives and that one field changed (guard/study.py), every model
@@ -11,7 +12,8 @@ each other length is a demo of its own (runs/<preset>-msg<L>: the owner's secret
 decoy's) have L bits; the clean models, which no secret touches, are linked from the preset's run; no other
 owner), then co-trained per seed the same way. Writes benchmarks/results/sensitivity.json (resumable per run
 measured on the same models, guard/study.py) and docs/img/sensitivity.png (WIC of the watermarked, clean,
-noise and never-seen models against each parameter, mean and spread over seeds).
+noise and never-seen models against each parameter: percent, mean +- std over seeds; and on a log axis, the
+mean and the min-max band over seeds, where the innocent models' orders of magnitude show).
 """
 
 from __future__ import annotations
@@ -50,33 +52,47 @@ def summarize(runs: dict) -> dict:
         for value, wics in sorted(by_value.items(), key=lambda kv: float(kv[0])):
             rows.append({"value": float(value), "seeds": len(wics),
                          "wic": {n: {"mean": float(np.mean([w[n] for w in wics])),
-                                     "std": float(np.std([w[n] for w in wics]))} for n in wics[0]}})
+                                     "std": float(np.std([w[n] for w in wics])),
+                                     "min": float(np.min([w[n] for w in wics])),
+                                     "max": float(np.max([w[n] for w in wics]))} for n in wics[0]}})
         table[param] = rows
     return table
 
 
 def plot(table: dict, defaults: dict, path: Path) -> None:
+    """WIC against each parameter: percent on a linear axis (top, band: mean +- std over seeds), and on a log
+    axis (bottom, band: min to max over seeds), where the innocent models' orders of magnitude show."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    fig, axes = plt.subplots(1, len(table), figsize=(5 * len(table), 3.6), squeeze=False)
-    for ax, (param, rows) in zip(axes[0], table.items()):
+    fig, axes = plt.subplots(2, len(table), figsize=(5 * len(table), 6.4), squeeze=False, sharex="col")
+    for col, (param, rows) in enumerate(table.items()):
         x = np.array([r["value"] for r in rows])
         for name, label in CURVES.items():
-            m = np.array([r["wic"][name]["mean"] for r in rows]) * 100
-            s = np.array([r["wic"][name]["std"] for r in rows]) * 100
-            ax.plot(x, m, marker="o", label=label)
-            ax.fill_between(x, np.clip(m - s, 0, 100), np.clip(m + s, 0, 100), alpha=0.2)
-        ax.axvline(defaults[param], color="grey", ls=":", lw=1)
-        if param != "message_bits":
-            ax.set_xscale("log")
-        ax.set_xlabel({"lam": "weighting factor lambda", "margin": "triplet margin alpha",
-                       "message_bits": "message length (bits)"}.get(param, param))
-        ax.set_ylabel("WIC (%)")
-        ax.set_ylim(-3, 103)
+            w = {k: np.array([r["wic"][name][k] for r in rows]) for k in ("mean", "std", "min", "max")}
+            top, bottom = axes[0][col], axes[1][col]
+            top.plot(x, 100 * w["mean"], marker="o", label=label)
+            top.fill_between(x, 100 * np.clip(w["mean"] - w["std"], 0, 1), 100 * np.clip(w["mean"] + w["std"], 0, 1),
+                             alpha=0.2)
+            bottom.plot(x, w["mean"], marker="o", label=label)
+            bottom.fill_between(x, w["min"], w["max"], alpha=0.2)
+        for ax in axes[:, col]:
+            ax.axvline(defaults[param], color="grey", ls=":", lw=1)
+            if param != "message_bits":
+                ax.set_xscale("log")
+            ax.set_xticks(x)
+            ax.set_xticklabels([f"{v:g}" for v in x])
+            ax.minorticks_off()
+        axes[0][col].set_ylabel("WIC (%)")
+        axes[0][col].set_ylim(-3, 103)
+        axes[1][col].set_yscale("log")
+        axes[1][col].set_ylim(1e-5, 1.5)
+        axes[1][col].set_ylabel("WIC (log scale)")
+        axes[1][col].set_xlabel({"lam": "weighting factor lambda", "margin": "triplet margin alpha",
+                                 "message_bits": "message length (bits)"}.get(param, param))
     axes[0][0].legend(fontsize=7)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -110,7 +126,17 @@ def main() -> int:
     p.add_argument("--margin", default="0.1,0.25,0.5,1,2")
     p.add_argument("--message-bits", default="4,6,8,12")
     p.add_argument("--plot", default=str(PLOT))
+    p.add_argument("--replot", action="store_true",
+                   help="summarize the runs of the results file again, redraw the plot and stop (no training)")
     args = p.parse_args()
+    if args.replot:
+        import json
+
+        report = json.loads(Path(args.out).read_text())
+        report["sweeps"] = summarize(report["runs"])
+        atomic_write_json(Path(args.out), report)
+        plot(report["sweeps"], report["defaults"], Path(args.plot))
+        return 0
     cfg = resolve(args)
     ctx = study_context(cfg, SCORED, progress=not args.no_progress)
     out = Path(args.out)

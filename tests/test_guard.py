@@ -282,6 +282,23 @@ def test_sensitivity_runs_the_default_configuration_once_per_seed():
     assert twin(runs, "margin", 0.5, 0, "other", defaults) is None  # other models
 
 
+def test_sensitivity_summary_and_plot(tmp_path):
+    """The sweep summary per value has mean, spread, min and max over seeds; the plot is drawn from it."""
+    from bench_module import load_benchmark
+
+    bench = load_benchmark("sensitivity")
+    runs = {f"lam={v:g}-s{seed}": {"param": "lam", "value": v, "seed": seed,
+                                   "wic": {n: w + seed / 10 for n, w in zip(bench.SCORED, (0.5, 0.1, 0.1, 0.2, 0.3))}}
+            for v in (8.0, 0.5) for seed in (0, 1)}
+    table = bench.summarize(runs)
+    assert [r["value"] for r in table["lam"]] == [0.5, 8.0]  # sorted by value
+    w = table["lam"][0]["wic"]["watermarked"]
+    assert table["lam"][0]["seeds"] == 2 and (w["min"], w["max"]) == (0.5, 0.6)
+    assert w["mean"] == pytest.approx(0.55) and w["std"] == pytest.approx(0.05)
+    bench.plot(table, {"lam": 2.0}, tmp_path / "s.png")
+    assert (tmp_path / "s.png").stat().st_size > 1000
+
+
 def test_calibration_per_verification_suite(quick_demo, quick_cfg, tmp_path):
     """A key calibrated on another suite keeps its first thresholds and verifies on that suite with the new
     ones; verification on a suite it was never calibrated on says so in the record."""
