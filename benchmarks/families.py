@@ -59,11 +59,10 @@ def main() -> int:
         minutes = (time.time() - t0) / 60
         rows = [{"family": family, "name": m["name"], "role": m["role"], "sr": m["sr"], "wic": m["wic"],
                  "decision": m["decision"]} for m in demo["models"] if m["role"] in ROLES]
-        prev = done.get(family, {})
         done[family] = {"family": family, "preset": PRESET[family], "run": str(run_dir(cfg)),
                         "parameters": parameter_count(cfg), "tau_sr": demo["tau_sr"], "tau_wic": demo["tau_wic"],
                         "carrier": cfg.guard.carrier, "timings": demo.get("timings"),
-                        "minutes_this_call": minutes, "first_minutes": prev.get("first_minutes", minutes),
+                        "minutes_this_call": minutes,
                         "rows": rows}
         print(f"[{family}] " + ", ".join(f"{r['name']} SR {r['sr']:.2f} WIC {r['wic']:.4f} {r['decision']}"
                                          for r in rows), flush=True)

@@ -514,7 +514,8 @@ def families_table() -> str | None:
                      f"{row['decision']} |")
     lines.append("")
     lines.append("; ".join(f"{run['family']}: {run['parameters'] / 1e6:.1f}M parameters, carrier {run['carrier']}, "
-                           f"tau_wic {run['tau_wic']:.4f}, {run['first_minutes']:.0f} min" for run in r["runs"])
+                           f"tau_wic {run['tau_wic']:.4f}, demo {run['timings']['total_minutes']:.0f} min"
+                           for run in r["runs"])
                  + f". `{r['command'].strip()}`")
     return "\n".join(lines)
 

@@ -299,6 +299,19 @@ def test_sensitivity_summary_and_plot(tmp_path):
     assert (tmp_path / "s.png").stat().st_size > 1000
 
 
+def test_demo_timings_keep_earlier_calls(tmp_path):
+    """A demo called again on finished stages keeps the minutes of the call that made them."""
+    from guardvla.guard.demo import finished_calls
+
+    path = tmp_path / "demo.json"
+    assert finished_calls(path) == []
+    path.write_text(json.dumps({"timings": {"total_minutes": 21.0}}))  # written before calls were recorded
+    assert finished_calls(path) == [{"total_minutes": 21.0}]
+    path.write_text(json.dumps({"timings": {"total_minutes": 21.2},
+                                "calls": [{"total_minutes": 21.0}, {"total_minutes": 0.2}]}))
+    assert finished_calls(path) == [{"total_minutes": 21.0}, {"total_minutes": 0.2}]
+
+
 def test_calibration_per_verification_suite(quick_demo, quick_cfg, tmp_path):
     """A key calibrated on another suite keeps its first thresholds and verifies on that suite with the new
     ones; verification on a suite it was never calibrated on says so in the record."""

@@ -7,6 +7,7 @@ models -> swap-and-detect verification of every model -> a Table-2-style table, 
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -66,7 +67,17 @@ def prepare_keys(cfg: RunConfig, progress: bool = True, other_owner: bool = True
     return keys, thresholds, timings
 
 
+def finished_calls(path: Path) -> list[dict[str, float]]:
+    """The stage minutes of each earlier finished call of a demo, from its demo.json (none when missing)."""
+    if not path.is_file():
+        return []
+    prev = json.loads(path.read_text())
+    return prev.get("calls") or ([prev["timings"]] if "timings" in prev else [])
+
+
 def run_demo(cfg: RunConfig, progress: bool = True) -> dict[str, Any]:
+    """The whole demo; ``timings`` in demo.json sum the stage minutes over every finished call (``calls``), so
+    a call that reuses finished stages keeps the minutes of the call that made them."""
     t0 = time.time()
     out = run_dir(cfg)
     keys, thresholds, timings = prepare_keys(cfg, progress)
@@ -79,12 +90,14 @@ def run_demo(cfg: RunConfig, progress: bool = True) -> dict[str, Any]:
                                 progress)
     timings["verify_minutes"] = (time.time() - t) / 60
     timings["total_minutes"] = (time.time() - t0) / 60
+    calls = finished_calls(out / "demo.json") + [timings]
+    timings = {k: sum(c.get(k, 0.0) for c in calls) for k in timings}  # a stage reused in a later call adds ~0
     th = thresholds["owner"]
     record = {"preset": cfg.name, "models": rows, "other_owner_key": other_rows,
               "tau_wic": th["tau_wic"],
               "p_min": th["p_min"], "false_claim_bound": th["false_claim_bound"], "null_models": th["null_models"],
               "trigger_input": cfg.guard.cotrain.trigger_input,
-              "rollouts_per_task": cfg.guard.verify.episodes_per_task, "timings": timings}
+              "rollouts_per_task": cfg.guard.verify.episodes_per_task, "timings": timings, "calls": calls}
     from guardvla.guard import thresholds as T
 
     record["tau_sr"] = T.tau_sr(th["p_min"], cfg.guard.verify.episodes_per_task * len(cfg.env.tasks), th["delta_sr"])
