@@ -132,11 +132,7 @@ def main() -> int:
     if args.replot:
         import json
 
-        report = json.loads(Path(args.out).read_text())
-        report["sweeps"] = summarize(report["runs"])
-        atomic_write_json(Path(args.out), report)
-        plot(report["sweeps"], report["defaults"], Path(args.plot))
-        return 0
+        return finish(json.loads(Path(args.out).read_text()), Path(args.out), Path(args.plot))
     cfg = resolve(args)
     ctx = study_context(cfg, SCORED, progress=not args.no_progress)
     out = Path(args.out)
@@ -179,9 +175,16 @@ def main() -> int:
                 print(f"[{tag}] " + ", ".join(f"{n} {w:.4f}" for n, w in r["wic"].items()), flush=True)
                 report["sweeps"] = summarize(runs)
                 atomic_write_json(out, report)
-    report["sweeps"] = summarize(runs)
+    return finish(report, out, Path(args.plot))
+
+
+def finish(report: dict, out: Path, plot_path: Path) -> int:
+    """The sweeps summarized from the report's runs, the report written and the plot drawn."""
+    from guardvla.io import atomic_write_json
+
+    report["sweeps"] = summarize(report["runs"])
     atomic_write_json(out, report)
-    plot(report["sweeps"], defaults, Path(args.plot))
+    plot(report["sweeps"], report["defaults"], plot_path)
     return 0
 
 
