@@ -62,6 +62,7 @@ def main() -> int:
         done[family] = {"family": family, "preset": PRESET[family], "run": str(run_dir(cfg)),
                         "parameters": parameter_count(cfg), "tau_sr": demo["tau_sr"], "tau_wic": demo["tau_wic"],
                         "carrier": cfg.guard.carrier, "timings": demo.get("timings"),
+                        "training_minutes": training_minutes(cfg),
                         "minutes_this_call": minutes,
                         "rows": rows}
         print(f"[{family}] " + ", ".join(f"{r['name']} SR {r['sr']:.2f} WIC {r['wic']:.4f} {r['decision']}"
@@ -70,6 +71,24 @@ def main() -> int:
         report["families"] = [r for run in report["runs"] for r in run["rows"]]
         atomic_write_json(out, report)
     return 0
+
+
+def training_minutes(cfg) -> dict:
+    """Minutes of the trainings behind a family's demo, each summed over its resumed runs (read from protect.json
+    and the cache, so a family read back reports what its trainings cost when they ran): the base pretraining,
+    the task model (the variants' start, ``guard.init=task``) and the variants' safe fine-tunes together."""
+    import json
+
+    from guardvla.training.pipeline import ensure_base, run_dir
+
+    protect = json.loads((run_dir(cfg) / "protect.json").read_text())
+    init = protect["init"]
+    base = init if init["init"] == "base" else ensure_base(cfg, progress=False)[1] if init["init"] == "task" else {}
+    variants = [m for m in protect["models"] if m["role"] != "base"]  # the base role is the base model, untrained
+    task = init if init["init"] == "task" else {}
+    return {"base": base.get("train_minutes"), "task_model": task.get("train_minutes"),
+            "variants": sum(m["minutes"] for m in variants), "variant_count": len(variants),
+            "shipped": [n for n, rec in (("base", base), ("task_model", task)) if rec.get("shipped")]}
 
 
 def parameter_count(cfg) -> int:

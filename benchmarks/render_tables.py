@@ -512,11 +512,16 @@ def families_table() -> str | None:
     for row in r["families"]:
         lines.append(f"| {row['family']} | {row['name']} | {row['role']} | {_pct(row['sr'])} | {row['wic']:.4f} | "
                      f"{row['decision']} |")
-    lines.append("")
-    lines.append("; ".join(f"{run['family']}: {run['parameters'] / 1e6:.1f}M parameters, carrier {run['carrier']}, "
-                           f"tau_wic {run['tau_wic']:.4f}, demo {run['timings']['total_minutes']:.0f} min"
-                           for run in r["runs"])
-                 + f". `{r['command'].strip()}`")
+    lines += ["", "| family | parameters | carrier | tau_sr | tau_wic | minutes: base | task model | variants | "
+              "co-training | calibration | verification |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for run in r["runs"]:
+        t, m = run.get("training_minutes", {}), run["timings"]
+        shipped = set(t.get("shipped", []))
+        cell = (lambda k: "-" if t.get(k) is None else f"{t[k]:.0f}" + (" (shipped)" if k in shipped else ""))
+        lines.append(f"| {run['family']} | {run['parameters'] / 1e6:.1f}M | {run['carrier']} | {run['tau_sr']:.2f} | "
+                     f"{run['tau_wic']:.4f} | {cell('base')} | {cell('task_model')} | {cell('variants')} | "
+                     f"{m['cotrain_minutes']:.0f} | {m['calibrate_minutes']:.0f} | {m['verify_minutes']:.0f} |")
+    lines += ["", f"`{r['command'].strip()}`"]
     return "\n".join(lines)
 
 
