@@ -312,6 +312,23 @@ def test_demo_timings_keep_earlier_calls(tmp_path):
     assert finished_calls(path) == [{"total_minutes": 21.0}, {"total_minutes": 0.2}]
 
 
+def test_families_training_minutes(quick_demo, quick_cfg):
+    """benchmarks/families.py reports what each training behind a demo cost, read from the trainings' own records
+    (a family read back keeps the minutes of the run that trained it)."""
+    from pathlib import Path
+
+    from bench_module import load_benchmark
+    from guardvla.training.pipeline import base_name, task_name
+
+    t = load_benchmark("families").training_minutes(quick_cfg)
+    cache = Path(quick_cfg.cache_dir)
+    base = json.loads((cache / "base" / base_name(quick_cfg) / "result.json").read_text())
+    task = json.loads((cache / "task" / task_name(quick_cfg) / "result.json").read_text())
+    assert t["base"] == pytest.approx(base["minutes"]) and t["task_model"] == pytest.approx(task["minutes"])
+    names = {r["name"] for r in quick_demo["models"]} - {"base"}
+    assert t["variant_count"] == len(names) and t["variants"] > 0 and t["shipped"] == []
+
+
 def test_calibration_per_verification_suite(quick_demo, quick_cfg, tmp_path):
     """A key calibrated on another suite keeps its first thresholds and verifies on that suite with the new
     ones; verification on a suite it was never calibrated on says so in the record."""
