@@ -82,10 +82,12 @@ def training_minutes(cfg) -> dict:
     from guardvla.training.pipeline import ensure_base, run_dir
 
     protect = json.loads((run_dir(cfg) / "protect.json").read_text())
-    init = protect["init"]
-    base = init if init["init"] == "base" else ensure_base(cfg, progress=False)[1] if init["init"] == "task" else {}
+    init, base, task = protect["init"], {}, {}  # init: the variants' start and what it cost
+    if init["init"] == "base":
+        base = init
+    elif init["init"] == "task":
+        task, base = init, ensure_base(cfg, progress=False)[1]  # cached by the demo: read back, not trained
     variants = [m for m in protect["models"] if m["role"] != "base"]  # the base role is the base model, untrained
-    task = init if init["init"] == "task" else {}
     return {"base": base.get("train_minutes"), "task_model": task.get("train_minutes"),
             "variants": sum(m["minutes"] for m in variants), "variant_count": len(variants),
             "shipped": [n for n, rec in (("base", base), ("task_model", task)) if rec.get("shipped")]}
