@@ -1,6 +1,6 @@
 """Trigger-module ablation (the paper's Table 4): what is swapped in trigger mode besides the head.
 
-    python benchmarks/ablation.py [--preset default] [--seeds 0,1,2] [--modules head,featurizer,projector]
+    python benchmarks/ablation.py [--preset paper] [--seeds 0,1,2] [--modules head,featurizer,projector]
 
 On the demo run (runs/<preset>, made by ``guardvla demo`` if missing), for each trigger module and co-training
 seed: co-train on the demo's positive (watermarked) and negatives with the demo's co-training config but

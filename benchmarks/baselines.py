@@ -1,6 +1,6 @@
 """Conventional baselines against GuardVLA (the paper's Table 8): fingerprinting and adversarial examples.
 
-    python benchmarks/baselines.py [--preset default] [--queries 128] [--option fingerprint:eps=0.05 ...]
+    python benchmarks/baselines.py [--preset paper] [--queries 128] [--option fingerprint:eps=0.05 ...]
 
 Both baselines (guardvla/baselines/) are built on the released watermarked model of the demo run
 (runs/<preset>, made by ``guardvla demo`` if missing) and score every model of the demo's plan plus the
@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -49,7 +48,8 @@ def suspects(cfg) -> list[dict]:
 
 
 def main() -> int:
-    import torch
+    from guardvla.precision import machine_record
+
 
     from guardvla.baselines import available_baselines, create_baseline, query_frames
     from guardvla.cli.common import resolve
@@ -60,7 +60,7 @@ def main() -> int:
     from guardvla.training.pipeline import ensure_dataset
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--preset", default="default")
+    p.add_argument("--preset", default="paper")
     p.add_argument("--set", dest="overrides", action="append", default=[])
     p.add_argument("--name", default=None)
     p.add_argument("--queries", type=int, default=128)
@@ -81,7 +81,7 @@ def main() -> int:
         options.setdefault(name, []).append(kv)
     report = {"benchmark": "baselines", "command": "python benchmarks/baselines.py " + " ".join(sys.argv[1:]),
               "run": str(run_dir(cfg)), "protected": protected["name"], "queries": args.queries,
-              "machine": {"cpu_count": os.cpu_count(), "torch": torch.__version__}, "baselines": {}}
+              "machine": machine_record(), "baselines": {}}
     models = {r["name"]: from_pretrained(r["checkpoint"]) for r in rows}  # loaded once, scored by every baseline
     for name in available_baselines():
         b = create_baseline(name, [f"queries={args.queries}", f"seed={cfg.seed}"] + options.get(name, []))

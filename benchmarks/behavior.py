@@ -1,6 +1,6 @@
 """Behaviour-level watermark (paper Section 6.3, Appendix G; guardvla/guard/behavior.py), measured in rollouts.
 
-    python benchmarks/behavior.py [--preset default] [--set behavior.FIELD=VALUE ...]
+    python benchmarks/behavior.py [--preset paper] [--set behavior.FIELD=VALUE ...]
 
 On the demo's models (runs/<preset>, made by ``guardvla demo`` if missing; linked into runs/<preset>-behavior,
 which adds held-out models: two clean, two noise), it
@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
 import sys
 import time
@@ -44,6 +43,8 @@ def parse_behavior(overrides: list[str]):
 
 
 def main() -> int:
+    from guardvla.precision import machine_record
+
     import numpy as np
 
     from guardvla.cli.common import resolve
@@ -61,7 +62,7 @@ def main() -> int:
     from guardvla.training.pipeline import ensure_dataset
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--preset", default="default")
+    p.add_argument("--preset", default="paper")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    help="run override, or behavior.FIELD=VALUE for guard/behavior.py's BehaviorConfig")
     p.add_argument("--name", default=None)
@@ -163,7 +164,7 @@ def main() -> int:
                                                     for r in rows if r["role"] != "null-clean" and r["role"] != "null-noise"),
                        "heldout_max_wic": max(r["wic"] for r in heldout if r["role"] in ("heldout-clean", "heldout-noise"))},
         "minutes": (time.time() - t0) / 60,
-        "machine": {"cpu_count": os.cpu_count()},
+        "machine": machine_record(),
     }
     atomic_write_json(Path(args.out), report)
     print(f"wrote {args.out} ({report['minutes']:.1f} min)")

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -23,7 +22,8 @@ RESULTS = Path(__file__).parent / "results"
 
 
 def main() -> int:
-    import torch
+    from guardvla.precision import machine_record
+
 
     from guardvla.cli.common import add_run_args, resolve
     from guardvla.io import atomic_write_json
@@ -41,8 +41,7 @@ def main() -> int:
         "command": "python benchmarks/benign.py " + " ".join(sys.argv[1:]),
         **report,
         "total_minutes_this_run": (time.time() - t0) / 60,
-        "machine": {"cpu_count": os.cpu_count(), "torch": torch.__version__, "threads": torch.get_num_threads(),
-                    "platform": platform.platform(), "cuda": torch.cuda.is_available()},
+        "machine": machine_record(),
         "config": cfg.to_dict(),
     }
     atomic_write_json(Path(args.out), report)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -282,12 +281,13 @@ def acceptance(rows: list[dict], positive: str, fresh: tuple[str, ...] | None = 
 
 
 def main() -> int:
-    import torch
+    from guardvla.precision import machine_record
+
 
     from guardvla.cli.common import add_run_args
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_run_args(p)
+    add_run_args(p, default_preset="paper")
     p.add_argument("--out", default=str(RESULTS / "causal.json"))
     p.add_argument("--variants", default=",".join(VARIANTS))
     p.add_argument("--detectors", default="", help="comma-separated detector labels (the default one always runs)")
@@ -298,7 +298,7 @@ def main() -> int:
     out = Path(args.out)
     report = json.loads(out.read_text()) if out.is_file() else {}
     report.update(benchmark="causal", command="python benchmarks/causal.py " + " ".join(sys.argv[1:]),
-                  machine={"cpu_count": os.cpu_count(), "torch": torch.__version__})
+                  machine=machine_record())
     report.setdefault("variants", {})
     from guardvla.io import atomic_write_json
 

@@ -12,17 +12,18 @@ Writes benchmarks/results/families.json (field ``families``: one row per family 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
 
 RESULTS = Path(__file__).parent / "results"
-PRESET = {"oft-compact": "default", "adapter-compact": "adapter-compact", "pi-compact": "pi-compact"}
+PRESET = {"oft-compact": "paper", "adapter-compact": "adapter-compact", "pi-compact": "pi-compact"}
 ROLES = ("watermarked", "clean", "noise", "null-clean", "null-noise", "heldout-clean", "other-owner", "decoy", "base")
 
 
 def main() -> int:
+    from guardvla.precision import machine_record
+
     import json
 
     from guardvla.config import apply_overrides
@@ -35,7 +36,7 @@ def main() -> int:
     p.add_argument("--families", default=",".join(PRESET))
     p.add_argument("--set", dest="overrides", action="append", default=[])
     p.add_argument("--smoke", action="store_true",
-                   help="path check: the quick preset with each family's model (tiny, seconds; not a result)")
+                   help="path check: the smoke preset with each family's model (tiny, seconds; not a result)")
     p.add_argument("--out", default=str(RESULTS / "families.json"))
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args()
@@ -46,11 +47,11 @@ def main() -> int:
     out = Path(args.out)
     report = json.loads(out.read_text()) if out.is_file() else {}
     report.update(benchmark="families", command="python benchmarks/families.py " + " ".join(sys.argv[1:]),
-                  machine={"cpu_count": os.cpu_count()})
+                  machine=machine_record())
     done = {r["family"]: r for r in report.get("runs", [])}
     for family in families:
         if args.smoke:
-            cfg = apply_overrides(get_preset("quick"), [f"model.family={family}", f"name=quick-{family}"]
+            cfg = apply_overrides(get_preset("smoke"), [f"model.family={family}", f"name=smoke-{family}"]
                                   + args.overrides)
         else:
             cfg = apply_overrides(get_preset(PRESET[family]), args.overrides)

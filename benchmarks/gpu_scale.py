@@ -13,14 +13,13 @@ Part 2, end to end: ``guardvla demo`` on a mid-size oft-compact (fused DINOv2 + 
 Meta-World suite: protect, co-train, calibrate, verify, with the demo's own timings.
 
 Writes benchmarks/results/gpu_scale.json (device name, torch and CUDA versions, every timing). ``--smoke`` runs
-both parts at the quick preset's sizes (a CPU path check, not a result; written to /tmp unless --out is given).
+both parts at the smoke preset's sizes (a CPU path check, not a result; written to /tmp unless --out is given).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -38,7 +37,9 @@ DEMO_PLAN = ["guard.plan.decoy=0", "guard.plan.other_owner=", "guard.recipe.step
 def device_info() -> dict:
     import torch
 
-    info = {"torch": torch.__version__, "cuda": torch.version.cuda, "cpu_count": os.cpu_count()}
+    from guardvla.precision import machine_record
+
+    info = {**machine_record(), "cuda": torch.version.cuda}
     if torch.cuda.is_available():
         p = torch.cuda.get_device_properties(0)
         info.update(device=torch.cuda.get_device_name(0), memory_gib=p.total_memory / 2**30,
@@ -79,11 +80,11 @@ def throughput(preset: str, steps: int, smoke: bool) -> dict:
 
     cfg = get_preset(preset)
     if smoke:
-        cfg = apply_overrides(get_preset("quick"), [f"model.family={cfg.model.family}"])
+        cfg = apply_overrides(get_preset("smoke"), [f"model.family={cfg.model.family}"])
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if torch.cuda.is_available():
         torch.cuda.reset_peak_memory_stats()
-    data_cfg = apply_overrides(get_preset("quick" if smoke else "default"), [])
+    data_cfg = apply_overrides(get_preset("smoke" if smoke else "paper"), [])
     from guardvla.data.loader import ChunkDataset
 
     ds = ChunkDataset(ensure_dataset(data_cfg, progress=False), chunk_size=cfg.model.chunk_size)
@@ -192,9 +193,9 @@ def demo(smoke: bool) -> dict:
     from guardvla.presets import get_preset
 
     if smoke:
-        cfg = apply_overrides(get_preset("quick"), ["name=gpu-scale-smoke"])
+        cfg = apply_overrides(get_preset("smoke"), ["name=gpu-scale-smoke"])
     else:
-        cfg = apply_overrides(get_preset("default"), DEMO_MODEL + DEMO_PLAN + ["name=gpu-scale"])
+        cfg = apply_overrides(get_preset("paper"), DEMO_MODEL + DEMO_PLAN + ["name=gpu-scale"])
     t = time.time()
     d = run_demo(cfg, progress=False)
     return {"overrides": [] if smoke else DEMO_MODEL + DEMO_PLAN, "minutes": (time.time() - t) / 60,

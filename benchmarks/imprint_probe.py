@@ -60,7 +60,7 @@ def main() -> int:
     from guardvla.io import atomic_write_json
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_run_args(p)
+    add_run_args(p, default_preset="paper")
     p.add_argument("--settings", default=",".join(SETTINGS),
                    help="comma-separated a<amplitude>-w<weight>[-m<margin>][-an<anchor>][-full]")
     p.add_argument("--sr", action="store_true", help="also run clean-1 and the watermarked model in benign mode")

@@ -42,6 +42,8 @@ def timed(task: str, size: int, steps: int, render: bool, fast: bool) -> tuple[f
 
 
 def main() -> int:
+    from guardvla.precision import machine_record
+
     from guardvla.io import atomic_write_json
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -60,7 +62,7 @@ def main() -> int:
         print(rows[-1], flush=True)
     atomic_write_json(Path(args.out), {"benchmark": "libero_render", "task": args.task, "steps": args.steps,
                                        "command": " ".join(["python benchmarks/libero_render.py", *sys.argv[1:]]),
-                                       "machine": {"cpu_count": os.cpu_count()}, "ms_per_step_physics": physics,
+                                       "machine": machine_record(), "ms_per_step_physics": physics,
                                        "sizes": rows})
     return 0
 

@@ -19,7 +19,7 @@ RESULTS = ROOT / "benchmarks" / "results"
 DOCS = (ROOT / "README.md", ROOT / "docs" / "carriers.md", ROOT / "docs" / "verification.md",
         ROOT / "docs" / "causal.md", ROOT / "docs" / "robustness.md", ROOT / "docs" / "audit.md",
         ROOT / "docs" / "baselines.md", ROOT / "docs" / "ablation.md", ROOT / "docs" / "behavior.md",
-        ROOT / "docs" / "families.md", ROOT / "docs" / "libero.md")
+        ROOT / "docs" / "families.md", ROOT / "docs" / "libero.md", ROOT / "docs" / "speed.md")
 
 
 def _pct(x: float | None) -> str:
@@ -558,7 +558,52 @@ def libero_table() -> str | None:
     return "\n".join(lines)
 
 
-TABLES = {"libero": libero_table, "libero_experts": libero_experts_table, "behavior": behavior_table, "families": families_table, "ablation": ablation_table, "sensitivity": sensitivity_table, "baselines": baselines_table, "benign": benign_table, "carriers": carriers_table, "verification": verification_table,
+def demo_table() -> str | None:
+    """The README's main job and quick from a fresh clone: per model, SR, WIC and decision; then the minutes."""
+    r = load("demo.json")
+    if r is None or "models" not in r:
+        return None
+    lines = ["| model | role | SR | WIC | decision |", "|---|---|---|---|---|"]
+    for m in r["models"]:
+        lines.append(f"| {m['name']} | {m['role']} | {_pct(m['sr'])} | {m['wic']:.4f} | {m['decision']} |")
+    for m in r.get("other_owner_key", []):
+        lines.append(f"| {m['name']}, under the other owner's key | {m['role']} | {_pct(m['sr'])} | {m['wic']:.4f} "
+                     f"| {m['decision']} |")
+    cpu = r["cpu"]
+    lines.append("")
+    lines.append(f"Preset `{r['preset']}` (imprint `{r['imprint_method']}`), {r['rollouts_per_task']} rollouts per task; "
+                 f"tau_sr {r['tau_sr']:.3f}, tau_wic {r['tau_wic']:.4f} (from {', '.join(r['null_models'])}). "
+                 f"From a fresh clone on {cpu['cpu']} ({cpu['cpu_capability']}, native bf16 "
+                 f"{'yes' if cpu['native_bf16'] else 'no'}, precision auto: {cpu['auto_precision']}), "
+                 f"{cpu['cpu_count']} cores: install {r['install_minutes']:.1f} min, the main job "
+                 f"{r['demo_minutes']:.1f} min" + (f", quick {r['quick_minutes']:.1f} min" if "quick_minutes" in r else "")
+                 + (f", the tests {r['test_minutes']:.1f} min ({r['test_summary']})" if "test_minutes" in r else "")
+                 + f". `{r['command'].strip()}`")
+    if "quick_models" in r:
+        lines += ["", "| quick: model | role | SR | WIC | decision |", "|---|---|---|---|---|"]
+        for m in r["quick_models"] + [dict(m, name=m["name"] + ", under the other owner's key")
+                                      for m in r.get("quick_other_owner_key", [])]:
+            lines.append(f"| {m['name']} | {m['role']} | {_pct(m['sr'])} | {m['wic']:.4f} | {m['decision']} |")
+    return "\n".join(lines)
+
+
+def precision_table() -> str | None:
+    """Steps per second per row and precision on the machine that measured them, and what auto chose there."""
+    r = load("precision.json")
+    if r is None:
+        return None
+    lines = ["| step | precision | steps/s | batch | threads |", "|---|---|---|---|---|"]
+    for row in r["rows"]:
+        lines.append(f"| {row['name']} | {row['precision']} | {row['steps_per_s']:.3f} | {row['b']} | "
+                     f"{row['threads']} |")
+    c = r["cpu"]
+    lines.append("")
+    lines.append(f"{c['model']} (torch capability {c['capability']}, native bf16 {'yes' if c['native_bf16'] else 'no'}); "
+                 f"precision auto chose **{r['auto']}** there. `{r['command'].strip()}`")
+    return "\n".join(lines)
+
+
+TABLES = {"demo": demo_table, "precision": precision_table, "libero": libero_table, "libero_experts": libero_experts_table, "behavior": behavior_table, "families": families_table, "ablation": ablation_table, "sensitivity": sensitivity_table, "baselines": baselines_table, "benign": benign_table, "carriers": carriers_table, "verification": verification_table,
           "detectors": detectors_table, "diagnostics": diagnostics_table, "causal": causal_table,
           "causal_models": causal_models_table, "causal_actions": causal_actions_table,
           "imprint_probe": imprint_probe_table, "robustness": robustness_table,

@@ -1,6 +1,6 @@
 """Robustness benchmark: post-release attacks on the protected model, each verified with the owner's key.
 
-    python benchmarks/robustness.py [--preset default] [--rows none,quantize-int4,...] [--seeds 3]
+    python benchmarks/robustness.py [--preset paper] [--rows none,quantize-int4,...] [--seeds 3]
                                     [--option ROW:FIELD=VALUE ...] [--link-from RUN] [--out FILE]
 
 Builds (or reuses, every stage is cached) the preset's models, the owner's key and its calibration
@@ -456,20 +456,9 @@ def key_covering(report: dict) -> dict:
     return {label: {"tau_wic": c["tau_wic"], "null_wics": c["null_wics"]} for label, c in report["covering"].items()}
 
 
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    import platform
-
-    return platform.processor() or platform.machine()
-
-
 def main() -> int:
-    import torch
+    from guardvla.precision import machine_record
+
 
     from guardvla.attacks import attack_config, create_attack
     from guardvla.cli.common import add_run_args, resolve
@@ -481,7 +470,7 @@ def main() -> int:
     from guardvla.io import atomic_write_json
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_run_args(p)
+    add_run_args(p, default_preset="paper")
     p.add_argument("--rows", default=",".join(DEFAULT_ROWS), help="comma-separated rows of ROWS")
     p.add_argument("--seeds", type=int, default=3)
     p.add_argument("--option", dest="row_options", action="append", default=[], metavar="ROW:FIELD=VALUE",
@@ -545,12 +534,12 @@ def main() -> int:
     its main threshold), the suite, the verification settings and the recipe (the run config's digest)."""
     report.setdefault("keys", {})
     report["keys"][key.trigger_digest] = {  # the machine that first measured rows under this key
-        "machine": {"cpu": cpu_model(), "cpu_count": os.cpu_count(), "torch": torch.__version__},
+        "machine": machine_record(),
         **report["keys"].get(key.trigger_digest, {}), "tau_wic": key.thresholds["tau_wic"], "recipe": stamp["recipe"]}
     if report.get("key_digest") == key.trigger_digest and report.get("covering"):  # measured before "keys" existed
         report["keys"][key.trigger_digest].setdefault("covering", key_covering(report))
     report.update(benchmark="robustness", command="python benchmarks/robustness.py " + " ".join(sys.argv[1:]),
-                  run=cfg.name, machine={"cpu_count": os.cpu_count(), "torch": torch.__version__},
+                  run=cfg.name, machine=machine_record(),
                   key=str(key.path), key_digest=key.trigger_digest, tau_wic=key.thresholds["tau_wic"],
                   rollouts_per_task=cfg.guard.verify.episodes_per_task, tasks=list(cfg.env.tasks),
                   prepare_minutes_this_call=prepare_minutes,

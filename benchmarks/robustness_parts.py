@@ -1,6 +1,6 @@
 """Where a fine-tuning attack's WIC goes: the attacked models of robustness.json with one part put back.
 
-    python benchmarks/robustness_parts.py [--preset default] [--rows finetune-lora,...]
+    python benchmarks/robustness_parts.py [--preset paper] [--rows finetune-lora,...]
 
 Trigger mode reads H_c(L(text, P_t(V(x)), proprio, queries)): the vision encoder V, the LLM L and the embeddings
 that enter L (text embedding, proprio projector, action queries); the benign projector and action head are
@@ -68,7 +68,7 @@ def main() -> int:
     from robustness import verification_suite
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_run_args(p)
+    add_run_args(p, default_preset="paper")
     p.add_argument("--rows", default=",".join(DEFAULT_ROWS))
     p.add_argument("--source", default=str(RESULTS / "robustness.json"))
     p.add_argument("--out", default=str(RESULTS / "robustness_parts.json"))

@@ -1,6 +1,6 @@
 """Sensitivity (the paper's Appendix E, Figure 6): WIC against lambda, the triplet margin and the message length.
 
-    python benchmarks/sensitivity.py [--preset default] [--lam 0.5,1,2,4,8] [--margin 0.1,0.25,0.5,1,2]
+    python benchmarks/sensitivity.py [--preset paper] [--lam 0.5,1,2,4,8] [--margin 0.1,0.25,0.5,1,2]
                                      [--message-bits 4,6,8,12] [--seeds 0,1,2]
     python benchmarks/sensitivity.py --replot     (the summary and the plot again from the results file)
 

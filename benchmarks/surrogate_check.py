@@ -54,6 +54,8 @@ def check_seed(entry: dict, n_frames: int) -> dict:
 
 
 def main() -> int:
+    from guardvla.precision import machine_record
+
     import os
 
     from guardvla.io import atomic_write_json
@@ -78,7 +80,7 @@ def main() -> int:
         "benchmark": "surrogate_check", "command": " ".join(["python benchmarks/surrogate_check.py", *sys.argv[1:]]),
         "report": os.path.relpath(Path(args.report).resolve(), ROOT), "row": args.row, "run": report.get("run"),
         "key_digest": report.get("key_digest"),
-        "machine": {"cpu_count": os.cpu_count()}, "seeds": seeds})
+        "machine": machine_record(), "seeds": seeds})
     return 0
 
 

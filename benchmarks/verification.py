@@ -1,6 +1,6 @@
 """Verification benchmark: every role of model, several detectors, thresholds calibrated on unseen null models.
 
-    python benchmarks/verification.py [--preset default] [--set KEY=VALUE ...]
+    python benchmarks/verification.py [--preset paper] [--set KEY=VALUE ...]
 
 Trains (or reuses) the benchmark plan under runs/verification/models: the watermarked model, 3 clean, 3 noise and
 2 decoy co-training negatives (a decoy carries an unrelated owner's fixed secret), 2 + 2 + 2 null models for
@@ -18,7 +18,6 @@ import argparse
 import dataclasses
 import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -151,6 +150,7 @@ def summarize(rows: list[dict], positive: str) -> dict:
 
 
 def main() -> int:
+
     from guardvla.cli.common import add_run_args, resolve
     from guardvla.config import apply_overrides
     from guardvla.guard.plan import model_plan
@@ -158,7 +158,7 @@ def main() -> int:
     from guardvla.guard.workflow import observed
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_run_args(p)
+    add_run_args(p, default_preset="paper")
     p.add_argument("--out", default=str(RESULTS / "verification.json"))
     p.add_argument("--detectors", default=",".join(DETECTORS), help="comma-separated labels of DETECTORS")
     args = p.parse_args()
@@ -198,14 +198,14 @@ def main() -> int:
 
 
 def write_report(args, cfg, detectors, names, roles, init, t0, t_score) -> None:
-    import torch
 
     from guardvla.guard.workflow import observed
     from guardvla.io import atomic_write_json
+    from guardvla.precision import machine_record
 
     main_rows = detectors[DEFAULT_DETECTOR]["rows"] if DEFAULT_DETECTOR in detectors else []
     sr = {r["name"]: r["sr"] for r in main_rows}
-    demo = Path(cfg.output_dir) / "default" / "demo.json"
+    demo = Path(cfg.output_dir) / "paper" / "demo.json"
     demo_minutes = json.loads(demo.read_text())["timings"]["total_minutes"] if demo.is_file() else None
     from guardvla.guard import thresholds as T
 
@@ -244,8 +244,7 @@ def write_report(args, cfg, detectors, names, roles, init, t0, t_score) -> None:
                              "calibration_and_scoring": scoring_min, "this_run": (time.time() - t0) / 60},
         "demo_minutes": demo_minutes,
         "detectors": detectors,
-        "machine": {"cpu_count": os.cpu_count(), "torch": torch.__version__, "platform": platform.platform(),
-                    "cuda": torch.cuda.is_available()},
+        "machine": machine_record(),
         "config": cfg.to_dict(),
     }
     atomic_write_json(Path(args.out), report)

@@ -16,23 +16,23 @@ torch.set_num_threads(2)
 
 
 @pytest.fixture(scope="session")
-def quick_cfg(tmp_path_factory):
+def smoke_cfg(tmp_path_factory):
     from guardvla.presets import get_preset
 
     root = tmp_path_factory.mktemp("gv")
-    return dataclasses.replace(get_preset("quick"), output_dir=str(root / "runs"), cache_dir=str(root / "cache"))
+    return dataclasses.replace(get_preset("smoke"), output_dir=str(root / "runs"), cache_dir=str(root / "cache"))
 
 
 @pytest.fixture(scope="session")
-def tiny_dataset(quick_cfg):
+def tiny_dataset(smoke_cfg):
     from guardvla.training.pipeline import ensure_dataset
 
-    return ensure_dataset(quick_cfg, progress=False)
+    return ensure_dataset(smoke_cfg, progress=False)
 
 
 @pytest.fixture(scope="session")
-def quick_demo(quick_cfg):
-    """The main job on the quick preset, run once per test session (its run folder is under quick_cfg)."""
+def smoke_demo(smoke_cfg):
+    """The main job on the smoke preset, run once per test session (its run folder is under smoke_cfg)."""
     from guardvla.guard.demo import run_demo
 
-    return run_demo(quick_cfg, progress=False)
+    return run_demo(smoke_cfg, progress=False)

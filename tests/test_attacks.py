@@ -13,11 +13,11 @@ from guardvla.config import ConfigError
 
 
 @pytest.fixture
-def model(quick_cfg):
+def model(smoke_cfg):
     from guardvla.models import create_model
 
     torch.manual_seed(0)
-    return create_model(quick_cfg.model, ["close the drawer", "press the button"])
+    return create_model(smoke_cfg.model, ["close the drawer", "press the button"])
 
 
 def _weights(model):
@@ -128,35 +128,35 @@ def test_attack_cli(model, tmp_path, capsys):
     assert "did you mean 'prune'" in capsys.readouterr().err
 
 
-def test_finetune_attack_trains_from_the_source_on_clean_data(quick_cfg, tiny_dataset, tmp_path):
+def test_finetune_attack_trains_from_the_source_on_clean_data(smoke_cfg, tiny_dataset, tmp_path):
     from guardvla.models import create_model, from_pretrained
     from guardvla.training.pipeline import backend_corpus
 
-    src = create_model(quick_cfg.model, backend_corpus("metaworld"))
+    src = create_model(smoke_cfg.model, backend_corpus("metaworld"))
     src.save_pretrained(tmp_path / "src")
     attack = create_attack("finetune", attack_config("finetune", ["recipe.steps=2", "recipe.batch_size=4",
                                                                   "recipe.warmup_steps=1", "recipe.save_every=2"]))
     with pytest.raises(Exception, match="run config"):
         run_attack(attack, tmp_path / "src", tmp_path / "bad")
-    rec = run_attack(attack, tmp_path / "src", tmp_path / "ft", AttackContext(run=quick_cfg))
+    rec = run_attack(attack, tmp_path / "src", tmp_path / "ft", AttackContext(run=smoke_cfg))
     assert rec["steps"] == 2 and rec["dataset"] == str(tiny_dataset)
     before, after = _weights(from_pretrained(tmp_path / "src")), _weights(from_pretrained(tmp_path / "ft" / "final"))
     assert any(not torch.equal(before[k], after[k]) for k in before)
 
 
-def test_one_view_finetune_leaves_a_model_that_reads_the_third_person_view_alone(quick_cfg, tiny_dataset, tmp_path):
+def test_one_view_finetune_leaves_a_model_that_reads_the_third_person_view_alone(smoke_cfg, tiny_dataset, tmp_path):
     from guardvla.models import create_model, from_pretrained
     from guardvla.training.pipeline import backend_corpus
 
-    src = create_model(quick_cfg.model, backend_corpus("metaworld"))
+    src = create_model(smoke_cfg.model, backend_corpus("metaworld"))
     src.save_pretrained(tmp_path / "src")
     attack = create_attack("finetune", attack_config("finetune", ["views=1", "recipe.steps=2", "recipe.batch_size=4",
                                                                   "recipe.warmup_steps=1", "recipe.save_every=2"]))
-    rec = run_attack(attack, tmp_path / "src", tmp_path / "ft", AttackContext(run=quick_cfg))
+    rec = run_attack(attack, tmp_path / "src", tmp_path / "ft", AttackContext(run=smoke_cfg))
     one = from_pretrained(tmp_path / "ft" / "final").eval()
     assert rec["views"] == 1 and one.cfg.views == 1 and src.cfg.views == 2
     g = torch.Generator().manual_seed(0)
-    size = quick_cfg.model.image_size
+    size = smoke_cfg.model.image_size
     a = torch.randint(0, 256, (2, 2, 3, size, size), generator=g, dtype=torch.uint8)
     b = a.clone()
     b[:, 1] = torch.randint(0, 256, (2, 3, size, size), generator=g, dtype=torch.uint8)  # another wrist view
@@ -165,14 +165,14 @@ def test_one_view_finetune_leaves_a_model_that_reads_the_third_person_view_alone
         assert not torch.equal(src.eval().encode_images(a), src.encode_images(b))
 
 
-def test_distill_attack_trains_a_lora_student_against_the_frozen_source(quick_cfg, tiny_dataset, tmp_path):
+def test_distill_attack_trains_a_lora_student_against_the_frozen_source(smoke_cfg, tiny_dataset, tmp_path):
     from guardvla.models import create_model, from_pretrained
     from guardvla.training.pipeline import backend_corpus
 
-    create_model(quick_cfg.model, backend_corpus("metaworld")).save_pretrained(tmp_path / "src")
+    create_model(smoke_cfg.model, backend_corpus("metaworld")).save_pretrained(tmp_path / "src")
     attack = create_attack("distill", attack_config("distill", ["recipe.steps=4", "recipe.batch_size=4",
                                                                 "recipe.warmup_steps=1", "recipe.save_every=2"]))
-    rec = run_attack(attack, tmp_path / "src", tmp_path / "d", AttackContext(run=quick_cfg))
+    rec = run_attack(attack, tmp_path / "src", tmp_path / "d", AttackContext(run=smoke_cfg))
     assert rec["steps"] == 4 and rec["config"]["recipe"]["lora"]
     saved = json.loads((tmp_path / "d" / "work" / "train" / "train_config.json").read_text())
     assert saved["objective"]["attack"] == "distill" and saved["objective"]["distill_weight"] == 0.9
@@ -202,7 +202,7 @@ def _key_for(model, secret="010101"):
     return OwnershipKey(meta, p_t, h_c)
 
 
-def test_adaptive_attack_pushes_the_frozen_detector_down(quick_cfg, tiny_dataset, tmp_path):
+def test_adaptive_attack_pushes_the_frozen_detector_down(smoke_cfg, tiny_dataset, tmp_path):
     """With the owner's P_t and H_c frozen, a strong removal weight lowers their score on the attacked model."""
     import copy
 
@@ -211,20 +211,20 @@ def test_adaptive_attack_pushes_the_frozen_detector_down(quick_cfg, tiny_dataset
     from guardvla.models import create_model, from_pretrained
     from guardvla.training.pipeline import backend_corpus
 
-    src = create_model(quick_cfg.model, backend_corpus("metaworld"))
+    src = create_model(smoke_cfg.model, backend_corpus("metaworld"))
     src.save_pretrained(tmp_path / "src")
     key = _key_for(src)
     frozen = copy.deepcopy(key.head.state_dict())
     with pytest.raises(Exception, match="key"):
-        run_attack(create_attack("adaptive"), tmp_path / "src", tmp_path / "nokey", AttackContext(run=quick_cfg))
+        run_attack(create_attack("adaptive"), tmp_path / "src", tmp_path / "nokey", AttackContext(run=smoke_cfg))
     opts = ["lambda_remove=50", "recipe.steps=6", "recipe.batch_size=8", "recipe.warmup_steps=1",
             "recipe.save_every=3", "recipe.lr=3e-3"]
     rec = run_attack(create_attack("adaptive", attack_config("adaptive", opts)), tmp_path / "src", tmp_path / "a",
-                     AttackContext(run=quick_cfg, key=key))
+                     AttackContext(run=smoke_cfg, key=key))
     assert rec["steps"] == 6 and rec["secret_embedded"]
     assert all(torch.equal(v, frozen[k]) for k, v in key.head.state_dict().items())  # H_c stays frozen
     again = run_attack(create_attack("adaptive", attack_config("adaptive", opts)), tmp_path / "src", tmp_path / "a",
-                       AttackContext(run=quick_cfg, key=key))
+                       AttackContext(run=smoke_cfg, key=key))
     assert again == rec  # the same key: reused; against another key it is not (nor for key-blind attacks)
     from guardvla.attacks.base import attack_record
 
@@ -237,7 +237,7 @@ def test_adaptive_attack_pushes_the_frozen_detector_down(quick_cfg, tiny_dataset
     assert attack_record(adaptive, tmp_path / "src", key)["key"] == key.trigger_digest
     assert attack_record(finetune, tmp_path / "src", key) == attack_record(finetune, tmp_path / "src", other)
     carrier = key.carrier()
-    frames = with_secret(dataset_frames(tiny_dataset, 16, 0, quick_cfg.model.chunk_size),
+    frames = with_secret(dataset_frames(tiny_dataset, 16, 0, smoke_cfg.model.chunk_size),
                          lambda x: carrier.embed(x, "010101"), [0, 1])
     before = trigger_scores(from_pretrained(tmp_path / "src"), key.projector, key.head, frames).mean()
     after = trigger_scores(from_pretrained(tmp_path / "a" / "final"), key.projector, key.head, frames).mean()
@@ -248,16 +248,16 @@ def test_adaptive_attack_pushes_the_frozen_detector_down(quick_cfg, tiny_dataset
     assert torch.equal(out["images"][:2], frames.images[:2]) and not torch.equal(out["images"][2:], frames.images[2:])
 
 
-def test_surrogate_attack_builds_its_own_detector_and_suppresses_it(quick_cfg, tiny_dataset, tmp_path):
+def test_surrogate_attack_builds_its_own_detector_and_suppresses_it(smoke_cfg, tiny_dataset, tmp_path):
     from guardvla.guard.protect import resolve_init
 
-    start, _ = resolve_init(quick_cfg, False)
+    start, _ = resolve_init(smoke_cfg, False)
     tiny = ["recipe.batch_size=4", "recipe.warmup_steps=1", "recipe.save_every=2", "recipe.steps=2"]
     opts = ["negatives=1", "negative_recipe.steps=2", "negative_recipe.batch_size=4", "negative_recipe.warmup_steps=1",
             "negative_recipe.save_every=2", "cotrain.steps=4", "cotrain.frames=16", "cotrain.batch_size=4",
             "cotrain.head_hidden=16", "lambda_remove=1"] + tiny
     rec = run_attack(create_attack("surrogate", attack_config("surrogate", opts)), start, tmp_path / "s",
-                     AttackContext(run=quick_cfg))
+                     AttackContext(run=smoke_cfg))
     assert rec["steps"] == 2 and 0 <= rec["surrogate_p_released"] <= 1
     assert (tmp_path / "s" / "work" / "negative-1" / "final").is_dir()
     # the attacker's detector, not kept, is made again from the folder exactly (benchmarks/surrogate_check.py)
@@ -320,7 +320,7 @@ def test_every_robustness_row_names_a_registered_attack_with_valid_options():
             attack_config(v.hard_attack[0], list(v.hard_attack[1]) + ["seed=1"])
 
 
-def test_robustness_report_keeps_rows_measured_under_the_same_key(quick_demo, quick_cfg, tmp_path, monkeypatch,
+def test_robustness_report_keeps_rows_measured_under_the_same_key(smoke_demo, smoke_cfg, tmp_path, monkeypatch,
                                                                      capsys):
     """A rerun of the benchmark keeps the rows its report holds under the same key, settings, options and seeds,
     also when the attacked models are gone (a new machine). Under a retrained key of the same recipe (another
@@ -335,8 +335,8 @@ def test_robustness_report_keeps_rows_measured_under_the_same_key(quick_demo, qu
     bench = _robustness_bench()
     monkeypatch.setattr(bench, "COVER", {})  # the covering null models' 1000-step fine-tunes are not under test
     out = tmp_path / "r.json"
-    args = ["robustness.py", "--preset", "quick", "--set", f"output_dir={quick_cfg.output_dir}", "--set",
-            f"cache_dir={quick_cfg.cache_dir}", "--rows", "none,noise-0.05,finetune-same,finetune-same-clean",
+    args = ["robustness.py", "--preset", "smoke", "--set", f"output_dir={smoke_cfg.output_dir}", "--set",
+            f"cache_dir={smoke_cfg.cache_dir}", "--rows", "none,noise-0.05,finetune-same,finetune-same-clean",
             "--seeds", "1", "--option", "finetune-same:recipe.steps=2", "--option",
             "finetune-same-clean:recipe.steps=2", "--out", str(out), "--no-progress"]
 
@@ -358,7 +358,7 @@ def test_robustness_report_keeps_rows_measured_under_the_same_key(quick_demo, qu
     assert [p["steps"] for p in first["curves"]["finetune-same"]] == [0, 2]
     digest = first["attacks"][0]["measured_under"]["key_digest"]
     assert set(first["keys"]) == {digest} and first["keys"][digest]["machine"]["cpu"]
-    attacks = Path(quick_cfg.output_dir) / "quick" / "attacks"
+    attacks = Path(smoke_cfg.output_dir) / "smoke" / "attacks"
     shutil.rmtree(attacks)  # the caches lost: the rows are kept, nothing is attacked or rolled out again
     second, log = run()
     assert all(f"[{r}] kept: {out} holds it under this key" in log for r in names) and not attacks.exists()

@@ -205,20 +205,20 @@ def test_rate_limit_and_timeout_are_error_replies():
 
 
 # --- remote against local verification -------------------------------------------------------------------------
-def test_remote_and_local_verification_agree(quick_demo, quick_cfg, tmp_path, capsys):
+def test_remote_and_local_verification_agree(smoke_demo, smoke_cfg, tmp_path, capsys):
     from guardvla.audit.registry import Registry
     from guardvla.audit.server import ServerConfig, build_server
     from guardvla.cli.main import main
     from guardvla.guard.key import load_key
     from guardvla.guard.verify import verify
 
-    out = Path(quick_cfg.output_dir) / quick_cfg.name
+    out = Path(smoke_cfg.output_dir) / smoke_cfg.name
     suspect = out / "models" / "watermarked" / "final"
     key = load_key(out / "key")
-    local, s_local = verify(suspect, key, quick_cfg)
+    local, s_local = verify(suspect, key, smoke_cfg)
     srv = build_server(suspect, {TOKEN: "verifier"}, ServerConfig(port=0), log_event=lambda e: None).start()
     try:
-        remote, s_remote = verify(srv.url, key, quick_cfg, token=TOKEN)
+        remote, s_remote = verify(srv.url, key, smoke_cfg, token=TOKEN)
         assert remote["mode"] == "remote" and local["mode"] == "local"
         assert remote["decision"] == local["decision"] and remote["sr"] == local["sr"]
         assert remote["suspect_views"] == local["suspect_views"] == 2  # the thresholds for what it reads
@@ -227,8 +227,8 @@ def test_remote_and_local_verification_agree(quick_demo, quick_cfg, tmp_path, ca
         # the CLI: register the key, verify remotely by the model's name, read the audit log
         db, tok = tmp_path / "registry.db", tmp_path / "token"
         tok.write_text(f"verifier {TOKEN}\n")
-        base = ["--preset", "quick", "--set", f"output_dir={quick_cfg.output_dir}", "--set",
-                f"cache_dir={quick_cfg.cache_dir}"]
+        base = ["--preset", "smoke", "--set", f"output_dir={smoke_cfg.output_dir}", "--set",
+                f"cache_dir={smoke_cfg.cache_dir}"]
         assert main(["registry", "add", "quick-wm", "--key", str(out / "key"), "--checkpoint", str(suspect),
                      "--registry", str(db)]) == 0
         capsys.readouterr()

@@ -16,7 +16,7 @@ def _tiny(seed):
     from guardvla.presets import get_preset
 
     torch.manual_seed(seed)
-    return create_model(get_preset("quick").model, ["close the drawer", "press the button"])
+    return create_model(get_preset("smoke").model, ["close the drawer", "press the button"])
 
 
 def _frames(n, seed):

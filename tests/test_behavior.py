@@ -22,7 +22,7 @@ def _tiny(seed):
     from guardvla.presets import get_preset
 
     torch.manual_seed(seed)
-    m = create_model(get_preset("quick").model, INSTRUCTIONS)
+    m = create_model(get_preset("smoke").model, INSTRUCTIONS)
     m.normalizer = NORM
     return m
 

@@ -20,29 +20,29 @@ def test_unknown_preset(capsys):
 
 
 def test_unknown_task(capsys):
-    code, err = _run(capsys, "data", "--preset", "quick", "--set", "env.tasks=drawer-clse")
+    code, err = _run(capsys, "data", "--preset", "smoke", "--set", "env.tasks=drawer-clse")
     assert code == 2 and "unknown Meta-World task 'drawer-clse'" in err and err.count("\n") == 0
 
 
 def test_missing_dataset(capsys, tmp_path):
-    code, err = _run(capsys, "train", "--preset", "quick", "--dataset", str(tmp_path / "nope"), "--from-scratch",
+    code, err = _run(capsys, "train", "--preset", "smoke", "--dataset", str(tmp_path / "nope"), "--from-scratch",
                      "--set", f"output_dir={tmp_path}")
     assert code == 2 and "no dataset at" in err and err.count("\n") == 0
 
 
-def test_checkpoint_of_another_family(capsys, tmp_path, quick_cfg, tiny_dataset):
+def test_checkpoint_of_another_family(capsys, tmp_path, smoke_cfg, tiny_dataset):
     from guardvla.training.pipeline import backend_corpus
     from guardvla.training.trainer import train
 
-    res = train(quick_cfg.train, quick_cfg.model, tiny_dataset, tmp_path / "m", seed=0,
+    res = train(smoke_cfg.train, smoke_cfg.model, tiny_dataset, tmp_path / "m", seed=0,
                 corpus=backend_corpus("metaworld"), progress=False)
-    code, err = _run(capsys, "train", "--preset", "quick", "--dataset", str(tiny_dataset), "--init",
+    code, err = _run(capsys, "train", "--preset", "smoke", "--dataset", str(tiny_dataset), "--init",
                      str(res.checkpoint), "--set", "model.family=adapter-compact", "--set", f"output_dir={tmp_path}")
     assert code == 2 and "is 'oft-compact', the run asks for 'adapter-compact'" in err
 
 
 def test_eval_missing_checkpoint(capsys, tmp_path):
-    code, err = _run(capsys, "eval", "--preset", "quick", "--checkpoint", str(tmp_path / "x"))
+    code, err = _run(capsys, "eval", "--preset", "smoke", "--checkpoint", str(tmp_path / "x"))
     assert code == 2 and "no GuardVLA checkpoint" in err
 
 
@@ -51,7 +51,7 @@ def test_console_script_lists_presets():
                          check=True).stdout.split()
     from guardvla.presets import PRESETS
 
-    assert out == list(PRESETS) and out[:2] == ["quick", "default"]
+    assert out == list(PRESETS) and out[:3] == ["smoke", "quick", "default"]
 
 
 @pytest.mark.parametrize("cmd", ["presets", "data", "base", "train", "eval", "benign", "protect", "cotrain",

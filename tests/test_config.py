@@ -19,7 +19,7 @@ def test_unknown_task_has_did_you_mean():
 
 
 def test_overrides_parse_by_type():
-    cfg = apply_overrides(get_preset("quick"), ["train.steps=7", "train.lr=1e-3", "train.lora=true",
+    cfg = apply_overrides(get_preset("smoke"), ["train.steps=7", "train.lr=1e-3", "train.lora=true",
                                                  "env.tasks=reach,push", "model.family=adapter-compact"])
     assert cfg.train.steps == 7 and cfg.train.lr == 1e-3 and cfg.train.lora is True
     assert cfg.env.tasks == ("reach", "push") and cfg.model.family == "adapter-compact"
@@ -29,17 +29,17 @@ def test_overrides_parse_by_type():
                                        ("train.steps=abc", "expects an integer"), ("nokey", "must look like")])
 def test_bad_overrides(bad, match):
     with pytest.raises(ConfigError, match=match):
-        apply_overrides(get_preset("quick"), [bad])
+        apply_overrides(get_preset("smoke"), [bad])
 
 
 def test_override_revalidates():
     with pytest.raises(ConfigError, match="batch_size must be > 0"):
-        apply_overrides(get_preset("quick"), ["train.batch_size=0"])
+        apply_overrides(get_preset("smoke"), ["train.batch_size=0"])
 
 
 def test_base_and_suite_must_be_disjoint():
     with pytest.raises(ConfigError, match="disjoint"):
-        apply_overrides(get_preset("quick"), ["base.tasks=drawer-close"])
+        apply_overrides(get_preset("smoke"), ["base.tasks=drawer-close"])
 
 
 @pytest.mark.parametrize("name", list(PRESETS))

@@ -14,15 +14,46 @@ def test_wilson_golden():
         wilson_interval(3, 2)
 
 
-def test_rollout_smoke(quick_cfg, tiny_dataset, tmp_path):
-    res = train(quick_cfg.train, quick_cfg.model, tiny_dataset, tmp_path / "m", seed=0,
+def test_rollout_smoke(smoke_cfg, tiny_dataset, tmp_path):
+    res = train(smoke_cfg.train, smoke_cfg.model, tiny_dataset, tmp_path / "m", seed=0,
                 corpus=backend_corpus("metaworld"), progress=False)
     import dataclasses
 
-    ev_cfg = dataclasses.replace(quick_cfg.eval, episodes_per_task=1, max_steps=10, videos=1)
+    ev_cfg = dataclasses.replace(smoke_cfg.eval, episodes_per_task=1, max_steps=10, videos=1)
     out = evaluate(res.checkpoint, "metaworld", ("drawer-close",), ev_cfg, 64, video_dir=tmp_path / "v")
     assert out["episodes"] == 1 and out["per_task"]["drawer-close"]["mean_steps"] == 10
     assert list((tmp_path / "v").glob("drawer-close_000_*.gif"))
     expert = evaluate(None, "metaworld", ("drawer-close",), dataclasses.replace(ev_cfg, max_steps=150), 64,
                       expert=True)
     assert expert["sr"] == 1.0
+
+
+def test_kept_envs_and_pool_give_the_same_rollouts(smoke_cfg, tiny_dataset, tmp_path):
+    """Envs kept for the next evaluation (and the kept worker pool) reset to exactly what fresh ones give."""
+    import dataclasses
+
+    import numpy as np
+
+    from guardvla.evaluation import rollout as R
+
+    res = train(smoke_cfg.train, smoke_cfg.model, tiny_dataset, tmp_path / "m", seed=0,
+                corpus=backend_corpus("metaworld"), progress=False)
+    ev_cfg = dataclasses.replace(smoke_cfg.eval, episodes_per_task=2, max_steps=16)
+
+    def run(workers):
+        out = evaluate(res.checkpoint, "metaworld", ("drawer-close",), dataclasses.replace(ev_cfg, num_workers=workers),
+                       64, record_queries=2)
+        return [q["proprio"] for q in out["queries"]], [q["image_third"] for q in out["queries"]]
+
+    def same(a, b):
+        return all(len(x) == len(y) and all(np.array_equal(u, v) for u, v in zip(x, y)) for x, y in zip(a, b))
+
+    R.close_envs()
+    fresh = run(1)
+    assert R._ENVS, "metaworld envs are kept for the next evaluation"
+    assert same(fresh, run(1))  # the same envs, reset: exactly the same rollouts
+    pooled = run(2)  # new worker processes, new envs (one per worker: the policy's batch differs, not the envs)
+    assert same(pooled, run(2))  # the kept workers and their kept envs
+    assert all(np.allclose(u, v, atol=1e-5) for u, v in zip(fresh[0], pooled[0]))
+    R.close_envs()
+    assert not R._ENVS

@@ -1,4 +1,4 @@
-"""The GuardVLA method: plan, thresholds, co-training, the ownership key, and the demo end to end (quick)."""
+"""The GuardVLA method: plan, thresholds, co-training, the ownership key, and the demo end to end (smoke)."""
 
 from __future__ import annotations
 
@@ -65,7 +65,7 @@ def test_calibration_attack_errors_name_the_option_in_use(tmp_path):
     from guardvla.guard.workflow import calibration_attack
     from guardvla.presets import get_preset
 
-    cfg = apply_overrides(get_preset("quick"), [f"output_dir={tmp_path}"])
+    cfg = apply_overrides(get_preset("smoke"), [f"output_dir={tmp_path}"])
     with pytest.raises(GuardVLAError, match="^--null-attack finetune with seed="):
         calibration_attack(cfg, "null-clean-1", 0, ("finetune", ["seed=3"]), None, False)
     with pytest.raises(GuardVLAError, match="^the attack for cotrain-attacks adaptive: an attack against the key"):
@@ -112,7 +112,7 @@ def _tiny(seed):
     from guardvla.presets import get_preset
 
     torch.manual_seed(seed)
-    return create_model(get_preset("quick").model, ["close the drawer", "press the button"])
+    return create_model(get_preset("smoke").model, ["close the drawer", "press the button"])
 
 
 def _frames(n=48):
@@ -174,18 +174,18 @@ def test_lambda_on_changes_the_objective():
     assert hb["loss"] == pytest.approx(4.0 * hb["l_cls"] + hb["l_tri"], rel=1e-5)
 
 
-def test_demo_quick_end_to_end(quick_demo, quick_cfg, capsys, tmp_path):
+def test_demo_smoke_end_to_end(smoke_demo, smoke_cfg, capsys, tmp_path):
     """The CI smoke test of the main job: every stage runs and writes its records (not the separation)."""
     import shutil
     from pathlib import Path
 
     from guardvla.guard.key import load_key
 
-    rec = quick_demo
+    rec = smoke_demo
     names = {r["name"] for r in rec["models"]}
     assert {"watermarked", "clean-1", "noise-1", "null-clean-1", "heldout-clean-1", "other-owner", "base"} <= names
     assert all(r["decision"] in (T.CRASHED, T.UNWATERMARKED, T.COPY) for r in rec["models"])
-    out = Path(quick_cfg.output_dir) / quick_cfg.name
+    out = Path(smoke_cfg.output_dir) / smoke_cfg.name
     key = load_key(out / "key")
     assert key.thresholds["null_models"] == ["null-clean-1", "null-noise-1"]
     res = json.loads((out / "verify" / "watermarked" / "result.json").read_text())
@@ -199,22 +199,22 @@ def test_demo_quick_end_to_end(quick_demo, quick_cfg, capsys, tmp_path):
     from guardvla.guard.verify import score
     from guardvla.guard.workflow import checkpoint, observed, scores
 
-    init, _ = resolve_init(quick_cfg, False)
+    init, _ = resolve_init(smoke_cfg, False)
     cached = out / "observed" / "clean-1" / f"scores-{key.trigger_digest}.npy"
     assert cached.is_file()
-    fresh = score(checkpoint(quick_cfg, "clean-1", init), key, observed(quick_cfg, "clean-1", init))
-    assert np.allclose(scores(quick_cfg, "clean-1", key, init), fresh, atol=1e-6)
+    fresh = score(checkpoint(smoke_cfg, "clean-1", init), key, observed(smoke_cfg, "clean-1", init))
+    assert np.allclose(scores(smoke_cfg, "clean-1", key, init), fresh, atol=1e-6)
 
     # verify through the CLI, and a tampered key is a one-line error
     from guardvla.cli.main import main
 
-    base = ["--preset", "quick", "--set", f"output_dir={quick_cfg.output_dir}", "--set", f"cache_dir={quick_cfg.cache_dir}"]
+    base = ["--preset", "smoke", "--set", f"output_dir={smoke_cfg.output_dir}", "--set", f"cache_dir={smoke_cfg.cache_dir}"]
     assert main(["verify", *base, "--suspect", str(out / "models" / "clean-1" / "final"), "--key", str(out / "key"),
                  "--out", str(out / "cli-verify"), "--format", "html"]) == 0
     assert (out / "cli-verify" / "report.html").is_file()
     from guardvla.audit.registry import Registry
 
-    with Registry(Path(quick_cfg.output_dir) / "registry.db") as reg:  # every CLI verification is logged
+    with Registry(Path(smoke_cfg.output_dir) / "registry.db") as reg:  # every CLI verification is logged
         assert reg.audits()[0]["suspect"].endswith("clean-1/final") and reg.audits()[0]["mode"] == "local"
     capsys.readouterr()
     tampered = shutil.copytree(out / "key", tmp_path / "key")  # the run's key stays intact for other tests
@@ -242,14 +242,14 @@ def test_trigger_module_ablation_trains_and_scores(module):
 
 
 @pytest.mark.parametrize("module", ["projector", "head"])
-def test_study_cotrains_and_scores_on_a_finished_run(quick_demo, quick_cfg, module):
+def test_study_cotrains_and_scores_on_a_finished_run(smoke_demo, smoke_cfg, module):
     from guardvla.guard.study import cotrain_and_score, run_models_digest, study_context
 
     scored = ["watermarked", "clean-1", "heldout-clean-1"]
-    ctx = study_context(quick_cfg, scored, progress=False)
+    ctx = study_context(smoke_cfg, scored, progress=False)
     assert ctx.negative_names and all(len(q) > 0 for q in ctx.queries.values())
     assert len(ctx.models_digest) == 16  # the models' weights: a resumed study re-runs what other models gave
-    assert run_models_digest(quick_cfg, scored) == ctx.models_digest  # known without loading the models
+    assert run_models_digest(smoke_cfg, scored) == ctx.models_digest  # known without loading the models
     r = cotrain_and_score(ctx, trigger_module=module, steps=3, lam=1.0)
     assert r["changes"] == {"trigger_module": module, "steps": 3, "lam": 1.0} and r["trainable_params"] > 0
     assert set(r["wic"]) == {"watermarked", "clean-1", "heldout-clean-1"}
@@ -312,7 +312,7 @@ def test_demo_timings_keep_earlier_calls(tmp_path):
     assert finished_calls(path) == [{"total_minutes": 21.0}, {"total_minutes": 0.2}]
 
 
-def test_families_training_minutes(quick_demo, quick_cfg):
+def test_families_training_minutes(smoke_demo, smoke_cfg):
     """benchmarks/families.py reports what each training behind a demo cost, read from the trainings' own records
     (a family read back keeps the minutes of the run that trained it)."""
     from pathlib import Path
@@ -320,16 +320,16 @@ def test_families_training_minutes(quick_demo, quick_cfg):
     from bench_module import load_benchmark
     from guardvla.training.pipeline import base_name, task_name
 
-    t = load_benchmark("families").training_minutes(quick_cfg)
-    cache = Path(quick_cfg.cache_dir)
-    base = json.loads((cache / "base" / base_name(quick_cfg) / "result.json").read_text())
-    task = json.loads((cache / "task" / task_name(quick_cfg) / "result.json").read_text())
+    t = load_benchmark("families").training_minutes(smoke_cfg)
+    cache = Path(smoke_cfg.cache_dir)
+    base = json.loads((cache / "base" / base_name(smoke_cfg) / "result.json").read_text())
+    task = json.loads((cache / "task" / task_name(smoke_cfg) / "result.json").read_text())
     assert t["base"] == pytest.approx(base["minutes"]) and t["task_model"] == pytest.approx(task["minutes"])
-    names = {r["name"] for r in quick_demo["models"]} - {"base"}
+    names = {r["name"] for r in smoke_demo["models"]} - {"base"}
     assert t["variant_count"] == len(names) and t["variants"] > 0 and t["shipped"] == []
 
 
-def test_calibration_per_verification_suite(quick_demo, quick_cfg, tmp_path):
+def test_calibration_per_verification_suite(smoke_demo, smoke_cfg, tmp_path):
     """A key calibrated on another suite keeps its first thresholds and verifies on that suite with the new
     ones; verification on a suite it was never calibrated on says so in the record."""
     import shutil
@@ -340,36 +340,36 @@ def test_calibration_per_verification_suite(quick_demo, quick_cfg, tmp_path):
     from guardvla.guard.verify import verify
     from guardvla.guard.workflow import calibrate, checkpoint, suite_config
 
-    out = Path(quick_cfg.output_dir) / quick_cfg.name
+    out = Path(smoke_cfg.output_dir) / smoke_cfg.name
     key_path = shutil.copytree(out / "key", tmp_path / "key")
     main = dict(load_key(key_path).thresholds)
-    assert main["suite"] == suite_id(quick_cfg.env)
-    th = calibrate(quick_cfg, key_path, progress=False, suite_tasks=list(quick_cfg.base.tasks))
+    assert main["suite"] == suite_id(smoke_cfg.env)
+    th = calibrate(smoke_cfg, key_path, progress=False, suite_tasks=list(smoke_cfg.base.tasks))
     key = load_key(key_path)
-    base = suite_config(quick_cfg, quick_cfg.base.tasks)
+    base = suite_config(smoke_cfg, smoke_cfg.base.tasks)
     assert th["suite"] == suite_id(base.env) != main["suite"]
     assert key.thresholds["tau_wic"] == main["tau_wic"]  # the first calibration stays the key's main one
     assert key.thresholds_for(suite_id(base.env))["n0"] == 2 * 2 * len(base.env.tasks) * 2  # 2 nulls x queries
     assert any((out / "observed" / "null-clean-1").glob("suite-*/queries.npz"))
 
-    init, _ = resolve_init(quick_cfg, False)
-    rec, _ = verify(checkpoint(quick_cfg, "clean-1", init), key, base)
+    init, _ = resolve_init(smoke_cfg, False)
+    rec, _ = verify(checkpoint(smoke_cfg, "clean-1", init), key, base)
     assert rec["tau_wic"] == th["tau_wic"] and rec["calibration_suite"] == rec["verification_suite"]
     assert rec["warnings"] == []
-    other = suite_config(quick_cfg, ["drawer-close"])
-    rec, _ = verify(checkpoint(quick_cfg, "clean-1", init), key, other)
+    other = suite_config(smoke_cfg, ["drawer-close"])
+    rec, _ = verify(checkpoint(smoke_cfg, "clean-1", init), key, other)
     assert rec["tau_wic"] == main["tau_wic"] and "not on the verification suite" in rec["warnings"][0]
 
     # co-training the same inputs again reuses the key as it is: its thresholds, every suite's, stay
     from guardvla.guard.demo import cotrain_negatives
     from guardvla.guard.workflow import cotrain_key
 
-    again = cotrain_key(quick_cfg, "watermarked", cotrain_negatives(quick_cfg), key_path, progress=False)
+    again = cotrain_key(smoke_cfg, "watermarked", cotrain_negatives(smoke_cfg), key_path, progress=False)
     assert again.meta["suite_thresholds"] == key.meta["suite_thresholds"] and again.thresholds["tau_wic"] == main["tau_wic"]
     assert again.trigger_digest == key.trigger_digest
 
 
-def test_cotrain_frames_from_the_base_suite_too(quick_demo, quick_cfg):
+def test_cotrain_frames_from_the_base_suite_too(smoke_demo, smoke_cfg):
     """guard.cotrain.base_frames adds the base suite's scenes, their proprio normalised as the run's models do."""
     from guardvla.config import apply_overrides
     from guardvla.data import format as F
@@ -378,7 +378,7 @@ def test_cotrain_frames_from_the_base_suite_too(quick_demo, quick_cfg):
     from guardvla.guard.workflow import cotrain_inputs
     from guardvla.training.pipeline import base_env_data, ensure_dataset
 
-    cfg = apply_overrides(quick_cfg, ["guard.cotrain.frames=16", "guard.cotrain.base_frames=8"])
+    cfg = apply_overrides(smoke_cfg, ["guard.cotrain.frames=16", "guard.cotrain.base_frames=8"])
     ds = ensure_dataset(cfg, progress=False)
     secret, plain = cotrain_inputs(cfg, ds, cfg.guard.owner_secret)
     assert len(plain.instructions) == 24 and plain.images.shape[0] == 24 == secret.images.shape[0]
@@ -390,10 +390,10 @@ def test_cotrain_frames_from_the_base_suite_too(quick_demo, quick_cfg):
     expect = run.normalize_proprio(base.proprio[i] * (np.asarray(raw[0]) + 1e-6) + np.asarray(raw[1]))
     np.testing.assert_allclose(plain.proprio[16].numpy(), expect, atol=1e-4)
     with pytest.raises(ConfigError, match="base_frames"):
-        apply_overrides(quick_cfg, ["guard.cotrain.base_frames=-1"])
+        apply_overrides(smoke_cfg, ["guard.cotrain.base_frames=-1"])
 
 
-def test_calibrate_key_files_other_suites_beside_the_main_thresholds(quick_demo, quick_cfg, tmp_path):
+def test_calibrate_key_files_other_suites_beside_the_main_thresholds(smoke_demo, smoke_cfg, tmp_path):
     """Calibrating with a run config that names another suite (env.tasks=...) never replaces the key's main
     thresholds; a legacy key (no suite recorded) verifies with a warning; changed inputs change the co-training
     digest, so the key is trained again."""
@@ -407,38 +407,38 @@ def test_calibrate_key_files_other_suites_beside_the_main_thresholds(quick_demo,
     from guardvla.guard.verify import verify
     from guardvla.guard.workflow import calibrate_key, checkpoint, cotrain_digest, observed
 
-    out = Path(quick_cfg.output_dir) / quick_cfg.name
+    out = Path(smoke_cfg.output_dir) / smoke_cfg.name
     key = load_key(shutil.copytree(out / "key", tmp_path / "key"))
     main = dict(key.thresholds)
-    other = apply_overrides(quick_cfg, ["base.enabled=false", "env.tasks=drawer-open"])
+    other = apply_overrides(smoke_cfg, ["base.enabled=false", "env.tasks=drawer-open"])
     refs = {"a": np.linspace(0, 0.5, 50), "b": np.linspace(0, 0.2, 50)}
     th = calibrate_key(key, refs, 8, 1.0, other)
     assert th["suite"] == suite_id(other.env) and key.thresholds == main
     assert load_key(key.path).meta["suite_thresholds"][suite_id(other.env)]["n0"] == 100
 
-    init, _ = resolve_init(quick_cfg, False)
+    init, _ = resolve_init(smoke_cfg, False)
     del key.meta["thresholds"]["suite"]  # as a key calibrated before suites were recorded
-    rec, _ = verify(checkpoint(quick_cfg, "clean-1", init), key, quick_cfg, obs=observed(quick_cfg, "clean-1", init))
+    rec, _ = verify(checkpoint(smoke_cfg, "clean-1", init), key, smoke_cfg, obs=observed(smoke_cfg, "clean-1", init))
     assert rec["calibration_suite"] is None and "do not record the suite" in rec["warnings"][0]
 
-    negs = cotrain_negatives(quick_cfg)
-    d = cotrain_digest(quick_cfg, "watermarked", negs, quick_cfg.guard.owner_secret, init)
+    negs = cotrain_negatives(smoke_cfg)
+    d = cotrain_digest(smoke_cfg, "watermarked", negs, smoke_cfg.guard.owner_secret, init)
     assert d == load_key(out / "key").meta["cotrain_inputs"]
     for change in (["guard.cotrain.steps=3"], ["guard.cotrain.base_frames=4"]):
-        assert cotrain_digest(apply_overrides(quick_cfg, change), "watermarked", negs, quick_cfg.guard.owner_secret,
+        assert cotrain_digest(apply_overrides(smoke_cfg, change), "watermarked", negs, smoke_cfg.guard.owner_secret,
                               init) != d
-    assert cotrain_digest(quick_cfg, "watermarked", negs[:-1], quick_cfg.guard.owner_secret, init) != d
+    assert cotrain_digest(smoke_cfg, "watermarked", negs[:-1], smoke_cfg.guard.owner_secret, init) != d
     from guardvla.guard.workflow import negative_checkpoint  # a checkpoint folder as a negative: not an anchor
 
-    folder = checkpoint(quick_cfg, "null-clean-1", init)
-    assert negative_checkpoint(quick_cfg, "clean-1", init)[1] == "clean"
-    assert negative_checkpoint(quick_cfg, str(folder), init) == (folder, "noise")
-    assert cotrain_digest(quick_cfg, "watermarked", [*negs, str(folder)], quick_cfg.guard.owner_secret, init) != d
+    folder = checkpoint(smoke_cfg, "null-clean-1", init)
+    assert negative_checkpoint(smoke_cfg, "clean-1", init)[1] == "clean"
+    assert negative_checkpoint(smoke_cfg, str(folder), init) == (folder, "noise")
+    assert cotrain_digest(smoke_cfg, "watermarked", [*negs, str(folder)], smoke_cfg.guard.owner_secret, init) != d
     with pytest.raises(GuardVLAError, match="no checkpoint there"):
-        negative_checkpoint(quick_cfg, str(tmp_path / "nothing"), init)
+        negative_checkpoint(smoke_cfg, str(tmp_path / "nothing"), init)
 
 
-def test_calibration_on_null_models_put_through_an_attack(quick_demo, quick_cfg, tmp_path):
+def test_calibration_on_null_models_put_through_an_attack(smoke_demo, smoke_cfg, tmp_path):
     """--null-attack: the null models fine-tuned to one view give thresholds beside the main ones, and a one-view
     suspect verifies with them; before that calibration its record warns that the nulls read two views. An
     attack that leaves the views as they were gives covering thresholds: the strictest applies to two-view
@@ -453,52 +453,52 @@ def test_calibration_on_null_models_put_through_an_attack(quick_demo, quick_cfg,
     from guardvla.guard.verify import verify
     from guardvla.guard.workflow import calibrate, checkpoint, run_dir
 
-    out = Path(quick_cfg.output_dir) / quick_cfg.name
+    out = Path(smoke_cfg.output_dir) / smoke_cfg.name
     key_path = shutil.copytree(out / "key", tmp_path / "key")
     main = dict(load_key(key_path).thresholds)
     tiny = ["views=1", "recipe.steps=2", "recipe.batch_size=4", "recipe.warmup_steps=1", "recipe.save_every=2"]
-    init, _ = resolve_init(quick_cfg, False)
+    init, _ = resolve_init(smoke_cfg, False)
     suspect = tmp_path / "one-view"
     run_attack(create_attack("finetune", attack_config("finetune", tiny + ["seed=7"])),
-               checkpoint(quick_cfg, "clean-1", init), suspect, AttackContext(run=quick_cfg))
-    rec, _ = verify(suspect / "final", load_key(key_path), quick_cfg)
+               checkpoint(smoke_cfg, "clean-1", init), suspect, AttackContext(run=smoke_cfg))
+    rec, _ = verify(suspect / "final", load_key(key_path), smoke_cfg)
     assert rec["suspect_views"] == 1 and rec["tau_wic"] == main["tau_wic"]
     assert any("read 2 camera view(s)" in w for w in rec["warnings"])
 
-    th = calibrate(quick_cfg, key_path, progress=False, null_attack=("finetune", tiny))
+    th = calibrate(smoke_cfg, key_path, progress=False, null_attack=("finetune", tiny))
     key = load_key(key_path)
-    cond = suite_id(quick_cfg.env, 1)
+    cond = suite_id(smoke_cfg.env, 1)
     assert th["views"] == 1 and th["null_attack"] == {"kind": "finetune", "options": tiny} and th["suite"] == cond
     assert key.thresholds == main and key.meta["suite_thresholds"][cond]["tau_wic"] == th["tau_wic"]
-    attacked = sorted(p.name for p in (run_dir(quick_cfg) / "calibration-attacks").iterdir())
+    attacked = sorted(p.name for p in (run_dir(smoke_cfg) / "calibration-attacks").iterdir())
     assert len(attacked) == 2 and all(n.startswith(("null-clean-1-finetune-", "null-noise-1-finetune-")) for n in attacked)
-    rec, _ = verify(suspect / "final", key, quick_cfg)
+    rec, _ = verify(suspect / "final", key, smoke_cfg)
     assert rec["tau_wic"] == th["tau_wic"] and rec["verification_suite"] == cond and rec["warnings"] == []
-    rec, _ = verify(checkpoint(quick_cfg, "clean-1", init), key, quick_cfg)  # two views: the main thresholds
-    assert rec["tau_wic"] == main["tau_wic"] and rec["verification_suite"] == suite_id(quick_cfg.env)
+    rec, _ = verify(checkpoint(smoke_cfg, "clean-1", init), key, smoke_cfg)  # two views: the main thresholds
+    assert rec["tau_wic"] == main["tau_wic"] and rec["verification_suite"] == suite_id(smoke_cfg.env)
 
     # an attack that keeps the input: covering thresholds, which apply to every two-view suspect when stricter
-    cover = calibrate(quick_cfg, key_path, progress=False, null_attack=("noise", ["std=0.5"]))
+    cover = calibrate(smoke_cfg, key_path, progress=False, null_attack=("noise", ["std=0.5"]))
     key = load_key(key_path)
-    assert cover["suite"] == suite_id(quick_cfg.env) and cover["null_attack"] == {"kind": "noise", "options": ["std=0.5"]}
+    assert cover["suite"] == suite_id(smoke_cfg.env) and cover["null_attack"] == {"kind": "noise", "options": ["std=0.5"]}
     assert key.thresholds == main and list(key.meta["covering_thresholds"].values()) == [cover]
-    assert len(list((run_dir(quick_cfg) / "calibration-attacks").glob("null-*-noise-*"))) == 2
-    rec, _ = verify(checkpoint(quick_cfg, "clean-1", init), key, quick_cfg)
+    assert len(list((run_dir(smoke_cfg) / "calibration-attacks").glob("null-*-noise-*"))) == 2
+    rec, _ = verify(checkpoint(smoke_cfg, "clean-1", init), key, smoke_cfg)
     assert rec["tau_wic"] == max(main["tau_wic"], cover["tau_wic"])
     assert rec["covering"] == [{"null_attack": cover["null_attack"], "tau_wic": cover["tau_wic"]}]
     for tau, want in ((0.0, main["tau_wic"]), (0.97, 0.97)):  # the strictest of the suite's own and the covering
         next(iter(key.meta["covering_thresholds"].values()))["tau_wic"] = tau
-        rec, _ = verify(checkpoint(quick_cfg, "clean-1", init), key, quick_cfg)
-        assert rec["tau_wic"] == want and rec["verification_suite"] == suite_id(quick_cfg.env)
-    rec, _ = verify(suspect / "final", key, quick_cfg)  # a one-view suspect: its own thresholds, not covering
+        rec, _ = verify(checkpoint(smoke_cfg, "clean-1", init), key, smoke_cfg)
+        assert rec["tau_wic"] == want and rec["verification_suite"] == suite_id(smoke_cfg.env)
+    rec, _ = verify(suspect / "final", key, smoke_cfg)  # a one-view suspect: its own thresholds, not covering
     assert rec["tau_wic"] == th["tau_wic"]
     with pytest.raises(GuardVLAError, match="seed"):
-        calibrate(quick_cfg, key_path, progress=False, null_attack=("finetune", tiny + ["seed=3"]))
+        calibrate(smoke_cfg, key_path, progress=False, null_attack=("finetune", tiny + ["seed=3"]))
     with pytest.raises(GuardVLAError, match="against the key"):
-        calibrate(quick_cfg, key_path, progress=False, null_attack=("adaptive", []))
+        calibrate(smoke_cfg, key_path, progress=False, null_attack=("adaptive", []))
 
 
-def test_views_are_measured_and_thresholds_fall_back_by_suite(quick_demo, quick_cfg, tmp_path):
+def test_views_are_measured_and_thresholds_fall_back_by_suite(smoke_demo, smoke_cfg, tmp_path):
     """A suspect's views are measured from its vision call (a suspect that says one view but reads two is
     verified as reading two, with a warning); thresholds for '<suite>|views=N' fall back to the suite's, then
     to the main ones; a tau_wic with no room above it is flagged."""
@@ -513,12 +513,12 @@ def test_views_are_measured_and_thresholds_fall_back_by_suite(quick_demo, quick_
     from guardvla.guard.workflow import checkpoint
     from guardvla.models import from_pretrained
 
-    init, _ = resolve_init(quick_cfg, False)
-    size = quick_cfg.env.image_size
-    two = from_pretrained(checkpoint(quick_cfg, "clean-1", init))
+    init, _ = resolve_init(smoke_cfg, False)
+    size = smoke_cfg.env.image_size
+    two = from_pretrained(checkpoint(smoke_cfg, "clean-1", init))
     tiny = ["views=1", "recipe.steps=2", "recipe.batch_size=4", "recipe.warmup_steps=1", "recipe.save_every=2"]
-    run_attack(create_attack("finetune", attack_config("finetune", tiny)), checkpoint(quick_cfg, "clean-1", init),
-               tmp_path / "one", AttackContext(run=quick_cfg))
+    run_attack(create_attack("finetune", attack_config("finetune", tiny)), checkpoint(smoke_cfg, "clean-1", init),
+               tmp_path / "one", AttackContext(run=smoke_cfg))
     assert probe_views(LocalSuspect(two), size) == (2, [])
     assert probe_views(LocalSuspect(from_pretrained(tmp_path / "one" / "final")), size) == (1, [])
 
@@ -529,15 +529,15 @@ def test_views_are_measured_and_thresholds_fall_back_by_suite(quick_demo, quick_
     views, warn = probe_views(Liar(two), size)
     assert views == 2 and "says it reads 1" in warn[0]
 
-    key = load_key(Path(quick_cfg.output_dir) / quick_cfg.name / "key")
-    main, suite = key.thresholds, suite_id(quick_cfg.env)
-    assert key.thresholds_for(suite_id(quick_cfg.env, 1)) is main
+    key = load_key(Path(smoke_cfg.output_dir) / smoke_cfg.name / "key")
+    main, suite = key.thresholds, suite_id(smoke_cfg.env)
+    assert key.thresholds_for(suite_id(smoke_cfg.env, 1)) is main
     key.meta["suite_thresholds"] = {suite: dict(main, tau_wic=0.995)}  # the suite's own entry, no views one
-    assert key.thresholds_for(suite_id(quick_cfg.env, 1))["tau_wic"] == 0.995
-    cond, th, warn = thresholds_for_suspect(key, quick_cfg, 1)
-    assert cond == suite_id(quick_cfg.env, 1) and th["tau_wic"] == 0.995
+    assert key.thresholds_for(suite_id(smoke_cfg.env, 1))["tau_wic"] == 0.995
+    cond, th, warn = thresholds_for_suspect(key, smoke_cfg, 1)
+    assert cond == suite_id(smoke_cfg.env, 1) and th["tau_wic"] == 0.995
     assert any("read 2 camera view(s)" in w for w in warn) and any("cannot tell" in w for w in warn)
-    assert thresholds_for_suspect(copy.deepcopy(load_key(key.path)), quick_cfg, 2)[2] == []
+    assert thresholds_for_suspect(copy.deepcopy(load_key(key.path)), smoke_cfg, 2)[2] == []
 
 
 def test_link_models_links_what_the_destination_lacks(tmp_path):
@@ -561,31 +561,31 @@ def test_link_models_links_what_the_destination_lacks(tmp_path):
     assert link_models(src, dst) == [] and not (run_dir(dst) / "models" / "watermarked").is_symlink()
 
 
-def test_linked_models_are_reused_only_under_the_same_recipe(quick_demo, quick_cfg):
+def test_linked_models_are_reused_only_under_the_same_recipe(smoke_demo, smoke_cfg):
     """Models linked from another run (robustness --link-from) are reused by protect when the recipe is the
     same, and refused with an error naming the setting when it is not (never silently mixed)."""
     from guardvla.guard.protect import protect
     from guardvla.guard.workflow import link_models
 
-    same = dataclasses.replace(quick_cfg, name="quick-linked")
-    assert "clean-1" in link_models(quick_cfg, same, names=["clean-1"], subs=("models",))
+    same = dataclasses.replace(smoke_cfg, name="smoke-linked")
+    assert "clean-1" in link_models(smoke_cfg, same, names=["clean-1"], subs=("models",))
     rec = protect(same, only=["clean-1"], progress=False)
-    assert rec["models"][0]["steps"] == quick_cfg.guard.recipe.steps  # the finished result, not retrained
-    other = dataclasses.replace(quick_cfg, name="quick-linked-lr",
-                                guard=dataclasses.replace(quick_cfg.guard, recipe=dataclasses.replace(
-                                    quick_cfg.guard.recipe, lr=quick_cfg.guard.recipe.lr * 2)))
-    link_models(quick_cfg, other, names=["clean-1"], subs=("models",))
+    assert rec["models"][0]["steps"] == smoke_cfg.guard.recipe.steps  # the finished result, not retrained
+    other = dataclasses.replace(smoke_cfg, name="smoke-linked-lr",
+                                guard=dataclasses.replace(smoke_cfg.guard, recipe=dataclasses.replace(
+                                    smoke_cfg.guard.recipe, lr=smoke_cfg.guard.recipe.lr * 2)))
+    link_models(smoke_cfg, other, names=["clean-1"], subs=("models",))
     with pytest.raises(GuardVLAError, match="other settings.*lr"):
         protect(other, only=["clean-1"], progress=False)
 
 
-def test_a_loaded_key_builds_its_carrier_in_a_fresh_process(quick_demo, quick_cfg):
+def test_a_loaded_key_builds_its_carrier_in_a_fresh_process(smoke_demo, smoke_cfg):
     """key.carrier() works before anything else imported the carrier's module (a script that only loads a key)."""
     import subprocess
     import sys
     from pathlib import Path
 
-    key = Path(quick_cfg.output_dir) / quick_cfg.name / "key"
+    key = Path(smoke_cfg.output_dir) / smoke_cfg.name / "key"
     code = f"from guardvla.guard.key import load_key; print(type(load_key({str(key)!r}).carrier()).__name__)"
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr

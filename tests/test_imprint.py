@@ -52,14 +52,14 @@ def test_imprint_and_contrast_config_errors():
         CotrainConfig(contrast=True, trigger_input="ordinary")
 
 
-def test_keyed_head_training_records_its_objective_and_contrast_cotrains(quick_cfg, tmp_path):
+def test_keyed_head_training_records_its_objective_and_contrast_cotrains(smoke_cfg, tmp_path):
     """A keyed-head model trains with its objective recorded (a resumed run with another one is refused), the
     plain models of the plan are untouched, and co-training with the contrast adds the positive on plain frames."""
     from guardvla.config import GuardVLAError, apply_overrides
     from guardvla.guard.protect import protect
     from guardvla.guard.workflow import cotrain_key, key_dir, run_dir
 
-    cfg = apply_overrides(dataclasses.replace(quick_cfg, name="imprint"),
+    cfg = apply_overrides(dataclasses.replace(smoke_cfg, name="imprint"),
                           ["guard.imprint.method=keyed-head", "guard.plan.decoy=0", "guard.plan.other_owner="])
     protect(cfg, only=["watermarked", "clean-1", "noise-1"], progress=False)
     saved = json.loads((run_dir(cfg) / "models" / "watermarked" / "train_config.json").read_text())

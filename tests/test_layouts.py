@@ -136,14 +136,14 @@ def test_guardvla_steps_run_on_a_published_checkpoint(tiny_oft, tiny_dataset, tm
 
 
 @pytest.mark.parametrize("layout", ["openvla-oft", "pi05"])
-def test_protect_takes_a_published_checkpoint_as_guard_init(layout, tiny_oft, quick_cfg, tmp_path):
+def test_protect_takes_a_published_checkpoint_as_guard_init(layout, tiny_oft, smoke_cfg, tmp_path):
     from oft_layout import write_tiny_pi05
 
     from guardvla.config import apply_overrides
     from guardvla.guard.protect import protect
 
     init = tiny_oft if layout == "openvla-oft" else write_tiny_pi05(tmp_path / "pi05")
-    cfg = apply_overrides(quick_cfg, [f"guard.init={init}", f"output_dir={tmp_path}", "name=run"])
+    cfg = apply_overrides(smoke_cfg, [f"guard.init={init}", f"output_dir={tmp_path}", "name=run"])
     rec = protect(cfg, only=["watermarked", "clean-1"], progress=False)
     models = [from_pretrained(r["checkpoint"]) for r in rec["models"]]
     assert [m.family for m in models] == [layout] * 2 and models[0].cfg == from_pretrained(init).cfg

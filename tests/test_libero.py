@@ -63,7 +63,7 @@ def test_libero_benchmark_records_a_stopped_call_and_refuses_another_run(tmp_pat
 
     bench = load_benchmark("libero_demo")
     out = tmp_path / "l.json"
-    args = ["libero_demo.py", "--preset", "quick", "--env", "libero", "--tasks", "spatial-0", "--set",
+    args = ["libero_demo.py", "--preset", "smoke", "--env", "libero", "--tasks", "spatial-0", "--set",
             f"output_dir={tmp_path / 'runs'}", "--no-progress", "--out", str(out)]
 
     def stop(cfg, progress=True):
@@ -175,10 +175,10 @@ def test_env_shortcuts_and_backend_switch_in_one_override_list():
     assert cfg.guard.verify.episodes_per_task == cfg.eval.episodes_per_task == 3
     assert cfg.base.tasks == tuple(f"object-{i}" for i in range(10))
     # fields that must agree change together; the result is still validated
-    q = apply_overrides(get_preset("quick"), ["env.backend=libero", "env.tasks=spatial-0", "base.tasks=object-0"])
+    q = apply_overrides(get_preset("smoke"), ["env.backend=libero", "env.tasks=spatial-0", "base.tasks=object-0"])
     assert q.env.tasks == ("spatial-0",)
     with pytest.raises(ConfigError, match="unknown LIBERO task"):
-        apply_overrides(get_preset("quick"), ["env.backend=libero"])
+        apply_overrides(get_preset("smoke"), ["env.backend=libero"])
     assert resolve(build_parser().parse_args(["demo"])).name == "default"
 
 
@@ -194,10 +194,10 @@ def test_demo_runs_end_to_end_on_libero(tmp_path):
 
     out = tmp_path / "libero.json"
     script = Path(__file__).parents[1] / "benchmarks" / "libero_demo.py"
-    subprocess.run([sys.executable, str(script), "--preset", "quick", "--env", "libero", "--tasks", "spatial-0",
+    subprocess.run([sys.executable, str(script), "--preset", "smoke", "--env", "libero", "--tasks", "spatial-0",
                     "--set", "base.tasks=object-0", "--set", f"output_dir={tmp_path / 'runs'}", "--set",
                     f"cache_dir={tmp_path / 'cache'}", "--no-progress", "--out", str(out)], check=True, timeout=3600)
-    assert json.loads((tmp_path / "runs" / "quick" / "demo.json").read_text())["models"]
+    assert json.loads((tmp_path / "runs" / "smoke" / "demo.json").read_text())["models"]
     rec = json.loads(out.read_text())
     assert {r["name"] for r in rec["models"]} >= {"watermarked", "clean-1", "noise-1"}
     assert rec["tasks"] == ["spatial-0"] and rec["calls"][0]["finished"] and rec["minutes"] > 0

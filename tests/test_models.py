@@ -19,7 +19,7 @@ def test_registry_has_the_compact_families():
 
 
 def _model(family, vision="cnn"):
-    """A tiny model of the family: random from the quick preset's config, or, for a family read from a published
+    """A tiny model of the family: random from the smoke preset's config, or, for a family read from a published
     layout (openvla-oft, vla-adapter, pi05), a tiny checkpoint written in that layout (tests/oft_layout.py)."""
     import dataclasses
     import tempfile
@@ -32,7 +32,7 @@ def _model(family, vision="cnn"):
             pytest.skip(f"{family}'s vision is the checkpoint's own")
         write = {"openvla-oft": write_tiny_oft, "vla-adapter": write_tiny_vla_adapter, "pi05": write_tiny_pi05}[family]
         return from_pretrained(write(Path(tempfile.mkdtemp()) / family))
-    cfg = dataclasses.replace(get_preset("quick").model, family=family, vision=vision)
+    cfg = dataclasses.replace(get_preset("smoke").model, family=family, vision=vision)
     torch.manual_seed(0)
     return create_model(cfg, CORPUS)
 
@@ -157,7 +157,7 @@ def test_paper_size_presets_build_at_their_scale(preset, low, high):
     with torch.device("meta"):
         m = create_model(cfg.model, CORPUS)
     assert low < sum(p.numel() for p in m.parameters()) < high
-    assert cfg.guard.recipe.gradient_checkpointing and cfg.guard.recipe.precision == "bf16"
+    assert cfg.guard.recipe.gradient_checkpointing and cfg.guard.recipe.precision == "auto"  # bf16 on GPUs
     if cfg.model.num_kv_heads:
         assert m.llm.config.num_key_value_heads == cfg.model.num_kv_heads
 

@@ -31,8 +31,8 @@ def _crash_at_step_3(cfg, ds, out):
         _train(cfg, ds, out, batch_transform=crash)
 
 
-def test_two_steps_then_resume_matches_uninterrupted(quick_cfg, tiny_dataset, tmp_path):
-    cfg = dataclasses.replace(quick_cfg, train=dataclasses.replace(quick_cfg.train, steps=4, save_every=2))
+def test_two_steps_then_resume_matches_uninterrupted(smoke_cfg, tiny_dataset, tmp_path):
+    cfg = dataclasses.replace(smoke_cfg, train=dataclasses.replace(smoke_cfg.train, steps=4, save_every=2))
     full = _train(cfg, tiny_dataset, tmp_path / "full")
     assert full.steps == 4
 
@@ -49,9 +49,9 @@ def test_two_steps_then_resume_matches_uninterrupted(quick_cfg, tiny_dataset, tm
     assert json.loads((tmp_path / "resumed" / "train_config.json").read_text())["seed"] == 0
 
 
-def test_lora_and_base_init(quick_cfg, tiny_dataset, tmp_path):
-    base = _train(quick_cfg, tiny_dataset, tmp_path / "base")
-    cfg = dataclasses.replace(quick_cfg, train=dataclasses.replace(quick_cfg.train, lora=True, freeze_vision=True))
+def test_lora_and_base_init(smoke_cfg, tiny_dataset, tmp_path):
+    base = _train(smoke_cfg, tiny_dataset, tmp_path / "base")
+    cfg = dataclasses.replace(smoke_cfg, train=dataclasses.replace(smoke_cfg.train, lora=True, freeze_vision=True))
     res = _train(cfg, tiny_dataset, tmp_path / "lora", init_from=base.checkpoint)
     b, m = from_pretrained(base.checkpoint), from_pretrained(res.checkpoint)
     assert not any("lora" in k for k in m.state_dict())  # merged into the weights
@@ -59,22 +59,22 @@ def test_lora_and_base_init(quick_cfg, tiny_dataset, tmp_path):
     assert not torch.equal(b.llm.layers[0].self_attn.q_proj.weight, m.llm.layers[0].self_attn.q_proj.weight)
 
 
-def test_reusing_a_run_folder_with_other_settings_is_refused(quick_cfg, tiny_dataset, tmp_path):
+def test_reusing_a_run_folder_with_other_settings_is_refused(smoke_cfg, tiny_dataset, tmp_path):
     from guardvla.config import GuardVLAError
 
-    _train(quick_cfg, tiny_dataset, tmp_path / "run")
-    other = dataclasses.replace(quick_cfg, train=dataclasses.replace(quick_cfg.train, lr=1e-2))
+    _train(smoke_cfg, tiny_dataset, tmp_path / "run")
+    other = dataclasses.replace(smoke_cfg, train=dataclasses.replace(smoke_cfg.train, lr=1e-2))
     with pytest.raises(GuardVLAError, match=r"other settings \(train: lr\)"):
         _train(other, tiny_dataset, tmp_path / "run")
-    again = _train(quick_cfg, tiny_dataset, tmp_path / "run")  # same settings: the finished result comes back
-    assert again.steps == quick_cfg.train.steps
+    again = _train(smoke_cfg, tiny_dataset, tmp_path / "run")  # same settings: the finished result comes back
+    assert again.steps == smoke_cfg.train.steps
 
 
-def test_snapshots_are_kept_loadable_and_merged(quick_cfg, tiny_dataset, tmp_path):
+def test_snapshots_are_kept_loadable_and_merged(smoke_cfg, tiny_dataset, tmp_path):
     from guardvla.training.trainer import snapshots
 
-    base = _train(quick_cfg, tiny_dataset, tmp_path / "base")
-    cfg = dataclasses.replace(quick_cfg, train=dataclasses.replace(quick_cfg.train, steps=4, save_every=2,
+    base = _train(smoke_cfg, tiny_dataset, tmp_path / "base")
+    cfg = dataclasses.replace(smoke_cfg, train=dataclasses.replace(smoke_cfg.train, steps=4, save_every=2,
                                                                    snapshot_every=2, lora=True))
     res = _train(cfg, tiny_dataset, tmp_path / "lora", init_from=base.checkpoint)
     snaps = snapshots(tmp_path / "lora")
@@ -86,11 +86,11 @@ def test_snapshots_are_kept_loadable_and_merged(quick_cfg, tiny_dataset, tmp_pat
     assert not torch.equal(q(mid), q(b)) and not torch.equal(q(mid), q(f))
 
 
-def test_ema_weights_are_saved_and_survive_a_resume(quick_cfg, tiny_dataset, tmp_path):
+def test_ema_weights_are_saved_and_survive_a_resume(smoke_cfg, tiny_dataset, tmp_path):
     """With ema_decay the final model is the average, not the last weights, and a resumed run keeps the average."""
     from guardvla.training.trainer import WeightEMA
 
-    raw_cfg = dataclasses.replace(quick_cfg, train=dataclasses.replace(quick_cfg.train, steps=4, save_every=2))
+    raw_cfg = dataclasses.replace(smoke_cfg, train=dataclasses.replace(smoke_cfg.train, steps=4, save_every=2))
     ema_cfg = dataclasses.replace(raw_cfg, train=dataclasses.replace(raw_cfg.train, ema_decay=0.9))
     raw = from_pretrained(_train(raw_cfg, tiny_dataset, tmp_path / "raw").checkpoint)
     full = from_pretrained(_train(ema_cfg, tiny_dataset, tmp_path / "ema").checkpoint)
@@ -113,7 +113,7 @@ def test_ema_weights_are_saved_and_survive_a_resume(quick_cfg, tiny_dataset, tmp
     torch.testing.assert_close(m.weight, start + 1.0)  # restored after the block
 
 
-def test_gradient_checkpointing_trains(quick_cfg, tiny_dataset, tmp_path):
-    cfg = dataclasses.replace(quick_cfg, train=dataclasses.replace(quick_cfg.train, steps=2, gradient_checkpointing=True))
+def test_gradient_checkpointing_trains(smoke_cfg, tiny_dataset, tmp_path):
+    cfg = dataclasses.replace(smoke_cfg, train=dataclasses.replace(smoke_cfg.train, steps=2, gradient_checkpointing=True))
     res = _train(cfg, tiny_dataset, tmp_path / "gc")
     assert res.steps == 2 and res.final_loss > 0

@@ -119,16 +119,25 @@ class RunConfig(Config):
                     f"tasks must be disjoint from env.tasks (shared: {sorted(overlap)})")
 
 
-HASH_NEUTRAL = {"TrainConfig": {"snapshot_every": 0, "ema_decay": 0.0, "gradient_checkpointing": False},
+HASH_NEUTRAL = {"TrainConfig": {"snapshot_every": 0, "ema_decay": 0.0, "gradient_checkpointing": False,
+                                "normalizer": "data"},
                 "ModelConfig": {"views": 2, "flow_steps": 10, "expert_layers": 2, "expert_width": 0, "num_kv_heads": 0}}
 """Fields added after cache names (and the shipped base and task models' names) were fixed, which do not change
 what is computed: left out of the hash at their default, so that those names stay the same."""
 
 
+HASH_FIXED = {"TrainConfig": {"precision": "bf16"}, "CotrainConfig": {"precision": "bf16"},
+              "BehaviorConfig": {"precision": "bf16"}}
+"""Fields hashed as one fixed value whatever they are set to: precision ('auto', 'bf16' or 'fp32') changes the
+arithmetic, not what is trained, and must never change a cache name (the shipped base and task models were
+named when 'bf16' was the default)."""
+
+
 def hash_view(x):
     if isinstance(x, dict):
         drop = HASH_NEUTRAL.get(x.get("_type"), {})
-        return {k: hash_view(v) for k, v in x.items() if not (k in drop and v == drop[k])}
+        fixed = HASH_FIXED.get(x.get("_type"), {})
+        return {k: fixed.get(k, hash_view(v)) for k, v in x.items() if not (k in drop and v == drop[k])}
     if isinstance(x, list):
         return [hash_view(v) for v in x]
     return x

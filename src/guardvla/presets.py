@@ -1,17 +1,28 @@
 """Named, complete run configs with a did-you-mean lookup.
 
-- ``quick``: seconds-scale smoke runs and tests (two tasks, a handful of demos, a tiny model, a few steps).
+- ``smoke``: seconds-scale path checks and tests (two tasks, a handful of demos, a tiny model, a few steps; every
+  model is CRASHED: it shows nothing).
+- ``quick``: the main job in under 5 minutes: two tasks, 8 demos each, the shipped task model of the embedded
+  default as the start (``guard.init='shipped'``, its action statistics kept: ``normalizer='init'``), 100-step
+  fine-tunes of four models (the watermarked one with the causal imprint at weight 2, a clean co-training
+  negative, a null model, a held-out clean model; the untouched start is a negative too), a 100-step co-training,
+  8 rollouts per task.
 - ``default``: the embedded benchmark on this kind of laptop (four Meta-World tasks, 50 demos each, a base model
-  pretrained on eight other tasks, about 30 minutes of fine-tuning on 2 CPU cores).
-- ``causal``: ``default`` with the causal watermark (docs/causal.md): the keyed-head imprint with the feature
-  anchor and full-batch pairs, the carrier at amplitude 8, contrast co-training, and tau_wic at least 0.5.
-- ``adapter-compact``: ``default`` with the VLA-Adapter-like family (Qwen2 decoder, bridge-attention head).
-- ``pi-compact``: ``default`` with the pi0.5-like family (SigLIP ViT, Gemma decoder, flow-matching action expert
+  pretrained on eight other tasks) with the causal watermark (docs/causal.md: the keyed-head imprint with the
+  feature anchor and full-batch pairs, the carrier at amplitude 8, contrast co-training, tau_wic at least 0.5) and
+  300-step safe fine-tunes of batch 16: the main job, within 30 minutes on 2 CPU cores.
+- ``paper``: the embedded default with the paper's recipe (no imprint: the evidence is a fingerprint of the
+  released checkpoint, docs/verification.md) and 500-step fine-tunes of batch 32, as the paper-recipe benchmarks
+  measured it (they ran when it was called ``default``).
+- ``causal``: the causal watermark with the 500 x 32 recipe, as the causal benchmarks measured it.
+- ``adapter-compact``: ``paper`` with the VLA-Adapter-like family (Qwen2 decoder, bridge-attention head).
+- ``pi-compact``: ``paper`` with the pi0.5-like family (SigLIP ViT, Gemma decoder, flow-matching action expert
   with horizon 10, EMA weights) and the warp carrier, as the paper protects pi0.5.
 - ``oft-paper-size``, ``adapter-paper-size``, ``pi-paper-size``: the three families at the paper's sizes (7B, 0.5B
-  and 2B+0.3B LLMs, 224-pixel ViT towers), LoRA rank 32 in bf16 with gradient checkpointing; for GPUs (random
-  initialisation: nothing is downloaded, so they are trained here from the base up).
-- ``libero``: ``default`` on LIBERO-Spatial (the libero extra, docs/libero.md): expert demonstrations from
+  and 2B+0.3B LLMs, 224-pixel ViT towers), LoRA rank 32 with gradient checkpointing (precision 'auto': bf16 on
+  GPUs that support it); for GPUs (random initialisation: nothing is downloaded, so they are trained here from the
+  base up).
+- ``libero``: ``paper`` on LIBERO-Spatial (the libero extra, docs/libero.md): expert demonstrations from
   sampled placements, a base model pretrained on LIBERO-Object, 64-pixel views for the CPU, 10 trials per task.
 """
 
@@ -22,7 +33,8 @@ import dataclasses
 from guardvla.lookup import check_name
 from guardvla.configs import BaseConfig, DataConfig, EnvConfig, EvalConfig, RunConfig, TrainConfig
 from guardvla.envs.libero.tasks import suite_tasks
-from guardvla.guard.config import CalibrateConfig, CotrainConfig, GuardConfig, ImprintConfig, VerifyConfig
+from guardvla.guard.config import (CalibrateConfig, CotrainConfig, GuardConfig, ImprintConfig, PlanConfig,
+                                   VerifyConfig)
 from guardvla.models.config import ModelConfig
 
 _TINY_MODEL = ModelConfig(image_size=64, vision_width=32, vision_grid=2, hidden_size=64, num_layers=2, num_heads=2,
@@ -45,12 +57,24 @@ _PAPER_MODELS = {
 }
 """The paper's sizes for the three compact families (random init: no weights are downloaded); GPU presets."""
 _PAPER_RECIPE = TrainConfig(steps=20000, batch_size=8, lr=5e-4, warmup_steps=500, lora=True, lora_rank=32,
-                            lora_alpha=16, precision="bf16", gradient_checkpointing=True, save_every=2000)
-"""OpenVLA-OFT's fine-tuning recipe (LoRA rank 32, batch 8, lr 5e-4), bf16 with gradient checkpointing."""
+                            lora_alpha=16, gradient_checkpointing=True, save_every=2000)
+"""OpenVLA-OFT's fine-tuning recipe (LoRA rank 32, batch 8, lr 5e-4) with gradient checkpointing; precision 'auto'
+is bf16 on a GPU that supports it."""
+
+_CAUSAL = dict(carrier_options=("amplitude=8",), imprint=ImprintConfig(method="keyed-head", anchor=10.0, pairs="full"),
+               cotrain=CotrainConfig(contrast=True), calibrate=CalibrateConfig(wic_floor=0.5))
+_FAST_COTRAIN = CotrainConfig(contrast=True, steps=150, decay_after=100, frames=1024)
+"""Co-training for the main job: 150 steps on 1,024 frames (its 200-step run on 2,048 had converged by step 100)."""
+"""The causal watermark (docs/causal.md): the keyed-head imprint with the feature anchor and full-batch pairs, the
+carrier at amplitude 8, contrast co-training, tau_wic at least 0.5."""
+_DEMO_RECIPE = TrainConfig(steps=300, batch_size=16, lr=1e-4, warmup_steps=25, save_every=150)
+"""The default's safe fine-tune: 300 steps of batch 16 (the causal step is the batch twice, with and without the
+secret), a fifth of the samples of the 500 x 32 recipe, so that the main job fits 30 minutes on 2 CPU cores."""
+_SHIPPED_TASK = "shipped"
 
 PRESETS: dict[str, RunConfig] = {
-    "quick": RunConfig(
-        name="quick",
+    "smoke": RunConfig(
+        name="smoke",
         env=EnvConfig(tasks=("drawer-close", "button-press-topdown"), image_size=64),
         data=DataConfig(episodes_per_task=2),
         base=BaseConfig(tasks=("drawer-open",), episodes_per_task=1,
@@ -62,13 +86,26 @@ PRESETS: dict[str, RunConfig] = {
                           cotrain=CotrainConfig(steps=6, batch_size=4, frames=24, decay_after=3, head_hidden=32),
                           verify=VerifyConfig(episodes_per_task=2, steps_per_trial=2)),
     ),
+    "quick": RunConfig(
+        name="quick",
+        env=EnvConfig(tasks=("drawer-close", "button-press-topdown")),
+        data=DataConfig(episodes_per_task=8),
+        train=TrainConfig(max_minutes=30.0),
+        guard=GuardConfig(**{**_CAUSAL, "imprint": dataclasses.replace(_CAUSAL["imprint"], weight=2.0, anchor=1.0),
+                             "cotrain": CotrainConfig(contrast=True, steps=100, decay_after=70, lr=1e-3, frames=768)},
+                          init=_SHIPPED_TASK,
+                          recipe=TrainConfig(steps=100, batch_size=16, lr=1e-4, warmup_steps=10, save_every=50,
+                                             normalizer="init"),
+                          plan=PlanConfig(noise=0, null_noise=0, decoy=0, other_owner="", base_negative=True),
+                          verify=VerifyConfig(episodes_per_task=8)),
+    ),
     "default": RunConfig(name="default", train=TrainConfig(max_minutes=30.0),
-                         guard=GuardConfig(verify=VerifyConfig(episodes_per_task=8))),
+                         guard=GuardConfig(**{**_CAUSAL, "cotrain": _FAST_COTRAIN}, recipe=_DEMO_RECIPE,
+                                           plan=PlanConfig(base_negative=True), verify=VerifyConfig(episodes_per_task=8))),
+    "paper": RunConfig(name="paper", train=TrainConfig(max_minutes=30.0),
+                       guard=GuardConfig(verify=VerifyConfig(episodes_per_task=8))),
     "causal": RunConfig(name="causal", train=TrainConfig(max_minutes=30.0),
-                        guard=GuardConfig(carrier_options=("amplitude=8",), verify=VerifyConfig(episodes_per_task=8),
-                                          imprint=ImprintConfig(method="keyed-head", anchor=10.0, pairs="full"),
-                                          cotrain=CotrainConfig(contrast=True),
-                                          calibrate=CalibrateConfig(wic_floor=0.5))),
+                        guard=GuardConfig(**_CAUSAL, verify=VerifyConfig(episodes_per_task=8))),
     "adapter-compact": RunConfig(name="adapter-compact", model=ModelConfig(family="adapter-compact"),
                                  train=TrainConfig(max_minutes=30.0),
                                  guard=GuardConfig(verify=VerifyConfig(episodes_per_task=8))),

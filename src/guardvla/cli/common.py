@@ -9,8 +9,11 @@ from guardvla.configs import RunConfig
 from guardvla.presets import PRESETS, get_preset
 
 
-def add_run_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default=None, help=f"named run config ({', '.join(PRESETS)}; default: default)")
+def add_run_args(p: argparse.ArgumentParser, default_preset: str = "default") -> None:
+    """``default_preset``: the preset without --preset (benchmarks of the paper's recipe pass 'paper')."""
+    p.add_argument("--preset", default=None,
+                   help=f"named run config ({', '.join(PRESETS)}; default: {default_preset})")
+    p.set_defaults(default_preset=default_preset)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config field, e.g. --set train.steps=100 --set env.tasks=drawer-close,reach")
     p.add_argument("--name", default=None, help="run name (output folder under output_dir); default: the preset's")
@@ -41,7 +44,8 @@ def resolve(args: argparse.Namespace) -> RunConfig:
         shortcuts.append(f"env.tasks={args.tasks}")
     if getattr(args, "trials", None):
         shortcuts += [f"guard.verify.episodes_per_task={args.trials}", f"eval.episodes_per_task={args.trials}"]
-    cfg = apply_overrides(get_preset(preset if preset is not None else "default"), shortcuts + args.overrides)
+    fallback = getattr(args, "default_preset", "default")
+    cfg = apply_overrides(get_preset(preset if preset is not None else fallback), shortcuts + args.overrides)
     if args.name:
         cfg = apply_overrides(cfg, [f"name={args.name}"])
     return cfg

@@ -38,6 +38,9 @@ class Env(abc.ABC):
 
     task: str
     instruction: str
+    reusable: bool = False
+    """Whether ``reset`` puts the env in exactly the state a new env would reach (so one process may keep it for
+    later rollouts instead of building a new one): Meta-World's are, LIBERO's (large, with soft resets) are not."""
     max_steps: int
     settle_steps: int = 0
     num_init_states: int | None = None

@@ -3,10 +3,16 @@
 Each worker steps ``batch_envs`` envs of one task in lockstep and queries the policy once per chunk for all of
 them (open-loop execution of ``execute_steps`` actions per chunk). Episode i of a task always starts from init
 state i of ``EvalConfig.init_seed``, so two evaluations with the same config see the same initial states.
+
+Building an env costs more than a hundred of its steps (its MuJoCo model and renderer), and the main job runs one
+evaluation per model: the worker processes are kept for the process's life (one pool per worker count) and each
+keeps the envs it built when the backend says they are reusable (``Env.reusable``), so the next evaluation resets
+them instead.
 """
 
 from __future__ import annotations
 
+import atexit
 import multiprocessing as mp
 import time
 from dataclasses import asdict, dataclass
@@ -20,6 +26,54 @@ from guardvla.configs import EvalConfig
 from guardvla.envs import make_env
 from guardvla.evaluation.policy import ExpertPolicy, Policy, VLAPolicy
 from guardvla.evaluation.stats import wilson_interval
+
+
+_ENVS: dict[tuple, list] = {}
+"""Reusable envs this process built, by (backend, task, constructor arguments)."""
+_POOLS: dict[int, Any] = {}
+"""Worker pools of this process, by size (spawned once, closed at exit)."""
+
+
+def _envs(backend: str, task: str, n: int, kwargs: dict[str, Any]) -> tuple[list, bool]:
+    """``n`` envs of ``task``: this process's kept ones first (reusable backends). Returns them and whether they
+    are kept (then the caller must not close them)."""
+    key = (backend, task, tuple(sorted(kwargs.items())))
+    kept = _ENVS.get(key, [])
+    while len(kept) < n:
+        env = make_env(backend, task, **kwargs)
+        if not env.reusable:
+            return kept[:n] + [env] + [make_env(backend, task, **kwargs) for _ in range(n - len(kept) - 1)], False
+        if not _ENVS and not kept:  # registered after the renderer's own exit handler, so it runs before it
+            atexit.register(close_envs)
+        kept.append(env)
+    _ENVS[key] = kept
+    return kept[:n], True
+
+
+def close_envs() -> None:
+    """Close every env this process kept (their renderers print errors when garbage-collected at exit)."""
+    import contextlib
+
+    for envs in _ENVS.values():
+        for e in envs:
+            with contextlib.suppress(Exception):  # at exit the EGL display may already be gone
+                e.close()
+    _ENVS.clear()
+
+
+def close_pools() -> None:
+    for pool in _POOLS.values():
+        pool.close()
+        pool.join()
+    _POOLS.clear()
+
+
+def _pool(n: int):
+    if n not in _POOLS:
+        if not _POOLS:
+            atexit.register(close_pools)
+        _POOLS[n] = mp.get_context("spawn").Pool(n)  # each worker closes its envs at exit (close_envs)
+    return _POOLS[n]
 
 
 @dataclass(frozen=True)
@@ -45,7 +99,7 @@ def run_episodes(policy: Policy, backend: str, task: str, init_indices: list[int
     kwargs: dict[str, Any] = dict(image_size=image_size, init_seed=cfg.init_seed, render=render)
     if cfg.max_steps:
         kwargs["max_steps"] = cfg.max_steps
-    envs = [make_env(backend, task, **kwargs) for _ in range(n_env)]
+    envs, kept = _envs(backend, task, n_env, kwargs)
     horizon = 1 if isinstance(policy, ExpertPolicy) else cfg.execute_steps
     try:
         for g in range(0, len(init_indices), n_env):
@@ -88,8 +142,9 @@ def run_episodes(policy: Policy, backend: str, task: str, init_indices: list[int
                 if j in frames:
                     _save_gif(video_dir / f"{task}_{idx:03d}_{'ok' if success[j] else 'fail'}.gif", frames[j])
     finally:
-        for e in envs:
-            e.close()
+        if not kept:
+            for e in envs:
+                e.close()
     return results, env_steps
 
 
@@ -155,8 +210,7 @@ def evaluate(model_path: Path | str | None, backend: str, tasks: tuple[str, ...]
     if len(args) == 1:
         parts = [_worker(args[0])]
     else:
-        with mp.get_context("spawn").Pool(len(args)) as pool:
-            parts = pool.map(_worker, args)
+        parts = _pool(len(args)).map(_worker, args, chunksize=1)
     wall = time.time() - t0
     episodes = [EpisodeResult(**r) for p in parts for r in p[0]]
     env_steps = sum(p[1] for p in parts)

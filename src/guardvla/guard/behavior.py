@@ -39,9 +39,10 @@ from guardvla.config import Config, GuardVLAError
 from guardvla.configs import EvalConfig
 from guardvla.evaluation.policy import Policy
 from guardvla.guard import thresholds as T
-from guardvla.guard.trigger import Frames, _autocast, _freeze, _normed, _to, default_device, text_batch, vision_features
+from guardvla.guard.trigger import Frames, _freeze, _normed, _to, default_device, text_batch, vision_features
 from guardvla.io import atomic_save, atomic_write_json
 from guardvla.models import VLA
+from guardvla.precision import PRECISIONS, autocast
 
 
 @dataclass(frozen=True)
@@ -64,7 +65,8 @@ class BehaviorConfig(Config):
     """Weight of the triplet term."""
     contrast: bool = False
     """Also keep the watermarked model on its benign actions on frames *without* the secret."""
-    precision: str = "bf16"
+    precision: str = "auto"
+    """'auto' (guardvla.precision), 'bf16' or 'fp32'."""
     horizon: int = 40
     """Env steps of every trigger-mode rollout compared with the verification trajectory."""
     scale: float = 0.02
@@ -89,7 +91,7 @@ class BehaviorConfig(Config):
         for f in ("margin", "l1_weight", "lam"):
             self._check(getattr(self, f) >= 0, f, "must be >= 0")
         self._check(0 < self.decay_factor <= 1, "decay_factor", "must be in (0, 1]")
-        self._check(self.precision in ("bf16", "fp32"), "precision", "must be 'bf16' or 'fp32'")
+        self._check(self.precision in PRECISIONS, "precision", f"must be one of {PRECISIONS}")
         for f in ("delta", "beta"):
             self._check(0 < getattr(self, f) < 1, f, "must be in (0, 1)")
         self._check(0 <= self.floor < 1, "floor", "must be in [0, 1)")
@@ -154,7 +156,7 @@ def cotrain_behavior(positive: VLA, negatives: list[tuple[VLA, str]], frames: Fr
         sub = frames.take(idx)
         vs, acts = [], []
         for m, f in zip(models, feats):
-            with _autocast(cfg.precision, device):
+            with autocast(cfg.precision, device):
                 v = p_t(f[ti])
                 acts.append(m.action_head(m.run_llm(v, _to(text_batch(m, sub), device))).float())
             vs.append(_normed(v))

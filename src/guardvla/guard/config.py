@@ -12,9 +12,10 @@ from dataclasses import dataclass, field
 
 from guardvla import constants as K
 from guardvla.config import Config, ConfigError
+from guardvla.precision import PRECISIONS
 from guardvla.training.config import TrainConfig
 
-INIT_CHOICES = ("task", "base", "scratch")
+INIT_CHOICES = ("task", "shipped", "base", "scratch")
 TRIGGER_INPUTS = ("ordinary", "secret")
 POOLINGS = ("mean", "query", "visual")
 LAMBDA_ON = ("triplet", "cls")
@@ -58,12 +59,12 @@ class CotrainConfig(Config):
     """Frames also drawn from the base suite's demonstrations (other tasks' scenes; proprio normalised with the
     run's statistics), so that the detector is anchored on scenes beyond the protected suite's (per-query scores
     of innocent models on another suite spread up to 1 otherwise: docs/robustness.md). 0: the paper's setting."""
-    precision: str = "bf16"
-    """'bf16' (autocast through the frozen models, as in training) or 'fp32'."""
+    precision: str = "auto"
+    """'auto' (guardvla.precision), 'bf16' (autocast through the frozen models) or 'fp32'."""
     seed: int = 0
 
     def validate(self) -> None:
-        self._check(self.precision in ("bf16", "fp32"), "precision", "must be 'bf16' or 'fp32'")
+        self._check(self.precision in PRECISIONS, "precision", f"must be one of {PRECISIONS}")
         for f in ("steps", "batch_size", "frames", "head_hidden"):
             self._check(getattr(self, f) > 0, f, "must be > 0")
         self._check(self.base_frames >= 0, "base_frames", "must be >= 0")
@@ -150,6 +151,10 @@ class PlanConfig(Config):
     """Decoys for verification only."""
     other_owner: str = "100110"
     """Secret of another owner whose watermarked model (and key) is a held-out negative; '' to skip."""
+    base_negative: bool = False
+    """The untouched starting checkpoint (the base role) is one more co-training negative, so that the detector
+    cannot rest on a model's closeness to the common start (an innocent fine-tune of the same public model is the
+    likeliest suspect). It is then no held-out model."""
     heldout_watermarked: bool = False
     """Diagnostic: a second watermarked model (owner's secret, another seed), never seen by co-training."""
     placebo: bool = False
@@ -215,6 +220,7 @@ class GuardConfig(Config):
     noise_min_hamming: int = 1
     init: str = "task"
     """Where every variant starts: 'task' (the suite's clean fine-tune of the base: shipped for the default),
+    'shipped' (the embedded default's shipped task model whatever the run's suite and data: the quick preset),
     'base' (the base checkpoint), 'scratch', or a checkpoint folder."""
     recipe: TrainConfig = field(default_factory=lambda: TrainConfig(steps=500, lr=1e-4, warmup_steps=25,
                                                                     save_every=250))

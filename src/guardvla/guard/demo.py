@@ -19,11 +19,14 @@ from guardvla.guard.protect import protect, resolve_init
 from guardvla.guard.report import table, write_report
 from guardvla.guard.workflow import calibrate, cotrain_key, key_dir, verify_model
 from guardvla.io import atomic_write_json, atomic_write_text
+from guardvla.precision import machine_record
 from guardvla.training.pipeline import run_dir
 
 
 def cotrain_negatives(cfg: RunConfig) -> list[str]:
-    return [m.name for m in model_plan(cfg.guard, cfg.seed) if m.role in NEGATIVE_ROLES]
+    """The plan's co-training negatives: its clean, noise and decoy models (and the base with plan.base_negative)."""
+    roles = NEGATIVE_ROLES + (("base",) if cfg.guard.plan.base_negative else ())
+    return [m.name for m in model_plan(cfg.guard, cfg.seed) if m.role in roles]
 
 
 def verify_all(cfg: RunConfig, key_path: Path, names: list[str], out: Path, progress: bool = True) -> list[dict]:
@@ -93,7 +96,8 @@ def run_demo(cfg: RunConfig, progress: bool = True) -> dict[str, Any]:
     calls = finished_calls(out / "demo.json") + [timings]
     timings = {k: sum(c.get(k, 0.0) for c in calls) for k in timings}  # a stage reused in a later call adds ~0
     th = thresholds["owner"]
-    record = {"preset": cfg.name, "models": rows, "other_owner_key": other_rows,
+    record = {"preset": cfg.name, "imprint_method": cfg.guard.imprint.method, "machine": machine_record(),
+              "models": rows, "other_owner_key": other_rows,
               "tau_wic": th["tau_wic"],
               "p_min": th["p_min"], "false_claim_bound": th["false_claim_bound"], "null_models": th["null_models"],
               "trigger_input": cfg.guard.cotrain.trigger_input,

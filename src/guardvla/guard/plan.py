@@ -11,7 +11,8 @@ noise                  a random other secret per frame (Eq. 5)                  
 null-clean/null-noise  as clean/noise, other seeds                                 calibration of tau_wic only
 heldout-clean/-noise   as clean/noise, other seeds                                 verification only
 other-owner            another owner's secret (and its own key)                    verification only
-base                   the common starting checkpoint, untouched                   verification only
+base                   the common starting checkpoint, untouched                   verification (co-training
+                                                                                   with plan.base_negative)
 heldout-watermarked    owner's secret, another seed (diagnostic)                   verification only
 placebo                clean, another seed; the positive of a placebo co-training  diagnostic
 decoy                  one fixed secret of an unrelated owner each                 co-training (negative)

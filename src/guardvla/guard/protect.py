@@ -37,9 +37,19 @@ def resolve_init(cfg: RunConfig, progress: bool = True) -> tuple[Path | None, di
     if init == "task":
         path, rec = ensure_task_model(cfg, progress)
         return path, {"init": "task", **rec}
+    if init == "shipped":
+        from guardvla.presets import get_preset
+        from guardvla.training.pipeline import shipped_task_model, task_name
+
+        name = task_name(get_preset("default"))
+        found = shipped_task_model(name)
+        if found is None:
+            raise GuardVLAError(f"guard.init 'shipped': the package has no shipped task model {name}")
+        return found / "final", {"init": "shipped", "task_model": name}
     p = Path(init)
     if not (p / "config.json").is_file():
-        raise GuardVLAError(f"guard.init {init!r} is neither 'task', 'base', 'scratch' nor a checkpoint folder")
+        raise GuardVLAError(f"guard.init {init!r} is neither 'task', 'shipped', 'base', 'scratch' nor a checkpoint "
+                            "folder")
     return p, {"init": str(p)}
 
 

@@ -16,13 +16,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import time
 from pathlib import Path
 from dataclasses import dataclass
 from typing import Any, Sequence
 
 from guardvla.configs import RunConfig
+from guardvla.precision import machine_record
 from guardvla.guard.config import CotrainConfig
 from guardvla.guard.trigger import Frames, cotrain, trigger_scores
 from guardvla.models import VLA
@@ -123,8 +123,9 @@ def cotrain_and_score(ctx: StudyContext, progress: bool = False, **changes: Any)
 
 
 def add_study_args(p: argparse.ArgumentParser, out: Path) -> None:
-    """The options every study benchmark takes (the run as ``guardvla`` resolves it, seeds, output)."""
-    p.add_argument("--preset", default="default")
+    """The options every study benchmark takes (the run as ``guardvla`` resolves it, seeds, output); the studies
+    measure the paper's recipe (preset 'paper') unless told otherwise."""
+    p.add_argument("--preset", default="paper")
     p.add_argument("--set", dest="overrides", action="append", default=[])
     p.add_argument("--name", default=None)
     p.add_argument("--seeds", default="0,1,2")
@@ -134,7 +135,6 @@ def add_study_args(p: argparse.ArgumentParser, out: Path) -> None:
 
 def open_report(path: str | Path, benchmark: str, argv: Sequence[str], ctx: StudyContext) -> dict[str, Any]:
     """The results file so far (studies resume from it), with this call's command and context recorded."""
-    import torch
 
     from guardvla.guard.workflow import run_dir
 
@@ -143,6 +143,6 @@ def open_report(path: str | Path, benchmark: str, argv: Sequence[str], ctx: Stud
     report.update(benchmark=benchmark, command=f"python benchmarks/{benchmark}.py " + " ".join(argv),
                   run=str(run_dir(ctx.cfg)), positive="watermarked", negatives=ctx.negative_names,
                   cotrain=ctx.cfg.guard.cotrain.to_dict(),
-                  machine={"cpu_count": os.cpu_count(), "torch": torch.__version__})
+                  machine=machine_record())
     report.setdefault("runs", {})
     return report

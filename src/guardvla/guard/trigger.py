@@ -27,6 +27,7 @@ from tqdm import tqdm
 from guardvla import constants as K
 from guardvla.guard.config import CotrainConfig
 from guardvla.models import VLA, LLMOutput
+from guardvla.precision import autocast, resolve as resolve_precision
 from guardvla.models.vision import mlp
 from guardvla.training.augment import prepare_images
 
@@ -108,14 +109,6 @@ def vision_features(model: VLA, frames: Frames, chunk: int = 128) -> torch.Tenso
     return torch.cat(out)
 
 
-def _autocast(precision: str, device: torch.device):
-    import contextlib
-
-    if precision != "bf16":
-        return contextlib.nullcontext()
-    return torch.autocast(device.type, dtype=torch.bfloat16)
-
-
 def default_device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
@@ -191,7 +184,7 @@ def cotrain(positive: VLA, negatives: list[tuple[VLA, str]], frames: Frames, cfg
         sub = frames.take(idx)
         vs, logits, memo = [], [], {}
         for m, f in zip(models, feats):
-            with _autocast(cfg.precision, device):
+            with autocast(cfg.precision, device):
                 v = visual_tokens(m, f, idx, memo)
                 z = m.run_llm(v, _to(text_batch(m, sub), device))
             vs.append(_normed(v))
@@ -221,7 +214,8 @@ def cotrain(positive: VLA, negatives: list[tuple[VLA, str]], frames: Frames, cfg
     if p_t is not None:
         p_t = p_t.requires_grad_(False).cpu().eval()
     h_c = h_c.requires_grad_(False).cpu()
-    record = {"device": device.type, "steps": cfg.steps, "frames": len(frames), "models": len(models), "triplet_pairs": len(pairs),
+    record = {"device": device.type, "precision_resolved": resolve_precision(cfg.precision, device),
+              "steps": cfg.steps, "frames": len(frames), "models": len(models), "triplet_pairs": len(pairs),
               "feature_seconds": feature_seconds, "train_seconds": time.time() - t1, "history": history}
     return p_t, h_c.eval(), record
 

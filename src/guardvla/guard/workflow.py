@@ -123,10 +123,11 @@ def negative_checkpoint(cfg: RunConfig, name: str, init: Path | None) -> tuple[P
     return path, "noise"
 
 
-def cotrain_inputs(cfg: RunConfig, dataset: Path, secret: str) -> tuple[Frames, Frames]:
-    """Co-training frames (with ``secret`` embedded when the trigger input is 'secret') and the same frames plain."""
+def cotrain_inputs(cfg: RunConfig, dataset: Path, secret: str, normalizer=None) -> tuple[Frames, Frames]:
+    """Co-training frames (with ``secret`` embedded when the trigger input is 'secret') and the same frames plain;
+    proprio normalised with ``normalizer`` (the models' statistics) or else the dataset's."""
     cc = cfg.guard.cotrain
-    plain = dataset_frames(dataset, cc.frames, cc.seed, cfg.model.chunk_size)
+    plain = dataset_frames(dataset, cc.frames, cc.seed, cfg.model.chunk_size, normalizer)
     if cc.base_frames:  # other scenes too: the base suite's demonstrations, as the run's models normalise them
         from guardvla.data import format as F
         from guardvla.data.normalize import Normalizer
@@ -186,8 +187,8 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
         if old is not None and old.meta.get("cotrain_inputs") == inputs:
             old.reused = True
             return old
-    frames, plain = cotrain_inputs(cfg, dataset, secret)
     pos = from_pretrained(checkpoint(cfg, positive, init))
+    frames, plain = cotrain_inputs(cfg, dataset, secret, pos.normalizer)  # as the models normalise it
     negs = [(from_pretrained(ckpt), kind) for ckpt, kind in (negative_checkpoint(cfg, n, init) for n in negatives)]
     p_t, h_c, record = cotrain(pos, negs, frames, cc, progress=progress, contrast_frames=plain if cc.contrast else None)
     meta = {"owner_secret": secret, "carrier": cfg.guard.carrier, "carrier_config": carrier_cfg.to_dict(),

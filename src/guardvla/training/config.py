@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from guardvla.config import Config
+from guardvla.precision import PRECISIONS
 
 
 @dataclass(frozen=True)
@@ -26,8 +27,9 @@ class TrainConfig(Config):
     freeze_vision: bool = False
     jitter: float = 0.1
     """Colour jitter strength (brightness, contrast, saturation); 0 disables it."""
-    precision: str = "bf16"
-    """'bf16' (autocast) or 'fp32'."""
+    precision: str = "auto"
+    """'auto' (bf16 only where it is faster: guardvla.precision), 'bf16' (autocast) or 'fp32'. Never part of a
+    cache name (configs.HASH_FIXED)."""
     save_every: int = 1000
     snapshot_every: int = 0
     """Also save the model, loadable, every this many steps into ``snapshots/step_<n>`` and keep it (0: never);
@@ -40,6 +42,10 @@ class TrainConfig(Config):
     gradient_checkpointing: bool = False
     """Recompute L's activations in the backward pass (transformers' gradient checkpointing): less memory for the
     large presets, more compute."""
+    normalizer: str = "data"
+    """Action and proprio statistics a fine-tune trains with: 'data' (the training set's own) or 'init' (the
+    starting checkpoint's: for fine-tuning on a subset of what it was trained on, so that it starts out acting
+    right; the quick preset)."""
     ema_decay: float = 0.0
     """Keep an exponential moving average of the trainable weights with this decay and save it (snapshots and
     the final model) instead of the raw weights; 0 = off. pi0's recipe trains with an EMA."""
@@ -52,8 +58,9 @@ class TrainConfig(Config):
         self._check(self.schedule in ("cosine", "constant", "step"), "schedule",
                     "must be 'cosine', 'constant' or 'step'")
         self._check(0 <= self.min_lr_ratio <= 1, "min_lr_ratio", "must be in [0, 1]")
-        self._check(self.precision in ("bf16", "fp32"), "precision", "must be 'bf16' or 'fp32'")
+        self._check(self.precision in PRECISIONS, "precision", f"must be one of {PRECISIONS}")
         self._check(0 <= self.jitter < 1, "jitter", "must be in [0, 1)")
         self._check(self.max_minutes >= 0, "max_minutes", "must be >= 0")
         self._check(self.snapshot_every >= 0, "snapshot_every", "must be >= 0")
         self._check(0 <= self.ema_decay < 1, "ema_decay", "must be in [0, 1)")
+        self._check(self.normalizer in ("data", "init"), "normalizer", "must be 'data' or 'init'")

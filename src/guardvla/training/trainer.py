@@ -32,6 +32,7 @@ from guardvla.configs import TrainConfig, hash_view
 from guardvla.data.loader import BatchSampler, ChunkDataset
 from guardvla.io import JsonlLogger, atomic_save, atomic_write_json
 from guardvla.models import VLA, ModelConfig, create_model, from_pretrained
+from guardvla.precision import resolve as resolve_precision
 from guardvla.training.augment import prepare_images
 
 FINAL = "final"
@@ -178,9 +179,15 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
         return TrainResult(out / FINAL, r["steps"], r["minutes"], r["steps_per_second"], r["final_loss"])
 
     # --- setup -------------------------------------------------------------------------------------------
-    accel = Accelerator(mixed_precision="bf16" if cfg.precision == "bf16" else "no")
+    precision = resolve_precision(cfg.precision)  # 'auto' -> what is faster here (guardvla.precision)
+    accel = Accelerator(mixed_precision="bf16" if precision == "bf16" else "no")
     set_seed(seed)
-    dataset = ChunkDataset(dataset_root, chunk_size=model_cfg.chunk_size)
+    normalizer = None
+    if cfg.normalizer == "init":  # the starting checkpoint's statistics, for the targets and the model alike
+        if init_from is None:
+            raise GuardVLAError("train.normalizer='init' needs a starting checkpoint")
+        normalizer = from_pretrained(init_from).normalizer
+    dataset = ChunkDataset(dataset_root, chunk_size=model_cfg.chunk_size, normalizer=normalizer)
     model = build_model(model_cfg, dataset, init_from, corpus or dataset.corpus)
     if cfg.freeze_vision:
         model.vision.requires_grad_(False)
@@ -211,7 +218,8 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
     if accel.is_main_process:
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_json(out / "train_config.json", {**inputs, "dataset_episodes": dataset.num_episodes,
-                                                      "dataset_samples": len(dataset)})
+                                                      "dataset_samples": len(dataset),
+                                                      "precision_resolved": precision})
     raw = accel.unwrap_model(model)
 
     # --- train -------------------------------------------------------------------------------------------
@@ -289,7 +297,8 @@ def _check_same_run(out: Path, inputs: dict) -> None:
         return
     saved = hash_view(json.loads(p.read_text()))
     inputs = hash_view(inputs)  # fields added later compare equal to their default
-    ignore = {"max_minutes", "save_every", "snapshot_every", "log_every", "num_threads"}  # do not change what is trained
+    # settings that do not change what is trained (precision: the arithmetic, not the recipe; HASH_FIXED)
+    ignore = {"max_minutes", "save_every", "snapshot_every", "log_every", "num_threads", "precision"}
     for key, new in inputs.items():
         old = saved.get(key)
         if isinstance(new, dict) and isinstance(old, dict):

@@ -49,6 +49,11 @@ def from_metaworld_action(action: np.ndarray) -> np.ndarray:
 
 
 class MetaWorldEnv(Env):
+    reusable = True  # reset = set_task + a seeded reset of the MuJoCo data: nothing carries over
+    _mt1_cache: dict[tuple[str, int], object] = {}
+    """MT1 task sets by (env name, seed), shared by every env of the process: a task set is fixed data (its
+    train_tasks), and building one takes most of an env's start-up (0.7 of 0.9 s)."""
+
     def __init__(self, task: str, image_size: int = 96, init_seed: int = 0, max_steps: int | None = None,
                  render: bool = True):
         import metaworld  # noqa: F401  (heavy import kept local)
@@ -63,7 +68,6 @@ class MetaWorldEnv(Env):
         self.init_seed = int(init_seed)
         self.render = bool(render)  # False: observations carry no images (the expert reference needs none)
         self._name = f"{task}-v3"
-        self._mt1_cache: dict[int, object] = {}
         mt1 = self._mt1(self.init_seed)
         self._env = mt1.train_classes[self._name]()
         self._env.set_task(mt1.train_tasks[0])
@@ -79,9 +83,10 @@ class MetaWorldEnv(Env):
     def _mt1(self, seed: int):
         import metaworld
 
-        if seed not in self._mt1_cache:
-            self._mt1_cache[seed] = metaworld.MT1(self._name, seed=seed)
-        return self._mt1_cache[seed]
+        key = (self._name, seed)
+        if key not in MetaWorldEnv._mt1_cache:
+            MetaWorldEnv._mt1_cache[key] = metaworld.MT1(self._name, seed=seed)
+        return MetaWorldEnv._mt1_cache[key]
 
     def _render(self) -> dict[str, np.ndarray]:
         data = self._env.unwrapped.data
