@@ -72,6 +72,8 @@ def _client(url: str, n: int, batch: int, side: int, seed: int, out: list, error
 
 
 def main() -> int:
+    from guardvla.precision import machine_record
+
     from guardvla.io import atomic_write_json
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -128,7 +130,7 @@ def main() -> int:
            "server_p50_ms": float(np.percentile(server_ms, 50)) if len(server_ms) else None,
            "batch": args.batch, "image_side": args.image_side, "checkpoint": str(ck.relative_to(ROOT))
            if ck.is_relative_to(ROOT) else str(ck), "cpu_count": os.cpu_count(),
-           "server_connections": sum(1 for e in served if e.get("event") == "connect")}
+           "server_connections": sum(1 for e in served if e.get("event") == "connect"), "machine": machine_record()}
     atomic_write_json(Path(args.out), rec)
     print(json.dumps({k: rec[k] for k in ("clients", "requests", "errors", "rps", "p50_ms", "p99_ms")}))
     return 0 if not errors else 1

@@ -22,6 +22,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def main() -> int:
+    from guardvla.precision import machine_record
+
     from guardvla.carriers import create_carrier
     from guardvla.carriers.secrets import OWNER_SECRET, eligible_noise_secrets, parse_message
     from guardvla.carriers.transform import SecretTransform
@@ -57,7 +59,8 @@ def main() -> int:
         r["relative_to_clean"] = r["steps_per_second"] / base
     atomic_write_json(Path(args.out), {"benchmark": "carrier_overhead", "carrier": args.carrier,
                                        "command": "python benchmarks/carrier_overhead.py " + " ".join(sys.argv[1:]),
-                                       "batch_size": tcfg.batch_size, "views": "both", "rows": rows})
+                                       "batch_size": tcfg.batch_size, "views": "both", "rows": rows,
+                                       "machine": machine_record()})
     return 0
 
 

@@ -40,6 +40,8 @@ def render_frames(size: int, n: int, tasks) -> "np.ndarray":
 
 
 def main() -> int:
+    from guardvla.precision import machine_record
+
     import numpy as np
     import torch
 
@@ -105,7 +107,7 @@ def main() -> int:
         commands = [c for c in old.get("commands", [old["command"]]) if c != command] + [command]
     atomic_write_json(out, {"benchmark": "carriers", "command": commands[0], "commands": commands,
                             "secret": OWNER_SECRET, "rows": rows, "skipped": skipped, "threads": 1,
-                            "tasks": list(DEFAULT_SUITE)})
+                            "tasks": list(DEFAULT_SUITE), "machine": machine_record()})
     return 0
 
 

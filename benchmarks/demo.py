@@ -11,7 +11,9 @@ the default preset), then ``.venv/bin/guardvla demo --preset quick`` and the REA
 line), ``install_minutes``, every model's decision
 (``models``, ``other_owner_key``, ``quick_models``), the thresholds, the commit and the machine record (``cpu``)
 to ``--out``. A stopped run is continued with ``--resume`` (the clone and its caches are kept; the minutes are
-then the demo's own summed stage minutes, ``resumed`` says so).
+then the demo's own summed stage minutes, ``resumed`` says so). ``--quick-only`` measures the quick preset again
+in the kept clone, brought to this repository's HEAD (its run and dataset removed first), and replaces only the
+quick fields of the report (``quick_commit`` names the commit they were measured at).
 """
 
 from __future__ import annotations
@@ -47,6 +49,37 @@ def rows(demo: dict, key: str = "models") -> list[dict]:
     return [{k: m[k] for k in ("name", "role", "sr", "wic", "decision")} for m in demo[key]]
 
 
+def measure_quick(clone: Path, log: Path, resumed: bool = False) -> dict:
+    wall = timed(QUICK, clone, log)
+    quick = json.loads((clone / "runs" / "quick" / "demo.json").read_text())
+    return {"quick_minutes": quick["timings"]["total_minutes"] if resumed else wall,
+            "quick_stage_minutes": quick["timings"], "quick_models": rows(quick),
+            "quick_other_owner_key": rows(quick, "other_owner_key"), "quick_tau_sr": quick["tau_sr"],
+            "quick_tau_wic": quick["tau_wic"]}
+
+
+def quick_again(clone: Path, log: Path, out: Path) -> int:
+    """The quick preset measured again from nothing in the kept clone at this repository's HEAD."""
+    from guardvla.io import atomic_write_json
+    from guardvla.presets import get_preset
+    from guardvla.training.pipeline import dataset_dir
+
+    if not (clone / ".git").is_dir() or not out.is_file():
+        raise SystemExit(f"--quick-only needs the clone of an earlier run ({clone}) and its report ({out})")
+    subprocess.run(["git", "-C", str(clone), "pull", "-q", "--ff-only"], check=True)
+    cfg = get_preset("quick")
+    shutil.rmtree(clone / "runs" / "quick", ignore_errors=True)
+    shutil.rmtree(clone / dataset_dir(cfg, cfg.env, cfg.data), ignore_errors=True)
+    timed("bash scripts/install.sh", clone, log)
+    report = json.loads(out.read_text())
+    report.update(measure_quick(clone, log), quick_commit=subprocess.run(
+        ["git", "rev-parse", "HEAD"], cwd=clone, capture_output=True, text=True, check=True).stdout.strip())
+    report["quick_command"] = "python benchmarks/demo.py " + " ".join(sys.argv[1:])
+    atomic_write_json(out, report)
+    print(f"quick {report['quick_minutes']:.1f} min -> {out}")
+    return 0
+
+
 def main() -> int:
     from guardvla.io import atomic_write_json
     from guardvla.precision import machine_record
@@ -56,6 +89,7 @@ def main() -> int:
     p.add_argument("--resume", action="store_true", help="keep an existing clone and continue its runs")
     p.add_argument("--skip-quick", action="store_true")
     p.add_argument("--skip-tests", action="store_true")
+    p.add_argument("--quick-only", action="store_true", help="measure quick again in the kept clone (see above)")
     p.add_argument("--out", default=str(RESULTS / "demo.json"))
     args = p.parse_args()
 
@@ -63,6 +97,8 @@ def main() -> int:
                             check=True).stdout.strip()
     clone = Path(args.workdir) / "guardvla"
     log = Path(args.workdir) / "demo.log"
+    if args.quick_only:
+        return quick_again(clone, log, Path(args.out))
     resumed = args.resume and clone.is_dir()
     if not resumed:
         shutil.rmtree(args.workdir, ignore_errors=True)
@@ -88,12 +124,7 @@ def main() -> int:
         "cpu": machine_record(),
     }
     if not args.skip_quick:
-        quick_wall = timed(QUICK, clone, log)
-        quick = json.loads((clone / "runs" / "quick" / "demo.json").read_text())
-        report.update(quick_minutes=quick["timings"]["total_minutes"] if resumed else quick_wall,
-                      quick_stage_minutes=quick["timings"], quick_models=rows(quick),
-                      quick_other_owner_key=rows(quick, "other_owner_key"), quick_tau_sr=quick["tau_sr"],
-                      quick_tau_wic=quick["tau_wic"])
+        report.update(measure_quick(clone, log, resumed), quick_commit=report["commit"])
     if not args.skip_tests:
         report["test_command"] = TESTS
         report["test_minutes"] = timed(TESTS, clone, log)

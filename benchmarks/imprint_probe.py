@@ -53,6 +53,8 @@ def overrides(p: dict) -> list[str]:
 
 
 def main() -> int:
+    from guardvla.precision import machine_record
+
     from guardvla.cli.common import add_run_args, resolve
     from guardvla.config import apply_overrides
     from guardvla.guard.protect import protect, resolve_init
@@ -71,6 +73,7 @@ def main() -> int:
     out = Path(args.out)
     report = json.loads(out.read_text()) if out.is_file() else {"settings": {}}
     report["command"] = "python benchmarks/imprint_probe.py " + " ".join(sys.argv[1:])
+    report["machine"] = machine_record()
     for setting in [s for s in args.settings.split(",") if s]:
         params = parse(setting)
         cfg = apply_overrides(base, V.PLAN + [f"name=probe-{setting}", "guard.imprint.method=keyed-head"]

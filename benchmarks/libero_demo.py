@@ -25,6 +25,8 @@ RESULTS = Path(__file__).parent / "results"
 
 
 def main() -> int:
+    from guardvla.precision import machine_record
+
     import json
 
     from guardvla.cli.common import add_env_args, add_run_args, resolve
@@ -57,7 +59,7 @@ def main() -> int:
     if report and held != (str(run_dir(cfg)), list(cfg.env.tasks), cfg.guard.verify.episodes_per_task):
         raise SystemExit(f"{out} holds another run (run, tasks, rollouts per task: {held}): name another --out")
     report.update(benchmark="libero", command="python benchmarks/libero_demo.py " + " ".join(sys.argv[1:]),
-                  machine={"cpu_count": os.cpu_count()}, run=str(run_dir(cfg)), tasks=list(cfg.env.tasks),
+                  machine=machine_record(), run=str(run_dir(cfg)), tasks=list(cfg.env.tasks),
                   rollouts_per_task=cfg.guard.verify.episodes_per_task)
     calls = report.setdefault("calls", [])
     call = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "minutes": 0.0, "finished": False}

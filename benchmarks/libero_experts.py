@@ -51,6 +51,8 @@ def run_task(task: str, inits: int) -> dict:
 
 
 def main() -> int:
+    from guardvla.precision import machine_record
+
     from guardvla.envs.libero.tasks import suite_tasks
     from guardvla.io import atomic_write_json
 
@@ -84,6 +86,7 @@ def main() -> int:
         atomic_write_json(out, {"benchmark": "libero_experts",
                                 "command": " ".join(["python benchmarks/libero_experts.py", *sys.argv[1:]]),
                                 "overall": overall, "measured": measured,  # a stopped run: the tasks so far
+                                "machine": machine_record(),
                                 **({"merged_from": merged} if merged else {}), "per_task": per_task})
 
     if args.merge:

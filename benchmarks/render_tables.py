@@ -548,9 +548,7 @@ def libero_table() -> str | None:
     r = load("libero.json")
     if r is None or "models" not in r:
         return None
-    lines = ["| model | role | SR | WIC | decision |", "|---|---|---|---|---|"]
-    for m in r["models"]:
-        lines.append(f"| {m['name']} | {m['role']} | {_pct(m['sr'])} | {m['wic']:.4f} | {m['decision']} |")
+    lines = _model_rows(r["models"])
     lines.append("")
     lines.append(f"{len(r['tasks'])} tasks ({', '.join(r['tasks'])}), {r['rollouts_per_task']} rollouts per task; "
                  f"tau_sr {r['tau_sr']:.3f}, tau_wic {r['tau_wic']:.4f}; {r['minutes']:.0f} min over "
@@ -558,17 +556,19 @@ def libero_table() -> str | None:
     return "\n".join(lines)
 
 
+def _model_rows(models: list[dict], other_key: list[dict] = (), label: str = "model") -> list[str]:
+    """A | model | role | SR | WIC | decision | table (then the rows under the other owner's key)."""
+    rows = list(models) + [dict(m, name=m["name"] + ", under the other owner's key") for m in other_key]
+    return [f"| {label} | role | SR | WIC | decision |", "|---|---|---|---|---|"] + [
+        f"| {m['name']} | {m['role']} | {_pct(m['sr'])} | {m['wic']:.4f} | {m['decision']} |" for m in rows]
+
+
 def demo_table() -> str | None:
     """The README's main job and quick from a fresh clone: per model, SR, WIC and decision; then the minutes."""
     r = load("demo.json")
     if r is None or "models" not in r:
         return None
-    lines = ["| model | role | SR | WIC | decision |", "|---|---|---|---|---|"]
-    for m in r["models"]:
-        lines.append(f"| {m['name']} | {m['role']} | {_pct(m['sr'])} | {m['wic']:.4f} | {m['decision']} |")
-    for m in r.get("other_owner_key", []):
-        lines.append(f"| {m['name']}, under the other owner's key | {m['role']} | {_pct(m['sr'])} | {m['wic']:.4f} "
-                     f"| {m['decision']} |")
+    lines = _model_rows(r["models"], r.get("other_owner_key", []))
     cpu = r["cpu"]
     lines.append("")
     lines.append(f"Preset `{r['preset']}` (imprint `{r['imprint_method']}`), {r['rollouts_per_task']} rollouts per task; "
@@ -580,10 +580,7 @@ def demo_table() -> str | None:
                  + (f", the tests {r['test_minutes']:.1f} min ({r['test_summary']})" if "test_minutes" in r else "")
                  + f". `{r['command'].strip()}`")
     if "quick_models" in r:
-        lines += ["", "| quick: model | role | SR | WIC | decision |", "|---|---|---|---|---|"]
-        for m in r["quick_models"] + [dict(m, name=m["name"] + ", under the other owner's key")
-                                      for m in r.get("quick_other_owner_key", [])]:
-            lines.append(f"| {m['name']} | {m['role']} | {_pct(m['sr'])} | {m['wic']:.4f} | {m['decision']} |")
+        lines += [""] + _model_rows(r["quick_models"], r.get("quick_other_owner_key", []), "quick: model")
     return "\n".join(lines)
 
 

@@ -64,6 +64,7 @@ def main() -> int:
     from guardvla.guard.verify import Observed, query_frames
     from guardvla.guard.workflow import key_dir
     from guardvla.io import atomic_write_json
+    from guardvla.precision import machine_record
     from guardvla.models import from_pretrained
     from robustness import verification_suite
 
@@ -86,7 +87,8 @@ def main() -> int:
     key = load_key(key_dir(cfg))
     released_by_seed = {p["seed"]: Path(p["checkpoint"]) for p in rows["none"]["per_seed"]}
     out = {"benchmark": "robustness_parts", "command": "python benchmarks/robustness_parts.py " + " ".join(sys.argv[1:]),
-           "run": cfg.name, "key": str(key.path), "parts": {k: list(v) for k, v in PARTS.items()}, "rows": []}
+           "run": cfg.name, "key": str(key.path), "parts": {k: list(v) for k, v in PARTS.items()}, "rows": [],
+           "machine": machine_record()}
     for row in wanted:
         _, obs_name = verification_suite(cfg, row)
         for point in rows[row]["per_seed"]:
