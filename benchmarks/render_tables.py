@@ -578,7 +578,9 @@ def demo_table() -> str | None:
                  f"{cpu['cpu_count']} cores: install {r['install_minutes']:.1f} min, the main job "
                  f"{r['demo_minutes']:.1f} min" + (f", quick {r['quick_minutes']:.1f} min" if "quick_minutes" in r else "")
                  + (f", the tests {r['test_minutes']:.1f} min ({r['test_summary']})" if "test_minutes" in r else "")
-                 + f". `{r['command'].strip()}`")
+                 + f". `{r['command'].strip()}` at {r['commit'][:7]}"
+                 + (f"; quick again at {r['quick_commit'][:7]}: `{r['quick_command'].strip()}`"
+                    if r.get("quick_command") else ""))
     if "quick_models" in r:
         lines += [""] + _model_rows(r["quick_models"], r.get("quick_other_owner_key", []), "quick: model")
     return "\n".join(lines)
