@@ -204,7 +204,7 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
     ema = WeightEMA(model, cfg.ema_decay) if cfg.ema_decay else None
     ckpt = latest_checkpoint(out)
     if ckpt is not None:
-        state = torch.load(ckpt / STATE_FILE, weights_only=False)
+        state = torch.load(ckpt / STATE_FILE, weights_only=True)  # tensors, numbers and lists only: no code
         model.load_state_dict(state["model"])
         if ema is not None:
             ema.shadow = state["ema"]
