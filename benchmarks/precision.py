@@ -72,10 +72,10 @@ def main() -> int:
             raw = batch(b)
             if causal:
                 raw = transform(raw, gen)
-            x = prepare_images(model, raw["images"], True, 0.1, gen)
-            raw["images"] = x.contiguous(memory_format=torch.channels_last) if channels_last and x.dim() == 4 else x
-            if channels_last and x.dim() == 5:  # (B, NV, C, H, W): channels_last per view
-                raw["images"] = torch.stack([v.contiguous(memory_format=torch.channels_last) for v in x.unbind(1)], 1)
+            x = prepare_images(model, raw["images"], True, 0.1, gen)  # (B, NV, C, H, W)
+            if channels_last:  # channels_last per view
+                x = torch.stack([v.contiguous(memory_format=torch.channels_last) for v in x.unbind(1)], 1)
+            raw["images"] = x
             ids, mask = model.tokenizer(raw.pop(K.INSTRUCTION), model.cfg.max_text_len)
             raw.update(text_ids=ids, text_mask=mask)
             with ctx():

@@ -41,8 +41,8 @@ def _envs(backend: str, task: str, n: int, kwargs: dict[str, Any]) -> tuple[list
     kept = _ENVS.get(key, [])
     while len(kept) < n:
         env = make_env(backend, task, **kwargs)
-        if not env.reusable:
-            return kept[:n] + [env] + [make_env(backend, task, **kwargs) for _ in range(n - len(kept) - 1)], False
+        if not env.reusable:  # such a backend's envs are never kept, so ``kept`` is empty here
+            return [env] + [make_env(backend, task, **kwargs) for _ in range(n - 1)], False
         if not _ENVS and not kept:  # registered after the renderer's own exit handler, so it runs before it
             atexit.register(close_envs)
         kept.append(env)
