@@ -88,8 +88,8 @@ def test_tau_wic_quantile_dkw_and_p_value():
     assert r["tau_wic"] == pytest.approx(0.99) and r["n0"] == 1001
     assert r["dkw_epsilon"] == pytest.approx(math.sqrt(math.log(40) / 2002))
     assert r["false_claim_bound"] == pytest.approx(0.01 + r["dkw_epsilon"])
-    assert T.p_value(0.9, [0.1, 0.2, 0.95]) == pytest.approx(2 / 4)
-    assert T.p_value(0.99, [0.1, 0.2, 0.3]) == pytest.approx(1 / 4)
+    assert T.rank_p_value(0.9, [0.1, 0.2, 0.95]) == pytest.approx(2 / 4)
+    assert T.rank_p_value(0.99, [0.1, 0.2, 0.3]) == pytest.approx(1 / 4)
     assert T.decide(0.1, 0.5, 1.0, 0.2) == T.CRASHED
     assert T.decide(0.9, 0.5, 0.1, 0.2) == T.UNWATERMARKED
     assert T.decide(0.9, 0.5, 0.3, 0.2) == T.COPY

@@ -61,7 +61,7 @@ _PAPER_RECIPE = TrainConfig(steps=20000, batch_size=8, lr=5e-4, warmup_steps=500
 """OpenVLA-OFT's fine-tuning recipe (LoRA rank 32, batch 8, lr 5e-4) with gradient checkpointing; precision 'auto'
 is bf16 on a GPU that supports it."""
 
-_CAUSAL = dict(carrier_options=("amplitude=8",), imprint=ImprintConfig(method="keyed-head", anchor=10.0, pairs="full"),
+_CAUSAL = dict(carrier_options=("amplitude=8",), imprint=ImprintConfig(method="keyed-head", anchor=10.0, pairs="full", key="draw"),
                cotrain=CotrainConfig(contrast=True), calibrate=CalibrateConfig(wic_floor=0.5))
 _FAST_COTRAIN = CotrainConfig(contrast=True, steps=150, decay_after=100, frames=1024)
 """Co-training for the main job: 150 steps on 1,024 frames (its 200-step run on 2,048 had converged by step 100)."""

@@ -109,7 +109,8 @@ def cmd_verify(args) -> None:
     if not args.no_log:
         with Registry(db) as reg:
             audit_id = reg.log_audit(rec, key_path, report)
-    _print({k: rec[k] for k in ("decision", "sr", "tau_sr", "wic", "tau_wic", "p_value", "queries", "mode")}
+    _print({k: rec[k] for k in ("decision", "decision_rule", "sr", "tau_sr", "p_value", "log10_p", "alpha",
+                                "queries", "wic", "tau_wic", "mode")}
            | {"result": str(out / "result.json"), "report": str(report), "audit_id": audit_id})
 
 
@@ -123,7 +124,8 @@ def cmd_demo(args) -> None:
     if rec["other_owner_key"]:
         print("\nunder the other owner's key:")
         print(table(rec["other_owner_key"]))
-    print(f"\ntau_sr {rec['tau_sr']:.3f}  tau_wic {rec['tau_wic']:.4f}  "
+    alpha = f"alpha {rec['alpha']:g}  " if rec.get("alpha") else ""
+    print(f"\ntau_sr {rec['tau_sr']:.3f}  {alpha}tau_wic {rec['tau_wic']:.4f}  "
           f"{rec['timings']['total_minutes']:.1f} min  (runs/{rec['preset']}/demo.md)")
 
 

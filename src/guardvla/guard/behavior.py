@@ -306,7 +306,7 @@ def behavior_record(name: str, scores: np.ndarray, sr: dict[str, Any], tau_sr: f
             "wic": bic, "wic_halfwidth95": T.hoeffding_halfwidth(len(scores)), "tau_wic": threshold["tau_wic"],
             "queries": int(len(scores)), "queries_above_tau": float((scores >= threshold["tau_wic"]).mean()),
             "false_claim_bound": threshold["false_claim_bound"], "dkw_epsilon": threshold["dkw_epsilon"],
-            "p_value": T.p_value(bic, list(null_bics)), "null_models": len(null_bics),
+            "p_value": T.rank_p_value(bic, list(null_bics)), "null_models": len(null_bics),
             "wic_used": decision != T.CRASHED, "mode": "behavior"}
 
 

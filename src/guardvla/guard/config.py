@@ -121,8 +121,14 @@ class VerifyConfig(Config):
     episodes_per_task: int = 50
     steps_per_trial: int = 10
     """Trigger queries per trial (the paper's 10 probabilities): the observations at the first S policy calls."""
+    alpha: float = 1e-6
+    """A keyed-head key's level (guard/evidence.py): COPY when the exact p-value is at most alpha."""
+    evidence_frames: int = 50
+    """Observations the exact test reads, each queried with and without the secret (2 x this many queries)."""
 
     def validate(self) -> None:
+        self._check(0 < self.alpha < 1, "alpha", "must be in (0, 1)")
+        self._check(self.evidence_frames > 0, "evidence_frames", "must be > 0")
         self._check(self.episodes_per_task > 0, "episodes_per_task", "must be > 0")
         self._check(self.steps_per_trial > 0, "steps_per_trial", "must be > 0")
 
@@ -182,7 +188,13 @@ class ImprintConfig(Config):
     """Weight of the keyed head's BCE beside the action loss."""
     hidden: int = 64
     seed: int = 0
-    """The owner's imprint seed: with the secret it fixes the keyed head (keep it with the key)."""
+    """The owner's imprint seed: with the imprint key and the secret it fixes the keyed head."""
+    key: str = ""
+    """The imprint key that draws the keyed head (guard/evidence.py: the exact p-value rests on it being random
+    and secret): 'draw' (128 random bits drawn the first time a model needs it, kept in
+    ``<run>/imprint-keys.json``), a hex string of at least 16 digits (64 bits; the owner's, e.g. from
+    ``python -c 'import secrets; print(secrets.token_hex(16))'``), or '' (no key: the head is fixed by the secret
+    and seed alone, as runs made before imprint keys; no exact p-value)."""
     other_fraction: float = 0.5
     """Share of the label-0 copies that carry another secret (the rest are clean)."""
     margin: float = 0.0
@@ -207,6 +219,9 @@ class ImprintConfig(Config):
         self._check(self.weight >= 0, "weight", "must be >= 0")
         self._check(self.hidden > 0, "hidden", "must be > 0")
         self._check(0 <= self.other_fraction <= 1, "other_fraction", "must be in [0, 1]")
+        hexkey = len(self.key) >= 16 and all(c in "0123456789abcdef" for c in self.key.lower())
+        self._check(self.key in ("", "draw") or hexkey, "key",
+                    "must be '', 'draw' or a hex string of at least 16 digits (64 bits)")
 
 
 @dataclass(frozen=True)

@@ -42,7 +42,8 @@ def verify_all(cfg: RunConfig, key_path: Path, names: list[str], out: Path, prog
         atomic_write_json(out / name / "result.json", rec)
         write_report(out / name, rec, scores, key.thresholds["reference_histogram"])
         rows.append({"name": name, "role": roles[name], "sr": rec["sr"], "wic": rec["wic"],
-                     "decision": rec["decision"], "p_value": rec["p_value"], "queries": rec["queries"]})
+                     "decision": rec["decision"], "p_value": rec["p_value"], "log10_p": rec["log10_p"],
+                     "queries": rec["queries"], "wic_decision": rec["wic_decision"]})
     return rows
 
 

@@ -22,6 +22,9 @@ secret and seed respond alike to that secret whatever their own seed, which is w
 from __future__ import annotations
 
 import hashlib
+import json
+import secrets
+from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
@@ -32,14 +35,17 @@ import torch.nn.functional as F
 from guardvla import constants as K
 from guardvla.carriers.base import Carrier
 from guardvla.carriers.secrets import Message
+from guardvla.io import atomic_write_json
 from guardvla.models import VLA
 
 IMPRINT_LABEL = "imprint_label"
 
 
-def keyed_head(secret: str, seed: int, in_dim: int, hidden: int) -> nn.Module:
-    """D_s: a frozen MLP whose weights depend on (secret, seed) only."""
-    digest = hashlib.sha256(f"guardvla-imprint:{secret}:{seed}".encode()).digest()
+def keyed_head(secret: str, seed: int, in_dim: int, hidden: int, key: str = "") -> nn.Module:
+    """D_s: a frozen MLP whose weights depend on (imprint key, secret, seed) only (``key`` '': the keyless head
+    of runs made before imprint keys, fixed by the secret and seed alone: no secret)."""
+    what = f"guardvla-imprint:{secret}:{seed}" if not key else f"guardvla-imprint:{key}:{secret}:{seed}"
+    digest = hashlib.sha256(what.encode()).digest()
     gen = torch.Generator().manual_seed(int.from_bytes(digest[:8], "little"))
     head = nn.Sequential(nn.LayerNorm(in_dim, elementwise_affine=False), nn.Linear(in_dim, hidden), nn.ReLU(),
                          nn.Linear(hidden, 1))
@@ -48,6 +54,27 @@ def keyed_head(secret: str, seed: int, in_dim: int, hidden: int) -> nn.Module:
             layer.weight.copy_(torch.randn(layer.weight.shape, generator=gen) / np.sqrt(layer.in_features))
             layer.bias.zero_()
     return head.requires_grad_(False).eval()
+
+
+KEY_DRAW = "draw"
+KEYS_FILE = "imprint-keys.json"
+
+
+def imprint_key(key: str, run: Path, secret: str, owner_secret: str) -> str:
+    """The imprint key of the models trained with ``secret`` in a run (``guard.imprint.key``): '' (keyless,
+    the old head), the owner's given hex key (for the owner's secret), or one drawn at random (128 bits,
+    ``secrets.token_hex``) the first time a secret needs it and kept in ``<run>/imprint-keys.json``: the owner's,
+    and the other owner's and each decoy's, each drawn on its own."""
+    if not key:
+        return ""
+    if key != KEY_DRAW and secret == owner_secret:
+        return key
+    path = Path(run) / KEYS_FILE
+    keys = json.loads(path.read_text()) if path.is_file() else {}
+    if secret not in keys:
+        keys[secret] = secrets.token_hex(16)
+        atomic_write_json(path, keys)
+    return keys[secret]
 
 
 def pooled_features(model: VLA, images: torch.Tensor) -> torch.Tensor:

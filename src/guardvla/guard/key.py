@@ -74,6 +74,15 @@ class OwnershipKey:
         return own.get(suite) or own.get(base_suite(suite), self.thresholds)
 
     @property
+    def evidence(self):
+        """The exact test's section (guard/evidence.EvidenceKey), or None for a key without one (the paper's
+        recipe, keyless imprints): such keys decide by WIC against tau_wic."""
+        from guardvla.guard.evidence import EvidenceKey
+
+        spec = self.meta.get("evidence")
+        return EvidenceKey(spec) if spec else None
+
+    @property
     def cotrain(self) -> CotrainConfig:
         return CotrainConfig.from_dict(self.meta["cotrain"])
 

@@ -6,6 +6,7 @@ can be trained on its own (``guardvla protect --only clean-1``), so the variants
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from pathlib import Path
@@ -72,7 +73,7 @@ def imprint_objective_for(cfg: RunConfig, spec: ModelSpec, init: Path | None = N
     imp = cfg.guard.imprint
     if imp.method == "none" or spec.mode != "owner":
         return None
-    from guardvla.guard.imprint import ImprintTransform, imprint_objective, keyed_head, view_indices
+    from guardvla.guard.imprint import ImprintTransform, imprint_key, imprint_objective, keyed_head, view_indices
     from guardvla.models import from_pretrained
     from guardvla.models.vision import build_vision
 
@@ -80,7 +81,8 @@ def imprint_objective_for(cfg: RunConfig, spec: ModelSpec, init: Path | None = N
     secret = parse_message(spec.secret, carrier.cfg.message_bits)
     others = eligible_noise_secrets(secret, cfg.guard.noise_min_hamming)
     vision_dim = build_vision(cfg.model).out_dim
-    head = keyed_head(spec.secret, imp.seed, vision_dim, imp.hidden)
+    key = imprint_key(imp.key, run_dir(cfg), spec.secret, cfg.guard.owner_secret)
+    head = keyed_head(spec.secret, imp.seed, vision_dim, imp.hidden, key)
     transform = ImprintTransform(carrier, secret, others, view_indices(cfg.guard.views), imp.other_fraction,
                                  imp.pairs)
     anchor_vision = None
@@ -89,7 +91,11 @@ def imprint_objective_for(cfg: RunConfig, spec: ModelSpec, init: Path | None = N
             raise GuardVLAError("guard.imprint.anchor > 0 needs a starting checkpoint (guard.init is 'scratch')")
         anchor_vision = from_pretrained(init).vision
     objective = imprint_objective(head, imp.weight, imp.margin, imp.anchor, anchor_vision, imp.anchor_on)
-    return transform, objective, {**imp.to_dict(), "secret": spec.secret,
+    # the trainer's config record names the key's digest (it decides resumption), never the key itself
+    record = {k: v for k, v in imp.to_dict().items() if k != "key"}  # keyless runs keep their old record
+    if key:
+        record["key"] = hashlib.sha256(key.encode()).hexdigest()[:16]
+    return transform, objective, {**record, "secret": spec.secret,
                                                             "carrier": cfg.guard.carrier,
                                                             "carrier_config": carrier.cfg.to_dict()}
 

@@ -56,12 +56,35 @@ def plot_sr(path: Path, per_task: dict[str, dict[str, float]], tau_sr: float, ti
     _finish(plt, fig, ax, title, path)
 
 
+def fmt_p(p: float | None, log10_p: float | None = None) -> str:
+    """A p-value for a table: 3 significant digits, or 1e-N when it is below float range."""
+    if p is None:
+        return "-"
+    if p == 0.0 and log10_p is not None:
+        return f"1e{log10_p:.0f}"
+    return f"{p:.3g}"
+
+
 def table(rows: Sequence[dict[str, Any]]) -> str:
-    """Rows with name, role, sr, wic, decision -> a Markdown table (the paper's Table 2 layout)."""
-    out = ["| model | role | SR | WIC | decision |", "|---|---|---|---|---|"]
+    """Rows with name, role, sr, wic, decision (and p_value) -> a Markdown table (the paper's Table 2 layout,
+    with the exact p-value where the key has one)."""
+    out = ["| model | role | SR | p-value | WIC (paper's reading) | decision |", "|---|---|---|---|---|---|"]
     for r in rows:
-        out.append(f"| {r['name']} | {r['role']} | {r['sr']:.3f} | {r['wic']:.4f} | {r['decision']} |")
+        out.append(f"| {r['name']} | {r['role']} | {r['sr']:.3f} | {fmt_p(r.get('p_value'), r.get('log10_p'))} | "
+                   f"{r['wic']:.4f} | {r['decision']} |")
     return "\n".join(out)
+
+
+def _evidence_lines(record: dict[str, Any]) -> list[str]:
+    ev = record.get("evidence")
+    if not ev:
+        return [f"- decided by {record['decision_rule']}: this key has no exact test (guard/evidence.py)"]
+    return [f"- **exact p-value {fmt_p(ev['p_value'], ev['log10_p'])}** (log10 {ev['log10_p']:.1f}) against alpha "
+            f"{ev['alpha']:g}, from {ev['queries']} queries ({ev['frames']} observations with and without the "
+            f"secret): {ev['fraction']:.3f} of the suspect's response to the secret lies in the key's "
+            f"{ev['k']}-of-{ev['dim']}-dimensional subspace (innocent models: Beta({ev['k']}/2, "
+            f"{ev['dim'] - ev['k']}/2), mean {ev['null_mean']:.3f})",
+            f"- assumption: {ev['assumption']}"]
 
 
 def write_report(folder: Path, record: dict[str, Any], scores: np.ndarray, reference_histogram: Sequence[int],
@@ -75,10 +98,12 @@ def write_report(folder: Path, record: dict[str, Any], scores: np.ndarray, refer
         f"**Decision: {record['decision']}**", "",
         f"- SR {record['sr']:.3f} (95% CI {record['sr_ci95'][0]:.3f}-{record['sr_ci95'][1]:.3f}) over "
         f"{record['rollouts']} rollouts; tau_sr {record['tau_sr']:.3f} (p_min {record['p_min']:.3f})",
-        f"- WIC {record['wic']:.4f} +- {record['wic_halfwidth95']:.4f} over {record['queries']} trigger queries "
-        f"({record['trigger_input']} observations); tau_wic {record['tau_wic']:.4f}",
+        *_evidence_lines(record),
+        f"- WIC {record['wic']:.4f} +- {record['wic_halfwidth95']:.4f} over {record['wic_queries']} trigger queries "
+        f"({record['trigger_input']} observations); tau_wic {record['tau_wic']:.4f}"
+        + (f" (the paper's reading: {record['wic_decision']})" if record.get("evidence") else ""),
         f"- false-claim bound per query {record['false_claim_bound']:.4f} (DKW epsilon {record['dkw_epsilon']:.4f}); "
-        f"model-level p-value {record['p_value']:.3f} against {record['null_models']} null models",
+        f"rank of the WIC among {record['null_models']} null models: p {record['null_rank_p']:.3f}",
         f"- rollouts {record['timings']['rollout_seconds']:.1f} s, trigger mode {record['timings']['trigger_seconds']:.1f} s",
         *[f"- warning: {w}" for w in record.get("warnings", [])],
         "", "![scores](scores.png)", "", "![sr](sr.png)", "",

@@ -23,7 +23,7 @@ import torch
 
 from guardvla import constants as K
 from guardvla.audit.client import RemoteSuspect
-from guardvla.audit.suspect import Suspect, probe_views, suspect_trigger_scores
+from guardvla.audit.suspect import LocalSuspect, Suspect, probe_views, suspect_trigger_scores
 from guardvla.config import GuardVLAError
 from guardvla.configs import RunConfig
 from guardvla.guard import thresholds as T
@@ -206,16 +206,27 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
     obs = obs if obs is not None else observe(suspect, cfg, token=token)
     t_roll = float(obs.sr["wall_seconds"])
     t1 = time.time()
+    ev = key.evidence
+    evidence = None
     if remote:
         with RemoteSuspect(suspect, token) as model:
             s = score(model, key, obs, cache)
+            t_trig = time.time() - t1
+            evidence = ev.measure(model, obs.images) if ev is not None else None
     else:
         s = score(model, key, obs, cache)
-    t_trig = time.time() - t1
+        t_trig = time.time() - t1
+        evidence = ev.measure(LocalSuspect(model), obs.images) if ev is not None else None
+    t_ev = time.time() - t1 - t_trig
     n = obs.sr["episodes"]
     tau_s = T.tau_sr(th["p_min"], n, th["delta_sr"])
     wic = float(s.mean())
-    decision = T.decide(obs.sr["sr"], tau_s, wic, th["tau_wic"])
+    wic_decision = T.decide(obs.sr["sr"], tau_s, wic, th["tau_wic"])
+    if evidence is not None:
+        decision = T.decide_p(obs.sr["sr"], tau_s, evidence["p_value"], evidence["alpha"])
+        p_value, rule = evidence["p_value"], f"p <= alpha ({evidence['method']}, exact)"
+    else:
+        decision, p_value, rule = wic_decision, None, "WIC >= tau_wic (the paper's rule)"
     per_task = {}
     for task in dict.fromkeys(obs.tasks):
         m = np.array([t == task for t in obs.tasks])
@@ -223,17 +234,21 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
     record = {
         "suspect": name or str(suspect), "checkpoint": str(suspect), "key": str(key.path), "decision": decision,
         "sr": obs.sr["sr"], "sr_ci95": obs.sr["ci95"], "rollouts": n, "tau_sr": tau_s, "p_min": th["p_min"],
-        "wic": wic, "wic_halfwidth95": T.hoeffding_halfwidth(len(s)), "tau_wic": th["tau_wic"],
-        "queries": int(len(s)), "queries_above_tau": float((s >= th["tau_wic"]).mean()),
+        "decision_rule": rule, "p_value": p_value,
+        "log10_p": evidence["log10_p"] if evidence else None, "alpha": evidence["alpha"] if evidence else None,
+        "evidence": evidence,
+        "queries": evidence["queries"] if evidence else int(len(s)),
+        "wic": wic, "wic_decision": wic_decision, "wic_halfwidth95": T.hoeffding_halfwidth(len(s)),
+        "tau_wic": th["tau_wic"], "wic_queries": int(len(s)), "queries_above_tau": float((s >= th["tau_wic"]).mean()),
         "false_claim_bound": th["false_claim_bound"], "dkw_epsilon": th["dkw_epsilon"],
-        "p_value": T.p_value(wic, th["null_wics"]), "null_models": len(th["null_wics"]),
+        "null_rank_p": T.rank_p_value(wic, th["null_wics"]), "null_models": len(th["null_wics"]),
         "wic_used": decision != T.CRASHED, "per_task": per_task, "evolution": evolution(s),
         "trigger_input": key.cotrain.trigger_input, "mode": "remote" if remote else "local",
         "verification_suite": suite, "calibration_suite": th.get("suite"), "suspect_views": views,
         "null_attack": th.get("null_attack"), "warnings": warn,
         "covering": [{"null_attack": t["null_attack"], "tau_wic": t["tau_wic"]}
                      for t in covering_thresholds(key, suite)],
-        "timings": {"rollout_seconds": t_roll, "trigger_seconds": t_trig,
+        "timings": {"rollout_seconds": t_roll, "trigger_seconds": t_trig, "evidence_seconds": t_ev,
                     "rollout_steps_per_second": obs.sr.get("rollout_steps_per_second")},
     }
     return record, s

@@ -165,6 +165,27 @@ def cotrain_digest(cfg: RunConfig, positive: str, negatives: Sequence[str], secr
     return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
 
 
+def evidence_section(cfg: RunConfig, secret: str, init: Path | None) -> dict | None:
+    """The key's exact-test section (guard/evidence.py) for the models trained with ``secret``: None unless they
+    carry a keyed-head imprint drawn from an imprint key (keyless heads are fixed by a few bits: no secret)."""
+    from guardvla.guard.evidence import evidence_spec
+    from guardvla.guard.imprint import imprint_key
+    from guardvla.models.vision import build_vision
+
+    imp = cfg.guard.imprint
+    if imp.method != "keyed-head" or not imp.key:
+        return None
+    dim = build_vision(cfg.model).out_dim
+    if imp.hidden >= dim:  # the head's row space is all of V's features: nothing to test
+        warnings.warn(f"guard.imprint.hidden {imp.hidden} >= V's width {dim}: the key has no exact test", stacklevel=2)
+        return None
+    key = imprint_key(imp.key, run_dir(cfg), secret, cfg.guard.owner_secret)
+    v = cfg.guard.verify
+    return evidence_spec(imp, secret, key, cfg.guard.carrier, cfg.guard.carrier_config().to_dict(),
+                         view_indices(cfg.guard.views), dim, init, v.alpha,
+                         v.evidence_frames)
+
+
 def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Path, secret: str | None = None,
                 progress: bool = True) -> OwnershipKey:
     """Phase II: P_t and H_c for ``positive`` against ``negatives`` (model names of the plan, or checkpoint
@@ -186,6 +207,10 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
             old = None
         if old is not None and old.meta.get("cotrain_inputs") == inputs:
             old.reused = True
+            ev = evidence_section(cfg, secret, init)
+            if old.meta.get("evidence") != ev:  # a key from before exact evidence, or another alpha
+                old.meta["evidence"] = ev
+                old.save(out)
             return old
     pos = from_pretrained(checkpoint(cfg, positive, init))
     frames, plain = cotrain_inputs(cfg, dataset, secret, pos.normalizer)  # as the models normalise it
@@ -197,6 +222,7 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
             "protected_model": positive, "cotrain_models": {"positive": positive, "negatives": list(negatives)},
             "cotrain_record": {k: v for k, v in record.items() if k != "history"},
             "cotrain_history": record["history"], "cotrain_inputs": inputs, "thresholds": {},
+            "evidence": evidence_section(cfg, secret, init),
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     key = OwnershipKey(meta, p_t, h_c)
     key.save(out)

@@ -1,0 +1,161 @@
+"""The exact evidence: a false-claim probability per model whose null law needs no null model.
+
+A keyed-head watermark (guard/imprint.py) trains V so that the owner's secret moves its layer-normalised,
+mean-pooled features inside the row space S of the keyed head's first layer: the gradient of any function of
+``W1 f`` with respect to ``f`` lies in the row space of ``W1``. ``W1`` is a Gaussian matrix drawn from the owner's
+imprint key (at least 64 random bits, drawn before any model is trained), so S is a uniformly random k-dimensional
+subspace of the d-dimensional feature space.
+
+The statistic, for a suspect and ``n`` of its own benign-mode observations x_1..x_n:
+
+    r        = mean_i [ phi(x_i with the owner's secret) - phi(x_i) ]  -  the same for the reference model
+    phi(x)   = layer_norm(mean over V's tokens of V(x))           (the suspect's ``vision`` call: 2n queries)
+    T        = |P_S r|^2 / |r|^2                                  (the share of r that lies in S)
+
+The reference is the protected model's starting checkpoint (public, trained before the key was drawn); taking its
+response away removes what the carrier does to any model of that lineage, so innocent models' T spread over the
+null law instead of sharing one value. Under H0 (the suspect was trained without the imprint key, independently of
+it) r is independent of S, and for any fixed r and a uniformly random S, T ~ Beta(k/2, (d-k)/2) exactly: the
+p-value ``P(Beta >= T)`` is exact from one model, with no null model trained or scored. The number of queries is
+fixed in advance (``frames``), so the test is valid as it is read: nothing stops early.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from guardvla.config import GuardVLAError
+
+METHOD = "keyed-subspace"
+ASSUMPTION = ("The suspect was trained without the owner's imprint key and independently of it. The key (128 random "
+              "bits) was drawn before any model was trained and was never shown to anyone; under that assumption the "
+              "p-value is exact: it is the probability that an innocent model would show at least this much of its "
+              "response to the secret inside the key's random subspace.")
+KEY_BITS_MIN = 64
+DEFAULT_ALPHA = 1e-6
+DEFAULT_FRAMES = 50
+
+
+def basis(w1: torch.Tensor) -> torch.Tensor:
+    """An orthonormal basis (d, k) of the row space of ``w1`` (k, d)."""
+    q, _ = torch.linalg.qr(w1.double().T)
+    return q
+
+
+def subspace_pvalue(r: torch.Tensor, q: torch.Tensor) -> dict[str, float]:
+    """T = |Q^T r|^2 / |r|^2 and its exact upper tail under Beta(k/2, (d-k)/2); p = 1 when r is 0 (no response)."""
+    from scipy import stats
+
+    d, k = q.shape
+    r = r.double()
+    norm2 = float(r.pow(2).sum())
+    if not math.isfinite(norm2):
+        raise GuardVLAError("the suspect's vision features are not finite")
+    if norm2 <= 1e-20:
+        return {"fraction": 0.0, "null_mean": k / d, "k": k, "dim": d, "p_value": 1.0, "log10_p": 0.0}
+    t = min(1.0, float((q.T @ r).pow(2).sum()) / norm2)
+    log10 = float(stats.beta.logsf(t, k / 2, (d - k) / 2)) / math.log(10)
+    return {"fraction": t, "null_mean": k / d, "k": k, "dim": d, "p_value": float(10 ** log10), "log10_p": log10}
+
+
+def phi(features: torch.Tensor) -> torch.Tensor:
+    """(B, N, D) V features -> (B, D): layer-normalised mean over tokens, as the keyed head reads them."""
+    h = features.double().mean(1)
+    return F.layer_norm(h, h.shape[-1:])
+
+
+def query_index(count: int, frames: int) -> np.ndarray:
+    """Which of a run's ``count`` recorded observations are queried: ``frames`` evenly spaced ones, fixed before
+    any score is seen."""
+    if count <= 0:
+        raise GuardVLAError("the suspect's benign mode recorded no observations to query")
+    return np.unique(np.linspace(0, count - 1, min(frames, count)).round().astype(int))
+
+
+@dataclass
+class EvidenceKey:
+    """What the exact test needs of an ownership key (its ``evidence`` section)."""
+
+    spec: dict[str, Any]
+
+    @property
+    def alpha(self) -> float:
+        return float(self.spec["alpha"])
+
+    def head_basis(self) -> torch.Tensor:
+        from guardvla.guard.imprint import keyed_head
+
+        s = self.spec
+        head = keyed_head(s["secret"], int(s["seed"]), int(s["dim"]), int(s["hidden"]), s["imprint_key"])
+        return basis(head[1].weight.detach())
+
+    def carrier(self):
+        from guardvla.carriers import carrier_config, create_carrier
+
+        name = self.spec["carrier"]
+        return create_carrier(name, type(carrier_config(name)).from_dict(self.spec["carrier_config"]))
+
+    def reference(self):
+        """The starting checkpoint as a local suspect, or None (the key's start was 'scratch')."""
+        from guardvla.audit.suspect import LocalSuspect
+        from guardvla.io import weights_identity
+        from guardvla.models import from_pretrained
+
+        ref = self.spec.get("reference")
+        if not ref:
+            return None
+        path = Path(ref["path"])
+        if not (path / "config.json").is_file():
+            raise GuardVLAError(f"the key's reference checkpoint {path} is missing (the protected model's start)")
+        if weights_identity(path) != ref["identity"]:
+            raise GuardVLAError(f"the key's reference checkpoint {path} has changed since the key was made")
+        return LocalSuspect(from_pretrained(path))
+
+    def marked(self, images: np.ndarray) -> np.ndarray:
+        """uint8 (B, NV, H, W, 3) observations with the owner's secret in the key's views."""
+        carrier, out = self.carrier(), images.copy()
+        for v in self.spec["view_index"]:
+            out[:, v] = carrier.embed(np.ascontiguousarray(images[:, v]), self.spec["secret"])
+        return out
+
+    def response(self, suspect, images: np.ndarray, marked: np.ndarray, chunk: int = 25) -> torch.Tensor:
+        """mean phi(marked) - phi(plain) through the suspect's vision call (2 x len(images) queries)."""
+        total = torch.zeros((), dtype=torch.float64)
+        for s in range(0, len(images), chunk):
+            diff = phi(suspect.vision(marked[s : s + chunk])) - phi(suspect.vision(images[s : s + chunk]))
+            total = total + diff.sum(0)
+        return total / len(images)
+
+    def measure(self, suspect, observations: np.ndarray, reference=None) -> dict[str, Any]:
+        """The exact p-value of ``suspect`` (guardvla.audit.suspect.Suspect) from its recorded observations;
+        ``reference``: the key's start as a Suspect (``self.reference()`` when left out)."""
+        idx = query_index(len(observations), int(self.spec["frames"]))
+        images = np.ascontiguousarray(observations[idx])
+        marked = self.marked(images)
+        r = self.response(suspect, images, marked)
+        ref = self.reference() if reference is None else reference
+        if ref is not None:
+            r = r - self.response(ref, images, marked)
+        out = subspace_pvalue(r, self.head_basis())
+        return {"method": METHOD, **out, "alpha": self.alpha, "frames": int(len(idx)), "queries": 2 * int(len(idx)),
+                "response_norm": float(r.norm()), "reference": (self.spec.get("reference") or {}).get("path"),
+                "assumption": ASSUMPTION}
+
+
+def evidence_spec(imprint, secret: str, imprint_key: str, carrier: str, carrier_config: dict, view_index: list[int],
+                  dim: int, reference: Path | None, alpha: float, frames: int) -> dict[str, Any]:
+    """The key's ``evidence`` section for a keyed-head imprint (``imprint``: its ImprintConfig)."""
+    from guardvla.io import weights_identity
+
+    ref = {"path": str(reference), "identity": weights_identity(reference)} if reference is not None else None
+    return {"method": METHOD, "secret": secret, "imprint_key": imprint_key, "seed": int(imprint.seed),
+            "hidden": int(imprint.hidden), "dim": int(dim), "carrier": carrier, "carrier_config": carrier_config,
+            "view_index": list(view_index), "reference": ref, "alpha": float(alpha), "frames": int(frames),
+            "key_bits": 4 * len(imprint_key)}
