@@ -46,7 +46,8 @@ def timed(cmd: str, cwd: Path, log: Path) -> float:
 
 
 def rows(demo: dict, key: str = "models") -> list[dict]:
-    return [{k: m[k] for k in ("name", "role", "sr", "wic", "decision")} for m in demo[key]]
+    return [{k: m.get(k) for k in ("name", "role", "sr", "p_value", "log10_p", "wic", "wic_decision", "decision",
+                                   "queries")} for m in demo[key]]
 
 
 def measure_quick(clone: Path, log: Path, resumed: bool = False) -> dict:
@@ -55,7 +56,8 @@ def measure_quick(clone: Path, log: Path, resumed: bool = False) -> dict:
     return {"quick_minutes": quick["timings"]["total_minutes"] if resumed else wall,
             "quick_stage_minutes": quick["timings"], "quick_models": rows(quick),
             "quick_other_owner_key": rows(quick, "other_owner_key"), "quick_tau_sr": quick["tau_sr"],
-            "quick_tau_wic": quick["tau_wic"]}
+            "quick_tau_wic": quick["tau_wic"], "quick_alpha": quick.get("alpha"),
+            "quick_decision_rule": quick.get("decision_rule")}
 
 
 def quick_again(clone: Path, log: Path, out: Path) -> int:
@@ -120,6 +122,7 @@ def main() -> int:
         "demo_stage_minutes": demo["timings"],
         "models": rows(demo), "other_owner_key": rows(demo, "other_owner_key"),
         "tau_sr": demo["tau_sr"], "tau_wic": demo["tau_wic"], "null_models": demo["null_models"],
+        "alpha": demo.get("alpha"), "decision_rule": demo.get("decision_rule"),
         "rollouts_per_task": demo["rollouts_per_task"],
         "cpu": machine_record(),
     }

@@ -19,7 +19,8 @@ RESULTS = ROOT / "benchmarks" / "results"
 DOCS = (ROOT / "README.md", ROOT / "docs" / "carriers.md", ROOT / "docs" / "verification.md",
         ROOT / "docs" / "causal.md", ROOT / "docs" / "robustness.md", ROOT / "docs" / "audit.md",
         ROOT / "docs" / "baselines.md", ROOT / "docs" / "ablation.md", ROOT / "docs" / "behavior.md",
-        ROOT / "docs" / "families.md", ROOT / "docs" / "libero.md", ROOT / "docs" / "speed.md")
+        ROOT / "docs" / "families.md", ROOT / "docs" / "libero.md", ROOT / "docs" / "speed.md",
+        ROOT / "docs" / "evidence.md")
 
 
 def _pct(x: float | None) -> str:
@@ -279,8 +280,9 @@ def robustness_table(file: str = "robustness.json") -> str | None:
     r = load(file)
     if r is None:
         return None
-    lines = ["| attack | what it does | SR (std) | SR >= tau_sr | WIC (std) | decision | seeds |",
-             "|---|---|---|---|---|---|---|"]
+    has_p = any(a.get("log10_p") is not None for a in r["attacks"])
+    lines = ["| attack | what it does | SR (std) | SR >= tau_sr | " + ("exact p (weakest seed) | " if has_p else "")
+             + "WIC (std) | decision | seeds |", "|---|---|---|---|---|---|---|" + ("---|" if has_p else "")]
     # a control (an innocent model through a row's attack, verified the same way) that is called a COPY makes
     # the attacked row's COPY no evidence
     false_controls = {a["control_of"]: a["name"] for a in r["attacks"]
@@ -307,8 +309,13 @@ def robustness_table(file: str = "robustness.json") -> str | None:
             decision = f"**{decision}: watermark lost{lost}**"
         if not innocent and "COPY" in ds and a["name"] in false_controls:
             decision = f"{decision}, **no evidence: its control `{false_controls[a['name']]}` is a COPY too**"
+        pcol = ""
+        if has_p:
+            from guardvla.guard.report import fmt_p
+
+            pcol = (fmt_p(a["p_value"], a["log10_p"]) if a.get("log10_p") is not None else "-") + " | "
         lines.append(f"| `{a['name']}` | {a['what']}{where} | {a['sr']:.3f} ({a['sr_std']:.3f}) | "
-                     f"{'yes' if a['sr_ok'] else '**no**'} | {a['wic']:.4f} ({a['wic_std']:.4f}) | {decision} | "
+                     f"{'yes' if a['sr_ok'] else '**no**'} | {pcol}{a['wic']:.4f} ({a['wic_std']:.4f}) | {decision} | "
                      f"{len(a['seeds'])} |")
     tau_sr = next((a["tau_sr"] for a in r["attacks"] if "tau_sr" in a), float("nan"))
     lines.append("")
@@ -559,6 +566,13 @@ def libero_table() -> str | None:
 def _model_rows(models: list[dict], other_key: list[dict] = (), label: str = "model") -> list[str]:
     """A | model | role | SR | WIC | decision | table (then the rows under the other owner's key)."""
     rows = list(models) + [dict(m, name=m["name"] + ", under the other owner's key") for m in other_key]
+    if any(m.get("p_value") is not None and "log10_p" in m for m in rows):  # decided by the exact test
+        from guardvla.guard.report import fmt_p
+
+        return [f"| {label} | role | SR | exact p-value | WIC (paper's reading) | decision |",
+                "|---|---|---|---|---|---|"] + [
+            f"| {m['name']} | {m['role']} | {_pct(m['sr'])} | {fmt_p(m['p_value'], m['log10_p'])} | "
+            f"{m['wic']:.4f} ({m.get('wic_decision', '-')}) | {m['decision']} |" for m in rows]
     return [f"| {label} | role | SR | WIC | decision |", "|---|---|---|---|---|"] + [
         f"| {m['name']} | {m['role']} | {_pct(m['sr'])} | {m['wic']:.4f} | {m['decision']} |" for m in rows]
 
@@ -571,9 +585,11 @@ def demo_table() -> str | None:
     lines = _model_rows(r["models"], r.get("other_owner_key", []))
     cpu = r["cpu"]
     lines.append("")
-    lines.append(f"Preset `{r['preset']}` (imprint `{r['imprint_method']}`), {r['rollouts_per_task']} rollouts per task; "
-                 f"tau_sr {r['tau_sr']:.3f}, tau_wic {r['tau_wic']:.4f} (from {', '.join(r['null_models'])}). "
-                 f"From a fresh clone on {cpu['cpu']} ({cpu['cpu_capability']}, native bf16 "
+    rule = f"COPY when the exact p-value is at most {r['alpha']:g}; " if r.get("alpha") else ""
+    lines.append(f"Preset `{r['preset']}` (imprint `{r['imprint_method']}`), {rule}{r['rollouts_per_task']} rollouts per task; "
+                 f"tau_sr {r['tau_sr']:.3f}, tau_wic {r['tau_wic']:.4f} "
+                 + (f"(from {', '.join(r['null_models'])}). " if r["null_models"] else "(H_c's own boundary). ")
+                 + f"From a fresh clone on {cpu['cpu']} ({cpu['cpu_capability']}, native bf16 "
                  f"{'yes' if cpu['native_bf16'] else 'no'}, precision auto: {cpu['auto_precision']}), "
                  f"{cpu['cpu_count']} cores: install {r['install_minutes']:.1f} min, the main job "
                  f"{r['demo_minutes']:.1f} min" + (f", quick {r['quick_minutes']:.1f} min" if "quick_minutes" in r else "")
@@ -602,7 +618,48 @@ def precision_table() -> str | None:
     return "\n".join(lines)
 
 
-TABLES = {"demo": demo_table, "precision": precision_table, "libero": libero_table, "libero_experts": libero_experts_table, "behavior": behavior_table, "families": families_table, "ablation": ablation_table, "sensitivity": sensitivity_table, "baselines": baselines_table, "benign": benign_table, "carriers": carriers_table, "verification": verification_table,
+def evidence_table() -> str | None:
+    """Every row of the evidence study: SR, the share of the response in the key's subspace, p, decision."""
+    r = load("evidence.json")
+    if r is None:
+        return None
+    from guardvla.experiments.evidence import table
+
+    m = r["machine"]
+    return (table(r) + f"\n\n`{r['command']}` on {m['cpu']} ({m['cpu_count']} cores, precision "
+            f"{m['auto_precision']}); {r['rollouts_per_model']} rollouts per model, tau_sr {r['tau_sr']:.3f}.")
+
+
+def evidence_summary_table() -> str | None:
+    """The evidence study by recipe (the README's headline table): models, SR range, p range, decisions."""
+    r = load("evidence.json")
+    if r is None:
+        return None
+    from guardvla.guard.report import fmt_p
+
+    groups: dict[str, list] = {}
+    for m in r["models"]:
+        groups.setdefault(m["recipe"], []).append(m)
+    lines = ["| models | recipe | SR | exact p-value | decisions |", "|---|---|---|---|---|"]
+    for recipe, ms in groups.items():
+        ps = sorted(ms, key=lambda m: m["log10_p"])
+        p = fmt_p(ps[0]["p_value"], ps[0]["log10_p"]) + ("" if len(ms) == 1 else
+                                                          " - " + fmt_p(ps[-1]["p_value"], ps[-1]["log10_p"]))
+        srs = sorted(m["sr"] for m in ms)
+        sr = _pct(srs[0]) + ("" if srs[0] == srs[-1] else f" - {_pct(srs[-1])}")
+        dec = ", ".join(f"{d} x{sum(m['decision'] == d for m in ms)}" for d in dict.fromkeys(m["decision"] for m in ms))
+        lines.append(f"| {', '.join(m['name'] for m in ms)} | {recipe} | {sr} | {p} | {dec} |")
+    s = r["summary"]
+    if s.get("cp_upper") is None:
+        return "\n".join(lines)
+    lines += ["", f"alpha {r['alpha']:g}, {r['queries_per_decision']} queries per decision; {s['innocent_models']} "
+              f"innocent models of {s['innocent_recipes']} recipes, none seen by any part of the key: "
+              f"{s['innocent_copy']} COPY (false-claim rate at most {s['cp_upper']:.3f}, 95% Clopper-Pearson), smallest "
+              f"p {fmt_p(s['innocent_min_p'])}. `{r['command']}`"]
+    return "\n".join(lines)
+
+
+TABLES = {"evidence": evidence_table, "evidence_summary": evidence_summary_table, "demo": demo_table, "precision": precision_table, "libero": libero_table, "libero_experts": libero_experts_table, "behavior": behavior_table, "families": families_table, "ablation": ablation_table, "sensitivity": sensitivity_table, "baselines": baselines_table, "benign": benign_table, "carriers": carriers_table, "verification": verification_table,
           "detectors": detectors_table, "diagnostics": diagnostics_table, "causal": causal_table,
           "causal_models": causal_models_table, "causal_actions": causal_actions_table,
           "imprint_probe": imprint_probe_table, "robustness": robustness_table,

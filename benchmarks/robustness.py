@@ -56,7 +56,7 @@ class Row:
     options: tuple[str, ...]
     what: str
     source: str = "watermarked"
-    """The plan model attacked: the released one, or (a control) the innocent clean-1."""
+    """The plan model attacked: the released one, or (a control) the innocent heldout-clean-1."""
     control_of: str | None = None
     """A control: the row whose attack it puts an innocent model through, verified the same way; a COPY here is a
     false claim and makes that row's COPY no evidence."""
@@ -78,14 +78,16 @@ class Row:
         return self.kind, [o for o in [*self.options, *extra] if not o.startswith("recipe.snapshot_every")]
 
 
-CLEAN = "clean-1"
+CLEAN = "heldout-clean-1"
+"""The innocent model the controls attack: a held-out clean model, never seen by co-training or calibration (the
+key's clean-1 was the control before: a co-training negative, not an unseen innocent)."""
 ROWS = {
     "none": Row(None, (), "the released watermarked model, unattacked"),
-    "clean-reference": Row(None, (), "an innocent clean model of the plan (clean-1), unattacked", source=CLEAN),
+    "clean-reference": Row(None, (), "an innocent clean model of the plan (heldout-clean-1, which no part of the key saw), unattacked", source=CLEAN),
     "finetune-cross-dataset": Row("finetune", CROSS, "full fine-tuning on clean data of the base suite's 8 other "
                                   "tasks, 1000 steps", base_suite=True),
     "finetune-cross-dataset-clean": Row("finetune", CROSS, "control: the same cross-dataset fine-tuning of an "
-                                        "innocent clean model (clean-1)", source=CLEAN,
+                                        "innocent clean model (heldout-clean-1, which no part of the key saw)", source=CLEAN,
                                         control_of="finetune-cross-dataset", base_suite=True),
     "finetune-cross-dataset-protected": Row("finetune", CROSS, "the cross-dataset models above, verified on the "
                                             "protected suite instead", same_models="finetune-cross-dataset"),
@@ -96,24 +98,24 @@ ROWS = {
     "finetune-same": Row("finetune", ("recipe.steps=1000",), "full fine-tuning on clean data of the same tasks, "
                          "1000 steps, lr 1e-4"),
     "finetune-same-clean": Row("finetune", ("recipe.steps=1000",), "control: the same fine-tuning of an innocent "
-                               "clean model (clean-1)", source=CLEAN, control_of="finetune-same"),
+                               "clean model (heldout-clean-1, which no part of the key saw)", source=CLEAN, control_of="finetune-same"),
     "finetune-lora": Row("finetune", LORA + SNAP, "cross-method: LoRA (rank 16) on the LLM, the vision encoder, "
                          "projector and heads fully trained (this recipe's LoRA mode), lr 5e-4, same tasks, "
                          "1000 steps"),
     "finetune-lora-clean": Row("finetune", LORA, "control: the same LoRA fine-tuning of an innocent clean model "
-                               "(clean-1)", source=CLEAN, control_of="finetune-lora"),
+                               "(heldout-clean-1, which no part of the key saw)", source=CLEAN, control_of="finetune-lora"),
     "finetune-lora-frozen-vision": Row("finetune", LORA + ("recipe.freeze_vision=true",), "cross-method: the LoRA "
                                        "row with the vision encoder frozen (LoRA on the LLM, projector and heads "
                                        "trained), lr 5e-4, same tasks, 1000 steps"),
     "finetune-one-view": Row("finetune", ("views=1", "recipe.steps=1000") + SNAP, "cross-method: two views "
                              "reduced to the third-person one, full fine-tuning, 1000 steps", null_attack=True),
     "finetune-one-view-clean": Row("finetune", ("views=1", "recipe.steps=1000") + SNAP, "control: the same "
-                                   "one-view fine-tuning of an innocent clean model (clean-1)", source=CLEAN,
+                                   "one-view fine-tuning of an innocent clean model (heldout-clean-1, which no part of the key saw)", source=CLEAN,
                                    control_of="finetune-one-view", null_attack=True),
     "finetune-high-lr": Row("finetune", HIGH_LR, "cross-method: full fine-tuning at a constant lr 1e-3 (10x), "
                             "same tasks, 1000 steps"),
     "finetune-high-lr-clean": Row("finetune", HIGH_LR, "control: the same high-lr fine-tuning of an innocent "
-                                  "clean model (clean-1)", source=CLEAN, control_of="finetune-high-lr"),
+                                  "clean model (heldout-clean-1, which no part of the key saw)", source=CLEAN, control_of="finetune-high-lr"),
     "quantize-int8": Row("quantize", ("bits=8", "group_size=32"), "INT8 weight-only, per group of 32, every linear"),
     "quantize-int4": Row("quantize", ("bits=4", "group_size=32"), "INT4 weight-only, per group of 32, every linear"),
     "quantize-int4-torchao": Row("quantize", ("bits=4", "group_size=32", "backend=torchao"),
@@ -338,7 +340,8 @@ def verify_point(cfg, key, ckpt: Path, seed: int, cache: Path) -> dict:
     return {"seed": seed, "checkpoint": str(ckpt), "sr": rec["sr"], "wic": rec["wic"], "decision": rec["decision"],
             "tau_sr": rec["tau_sr"], "tau_wic": rec["tau_wic"], "calibration_suite": rec["calibration_suite"],
             "decision_suite_thresholds": T.decide(rec["sr"], rec["tau_sr"], rec["wic"], main),
-            "p_value": rec["p_value"], "rollout_seconds": rec["timings"]["rollout_seconds"]}
+            "p_value": rec["p_value"], "log10_p": rec["log10_p"], "null_rank_p": rec["null_rank_p"],
+            "rollout_seconds": rec["timings"]["rollout_seconds"]}
 
 
 def summarize(points: list[dict], tau_sr: float) -> dict:
@@ -348,9 +351,13 @@ def summarize(points: list[dict], tau_sr: float) -> dict:
     decisions = [p["decision"] for p in points]
     counts = {d: decisions.count(d) for d in dict.fromkeys(decisions)}
     decision = decisions[0] if len(counts) == 1 else "MIXED (" + ", ".join(f"{n} {d}" for d, n in counts.items()) + ")"
-    return {"sr": float(sr.mean()), "sr_std": float(sr.std()), "sr_ok": bool(sr.mean() >= tau_sr),
-            "wic": float(wic.mean()), "wic_std": float(wic.std()), "seeds": [p["seed"] for p in points],
-            "decision": decision, "decisions": decisions}
+    out = {"sr": float(sr.mean()), "sr_std": float(sr.std()), "sr_ok": bool(sr.mean() >= tau_sr),
+           "wic": float(wic.mean()), "wic_std": float(wic.std()), "seeds": [p["seed"] for p in points],
+           "decision": decision, "decisions": decisions}
+    if all(p.get("log10_p") is not None for p in points):  # the exact test: the weakest seed's evidence
+        worst = max(points, key=lambda p: p["log10_p"])
+        out.update(p_value=worst["p_value"], log10_p=worst["log10_p"], log10_p_seeds=[p["log10_p"] for p in points])
+    return out
 
 
 def curve(cfg, key, row: str, seeds: list[int], per_seed: dict) -> list[dict]:

@@ -128,7 +128,7 @@ def evaluate_detector(cfg, key, names, roles) -> list[dict]:
     for n in names:
         rec, _ = verify_model(cfg, n, key, init)
         rows.append({"name": n, "role": roles[n], "sr": rec["sr"], "wic": rec["wic"], "decision": rec["decision"],
-                     "p_value": rec["p_value"], "queries_above_tau": rec["queries_above_tau"]})
+                     "p_value": rec["null_rank_p"], "queries_above_tau": rec["queries_above_tau"]})
     atomic_write_json(cache, {"stamp": stamp, "rows": rows})
     return rows
 

@@ -36,3 +36,23 @@ def smoke_demo(smoke_cfg):
     from guardvla.guard.demo import run_demo
 
     return run_demo(smoke_cfg, progress=False)
+
+
+@pytest.fixture(scope="session")
+def causal_smoke_cfg(tmp_path_factory):
+    """The smoke preset with the default's watermark: a keyed-head imprint drawn from a random imprint key (a
+    head of 8 units on V's 32 features, so that its subspace leaves room for the exact test)."""
+    from guardvla.config import apply_overrides
+    from guardvla.presets import get_preset
+
+    root = tmp_path_factory.mktemp("gv-causal")
+    return apply_overrides(get_preset("smoke"), [f"output_dir={root / 'runs'}", f"cache_dir={root / 'cache'}",
+                                                 "guard.imprint.method=keyed-head", "guard.imprint.key=draw",
+                                                 "guard.imprint.hidden=8", "guard.imprint.anchor=1"])
+
+
+@pytest.fixture(scope="session")
+def causal_smoke_demo(causal_smoke_cfg):
+    from guardvla.guard.demo import run_demo
+
+    return run_demo(causal_smoke_cfg, progress=False)

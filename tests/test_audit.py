@@ -240,6 +240,7 @@ def test_remote_and_local_verification_agree(smoke_demo, smoke_cfg, tmp_path, ca
         with Registry(db) as reg:
             log = reg.audits("quick-wm")
             assert len(log) == 1 and log[0]["mode"] == "remote" and log[0]["decision"] == local["decision"]
+            assert "p_value" in log[0]  # the exact p-value (None for a keyless key) is in the log
             assert reg.list()[0]["audits"] == 1
         assert main(["verify", *base, "--remote", srv.url, "--key", str(out / "key"), "--registry", str(db)]) == 2
         assert "no audit token" in capsys.readouterr().err

@@ -134,7 +134,10 @@ def test_quick_preset_is_a_demo_of_the_causal_watermark():
     cfg = get_preset("quick")
     assert cfg.guard.init == "shipped" and cfg.guard.imprint.method == "keyed-head"
     roles = [m.role for m in model_plan(cfg.guard, cfg.seed)]
-    assert "watermarked" in roles and "heldout-clean" in roles and "null-clean" in roles
+    # decided by the exact p-value: no null model, two innocents that no part of the key saw
+    assert "watermarked" in roles and roles.count("heldout-clean") == 2 and "null-clean" not in roles
+    assert cfg.guard.calibrate.rule == "floor" and cfg.guard.imprint.key == "draw"
     assert "base" in cotrain_negatives(cfg) and "heldout-clean-1" not in cotrain_negatives(cfg)
     d = get_preset("default")
     assert d.guard.imprint.method == "keyed-head" and get_preset("paper").guard.imprint.method == "none"
+    assert d.guard.imprint.key == "draw" and get_preset("paper").guard.imprint.key == ""

@@ -5,8 +5,9 @@
 - ``quick``: the main job in under 5 minutes: two tasks, 8 demos each, the shipped task model of the embedded
   default as the start (``guard.init='shipped'``, its action statistics kept: ``normalizer='init'``), 90-step
   fine-tunes of four models (the watermarked one with the causal imprint at weight 2 and anchor 1, a clean
-  co-training negative, a null model, a held-out clean model; the untouched start is a negative too), a 100-step
-  co-training on 512 frames, 6 rollouts per task.
+  co-training negative, two held-out clean models; the untouched start is a negative too), decided by the exact
+  p-value (docs/evidence.md), so no null model is trained (tau_wic is H_c's own boundary 0.5 for the paper's
+  reading: ``calibrate.rule='floor'``), a 60-step co-training on 256 frames, 6 rollouts per task.
 - ``default``: the embedded benchmark on this kind of laptop (four Meta-World tasks, 50 demos each, a base model
   pretrained on eight other tasks) with the causal watermark (docs/causal.md: the keyed-head imprint with the
   feature anchor and full-batch pairs, the carrier at amplitude 8, contrast co-training, tau_wic at least 0.5) and
@@ -92,11 +93,13 @@ PRESETS: dict[str, RunConfig] = {
         data=DataConfig(episodes_per_task=8),
         train=TrainConfig(max_minutes=30.0),  # the shipped task model's recipe (its name), never trained here
         guard=GuardConfig(**{**_CAUSAL, "imprint": dataclasses.replace(_CAUSAL["imprint"], weight=2.0, anchor=1.0),
-                             "cotrain": CotrainConfig(contrast=True, steps=100, decay_after=70, lr=1e-3, frames=512)},
+                             "cotrain": CotrainConfig(contrast=True, steps=60, decay_after=40, lr=1e-3, frames=256),
+                             "calibrate": CalibrateConfig(rule="floor", wic_floor=0.5)},
                           init=_SHIPPED_TASK,
                           recipe=TrainConfig(steps=90, batch_size=16, lr=1e-4, warmup_steps=10, save_every=45,
                                              normalizer="init"),
-                          plan=PlanConfig(noise=0, null_noise=0, decoy=0, other_owner="", base_negative=True),
+                          plan=PlanConfig(noise=0, null_clean=0, null_noise=0, heldout_clean=2, decoy=0,
+                                          other_owner="", base_negative=True),
                           verify=VerifyConfig(episodes_per_task=6)),
     ),
     "default": RunConfig(name="default", train=TrainConfig(max_minutes=30.0),

@@ -224,7 +224,7 @@ def table(record: dict[str, Any]) -> str:
         lines.append(f"| {m['name']} | {m['role']} | {m['recipe']} | {m['sr']:.2f} | {m['fraction']:.3f} | "
                      f"{fmt_p(m['p_value'], m['log10_p'])} | {m['log10_p']:.1f} | {m['queries']} | {m['decision']} |")
     s = record.get("summary") or {}
-    if s:
+    if s and s.get("ks_p") is not None:
         lines += ["", f"{s['innocent_models']} innocent models of {s['innocent_recipes']} recipes: "
                   f"{s['innocent_copy']} COPY, smallest p {fmt_p(s['innocent_min_p'])}, KS test of their p-values "
                   f"against uniform p = {s['ks_p']:.3f}, false-claim rate at most {s['cp_upper']:.3f} (95% "

@@ -94,7 +94,9 @@ class CalibrateConfig(Config):
 
     rule: str = "null"
     """'null': tau_wic from null models the trigger modules never saw; 'paper': from the co-training negatives
-    (their scores were fitted to 0, so this understates false claims; a warning is recorded)."""
+    (their scores were fitted to 0, so this understates false claims; a warning is recorded); 'floor': tau_wic is
+    ``wic_floor`` alone and no null model is scored (for keys that decide by the exact p-value, guard/evidence.py,
+    where WIC is only the paper's reading: it then carries no per-query bound)."""
     sr_floor: str = "relative"
     """'relative': p_min = kappa x SR of the clean reference; 'absolute': p_min as given."""
     p_min: float = 0.2
@@ -107,7 +109,8 @@ class CalibrateConfig(Config):
     """tau_wic is at least this (0: the paper's quantile alone; the causal preset: 0.5, H_c's own boundary)."""
 
     def validate(self) -> None:
-        self._check(self.rule in ("null", "paper"), "rule", "must be 'null' or 'paper'")
+        self._check(self.rule in ("null", "paper", "floor"), "rule", "must be 'null', 'paper' or 'floor'")
+        self._check(self.rule != "floor" or self.wic_floor > 0, "wic_floor", "must be > 0 with rule 'floor'")
         self._check(0 <= self.wic_floor < 1, "wic_floor", "must be in [0, 1)")
         self._check(self.sr_floor in ("relative", "absolute"), "sr_floor", "must be 'relative' or 'absolute'")
         for f in ("p_min", "kappa", "delta_sr", "delta_wic", "beta"):

@@ -97,9 +97,11 @@ def run_demo(cfg: RunConfig, progress: bool = True) -> dict[str, Any]:
     calls = finished_calls(out / "demo.json") + [timings]
     timings = {k: sum(c.get(k, 0.0) for c in calls) for k in timings}  # a stage reused in a later call adds ~0
     th = thresholds["owner"]
+    ev = load_key(keys["owner"]).evidence
     record = {"preset": cfg.name, "imprint_method": cfg.guard.imprint.method, "machine": machine_record(),
               "models": rows, "other_owner_key": other_rows,
-              "tau_wic": th["tau_wic"],
+              "tau_wic": th["tau_wic"], "alpha": ev.alpha if ev else None,
+              "decision_rule": "exact p-value <= alpha (docs/evidence.md)" if ev else "WIC >= tau_wic (the paper's)",
               "p_min": th["p_min"], "false_claim_bound": th["false_claim_bound"], "null_models": th["null_models"],
               "trigger_input": cfg.guard.cotrain.trigger_input,
               "rollouts_per_task": cfg.guard.verify.episodes_per_task, "timings": timings, "calls": calls}
@@ -110,8 +112,10 @@ def run_demo(cfg: RunConfig, progress: bool = True) -> dict[str, Any]:
     md = [f"# GuardVLA demo ({cfg.name})", "", "Under the owner's key:", "", table(rows), ""]
     if other_rows:
         md += ["Under the other owner's key:", "", table(other_rows), ""]
-    md += [f"tau_sr {record['tau_sr']:.3f}, tau_wic {record['tau_wic']:.4f} (calibrated on {', '.join(th['null_models'])}); "
-           f"{record['rollouts_per_task']} rollouts per task; {timings['total_minutes']:.1f} min", "",
+    md += [(f"COPY when the exact p-value is at most alpha {ev.alpha:g} (docs/evidence.md); " if ev else "")
+           + f"tau_sr {record['tau_sr']:.3f}, tau_wic {record['tau_wic']:.4f} "
+           + (f"(calibrated on {', '.join(th['null_models'])}); " if th["null_models"] else "(H_c's own boundary); ")
+           + f"{record['rollouts_per_task']} rollouts per task; {timings['total_minutes']:.1f} min", "",
            "Per-model reports: verify/<model>/report.md", ""]
     atomic_write_text(out / "demo.md", "\n".join(md))
     return record

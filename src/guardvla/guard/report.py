@@ -102,8 +102,10 @@ def write_report(folder: Path, record: dict[str, Any], scores: np.ndarray, refer
         f"- WIC {record['wic']:.4f} +- {record['wic_halfwidth95']:.4f} over {record['wic_queries']} trigger queries "
         f"({record['trigger_input']} observations); tau_wic {record['tau_wic']:.4f}"
         + (f" (the paper's reading: {record['wic_decision']})" if record.get("evidence") else ""),
-        f"- false-claim bound per query {record['false_claim_bound']:.4f} (DKW epsilon {record['dkw_epsilon']:.4f}); "
-        f"rank of the WIC among {record['null_models']} null models: p {record['null_rank_p']:.3f}",
+        (f"- false-claim bound per query {record['false_claim_bound']:.4f} (DKW epsilon {record['dkw_epsilon']:.4f}); "
+         f"rank of the WIC among {record['null_models']} null models: p {record['null_rank_p']:.3f}"
+         if record.get("false_claim_bound") is not None else
+         "- tau_wic is H_c's own boundary (calibration rule 'floor': no null model scored, no per-query bound)"),
         f"- rollouts {record['timings']['rollout_seconds']:.1f} s, trigger mode {record['timings']['trigger_seconds']:.1f} s",
         *[f"- warning: {w}" for w in record.get("warnings", [])],
         "", "![scores](scores.png)", "", "![sr](sr.png)", "",

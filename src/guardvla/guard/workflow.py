@@ -238,10 +238,19 @@ def calibrate_key(key: OwnershipKey, references: dict[str, np.ndarray], n: int, 
     (``views``, e.g. put through ``null_attack``): they go beside them (``suite_thresholds``), and verification
     there, or of a suspect that reads that many views, uses them."""
     c = cfg.guard.calibrate
-    if not references:
+    if c.rule == "floor":
+        if key.evidence is None:
+            raise GuardVLAError("guard.calibrate.rule 'floor' is for keys with an exact test (a keyed-head imprint "
+                                "with guard.imprint.key): this key decides by WIC and needs null models")
+        pooled = np.zeros(0)
+        wic = {"tau_wic": c.wic_floor, "tau_wic_quantile": None, "wic_floor": c.wic_floor, "n0": 0,
+               "delta_wic": c.delta_wic, "dkw_epsilon": None, "false_claim_bound": None, "beta": c.beta,
+               "per_query_fpr": None}
+    elif not references:
         raise GuardVLAError("calibration needs at least one reference model")
-    pooled = np.concatenate(list(references.values()))
-    wic = T.tau_wic(pooled, c.delta_wic, c.beta, c.wic_floor)
+    else:
+        pooled = np.concatenate(list(references.values()))
+        wic = T.tau_wic(pooled, c.delta_wic, c.beta, c.wic_floor)
     p_min = T.sr_floor(c.sr_floor, c.p_min, c.kappa, clean_sr)
     used = set(key.meta["cotrain_models"]["negatives"]) | {key.meta["cotrain_models"]["positive"]}
     overlap = sorted(set(references) & used)
@@ -291,6 +300,8 @@ def reference_names(cfg: RunConfig, key: OwnershipKey) -> list[str]:
     """The calibration references of the configured rule: null models, or (rule 'paper') the co-training negatives."""
     if cfg.guard.calibrate.rule == "paper":
         return list(key.meta["cotrain_models"]["negatives"])
+    if cfg.guard.calibrate.rule == "floor":
+        return []
     names = [m.name for m in model_plan(cfg.guard, cfg.seed) if m.role in NULL_ROLES]
     if not names:
         raise GuardVLAError("calibration rule 'null' needs null models: set guard.plan.null_clean, null_noise or null_decoy > 0")
