@@ -13,7 +13,7 @@ import torch
 def test_subspace_pvalue_is_uniform_under_random_keys_and_small_inside_the_subspace():
     from scipy import stats
 
-    from guardvla.guard.evidence import basis, subspace_pvalue
+    from guardvla.guard.evidence import P_FLOOR_LOG10, basis, subspace_pvalue
 
     gen = torch.Generator().manual_seed(0)
     r = torch.randn(32, generator=gen)
@@ -24,8 +24,12 @@ def test_subspace_pvalue_is_uniform_under_random_keys_and_small_inside_the_subsp
     res = subspace_pvalue(inside, q)
     assert res["p_value"] < 1e-6 and res["log10_p"] < -6 and res["fraction"] > 0.9
     assert subspace_pvalue(torch.zeros(32), q)["p_value"] == 1.0  # no response, no evidence
-    tiny = subspace_pvalue(q[:, 0] * 1.0, q)  # all inside: below float range, log10 still finite
-    assert tiny["fraction"] == pytest.approx(1.0) and np.isfinite(tiny["log10_p"]) and tiny["log10_p"] < -20
+    tiny = subspace_pvalue(q[:, 0] * 1.0, q)  # all inside: reported at the floor of a 64-bit head seed
+    assert tiny["fraction"] == pytest.approx(1.0) and tiny["log10_p"] == pytest.approx(P_FLOOR_LOG10)
+    assert np.isfinite(tiny["log10_p_unfloored"]) and tiny["log10_p_unfloored"] < P_FLOOR_LOG10
+    wide = basis(torch.randn(64, 2048, generator=gen))  # a paper-size V: the tail underflows float64
+    deep = subspace_pvalue(wide @ torch.ones(64).double() + 0.5 * torch.randn(2048, generator=gen).double() / 45, wide)
+    assert np.isfinite(deep["log10_p_unfloored"]) and deep["log10_p_unfloored"] < -300 and deep["p_value"] > 0
 
 
 def test_imprint_keys_are_drawn_once_per_secret_and_change_the_head(tmp_path):
@@ -132,3 +136,16 @@ def test_the_floor_rule_needs_an_exact_test(smoke_demo, smoke_cfg, causal_smoke_
     keyed = load_key(tmp_path / "key")  # a copy: calibration rewrites the key
     th = calibrate_key(keyed, {}, 4, 1.0, apply_overrides(causal_smoke_cfg, floor))
     assert th["tau_wic"] == 0.5 and th["null_models"] == [] and th["false_claim_bound"] is None
+
+
+def test_a_key_tests_only_the_subspace_its_model_was_trained_on(smoke_demo, smoke_cfg, causal_smoke_demo,
+                                                                 causal_smoke_cfg):
+    from guardvla.guard.protect import resolve_init
+    from guardvla.guard.workflow import evidence_section
+
+    init, _ = resolve_init(causal_smoke_cfg, progress=False)
+    ours = Path(causal_smoke_cfg.output_dir) / causal_smoke_cfg.name / "models" / "watermarked" / "final"
+    assert evidence_section(causal_smoke_cfg, "010101", init, ours)["key_bits"] == 128
+    keyless = Path(smoke_cfg.output_dir) / smoke_cfg.name / "models" / "watermarked" / "final"
+    with pytest.warns(UserWarning, match="not trained with this run's imprint key"):
+        assert evidence_section(causal_smoke_cfg, "010101", init, keyless) is None

@@ -219,7 +219,7 @@ class Registry:
                  str(report_path) if report_path else None, record.get("mode", "local"), verifier)).lastrowid)
 
     def audits(self, name: str | None = None, limit: int = 50) -> list[dict[str, Any]]:
-        q = ("SELECT a.id, a.at, a.suspect, a.decision, a.sr, json_extract(a.record, '$.p_value') AS p_value, "
+        q = ("SELECT a.id, a.at, a.suspect, a.decision, a.sr, json_extract(a.record, '$.evidence.p_value') AS p_value, "
              "a.wic, a.mode, a.verifier, a.report_path, "
              "a.key_digest, m.name AS model FROM audits a LEFT JOIN keys k ON a.key_digest = k.digest "
              "LEFT JOIN models m ON k.model_id = m.id")

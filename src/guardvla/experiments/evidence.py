@@ -177,22 +177,25 @@ def run(cfg: RunConfig, out: Path, rows: Sequence[Row] = ROWS, command: str = ""
 
     dataset = ensure_dataset(cfg, progress=progress)
     start = _init(cfg, _start_row(), progress)
-    spec = evidence_section(cfg, OWNER, start)
+    owner = next(r for r in ROWS if r.role == "watermarked")  # trained first: it draws the owner's imprint key
+    owner_ckpt = Path(train_row(cfg, owner, dataset, progress)["checkpoint"])
+    spec = evidence_section(cfg, OWNER, start, owner_ckpt)
     if spec is None:
         raise ValueError(f"preset {cfg.name!r} has no exact test (guard.imprint.method keyed-head with a key)")
     ev = EvidenceKey(spec)
-    digest = hashlib.sha256(spec["imprint_key"].encode()).hexdigest()[:16]
     reference = ev.reference()
     ref_obs = observe(start, cfg, cache=run_dir(cfg) / "observed" / "start")
     c = cfg.guard.calibrate
     p_min = T.sr_floor(c.sr_floor, c.p_min, c.kappa, ref_obs.sr["sr"])
     tau_s = T.tau_sr(p_min, ref_obs.sr["episodes"], c.delta_sr)
+    # rows are reused only under the same test: the whole evidence section (key, subspace, frames, reference)
+    digest = hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:16]
     old = json.loads(out.read_text()) if out.is_file() else {}
     done = {m["name"]: m for m in old.get("models", [])} if old.get("key_digest") == digest else {}
     record: dict[str, Any] = {
         "benchmark": "evidence", "command": command, "preset": cfg.name, "alpha": ev.alpha, "method": METHOD,
         "assumption": ASSUMPTION, "queries_per_decision": 2 * int(spec["frames"]), "key_digest": digest,
-        "key_bits": spec["key_bits"], "subspace": {"k": int(spec["hidden"]), "dim": int(spec["dim"])},
+        "key_bits": spec["key_bits"], "head_seed_bits": spec.get("head_seed_bits"), "subspace": {"k": int(spec["hidden"]), "dim": int(spec["dim"])},
         "reference": str(start), "sr_reference": ref_obs.sr["sr"], "p_min": p_min, "tau_sr": tau_s,
         "rollouts_per_model": ref_obs.sr["episodes"], "machine": machine_record(), "models": []}
     for row in rows:
@@ -204,8 +207,12 @@ def run(cfg: RunConfig, out: Path, rows: Sequence[Row] = ROWS, command: str = ""
             m["train_steps"] = trained.get("steps")
             m["minutes"] = (time.time() - t) / 60
             done[row.name] = m
-        order = list(ROWS) + [r for r in rows if r not in ROWS]
-        record["models"] = [done[r.name] for r in order if r.name in done]
+        names = [r.name for r in list(ROWS) + [r for r in rows if r not in ROWS]]
+        names += [n for n in done if n not in names]  # rows of an earlier call that ROWS no longer has
+        for n in names:  # the decision under this call's SR floor and alpha
+            if n in done:
+                done[n]["decision"] = T.decide_p(done[n]["sr"], tau_s, done[n]["p_value"], ev.alpha)
+        record["models"] = [done[n] for n in names if n in done]
         record["summary"] = summary(record["models"], ev.alpha)
         record["queries_per_decision"] = max(m["queries"] for m in record["models"])
         atomic_write_json(out, record)

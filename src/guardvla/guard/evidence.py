@@ -35,10 +35,15 @@ from guardvla.config import GuardVLAError
 
 METHOD = "keyed-subspace"
 ASSUMPTION = ("The suspect was trained without the owner's imprint key and independently of it. The key (128 random "
-              "bits) was drawn before any model was trained and was never shown to anyone; under that assumption the "
-              "p-value is exact: it is the probability that an innocent model would show at least this much of its "
+              "bits, of which the keyed head's generator takes a 64-bit hash) was drawn before any model was trained "
+              "and was never shown to anyone; under that assumption the p-value is exact (down to 2^-64, below which "
+              "it is not reported): it is the probability that an innocent model would show at least this much of its "
               "response to the secret inside the key's random subspace.")
 KEY_BITS_MIN = 64
+HEAD_SEED_BITS = 64
+"""The keyed head's generator is seeded with 64 bits of sha256(imprint key, secret, seed): S is one of 2^64
+subspaces, so a p-value is exact down to 2^-64 and is reported no smaller (P_FLOOR_LOG10)."""
+P_FLOOR_LOG10 = -HEAD_SEED_BITS * math.log10(2)
 DEFAULT_ALPHA = 1e-6
 DEFAULT_FRAMES = 50
 
@@ -51,7 +56,7 @@ def basis(w1: torch.Tensor) -> torch.Tensor:
 
 def subspace_pvalue(r: torch.Tensor, q: torch.Tensor) -> dict[str, float]:
     """T = |Q^T r|^2 / |r|^2 and its exact upper tail under Beta(k/2, (d-k)/2); p = 1 when r is 0 (no response)."""
-    from scipy import stats
+    from scipy import special, stats
 
     d, k = q.shape
     r = r.double()
@@ -61,8 +66,14 @@ def subspace_pvalue(r: torch.Tensor, q: torch.Tensor) -> dict[str, float]:
     if norm2 <= 1e-20:
         return {"fraction": 0.0, "null_mean": k / d, "k": k, "dim": d, "p_value": 1.0, "log10_p": 0.0}
     t = min(1.0, float((q.T @ r).pow(2).sum()) / norm2)
-    log10 = float(stats.beta.logsf(t, k / 2, (d - k) / 2)) / math.log(10)
-    return {"fraction": t, "null_mean": k / d, "k": k, "dim": d, "p_value": float(10 ** log10), "log10_p": log10}
+    a, b = k / 2, (d - k) / 2
+    log10 = float(stats.beta.logsf(t, a, b)) / math.log(10)
+    if not math.isfinite(log10):  # below float range: the upper bound x^b / (b B(a, b)), x = 1 - t (a >= 1)
+        x = max(1.0 - t, 2.0 ** -52)
+        log10 = (b * math.log(x) - math.log(b) - float(special.betaln(a, b))) / math.log(10)
+    floored = max(log10, P_FLOOR_LOG10)
+    return {"fraction": t, "null_mean": k / d, "k": k, "dim": d, "p_value": float(10 ** floored),
+            "log10_p": floored, "log10_p_unfloored": log10}
 
 
 def phi(features: torch.Tensor) -> torch.Tensor:
@@ -112,6 +123,11 @@ class EvidenceKey:
         if not ref:
             return None
         path = Path(ref["path"])
+        if not (path / "config.json").is_file() and ref.get("shipped"):  # a key made in another checkout
+            from guardvla.training.pipeline import shipped_task_model
+
+            found = shipped_task_model(ref["shipped"])
+            path = found / "final" if found is not None else path
         if not (path / "config.json").is_file():
             raise GuardVLAError(f"the key's reference checkpoint {path} is missing (the protected model's start)")
         if weights_identity(path) != ref["identity"]:
@@ -154,8 +170,16 @@ def evidence_spec(imprint, secret: str, imprint_key: str, carrier: str, carrier_
     """The key's ``evidence`` section for a keyed-head imprint (``imprint``: its ImprintConfig)."""
     from guardvla.io import weights_identity
 
-    ref = {"path": str(reference), "identity": weights_identity(reference)} if reference is not None else None
+    ref = None
+    if reference is not None:
+        from guardvla.training.pipeline import shipped_task_model
+
+        name = Path(reference).parent.name
+        shipped = shipped_task_model(name)
+        ref = {"path": str(reference), "identity": weights_identity(reference),
+               "shipped": name if shipped is not None and (shipped / "final").resolve() == Path(reference).resolve()
+               else None}
     return {"method": METHOD, "secret": secret, "imprint_key": imprint_key, "seed": int(imprint.seed),
             "hidden": int(imprint.hidden), "dim": int(dim), "carrier": carrier, "carrier_config": carrier_config,
             "view_index": list(view_index), "reference": ref, "alpha": float(alpha), "frames": int(frames),
-            "key_bits": 4 * len(imprint_key)}
+            "key_bits": 4 * len(imprint_key), "head_seed_bits": HEAD_SEED_BITS}

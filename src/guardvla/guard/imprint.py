@@ -60,21 +60,41 @@ KEY_DRAW = "draw"
 KEYS_FILE = "imprint-keys.json"
 
 
-def imprint_key(key: str, run: Path, secret: str, owner_secret: str) -> str:
+def imprint_key(key: str, run: Path, secret: str, owner_secret: str, draw: bool = True) -> str:
     """The imprint key of the models trained with ``secret`` in a run (``guard.imprint.key``): '' (keyless,
     the old head), the owner's given hex key (for the owner's secret), or one drawn at random (128 bits,
     ``secrets.token_hex``) the first time a secret needs it and kept in ``<run>/imprint-keys.json``: the owner's,
-    and the other owner's and each decoy's, each drawn on its own."""
+    and the other owner's and each decoy's, each drawn on its own (under a lock: runs of ``protect --only`` may
+    draw at once). ``draw=False``: '' when none was drawn yet (a key is made from what models were trained with)."""
     if not key:
         return ""
     if key != KEY_DRAW and secret == owner_secret:
         return key
+    import fcntl
+
     path = Path(run) / KEYS_FILE
-    keys = json.loads(path.read_text()) if path.is_file() else {}
-    if secret not in keys:
-        keys[secret] = secrets.token_hex(16)
-        atomic_write_json(path, keys)
-    return keys[secret]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        keys = json.loads(path.read_text()) if path.is_file() else {}
+        if secret not in keys and draw:
+            keys[secret] = secrets.token_hex(16)
+            atomic_write_json(path, keys)
+    return keys.get(secret, "")
+
+
+def key_digest(key: str) -> str:
+    """What a model's training record names its imprint key by (never the key itself)."""
+    return hashlib.sha256(key.encode()).hexdigest()[:16]
+
+
+def trained_key_digest(checkpoint: Path) -> str | None:
+    """The imprint-key digest a keyed-head model was trained with (its trainer record), or None."""
+    rec = Path(checkpoint).parent / "train_config.json"
+    if not rec.is_file():
+        return None
+    objective = json.loads(rec.read_text()).get("objective") or {}
+    return objective.get("key") or None
 
 
 def pooled_features(model: VLA, images: torch.Tensor) -> torch.Tensor:

@@ -6,7 +6,6 @@ can be trained on its own (``guardvla protect --only clean-1``), so the variants
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from pathlib import Path
@@ -73,7 +72,8 @@ def imprint_objective_for(cfg: RunConfig, spec: ModelSpec, init: Path | None = N
     imp = cfg.guard.imprint
     if imp.method == "none" or spec.mode != "owner":
         return None
-    from guardvla.guard.imprint import ImprintTransform, imprint_key, imprint_objective, keyed_head, view_indices
+    from guardvla.guard.imprint import (ImprintTransform, imprint_key, imprint_objective, key_digest, keyed_head,
+                                        view_indices)
     from guardvla.models import from_pretrained
     from guardvla.models.vision import build_vision
 
@@ -94,7 +94,7 @@ def imprint_objective_for(cfg: RunConfig, spec: ModelSpec, init: Path | None = N
     # the trainer's config record names the key's digest (it decides resumption), never the key itself
     record = {k: v for k, v in imp.to_dict().items() if k != "key"}  # keyless runs keep their old record
     if key:
-        record["key"] = hashlib.sha256(key.encode()).hexdigest()[:16]
+        record["key"] = key_digest(key)
     return transform, objective, {**record, "secret": spec.secret,
                                                             "carrier": cfg.guard.carrier,
                                                             "carrier_config": carrier.cfg.to_dict()}

@@ -227,6 +227,9 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
         p_value, rule = evidence["p_value"], f"p <= alpha ({evidence['method']}, exact)"
     else:
         decision, p_value, rule = wic_decision, None, "WIC >= tau_wic (the paper's rule)"
+        if th.get("rule") == "floor":
+            warn.append("this key has no exact test, and its tau_wic is the floor alone (calibration rule 'floor', "
+                        "no null model): the decision carries no false-claim bound; calibrate it with rule 'null'")
     per_task = {}
     for task in dict.fromkeys(obs.tasks):
         m = np.array([t == task for t in obs.tasks])

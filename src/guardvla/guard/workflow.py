@@ -165,11 +165,13 @@ def cotrain_digest(cfg: RunConfig, positive: str, negatives: Sequence[str], secr
     return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def evidence_section(cfg: RunConfig, secret: str, init: Path | None) -> dict | None:
-    """The key's exact-test section (guard/evidence.py) for the models trained with ``secret``: None unless they
-    carry a keyed-head imprint drawn from an imprint key (keyless heads are fixed by a few bits: no secret)."""
+def evidence_section(cfg: RunConfig, secret: str, init: Path | None, positive: Path) -> dict | None:
+    """The key's exact-test section (guard/evidence.py) for the models trained with ``secret``: None unless the
+    positive checkpoint ``positive`` was trained with a keyed-head imprint from the run's imprint key (its
+    training record names the key's digest; keyless heads are fixed by a few bits: no secret). Nothing is drawn
+    here: a key tests the subspace its model was trained on, or none."""
     from guardvla.guard.evidence import evidence_spec
-    from guardvla.guard.imprint import imprint_key
+    from guardvla.guard.imprint import imprint_key, key_digest, trained_key_digest
     from guardvla.models.vision import build_vision
 
     imp = cfg.guard.imprint
@@ -179,7 +181,12 @@ def evidence_section(cfg: RunConfig, secret: str, init: Path | None) -> dict | N
     if imp.hidden >= dim:  # the head's row space is all of V's features: nothing to test
         warnings.warn(f"guard.imprint.hidden {imp.hidden} >= V's width {dim}: the key has no exact test", stacklevel=2)
         return None
-    key = imprint_key(imp.key, run_dir(cfg), secret, cfg.guard.owner_secret)
+    key = imprint_key(imp.key, run_dir(cfg), secret, cfg.guard.owner_secret, draw=False)
+    trained = trained_key_digest(positive)
+    if not key or trained != key_digest(key):
+        warnings.warn(f"{positive} was not trained with this run's imprint key for {secret} (its record names "
+                      f"{trained or 'none'}): the key has no exact test and decides by WIC", stacklevel=2)
+        return None
     v = cfg.guard.verify
     return evidence_spec(imp, secret, key, cfg.guard.carrier, cfg.guard.carrier_config().to_dict(),
                          view_indices(cfg.guard.views), dim, init, v.alpha,
@@ -207,7 +214,7 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
             old = None
         if old is not None and old.meta.get("cotrain_inputs") == inputs:
             old.reused = True
-            ev = evidence_section(cfg, secret, init)
+            ev = evidence_section(cfg, secret, init, checkpoint(cfg, positive, init))
             if old.meta.get("evidence") != ev:  # a key from before exact evidence, or another alpha
                 old.meta["evidence"] = ev
                 old.save(out)
@@ -222,7 +229,7 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
             "protected_model": positive, "cotrain_models": {"positive": positive, "negatives": list(negatives)},
             "cotrain_record": {k: v for k, v in record.items() if k != "history"},
             "cotrain_history": record["history"], "cotrain_inputs": inputs, "thresholds": {},
-            "evidence": evidence_section(cfg, secret, init),
+            "evidence": evidence_section(cfg, secret, init, checkpoint(cfg, positive, init)),
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     key = OwnershipKey(meta, p_t, h_c)
     key.save(out)
