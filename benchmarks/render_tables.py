@@ -643,8 +643,8 @@ def evidence_summary_table() -> str | None:
     lines = ["| models | recipe | SR | exact p-value | decisions |", "|---|---|---|---|---|"]
     for recipe, ms in groups.items():
         ps = sorted(ms, key=lambda m: m["log10_p"])
-        p = fmt_p(ps[0]["p_value"], ps[0]["log10_p"]) + ("" if len(ms) == 1 else
-                                                          " - " + fmt_p(ps[-1]["p_value"], ps[-1]["log10_p"]))
+        lo, hi = fmt_p(ps[0]["p_value"], ps[0]["log10_p"]), fmt_p(ps[-1]["p_value"], ps[-1]["log10_p"])
+        p = lo if lo == hi else f"{lo} - {hi}"
         srs = sorted(m["sr"] for m in ms)
         sr = _pct(srs[0]) + ("" if srs[0] == srs[-1] else f" - {_pct(srs[-1])}")
         dec = ", ".join(f"{d} x{sum(m['decision'] == d for m in ms)}" for d in dict.fromkeys(m["decision"] for m in ms))
