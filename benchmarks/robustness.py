@@ -489,7 +489,13 @@ def main() -> int:
                    help="verify every row under this KEY_VARIANTS key instead of the main one (another --out)")
     p.add_argument("--rerun", action="store_true",
                    help="measure every row again, also those --out holds under the same key, options and seeds")
+    p.add_argument("--no-cover", action="store_true",
+                   help="skip the covering calibrations (COVER: 1000-step fine-tunes of the null models), e.g. for "
+                        "keys that decide by the exact p-value, which needs no null model")
     args = p.parse_args()
+    if args.no_cover:
+        global COVER
+        COVER = {}
     if args.plot_only:
         if not Path(args.out).is_file():
             raise SystemExit(f"--plot-only: {args.out} does not exist")
