@@ -40,6 +40,11 @@ def carrier_config(name: str, **fields) -> CarrierConfig:
     return _load(name)[1](**fields)
 
 
+def carrier_from_record(name: str, config: dict) -> Carrier:
+    """The carrier a key recorded: its name and its config's ``to_dict()``."""
+    return create_carrier(name, _load(name)[1].from_dict(config))
+
+
 def create_carrier(name: str, cfg: CarrierConfig | None = None, **fields) -> Carrier:
     cls, cfg_cls = _load(name)
     cfg = cfg if cfg is not None else cfg_cls(**fields)

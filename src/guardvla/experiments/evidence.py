@@ -17,13 +17,11 @@ their own; the paper's noise models (a random other secret per frame).
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
-import numpy as np
 
 from guardvla.configs import RunConfig
 from guardvla.guard import thresholds as T

@@ -39,13 +39,10 @@ ASSUMPTION = ("The suspect was trained without the owner's imprint key and indep
               "and was never shown to anyone; under that assumption the p-value is exact (down to 2^-64, below which "
               "it is not reported): it is the probability that an innocent model would show at least this much of its "
               "response to the secret inside the key's random subspace.")
-KEY_BITS_MIN = 64
 HEAD_SEED_BITS = 64
 """The keyed head's generator is seeded with 64 bits of sha256(imprint key, secret, seed): S is one of 2^64
 subspaces, so a p-value is exact down to 2^-64 and is reported no smaller (P_FLOOR_LOG10)."""
 P_FLOOR_LOG10 = -HEAD_SEED_BITS * math.log10(2)
-DEFAULT_ALPHA = 1e-6
-DEFAULT_FRAMES = 50
 
 
 def basis(w1: torch.Tensor) -> torch.Tensor:
@@ -108,10 +105,9 @@ class EvidenceKey:
         return basis(head[1].weight.detach())
 
     def carrier(self):
-        from guardvla.carriers import carrier_config, create_carrier
+        from guardvla.carriers import carrier_from_record
 
-        name = self.spec["carrier"]
-        return create_carrier(name, type(carrier_config(name)).from_dict(self.spec["carrier_config"]))
+        return carrier_from_record(self.spec["carrier"], self.spec["carrier_config"])
 
     def reference(self):
         """The starting checkpoint as a local suspect, or None (the key's start was 'scratch')."""

@@ -87,11 +87,9 @@ class OwnershipKey:
         return CotrainConfig.from_dict(self.meta["cotrain"])
 
     def carrier(self):
-        from guardvla.carriers import carrier_config, create_carrier
+        from guardvla.carriers import carrier_from_record
 
-        name = self.meta["carrier"]
-        cfg = type(carrier_config(name)).from_dict(self.meta["carrier_config"])  # registers the carrier's config
-        return create_carrier(name, cfg)
+        return carrier_from_record(self.meta["carrier"], self.meta["carrier_config"])
 
     @property
     def trigger_digest(self) -> str:
