@@ -9,6 +9,10 @@ import pytest
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
+if "GUARDVLA_SIGNING_KEY" not in os.environ:  # keys and audit heads are signed by a test identity, never the user's
+    import tempfile
+
+    os.environ["GUARDVLA_SIGNING_KEY"] = os.path.join(tempfile.mkdtemp(prefix="gv-identity-"), "signing-key.pem")
 
 import torch  # noqa: E402
 

@@ -264,7 +264,7 @@ def test_registry_migrates_an_old_file_and_refuses_a_newer_one(tmp_path):
         old.db.execute("INSERT INTO audits (at, key_digest, key_path, suspect, decision, sr, wic, record) "
                        "VALUES ('2026-01-01', 'd', 'k', 's', 'COPY', 1.0, 0.9, '{}')")
     with Registry(db) as reg:
-        assert reg.version == SCHEMA_VERSION == 2
+        assert reg.version == SCHEMA_VERSION == 3 and reg.verify_log()["ok"]
         row = reg.audits()[0]
         assert row["suspect"] == "s" and row["mode"] == "local" and row["verifier"] == ""
         with pytest.raises(sqlite3.DatabaseError, match="append-only"):
@@ -325,7 +325,7 @@ def test_registry_add_show_and_key_checks(tmp_path, capsys, monkeypatch):
 
     db = ["--registry", str(tmp_path / "r.db")]
     with Registry(tmp_path / "r.db") as reg:
-        aid = reg.log_audit({"suspect": "s1", "decision": "COPY", "sr": 0.9, "wic": 0.8}, cal, tmp_path / "rep.md")
+        aid = reg.log_audit({"suspect": "s1", "decision": "COPY", "sr": 0.9, "wic": 0.8}, cal, tmp_path / "rep.md")["audit_id"]
     capsys.readouterr()
     assert main(["registry", "list", *db]) == 0 and json.loads(capsys.readouterr().out)[0]["audits"] == 1
     assert main(["registry", "show", "m", *db]) == 0

@@ -3,11 +3,20 @@
 An embedded SQLite file (``--registry``, else ``$GUARDVLA_REGISTRY``, else ``<output_dir>/registry.db``, i.e.
 ``runs/registry.db``). The schema is versioned with ``PRAGMA user_version`` and migrated forward on open, inside
 one write transaction, so two processes opening an old file migrate it once. Writers take the write lock up front (``BEGIN IMMEDIATE``) and wait
-for it (busy timeout), and the file runs in WAL mode, so concurrent verifiers and readers are safe. Triggers
-refuse any UPDATE or DELETE of the audit log.
+for it (busy timeout), and the file runs in WAL mode, so concurrent verifiers and readers are safe.
 
 A key is identified by the sha256 of its ``checksums.json`` (which covers key.json, thresholds included, and both
-trigger modules): a recalibrated key is a new key version of the same model.
+trigger modules): a recalibrated key is a new key version of the same model. A key must carry its owner's
+signature (guard/key.py), and every later version of a model's key must be signed by the same owner.
+
+The audit log is tamper-evident, not only append-only:
+- triggers refuse UPDATE, DELETE and an INSERT at or below the last id (so REPLACE cannot rewrite a row);
+- each row commits to the previous row's hash (``row_hash = sha256(prev_hash, the row's fields)``), and each
+  append signs the new head (registry id, row id, row hash) with the verifier's identity (guardvla.signing) into
+  ``heads``; the signed head is also handed out as the verification's receipt (the report folder's receipt.json);
+- ``verify_log`` (``guardvla audit verify``) recomputes the chain and the signatures and checks the triggers: any
+  edit, insertion, reordering or deletion inside the log, or a dropped or altered trigger, is reported. Cutting
+  rows off the end together with their heads leaves a shorter valid log: a receipt of a later row shows it.
 """
 
 from __future__ import annotations
@@ -15,7 +24,9 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import getpass
+import hashlib
 import json
+import math
 import os
 import socket
 import sqlite3
@@ -50,6 +61,69 @@ MIGRATIONS: tuple[str, ...] = (
     CREATE INDEX audits_by_key ON audits(key_digest, at);
     """,
 )
+GENESIS = "0" * 64
+HEAD_FORMAT = "guardvla-audit-head/1"
+CHAIN_FIELDS = ("id", "at", "key_digest", "key_path", "suspect", "decision", "sr", "wic", "record", "report_path",
+                "mode", "verifier")
+"""The fields of an audit row its hash covers (with the previous row's hash)."""
+TRIGGERS = {
+    "audits_no_update": "CREATE TRIGGER audits_no_update BEFORE UPDATE ON audits BEGIN SELECT RAISE(ABORT, "
+                        "'the audit log is append-only'); END",
+    "audits_no_delete": "CREATE TRIGGER audits_no_delete BEFORE DELETE ON audits BEGIN SELECT RAISE(ABORT, "
+                        "'the audit log is append-only'); END",
+    "audits_append_only": "CREATE TRIGGER audits_append_only BEFORE INSERT ON audits WHEN NEW.id IS NULL OR "
+                          "NEW.id <= (SELECT IFNULL(MAX(id), 0) FROM audits) BEGIN SELECT RAISE(ABORT, "
+                          "'the audit log is append-only'); END",
+    "heads_no_update": "CREATE TRIGGER heads_no_update BEFORE UPDATE ON heads BEGIN SELECT RAISE(ABORT, "
+                       "'the audit log is append-only'); END",
+    "heads_no_delete": "CREATE TRIGGER heads_no_delete BEFORE DELETE ON heads BEGIN SELECT RAISE(ABORT, "
+                       "'the audit log is append-only'); END",
+    "heads_append_only": "CREATE TRIGGER heads_append_only BEFORE INSERT ON heads WHEN NEW.audit_id IN "
+                         "(SELECT audit_id FROM heads) BEGIN SELECT RAISE(ABORT, 'the audit log is append-only'); END",
+}
+"""Every trigger of the log, as created; verify_log compares sqlite_master's text with these."""
+
+
+def row_hash(prev: str, row: dict[str, Any]) -> str:
+    """The chained hash of one audit row: sha256 of the previous row's hash and the row's CHAIN_FIELDS."""
+    body = json.dumps([prev, *[row[f] for f in CHAIN_FIELDS]], separators=(",", ":"), ensure_ascii=True)
+    return hashlib.sha256(body.encode()).hexdigest()
+
+
+def head_message(registry_id: str, audit_id: int, digest: str) -> bytes:
+    """What a signed head (and a receipt) signs."""
+    return f"{HEAD_FORMAT}|{registry_id}|{audit_id}|{digest}".encode()
+
+
+def _chain(db: sqlite3.Connection) -> None:
+    """Migration 3: signers of keys, the hash chain over the rows already logged, the signed heads."""
+    import secrets
+
+    from guardvla.signing import Identity
+
+    for stmt in ("ALTER TABLE keys ADD COLUMN signer TEXT", "ALTER TABLE audits ADD COLUMN prev_hash TEXT",
+                 "ALTER TABLE audits ADD COLUMN row_hash TEXT",
+                 "CREATE TABLE registry_meta (name TEXT PRIMARY KEY, value TEXT NOT NULL)",
+                 "CREATE TABLE heads (audit_id INTEGER PRIMARY KEY, row_hash TEXT NOT NULL, public_key TEXT NOT NULL,"
+                 " signature TEXT NOT NULL, at TEXT NOT NULL)", "DROP TRIGGER IF EXISTS audits_no_update"):
+        db.execute(stmt)
+    rid = secrets.token_hex(16)
+    db.execute("INSERT INTO registry_meta VALUES ('id', ?)", (rid,))
+    rows = db.execute(f"SELECT {', '.join(CHAIN_FIELDS)} FROM audits ORDER BY id").fetchall()
+    prev, ident = GENESIS, (Identity.load() if rows else None)
+    for r in rows:
+        h = row_hash(prev, dict(r))
+        db.execute("UPDATE audits SET prev_hash = ?, row_hash = ? WHERE id = ?", (prev, h, r["id"]))
+        db.execute("INSERT INTO heads VALUES (?,?,?,?,?)",
+                   (r["id"], h, ident.public_hex, ident.sign(head_message(rid, r["id"], h)), _now()))
+        prev = h
+    db.execute("INSERT INTO registry_meta VALUES ('chained_at_migration', ?)", (str(len(rows)),))
+    for name, sql in TRIGGERS.items():
+        if name != "audits_no_delete":
+            db.execute(sql)
+
+
+MIGRATIONS = (*MIGRATIONS, _chain)
 SCHEMA_VERSION = len(MIGRATIONS)
 
 
@@ -117,8 +191,11 @@ class Registry:
         with self._write():
             v = self.version  # re-read under the write lock: another process may have migrated meanwhile
             for n in range(v, upto):
-                for stmt in _statements(MIGRATIONS[n]):
-                    self.db.execute(stmt)
+                if callable(MIGRATIONS[n]):
+                    MIGRATIONS[n](self.db)
+                else:
+                    for stmt in _statements(MIGRATIONS[n]):
+                        self.db.execute(stmt)
                 self.db.execute(f"PRAGMA user_version = {n + 1}")
 
     @contextlib.contextmanager
@@ -143,10 +220,11 @@ class Registry:
 
     # --- models and keys --------------------------------------------------------------------------------------
     def add(self, name: str, key_path: str | Path, checkpoint: str | Path | None = None, notes: str = "") -> dict:
-        """Register a protected model (once) and a key version for it; an already registered key is an error."""
+        """Register a protected model (once) and a key version for it; an already registered key, an unsigned
+        one, or one signed by another owner than the model's first key is an error."""
         from guardvla.guard.key import load_key
 
-        key = load_key(key_path)  # refuses a tampered or incomplete key
+        key = load_key(key_path, require_signed=True)  # refuses a tampered, unsigned or out-of-range key
         if not key.thresholds:
             raise GuardVLAError(f"ownership key {key_path} is not calibrated: run `guardvla calibrate` first")
         digest = key_digest(key_path)
@@ -171,10 +249,23 @@ class Registry:
                 if ck_sha and row["checkpoint_sha256"] and ck_sha != row["checkpoint_sha256"]:
                     raise GuardVLAError(f"model {name!r} is registered with other weights (sha256 "
                                         f"{row['checkpoint_sha256'][:12]}, given {ck_sha[:12]})")
-            self.db.execute("INSERT INTO keys (model_id, path, digest, checksums, thresholds, created_at) "
-                            "VALUES (?,?,?,?,?,?)", (mid, str(Path(key_path).resolve()), digest, checksums,
-                                                     json.dumps(th), _now()))
+                pinned = self._signer(mid)
+                if pinned and pinned != key.signer:
+                    raise GuardVLAError(f"key {key_path} is signed by {key.signer[:16]}, but model {name!r} is "
+                                        f"registered by {pinned[:16]}: only its owner adds key versions")
+            self.db.execute("INSERT INTO keys (model_id, path, digest, checksums, thresholds, created_at, signer) "
+                            "VALUES (?,?,?,?,?,?,?)", (mid, str(Path(key_path).resolve()), digest, checksums,
+                                                       json.dumps(th), _now(), key.signer))
         return self.show(name)
+
+    def _signer(self, model_id: int) -> str | None:
+        """The signer of a model's first signed key (every later version must have it)."""
+        r = self.db.execute("SELECT signer FROM keys WHERE model_id = ? AND signer IS NOT NULL ORDER BY id LIMIT 1",
+                            (model_id,)).fetchone()
+        return r["signer"] if r else None
+
+    def has_model(self, name: str) -> bool:
+        return self.db.execute("SELECT 1 FROM models WHERE name = ?", (name,)).fetchone() is not None
 
     def list(self) -> list[dict[str, Any]]:
         rows = self.db.execute(
@@ -189,7 +280,7 @@ class Registry:
             known = [r[0] for r in self.db.execute("SELECT name FROM models ORDER BY id")]
             raise GuardVLAError(f"no protected model {name!r} in {self.path} (registered: {', '.join(known) or 'none'})")
         keys = [dict(r) | {"thresholds": json.loads(r["thresholds"])} for r in self.db.execute(
-            "SELECT id, path, digest, thresholds, created_at FROM keys WHERE model_id = ? ORDER BY id", (m["id"],))]
+            "SELECT id, path, digest, signer, thresholds, created_at FROM keys WHERE model_id = ? ORDER BY id", (m["id"],))]
         return {"model": dict(m), "keys": keys, "audits": self.audits(name, audits)}
 
     def key_path(self, name: str) -> Path:
@@ -201,22 +292,102 @@ class Registry:
         if not (Path(k["path"]) / "checksums.json").is_file() or key_digest(k["path"]) != k["digest"]:
             raise GuardVLAError(f"the key registered for {name!r} at {k['path']} is missing or was changed (a "
                                 f"recalibrated key is a new version: guardvla registry add {name} --key {k['path']})")
+        from guardvla.guard.key import key_signer
+
+        if k.get("signer") and key_signer(k["path"]) != k["signer"]:
+            raise GuardVLAError(f"the key registered for {name!r} at {k['path']} is no longer signed by its owner "
+                                f"{k['signer'][:16]}")
         return Path(k["path"])
 
     # --- the audit log ----------------------------------------------------------------------------------------
-    def log_audit(self, record: dict[str, Any], key_path: str | Path, report_path: str | Path | None = None) -> int:
-        """Append one verification (its full result record) to the log; returns its id."""
+    @property
+    def registry_id(self) -> str:
+        return self.db.execute("SELECT value FROM registry_meta WHERE name = 'id'").fetchone()[0]
+
+    def log_audit(self, record: dict[str, Any], key_path: str | Path, report_path: str | Path | None = None,
+                  identity=None) -> dict[str, Any]:
+        """Append one verification (its full result record) to the chained log and sign the new head with
+        ``identity`` (default: guardvla.signing's); returns the receipt: registry id, audit id, row hash, signer
+        and signature (``verify_log`` checks receipts)."""
+        from guardvla.signing import Identity
+
+        ident = identity or Identity.load()
         try:
             verifier = f"{getpass.getuser()}@{socket.gethostname()}"
         except Exception:
             verifier = socket.gethostname()
+        row = {"at": _now(), "key_digest": key_digest(key_path), "key_path": str(Path(key_path).resolve()),
+               "suspect": str(record["suspect"]), "decision": str(record["decision"]), "sr": _num(record.get("sr")),
+               "wic": _num(record.get("wic")), "record": json.dumps(record), "mode": str(record.get("mode", "local")),
+               "report_path": str(report_path) if report_path else None, "verifier": verifier}
         with self._write():
-            return int(self.db.execute(
-                "INSERT INTO audits (at, key_digest, key_path, suspect, decision, sr, wic, record, report_path, mode, "
-                "verifier) VALUES (?,?,?,?,?,?,?,?,?,?,?)",
-                (_now(), key_digest(key_path), str(Path(key_path).resolve()), str(record["suspect"]),
-                 str(record["decision"]), record.get("sr"), record.get("wic"), json.dumps(record),
-                 str(report_path) if report_path else None, record.get("mode", "local"), verifier)).lastrowid)
+            last = self.db.execute("SELECT id, row_hash FROM audits ORDER BY id DESC LIMIT 1").fetchone()
+            row["id"] = (last["id"] if last else 0) + 1
+            prev = last["row_hash"] if last else GENESIS
+            h = row_hash(prev, row)
+            cols = [*CHAIN_FIELDS, "prev_hash", "row_hash"]
+            self.db.execute(f"INSERT INTO audits ({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))})",
+                            (*[row[f] for f in CHAIN_FIELDS], prev, h))
+            rid = self.registry_id
+            sig = ident.sign(head_message(rid, row["id"], h))
+            self.db.execute("INSERT INTO heads VALUES (?,?,?,?,?)", (row["id"], h, ident.public_hex, sig, row["at"]))
+        return {"format": HEAD_FORMAT, "registry_id": rid, "audit_id": row["id"], "row_hash": h,
+                "public_key": ident.public_hex, "signature": sig}
+
+    def verify_log(self, receipts: list[dict[str, Any]] = (), signer: str | None = None) -> dict[str, Any]:
+        """Check the whole log: triggers as created, ids 1..n, every row's hash chained and recomputed, every
+        row's head present and signed (by ``signer`` when given, else by one key throughout), and each receipt
+        (log_audit's) still matching its row. Returns ``{ok, rows, signers, problems}``."""
+        from guardvla.signing import verify
+
+        problems: list[str] = []
+        have = {r["name"]: " ".join(r["sql"].split()) for r in
+                self.db.execute("SELECT name, sql FROM sqlite_master WHERE type = 'trigger'")}
+        for name, sql in TRIGGERS.items():
+            if name not in have:
+                problems.append(f"trigger {name} is missing (dropped)")
+            elif have[name] != " ".join(sql.split()):
+                problems.append(f"trigger {name} was altered")
+        problems += [f"unexpected trigger {n}" for n in have if n not in TRIGGERS]
+        rid = self.registry_id
+        heads = {r["audit_id"]: dict(r) for r in self.db.execute("SELECT * FROM heads")}
+        rows = self.db.execute(f"SELECT {', '.join(CHAIN_FIELDS)}, prev_hash, row_hash FROM audits ORDER BY id")
+        prev, n, hashes, signers = GENESIS, 0, {}, set()
+        for r in rows:
+            n += 1
+            r = dict(r)
+            if r["id"] != n:
+                problems.append(f"audit ids jump from {n - 1} to {r['id']} (rows deleted or inserted)")
+                n = r["id"]
+            if r["prev_hash"] != prev:
+                problems.append(f"audit {r['id']} does not follow the row before it (prev_hash)")
+            h = row_hash(r["prev_hash"] or "", r)
+            if h != r["row_hash"]:
+                problems.append(f"audit {r['id']} was changed (its hash does not match its fields)")
+            hashes[r["id"]] = r["row_hash"]
+            prev = r["row_hash"]
+            hd = heads.pop(r["id"], None)
+            if hd is None:
+                problems.append(f"audit {r['id']} has no signed head")
+            elif hd["row_hash"] != r["row_hash"] or not verify(hd["public_key"], hd["signature"],
+                                                               head_message(rid, r["id"], r["row_hash"])):
+                problems.append(f"audit {r['id']}: its signed head does not hold")
+            else:
+                signers.add(hd["public_key"])
+        problems += [f"a signed head for audit {a}, which the log no longer holds" for a in sorted(heads)]
+        if signer and signers - {signer}:
+            problems.append(f"heads signed by {', '.join(sorted(x[:16] for x in signers - {signer}))}, not {signer[:16]}")
+        for rc in receipts:
+            a = rc.get("audit_id")
+            if rc.get("registry_id") != rid:
+                problems.append(f"receipt for audit {a} is of another registry ({str(rc.get('registry_id'))[:16]})")
+            elif not verify(str(rc.get("public_key")), str(rc.get("signature")),
+                            head_message(rid, a, str(rc.get("row_hash")))):
+                problems.append(f"receipt for audit {a} is not validly signed")
+            elif hashes.get(a) != rc.get("row_hash"):
+                problems.append(f"audit {a} of a receipt is missing or changed (rows cut off or rewritten)")
+        return {"registry": str(self.path), "ok": not problems, "rows": n,
+                "signers": sorted(x[:16] for x in signers), "problems": problems}
 
     def audits(self, name: str | None = None, limit: int = 50) -> list[dict[str, Any]]:
         q = ("SELECT a.id, a.at, a.suspect, a.decision, a.sr, json_extract(a.record, '$.evidence.p_value') AS p_value, "
@@ -235,6 +406,12 @@ class Registry:
         if r is None:
             raise GuardVLAError(f"no audit {audit_id} in {self.path}")
         return json.loads(r["record"])
+
+
+def _num(v: Any) -> float | None:
+    """A float column value (None for a missing, non-numeric or non-finite one: SQLite keeps no NaN)."""
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    return float(v) if ok else None
 
 
 def _statements(script: str) -> list[str]:

@@ -1,4 +1,5 @@
-"""``guardvla serve`` (the suspect's provider), ``guardvla registry add|list|show`` and ``guardvla audit log|show``."""
+"""``guardvla serve`` (the suspect's provider), ``guardvla registry add|list|show``, ``guardvla audit
+log|show|verify`` and ``guardvla key verify|sign|identity``."""
 
 from __future__ import annotations
 
@@ -68,7 +69,7 @@ def registry_path(args) -> Path:
 def cmd_registry(args) -> None:
     from guardvla.audit.registry import Registry
 
-    with Registry(registry_path(args)) as reg:
+    with Registry(registry_path(args) if args.action == "add" else existing_registry(args)) as reg:
         if args.action == "add":
             _print(reg.add(args.model_name, args.key, args.checkpoint, args.notes))
         elif args.action == "list":
@@ -77,14 +78,64 @@ def cmd_registry(args) -> None:
             _print(reg.show(args.model_name))
 
 
-def cmd_audit(args) -> None:
+def existing_registry(args) -> Path:
+    """The registry file a read-only command means; refused when there is none (it is never created here)."""
+    from guardvla.config import GuardVLAError
+
+    path = registry_path(args)
+    if not path.is_file():
+        raise GuardVLAError(f"no registry at {path} (give --registry FILE, or register a model first: "
+                            f"guardvla registry add NAME --key KEY)")
+    return path
+
+
+def cmd_audit(args) -> int | None:
     from guardvla.audit.registry import Registry
 
-    with Registry(registry_path(args)) as reg:
+    with Registry(existing_registry(args)) as reg:
         if args.action == "log":
             _print(reg.audits(args.model_name, args.limit))
-        else:
+        elif args.action == "show":
             _print(reg.audit_record(args.id))
+        else:
+            receipts = [_read_receipt(f) for f in args.receipt]
+            rep = reg.verify_log(receipts, signer=args.signer)
+            _print(rep)
+            return 0 if rep["ok"] else 1
+    return None
+
+
+def _read_receipt(path: str) -> dict:
+    from guardvla.config import GuardVLAError
+
+    try:
+        rc = json.loads(Path(path).read_text())
+    except (OSError, ValueError, UnicodeDecodeError) as e:
+        raise GuardVLAError(f"receipt {path} cannot be read: {type(e).__name__}") from None
+    if not isinstance(rc, dict):
+        raise GuardVLAError(f"receipt {path} is not a JSON object")
+    return rc
+
+
+def cmd_key(args) -> int | None:
+    from guardvla.guard.key import check_key, load_key, sign_key
+    from guardvla.signing import Identity
+
+    if args.action == "identity":
+        ident = Identity.load(args.identity)
+        _print({"identity": str(ident.path), "public_key": ident.public_hex, "fingerprint": ident.fingerprint})
+        return None
+    if args.action == "sign":
+        load_key(args.key)  # intact files and sane thresholds before the owner's name goes on it
+        rec = sign_key(args.key, Identity.load(args.identity))
+        _print({"key": args.key, "signed_by": rec["public_key"]})
+        return None
+    rep = check_key(args.key, require_signed=not args.allow_unsigned)
+    if args.signer and rep["signer"] and rep["signer"] != args.signer:
+        rep["problems"].append(f"signed by {rep['signer'][:16]}, not by the expected {args.signer[:16]}")
+        rep["ok"] = False
+    _print(rep)
+    return 0 if rep["ok"] else 1
 
 
 def add_registry_arg(p: argparse.ArgumentParser) -> None:
@@ -122,13 +173,31 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         add_registry_arg(p)
     s.set_defaults(fn=cmd_registry)
 
-    s = sub.add_parser("audit", help="the append-only verification log: log | show ID")
+    s = sub.add_parser("audit", help="the tamper-evident verification log: log | show ID | verify")
     asub = s.add_subparsers(dest="action", required=True)
     a = asub.add_parser("log", help="recent verifications, newest first")
     a.add_argument("--model", dest="model_name", default=None, help="only this registered model")
     a.add_argument("--limit", type=int, default=50)
     a2 = asub.add_parser("show", help="the full result record of one verification")
     a2.add_argument("id", type=int)
-    for p in (a, a2):
+    a3 = asub.add_parser("verify", help="check the hash chain, the signed heads and the triggers (exit 1: tampered)")
+    a3.add_argument("--receipt", action="append", default=[], metavar="FILE",
+                    help="a verification's receipt.json: its row must still be in the log, unchanged")
+    a3.add_argument("--signer", default=None, help="the public key (hex) every head must be signed by")
+    for p in (a, a2, a3):
         add_registry_arg(p)
     s.set_defaults(fn=cmd_audit)
+
+    s = sub.add_parser("key", help="ownership keys: verify KEY | sign KEY | identity")
+    ksub = s.add_subparsers(dest="action", required=True)
+    a = ksub.add_parser("verify", help="check a key folder: files, checksums, signature, thresholds (exit 1: bad)")
+    a.add_argument("key")
+    a.add_argument("--signer", default=None, help="the owner's public key (hex) the signature must be of")
+    a.add_argument("--allow-unsigned", action="store_true", help="an unsigned key is not a problem")
+    a2 = ksub.add_parser("sign", help="sign a key folder with your identity (its owner's act)")
+    a2.add_argument("key")
+    a3 = ksub.add_parser("identity", help="your signing identity (made on first use): path and public key")
+    for p in (a2, a3):
+        p.add_argument("--identity", default=None, help="signing key file (default: $GUARDVLA_SIGNING_KEY, else "
+                       "~/.config/guardvla/signing-key.pem)")
+    s.set_defaults(fn=cmd_key)

@@ -91,27 +91,58 @@ def cmd_verify(args) -> None:
     else:
         read_checkpoint_meta(args.suspect)  # a clear error before anything runs
     db = Path(args.registry) if args.registry else default_path(Path(cfg.output_dir) / "registry.db")
-    key_path = Path(args.key)
-    if not key_path.is_dir() and "/" not in args.key:  # a registered model's name
-        with Registry(db) as reg:
-            key_path = reg.key_path(args.key)
-    key = load_key(key_path)
+    key_path = resolve_key(args.key, db)
+    key = load_key(key_path, require_signed=True)
     suspect = args.remote or Path(args.suspect)
     rec, scores = verify(suspect, key, cfg, token=token)
+    rec["key_signer"] = key.signer
     tag = args.remote.split("://", 1)[1].replace(":", "_").replace("/", "_") if args.remote else \
         Path(args.suspect).parent.name
-    out = Path(args.out) if args.out else Path(cfg.output_dir) / cfg.name / "verify" / tag
-    out.mkdir(parents=True, exist_ok=True)
+    out = new_folder(Path(args.out) if args.out else Path(cfg.output_dir) / cfg.name / "verify" / tag)
     atomic_write_json(out / "result.json", rec)
     report = write_report(out, rec, scores, key.thresholds_for(rec["verification_suite"])["reference_histogram"],
                           fmt=args.format)
     audit_id = None
     if not args.no_log:
         with Registry(db) as reg:
-            audit_id = reg.log_audit(rec, key_path, report)
+            receipt = reg.log_audit(rec, key_path, report)
+        audit_id = receipt["audit_id"]
+        atomic_write_json(out / "receipt.json", receipt)
     _print({k: rec[k] for k in ("decision", "decision_rule", "sr", "tau_sr", "p_value", "log10_p", "alpha",
                                 "queries", "wic", "tau_wic", "mode")}
            | {"result": str(out / "result.json"), "report": str(report), "audit_id": audit_id})
+
+
+def resolve_key(name: str, db: Path) -> Path:
+    """``--key``: a key folder, or a registered model's name (its newest key); a name that is both is refused
+    (a folder in the working directory must not stand in for the registry's key: give ./NAME for the folder)."""
+    from guardvla.audit.registry import Registry
+    from guardvla.config import GuardVLAError
+
+    path = Path(name)
+    if "/" in name or not db.is_file():
+        return path
+    with Registry(db) as reg:
+        if not reg.has_model(name):
+            return path
+        if path.exists():
+            raise GuardVLAError(f"--key {name}: both a registered model and a folder here have that name (give "
+                                f"./{name} for the folder)")
+        return reg.key_path(name)
+
+
+def new_folder(out: Path) -> Path:
+    """``out``, or when it already holds a verification ``out-2``, ``out-3``, ...: a report is never overwritten."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for n in range(1, 100000):
+        cand = out if n == 1 else out.with_name(f"{out.name}-{n}")
+        try:
+            cand.mkdir()
+            return cand
+        except FileExistsError:
+            if n == 1 and not any(cand.iterdir()):
+                return cand
+    raise RuntimeError(f"no free report folder beside {out}")
 
 
 def cmd_demo(args) -> None:

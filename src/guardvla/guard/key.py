@@ -5,15 +5,21 @@
     <key>/trigger_projector.safetensors
     <key>/classifier_head.safetensors
     <key>/checksums.json             sha256 of the three files above
+    <key>/signature.json             the owner's Ed25519 signature of checksums.json (guardvla.signing)
 
-``load_key`` refuses a key whose files were changed, and ``check_compatible`` a suspect whose interface (the
-shapes the swap needs) differs from the protected model's.
+A key is content-addressed: its digest is the sha256 of checksums.json, so any change is another key. The
+checksums alone only catch accidents (anyone can recompute them); the signature says who made the key, and the
+registry pins each model's signer. ``load_key`` refuses a key whose files were changed, whose signature does not
+hold, whose thresholds are out of range (``require_signed``: an unsigned one too); ``check_key`` lists every
+problem of a key folder; ``check_compatible`` refuses a suspect whose interface (the shapes the swap needs)
+differs from the protected model's.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -30,6 +36,17 @@ from guardvla.models import VLA
 
 FORMAT = "guardvla-key/1"
 FILES = ("key.json", "trigger_projector.safetensors", "classifier_head.safetensors")
+SIGNATURE = "signature.json"
+_UNIT = (0.0, 1.0)
+THRESHOLD_RANGES: dict[str, tuple[float, float]] = {
+    "tau_wic": _UNIT, "wic_floor": _UNIT, "tau_wic_quantile": _UNIT, "clean_reference_sr": _UNIT,
+    "delta_sr": _UNIT, "delta_wic": _UNIT, "p_min": _UNIT, "kappa": _UNIT, "beta": _UNIT,
+    "tau_sr_at_calibration_n": (-1.0, 1.0), "dkw_epsilon": (0.0, float("inf")),
+    "false_claim_bound": (0.0, float("inf")), "per_query_fpr": _UNIT,
+}
+"""The closed range of every numeric threshold field a key may hold (more fields are allowed, unchecked)."""
+STRICT = {"tau_wic": "0 < tau_wic <= 1 (0 would call every model a copy)", "delta_sr": "0 < delta_sr < 1",
+          "delta_wic": "0 < delta_wic < 1"}
 
 
 def suite_id(env, views: int | None = None) -> str:
@@ -60,6 +77,8 @@ class OwnershipKey:
     path: Path | None = None
     reused: bool = False
     """Set by cotrain_key when it returned the key already trained from the same inputs (not saved)."""
+    signer: str | None = None
+    """The public key (hex) of the valid signature the loaded key carries (None: unsigned)."""
 
     @property
     def thresholds(self) -> dict[str, Any]:
@@ -114,8 +133,9 @@ class OwnershipKey:
         if diff:
             raise GuardVLAError(f"the suspect does not fit this key's trigger modules: {', '.join(diff)}")
 
-    def save(self, folder: str | Path) -> Path:
-        """Write the key atomically (a temporary folder renamed into place)."""
+    def save(self, folder: str | Path, identity=None) -> Path:
+        """Write the key atomically (a temporary folder renamed into place), signed by ``identity`` (default:
+        guardvla.signing's; ``False``: unsigned)."""
         from safetensors.torch import save_file
 
         folder = Path(folder)
@@ -128,6 +148,7 @@ class OwnershipKey:
             save_file({k: v.contiguous() for k, v in self.head.state_dict().items()},
                       str(tmp / "classifier_head.safetensors"))
             (tmp / "checksums.json").write_text(json.dumps({f: sha256_file(tmp / f) for f in FILES}, indent=2) + "\n")
+            self.signer = None if identity is False else sign_key(tmp, identity)["public_key"]
             tmp.chmod(0o755)
             if folder.exists():
                 shutil.rmtree(folder)
@@ -139,24 +160,142 @@ class OwnershipKey:
         return folder
 
 
-def load_key(folder: str | Path) -> OwnershipKey:
+def threshold_problems(th: dict[str, Any], where: str = "thresholds") -> list[str]:
+    """What is wrong with one suite's thresholds (empty: nothing): non-numbers, non-finite values, out of range."""
+    out = []
+    if not isinstance(th, dict):
+        return [f"{where} is a {type(th).__name__}, not an object"]
+    for name, (lo, hi) in THRESHOLD_RANGES.items():
+        if name not in th:
+            continue
+        v = th[name]
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            out.append(f"{where}.{name} is {v!r}, not a number")
+        elif not math.isfinite(v) or not lo <= v <= hi:
+            out.append(f"{where}.{name} = {v!r} is outside [{lo:g}, {hi:g}]")
+        elif name in STRICT and (v <= 0 or (name != "tau_wic" and v >= 1)):
+            out.append(f"{where}.{name} = {v!r}: {STRICT[name]}")
+    if "tau_wic" not in th and th:
+        out.append(f"{where} has no tau_wic")
+    return out
+
+
+def evidence_problems(spec: dict[str, Any] | None) -> list[str]:
+    """What is wrong with a key's evidence section (guard/evidence.evidence_spec)."""
+    if spec is None:
+        return []
+    if not isinstance(spec, dict):
+        return [f"evidence is a {type(spec).__name__}, not an object"]
+    out = []
+    alpha, k, d, frames = (spec.get(f) for f in ("alpha", "hidden", "dim", "frames"))
+    if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not (0 < alpha < 1):
+        out.append(f"evidence.alpha = {alpha!r}: 0 < alpha < 1")
+    ints = {"hidden": k, "dim": d, "frames": frames}
+    for name, v in ints.items():
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            out.append(f"evidence.{name} = {v!r}: a positive integer")
+    if not out and k >= d:
+        out.append(f"evidence.hidden = {k} must be below evidence.dim = {d}")
+    return out
+
+
+def signature_bytes(folder: Path) -> bytes:
+    """What the owner signs: the key's checksums.json, byte for byte."""
+    return (Path(folder) / "checksums.json").read_bytes()
+
+
+def sign_key(folder: str | Path, identity=None) -> dict[str, str]:
+    """Sign the key in ``folder`` (its checksums.json) with ``identity`` (default: guardvla.signing's)."""
+    from guardvla.signing import ALGORITHM, Identity
+    from guardvla.io import atomic_write_json
+
+    folder = Path(folder)
+    ident = identity or Identity.load()
+    rec = {"algorithm": ALGORITHM, "public_key": ident.public_hex, "signed": "checksums.json",
+           "signature": ident.sign(signature_bytes(folder))}
+    atomic_write_json(folder / SIGNATURE, rec)
+    return rec
+
+
+def key_signer(folder: str | Path) -> str | None:
+    """The public key (hex) whose valid signature the key carries; None when unsigned; raises on a bad one."""
+    from guardvla.signing import ALGORITHM, verify
+
+    p = Path(folder) / SIGNATURE
+    if not p.is_file():
+        return None
+    try:
+        rec = json.loads(p.read_text())
+        pub, sig, alg = rec["public_key"], rec["signature"], rec.get("algorithm")
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError):
+        raise GuardVLAError(f"ownership key {folder}: {SIGNATURE} is not a signature record") from None
+    if alg != ALGORITHM or not isinstance(pub, str) or not isinstance(sig, str) or \
+            not verify(pub, sig, signature_bytes(folder)):
+        raise GuardVLAError(f"ownership key {folder}: its signature does not hold (the key was changed after "
+                            f"{pub[:16] if isinstance(pub, str) else '?'} signed it)")
+    return pub
+
+
+def check_key(folder: str | Path, require_signed: bool = True) -> dict[str, Any]:
+    """Every check of a key folder: ``{ok, digest, signer, problems}`` (``guardvla key verify``)."""
+    folder = Path(folder)
+    problems, signer, digest = [], None, None
+    try:
+        key = load_key(folder, require_signed=require_signed)
+        signer = key.signer
+        digest = sha256_file(folder / "checksums.json")
+        if not key.meta.get("thresholds"):
+            problems.append("not calibrated (no thresholds): run `guardvla calibrate`")
+    except GuardVLAError as e:
+        problems.append(str(e))
+    return {"key": str(folder), "ok": not problems, "digest": digest, "signer": signer, "problems": problems}
+
+
+def _read_json(path: Path, what: str, folder: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise GuardVLAError(f"ownership key {folder}: {what} is not valid JSON ({str(e)[:80]})") from None
+
+
+def load_key(folder: str | Path, require_signed: bool = False) -> OwnershipKey:
+    """The key in ``folder``, refused (one-line GuardVLAError) when a file is missing or changed, its signature
+    does not hold (or is absent, with ``require_signed``), or its thresholds or evidence are out of range."""
+    from safetensors import SafetensorError
     from safetensors.torch import load_file
 
     folder = Path(folder)
     if not (folder / "checksums.json").is_file():
         raise GuardVLAError(f"no ownership key at {folder} (expected checksums.json and {', '.join(FILES)})")
-    sums = json.loads((folder / "checksums.json").read_text())
+    sums = _read_json(folder / "checksums.json", "checksums.json", folder)
+    if not isinstance(sums, dict):
+        raise GuardVLAError(f"ownership key {folder}: checksums.json is not an object")
     for f in FILES:
         if not (folder / f).is_file():
             raise GuardVLAError(f"ownership key {folder} is incomplete: {f} is missing")
         if sums.get(f) != sha256_file(folder / f):
             raise GuardVLAError(f"ownership key {folder} was modified: {f} does not match its checksum")
-    meta = json.loads((folder / "key.json").read_text())
-    if meta.pop("format", None) != FORMAT:
+    signer = key_signer(folder)
+    if signer is None and require_signed:
+        raise GuardVLAError(f"ownership key {folder} is not signed (its owner signs it: guardvla key sign {folder})")
+    meta = _read_json(folder / "key.json", "key.json", folder)
+    if not isinstance(meta, dict) or meta.pop("format", None) != FORMAT:
         raise GuardVLAError(f"ownership key {folder} has an unknown format (expected {FORMAT})")
-    arch = meta["architecture"]
-    p_t, h_c = new_trigger_modules(arch["vision_out_dim"], arch["projector_hidden"], arch["hidden_size"],
-                                   CotrainConfig.from_dict(meta["cotrain"]))
-    p_t.load_state_dict(load_file(str(folder / "trigger_projector.safetensors")))
-    h_c.load_state_dict(load_file(str(folder / "classifier_head.safetensors")))
-    return OwnershipKey(meta, p_t.eval().requires_grad_(False), h_c.eval().requires_grad_(False), folder)
+    problems = threshold_problems(meta["thresholds"]) if meta.get("thresholds") else []
+    for suite, th in (meta.get("suite_thresholds") or {}).items():
+        problems += threshold_problems(th, f"suite_thresholds[{suite}]")
+    problems += evidence_problems(meta.get("evidence"))
+    if problems:
+        raise GuardVLAError(f"ownership key {folder} has bad thresholds: {'; '.join(problems[:3])}")
+    try:
+        arch = meta["architecture"]
+        p_t, h_c = new_trigger_modules(arch["vision_out_dim"], arch["projector_hidden"], arch["hidden_size"],
+                                       CotrainConfig.from_dict(meta["cotrain"]))
+        p_t.load_state_dict(load_file(str(folder / "trigger_projector.safetensors")))
+        h_c.load_state_dict(load_file(str(folder / "classifier_head.safetensors")))
+    except (KeyError, TypeError, ValueError, RuntimeError, SafetensorError) as e:
+        raise GuardVLAError(f"ownership key {folder} cannot be loaded: {type(e).__name__}: "
+                            f"{str(e).splitlines()[0][:160] if str(e) else ''}") from None
+    key = OwnershipKey(meta, p_t.eval().requires_grad_(False), h_c.eval().requires_grad_(False), folder)
+    key.signer = signer
+    return key

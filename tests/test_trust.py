@@ -1,0 +1,272 @@
+"""Tamper evidence: the audit log's hash chain and signed heads, signed keys, thresholds in range."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import sqlite3
+from pathlib import Path
+
+import pytest
+
+from guardvla.config import GuardVLAError
+
+
+def _key_checkpoint():
+    import guardvla.models
+    from guardvla.models import from_pretrained
+
+    return from_pretrained(next((Path(guardvla.models.__file__).parents[1] / "assets" / "task").glob("*/final")))
+
+
+@pytest.fixture(scope="module")
+def signed_key(tmp_path_factory):
+    """A calibrated, signed key on the shipped task model's interface (random trigger modules)."""
+    from guardvla.guard.config import CotrainConfig
+    from guardvla.guard.key import OwnershipKey, architecture
+    from guardvla.guard.trigger import new_trigger_modules
+
+    model = _key_checkpoint()
+    p_t, h_c = new_trigger_modules(model.vision.out_dim, model.cfg.projector_hidden, model.cfg.hidden_size,
+                                   CotrainConfig())
+    meta = {"owner_secret": "010101", "carrier": "stego-residual", "carrier_config": {"_type": "StegoResidualConfig"},
+            "views": ["image_third"], "cotrain": CotrainConfig().to_dict(), "architecture": architecture(model),
+            "cotrain_models": {}, "thresholds": {"tau_wic": 0.5, "p_min": 0.5, "delta_sr": 0.05, "null_wics": [0.1],
+                                                 "reference_histogram": [1]}}
+    return OwnershipKey(meta, p_t, h_c).save(tmp_path_factory.mktemp("k") / "key")
+
+
+def _recompute_checksums(folder: Path) -> None:
+    from guardvla.guard.key import FILES
+    from guardvla.io import sha256_file
+
+    (folder / "checksums.json").write_text(json.dumps({f: sha256_file(folder / f) for f in FILES}))
+
+
+def _edit_thresholds(folder: Path, **changes) -> None:
+    meta = json.loads((folder / "key.json").read_text())
+    meta["thresholds"].update(changes)
+    (folder / "key.json").write_text(json.dumps(meta))
+
+
+def test_signed_key_loads_and_names_its_signer(signed_key):
+    from guardvla.guard.key import check_key, load_key
+    from guardvla.signing import Identity
+
+    key = load_key(signed_key, require_signed=True)
+    assert key.signer == Identity.load().public_hex
+    rep = check_key(signed_key)
+    assert rep["ok"] and rep["signer"] == key.signer and not rep["problems"]
+
+
+@pytest.mark.parametrize("tamper", ["threshold-resigned-checksums", "swapped-weights", "unsigned", "other-signer",
+                                    "garbage-signature"])
+def test_tampered_keys_are_refused(signed_key, tmp_path, tamper):
+    from guardvla.guard.key import load_key, sign_key
+    from guardvla.signing import Identity
+
+    k = Path(shutil.copytree(signed_key, tmp_path / "k"))
+    if tamper == "threshold-resigned-checksums":  # an edited threshold, checksums recomputed: the signature fails
+        _edit_thresholds(k, tau_wic=0.01)
+        _recompute_checksums(k)
+        match = "signature does not hold"
+    elif tamper == "swapped-weights":  # another key's projector, checksums recomputed
+        from safetensors.torch import load_file, save_file
+
+        sd = {n: t + 0.1 for n, t in load_file(str(k / "trigger_projector.safetensors")).items()}
+        save_file(sd, str(k / "trigger_projector.safetensors"))
+        _recompute_checksums(k)
+        match = "signature does not hold"
+    elif tamper == "unsigned":  # the signature dropped with the edit
+        _edit_thresholds(k, tau_wic=0.01)
+        _recompute_checksums(k)
+        (k / "signature.json").unlink()
+        match = "not signed"
+    elif tamper == "garbage-signature":
+        (k / "signature.json").write_text('{"algorithm": "ed25519", "public_key": "zz", "signature": 5}')
+        match = "signature does not hold"
+    else:  # an edit re-signed by someone else: the signature holds, but the signer differs
+        _edit_thresholds(k, tau_wic=0.01)
+        _recompute_checksums(k)
+        other = Identity.generate()
+        sign_key(k, other)
+        assert load_key(k, require_signed=True).signer == other.public_hex != Identity.load().public_hex
+        from guardvla.cli.main import main
+
+        assert main(["key", "verify", str(k), "--signer", Identity.load().public_hex]) == 1
+        return
+    with pytest.raises(GuardVLAError, match=match):
+        load_key(k, require_signed=True)
+    from guardvla.cli.main import main
+
+    assert main(["key", "verify", str(k)]) == 1
+
+
+@pytest.mark.parametrize("value", [0.0, -5.0, math.nan, 7.0, "0.5", None])
+def test_out_of_range_thresholds_are_refused_even_when_signed(signed_key, tmp_path, value):
+    from guardvla.guard.key import load_key, sign_key
+
+    k = Path(shutil.copytree(signed_key, tmp_path / "k"))
+    meta = json.loads((k / "key.json").read_text())
+    meta["thresholds"]["tau_wic"] = value
+    (k / "key.json").write_text(json.dumps(meta))  # NaN is written as NaN: json reads it back
+    _recompute_checksums(k)
+    sign_key(k)
+    with pytest.raises(GuardVLAError, match="bad thresholds: thresholds.tau_wic"):
+        load_key(k)
+
+
+def test_registry_pins_the_signer_and_a_folder_cannot_shadow_a_name(signed_key, tmp_path, monkeypatch, capsys):
+    from guardvla.audit.registry import Registry
+    from guardvla.cli.guard import resolve_key
+    from guardvla.guard.key import sign_key
+    from guardvla.signing import Identity
+
+    db = tmp_path / "r.db"
+    with Registry(db) as reg:
+        reg.add("m", signed_key)
+        v2 = Path(shutil.copytree(signed_key, tmp_path / "v2"))
+        _edit_thresholds(v2, tau_wic=0.6)
+        _recompute_checksums(v2)
+        sign_key(v2, Identity.generate())  # a new version, signed by another than the model's owner
+        with pytest.raises(GuardVLAError, match="only its owner adds key versions"):
+            reg.add("m", v2)
+        sign_key(v2)  # the owner's own new version is taken
+        assert reg.add("m", v2)["keys"][-1]["signer"] == Identity.load().public_hex
+        unsigned = Path(shutil.copytree(signed_key, tmp_path / "u"))
+        (unsigned / "signature.json").unlink()
+        with pytest.raises(GuardVLAError, match="not signed"):
+            reg.add("n", unsigned)
+    monkeypatch.chdir(tmp_path)
+    assert resolve_key("m", db) == v2.resolve()
+    (tmp_path / "m").mkdir()  # a folder named like the registered model
+    with pytest.raises(GuardVLAError, match="both a registered model and a folder"):
+        resolve_key("m", db)
+    assert resolve_key("./m", db) == Path("./m")
+
+
+def _log(tmp_path, n=5):
+    from guardvla.audit.registry import Registry
+
+    key = tmp_path / "fake-key"
+    key.mkdir()
+    (key / "checksums.json").write_text("{}")
+    db = tmp_path / "log.db"
+    receipts = []
+    with Registry(db) as reg:
+        for i in range(n):
+            receipts.append(reg.log_audit({"suspect": f"s{i}", "decision": ["CRASHED", "COPY"][i % 2],
+                                           "sr": 0.5 + i / 10, "wic": 0.1 * i}, key))
+        assert reg.verify_log(receipts)["ok"]
+    return db, receipts
+
+
+def _attacker(db: Path) -> sqlite3.Connection:
+    """A plain sqlite3 connection: what anyone with write access to the file has."""
+    return sqlite3.connect(str(db), isolation_level=None)
+
+
+def _problems(db, receipts=()):
+    from guardvla.audit.registry import Registry
+
+    with Registry(db) as reg:
+        rep = reg.verify_log(list(receipts))
+    assert not rep["ok"]
+    return " | ".join(rep["problems"])
+
+
+def test_replace_and_insert_below_the_head_are_refused_by_the_triggers(tmp_path):
+    db, _ = _log(tmp_path)
+    a = _attacker(db)
+    for sql in ("REPLACE INTO audits (id, at, key_digest, key_path, suspect, decision, record) VALUES "
+                "(1, 'x', 'd', 'k', 's0', 'COPY', '{}')",
+                "INSERT OR REPLACE INTO audits (id, at, key_digest, key_path, suspect, decision, record) VALUES "
+                "(2, 'x', 'd', 'k', 's1', 'COPY', '{}')",
+                "INSERT INTO audits (at, key_digest, key_path, suspect, decision, record) VALUES "
+                "('x', 'd', 'k', 's', 'COPY', '{}')",
+                "UPDATE audits SET decision = 'COPY' WHERE id = 1", "DELETE FROM audits WHERE id = 5",
+                "DELETE FROM heads", "REPLACE INTO heads (audit_id, row_hash, public_key, signature, at) VALUES "
+                "(1, 'h', 'p', 's', 'x')"):
+        with pytest.raises(sqlite3.DatabaseError, match="append-only"):
+            a.execute(sql)
+
+
+def _drop_triggers(a):
+    for (name,) in a.execute("SELECT name FROM sqlite_master WHERE type = 'trigger'").fetchall():
+        a.execute(f"DROP TRIGGER {name}")
+
+
+@pytest.mark.parametrize("attack", ["replace", "delete-middle", "dropped-trigger", "reorder", "rehash-chain",
+                                    "append-forged", "altered-trigger"])
+def test_audit_verify_detects_tampering(tmp_path, attack):
+    from guardvla.audit.registry import CHAIN_FIELDS, GENESIS, TRIGGERS, row_hash
+
+    db, receipts = _log(tmp_path)
+    a = _attacker(db)
+    _drop_triggers(a)
+    if attack == "replace":  # the CRASHED audit 1 becomes COPY
+        a.execute("REPLACE INTO audits (id, at, key_digest, key_path, suspect, decision, record, sr, wic, mode, "
+                  "verifier, prev_hash, row_hash) SELECT id, at, key_digest, key_path, suspect, 'COPY', record, sr, "
+                  "wic, mode, verifier, prev_hash, row_hash FROM audits WHERE id = 1")
+        want = "audit 1 was changed"
+    elif attack == "delete-middle":
+        a.execute("DELETE FROM audits WHERE id = 3")
+        a.execute("DELETE FROM heads WHERE audit_id = 3")
+        want = "ids jump"
+    elif attack == "reorder":  # rows 2 and 3 swap their contents
+        r2, r3 = (a.execute("SELECT suspect, decision, sr, wic FROM audits WHERE id = ?", (i,)).fetchone()
+                  for i in (2, 3))
+        a.execute("UPDATE audits SET suspect = ?, decision = ?, sr = ?, wic = ? WHERE id = 2", r3)
+        a.execute("UPDATE audits SET suspect = ?, decision = ?, sr = ?, wic = ? WHERE id = 3", r2)
+        want = "audit 2 was changed"
+    elif attack in ("rehash-chain", "append-forged"):  # edit a row, recompute every hash after it
+        if attack == "rehash-chain":
+            a.execute("UPDATE audits SET decision = 'COPY' WHERE id = 1")
+        else:
+            a.execute("INSERT INTO audits (id, at, key_digest, key_path, suspect, decision, record, mode, verifier) "
+                      "VALUES (6, 'x', 'd', 'k', 'forged', 'COPY', '{}', 'local', '')")
+        prev = GENESIS
+        cols = ", ".join(CHAIN_FIELDS)
+        for r in a.execute(f"SELECT {cols} FROM audits ORDER BY id").fetchall():
+            h = row_hash(prev, dict(zip(CHAIN_FIELDS, r)))
+            a.execute("UPDATE audits SET prev_hash = ?, row_hash = ? WHERE id = ?", (prev, h, r[0]))
+            prev = h
+        want = "signed head does not hold" if attack == "rehash-chain" else "audit 6 has no signed head"
+    elif attack == "altered-trigger":
+        a.execute("CREATE TRIGGER audits_no_delete BEFORE DELETE ON audits WHEN 0 BEGIN SELECT 1; END")
+        want = "trigger audits_no_delete was altered"
+    else:
+        want = "trigger audits_no_update is missing"
+    if attack != "altered-trigger":
+        for sql in TRIGGERS.values():  # the attacker even puts the triggers back
+            if attack != "dropped-trigger" or "audits_no_update" not in sql:
+                a.execute(sql)
+    else:
+        for name, sql in TRIGGERS.items():
+            if name != "audits_no_delete":
+                a.execute(sql)
+    assert want in _problems(db)
+
+
+def test_a_cut_tail_is_shown_by_a_receipt(tmp_path, capsys):
+    db, receipts = _log(tmp_path)
+    a = _attacker(db)
+    _drop_triggers(a)
+    a.execute("DELETE FROM audits WHERE id = 5")
+    a.execute("DELETE FROM heads WHERE audit_id = 5")
+    from guardvla.audit.registry import TRIGGERS, Registry
+
+    for sql in TRIGGERS.values():
+        a.execute(sql)
+    with Registry(db) as reg:
+        assert reg.verify_log()["ok"]  # a shorter log is a valid log ...
+    assert "audit 5 of a receipt is missing" in _problems(db, [receipts[4]])  # ... but not to a receipt holder
+    rc = tmp_path / "receipt.json"
+    rc.write_text(json.dumps(receipts[4]))
+    from guardvla.cli.main import main
+
+    assert main(["audit", "verify", "--registry", str(db), "--receipt", str(rc)]) == 1
+    assert main(["audit", "verify", "--registry", str(db), "--receipt", str(tmp_path / "nope.json")]) == 2
+    assert main(["audit", "verify", "--registry", str(tmp_path / "none.db")]) == 2
+    assert not (tmp_path / "none.db").exists()  # read-only commands never create a registry
