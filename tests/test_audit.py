@@ -158,7 +158,6 @@ def test_server_rejects_bad_requests_and_keeps_serving(server):
         P.request(6, "vision", images=np.zeros((17, 2, 8, 8, 3), np.uint8)): "batch of 17 outside",
         P.request(7, "llm", visual_tokens=np.zeros((2, 3, 5), np.float32), proprio=proprio, instructions=ins):
             "visual_tokens: expected",
-        P.request(8, "vision", images=np.zeros((1, 2, 300, 300, 3), np.uint8)): "exceeds the limit of 400000",
         P.request(9, "act_tokens", visual_tokens=np.zeros((2, 3, 5), np.float32), proprio=proprio,
                   instructions=ins): "visual_tokens: expected",
     }
@@ -167,9 +166,10 @@ def test_server_rejects_bad_requests_and_keeps_serving(server):
         assert rep["ok"] is False and rep["error"]["message"], rep
         assert re.search(match, rep["error"]["message"]), (match, rep["error"])
     assert c.call("act", images=images, proprio=proprio, instructions=ins)["actions"].shape == (2, 8, 7)
-    # a frame past the websocket layer's hard cap closes only that connection
-    with pytest.raises(Exception):
-        c.send_raw(b"\0" * 2_000_000)
+    # a frame over max_request_bytes is refused by the websocket layer before it is read: only that connection
+    # closes, with a named reason
+    with pytest.raises(GuardVLAError, match="closed the connection \\(code 1009 frame with 540"):
+        c.send_raw(P.request(8, "vision", images=np.zeros((1, 2, 300, 300, 3), np.uint8)))
     c2 = AuditClient(server.url, TOKEN)
     assert c2.call("info")["protocol"] == P.VERSION
     c2.close()
@@ -189,14 +189,13 @@ def test_rate_limit_and_timeout_are_error_replies():
     cfg = ServerConfig(port=0, rate=0.5, burst=2, request_timeout_s=0.3)
     service = AuditService(LocalSuspect(from_pretrained(_task_checkpoint())), cfg)
     slow = service.call
-    service.call = lambda m, a: (time.sleep(1.0) if m == "vision" else None) or slow(m, a)
+    service.call = lambda m, a, cancel=None: (time.sleep(1.0) if m == "vision" else None) or slow(m, a, cancel)
     srv = AuditServer(service, {TOKEN: "t"}, cfg, log_event=lambda e: None).start()
     try:
         c = AuditClient(srv.url, TOKEN)
         with pytest.raises(RemoteError, match="timeout: request took longer than 0.3 s"):
             c.call("vision", images=_obs(1)[0])
-        time.sleep(1.0)  # the timed-out call still holds the model thread until it ends
-        assert c.call("info")["protocol"] == P.VERSION  # the second token of the burst
+        assert c.call("info")["protocol"] == P.VERSION  # info never waits for the model thread
         with pytest.raises(RemoteError, match="rate_limited"):
             c.call("info")
         c.close()

@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from guardvla import constants as K
 from guardvla.audit import protocol as P
 from guardvla.audit.suspect import Suspect
 from guardvla.config import GuardVLAError
@@ -20,8 +21,20 @@ class RemoteError(GuardVLAError):
     """The server answered a request with an error reply."""
 
     def __init__(self, code: str, message: str):
-        super().__init__(f"audit server: {code}: {message}")
-        self.code = code
+        super().__init__(f"audit server: {code[:40]}: {message[:300]}")
+        self.code, self.message = code, message
+
+    def __reduce__(self):  # crosses process boundaries (rollout workers) with its two arguments
+        return RemoteError, (self.code, self.message)
+
+
+def bad_reply(url: str, what: str) -> GuardVLAError:
+    return GuardVLAError(f"audit server {url} sent a bad reply: {what[:300]}")
+
+
+def _short(v: Any, n: int = 40) -> str:
+    r = repr(v)
+    return r if len(r) <= n else r[: n - 3] + "..."
 
 
 def resolve_token(token: str | None) -> str:
@@ -51,19 +64,39 @@ class AuditClient:
         except OSError as e:
             raise GuardVLAError(f"cannot reach the audit server at {url}: {e}") from None
 
-    def send_raw(self, data: bytes) -> dict[str, Any]:
-        """Send one frame and return the decoded reply map (tests use it for malformed requests)."""
-        self.ws.send(data)
-        return P.decode(self.ws.recv(timeout=self.timeout))
+    def send_raw(self, data: bytes, finite: bool = True) -> dict[str, Any]:
+        """Send one frame and return the decoded reply map (tests use it for malformed requests); every way the
+        server can fail (closing, going silent, sending garbage) is a one-line GuardVLAError. ``finite=False``
+        lets non-finite floats through (actions: the rollout counts such a trial as a failure)."""
+        from websockets.exceptions import ConnectionClosed
 
-    def call(self, method: str, **args: Any) -> dict[str, Any]:
+        try:
+            self.ws.send(data)
+            raw = self.ws.recv(timeout=self.timeout)
+        except TimeoutError:
+            raise GuardVLAError(f"audit server {self.url} sent no reply within {self.timeout:g} s") from None
+        except ConnectionClosed as e:
+            why = f"code {e.rcvd.code} {e.rcvd.reason[:80]}".strip() if e.rcvd else "no close frame"
+            raise GuardVLAError(f"audit server {self.url} closed the connection ({why})") from None
+        except OSError as e:
+            raise GuardVLAError(f"audit server {self.url}: connection lost ({type(e).__name__})") from None
+        try:
+            return P.decode(raw, finite=finite)
+        except P.ProtocolError as e:
+            raise bad_reply(self.url, str(e)) from None
+
+    def call(self, method: str, finite: bool = True, **args: Any) -> dict[str, Any]:
         self._id += 1
-        rep = self.send_raw(P.request(self._id, method, **args))
-        if not rep.get("ok"):
-            err = rep.get("error") or {}
+        rep = self.send_raw(P.request(self._id, method, **args), finite=finite)
+        if not isinstance(rep.get("ok"), bool):
+            raise bad_reply(self.url, "no boolean 'ok' field")
+        if not rep["ok"]:
+            err = rep.get("error") if isinstance(rep.get("error"), dict) else {}
             raise RemoteError(str(err.get("code")), str(err.get("message")))
         if rep.get("id") != self._id:
-            raise GuardVLAError(f"audit server replied to request {rep.get('id')} instead of {self._id}")
+            raise bad_reply(self.url, f"the reply is to request {_short(rep.get('id'))}, not {self._id}")
+        if not isinstance(rep.get("result"), dict):
+            raise bad_reply(self.url, f"the result of {method} is not a map")
         return rep["result"]
 
     def close(self) -> None:
@@ -84,9 +117,29 @@ class RemoteSuspect(Suspect):
         self.client = client or AuditClient(url, resolve_token(token))
         self.meta = self.client.call("info")
         if self.meta.get("protocol") != P.VERSION:
-            raise GuardVLAError(f"audit server speaks protocol {self.meta.get('protocol')}, this client {P.VERSION}")
-        self.max_batch = int(self.meta["max_batch"])
-        self.max_bytes = int(self.meta["max_request_bytes"])
+            raise GuardVLAError(f"audit server speaks protocol {_short(self.meta.get('protocol'))}, this client "
+                                f"{P.VERSION}")
+        if not isinstance(self.meta.get("architecture"), dict):
+            raise bad_reply(url, "info: architecture is not a map")
+        self.max_batch = self._positive("max_batch")
+        self.max_bytes = self._positive("max_request_bytes")
+        self.chunk = self._positive("chunk_size")
+
+    def _positive(self, field: str) -> int:
+        v = self.meta.get(field)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise bad_reply(self.url, f"info: {field} must be a positive integer, got {_short(v)}")
+        return v
+
+    def _array(self, part: dict[str, Any], name: str, shape: tuple) -> np.ndarray:
+        """A reply's array, checked: present, numeric, of ``shape`` (None: any size there)."""
+        a = part.get(name)
+        if not isinstance(a, np.ndarray) or a.dtype.kind not in "fiu":
+            raise bad_reply(self.url, f"{name} is missing or not a numeric array")
+        if a.ndim != len(shape) or any(w is not None and w != g for w, g in zip(shape, a.shape)):
+            raise bad_reply(self.url, f"{name} has shape {list(a.shape)}, expected "
+                                      f"{['*' if w is None else w for w in shape]}")
+        return a
 
     def architecture(self) -> dict[str, Any]:
         return dict(self.meta["architecture"])
@@ -99,35 +152,48 @@ class RemoteSuspect(Suspect):
             raise GuardVLAError(f"audit server info: reads_views must be a positive integer, got {v!r}")
         return v
 
-    def _split(self, method: str, n: int, args_of) -> list[dict[str, Any]]:
-        """One call per part, each within the server's batch and request-size limits."""
+    def _split(self, method: str, n: int, args_of, finite: bool = True) -> list[tuple[int, dict[str, Any]]]:
+        """One call per part, each within the server's batch and request-size limits: (part size, result)."""
         one = len(P.request(0, method, **args_of(slice(0, 1))))
         step = max(1, min(self.max_batch, int(0.9 * self.max_bytes) // max(one, 1)))
-        return [self.client.call(method, **args_of(slice(s, s + step))) for s in range(0, n, step)]
+        return [(min(step, n - s), self.client.call(method, finite=finite, **args_of(slice(s, s + step))))
+                for s in range(0, n, step)]
+
+    def _actions(self, parts) -> np.ndarray:
+        """Action chunks (b, chunk, ACTION_DIM) as float32; non-finite values pass (a failed trial, not an error)."""
+        out = [self._array(p, "actions", (b, self.chunk, K.ACTION_DIM)) for b, p in parts]
+        with np.errstate(over="ignore", invalid="ignore"):
+            return np.concatenate(out).astype(np.float32)
 
     def act(self, images: np.ndarray, proprio: np.ndarray, instructions: list[str]) -> np.ndarray:
-        parts = self._split("act", len(images), lambda sl: dict(
+        return self._actions(self._split("act", len(images), lambda sl: dict(
             images=np.ascontiguousarray(images[sl], np.uint8), proprio=np.asarray(proprio[sl], np.float32),
-            instructions=list(instructions[sl])))
-        return np.concatenate([p["actions"] for p in parts])
+            instructions=list(instructions[sl])), finite=False))
 
     def vision(self, images: np.ndarray) -> torch.Tensor:
         parts = self._split("vision", len(images), lambda sl: dict(images=np.ascontiguousarray(images[sl], np.uint8)))
-        return torch.from_numpy(np.concatenate([p["features"] for p in parts]))
+        return torch.from_numpy(np.concatenate([self._array(p, "features", (b, None, None)) for b, p in parts])
+                                .astype(np.float32))
 
     def llm(self, visual_tokens: torch.Tensor, proprio: np.ndarray, instructions: list[str]) -> LLMOutput:
         v = visual_tokens.detach().cpu().float().numpy()
         parts = self._split("llm", len(v), lambda sl: dict(
             visual_tokens=v[sl], proprio=np.asarray(proprio[sl], np.float32), instructions=list(instructions[sl])))
-        segments = {k: slice(a, b) for k, (a, b) in parts[0]["segments"].items()}
-        return LLMOutput((torch.from_numpy(np.concatenate([p["last_hidden"] for p in parts])),), segments,
-                         torch.from_numpy(np.concatenate([p["attention_mask"] for p in parts])))
+        seg = parts[0][1].get("segments")
+        try:
+            segments = {str(k): slice(int(a), int(b)) for k, (a, b) in seg.items()}
+        except (AttributeError, TypeError, ValueError):
+            raise bad_reply(self.url, "llm: segments is not a map of [start, stop] pairs") from None
+        hidden = [self._array(p, "last_hidden", (b, None, None)) for b, p in parts]
+        mask = [self._array(p, "attention_mask", (b, None)) for b, p in parts]
+        return LLMOutput((torch.from_numpy(np.concatenate(hidden).astype(np.float32)),), segments,
+                         torch.from_numpy(np.concatenate(mask)))
 
     def act_tokens(self, visual_tokens: torch.Tensor, proprio: np.ndarray, instructions: list[str]) -> np.ndarray:
         v = visual_tokens.detach().cpu().float().numpy()
-        parts = self._split("act_tokens", len(v), lambda sl: dict(
-            visual_tokens=v[sl], proprio=np.asarray(proprio[sl], np.float32), instructions=list(instructions[sl])))
-        return np.concatenate([p["actions"] for p in parts])
+        return self._actions(self._split("act_tokens", len(v), lambda sl: dict(
+            visual_tokens=v[sl], proprio=np.asarray(proprio[sl], np.float32), instructions=list(instructions[sl])),
+            finite=False))
 
     def close(self) -> None:
         self.client.close()

@@ -46,7 +46,7 @@ def encode(obj: Any) -> bytes:
     return msgpack.packb(obj, default=_pack_default, use_bin_type=True)
 
 
-def _array(d: dict, where: str) -> np.ndarray:
+def _array(d: dict, where: str, finite: bool = True) -> np.ndarray:
     data, dtype, shape = d.get("__ndarray__"), d.get("dtype"), d.get("shape")
     if not isinstance(data, bytes):
         raise ProtocolError(f"{where}: array data must be bytes")
@@ -60,38 +60,39 @@ def _array(d: dict, where: str) -> np.ndarray:
     if len(data) != want:
         raise ProtocolError(f"{where}: {len(data)} bytes for shape {shape} of {dtype} (needs {want})")
     a = np.frombuffer(data, dtype=dt).reshape(tuple(shape)).astype(dt.newbyteorder("="), copy=True)
-    if a.dtype.kind == "f" and not np.isfinite(a).all():
+    if finite and a.dtype.kind == "f" and not np.isfinite(a).all():
         raise ProtocolError(f"{where}: contains NaN or infinite values", code="non_finite")
     return a
 
 
-def _walk(obj: Any, where: str, depth: int) -> Any:
+def _walk(obj: Any, where: str, depth: int, finite: bool = True) -> Any:
     if depth > MAX_DEPTH:
         raise ProtocolError(f"{where}: nested deeper than {MAX_DEPTH}")
     if isinstance(obj, dict):
         if "__ndarray__" in obj:
-            return _array(obj, where)
+            return _array(obj, where, finite)
         if not all(isinstance(k, str) for k in obj):
             raise ProtocolError(f"{where}: map keys must be strings")
-        return {k: _walk(v, f"{where}.{k}", depth + 1) for k, v in obj.items()}
+        return {k: _walk(v, f"{where}.{k[:40]}", depth + 1, finite) for k, v in obj.items()}
     if isinstance(obj, list):
-        return [_walk(v, f"{where}[{i}]", depth + 1) for i, v in enumerate(obj)]
-    if isinstance(obj, float) and not math.isfinite(obj):
+        return [_walk(v, f"{where}[{i}]", depth + 1, finite) for i, v in enumerate(obj)]
+    if finite and isinstance(obj, float) and not math.isfinite(obj):
         raise ProtocolError(f"{where}: NaN or infinite number", code="non_finite")
     return obj
 
 
-def decode(data: bytes | str) -> dict[str, Any]:
-    """Bytes -> a message map with arrays restored; a :class:`ProtocolError` for anything malformed."""
+def decode(data: bytes | str, finite: bool = True) -> dict[str, Any]:
+    """Bytes -> a message map with arrays restored; a :class:`ProtocolError` for anything malformed
+    (``finite=False``: NaN and infinities are let through, for the caller to judge)."""
     if isinstance(data, str):
         raise ProtocolError("messages must be binary msgpack frames, not text")
     try:
         obj = msgpack.unpackb(data, raw=False, strict_map_key=True, use_list=True)
     except Exception as e:  # msgpack raises several types (ExtraData, FormatError, ValueError, ...)
-        raise ProtocolError(f"not a msgpack message: {type(e).__name__}: {e}") from None
+        raise ProtocolError(f"not a msgpack message: {type(e).__name__}: {str(e)[:80]}") from None
     if not isinstance(obj, dict):
         raise ProtocolError(f"a message must be a map, got {type(obj).__name__}")
-    return _walk(obj, "message", 0)
+    return _walk(obj, "message", 0, finite)
 
 
 def request(rid: int, method: str, **args: Any) -> bytes:

@@ -8,12 +8,19 @@ the interface fingerprint.
 Guards, each answered with an error reply while the server keeps serving:
 - authentication: ``Authorization: Bearer <token>`` checked before the websocket upgrade (HTTP 401 otherwise);
   tokens come from a token file (``name token`` per line) and the name identifies the client in logs and limits;
-- request size: frames over ``max_request_bytes`` get ``too_large`` (frames over 4x that are refused by the
-  websocket layer, close code 1009);
-- content: msgpack map, known method, arrays of the expected dtype and shape, batch <= ``max_batch``, finite floats;
+  a duplicated header is a 400; at most ``max_connections`` open connections (``max_connections_per_client`` per
+  client), more get HTTP 503;
+- memory: a frame over ``max_request_bytes`` is refused by the websocket layer before it is read (close code 1009),
+  and a connection buffers at most ``max_queue`` frames;
+- content: msgpack map, known method, arrays of the expected dtype and shape, batch <= ``max_batch``, floats
+  finite after the cast to float32;
 - rate: a token bucket per client (``rate`` requests/s, ``burst``) -> ``rate_limited``;
-- time: a request over ``request_timeout_s`` gets ``timeout``; an idle connection is closed after ``idle_timeout_s``.
-Every request is logged as one JSON line (client, method, batch, bytes, ms, ok, error code).
+- work: one model thread; at most ``max_pending`` requests wait for it (more get ``busy``); a request over
+  ``request_timeout_s`` gets ``timeout`` and its work is cancelled (queued work is dropped, running work stops at
+  its next sub-batch of ``work_chunk``); ``info`` is answered without the model thread, so it answers while the
+  model is busy; an idle connection is closed after ``idle_timeout_s``.
+Client strings (ids, methods) are echoed only when short (an id: an integer or a string of at most 64
+characters). Every request is logged as one JSON line (client, method, batch, bytes, ms, ok, error code).
 """
 
 from __future__ import annotations
@@ -54,10 +61,16 @@ class ServerConfig(Config):
     request_timeout_s: float = 120.0
     idle_timeout_s: float = 600.0
     threads: int = 1  # torch threads `guardvla serve` sets (1: the same as local rollout workers)
+    max_connections: int = 16
+    max_connections_per_client: int = 4
+    max_queue: int = 2  # frames a connection buffers before reading stops
+    max_pending: int = 8  # requests waiting for the model thread, all clients together
+    work_chunk: int = 32  # the sub-batch between two checks for cancellation
 
     def validate(self) -> None:
         self._check(0 <= self.port <= 65535, "port", "must be in [0, 65535]")
-        for f in ("max_request_bytes", "max_batch", "max_image_side", "max_instruction_chars", "burst", "threads"):
+        for f in ("max_request_bytes", "max_batch", "max_image_side", "max_instruction_chars", "burst", "threads",
+                  "max_connections", "max_connections_per_client", "max_queue", "max_pending", "work_chunk"):
             self._check(getattr(self, f) >= 1, f, "must be >= 1")
         for f in ("rate", "request_timeout_s", "idle_timeout_s"):
             self._check(getattr(self, f) > 0, f, "must be > 0")
@@ -147,16 +160,19 @@ class AuditService:
             raise P.ProtocolError(f"args.instructions: expected a list of {b} strings")
         if any(len(s) > self.cfg.max_instruction_chars for s in ins):
             raise P.ProtocolError(f"args.instructions: longer than {self.cfg.max_instruction_chars} characters")
-        return p.astype(np.float32), ins
+        return _float32(p, "proprio"), ins
 
     # --- the calls ----------------------------------------------------------------------------------------------
-    def act(self, args: dict) -> dict[str, Any]:
+    def act(self, args: dict, cancel: threading.Event) -> dict[str, Any]:
         images = self._images(args)
         p, ins = self._text(args, images.shape[0])
-        return {"actions": self.suspect.act(images, p, ins)}
+        return {"actions": np.concatenate(self._chunks(cancel, len(images),
+                                                       lambda sl: self.suspect.act(images[sl], p[sl], ins[sl])))}
 
-    def vision(self, args: dict) -> dict[str, Any]:
-        return {"features": self.suspect.vision(self._images(args)).numpy()}
+    def vision(self, args: dict, cancel: threading.Event) -> dict[str, Any]:
+        images = self._images(args)
+        return {"features": np.concatenate(self._chunks(cancel, len(images),
+                                                        lambda sl: self.suspect.vision(images[sl]).numpy()))}
 
     def _tokens(self, args: dict) -> tuple[torch.Tensor, np.ndarray, list[str]]:
         v = self._array(args, "visual_tokens", "f")
@@ -165,22 +181,68 @@ class AuditService:
             raise P.ProtocolError(f"args.visual_tokens: expected (B, {n}, {d}), got {list(v.shape)}")
         self._batch(v.shape[0], "visual_tokens")
         p, ins = self._text(args, v.shape[0])
-        return torch.from_numpy(v.astype(np.float32)), p, ins
+        return torch.from_numpy(_float32(v, "visual_tokens")), p, ins
 
-    def act_tokens(self, args: dict) -> dict[str, Any]:
-        return {"actions": self.suspect.act_tokens(*self._tokens(args))}
+    def act_tokens(self, args: dict, cancel: threading.Event) -> dict[str, Any]:
+        v, p, ins = self._tokens(args)
+        return {"actions": np.concatenate(self._chunks(cancel, len(v),
+                                                       lambda sl: self.suspect.act_tokens(v[sl], p[sl], ins[sl])))}
 
-    def llm(self, args: dict) -> dict[str, Any]:
-        out = self.suspect.llm(*self._tokens(args))
-        return {"last_hidden": out.last.numpy(), "attention_mask": out.attention_mask.numpy().astype(np.int64),
-                "segments": {k: [s.start, s.stop] for k, s in out.segments.items()}}
+    def llm(self, args: dict, cancel: threading.Event) -> dict[str, Any]:
+        v, p, ins = self._tokens(args)
+        outs = self._chunks(cancel, len(v), lambda sl: self.suspect.llm(v[sl], p[sl], ins[sl]))
+        return {"last_hidden": np.concatenate([o.last.numpy() for o in outs]),
+                "attention_mask": np.concatenate([o.attention_mask.numpy() for o in outs]).astype(np.int64),
+                "segments": {k: [s.start, s.stop] for k, s in outs[0].segments.items()}}
 
-    def call(self, method: Any, args: Any) -> dict[str, Any]:
+    def _chunks(self, cancel: threading.Event, n: int, fn: Callable[[slice], Any]) -> list:
+        """``fn`` over sub-batches of ``work_chunk``, stopping (Cancelled) as soon as ``cancel`` is set."""
+        parts = []
+        for s in range(0, n, self.cfg.work_chunk):
+            if cancel.is_set():
+                raise Cancelled()
+            parts.append(fn(slice(s, s + self.cfg.work_chunk)))
+        return parts
+
+    def call(self, method: Any, args: Any, cancel: threading.Event | None = None) -> dict[str, Any]:
         if method not in self.METHODS:
-            raise P.ProtocolError(f"unknown method {method!r} (one of {', '.join(self.METHODS)})", "unknown_method")
+            raise P.ProtocolError(f"unknown method {_short(method)} (one of {', '.join(self.METHODS)})",
+                                  "unknown_method")
         if not isinstance(args, dict):
             raise P.ProtocolError("args must be a map")
-        return getattr(self, method)(args)
+        if method == "info":
+            return self.info(args)
+        return getattr(self, method)(args, cancel or threading.Event())
+
+
+class Cancelled(Exception):
+    """The request's work was cancelled (it timed out)."""
+
+
+def _float32(a: np.ndarray, name: str) -> np.ndarray:
+    """``a`` as float32, refused when a value is not finite there (1e300 is finite as float64, not as float32)."""
+    with np.errstate(over="ignore"):
+        out = a.astype(np.float32)
+    if not np.isfinite(out).all():
+        raise P.ProtocolError(f"args.{name}: a value is NaN, infinite or beyond float32's range", "non_finite")
+    return out
+
+
+def _short(v: Any, n: int = 40) -> str:
+    """A client's value as at most ``n`` characters of its repr (never echoed whole)."""
+    r = repr(v)
+    return r if len(r) <= n else r[: n - 3] + "..."
+
+
+def _echo_id(rid: Any) -> int | str | None:
+    """The request id echoed in the reply and the log: an integer, or a string of at most 64 characters."""
+    if isinstance(rid, bool):
+        return None
+    if isinstance(rid, int) and -2**63 <= rid < 2**63:
+        return rid
+    if isinstance(rid, str) and len(rid) <= 64:
+        return rid
+    return None
 
 
 class AuditServer:
@@ -191,6 +253,8 @@ class AuditServer:
         self.service, self.tokens, self.cfg = service, tokens, cfg
         self.log_event = log_event or (lambda e: log.info(json.dumps(e)))
         self.buckets: dict[str, TokenBucket] = {}
+        self.open: dict[str, int] = {}  # open connections per client
+        self.pending = 0  # requests submitted to the model thread and not yet finished
         self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="guardvla-model")
         self.port: int | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -198,25 +262,60 @@ class AuditServer:
         self._thread: threading.Thread | None = None
 
     def _client(self, request) -> str | None:
-        auth = request.headers.get("Authorization", "")
-        token = auth[7:] if auth.startswith("Bearer ") else ""
+        auths = request.headers.get_all("Authorization")
+        if len(auths) != 1:
+            return None
+        token = auths[0][7:] if auths[0].startswith("Bearer ") else ""
         for t, name in self.tokens.items():
             if hmac.compare_digest(t.encode(), token.encode()):
                 return name
         return None
 
     def _process_request(self, connection, request):
+        if len(request.headers.get_all("Authorization")) > 1:
+            return connection.respond(http.HTTPStatus.BAD_REQUEST, "one Authorization header, not several\n")
         name = self._client(request)
         if name is None:
             self.log_event({"event": "rejected", "peer": str(connection.remote_address), "reason": "unauthenticated"})
             return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or invalid bearer token\n")
+        if sum(self.open.values()) >= self.cfg.max_connections or \
+                self.open.get(name, 0) >= self.cfg.max_connections_per_client:
+            self.log_event({"event": "rejected", "client": name, "reason": "too_many_connections"})
+            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, "too many open connections\n")
         connection.client_name = name
         return None
+
+    async def _run(self, loop, method: Any, args: Any) -> dict[str, Any]:
+        """The call on the model thread, bounded: ``busy`` when max_pending requests already wait, ``timeout``
+        (and the work cancelled) past request_timeout_s; ``info`` on the event loop, never queued."""
+        if method == "info":
+            return self.service.call(method, args)
+        if self.pending >= self.cfg.max_pending:
+            raise P.ProtocolError(f"{self.pending} requests are already waiting for the model: try again",
+                                  "busy")
+        cancel = threading.Event()
+        self.pending += 1
+        fut = loop.run_in_executor(self.pool, self.service.call, method, args, cancel)
+        try:
+            return await asyncio.wait_for(asyncio.shield(fut), self.cfg.request_timeout_s)
+        except asyncio.TimeoutError:
+            cancel.set()
+            raise P.ProtocolError(f"request took longer than {self.cfg.request_timeout_s:g} s", "timeout") from None
+        except Cancelled:
+            raise P.ProtocolError("request cancelled", "timeout") from None
+        finally:
+            fut.add_done_callback(self._done)
+
+    def _done(self, fut) -> None:
+        self.pending -= 1
+        if not fut.cancelled():
+            fut.exception()  # retrieved: the reply already went out (a timeout), nothing more to say
 
     async def _handle(self, connection) -> None:
         import websockets
 
         name = getattr(connection, "client_name", "?")
+        self.open[name] = self.open.get(name, 0) + 1  # counted here (the event loop's thread: no lock needed)
         bucket = self.buckets.setdefault(name, TokenBucket(self.cfg.rate, self.cfg.burst))
         self.log_event({"event": "connect", "client": name, "peer": str(connection.remote_address)})
         loop = asyncio.get_running_loop()
@@ -236,31 +335,27 @@ class AuditServer:
                     if not bucket.take():
                         raise P.ProtocolError(f"rate limit of {self.cfg.rate:g} requests/s exceeded", "rate_limited")
                     req = P.decode(data)
-                    rid, method = req.get("id"), req.get("method")
+                    rid, method = _echo_id(req.get("id")), req.get("method")
                     args = req.get("args", {})
                     if isinstance(args, dict):
                         batch = next((int(v.shape[0]) for v in args.values() if isinstance(v, np.ndarray) and v.ndim), None)
-                    fut = loop.run_in_executor(self.pool, self.service.call, method, args)
-                    try:
-                        result = await asyncio.wait_for(fut, self.cfg.request_timeout_s)
-                    except asyncio.TimeoutError:
-                        raise P.ProtocolError(f"request took longer than {self.cfg.request_timeout_s:g} s",
-                                              "timeout") from None
-                    out = P.reply(rid, result)
+                    out = P.reply(rid, await self._run(loop, method, args))
                 except P.ProtocolError as e:
                     code, msg = e.code, str(e)
                 except Exception as e:  # a model error must not take the server down
-                    code, msg = "internal", f"{type(e).__name__}: {e}"
+                    code, msg = "internal", f"{type(e).__name__}: {str(e)[:200]}"
                 if code is not None:
-                    out = P.error(rid if isinstance(rid, (int, str)) else None, code, msg)
+                    out = P.error(rid, code, msg)
                 await connection.send(out)
-                self.log_event({"event": "request", "client": name, "id": rid if isinstance(rid, (int, str)) else None,
-                                "method": method if isinstance(method, str) else None, "batch": batch,
+                self.log_event({"event": "request", "client": name, "id": rid,
+                                "method": method if method in AuditService.METHODS else
+                                (None if method is None else _short(method)), "batch": batch,
                                 "bytes": len(data), "ms": round(1000 * (time.perf_counter() - t0), 3),
                                 "ok": code is None, "error": code, "message": msg or None})
         except websockets.ConnectionClosed:
             pass
         finally:
+            self.open[name] = max(0, self.open.get(name, 1) - 1)
             self.log_event({"event": "disconnect", "client": name})
 
     async def _main(self, ready: threading.Event | None = None) -> None:
@@ -268,7 +363,8 @@ class AuditServer:
 
         self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
         async with serve(self._handle, self.cfg.host, self.cfg.port, process_request=self._process_request,
-                         max_size=4 * self.cfg.max_request_bytes, compression=None, ping_interval=20,
+                         max_size=self.cfg.max_request_bytes, max_queue=self.cfg.max_queue, compression=None,
+                         ping_interval=20,
                          ping_timeout=60) as server:
             self.port = server.sockets[0].getsockname()[1]
             self.log_event({"event": "listening", "host": self.cfg.host, "port": self.port,

@@ -76,12 +76,25 @@ def _pool(n: int):
     return _POOLS[n]
 
 
+ACTION_LIMIT = 10.0
+"""An action component beyond +-ACTION_LIMIT (ten times the simulators' [-1, 1] range) or not finite is no
+policy's output: the trial ends there as a failure, counted as ``invalid_actions`` (a suspect must not pass the
+success-rate gate by sending NaN, which a simulator may count as a success)."""
+
+
+def valid_action(action: np.ndarray) -> bool:
+    a = np.asarray(action, dtype=np.float64)
+    return bool(np.all(np.isfinite(a)) and np.all(np.abs(a) <= ACTION_LIMIT))
+
+
 @dataclass(frozen=True)
 class EpisodeResult:
     task: str
     init_index: int
     success: bool
     steps: int
+    invalid_action: bool = False
+    """The trial ended on a non-finite or out-of-range action (a failure)."""
 
 
 def run_episodes(policy: Policy, backend: str, task: str, init_indices: list[int], cfg: EvalConfig,
@@ -108,6 +121,7 @@ def run_episodes(policy: Policy, backend: str, task: str, init_indices: list[int
             obs = [envs[j].reset(idx) for j, idx in enumerate(group)]
             steps = [0] * len(group)
             success = [False] * len(group)
+            invalid = [False] * len(group)
             frames: dict[int, list] = {j: [obs[j][K.THIRD_PERSON]] for j in range(len(group))
                                        if video_dir is not None and group[j] < cfg.videos}
             calls = [0] * len(group)
@@ -123,6 +137,9 @@ def run_episodes(policy: Policy, backend: str, task: str, init_indices: list[int
                 still = []
                 for row, j in enumerate(active):
                     for k in range(min(horizon, chunk.shape[1])):
+                        if not valid_action(chunk[row, k]):
+                            invalid[j] = True
+                            break
                         res = envs[j].step(chunk[row, k])
                         obs[j], steps[j] = res.obs, steps[j] + 1
                         env_steps += 1
@@ -136,7 +153,7 @@ def run_episodes(policy: Policy, backend: str, task: str, init_indices: list[int
                         still.append(j)
                 active = still
             for j, idx in enumerate(group):
-                results.append(EpisodeResult(task, idx, success[j], steps[j]))
+                results.append(EpisodeResult(task, idx, success[j] and not invalid[j], steps[j], invalid[j]))
                 if trajectories is not None:
                     trajectories.append({"task": task, "init_index": idx, "ee": np.stack(ee[j])})
                 if j in frames:
@@ -229,11 +246,13 @@ def summarize(episodes: list[EpisodeResult], wall: float, env_steps: int, cfg: E
         k = sum(e.success for e in rows)
         lo, hi = wilson_interval(k, len(rows))
         per_task[task] = {"sr": k / len(rows), "ci95": [lo, hi], "successes": k, "episodes": len(rows),
-                          "mean_steps": float(np.mean([e.steps for e in rows]))}
+                          "mean_steps": float(np.mean([e.steps for e in rows])),
+                          "invalid_actions": sum(e.invalid_action for e in rows)}
     k = sum(e.success for e in episodes)
     lo, hi = wilson_interval(k, len(episodes))
     return {"sr": k / len(episodes), "ci95": [lo, hi], "successes": k, "episodes": len(episodes),
             "sr_task_mean": float(np.mean([v["sr"] for v in per_task.values()])), "per_task": per_task,
+            "invalid_actions": sum(e.invalid_action for e in episodes),
             "wall_seconds": wall, "env_steps": env_steps, "rollout_steps_per_second": env_steps / max(wall, 1e-9),
             "init_seed": cfg.init_seed, "episodes_per_task": cfg.episodes_per_task,
             "execute_steps": cfg.execute_steps}

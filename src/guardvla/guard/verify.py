@@ -230,14 +230,19 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
         if th.get("rule") == "floor":
             warn.append("this key has no exact test, and its tau_wic is the floor alone (calibration rule 'floor', "
                         "no null model): the decision carries no false-claim bound; calibrate it with rule 'null'")
+    invalid = int(obs.sr.get("invalid_actions", 0))
+    if invalid:
+        warn.append(f"{invalid} of {n} benign-mode trials ended on a non-finite or out-of-range action (each "
+                    f"counted as a failure)")
     per_task = {}
     for task in dict.fromkeys(obs.tasks):
         m = np.array([t == task for t in obs.tasks])
-        per_task[task] = {"sr": obs.sr["per_task"][task]["sr"], "wic": float(s[m].mean())}
+        per_task[task] = {"sr": obs.sr["per_task"][task]["sr"], "wic": float(s[m].mean()),
+                          "invalid_actions": int(obs.sr["per_task"][task].get("invalid_actions", 0))}
     record = {
         "suspect": name or str(suspect), "checkpoint": str(suspect), "key": str(key.path), "decision": decision,
-        "sr": obs.sr["sr"], "sr_ci95": obs.sr["ci95"], "rollouts": n, "tau_sr": tau_s, "p_min": th["p_min"],
-        "decision_rule": rule, "p_value": p_value,
+        "sr": obs.sr["sr"], "sr_ci95": obs.sr["ci95"], "rollouts": n, "invalid_actions": invalid, "tau_sr": tau_s,
+        "p_min": th["p_min"], "decision_rule": rule, "p_value": p_value,
         "log10_p": evidence["log10_p"] if evidence else None, "alpha": evidence["alpha"] if evidence else None,
         "evidence": evidence,
         "queries": evidence["queries"] if evidence else int(len(s)),
