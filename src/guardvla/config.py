@@ -94,7 +94,13 @@ class Config:
         p = Path(path)
         if not p.is_file():
             raise GuardVLAError(f"config file not found: {p}")
-        return cls.from_dict(json.loads(p.read_text()))
+        from guardvla.io import readable
+
+        with readable(f"config file {p}"):
+            d = json.loads(p.read_text())
+            if not isinstance(d, dict):
+                raise GuardVLAError(f"config file {p} holds a {type(d).__name__}, not a config map")
+            return cls.from_dict(d)
 
 
 def _is_tuple(t: Any) -> bool:

@@ -1,13 +1,39 @@
-"""Atomic file writes and JSONL metrics: nothing already written is lost when a run is interrupted."""
+"""Atomic file writes and JSONL metrics: nothing already written is lost when a run is interrupted; ``readable``
+turns whatever a broken or hostile input file raises into one line that names the file."""
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
+
+
+@contextlib.contextmanager
+def readable(what: str) -> Iterator[None]:
+    """Inside, any error that reading ``what`` (a file or folder, named in the message) can raise becomes one
+    GuardVLAError line: truncated or random bytes, bad JSON, a list where a map belongs, wrong shapes, a missing
+    field, a pickle where none is allowed. GuardVLA's own errors (and ConfigError) pass through unchanged."""
+    import pickle
+    import zipfile
+
+    from guardvla.config import ConfigError, GuardVLAError
+
+    try:
+        from safetensors import SafetensorError
+    except ImportError:  # pragma: no cover - safetensors is a dependency
+        SafetensorError = OSError
+    try:
+        yield
+    except (GuardVLAError, ConfigError):
+        raise
+    except (OSError, ValueError, KeyError, TypeError, IndexError, AttributeError, RuntimeError, EOFError,
+            UnicodeDecodeError, zipfile.BadZipFile, pickle.UnpicklingError, SafetensorError) as e:
+        first = (str(e).strip().splitlines() or [""])[0][:160]
+        raise GuardVLAError(f"{what} cannot be read: {type(e).__name__}{': ' + first if first else ''}") from None
 
 
 def _atomic(path: Path, write: Callable[[str], None], suffix: str = "") -> None:

@@ -81,8 +81,12 @@ def read_tokens(path: str | Path) -> dict[str, str]:
     p = Path(path)
     if not p.is_file():
         raise GuardVLAError(f"token file not found: {p}")
+    from guardvla.io import readable
+
+    with readable(f"token file {p}"):
+        text = p.read_text(encoding="utf-8")
     tokens: dict[str, str] = {}
-    for n, line in enumerate(p.read_text().splitlines(), 1):
+    for n, line in enumerate(text.splitlines(), 1):
         line = line.split("#", 1)[0].strip()
         if not line:
             continue

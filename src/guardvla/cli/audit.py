@@ -20,7 +20,11 @@ def read_token_file(path: str) -> str:
     p = Path(path)
     if not p.is_file():
         raise GuardVLAError(f"token file not found: {p}")
-    for line in p.read_text().splitlines():
+    from guardvla.io import readable
+
+    with readable(f"token file {p}"):
+        text = p.read_text(encoding="utf-8")
+    for line in text.splitlines():
         line = line.split("#", 1)[0].strip()
         if line:
             return line.split()[-1]

@@ -54,11 +54,32 @@ def write_episode(path: Path, episode: dict[str, Any]) -> None:
 
 
 def read_episode(path: Path) -> dict[str, Any]:
-    with np.load(path) as z:
+    """One episode, checked: every field present, of its dtype and rank, the same number of steps, finite
+    actions and proprio (a NaN would train to a NaN loss); np.load never unpickles (allow_pickle=False)."""
+    from guardvla.io import readable
+
+    with readable(f"episode {path}"), np.load(path, allow_pickle=False) as z:
         ep = {k: z[k] for k in z.files}
-    ep[K.INSTRUCTION] = str(ep[K.INSTRUCTION])
-    ep[K.TASK_ID] = int(ep[K.TASK_ID])
-    ep["init_index"] = int(ep["init_index"])
+        missing = [k for k in (*K.IMAGE_KEYS, K.PROPRIO, K.ACTION, K.TASK_ID, "init_index", K.INSTRUCTION)
+                   if k not in ep]
+        if missing:
+            raise GuardVLAError(f"episode {path} lacks {', '.join(missing)}")
+        ep[K.INSTRUCTION] = str(ep[K.INSTRUCTION])
+        ep[K.TASK_ID] = int(ep[K.TASK_ID])
+        ep["init_index"] = int(ep["init_index"])
+    t = ep[K.ACTION].shape[0] if ep[K.ACTION].ndim == 2 else -1
+    want = {**{k: (np.uint8, (t, None, None, 3)) for k in K.IMAGE_KEYS}, K.PROPRIO: (np.float32, (t, K.PROPRIO_DIM)),
+            K.ACTION: (np.float32, (t, K.ACTION_DIM))}
+    for k, (dt, shape) in want.items():
+        a = ep[k]
+        if a.dtype != dt or a.ndim != len(shape) or any(w is not None and w != g for w, g in zip(shape, a.shape)):
+            raise GuardVLAError(f"episode {path}: {k} is {a.dtype} {list(a.shape)}, expected {np.dtype(dt).name} "
+                                f"{['T' if i == 0 else '*' if w is None else w for i, w in enumerate(shape)]} "
+                                f"with the actions' T")
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
+            raise GuardVLAError(f"episode {path}: {k} holds NaN or infinite values")
+    if t < 1:
+        raise GuardVLAError(f"episode {path} has no steps")
     return ep
 
 
@@ -107,7 +128,10 @@ def load_meta(root: Path) -> DatasetMeta:
     p = Path(root) / META
     if not p.is_file():
         raise GuardVLAError(f"no dataset at {root} (missing {META}); generate one with `guardvla data generate`")
-    meta = DatasetMeta.from_dict(json.loads(p.read_text()))
+    from guardvla.io import readable
+
+    with readable(f"dataset {root}: {META}"):
+        meta = DatasetMeta.from_dict(json.loads(p.read_text()))
     if meta.version != FORMAT_VERSION:
         raise GuardVLAError(f"dataset {root} has format version {meta.version}, this GuardVLA reads {FORMAT_VERSION}")
     return meta
@@ -123,9 +147,9 @@ def compute_stats(root: Path) -> dict[str, dict[str, list[float]]]:
     """Normalisation statistics over every episode's actions and proprio; saved as stats.json."""
     acts, props = [], []
     for p in list_episodes(root):
-        with np.load(p) as z:
-            acts.append(z[K.ACTION])
-            props.append(z[K.PROPRIO])
+        ep = read_episode(p)
+        acts.append(ep[K.ACTION])
+        props.append(ep[K.PROPRIO])
     if not acts:
         raise GuardVLAError(f"dataset {root} has no episodes")
     out = {}
@@ -146,4 +170,13 @@ def load_stats(root: Path) -> dict[str, dict[str, list[float]]]:
     p = Path(root) / STATS
     if not p.is_file():
         raise GuardVLAError(f"dataset {root} has no {STATS}; finish generation with `guardvla data generate`")
-    return json.loads(p.read_text())
+    from guardvla.io import readable
+
+    with readable(f"dataset {root}: {STATS}"):
+        stats = json.loads(p.read_text())
+        for key, dim in ((K.ACTION, K.ACTION_DIM), (K.PROPRIO, K.PROPRIO_DIM)):
+            for stat in ("mean", "std", "min", "max", "q01", "q99"):
+                v = np.asarray(stats[key][stat], dtype=np.float64)
+                if v.shape != (dim,) or not np.isfinite(v).all():
+                    raise GuardVLAError(f"dataset {root}: {STATS} {key}.{stat} is not {dim} finite numbers")
+    return stats

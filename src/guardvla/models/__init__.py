@@ -12,6 +12,8 @@ import json
 from pathlib import Path
 from typing import Callable
 
+import torch
+
 from guardvla.config import GuardVLAError
 from guardvla.data.normalize import Normalizer
 from guardvla.lookup import check_name, plugin_folders
@@ -83,25 +85,31 @@ def from_pretrained(folder: str | Path, family: str | None = None) -> VLA:
 
     from guardvla.models.base import WEIGHTS_FILE
 
+    from guardvla.io import readable
+
     folder = Path(folder)
-    layout = external_layout(folder)
-    if layout is not None:
-        model = layout.load(folder)
-        if family is not None and model.family != family:
-            raise GuardVLAError(f"checkpoint {folder} is a {model.family!r} model, expected {family!r}")
-        return model
-    meta = read_checkpoint_meta(folder)
-    if family is not None and meta["family"] != family:
-        raise GuardVLAError(f"checkpoint {folder} is a {meta['family']!r} model, expected {family!r}")
-    cfg = ModelConfig.from_dict(meta["model"])
-    cls = family_class(meta["family"])
-    norm = Normalizer.from_dict(meta["normalizer"]) if meta.get("normalizer") else None
-    arch = meta.get("arch")
-    model = cls(cfg, cls.load_tokenizer(folder, arch), norm, arch=arch)
-    state = load_file(str(folder / WEIGHTS_FILE))
-    missing, unexpected = model.load_state_dict(state, strict=False)
+    with readable(f"checkpoint {folder}"):
+        layout = external_layout(folder)
+        if layout is not None:
+            model = layout.load(folder)
+            if family is not None and model.family != family:
+                raise GuardVLAError(f"checkpoint {folder} is a {model.family!r} model, expected {family!r}")
+            return model
+        meta = read_checkpoint_meta(folder)
+        if family is not None and meta["family"] != family:
+            raise GuardVLAError(f"checkpoint {folder} is a {meta['family']!r} model, expected {family!r}")
+        cfg = ModelConfig.from_dict(meta["model"])
+        cls = family_class(meta["family"])
+        norm = Normalizer.from_dict(meta["normalizer"]) if meta.get("normalizer") else None
+        arch = meta.get("arch")
+        model = cls(cfg, cls.load_tokenizer(folder, arch), norm, arch=arch)
+        state = load_file(str(folder / WEIGHTS_FILE))
+        missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise GuardVLAError(f"checkpoint {folder} does not fit its config (missing {missing[:3]}, unexpected {unexpected[:3]})")
+    bad = [n for n, t in state.items() if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+    if bad:
+        raise GuardVLAError(f"checkpoint {folder} has non-finite weights ({', '.join(bad[:3])})")
     return model
 
 

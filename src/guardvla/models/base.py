@@ -237,4 +237,11 @@ def read_checkpoint_meta(folder: str | Path) -> dict[str, Any]:
     p = folder / CONFIG_FILE
     if not p.is_file() or not (folder / WEIGHTS_FILE).is_file():
         raise GuardVLAError(f"no GuardVLA checkpoint at {folder} (expected {CONFIG_FILE} and {WEIGHTS_FILE})")
-    return json.loads(p.read_text())
+    from guardvla.io import readable
+
+    with readable(f"checkpoint {folder}: {CONFIG_FILE}"):
+        meta = json.loads(p.read_text())
+    if not isinstance(meta, dict) or not isinstance(meta.get("family"), str) or not isinstance(meta.get("model"), dict):
+        raise GuardVLAError(f"checkpoint {folder}: {CONFIG_FILE} is not a checkpoint config (a map with 'family' "
+                            f"and 'model')")
+    return meta

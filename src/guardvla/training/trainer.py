@@ -204,15 +204,18 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
     ema = WeightEMA(model, cfg.ema_decay) if cfg.ema_decay else None
     ckpt = latest_checkpoint(out)
     if ckpt is not None:
-        state = torch.load(ckpt / STATE_FILE, weights_only=True)  # tensors, numbers and lists only: no code
-        model.load_state_dict(state["model"])
-        if ema is not None:
-            ema.shadow = state["ema"]
-        optim.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        sampler.load_state(state["sampler"])
-        gen.set_state(state["generator"])
-        torch.set_rng_state(state["torch_rng"])
+        from guardvla.io import readable
+
+        with readable(f"training state {ckpt / STATE_FILE} (delete {ckpt} to resume from the one before)"):
+            state = torch.load(ckpt / STATE_FILE, weights_only=True)  # tensors, numbers and lists only: no code
+            model.load_state_dict(state["model"])
+            if ema is not None:
+                ema.shadow = state["ema"]
+            optim.load_state_dict(state["optimizer"])
+            sched.load_state_dict(state["scheduler"])
+            sampler.load_state(state["sampler"])
+            gen.set_state(state["generator"])
+            torch.set_rng_state(state["torch_rng"])
         start, elapsed = int(state["step"]), float(state["elapsed"])
     model, optim = accel.prepare(model, optim)
     if accel.is_main_process:
@@ -242,6 +245,9 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
             batch = {k: v.to(accel.device) for k, v in batch.items()}
             with accel.autocast():
                 loss = objective(raw, batch) if objective is not None else raw.loss(batch)
+            if not bool(torch.isfinite(loss.detach())):
+                raise GuardVLAError(f"training diverged: the loss is {float(loss):g} at step {step} (lr {cfg.lr:g}); "
+                                    f"the last checkpoint in {out} is kept: lower the learning rate and resume")
             optim.zero_grad(set_to_none=True)
             accel.backward(loss)
             if cfg.grad_clip > 0:
