@@ -203,6 +203,45 @@ def test_rate_limit_and_timeout_are_error_replies():
         srv.stop()
 
 
+def test_timed_out_work_is_cancelled_and_the_queue_is_bounded():
+    import threading
+    import time
+
+    from guardvla.audit.client import AuditClient, RemoteError
+    from guardvla.audit.server import AuditServer, AuditService, ServerConfig
+    from guardvla.audit.suspect import LocalSuspect
+    from guardvla.models import from_pretrained
+
+    cfg = ServerConfig(port=0, request_timeout_s=0.3, work_chunk=1, max_pending=1)
+    service = AuditService(LocalSuspect(from_pretrained(_task_checkpoint())), cfg)
+    calls = []
+    real = service.suspect.vision
+    service.suspect.vision = lambda images: (calls.append(len(images)), time.sleep(0.2))[0] or real(images)
+    srv = AuditServer(service, {TOKEN: "t"}, cfg, log_event=lambda e: None).start()
+    try:
+        c = AuditClient(srv.url, TOKEN)
+        with pytest.raises(RemoteError, match="timeout"):
+            c.call("vision", images=_obs(10)[0])  # ten sub-batches of 0.2 s: times out after the second
+        time.sleep(0.5)
+        assert len(calls) <= 4  # cancelled at its next sub-batch, not run to the tenth
+        results = {}
+
+        def slow(name):
+            with AuditClient(srv.url, TOKEN) as cc:
+                try:
+                    results[name] = cc.call("vision", images=_obs(1)[0])["features"].shape[0]
+                except RemoteError as e:
+                    results[name] = e.code
+        ts = [threading.Thread(target=slow, args=(i,)) for i in range(3)]
+        [t.start() for t in ts]
+        [t.join(30) for t in ts]
+        assert "busy" in results.values() and 1 in results.values()  # one runs, the queue holds no more
+        assert c.call("info")["protocol"] == P.VERSION  # info does not wait for the model thread
+        c.close()
+    finally:
+        srv.stop()
+
+
 # --- remote against local verification -------------------------------------------------------------------------
 def test_remote_and_local_verification_agree(smoke_demo, smoke_cfg, tmp_path, capsys):
     from guardvla.audit.registry import Registry

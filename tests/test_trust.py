@@ -113,7 +113,7 @@ def test_out_of_range_thresholds_are_refused_even_when_signed(signed_key, tmp_pa
     (k / "key.json").write_text(json.dumps(meta))  # NaN is written as NaN: json reads it back
     _recompute_checksums(k)
     sign_key(k)
-    with pytest.raises(GuardVLAError, match="bad thresholds: thresholds.tau_wic"):
+    with pytest.raises(GuardVLAError, match="bad thresholds or fields: thresholds.tau_wic"):
         load_key(k)
 
 

@@ -114,6 +114,7 @@ class RunConfig(Config):
 
     def validate(self) -> None:
         self._check(bool(self.name) and "/" not in self.name, "name", "must be a non-empty folder name")
+        self._check(bool(self.output_dir.strip()), "output_dir", "must be a folder (not empty)")
         overlap = set(self.base.tasks) & set(self.env.tasks)
         self._check(not (self.base.enabled and overlap), "base",
                     f"tasks must be disjoint from env.tasks (shared: {sorted(overlap)})")
@@ -121,7 +122,8 @@ class RunConfig(Config):
 
 HASH_NEUTRAL = {"TrainConfig": {"snapshot_every": 0, "ema_decay": 0.0, "gradient_checkpointing": False,
                                 "normalizer": "data"},
-                "ImprintConfig": {"key": ""}, "VerifyConfig": {"alpha": 1e-6, "evidence_frames": 50},
+                "ImprintConfig": {"key": ""}, "VerifyConfig": {"alpha": 1e-6, "evidence_frames": 50,
+                                                                          "remote_timeout_s": 300.0},
                 "ModelConfig": {"views": 2, "flow_steps": 10, "expert_layers": 2, "expert_width": 0, "num_kv_heads": 0}}
 """Fields added after cache names (and the shipped base and task models' names) were fixed, which do not change
 what is computed: left out of the hash at their default, so that those names stay the same."""

@@ -112,9 +112,10 @@ class AuditClient:
 class RemoteSuspect(Suspect):
     """A suspect behind an audit server; batches over the server's ``max_batch`` or request size are split."""
 
-    def __init__(self, url: str, token: str | None = None, client: AuditClient | None = None):
+    def __init__(self, url: str, token: str | None = None, client: AuditClient | None = None,
+                 timeout: float = 300.0):
         self.url = url
-        self.client = client or AuditClient(url, resolve_token(token))
+        self.client = client or AuditClient(url, resolve_token(token), timeout=timeout)
         self.meta = self.client.call("info")
         if self.meta.get("protocol") != P.VERSION:
             raise GuardVLAError(f"audit server speaks protocol {_short(self.meta.get('protocol'))}, this client "

@@ -7,6 +7,8 @@ normalise to 0 and unnormalise to their constant value. Proprio is standardised 
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,7 +34,21 @@ class Normalizer:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "Normalizer":
-        return cls(*(tuple(d[k]) for k in ("action_low", "action_high", "proprio_mean", "proprio_std")))
+        """From to_dict's map, checked: each field as many finite numbers as the action or proprio has."""
+        from guardvla.config import GuardVLAError
+
+        if not isinstance(d, dict):
+            raise GuardVLAError(f"normalizer statistics must be a map, got {type(d).__name__}")
+        out = []
+        for k, dim in (("action_low", K.ACTION_DIM), ("action_high", K.ACTION_DIM), ("proprio_mean", K.PROPRIO_DIM),
+                       ("proprio_std", K.PROPRIO_DIM)):
+            v = d.get(k)
+            ok = isinstance(v, (list, tuple)) and len(v) == dim and all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+            if not ok:
+                raise GuardVLAError(f"normalizer statistics: {k} must be {dim} finite numbers")
+            out.append(tuple(float(x) for x in v))
+        return cls(*out)
 
     def to_dict(self) -> dict[str, list[float]]:
         return {k: list(getattr(self, k)) for k in ("action_low", "action_high", "proprio_mean", "proprio_std")}

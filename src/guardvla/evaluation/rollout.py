@@ -177,7 +177,7 @@ def _worker(args: tuple) -> tuple[list[dict], int, list[dict]]:
     import torch
 
     torch.set_num_threads(1)
-    kind, model_path, backend, jobs, cfg_dict, image_size, video_dir, record, token = args
+    kind, model_path, backend, jobs, cfg_dict, image_size, video_dir, record, token, timeout = args
     cfg = EvalConfig.from_dict(cfg_dict)
     if kind == "expert":
         policy: Policy = ExpertPolicy()
@@ -185,7 +185,7 @@ def _worker(args: tuple) -> tuple[list[dict], int, list[dict]]:
         from guardvla.audit.client import RemoteSuspect
         from guardvla.evaluation.policy import SuspectPolicy
 
-        policy = SuspectPolicy(RemoteSuspect(model_path, token))
+        policy = SuspectPolicy(RemoteSuspect(model_path, token, timeout=timeout))
     else:
         from guardvla.models import from_pretrained
 
@@ -206,7 +206,7 @@ def is_remote(model: Any) -> bool:
 
 def evaluate(model_path: Path | str | None, backend: str, tasks: tuple[str, ...], cfg: EvalConfig, image_size: int,
              expert: bool = False, video_dir: Path | None = None, record_queries: int = 0,
-             token: str | None = None) -> dict[str, Any]:
+             token: str | None = None, remote_timeout_s: float = 300.0) -> dict[str, Any]:
     """Success rates of a checkpoint, of a model behind an audit server (``model_path`` a ws:// URL, ``token``
     its bearer token; every worker opens its own connection) or of the scripted expert, over
     ``cfg.episodes_per_task`` per task. With ``record_queries`` = S > 0 the result also holds ``queries``: the
@@ -221,7 +221,7 @@ def evaluate(model_path: Path | str | None, backend: str, tasks: tuple[str, ...]
             if part:
                 per_worker[w].append((task, part))
     args = [(kind, str(model_path) if model_path else None, backend, jobs, cfg.to_dict(), image_size,
-             str(video_dir) if video_dir and not expert else None, record_queries, token)
+             str(video_dir) if video_dir and not expert else None, record_queries, token, remote_timeout_s)
             for jobs in per_worker if jobs]
     t0 = time.time()
     if len(args) == 1:

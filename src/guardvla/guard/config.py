@@ -128,12 +128,15 @@ class VerifyConfig(Config):
     """A keyed-head key's level (guard/evidence.py): COPY when the exact p-value is at most alpha."""
     evidence_frames: int = 50
     """Observations the exact test reads, each queried with and without the secret (2 x this many queries)."""
+    remote_timeout_s: float = 300.0
+    """``verify --remote``: seconds to wait for each reply of the audit server before giving up (one-line error)."""
 
     def validate(self) -> None:
         self._check(0 < self.alpha < 1, "alpha", "must be in (0, 1)")
         self._check(self.evidence_frames > 0, "evidence_frames", "must be > 0")
         self._check(self.episodes_per_task > 0, "episodes_per_task", "must be > 0")
         self._check(self.steps_per_trial > 0, "steps_per_trial", "must be > 0")
+        self._check(self.remote_timeout_s > 0, "remote_timeout_s", "must be > 0")
 
 
 @dataclass(frozen=True)

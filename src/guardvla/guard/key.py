@@ -199,6 +199,23 @@ def evidence_problems(spec: dict[str, Any] | None) -> list[str]:
     return out
 
 
+def meta_problems(meta: dict[str, Any]) -> list[str]:
+    """What is wrong with the fields the trigger input is made of: the views, the secret, the carrier."""
+    from guardvla import constants as K
+
+    out = []
+    views = meta.get("views")
+    if not isinstance(views, list) or not views or not all(v in K.IMAGE_KEYS for v in views):
+        out.append(f"views = {str(views)[:40]}: a list of view names ({', '.join(K.IMAGE_KEYS)})")
+    for f in ("owner_secret", "carrier"):
+        if not isinstance(meta.get(f), str):
+            out.append(f"{f} is not a string")
+    for f in ("architecture", "cotrain", "carrier_config"):
+        if not isinstance(meta.get(f), dict):
+            out.append(f"{f} is not a map")
+    return out
+
+
 def signature_bytes(folder: Path) -> bytes:
     """What the owner signs: the key's checksums.json, byte for byte."""
     return (Path(folder) / "checksums.json").read_bytes()
@@ -285,8 +302,9 @@ def load_key(folder: str | Path, require_signed: bool = False) -> OwnershipKey:
     for suite, th in (meta.get("suite_thresholds") or {}).items():
         problems += threshold_problems(th, f"suite_thresholds[{suite}]")
     problems += evidence_problems(meta.get("evidence"))
+    problems += meta_problems(meta)
     if problems:
-        raise GuardVLAError(f"ownership key {folder} has bad thresholds: {'; '.join(problems[:3])}")
+        raise GuardVLAError(f"ownership key {folder} has bad thresholds or fields: {'; '.join(problems[:3])}")
     try:
         arch = meta["architecture"]
         p_t, h_c = new_trigger_modules(arch["vision_out_dim"], arch["projector_hidden"], arch["hidden_size"],

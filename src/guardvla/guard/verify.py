@@ -87,7 +87,8 @@ def observe(model_path: Path | str, cfg: RunConfig, cache: Path | None = None, t
         if same_stamp(obs.sr.get("stamp"), stamp):
             return obs
     res = evaluate(model_path if is_remote(model_path) else Path(model_path), cfg.env.backend, cfg.env.tasks, ev_cfg,
-                   cfg.env.image_size, record_queries=cfg.guard.verify.steps_per_trial, token=token)
+                   cfg.env.image_size, record_queries=cfg.guard.verify.steps_per_trial, token=token,
+                   remote_timeout_s=cfg.guard.verify.remote_timeout_s)
     q = res.pop("queries")
     res["stamp"] = stamp
     obs = Observed(res, np.stack([np.stack([r[k] for k in K.IMAGE_KEYS]) for r in q]).astype(np.uint8),
@@ -194,7 +195,7 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
         raise GuardVLAError(f"ownership key {key.path} is not calibrated: run `guardvla calibrate` first")
     remote = is_remote(suspect)
     if remote:  # the interface check, before any rollout; scoring opens a fresh connection after them
-        with RemoteSuspect(suspect, token) as probe:
+        with RemoteSuspect(suspect, token, timeout=cfg.guard.verify.remote_timeout_s) as probe:
             key.check_compatible(probe.architecture())
             views, probe_warn = probe_views(probe, cfg.env.image_size)  # measured, not taken on its word
     else:
@@ -209,7 +210,7 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
     ev = key.evidence
     evidence = None
     if remote:
-        with RemoteSuspect(suspect, token) as model:
+        with RemoteSuspect(suspect, token, timeout=cfg.guard.verify.remote_timeout_s) as model:
             s = score(model, key, obs, cache)
             t_trig = time.time() - t1
             evidence = ev.measure(model, obs.images) if ev is not None else None

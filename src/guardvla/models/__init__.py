@@ -104,6 +104,11 @@ def from_pretrained(folder: str | Path, family: str | None = None) -> VLA:
         arch = meta.get("arch")
         model = cls(cfg, cls.load_tokenizer(folder, arch), norm, arch=arch)
         state = load_file(str(folder / WEIGHTS_FILE))
+        own = model.state_dict()
+        kinds = [n for n, t in state.items() if n in own and t.is_floating_point() != own[n].is_floating_point()]
+        if kinds:
+            raise GuardVLAError(f"checkpoint {folder}: {kinds[0]} is stored as {state[kinds[0]].dtype}, the model "
+                                f"holds {own[kinds[0]].dtype}")
         missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise GuardVLAError(f"checkpoint {folder} does not fit its config (missing {missing[:3]}, unexpected {unexpected[:3]})")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 from guardvla.config import Config
 
@@ -55,6 +56,10 @@ class ModelConfig(Config):
     (third-person only, what the one-view fine-tuning attack reduces a released model to)."""
 
     def validate(self) -> None:
+        from guardvla.lookup import plugin_folders
+
+        families = plugin_folders(str(Path(__file__)), "modeling")
+        self._check(self.family in families, "family", f"must be one of {', '.join(families)}")
         self._check(self.image_size >= 32, "image_size", "must be >= 32")
         self._check(self.vision in VISION_BACKBONES, "vision", f"must be one of {VISION_BACKBONES}")
         self._check(self.image_size % self.patch_size == 0 or self.vision == "cnn", "image_size",

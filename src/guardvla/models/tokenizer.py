@@ -36,7 +36,15 @@ class InstructionTokenizer:
     def load(cls, folder: Path) -> "InstructionTokenizer":
         from tokenizers import Tokenizer
 
-        return cls(Tokenizer.from_file(str(Path(folder) / TOKENIZER_FILE)))
+        from guardvla.config import GuardVLAError
+
+        path = Path(folder) / TOKENIZER_FILE
+        if not path.is_file():
+            raise GuardVLAError(f"no tokenizer at {path}")
+        try:
+            return cls(Tokenizer.from_file(str(path)))
+        except Exception as e:  # the tokenizers library raises a bare Exception for every malformed file
+            raise GuardVLAError(f"tokenizer {path} cannot be read: {str(e).splitlines()[0][:160]}") from None
 
     def __call__(self, texts: list[str], max_len: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Token ids (B, max_len) right-padded with PAD, and the attention mask (B, max_len)."""
