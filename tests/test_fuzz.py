@@ -20,7 +20,7 @@ def fuzz_run(tmp_path_factory):
 @pytest.mark.parametrize("kind", [k for k in Z.KINDS if k != "hostile"])
 def test_every_bad_input_of_a_kind_ends_as_expected(fuzz_run, kind):
     rows = [r for r in fuzz_run["cases"] if r["kind"] == kind]
-    assert rows and any(r["expected"] == Z.ACCEPTED for r in rows) or kind == "lost"  # controls are there
+    assert rows and (any(r["expected"] == Z.ACCEPTED for r in rows) or kind in ("lost", "tamper"))  # controls
     wrong = [(r["input"], r["expected"], r["observed"], r["message"][:120]) for r in rows if not r["ok"]]
     assert not wrong, wrong
     if kind != "lost":

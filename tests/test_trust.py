@@ -146,38 +146,19 @@ def test_registry_pins_the_signer_and_a_folder_cannot_shadow_a_name(signed_key, 
     assert resolve_key("./m", db) == Path("./m")
 
 
-def _log(tmp_path, n=5):
-    from guardvla.audit.registry import Registry
-
-    key = tmp_path / "fake-key"
-    key.mkdir()
-    (key / "checksums.json").write_text("{}")
-    db = tmp_path / "log.db"
-    receipts = []
-    with Registry(db) as reg:
-        for i in range(n):
-            receipts.append(reg.log_audit({"suspect": f"s{i}", "decision": ["CRASHED", "COPY"][i % 2],
-                                           "sr": 0.5 + i / 10, "wic": 0.1 * i}, key))
-        assert reg.verify_log(receipts)["ok"]
-    return db, receipts
-
-
 def _attacker(db: Path) -> sqlite3.Connection:
     """A plain sqlite3 connection: what anyone with write access to the file has."""
     return sqlite3.connect(str(db), isolation_level=None)
 
 
-def _problems(db, receipts=()):
+def test_replace_and_insert_below_the_head_are_refused_by_the_triggers(tmp_path):
+    from guardvla.experiments.fuzz import audit_log
+
+    db, receipts = audit_log(tmp_path)
     from guardvla.audit.registry import Registry
 
     with Registry(db) as reg:
-        rep = reg.verify_log(list(receipts))
-    assert not rep["ok"]
-    return " | ".join(rep["problems"])
-
-
-def test_replace_and_insert_below_the_head_are_refused_by_the_triggers(tmp_path):
-    db, _ = _log(tmp_path)
+        assert reg.verify_log(receipts)["ok"]
     a = _attacker(db)
     for sql in ("REPLACE INTO audits (id, at, key_digest, key_path, suspect, decision, record) VALUES "
                 "(1, 'x', 'd', 'k', 's0', 'COPY', '{}')",
@@ -192,80 +173,41 @@ def test_replace_and_insert_below_the_head_are_refused_by_the_triggers(tmp_path)
             a.execute(sql)
 
 
-def _drop_triggers(a):
-    for (name,) in a.execute("SELECT name FROM sqlite_master WHERE type = 'trigger'").fetchall():
-        a.execute(f"DROP TRIGGER {name}")
+WANT = {"replace": "audit 1 was changed", "delete-middle": "ids jump", "dropped-trigger": "audits_no_update is missing",
+        "altered-trigger": "audits_no_delete was altered", "reorder": "audit 2 was changed",
+        "rehash-chain": "signed head does not hold", "append-forged": "audit 6 has no signed head",
+        "cut-tail": "audit 5 of a receipt is missing"}
 
 
-@pytest.mark.parametrize("attack", ["replace", "delete-middle", "dropped-trigger", "reorder", "rehash-chain",
-                                    "append-forged", "altered-trigger"])
+def test_every_log_attack_has_its_expected_problem():
+    from guardvla.experiments.fuzz import LOG_ATTACKS
+
+    assert set(WANT) == set(LOG_ATTACKS)
+
+
+@pytest.mark.parametrize("attack", sorted(WANT))
 def test_audit_verify_detects_tampering(tmp_path, attack):
-    from guardvla.audit.registry import CHAIN_FIELDS, GENESIS, TRIGGERS, row_hash
+    from guardvla.audit.registry import Registry
+    from guardvla.experiments.fuzz import LOG_ATTACKS, audit_log, tamper
 
-    db, receipts = _log(tmp_path)
-    a = _attacker(db)
-    _drop_triggers(a)
-    if attack == "replace":  # the CRASHED audit 1 becomes COPY
-        a.execute("REPLACE INTO audits (id, at, key_digest, key_path, suspect, decision, record, sr, wic, mode, "
-                  "verifier, prev_hash, row_hash) SELECT id, at, key_digest, key_path, suspect, 'COPY', record, sr, "
-                  "wic, mode, verifier, prev_hash, row_hash FROM audits WHERE id = 1")
-        want = "audit 1 was changed"
-    elif attack == "delete-middle":
-        a.execute("DELETE FROM audits WHERE id = 3")
-        a.execute("DELETE FROM heads WHERE audit_id = 3")
-        want = "ids jump"
-    elif attack == "reorder":  # rows 2 and 3 swap their contents
-        r2, r3 = (a.execute("SELECT suspect, decision, sr, wic FROM audits WHERE id = ?", (i,)).fetchone()
-                  for i in (2, 3))
-        a.execute("UPDATE audits SET suspect = ?, decision = ?, sr = ?, wic = ? WHERE id = 2", r3)
-        a.execute("UPDATE audits SET suspect = ?, decision = ?, sr = ?, wic = ? WHERE id = 3", r2)
-        want = "audit 2 was changed"
-    elif attack in ("rehash-chain", "append-forged"):  # edit a row, recompute every hash after it
-        if attack == "rehash-chain":
-            a.execute("UPDATE audits SET decision = 'COPY' WHERE id = 1")
-        else:
-            a.execute("INSERT INTO audits (id, at, key_digest, key_path, suspect, decision, record, mode, verifier) "
-                      "VALUES (6, 'x', 'd', 'k', 'forged', 'COPY', '{}', 'local', '')")
-        prev = GENESIS
-        cols = ", ".join(CHAIN_FIELDS)
-        for r in a.execute(f"SELECT {cols} FROM audits ORDER BY id").fetchall():
-            h = row_hash(prev, dict(zip(CHAIN_FIELDS, r)))
-            a.execute("UPDATE audits SET prev_hash = ?, row_hash = ? WHERE id = ?", (prev, h, r[0]))
-            prev = h
-        want = "signed head does not hold" if attack == "rehash-chain" else "audit 6 has no signed head"
-    elif attack == "altered-trigger":
-        a.execute("CREATE TRIGGER audits_no_delete BEFORE DELETE ON audits WHEN 0 BEGIN SELECT 1; END")
-        want = "trigger audits_no_delete was altered"
-    else:
-        want = "trigger audits_no_update is missing"
-    if attack != "altered-trigger":
-        for sql in TRIGGERS.values():  # the attacker even puts the triggers back
-            if attack != "dropped-trigger" or "audits_no_update" not in sql:
-                a.execute(sql)
-    else:
-        for name, sql in TRIGGERS.items():
-            if name != "audits_no_delete":
-                a.execute(sql)
-    assert want in _problems(db)
-
-
-def test_a_cut_tail_is_shown_by_a_receipt(tmp_path, capsys):
-    db, receipts = _log(tmp_path)
-    a = _attacker(db)
-    _drop_triggers(a)
-    a.execute("DELETE FROM audits WHERE id = 5")
-    a.execute("DELETE FROM heads WHERE audit_id = 5")
-    from guardvla.audit.registry import TRIGGERS, Registry
-
-    for sql in TRIGGERS.values():
-        a.execute(sql)
+    db, receipts = audit_log(tmp_path)
+    tamper(db, attack)
     with Registry(db) as reg:
-        assert reg.verify_log()["ok"]  # a shorter log is a valid log ...
-    assert "audit 5 of a receipt is missing" in _problems(db, [receipts[4]])  # ... but not to a receipt holder
+        if LOG_ATTACKS[attack][3]:  # a cut tail leaves a shorter valid log: only a receipt shows it
+            assert reg.verify_log()["ok"]
+        rep = reg.verify_log([receipts[-1]] if LOG_ATTACKS[attack][3] else [])
+    assert not rep["ok"] and WANT[attack] in " | ".join(rep["problems"])
+
+
+def test_audit_verify_on_the_command_line(tmp_path):
+    from guardvla.cli.main import main
+    from guardvla.experiments.fuzz import audit_log, tamper
+
+    db, receipts = audit_log(tmp_path)
     rc = tmp_path / "receipt.json"
     rc.write_text(json.dumps(receipts[4]))
-    from guardvla.cli.main import main
-
+    assert main(["audit", "verify", "--registry", str(db), "--receipt", str(rc)]) == 0
+    tamper(db, "cut-tail")
     assert main(["audit", "verify", "--registry", str(db), "--receipt", str(rc)]) == 1
     assert main(["audit", "verify", "--registry", str(db), "--receipt", str(tmp_path / "nope.json")]) == 2
     assert main(["audit", "verify", "--registry", str(tmp_path / "none.db")]) == 2

@@ -19,11 +19,14 @@ happened, against what was expected:
   answer each with a named error reply and keep serving.
 - ``hostile``: ``guardvla verify --remote`` against every mode of guardvla.audit.hostile.HostileServer.
 - ``lost``: what a refused or repeated command must leave intact (an earlier verification's report, a registry).
+- ``tamper``: an audit log edited through a plain SQLite connection (``LOG_ATTACKS``: REPLACE, DELETE, dropped or
+  altered triggers, reordered rows, a rehashed chain, a forged row, a cut tail against a receipt) must be reported
+  by ``guardvla audit verify`` (exit 1).
 
 Observed outcomes: ``refused`` (a one-line GuardVLAError or ConfigError; exit code 2 on the command line),
 ``accepted``, ``error-reply`` (the server answered with a named error), ``closed`` (the websocket layer refused a
 frame over the size limit), ``failed-trials`` (verification ran, the trials with invalid actions counted as
-failures), ``traceback`` (anything else escaped), ``server-error`` (an ``internal`` reply, an HTTP 500 or a dead
+failures), ``detected`` (audit verify reported the tampering), ``traceback`` (anything else escaped), ``server-error`` (an ``internal`` reply, an HTTP 500 or a dead
 server). Totals: ``tracebacks``, ``accepted_bad`` (expected a refusal, got an acceptance), ``server_errors``,
 ``lost``.
 """
@@ -45,8 +48,9 @@ import numpy as np
 
 from guardvla.config import ConfigError, GuardVLAError
 
-KINDS = ("checkpoint", "dataset", "key", "config", "token", "registry", "frame", "hostile", "lost")
+KINDS = ("checkpoint", "dataset", "key", "config", "token", "registry", "frame", "hostile", "lost", "tamper")
 REFUSED, ACCEPTED, ERROR_REPLY, CLOSED, FAILED_TRIALS = "refused", "accepted", "error-reply", "closed", "failed-trials"
+DETECTED = "detected"
 TRACEBACK, SERVER_ERROR = "traceback", "server-error"
 TOKEN = "fuzz-token-0123456789abcdef"
 
@@ -730,6 +734,104 @@ def lost_cases(work: Path, cfg_args: list[str], server_url: str) -> list[Case]:
             Case("lost", "a refused registry add (an unsigned key version)", ACCEPTED, refused_add)]
 
 
+# --- the audit log -------------------------------------------------------------------------------------------
+def audit_log(folder: Path, n: int = 5) -> tuple[Path, list[dict[str, Any]]]:
+    """A registry whose log holds ``n`` chained, signed verifications, and their receipts."""
+    from guardvla.audit.registry import Registry
+
+    folder.mkdir(parents=True, exist_ok=True)
+    key = folder / "fake-key"
+    key.mkdir(exist_ok=True)
+    (key / "checksums.json").write_text("{}")
+    db, receipts = folder / "log.db", []
+    with Registry(db) as reg:
+        for i in range(n):
+            receipts.append(reg.log_audit({"suspect": f"s{i}", "decision": ["CRASHED", "COPY"][i % 2],
+                                           "sr": 0.5 + i / 10, "wic": 0.1 * i}, key))
+    return db, receipts
+
+
+def _rehash(a) -> None:
+    """What an attacker who knows the hash rule does after an edit: recompute every row's hash."""
+    from guardvla.audit.registry import CHAIN_FIELDS, GENESIS, row_hash
+
+    prev = GENESIS
+    for r in a.execute(f"SELECT {', '.join(CHAIN_FIELDS)} FROM audits ORDER BY id").fetchall():
+        h = row_hash(prev, dict(zip(CHAIN_FIELDS, r)))
+        a.execute("UPDATE audits SET prev_hash = ?, row_hash = ? WHERE id = ?", (prev, h, r[0]))
+        prev = h
+
+
+def _swap(a) -> None:
+    r2, r3 = (a.execute("SELECT suspect, decision, sr, wic FROM audits WHERE id = ?", (i,)).fetchone() for i in (2, 3))
+    a.execute("UPDATE audits SET suspect = ?, decision = ?, sr = ?, wic = ? WHERE id = 2", r3)
+    a.execute("UPDATE audits SET suspect = ?, decision = ?, sr = ?, wic = ? WHERE id = 3", r2)
+
+
+LOG_ATTACKS: dict[str, tuple[str, Callable[[Any], None], tuple[str, ...], bool]] = {
+    # name: (what, the edit on a connection with the triggers dropped, triggers left out when put back, needs
+    # the receipt of the last row) -> the problem audit verify must report
+    "replace": ("REPLACE turns the CRASHED audit 1 into COPY", lambda a: a.execute(
+        "REPLACE INTO audits (id, at, key_digest, key_path, suspect, decision, record, sr, wic, mode, verifier, "
+        "prev_hash, row_hash) SELECT id, at, key_digest, key_path, suspect, 'COPY', record, sr, wic, mode, verifier, "
+        "prev_hash, row_hash FROM audits WHERE id = 1"), (), False),
+    "delete-middle": ("DELETE of audit 3 and its head", lambda a: (a.execute("DELETE FROM audits WHERE id = 3"),
+                                                                   a.execute("DELETE FROM heads WHERE audit_id = 3")),
+                      (), False),
+    "dropped-trigger": ("the UPDATE trigger dropped", lambda a: None, ("audits_no_update",), False),
+    "altered-trigger": ("the DELETE trigger replaced by one that never fires", lambda a: a.execute(
+        "CREATE TRIGGER audits_no_delete BEFORE DELETE ON audits WHEN 0 BEGIN SELECT 1; END"), ("audits_no_delete",),
+        False),
+    "reorder": ("audits 2 and 3 swap their contents", _swap, (), False),
+    "rehash-chain": ("audit 1 made COPY and every hash recomputed", lambda a: (
+        a.execute("UPDATE audits SET decision = 'COPY' WHERE id = 1"), _rehash(a)), (), False),
+    "append-forged": ("a forged COPY row appended, hashes recomputed", lambda a: (a.execute(
+        "INSERT INTO audits (id, at, key_digest, key_path, suspect, decision, record, mode, verifier) VALUES "
+        "(6, 'x', 'd', 'k', 'forged', 'COPY', '{}', 'local', '')"), _rehash(a)), (), False),
+    "cut-tail": ("the last audit and its head deleted (shown by its receipt)", lambda a: (
+        a.execute("DELETE FROM audits WHERE id = 5"), a.execute("DELETE FROM heads WHERE audit_id = 5")), (), True),
+}
+
+
+def tamper(db: Path, name: str) -> None:
+    """Apply LOG_ATTACKS[name] as someone with write access to the file would: drop the triggers, edit, put the
+    triggers back (but those the attack leaves out)."""
+    import sqlite3
+
+    from guardvla.audit.registry import TRIGGERS
+
+    _what, edit, leave_out, _receipt = LOG_ATTACKS[name]
+    a = sqlite3.connect(str(db), isolation_level=None)
+    for (t,) in a.execute("SELECT name FROM sqlite_master WHERE type = 'trigger'").fetchall():
+        a.execute(f"DROP TRIGGER {t}")
+    edit(a)
+    for t, sql in TRIGGERS.items():
+        if t not in leave_out:
+            a.execute(sql)
+    a.close()
+
+
+def tamper_cases(work: Path) -> list[Case]:
+    def case(name: str) -> Case:
+        what, _edit, _leave, needs_receipt = LOG_ATTACKS[name]
+
+        def run() -> tuple[str, str]:
+            db, receipts = audit_log(work / f"tamper-{name}")
+            rc_file = db.parent / "receipt.json"
+            rc_file.write_text(json.dumps(receipts[-1]))
+            rc0, _o, _e = cli(["audit", "verify", "--registry", str(db), "--receipt", str(rc_file)])
+            if rc0 != 0:
+                return TRACEBACK, "the untouched log did not verify"
+            tamper(db, name)
+            argv = ["audit", "verify", "--registry", str(db)] + (["--receipt", str(rc_file)] if needs_receipt else [])
+            rc, out, err = cli(argv)
+            if rc == 1:
+                return DETECTED, "; ".join(json.loads(out)["problems"])[:300]
+            return (ACCEPTED if rc == 0 else TRACEBACK), (err or out)[-200:]
+        return Case("tamper", f"{name}: {what}", DETECTED, run)
+    return [case(n) for n in LOG_ATTACKS]
+
+
 # --- the run --------------------------------------------------------------------------------------------------
 def run(work: Path, out: Path, kinds: tuple[str, ...] = KINDS, seed: int = 0, command: str = "",
         on_case: Callable[[dict], None] | None = None) -> dict[str, Any]:
@@ -755,7 +857,7 @@ def run(work: Path, out: Path, kinds: tuple[str, ...] = KINDS, seed: int = 0, co
                     "token": lambda: token_cases(work), "registry": lambda: registry_cases(work),
                     "frame": lambda: frame_cases(server.url, rng) + handshake_cases(server.url),
                     "hostile": lambda: hostile_cases(work, cfg_args, service),
-                    "lost": lambda: lost_cases(work, cfg_args, server.url)}
+                    "lost": lambda: lost_cases(work, cfg_args, server.url), "tamper": lambda: tamper_cases(work)}
         for kind in kinds:
             for case in builders[kind]():
                 t = time.time()
@@ -805,4 +907,5 @@ def table(rec: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["Case", "KINDS", "run", "table", "cli", "owner_key", "spoilers", "task_checkpoint"]
+__all__ = ["Case", "KINDS", "LOG_ATTACKS", "run", "table", "cli", "owner_key", "spoilers", "tamper", "audit_log",
+           "task_checkpoint"]
