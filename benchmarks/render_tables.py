@@ -20,7 +20,7 @@ DOCS = (ROOT / "README.md", ROOT / "docs" / "carriers.md", ROOT / "docs" / "veri
         ROOT / "docs" / "causal.md", ROOT / "docs" / "robustness.md", ROOT / "docs" / "audit.md",
         ROOT / "docs" / "baselines.md", ROOT / "docs" / "ablation.md", ROOT / "docs" / "behavior.md",
         ROOT / "docs" / "families.md", ROOT / "docs" / "libero.md", ROOT / "docs" / "speed.md",
-        ROOT / "docs" / "evidence.md")
+        ROOT / "docs" / "evidence.md", ROOT / "docs" / "trust.md")
 
 
 def _pct(x: float | None) -> str:
@@ -659,7 +659,20 @@ def evidence_summary_table() -> str | None:
     return "\n".join(lines)
 
 
-TABLES = {"evidence": evidence_table, "evidence_summary": evidence_summary_table, "demo": demo_table, "precision": precision_table, "libero": libero_table, "libero_experts": libero_experts_table, "behavior": behavior_table, "families": families_table, "ablation": ablation_table, "sensitivity": sensitivity_table, "baselines": baselines_table, "benign": benign_table, "carriers": carriers_table, "verification": verification_table,
+def fuzz_table() -> str | None:
+    """The fuzz study by kind (experiments/fuzz.table) with its totals."""
+    r = load("fuzz.json")
+    if r is None:
+        return None
+    from guardvla.experiments.fuzz import table
+
+    m = r["machine"]
+    return (table(r) + f"\n\ntracebacks {r['tracebacks']}, accepted bad {r['accepted_bad']}, server errors "
+            f"{r['server_errors']}, lost {r['lost']}; the server answering after all of it: "
+            f"{'yes' if r['server_answering_after'] else 'no'}. `{r['command']}` ({r['minutes']:.1f} min on {m['cpu']}).")
+
+
+TABLES = {"fuzz": fuzz_table, "evidence": evidence_table, "evidence_summary": evidence_summary_table, "demo": demo_table, "precision": precision_table, "libero": libero_table, "libero_experts": libero_experts_table, "behavior": behavior_table, "families": families_table, "ablation": ablation_table, "sensitivity": sensitivity_table, "baselines": baselines_table, "benign": benign_table, "carriers": carriers_table, "verification": verification_table,
           "detectors": detectors_table, "diagnostics": diagnostics_table, "causal": causal_table,
           "causal_models": causal_models_table, "causal_actions": causal_actions_table,
           "imprint_probe": imprint_probe_table, "robustness": robustness_table,
