@@ -66,7 +66,7 @@ def main() -> int:
     from guardvla.io import atomic_write_json
     from guardvla.precision import machine_record
     from guardvla.models import from_pretrained
-    from robustness import verification_suite
+    from guardvla.experiments.robustness import verification_suite
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_run_args(p, default_preset="paper")

@@ -272,9 +272,9 @@ def test_surrogate_attack_builds_its_own_detector_and_suppresses_it(smoke_cfg, t
 
 
 def _robustness_bench():
-    from bench_module import load_benchmark
+    from guardvla.experiments import robustness
 
-    return load_benchmark("robustness")
+    return robustness
 
 
 def test_every_robustness_row_names_a_registered_attack_with_valid_options():
@@ -332,19 +332,23 @@ def test_robustness_report_keeps_rows_measured_under_the_same_key(smoke_demo, sm
     import sys
     from pathlib import Path
 
-    bench = _robustness_bench()
-    monkeypatch.setattr(bench, "COVER", {})  # the covering null models' 1000-step fine-tunes are not under test
-    out = tmp_path / "r.json"
-    args = ["robustness.py", "--preset", "smoke", "--set", f"output_dir={smoke_cfg.output_dir}", "--set",
-            f"cache_dir={smoke_cfg.cache_dir}", "--rows", "none,noise-0.05,finetune-same,finetune-same-clean",
-            "--seeds", "1", "--option", "finetune-same:recipe.steps=2", "--option",
-            "finetune-same-clean:recipe.steps=2", "--out", str(out), "--no-progress"]
+    from guardvla.config import apply_overrides
+    from guardvla.presets import get_preset
 
-    def run(*more):
-        monkeypatch.setattr(sys, "argv", args + list(more))
-        capsys.readouterr()
-        assert bench.main() == 0
-        return json.loads(out.read_text()), capsys.readouterr().out
+    bench = _robustness_bench()
+    out = tmp_path / "r.json"
+    cfg = apply_overrides(get_preset("smoke"), [f"output_dir={smoke_cfg.output_dir}", f"cache_dir={smoke_cfg.cache_dir}"])
+    rows = ["none", "noise-0.05", "finetune-same", "finetune-same-clean"]
+    options = ["finetune-same:recipe.steps=2", "finetune-same-clean:recipe.steps=2"]
+
+    def run(*more):  # the covering null models' 1000-step fine-tunes are not under test: cover={}
+        lines: list[str] = []
+        rerun = "--rerun" in more
+        only = more[more.index("--rows") + 1].split(",") if "--rows" in more else rows
+        changed = [more[i + 1] for i, m in enumerate(more) if m == "--option"]
+        bench.run(cfg, out, only, seeds=1, row_options=options + changed, rerun=rerun, cover={}, progress=False,
+                  log=lines.append)
+        return json.loads(out.read_text()), "\n".join(lines)
 
     def rewrite(change):
         report = json.loads(out.read_text())

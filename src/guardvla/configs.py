@@ -114,7 +114,6 @@ class RunConfig(Config):
 
     def validate(self) -> None:
         self._check(bool(self.name) and "/" not in self.name, "name", "must be a non-empty folder name")
-        self._check(bool(self.output_dir.strip()), "output_dir", "must be a folder (not empty)")
         overlap = set(self.base.tasks) & set(self.env.tasks)
         self._check(not (self.base.enabled and overlap), "base",
                     f"tasks must be disjoint from env.tasks (shared: {sorted(overlap)})")

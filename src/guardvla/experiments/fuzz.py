@@ -443,7 +443,7 @@ def config_cases(work: Path) -> list[Case]:
               "env.tasks=", "env.tasks=not-a-task", "env.backend=gazebo", "env.image_size=-3", "model.family=x",
               "model.hidden_size=0", "guard.verify.alpha=2", "guard.verify.alpha=0", "guard.imprint.key=short",
               "guard.calibrate.rule=vibes", "eval.episodes_per_task=0", "train.lora=maybe", "guard.recipe.lr=-1",
-              "model.hidden_size=" + "9" * 400, "name=" + "x" * 10000 + "/..", "output_dir="]:
+              "model.hidden_size=" + "9" * 400, "name=" + "x" * 10000 + "/..", "name="]:
         cases.append(Case("config", f"--set {o[:80]}", REFUSED, lambda o=o: _one_line(lambda: apply_overrides(base, [o]))))
     for what, text in [("a list", "[1, 2]"), ("garbage", "\x00garbage"), ("an unknown type", '{"_type": "Evil"}'),
                        ("an unknown field", '{"_type": "RunConfig", "bogus": 1}'), ("empty", ""),
