@@ -380,11 +380,7 @@ def test_robustness_report_keeps_rows_measured_under_the_same_key(smoke_demo, sm
         == {digest}
     assert third["curves"]["finetune-same"][0] == first["curves"]["finetune-same"][0]  # step 0: the new none
     assert set(third["keys"]) == {digest}  # the earlier key's record was not written by this (faked) report
-    from bench_module import load_benchmark
-
-    render = load_benchmark("render_tables")
-    monkeypatch.setattr(render, "RESULTS", tmp_path)
-    note = render.robustness_table(out.name).splitlines()[-1]
+    note = bench.table(json.loads(out.read_text())).splitlines()[-1]
     assert "Rows measured under 2 keys" in note and "key `earlier` (no record): `noise-0.05`" in note
     assert f"key `{digest}` (tau_wic " in note and "`none`, `finetune-same`, `finetune-same-clean`" in note
     rewrite(lambda name, stamp: stamp.update(key_digest="earlier"))  # a whole family under one earlier key
