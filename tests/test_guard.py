@@ -269,9 +269,8 @@ def test_study_reruns_what_was_measured_on_other_models():
 
 
 def test_sensitivity_runs_the_default_configuration_once_per_seed():
-    from bench_module import load_benchmark
+    from guardvla.experiments.sensitivity import default_twin as twin
 
-    twin = load_benchmark("sensitivity").default_twin
     defaults = {"lam": 2.0, "margin": 0.5, "message_bits": 6}
     runs = {"lam=2-s0": {"param": "lam", "value": 2.0, "seed": 0, "models": "d"},
             "lam=8-s0": {"param": "lam", "value": 8.0, "seed": 0, "models": "d"}}
@@ -284,9 +283,8 @@ def test_sensitivity_runs_the_default_configuration_once_per_seed():
 
 def test_sensitivity_summary_and_plot(tmp_path):
     """The sweep summary per value has mean, spread, min and max over seeds; the plot is drawn from it."""
-    from bench_module import load_benchmark
+    from guardvla.experiments import sensitivity as bench
 
-    bench = load_benchmark("sensitivity")
     runs = {f"lam={v:g}-s{seed}": {"param": "lam", "value": v, "seed": seed,
                                    "wic": {n: w + seed / 10 for n, w in zip(bench.SCORED, (0.5, 0.1, 0.1, 0.2, 0.3))}}
             for v in (8.0, 0.5) for seed in (0, 1)}
