@@ -20,9 +20,8 @@ import os
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).parent))
-import causal as C  # noqa: E402
-import verification as V  # noqa: E402
+from guardvla.experiments import causal as C  # noqa: E402
+from guardvla.experiments import verification as V  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results"
 SETTINGS = ("a2-w0.5", "a2-w5", "a4-w0.5", "a8-w0.5")
