@@ -17,40 +17,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 
-
-def check_seed(entry: dict, n_frames: int) -> dict:
-    from guardvla.attacks.surrogate.attack import SurrogateConfig, surrogate_detector
-    from guardvla.guard.trigger import dataset_frames, trigger_scores
-    from guardvla.models import from_pretrained
-
-    folder = Path(entry["checkpoint"]).parent
-    rec = json.loads((folder / "attack.json").read_text())
-    if rec.get("kind") != "surrogate":
-        raise SystemExit(f"{folder}: attack.json is a {rec.get('kind')!r} attack, not 'surrogate'")
-    c = SurrogateConfig.from_dict(rec["config"])
-    t = time.time()
-    source = from_pretrained(rec["source"])
-    negatives = {f"attacker-clean-{i + 1}": from_pretrained(folder / "work" / f"negative-{i + 1}" / "final")
-                 for i in range(c.negatives)}
-    p_t, h_c, history = surrogate_detector(c, source, list(negatives.values()), rec["dataset"])
-    remade = history["history"][-1]["p_pos"]
-    test = dataset_frames(rec["dataset"], n_frames, c.frames_seed + 1, source.cfg.chunk_size,
-                          held_out_from=(c.cotrain.frames, c.frames_seed))
-    if len(test) == 0:
-        raise SystemExit(f"{rec['dataset']}: every frame was drawn for the surrogate's co-training; none is left")
-    models = {"released": source, "attacked": from_pretrained(entry["checkpoint"]), **negatives}
-    scores = {n: float(trigger_scores(m, p_t, h_c, test).mean()) for n, m in models.items()}
-    return {"seed": entry["seed"], "attack_folder": str(folder), "owner_wic_attacked": entry["wic"],
-            "owner_decision": entry["decision"], "surrogate_p_released_recorded": rec["surrogate_p_released"],
-            "surrogate_p_released_remade": remade,
-            "remade_exactly": remade == rec["surrogate_p_released"], "surrogate_scores": scores,
-            "frames": len(test), "seconds": time.time() - t}
+from guardvla.experiments.surrogate import check_seed  # noqa: E402
 
 
 def main() -> int:

@@ -261,10 +261,9 @@ def test_surrogate_attack_builds_its_own_detector_and_suppresses_it(smoke_cfg, t
     assert rec["steps"] == 2 and 0 <= rec["surrogate_p_released"] <= 1
     assert (tmp_path / "s" / "work" / "negative-1" / "final").is_dir()
     # the attacker's detector, not kept, is made again from the folder exactly (benchmarks/surrogate_check.py)
-    from bench_module import load_benchmark
+    from guardvla.experiments.surrogate import check_seed
 
-    check = load_benchmark("surrogate_check")
-    r = check.check_seed({"seed": 0, "checkpoint": str(tmp_path / "s" / "final"), "wic": 0.5, "decision": "-"}, 8)
+    r = check_seed({"seed": 0, "checkpoint": str(tmp_path / "s" / "final"), "wic": 0.5, "decision": "-"}, 8)
     assert r["remade_exactly"] and r["frames"] == 8
     assert set(r["surrogate_scores"]) == {"released", "attacked", "attacker-clean-1"}
     with pytest.raises(ConfigError, match="ordinary"):
@@ -329,7 +328,6 @@ def test_robustness_report_keeps_rows_measured_under_the_same_key(smoke_demo, sm
     measured again, and a fine-tuning row measured beside a kept row 'none' still has its curve."""
     import json
     import shutil
-    import sys
     from pathlib import Path
 
     from guardvla.config import apply_overrides

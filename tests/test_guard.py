@@ -315,10 +315,10 @@ def test_families_training_minutes(smoke_demo, smoke_cfg):
     (a family read back keeps the minutes of the run that trained it)."""
     from pathlib import Path
 
-    from bench_module import load_benchmark
+    from guardvla.experiments.families import training_minutes
     from guardvla.training.pipeline import base_name, task_name
 
-    t = load_benchmark("families").training_minutes(smoke_cfg)
+    t = training_minutes(smoke_cfg)
     cache = Path(smoke_cfg.cache_dir)
     base = json.loads((cache / "base" / base_name(smoke_cfg) / "result.json").read_text())
     task = json.loads((cache / "task" / task_name(smoke_cfg) / "result.json").read_text())

@@ -55,31 +55,36 @@ def test_libero_benchmark_records_a_stopped_call_and_refuses_another_run(tmp_pat
     """libero_demo.py: a call stopped part-way is recorded (its minutes, not finished, no rows) and the next call
     adds its own; a report of other tasks or trials is refused (no LIBERO needed: the demo is replaced)."""
     import json
-    import sys
-
-    from bench_module import load_benchmark
 
     import guardvla.guard.demo as demo
+    from guardvla.cli.common import add_env_args, add_run_args, resolve
+    from guardvla.config import GuardVLAError
+    from guardvla.experiments import libero as L
 
-    bench = load_benchmark("libero_demo")
     out = tmp_path / "l.json"
-    args = ["libero_demo.py", "--preset", "smoke", "--env", "libero", "--tasks", "spatial-0", "--set",
-            f"output_dir={tmp_path / 'runs'}", "--no-progress", "--out", str(out)]
+    args = ["--preset", "smoke", "--env", "libero", "--tasks", "spatial-0", "--set",
+            f"output_dir={tmp_path / 'runs'}", "--no-progress"]
+
+    def cfg_of(argv):
+        import argparse
+
+        p = argparse.ArgumentParser()
+        add_run_args(p)
+        add_env_args(p)
+        return resolve(p.parse_args(argv))
 
     def stop(cfg, progress=True):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(demo, "run_demo", stop)
     for _ in range(2):
-        monkeypatch.setattr(sys, "argv", args)
         with pytest.raises(KeyboardInterrupt):
-            bench.main()
+            L.run(cfg_of(args), out, "libero_demo.py", progress=False)
     rec = json.loads(out.read_text())
     assert [c["finished"] for c in rec["calls"]] == [False, False] and "models" not in rec
     assert rec["minutes"] == sum(c["minutes"] for c in rec["calls"]) and rec["tasks"] == ["spatial-0"]
-    monkeypatch.setattr(sys, "argv", args + ["--trials", "3"])
-    with pytest.raises(SystemExit, match="holds another run"):
-        bench.main()
+    with pytest.raises(GuardVLAError, match="holds another run"):
+        L.run(cfg_of(args + ["--trials", "3"]), out, "libero_demo.py", progress=False)
 
 
 def _libero():
