@@ -16,6 +16,9 @@ import dataclasses
 import json
 import time
 from pathlib import Path
+from typing import Callable, Sequence
+
+from guardvla.config import GuardVLAError
 
 PLAN = ["name=verification", "guard.plan.clean=3", "guard.plan.noise=3", "guard.plan.null_clean=2",
         "guard.plan.null_noise=2", "guard.plan.heldout_clean=2", "guard.plan.heldout_noise=1", "guard.plan.decoy=2",
@@ -138,3 +141,102 @@ def summarize(rows: list[dict], positive: str) -> dict:
             "heldout_all_unwatermarked": all(r["decision"] == "UNWATERMARKED" for r in held),
             "heldout_false_copies": [r["name"] for r in held if r["decision"] == "COPY"],
             "heldout_other_decisions": {r["name"]: r["decision"] for r in held if r["decision"] != "UNWATERMARKED"}}
+
+
+def run(cfg, out: Path, detectors_wanted: list[str], overrides: Sequence[str] = (), command: str = "",
+        progress: bool = True, log: Callable[[str], None] = print) -> dict:
+    """Train (or reuse) the plan (PLAN applied to ``cfg``, then ``overrides`` again: a user's change of the plan
+    wins), its benign runs, and every detector wanted; the report is rewritten after each detector."""
+    from guardvla.config import apply_overrides
+    from guardvla.guard.plan import model_plan
+    from guardvla.guard.protect import protect, resolve_init
+    from guardvla.guard.workflow import observed
+
+    unknown = [d for d in detectors_wanted if d not in DETECTORS]
+    if unknown:
+        raise GuardVLAError(f"unknown detectors {unknown}; detectors: {', '.join(DETECTORS)}")
+    cfg = apply_overrides(cfg, PLAN + list(overrides))
+    t0 = time.time()
+    plan = model_plan(cfg.guard, cfg.seed)
+    roles = {m.name: m.role for m in plan}
+    names = [m.name for m in plan]
+    protect(cfg, progress=progress)
+    log(f"models ready after {(time.time() - t0) / 60:.1f} min")
+    init, _ = resolve_init(cfg, False)
+    for n in names:
+        o = observed(cfg, n, init)
+        log(f"  {n:22s} SR {o.sr['sr']:.3f}")
+    log(f"benign runs ready after {(time.time() - t0) / 60:.1f} min")
+    detectors: dict = {}
+    t_score = time.time()
+    report: dict = {}
+    for label in detectors_wanted:
+        dcfg, key = ensure_key(cfg, label, progress)
+        positive = DETECTORS[label][0]
+        rows = evaluate_detector(cfg, key, names, roles)
+        th = key.thresholds
+        rec = key.meta["cotrain_record"]
+        detectors[label] = {"positive": positive, "negatives": DETECTORS[label][2], "cotrain": key.meta["cotrain"],
+                            "cotrain_seconds": rec["train_seconds"] + rec["feature_seconds"],
+                            "tau_wic": th["tau_wic"], "false_claim_bound": th["false_claim_bound"],
+                            "dkw_epsilon": th["dkw_epsilon"], "n0": th["n0"], "null_wics": th["null_wic_by_model"],
+                            "rows": rows, **summarize(rows, positive)}
+        if label == DEFAULT_DETECTOR:
+            pk = paper_rule(dcfg, key.path, label)
+            prow = evaluate_detector(cfg, pk, names, roles)
+            detectors[label]["paper_rule"] = {"tau_wic": pk.thresholds["tau_wic"], "warnings": pk.thresholds["warnings"],
+                                              "rows": prow, **summarize(prow, positive)}
+        log(f"[{label}] " + json.dumps({k: v for k, v in detectors[label].items()
+                                        if k not in ("rows", "cotrain", "paper_rule", "null_wics")}))
+        report = write_report(out, command, cfg, detectors, names, roles, init, t0, t_score)
+    return report
+
+
+def write_report(out: Path, command: str, cfg, detectors, names, roles, init, t0, t_score) -> dict:
+    """The report: the default detector's rows, the thresholds, every detector, and what the study costs."""
+    from guardvla.guard import thresholds as T
+    from guardvla.guard.key import load_key
+    from guardvla.guard.workflow import observed, run_dir
+    from guardvla.io import atomic_write_json
+    from guardvla.precision import machine_record
+
+    main_rows = detectors[DEFAULT_DETECTOR]["rows"] if DEFAULT_DETECTOR in detectors else []
+    sr = {r["name"]: r["sr"] for r in main_rows}
+    demo = Path(cfg.output_dir) / "paper" / "demo.json"
+    demo_minutes = json.loads(demo.read_text())["timings"]["total_minutes"] if demo.is_file() else None
+    th0 = detectors.get(DEFAULT_DETECTOR)
+    n = cfg.guard.verify.episodes_per_task * len(cfg.env.tasks)
+    key0 = None
+    if th0:
+        key0 = load_key(Path(cfg.output_dir) / cfg.name / "keys" / DEFAULT_DETECTOR)
+    # what the whole benchmark costs from nothing: training, benign runs and co-training as measured when they
+    # ran (a rerun reuses them), plus this run's scoring
+    train_min = sum(json.loads((run_dir(cfg) / "models" / n / "result.json").read_text())["minutes"]
+                    for n in names if roles[n] != "base")
+    benign_min = sum(observed(cfg, n, init).sr["wall_seconds"] for n in names) / 60
+    cotrain_min = sum(d["cotrain_seconds"] for d in detectors.values()) / 60
+    scoring_min = max(0.0, time.time() - t_score - sum(COTRAIN_THIS_RUN)) / 60
+    previous = json.loads(out.read_text()) if out.is_file() else {}
+    if not SCORED_THIS_RUN and previous.get("minutes_by_stage"):
+        # every row came from the caches: keep the scoring time measured by the run that scored
+        scoring_min = previous["minutes_by_stage"]["calibration_and_scoring"]
+    report = {
+        "benchmark": "verification",
+        "command": command,
+        "default_detector": DEFAULT_DETECTOR,
+        "models": main_rows,
+        "tau_sr": T.tau_sr(key0.thresholds["p_min"], n, key0.thresholds["delta_sr"]) if key0 else None,
+        "tau_wic": th0["tau_wic"] if th0 else None,
+        "rollouts_per_task": cfg.guard.verify.episodes_per_task,
+        "trigger_queries_per_rollout": cfg.guard.verify.steps_per_trial,
+        "sr_watermarked_minus_clean": (sr["watermarked"] - sr["clean-1"]) if sr else None,
+        "benchmark_minutes": train_min + benign_min + cotrain_min + scoring_min,
+        "minutes_by_stage": {"train": train_min, "benign_runs": benign_min, "cotrain": cotrain_min,
+                             "calibration_and_scoring": scoring_min, "this_run": (time.time() - t0) / 60},
+        "demo_minutes": demo_minutes,
+        "detectors": detectors,
+        "machine": machine_record(),
+        "config": cfg.to_dict(),
+    }
+    atomic_write_json(out, report)
+    return report
