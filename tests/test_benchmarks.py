@@ -12,7 +12,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = sorted(p for p in (ROOT / "benchmarks").glob("*.py"))
 MAX_LINES = 120
-LONG_YET = {"render_tables.py", "gpu_scale.py", "demo.py"}
+LONG_YET = {"render_tables.py"}
 """Scripts whose method has not moved into guardvla.experiments yet (issue 34): this set only shrinks."""
 
 
