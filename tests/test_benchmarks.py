@@ -12,8 +12,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPTS = sorted(p for p in (ROOT / "benchmarks").glob("*.py"))
 MAX_LINES = 120
-LONG_YET = {"render_tables.py"}
-"""Scripts whose method has not moved into guardvla.experiments yet (issue 34): this set only shrinks."""
+LONG_YET: set[str] = set()
+"""Scripts over MAX_LINES (none now: a script's method lives in guardvla.experiments)."""
 
 
 @pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: p.name)

@@ -110,3 +110,20 @@ def run(checkpoint: Path, clients: int, requests: int, batch: int, image_side: i
             "batch": batch, "image_side": image_side, "checkpoint": str(checkpoint.relative_to(root))
             if checkpoint.is_relative_to(root) else str(checkpoint), "cpu_count": os.cpu_count(),
             "server_connections": sum(1 for e in served if e.get("event") == "connect"), "machine": machine_record()}
+
+
+# --- tables -----------------------------------------------------------------------------------------------
+def table(r: dict) -> str | None:
+    lines = ["| clients | requests | errors | requests/s | p50 ms | p90 ms | p99 ms | max ms |",
+             "|---|---|---|---|---|---|---|---|",
+             f"| {r['clients']} | {r['requests']} | {r['errors']} | {r['rps']:.1f} | {r['p50_ms']:.1f} | "
+             f"{r['p90_ms']:.1f} | {r['p99_ms']:.1f} | {r['max_ms']:.1f} |", "",
+             "| call | requests | p50 ms | p99 ms |", "|---|---|---|---|"]
+    for m, v in r["per_method"].items():
+        lines.append(f"| `{m}` | {v['requests']} | {v['p50_ms']:.1f} | {v['p99_ms']:.1f} |")
+    lines.append("")
+    lines.append(f"Batches of {r['batch']} observations ({r['image_side']} px, two views); {r['cpu_count']} CPU cores "
+                 f"shared by the server and the clients. The server's one model thread answers one request at a "
+                 f"time, about {1000 / r['rps']:.0f} ms each, so with {r['clients']} clients most of the latency is "
+                 f"queueing (median from receipt to reply on the server {r['server_p50_ms']:.1f} ms). `{r['command']}`")
+    return "\n".join(lines)

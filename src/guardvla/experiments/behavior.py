@@ -24,6 +24,7 @@ import shutil
 import time
 from pathlib import Path
 from typing import Callable
+from guardvla.experiments import pct
 
 PLAN = ["guard.plan.heldout_clean=2", "guard.plan.heldout_noise=2"]
 COTRAIN = ("clean-1", "noise-1")
@@ -253,3 +254,20 @@ def _save(fig, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_save(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"), suffix=".png")
     plt.close(fig)
+
+
+# --- tables -----------------------------------------------------------------------------------------------
+def table(r: dict) -> str | None:
+    """Per model: what it is used for, benign SR, the behaviour score in trigger mode and its decision."""
+    lines = ["| model | role | used for | SR (benign) | behaviour score | mean distance (cm) | decision |",
+             "|---|---|---|---|---|---|---|"]
+    for m in r["models"]:
+        lines.append(f"| {m['name']} | {m['role']} | {m['used_for']} | {pct(m['sr'])} | {m['wic']:.3f} | "
+                     f"{100 * m['distance_m_mean']:.1f} | {m['decision']} |")
+    t, b = r["threshold"], r["behavior"]
+    lines.append("")
+    lines.append(f"Threshold {t['tau_wic']:.3f} (the {100 * (1 - t['delta_wic']):.0f}% quantile of {t['n0']} "
+                 f"per-rollout scores of {len(r['null_models'])} null models is {t['tau_wic_quantile']:.3f}, floor "
+                 f"{t['wic_floor']}); {r['rollouts_per_model']} trigger-mode rollouts per model of {b['horizon']} "
+                 f"steps, score exp(-d / {100 * b['scale']:.0f} cm); {r['minutes']:.0f} min. `{r['command'].strip()}`")
+    return "\n".join(lines)

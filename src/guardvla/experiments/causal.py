@@ -17,6 +17,7 @@ import json
 import time
 
 from guardvla.experiments import verification as V
+from guardvla.experiments import pct
 
 IMPRINT = ["guard.imprint.method=keyed-head", "guard.carrier_options=amplitude=8"]
 """At the default amplitude 2 the keyed head's loss stayed at ln 2 (V never learned to see the residual in 500
@@ -272,3 +273,91 @@ def acceptance(rows: list[dict], positive: str, fresh: tuple[str, ...] | None = 
         out.update(fresh_heldout=list(fresh), fresh_max_wic=max(r["wic"] for r in new),
                    fresh_causal_test_passed=passed(new))
     return out
+
+
+# --- tables -----------------------------------------------------------------------------------------------
+def _cell(row: dict | None) -> str:
+    return "-" if row is None else f"{row['wic']:.4f} ({row['decision']})"
+
+
+def table(r: dict) -> str | None:
+    """One row per (variant, detector): what the causal test asks and what each detector gives."""
+    lines = ["| variant | detector | positive | contrast | positive WIC | watermarked | heldout-watermarked | "
+             "max innocent WIC | innocents all UNWATERMARKED | tau_wic | causal test | on fresh held-out decoys |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for v, res in r["variants"].items():
+        for label, d in res["detectors"].items():
+            rows = {x["name"]: x for x in d["rows"]}
+            innocent = [x for x in d["rows"] if x["role"] in ("heldout-clean", "heldout-noise", "heldout-decoy",
+                                                              "other-owner", "base") and x["name"] != d["positive"]]
+            test, fresh = d.get("causal_test_passed"), d.get("fresh_causal_test_passed")
+            tau = f"{d['tau_wic']:.4f}" + (f" (quantile {d['tau_wic_quantile']:.4f})" if d.get("wic_floor") else "")
+            fresh_cell = "-" if fresh is None else (f"{'passed' if fresh else 'failed'} (max WIC "
+                                                    f"{d['fresh_max_wic']:.5f})")
+            lines.append(f"| {v} | {label} | {d['positive']} | {'yes' if d['cotrain'].get('contrast') else 'no'} | "
+                         f"{d['positive_wic']:.4f} | {_cell(rows.get('watermarked'))} | "
+                         f"{_cell(rows.get('heldout-watermarked'))} | {max(x['wic'] for x in innocent):.4f} | "
+                         f"{'yes' if all(x['decision'] == 'UNWATERMARKED' for x in innocent) else 'no'} | "
+                         f"{tau} | {'-' if test is None else ('passed' if test else 'failed')} | {fresh_cell} |")
+    return "\n".join(lines)
+
+
+def models_table(r: dict) -> str | None:
+    """Per model: SR, WIC under each variant's default detector, the imprint through V and the benign actions."""
+    if not r["variants"]:
+        return None
+    variants = list(r["variants"])
+    head = "| model | role | " + " | ".join(f"SR {v} | WIC {v} | imprint {v} (AUC) | action L1 {v}" for v in variants) + " |"
+    lines = [head, "|---|---|" + "---|" * (4 * len(variants))]
+    models = {}
+    for v in variants:  # every model of any variant, in the order they first appear
+        models.update({m["name"]: m for m in r["variants"][v]["models"]})
+    for m in models.values():
+        cells = []
+        for v in variants:
+            res = r["variants"][v]
+            row = next((x for x in res["models"] if x["name"] == m["name"]), None)
+            dg = res["diagnostics"].get(m["name"])
+            cells += [pct(row["sr"]) if row else "-", f"{row['wic']:.4f} ({row['decision']})" if row else "-",
+                      f"{dg['imprint']:+.3f} ({dg['auc']:.2f})" if dg else "-",
+                      f"{dg['action_l1_to_data']:.4f}" if dg else "-"]
+        lines.append(f"| {m['name']} | {m['role']} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("WIC under each variant's default detector (" + ", ".join(
+        f"{v}: `{r['variants'][v]['default_detector']}`" for v in variants) + "); imprint: the owner's keyed head "
+        "on V's features, mean p(frame with the owner's secret) - mean p(same frame without), over 256 training "
+        "frames; action L1: benign actions on those frames (no secret) against the data's, normalised units. "
+        + "; ".join(f"SR(watermarked) - SR(clean-1) {v}: {r['variants'][v]['sr_watermarked_minus_clean']:+.3f}"
+                    for v in variants) + ". Each variant: `python benchmarks/causal.py --no-progress --variants "
+        "NAME`")
+    return "\n".join(lines)
+
+
+def actions_table(r: dict) -> str | None:
+    """Per variant: SR of the watermarked model against clean-1, and the benign actions of the models trained with
+    a fixed secret against clean models that differ only in their seed (causal.json, ``benign_actions``)."""
+    if not any("benign_actions" in v for v in r["variants"].values()):
+        return None
+    lines = ["| variant | SR watermarked / clean-1 (rollouts per task) | action L1 to data: clean seeds / with a "
+             "fixed secret (p) | action L1 to clean-1: other clean seeds / with a fixed secret (p) | unchanged |",
+             "|---|---|---|---|---|"]
+    for v, res in r["variants"].items():
+        b = res.get("benign_actions")
+        if b is None:
+            continue
+
+        def cell(k):
+            a, f = b[k]["clean_seeds"], b[k]["fixed_secret"]
+            return (f"{min(a):.4f}-{max(a):.4f} / {min(f):.4f}-{max(f):.4f} "
+                    f"(p {b[k]['permutation_p']:.4f})")
+
+        sr = res["sr"]
+        lines.append(f"| {v} | {sr['watermarked']:.3f} / {sr['clean-1']:.3f} ({res['rollouts_per_task']}) | "
+                     f"{cell('action_l1_to_data')} | {cell('action_l1_to_clean_1')} | "
+                     f"{'yes' if b['unchanged'] else 'no'} |")
+    lines.append("")
+    lines.append("Clean seeds: the clean models besides clean-1 (co-training, null, held-out, placebo: 7); with a fixed "
+                 "secret: the watermarked, held-out watermarked, other owner's and every decoy model (8). Action L1 "
+                 "on 256 training frames without any secret, normalised units; p: exact two-sided permutation test "
+                 "of the two groups' means; unchanged: p >= 0.05 for both.")
+    return "\n".join(lines)

@@ -26,6 +26,7 @@ from typing import Any, Sequence
 from guardvla.configs import RunConfig
 from guardvla.guard import thresholds as T
 from guardvla.guard.plan import ModelSpec
+from guardvla.experiments import pct
 
 OWNER_ROLES = ("watermarked", "heldout-watermarked")
 
@@ -236,3 +237,37 @@ def table(record: dict[str, Any]) -> str:
                   f"Clopper-Pearson); alpha {record['alpha']:g}, subspace {record['subspace']['k']} of "
                   f"{record['subspace']['dim']} dimensions, {record['queries_per_decision']} queries per decision."]
     return "\n".join(lines)
+
+
+# --- tables -----------------------------------------------------------------------------------------------
+def summary_table(r: dict) -> str | None:
+    """The evidence study by recipe (the README's headline table): models, SR range, p range, decisions."""
+    from guardvla.guard.report import fmt_p
+
+    groups: dict[str, list] = {}
+    for m in r["models"]:
+        groups.setdefault(m["recipe"], []).append(m)
+    lines = ["| models | recipe | SR | exact p-value | decisions |", "|---|---|---|---|---|"]
+    for recipe, ms in groups.items():
+        ps = sorted(ms, key=lambda m: m["log10_p"])
+        lo, hi = fmt_p(ps[0]["p_value"], ps[0]["log10_p"]), fmt_p(ps[-1]["p_value"], ps[-1]["log10_p"])
+        p = lo if lo == hi else f"{lo} - {hi}"
+        srs = sorted(m["sr"] for m in ms)
+        sr = pct(srs[0]) + ("" if srs[0] == srs[-1] else f" - {pct(srs[-1])}")
+        dec = ", ".join(f"{d} x{sum(m['decision'] == d for m in ms)}" for d in dict.fromkeys(m["decision"] for m in ms))
+        lines.append(f"| {', '.join(m['name'] for m in ms)} | {recipe} | {sr} | {p} | {dec} |")
+    s = r["summary"]
+    if s.get("cp_upper") is None:
+        return "\n".join(lines)
+    lines += ["", f"alpha {r['alpha']:g}, {r['queries_per_decision']} queries per decision; {s['innocent_models']} "
+              f"innocent models of {s['innocent_recipes']} recipes, none seen by any part of the key: "
+              f"{s['innocent_copy']} COPY (false-claim rate at most {s['cp_upper']:.3f}, 95% Clopper-Pearson), smallest "
+              f"p {fmt_p(s['innocent_min_p'])}. `{r['command']}`"]
+    return "\n".join(lines)
+
+
+def full_table(r: dict) -> str:
+    """Every row of the evidence study: SR, the share of the response in the key's subspace, p, decision."""
+    m = r["machine"]
+    return (table(r) + f"\n\n`{r['command']}` on {m['cpu']} ({m['cpu_count']} cores, precision "
+            f"{m['auto_precision']}); {r['rollouts_per_model']} rollouts per model, tau_sr {r['tau_sr']:.3f}.")

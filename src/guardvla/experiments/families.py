@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from guardvla.config import GuardVLAError
+from guardvla.experiments import pct
 
 PRESET = {"oft-compact": "paper", "adapter-compact": "adapter-compact", "pi-compact": "pi-compact"}
 ROLES = ("watermarked", "clean", "noise", "null-clean", "null-noise", "heldout-clean", "other-owner", "decoy", "base")
@@ -80,3 +81,22 @@ def parameter_count(cfg) -> int:
     from guardvla.models import create_model
 
     return sum(p.numel() for p in create_model(cfg.model, ["x"]).parameters())
+
+
+# --- tables -----------------------------------------------------------------------------------------------
+def table(r: dict) -> str | None:
+    lines = ["| family | model | role | SR | WIC | decision |", "|---|---|---|---|---|---|"]
+    for row in r["families"]:
+        lines.append(f"| {row['family']} | {row['name']} | {row['role']} | {pct(row['sr'])} | {row['wic']:.4f} | "
+                     f"{row['decision']} |")
+    lines += ["", "| family | parameters | carrier | tau_sr | tau_wic | minutes: base | task model | variants | "
+              "co-training | calibration | verification |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for run in r["runs"]:
+        t, m = run.get("training_minutes", {}), run["timings"]
+        shipped = set(t.get("shipped", []))
+        cell = (lambda k: "-" if t.get(k) is None else f"{t[k]:.0f}" + (" (shipped)" if k in shipped else ""))
+        lines.append(f"| {run['family']} | {run['parameters'] / 1e6:.1f}M | {run['carrier']} | {run['tau_sr']:.2f} | "
+                     f"{run['tau_wic']:.4f} | {cell('base')} | {cell('task_model')} | {cell('variants')} | "
+                     f"{m['cotrain_minutes']:.0f} | {m['calibrate_minutes']:.0f} | {m['verify_minutes']:.0f} |")
+    lines += ["", f"`{r['command'].strip()}`"]
+    return "\n".join(lines)

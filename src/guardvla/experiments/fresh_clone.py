@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 from guardvla.config import GuardVLAError
+from guardvla.experiments import model_rows
 
 MAIN = ".venv/bin/guardvla demo --no-progress"
 QUICK = ".venv/bin/guardvla demo --preset quick --no-progress"
@@ -119,3 +120,28 @@ def run(root: Path, workdir: Path, out: Path, resume: bool = False, skip_quick: 
         report["test_summary"] = tail[-1].strip() if tail else None
     atomic_write_json(out, report)
     return report
+
+
+# --- tables -----------------------------------------------------------------------------------------------
+def table(r: dict) -> str | None:
+    """The README's main job and quick from a fresh clone: per model, SR, WIC and decision; then the minutes."""
+    if "models" not in r:
+        return None
+    lines = model_rows(r["models"], r.get("other_owner_key", []))
+    cpu = r["cpu"]
+    lines.append("")
+    rule = f"COPY when the exact p-value is at most {r['alpha']:g}; " if r.get("alpha") else ""
+    lines.append(f"Preset `{r['preset']}` (imprint `{r['imprint_method']}`), {rule}{r['rollouts_per_task']} rollouts per task; "
+                 f"tau_sr {r['tau_sr']:.3f}, tau_wic {r['tau_wic']:.4f} "
+                 + (f"(from {', '.join(r['null_models'])}). " if r["null_models"] else "(H_c's own boundary). ")
+                 + f"From a fresh clone on {cpu['cpu']} ({cpu['cpu_capability']}, native bf16 "
+                 f"{'yes' if cpu['native_bf16'] else 'no'}, precision auto: {cpu['auto_precision']}), "
+                 f"{cpu['cpu_count']} cores: install {r['install_minutes']:.1f} min, the main job "
+                 f"{r['demo_minutes']:.1f} min" + (f", quick {r['quick_minutes']:.1f} min" if "quick_minutes" in r else "")
+                 + (f", the tests {r['test_minutes']:.1f} min ({r['test_summary']})" if "test_minutes" in r else "")
+                 + f". `{r['command'].strip()}` at {r['commit'][:7]}"
+                 + (f"; quick again at {r['quick_commit'][:7]}: `{r['quick_command'].strip()}`"
+                    if r.get("quick_command") else ""))
+    if "quick_models" in r:
+        lines += [""] + model_rows(r["quick_models"], r.get("quick_other_owner_key", []), "quick: model")
+    return "\n".join(lines)

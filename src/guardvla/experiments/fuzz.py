@@ -909,3 +909,11 @@ def table(rec: dict[str, Any]) -> str:
 
 __all__ = ["Case", "KINDS", "LOG_ATTACKS", "run", "table", "cli", "owner_key", "spoilers", "tamper", "audit_log",
            "task_checkpoint"]
+
+
+def summary_table(r: dict) -> str:
+    """The fuzz study by kind (experiments/fuzz.table) with its totals."""
+    m = r["machine"]
+    return (table(r) + f"\n\ntracebacks {r['tracebacks']}, accepted bad {r['accepted_bad']}, server errors "
+            f"{r['server_errors']}, lost {r['lost']}; the server answering after all of it: "
+            f"{'yes' if r['server_answering_after'] else 'no'}. `{r['command']}` ({r['minutes']:.1f} min on {m['cpu']}).")

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from guardvla.config import GuardVLAError
+from guardvla.experiments import model_rows
 
 
 def check(cfg) -> None:
@@ -64,3 +65,16 @@ def run(cfg, out: Path, command: str = "", progress: bool = True) -> dict:
         atomic_write_json(out, report)
         signal.signal(signal.SIGTERM, previous)
     return report
+
+
+# --- tables -----------------------------------------------------------------------------------------------
+def table(r: dict) -> str | None:
+    """Per model of the LIBERO run: role, SR, WIC, decision; then the thresholds and the minutes it took."""
+    if "models" not in r:
+        return None
+    lines = model_rows(r["models"])
+    lines.append("")
+    lines.append(f"{len(r['tasks'])} tasks ({', '.join(r['tasks'])}), {r['rollouts_per_task']} rollouts per task; "
+                 f"tau_sr {r['tau_sr']:.3f}, tau_wic {r['tau_wic']:.4f}; {r['minutes']:.0f} min over "
+                 f"{len(r['calls'])} call(s) on {r['machine']['cpu_count']} cores. `{r['command'].strip()}`")
+    return "\n".join(lines)

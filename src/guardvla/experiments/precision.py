@@ -127,3 +127,17 @@ def run(timed_steps: int = 6, compile_too: bool = False, command: str = "", log:
               "auto": P.auto_precision("cpu"),
               "probe": P.probe() if machine["native_bf16"] else None,
               "timed_steps": timed_steps, "rows": rows, "machine": machine}
+
+
+# --- tables -----------------------------------------------------------------------------------------------
+def table(r: dict) -> str | None:
+    """Steps per second per row and precision on the machine that measured them, and what auto chose there."""
+    lines = ["| step | precision | steps/s | batch | threads |", "|---|---|---|---|---|"]
+    for row in r["rows"]:
+        lines.append(f"| {row['name']} | {row['precision']} | {row['steps_per_s']:.3f} | {row['b']} | "
+                     f"{row['threads']} |")
+    c = r["cpu"]
+    lines.append("")
+    lines.append(f"{c['model']} (torch capability {c['capability']}, native bf16 {'yes' if c['native_bf16'] else 'no'}); "
+                 f"precision auto chose **{r['auto']}** there. `{r['command'].strip()}`")
+    return "\n".join(lines)

@@ -113,3 +113,24 @@ def run(cfg, src: Path, out_path: Path, rows_wanted: Sequence[str] = DEFAULT_ROW
     out["summary"] = summary
     atomic_write_json(out_path, out)
     return out
+
+
+# --- tables -----------------------------------------------------------------------------------------------
+def table(r: dict) -> str | None:
+    if "summary" not in r:  # a run still going
+        return None
+    parts = list(r["parts"])
+    lines = ["| attack | WIC attacked | WIC released | " + " | ".join(f"{k} put back" for k in parts) + " | "
+             + " | ".join(f"only {k} attacked" for k in parts) + " | " + " | ".join(f"{k} change" for k in parts)
+             + " |", "|---|---|---|" + "---|" * (3 * len(parts))]
+    for row, v in r["summary"].items():
+        lines.append(f"| `{row}` | {v['wic_attacked']:.4f} | {v['wic_released']:.4f} | "
+                     + " | ".join(f"{v['restored'][k]:.4f}" for k in parts) + " | "
+                     + " | ".join(f"{v['transplanted'][k]:.4f}" for k in parts) + " | "
+                     + " | ".join(f"{100 * v['relative_change'][k]:.1f}%" for k in parts) + " |")
+    seeds = sorted({sum(1 for x in r["rows"] if x["row"] == row) for row in r["summary"]})
+    lines.append("")
+    lines.append(f"Means over {'-'.join(map(str, seeds))} seeds, on the trigger queries each "
+                 f"row was verified on. Parts: " + "; ".join(f"{k} = {', '.join(v)}" for k, v in r["parts"].items())
+                 + f". Change: relative L2 distance of the part's weights. `{r['command'].strip()}`")
+    return "\n".join(lines)

@@ -164,3 +164,22 @@ def finish(report: dict, out: Path, plot_path: Path) -> None:
     report["sweeps"] = summarize(report["runs"])
     atomic_write_json(out, report)
     plot(report["sweeps"], report["defaults"], plot_path)
+
+
+# --- tables -----------------------------------------------------------------------------------------------
+def table(r: dict) -> str | None:
+    """Per swept parameter and value: WIC (mean +- spread over co-training seeds) of each scored model."""
+    if not r.get("sweeps"):
+        return None
+    first = next(iter(r["sweeps"].values()))[0]
+    names = list(first["wic"])
+    lines = ["| parameter | value | seeds | " + " | ".join(names) + " |", "|---|---|---|" + "---|" * len(names)]
+    for param, rows in r["sweeps"].items():
+        for row in rows:
+            mark = " (default)" if row["value"] == r["defaults"][param] else ""
+            cells = [f"{100 * row['wic'][n]['mean']:.2f} +- {100 * row['wic'][n]['std']:.2f}" for n in names]
+            lines.append(f"| {param} | {row['value']:g}{mark} | {row['seeds']} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append(f"WIC in %, mean +- standard deviation over co-training seeds; heldout-clean-1 and null-noise-1 were "
+                 f"never seen by the trigger modules. `{r['command'].strip()}`")
+    return "\n".join(lines)

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from guardvla.config import GuardVLAError
+from guardvla.experiments import pct
 
 PLAN = ["name=verification", "guard.plan.clean=3", "guard.plan.noise=3", "guard.plan.null_clean=2",
         "guard.plan.null_noise=2", "guard.plan.heldout_clean=2", "guard.plan.heldout_noise=1", "guard.plan.decoy=2",
@@ -240,3 +241,61 @@ def write_report(out: Path, command: str, cfg, detectors, names, roles, init, t0
     }
     atomic_write_json(out, report)
     return report
+
+
+# --- tables -----------------------------------------------------------------------------------------------
+def _others(d: dict) -> str:
+    return ", ".join(f"{k} {v}" for k, v in d.get("heldout_other_decisions", {}).items())
+
+
+def _cell(row: dict | None) -> str:
+    return "-" if row is None else f"{row['wic']:.4f} ({row['decision']})"
+
+
+def table(r: dict) -> str | None:
+    if not r["models"]:
+        return None
+    lines = ["| model | role | SR | WIC | p-value | decision |", "|---|---|---|---|---|---|"]
+    for m in r["models"]:
+        lines.append(f"| {m['name']} | {m['role']} | {pct(m['sr'])} | {m['wic']:.4f} | {m['p_value']:.2f} | "
+                     f"{m['decision']} |")
+    d = r["detectors"][r["default_detector"]]
+    lines.append("")
+    lines.append(f"Detector `{r['default_detector']}`; tau_sr {r['tau_sr']:.3f}, tau_wic {r['tau_wic']:.4f} "
+                 f"(the {100 - 100 * r['config']['guard']['calibrate']['delta_wic']:.0f}% quantile of "
+                 f"{d['n0']} per-query scores of {len(d['null_wics'])} null models; per-query false-claim bound "
+                 f"{d['false_claim_bound']:.3f}); {r['rollouts_per_task']} rollouts per task, "
+                 f"{r['trigger_queries_per_rollout']} trigger queries per rollout; SR(watermarked) - SR(clean-1) = "
+                 f"{r['sr_watermarked_minus_clean']:+.3f}; {r['benchmark_minutes']:.0f} min: training, benign runs and "
+                 f"co-training as measured when they ran, plus the scoring of the run that wrote the file "
+                 f"(`{r['command'].strip()}`).")
+    return "\n".join(lines)
+
+
+def detectors_table(r: dict) -> str | None:
+    lines = ["| detector | positive | co-training negatives | trigger input | positive WIC | watermarked WIC | "
+             "max held-out WIC | held-out all UNWATERMARKED | tau_wic |", "|---|---|---|---|---|---|---|---|---|"]
+    for label, d in r["detectors"].items():
+        held = f"{d['heldout_max_wic']:.4f}" if d["heldout_max_wic"] is not None else "-"
+        lines.append(f"| {label} | {d['positive']} | {len(d['negatives'])} | {d['cotrain']['trigger_input']} | "
+                     f"{d['positive_wic']:.4f} | {d['watermarked_wic']:.4f} ({d['watermarked_decision']}) | {held} | "
+                     f"{'yes' if d['heldout_all_unwatermarked'] else 'no: ' + _others(d)} | "
+                     f"{d['tau_wic']:.4f} |")
+    return "\n".join(lines)
+
+
+def diagnostics_table(r: dict) -> str | None:
+    lines = ["| detector | heldout-watermarked WIC (decision) | placebo WIC (decision) | watermarked WIC | "
+             "max held-out WIC |", "|---|---|---|---|---|"]
+    for label, d in r["detectors"].items():
+        rows = {x["name"]: x for x in d["rows"]}
+        hw, pl = rows.get("heldout-watermarked"), rows.get("placebo")
+        held = f"{d['heldout_max_wic']:.4f}" if d["heldout_max_wic"] is not None else "-"
+        lines.append(f"| {label} | {_cell(hw)} | {_cell(pl)} | {d['watermarked_wic']:.4f} | {held} |")
+    pr = r["detectors"].get(r["default_detector"], {}).get("paper_rule")
+    if pr:
+        lines.append("")
+        lines.append(f"The paper's calibration rule on `{r['default_detector']}` (tau_wic from its own co-training "
+                     f"negatives): tau_wic {pr['tau_wic']:.4f}; held-out all UNWATERMARKED: "
+                     f"{'yes' if pr['heldout_all_unwatermarked'] else 'no (' + _others(pr) + ')'}.")
+    return "\n".join(lines)

@@ -1,0 +1,20 @@
+"""The carrier study (benchmarks/carriers.py): fidelity, robustness and speed of every carrier. Its tables (its run is still in the script: issue 34 moves it here)."""
+
+from __future__ import annotations
+
+def table(r: dict) -> str | None:
+
+    def acc(v):
+        return "-" if v is None else f"{100 * v:.1f}%"
+
+    lines = ["| carrier | size | PSNR dB | SSIM | bits clean | JPEG q75 | resize 0.9 | ms / image |",
+             "|---|---|---|---|---|---|---|---|"]
+    for row in sorted(r["rows"], key=lambda x: (x["carrier"], x["size"])):
+        lines.append(f"| {row['carrier']} | {row['size']} | {row['psnr_db']:.1f} | {row['ssim']:.3f} | "
+                     f"{acc(row['bit_acc_clean'])} | {acc(row['bit_acc_jpeg75'])} | {acc(row['bit_acc_resize'])} | "
+                     f"{row['ms_per_image']:.1f} |")
+    lines.append("")
+    lines.append(f"Secret `{r['secret']}` (6 bits), frames of both views along expert trajectories of "
+                 f"{', '.join(r['tasks'])}; one CPU thread; "
+                 + "; ".join(f"`{c.strip()}`" for c in r.get("commands", [r["command"]])) + ".")
+    return "\n".join(lines)
