@@ -377,19 +377,34 @@ class AuditServer:
                 ready.set()
             await self._stop.wait()
 
+    def _listen_error(self, e: OSError) -> GuardVLAError:
+        return GuardVLAError(f"cannot listen on {self.cfg.host}:{self.cfg.port}: {e.strerror or e} (another server "
+                             f"there? pick another --port, or 0 for any free one)")
+
     def serve_forever(self) -> None:
         try:
             asyncio.run(self._main())
+        except OSError as e:
+            raise self._listen_error(e) from None
         finally:
             self.pool.shutdown(wait=False)
 
     def start(self) -> "AuditServer":
-        """Serve from a background thread; returns once the port is bound."""
-        ready = threading.Event()
-        self._thread = threading.Thread(target=lambda: asyncio.run(self._main(ready)), daemon=True)
+        """Serve from a background thread; returns once the port is bound (a bind error is raised here)."""
+        ready, failed = threading.Event(), []
+
+        def serve():
+            try:
+                asyncio.run(self._main(ready))
+            except OSError as e:
+                failed.append(e)
+                ready.set()
+        self._thread = threading.Thread(target=serve, daemon=True)
         self._thread.start()
         if not ready.wait(30):
             raise GuardVLAError("the audit server did not start within 30 s")
+        if failed:
+            raise self._listen_error(failed[0])
         return self
 
     def stop(self) -> None:

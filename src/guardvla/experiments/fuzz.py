@@ -657,7 +657,20 @@ def handshake_cases(server_url: str) -> list[Case]:
             for c in held:
                 c.close()
         return ACCEPTED, "8 connections held"
-    return [case("handshake without a token", [], 401), case("handshake with a wrong token",
+    def port_in_use() -> tuple[str, str]:
+        port = server_url.rsplit(":", 1)[1]
+        return _cli_outcome(["serve", "--model", str(task_checkpoint()), "--port", port, "--token-file", "/dev/null"])
+
+    def port_in_use_with_tokens() -> tuple[str, str]:
+        import tempfile as _t
+
+        with _t.NamedTemporaryFile("w", suffix=".tokens", delete=False) as f:
+            f.write(f"v {TOKEN}\n")
+        port = server_url.rsplit(":", 1)[1]
+        return _cli_outcome(["serve", "--model", str(task_checkpoint()), "--port", port, "--token-file", f.name])
+    return [Case("frame", "guardvla serve with a token file that is not a file", REFUSED, port_in_use),
+            Case("frame", "guardvla serve on a port already in use", REFUSED, port_in_use_with_tokens),
+            case("handshake without a token", [], 401), case("handshake with a wrong token",
                                                             [("Authorization", "Bearer wrong-0123456789abc")], 401),
             case("handshake with two Authorization headers", [("Authorization", f"Bearer {TOKEN}"),
                                                               ("Authorization", f"Bearer {TOKEN}")], 400),
