@@ -553,7 +553,9 @@ class Study:
         report.pop("demo_minutes_this_call", None)
         key = self.key
         stamp = {"key_digest": key.trigger_digest, "tau_wic": key.thresholds["tau_wic"], "tasks": list(cfg.env.tasks),
-                 "eval": cfg.eval.to_dict(), "verify": cfg.guard.verify.to_dict(), "cover": sorted(self.cover_spec),
+                 "eval": cfg.eval.to_dict(), "cover": sorted(self.cover_spec),
+                 # how long verify --remote waits for a server is not what a row measures
+                 "verify": {k: v for k, v in cfg.guard.verify.to_dict().items() if k != "remote_timeout_s"},
                  "recipe": config_hash(dataclasses.replace(cfg, output_dir="", cache_dir=""))}  # where it lives: not
         self.stamp = json.loads(json.dumps(stamp))  # as the report holds it
         """What a row's numbers depend on besides its own options and seeds: the key (its trigger modules' digest
