@@ -780,7 +780,8 @@ def table(r: dict) -> str:
                       if a.get("control_of") and "COPY" in a.get("decisions", [])}
     for a in r["attacks"]:
         if "skipped" in a:
-            lines.append(f"| `{a['name']}` | {a['what']} | - | - | - | not run: {a['skipped']} | - |")
+            lines.append(f"| `{a['name']}` | {a['what']} | - | - | " + ("- | " if has_p else "")
+                         + f"- | not run: {a['skipped']} | - |")
             continue
         where = "; verified on the base suite (the attacker's)" if a.get("verified_on") == "base suite" else ""
         if where and a.get("tau_wic") is not None and a["tau_wic"] != r["tau_wic"]:
