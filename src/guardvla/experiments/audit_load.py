@@ -21,6 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
+from guardvla.audit.client import AuditClient
+from guardvla.precision import machine_record
+
 TOKEN = "load-benchmark-token-0123456789"
 
 
@@ -43,8 +46,6 @@ def _start_server(checkpoint: Path, token_file: Path, log: Path) -> tuple[subpro
 
 
 def _client(url: str, token: str, n: int, batch: int, side: int, seed: int, out: list, errors: list) -> None:
-    from guardvla.audit.client import AuditClient
-
     g = np.random.default_rng(seed)
     images = g.integers(0, 256, (batch, 2, side, side, 3), dtype=np.uint8)
     proprio = g.normal(size=(batch, 4)).astype(np.float32)
@@ -70,8 +71,6 @@ def _client(url: str, token: str, n: int, batch: int, side: int, seed: int, out:
 
 def run(checkpoint: Path, clients: int, requests: int, batch: int, image_side: int, root: Path,
         command: str = "") -> dict:
-    from guardvla.precision import machine_record
-
     tokens = [f"{TOKEN}-{i}" for i in range(clients)]
     with tempfile.TemporaryDirectory() as tmp:
         tok, log = Path(tmp) / "tokens", Path(tmp) / "server.jsonl"

@@ -25,6 +25,22 @@ import time
 from pathlib import Path
 from typing import Callable
 from guardvla.experiments import pct
+from guardvla.carriers import create_carrier
+from guardvla.config import apply_overrides
+from guardvla.evaluation.policy import VLAPolicy
+from guardvla.guard import behavior as B
+from guardvla.guard.behavior import BehaviorConfig
+from guardvla.guard.demo import run_demo
+from guardvla.guard.imprint import view_indices
+from guardvla.guard.key import load_key
+from guardvla.guard.plan import model_plan
+from guardvla.guard.protect import protect, resolve_init
+from guardvla.guard.thresholds import tau_sr
+from guardvla.guard.workflow import checkpoint, cotrain_inputs, key_dir, link_models, observed, run_dir
+from guardvla.io import atomic_save, atomic_write_json
+from guardvla.models import from_pretrained
+from guardvla.precision import machine_record
+from guardvla.training.pipeline import ensure_dataset
 
 PLAN = ["guard.plan.heldout_clean=2", "guard.plan.heldout_noise=2"]
 COTRAIN = ("clean-1", "noise-1")
@@ -34,32 +50,13 @@ PLOTTED = ("watermarked", "clean-1", "noise-1")
 
 def parse_behavior(overrides: list[str]):
     """``behavior.FIELD=VALUE`` overrides -> a BehaviorConfig."""
-    from guardvla.config import apply_overrides
-    from guardvla.guard.behavior import BehaviorConfig
-
     return apply_overrides(BehaviorConfig(), [o.split(".", 1)[1] for o in overrides])
 
 
 def run(source, out: Path, bcfg, figures: Path, command: str = "", progress: bool = True,
         log: Callable[[str], None] = print) -> dict:
     """The study on the demo run of ``source`` (a run config; the demo is run first when missing)."""
-    from guardvla.precision import machine_record
-
     import numpy as np
-
-    from guardvla.config import apply_overrides
-    from guardvla.guard import behavior as B
-    from guardvla.guard.demo import run_demo
-    from guardvla.guard.imprint import view_indices
-    from guardvla.guard.key import load_key
-    from guardvla.guard.plan import model_plan
-    from guardvla.guard.protect import protect, resolve_init
-    from guardvla.guard.thresholds import tau_sr
-    from guardvla.guard.workflow import checkpoint, cotrain_inputs, key_dir, link_models, observed, run_dir
-    from guardvla.io import atomic_write_json
-    from guardvla.models import from_pretrained
-    from guardvla.training.pipeline import ensure_dataset
-
 
     t0 = time.time()
     if not (run_dir(source) / "demo.json").is_file():
@@ -93,8 +90,6 @@ def run(source, out: Path, bcfg, figures: Path, command: str = "", progress: boo
             f"L1 watermarked {rec['history'][-1]['l1_watermarked']:.3f}, negatives {rec['history'][-1]['l1_negatives']:.3f}")
     key_meta = json.loads(saved.read_text())
     digest = key_meta["digest"]
-
-    from guardvla.carriers import create_carrier
 
     carrier = create_carrier(cfg.guard.carrier, cfg.guard.carrier_config())
     embed = lambda x: carrier.embed(x, cfg.guard.owner_secret)  # noqa: E731
@@ -166,11 +161,6 @@ def used_for(name: str, role: str) -> str:
 def benign_trajectories(cfg, init, bcfg, out_dir, embed, views, p_t, gif_dir: Path):
     """Benign-mode paths of the plotted models (one initial state per task, the task's own step limit), and a GIF
     of each plotted model in both modes on the first task."""
-    from guardvla.evaluation.policy import VLAPolicy
-    from guardvla.guard import behavior as B
-    from guardvla.guard.workflow import checkpoint
-    from guardvla.models import from_pretrained
-
     tasks, size, backend = list(cfg.env.tasks), cfg.env.image_size, cfg.env.backend
     stamp = {"tasks": tasks, "image_size": size, "init_seed": bcfg.init_seed, "mode": "benign"}
     out = {}
@@ -248,8 +238,6 @@ def plot_scores(rows, scores, tau, path: Path) -> None:
 
 def _save(fig, path: Path) -> None:
     import matplotlib.pyplot as plt
-
-    from guardvla.io import atomic_save
 
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_save(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"), suffix=".png")

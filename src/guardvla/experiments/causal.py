@@ -18,6 +18,20 @@ import time
 
 from guardvla.experiments import verification as V
 from guardvla.experiments import pct
+from guardvla import constants as K
+from guardvla.carriers import create_carrier
+from guardvla.config import apply_overrides
+from guardvla.data.loader import ChunkDataset
+from guardvla.guard import thresholds as T
+from guardvla.guard.imprint import imprint_score, keyed_head, view_indices
+from guardvla.guard.plan import model_plan
+from guardvla.guard.protect import protect, resolve_init
+from guardvla.guard.trigger import Frames, text_batch, with_secret
+from guardvla.guard.workflow import checkpoint, link_models, observed, run_dir
+from guardvla.io import atomic_write_json
+from guardvla.models import from_pretrained
+from guardvla.training.augment import prepare_images
+from guardvla.training.pipeline import ensure_dataset
 
 IMPRINT = ["guard.imprint.method=keyed-head", "guard.carrier_options=amplitude=8"]
 """At the default amplitude 2 the keyed head's loss stayed at ln 2 (V never learned to see the residual in 500
@@ -68,9 +82,6 @@ INNOCENT = V.HELDOUT  # held-out innocent roles (the acceptance: each <= 0.01 an
 def link_plain_models(cfg, paper) -> None:
     """Link the models that neither the imprint nor the carrier changes (clean models, and noise models when the
     carrier is the paper run's), with their benign-mode observations, from the paper run."""
-    from guardvla.guard.plan import model_plan
-    from guardvla.guard.workflow import link_models
-
     same_carrier = cfg.guard.carrier_config() == paper.guard.carrier_config()
     plain = [m for m in model_plan(cfg.guard, cfg.seed) if not (m.mode == "owner" or (m.mode == "noise" and not same_carrier))]
     link_models(paper, cfg, [m.name for m in plain if m.role != "base"], subs=("models",))
@@ -82,18 +93,6 @@ def model_diagnostics(cfg, names: list[str], frames: int = 256) -> dict[str, dic
     action distances on ordinary frames (to the data's actions and to clean-1's), cached per run."""
     import numpy as np
     import torch
-
-    from guardvla import constants as K
-    from guardvla.carriers import create_carrier
-    from guardvla.data.loader import ChunkDataset
-    from guardvla.guard.imprint import imprint_score, keyed_head, view_indices
-    from guardvla.guard.protect import resolve_init
-    from guardvla.guard.trigger import Frames, text_batch, with_secret
-    from guardvla.guard.workflow import checkpoint, run_dir
-    from guardvla.io import atomic_write_json
-    from guardvla.models import from_pretrained
-    from guardvla.training.augment import prepare_images
-    from guardvla.training.pipeline import ensure_dataset
 
     cache = run_dir(cfg) / "diagnostics.json"
     stamp = {"imprint": cfg.guard.imprint.to_dict(), "secret": cfg.guard.owner_secret, "frames": frames,
@@ -132,11 +131,6 @@ def model_diagnostics(cfg, names: list[str], frames: int = 256) -> dict[str, dic
 
 
 def run_variant(name: str, base_overrides: tuple, progress: bool, save, only: list[str] | None = None) -> dict:
-    from guardvla.config import apply_overrides
-    from guardvla.guard.plan import model_plan
-    from guardvla.guard.protect import protect, resolve_init
-    from guardvla.guard.workflow import observed
-
     run, extra, detectors, default = VARIANTS[name]
     if only:
         detectors = {k: v for k, v in detectors.items() if k in only or k == default}
@@ -231,8 +225,6 @@ def benign_actions(result: dict) -> dict:
 
 
 def tau_sr(cfg, key) -> float:
-    from guardvla.guard import thresholds as T
-
     n = cfg.guard.verify.episodes_per_task * len(cfg.env.tasks)
     return T.tau_sr(key.thresholds["p_min"], n, key.thresholds["delta_sr"])
 
@@ -240,9 +232,6 @@ def tau_sr(cfg, key) -> float:
 def stage_minutes(cfg, trained: list[str], names: list[str], roles: dict, detectors: dict, t_score: float) -> dict:
     """What the variant costs from nothing, as in verification.json: training and benign runs as measured when
     they ran (linked models count with their own times), co-training of its detectors, and this run's scoring."""
-    from guardvla.guard.protect import resolve_init
-    from guardvla.guard.workflow import observed, run_dir
-
     init, _ = resolve_init(cfg, False)
     train = sum(json.loads((run_dir(cfg) / "models" / n / "result.json").read_text())["minutes"]
                 for n in trained if roles[n] != "base")

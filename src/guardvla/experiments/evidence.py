@@ -27,6 +27,16 @@ from guardvla.configs import RunConfig
 from guardvla.guard import thresholds as T
 from guardvla.guard.plan import ModelSpec
 from guardvla.experiments import pct
+from guardvla.audit.suspect import LocalSuspect
+from guardvla.guard.evidence import ASSUMPTION, EvidenceKey, METHOD
+from guardvla.guard.protect import resolve_init, train_model
+from guardvla.guard.report import fmt_p
+from guardvla.guard.verify import observe
+from guardvla.guard.workflow import evidence_section
+from guardvla.io import atomic_write_json
+from guardvla.models import from_pretrained
+from guardvla.precision import machine_record
+from guardvla.training.pipeline import ensure_base, ensure_dataset, run_dir
 
 OWNER_ROLES = ("watermarked", "heldout-watermarked")
 
@@ -88,16 +98,11 @@ def study_config(cfg: RunConfig, row: Row) -> RunConfig:
     recipe = dataclasses.replace(cfg.guard.recipe, **row.train)
     out = dataclasses.replace(cfg, guard=dataclasses.replace(cfg.guard, recipe=recipe))
     if row.name.startswith("decoy-same-message"):
-        from guardvla.training.pipeline import run_dir
-
         out = dataclasses.replace(out, output_dir=str(run_dir(cfg) / "decoys"), name=row.name)
     return out
 
 
 def _init(cfg: RunConfig, row: Row, progress: bool) -> Path | None:
-    from guardvla.guard.protect import resolve_init
-    from guardvla.training.pipeline import ensure_base
-
     if row.init == "scratch":
         return None
     if row.init == "base":
@@ -106,8 +111,6 @@ def _init(cfg: RunConfig, row: Row, progress: bool) -> Path | None:
 
 
 def train_row(cfg: RunConfig, row: Row, dataset: Path, progress: bool = True) -> dict[str, Any]:
-    from guardvla.guard.protect import train_model
-
     rcfg = study_config(cfg, row)
     spec = ModelSpec(row.name, "watermarked" if row.mode == "owner" else "clean", row.mode, row.secret, row.seed)
     rec = train_model(rcfg, spec, _init(cfg, row, progress), dataset, progress)
@@ -140,11 +143,6 @@ def summary(models: Sequence[dict[str, Any]], alpha: float) -> dict[str, Any]:
 
 def measure_row(cfg: RunConfig, row: Row, ckpt: Path, ev, reference, tau_s: float, progress: bool = True
                 ) -> dict[str, Any]:
-    from guardvla.audit.suspect import LocalSuspect
-    from guardvla.guard.verify import observe
-    from guardvla.models import from_pretrained
-    from guardvla.training.pipeline import run_dir
-
     obs = observe(ckpt, cfg, cache=run_dir(cfg) / "observed" / row.name)
     t = time.time()
     e = ev.measure(LocalSuspect(from_pretrained(ckpt)), obs.images, reference)
@@ -166,13 +164,6 @@ def run(cfg: RunConfig, out: Path, rows: Sequence[Row] = ROWS, command: str = ""
     (atomically; a later call resumes from it while the owner's imprint key is the same)."""
     import hashlib
     import json
-
-    from guardvla.guard.evidence import ASSUMPTION, EvidenceKey, METHOD
-    from guardvla.guard.verify import observe
-    from guardvla.guard.workflow import evidence_section
-    from guardvla.io import atomic_write_json
-    from guardvla.precision import machine_record
-    from guardvla.training.pipeline import ensure_dataset, run_dir
 
     dataset = ensure_dataset(cfg, progress=progress)
     start = _init(cfg, _start_row(), progress)
@@ -222,8 +213,6 @@ def run(cfg: RunConfig, out: Path, rows: Sequence[Row] = ROWS, command: str = ""
 
 def table(record: dict[str, Any]) -> str:
     """The study's rows as Markdown (render_tables)."""
-    from guardvla.guard.report import fmt_p
-
     lines = ["| model | role | recipe | SR | share in subspace | p-value | log10 p | queries | decision |",
              "|---|---|---|---|---|---|---|---|---|"]
     for m in record["models"]:
@@ -242,8 +231,6 @@ def table(record: dict[str, Any]) -> str:
 # --- tables -----------------------------------------------------------------------------------------------
 def summary_table(r: dict) -> str | None:
     """The evidence study by recipe (the README's headline table): models, SR range, p range, decisions."""
-    from guardvla.guard.report import fmt_p
-
     groups: dict[str, list] = {}
     for m in r["models"]:
         groups.setdefault(m["recipe"], []).append(m)

@@ -15,8 +15,15 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
-from guardvla.config import GuardVLAError
 from guardvla.experiments import pct
+from guardvla.config import apply_overrides, GuardVLAError
+from guardvla.guard.demo import run_demo
+from guardvla.guard.workflow import run_dir
+from guardvla.io import atomic_write_json
+from guardvla.models import create_model
+from guardvla.precision import machine_record
+from guardvla.presets import get_preset
+from guardvla.training.pipeline import ensure_base
 
 PRESET = {"oft-compact": "paper", "adapter-compact": "adapter-compact", "pi-compact": "pi-compact"}
 ROLES = ("watermarked", "clean", "noise", "null-clean", "null-noise", "heldout-clean", "other-owner", "decoy", "base")
@@ -25,13 +32,6 @@ ROLES = ("watermarked", "clean", "noise", "null-clean", "null-noise", "heldout-c
 def run(families: Sequence[str], out: Path, overrides: Sequence[str] = (), smoke: bool = False, command: str = "",
         progress: bool = True, log: Callable[[str], None] = print) -> dict:
     """Every family's demo (``smoke``: the smoke preset with each family's model, a path check, not a result)."""
-    from guardvla.config import apply_overrides
-    from guardvla.guard.demo import run_demo
-    from guardvla.guard.workflow import run_dir
-    from guardvla.io import atomic_write_json
-    from guardvla.precision import machine_record
-    from guardvla.presets import get_preset
-
     unknown = [f for f in families if f not in PRESET]
     if unknown:
         raise GuardVLAError(f"unknown families {unknown}; families: {', '.join(PRESET)}")
@@ -63,8 +63,6 @@ def training_minutes(cfg) -> dict:
     """Minutes of the trainings behind a family's demo, each summed over its resumed runs (read from protect.json
     and the cache, so a family read back reports what its trainings cost when they ran): the base pretraining,
     the task model (the variants' start, ``guard.init=task``) and the variants' safe fine-tunes together."""
-    from guardvla.training.pipeline import ensure_base, run_dir
-
     protect = json.loads((run_dir(cfg) / "protect.json").read_text())
     init, base, task = protect["init"], {}, {}  # init: the variants' start and what it cost
     if init["init"] == "base":
@@ -78,8 +76,6 @@ def training_minutes(cfg) -> dict:
 
 
 def parameter_count(cfg) -> int:
-    from guardvla.models import create_model
-
     return sum(p.numel() for p in create_model(cfg.model, ["x"]).parameters())
 
 

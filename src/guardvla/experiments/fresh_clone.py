@@ -22,6 +22,10 @@ from pathlib import Path
 
 from guardvla.config import GuardVLAError
 from guardvla.experiments import model_rows
+from guardvla.io import atomic_write_json
+from guardvla.precision import machine_record
+from guardvla.presets import get_preset
+from guardvla.training.pipeline import dataset_dir
 
 MAIN = ".venv/bin/guardvla demo --no-progress"
 QUICK = ".venv/bin/guardvla demo --preset quick --no-progress"
@@ -57,10 +61,6 @@ def measure_quick(clone: Path, log: Path, resumed: bool = False) -> dict:
 
 def quick_again(clone: Path, log: Path, out: Path, command: str = "") -> dict:
     """The quick preset measured again from nothing in the kept clone at this repository's HEAD."""
-    from guardvla.io import atomic_write_json
-    from guardvla.presets import get_preset
-    from guardvla.training.pipeline import dataset_dir
-
     if not (clone / ".git").is_dir() or not out.is_file():
         raise GuardVLAError(f"--quick-only needs the clone of an earlier run ({clone}) and its report ({out})")
     subprocess.run(["git", "-C", str(clone), "pull", "-q", "--ff-only"], check=True)
@@ -79,9 +79,6 @@ def quick_again(clone: Path, log: Path, out: Path, command: str = "") -> dict:
 def run(root: Path, workdir: Path, out: Path, resume: bool = False, skip_quick: bool = False,
         skip_tests: bool = False, command: str = "") -> dict:
     """Clone ``root``'s HEAD into ``workdir`` and time the README's commands there (see the module docstring)."""
-    from guardvla.io import atomic_write_json
-    from guardvla.precision import machine_record
-
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
                             check=True).stdout.strip()
     clone = workdir / "guardvla"

@@ -46,7 +46,29 @@ from typing import Any, Callable
 
 import numpy as np
 
-from guardvla.config import ConfigError, GuardVLAError
+import guardvla.models
+from guardvla import constants as K
+from guardvla.audit import protocol as P
+from guardvla.audit.client import AuditClient
+from guardvla.audit.hostile import HostileServer, MODES
+from guardvla.audit.registry import CHAIN_FIELDS, GENESIS, Registry, row_hash, TRIGGERS
+from guardvla.audit.server import AuditService, build_server, read_tokens, ServerConfig
+from guardvla.audit.suspect import LocalSuspect
+from guardvla.cli.audit import read_token_file
+from guardvla.cli.main import main
+from guardvla.config import apply_overrides, ConfigError, GuardVLAError
+from guardvla.configs import RunConfig
+from guardvla.data import format as F
+from guardvla.data.loader import ChunkDataset
+from guardvla.guard.config import CotrainConfig
+from guardvla.guard.key import architecture, FILES, load_key, OwnershipKey, sign_key, SIGNATURE
+from guardvla.guard.trigger import new_trigger_modules
+from guardvla.io import atomic_write_json, sha256_file
+from guardvla.models import from_pretrained
+from guardvla.precision import machine_record
+from guardvla.presets import get_preset
+from guardvla.signing import Identity
+
 
 KINDS = ("checkpoint", "dataset", "key", "config", "token", "registry", "frame", "hostile", "lost", "tamper")
 REFUSED, ACCEPTED, ERROR_REPLY, CLOSED, FAILED_TRIALS = "refused", "accepted", "error-reply", "closed", "failed-trials"
@@ -65,8 +87,6 @@ class Case:
 
 
 def task_checkpoint() -> Path:
-    import guardvla.models
-
     return next((Path(guardvla.models.__file__).parents[1] / "assets" / "task").glob("*/final"))
 
 
@@ -84,8 +104,6 @@ def _one_line(fn: Callable[[], Any]) -> tuple[str, str]:
 
 def cli(argv: list[str]) -> tuple[int, str, str]:
     """``guardvla ARGV`` in-process: (exit code, stdout, stderr); an escaping exception is exit code -1."""
-    from guardvla.cli.main import main
-
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         try:
@@ -128,8 +146,6 @@ def _ckpt_copy(src: Path, dst: Path) -> Path:
 
 def checkpoint_cases(work: Path, rng: np.random.Generator) -> list[Case]:
     from safetensors.torch import load_file, save_file
-
-    from guardvla.models import from_pretrained
 
     src = task_checkpoint()
     cfg = json.loads((src / "config.json").read_text())
@@ -211,9 +227,6 @@ def checkpoint_cases(work: Path, rng: np.random.Generator) -> list[Case]:
 
 # --- datasets ---------------------------------------------------------------------------------------------------
 def _write_dataset(root: Path, episodes: int = 2, steps: int = 6, size: int = 32) -> None:
-    from guardvla import constants as K
-    from guardvla.data import format as F
-
     rng = np.random.default_rng(0)
     for i in range(episodes):
         F.write_episode(F.episode_path(root, "drawer-close", i), {
@@ -227,9 +240,6 @@ def _write_dataset(root: Path, episodes: int = 2, steps: int = 6, size: int = 32
 
 
 def dataset_cases(work: Path, rng: np.random.Generator) -> list[Case]:
-    from guardvla import constants as K
-    from guardvla.data.loader import ChunkDataset
-
     good = work / "dataset-good"
     if not good.exists():
         _write_dataset(good)
@@ -317,12 +327,6 @@ def dataset_cases(work: Path, rng: np.random.Generator) -> list[Case]:
 def owner_key(folder: Path) -> Path:
     """A calibrated key signed by this machine's identity on the shipped task model's interface (random trigger
     modules): the good key every key case spoils, and the key of the hostile-server cases."""
-    from guardvla import constants as K
-    from guardvla.guard.config import CotrainConfig
-    from guardvla.guard.key import OwnershipKey, architecture
-    from guardvla.guard.trigger import new_trigger_modules
-    from guardvla.models import from_pretrained
-
     if (folder / "checksums.json").is_file():
         return folder
     model = from_pretrained(task_checkpoint())
@@ -344,10 +348,6 @@ def owner_key(folder: Path) -> Path:
 
 
 def key_cases(work: Path, rng: np.random.Generator) -> list[Case]:
-    from guardvla.guard.key import FILES, SIGNATURE, load_key, sign_key
-    from guardvla.io import sha256_file
-    from guardvla.signing import Identity
-
     good = owner_key(work / "key-good")
     cases, n = [], [0]
 
@@ -431,10 +431,6 @@ def key_cases(work: Path, rng: np.random.Generator) -> list[Case]:
 
 # --- configs and tokens --------------------------------------------------------------------------------------
 def config_cases(work: Path) -> list[Case]:
-    from guardvla.config import apply_overrides
-    from guardvla.configs import RunConfig
-    from guardvla.presets import get_preset
-
     base = get_preset("smoke")
     cases = [Case("config", "a valid override (control)", ACCEPTED,
                   lambda: _one_line(lambda: apply_overrides(base, ["train.steps=5"])))]
@@ -459,9 +455,6 @@ def config_cases(work: Path) -> list[Case]:
 
 
 def token_cases(work: Path) -> list[Case]:
-    from guardvla.audit.server import read_tokens
-    from guardvla.cli.audit import read_token_file
-
     cases = []
     for what, data, server_ok, client_ok in [
         ("a good token file (control)", f"verifier {TOKEN}\n".encode(), True, True),
@@ -482,8 +475,6 @@ def token_cases(work: Path) -> list[Case]:
 
 
 def registry_cases(work: Path) -> list[Case]:
-    from guardvla.audit.registry import Registry
-
     def reg(what: str, write: Callable[[Path], None], expected: str = REFUSED) -> Case:
         p = work / f"registry-{abs(hash(what)) % 10**8}.db"
 
@@ -513,10 +504,6 @@ def registry_cases(work: Path) -> list[Case]:
 def frame_cases(server_url: str, rng: np.random.Generator) -> list[Case]:
     """Bad requests to a live server (its max_batch 16, max_request_bytes 4 MiB)."""
     import msgpack
-
-    from guardvla import constants as K
-    from guardvla.audit import protocol as P
-    from guardvla.audit.client import AuditClient
 
     conn: dict[str, Any] = {}
 
@@ -645,8 +632,6 @@ def handshake_cases(server_url: str) -> list[Case]:
         return Case("frame", what, ERROR_REPLY, run)
 
     def cap() -> tuple[str, str]:
-        from guardvla.audit.client import AuditClient
-
         held = []
         try:
             for _ in range(8):
@@ -680,8 +665,6 @@ def handshake_cases(server_url: str) -> list[Case]:
 
 def hostile_cases(work: Path, cfg_args: list[str], service) -> list[Case]:
     """``guardvla verify --remote`` against every hostile mode."""
-    from guardvla.audit.hostile import MODES, HostileServer
-
     key = owner_key(work / "key-good")
     tok = work / "hostile-token"
     tok.write_text(f"verifier {TOKEN}\n")
@@ -729,7 +712,6 @@ def lost_cases(work: Path, cfg_args: list[str], server_url: str) -> list[Case]:
 
     def refused_add() -> tuple[str, str]:
         db = work / "lost-registry-add.db"
-        from guardvla.audit.registry import Registry
 
         with Registry(db) as reg:
             reg.add("m", key)
@@ -750,8 +732,6 @@ def lost_cases(work: Path, cfg_args: list[str], server_url: str) -> list[Case]:
 # --- the audit log -------------------------------------------------------------------------------------------
 def audit_log(folder: Path, n: int = 5) -> tuple[Path, list[dict[str, Any]]]:
     """A registry whose log holds ``n`` chained, signed verifications, and their receipts."""
-    from guardvla.audit.registry import Registry
-
     folder.mkdir(parents=True, exist_ok=True)
     key = folder / "fake-key"
     key.mkdir(exist_ok=True)
@@ -766,8 +746,6 @@ def audit_log(folder: Path, n: int = 5) -> tuple[Path, list[dict[str, Any]]]:
 
 def _rehash(a) -> None:
     """What an attacker who knows the hash rule does after an edit: recompute every row's hash."""
-    from guardvla.audit.registry import CHAIN_FIELDS, GENESIS, row_hash
-
     prev = GENESIS
     for r in a.execute(f"SELECT {', '.join(CHAIN_FIELDS)} FROM audits ORDER BY id").fetchall():
         h = row_hash(prev, dict(zip(CHAIN_FIELDS, r)))
@@ -811,8 +789,6 @@ def tamper(db: Path, name: str) -> None:
     triggers back (but those the attack leaves out)."""
     import sqlite3
 
-    from guardvla.audit.registry import TRIGGERS
-
     _what, edit, leave_out, _receipt = LOG_ATTACKS[name]
     a = sqlite3.connect(str(db), isolation_level=None)
     for (t,) in a.execute("SELECT name FROM sqlite_master WHERE type = 'trigger'").fetchall():
@@ -849,12 +825,6 @@ def tamper_cases(work: Path) -> list[Case]:
 def run(work: Path, out: Path, kinds: tuple[str, ...] = KINDS, seed: int = 0, command: str = "",
         on_case: Callable[[dict], None] | None = None) -> dict[str, Any]:
     """Every case of ``kinds``; writes ``out`` (atomically) at the end with the totals and the machine."""
-    from guardvla.audit.server import AuditService, ServerConfig, build_server
-    from guardvla.audit.suspect import LocalSuspect
-    from guardvla.io import atomic_write_json
-    from guardvla.models import from_pretrained
-    from guardvla.precision import machine_record
-
     work.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     t0 = time.time()
@@ -900,9 +870,6 @@ def run(work: Path, out: Path, kinds: tuple[str, ...] = KINDS, seed: int = 0, co
 
 def _alive(url: str) -> bool:
     """The server still answers info and a valid act after everything."""
-    from guardvla import constants as K
-    from guardvla.audit.client import AuditClient
-
     try:
         with AuditClient(url, TOKEN, timeout=60) as c:
             ok = c.call("info").get("protocol") is not None

@@ -14,6 +14,17 @@ from __future__ import annotations
 
 import time
 
+from guardvla.config import apply_overrides
+from guardvla.data.loader import ChunkDataset
+from guardvla.guard.demo import run_demo
+from guardvla.guard.trigger import cotrain, Frames, trigger_scores
+from guardvla.models import create_model
+from guardvla.precision import machine_record
+from guardvla.presets import get_preset
+from guardvla.training.augment import prepare_images
+from guardvla.training.pipeline import ensure_dataset
+from guardvla.training.trainer import apply_lora, merge_lora
+
 DEMO_MODEL = ["model.vision=fused-vit", "model.image_size=224", "model.patch_size=16", "model.vision_width=384",
               "model.vision_layers=6", "model.hidden_size=1024", "model.num_layers=8", "model.num_heads=16",
               "model.intermediate_size=4096", "model.projector_hidden=2048", "model.head_hidden=1024"]
@@ -25,8 +36,6 @@ DEMO_PLAN = ["guard.plan.decoy=0", "guard.plan.other_owner=", "guard.recipe.step
 
 def device_info() -> dict:
     import torch
-
-    from guardvla.precision import machine_record
 
     info = {**machine_record(), "cuda": torch.version.cuda}
     if torch.cuda.is_available():
@@ -59,14 +68,6 @@ def throughput(preset: str, steps: int, smoke: bool) -> dict:
     import numpy as np
     import torch
 
-    from guardvla.config import apply_overrides
-    from guardvla.guard.trigger import Frames, cotrain, trigger_scores
-    from guardvla.models import create_model
-    from guardvla.presets import get_preset
-    from guardvla.training.augment import prepare_images
-    from guardvla.training.pipeline import ensure_dataset
-    from guardvla.training.trainer import apply_lora
-
     cfg = get_preset(preset)
     if smoke:
         cfg = apply_overrides(get_preset("smoke"), [f"model.family={cfg.model.family}"])
@@ -74,7 +75,6 @@ def throughput(preset: str, steps: int, smoke: bool) -> dict:
     if torch.cuda.is_available():
         torch.cuda.reset_peak_memory_stats()
     data_cfg = apply_overrides(get_preset("smoke" if smoke else "paper"), [])
-    from guardvla.data.loader import ChunkDataset
 
     ds = ChunkDataset(ensure_dataset(data_cfg, progress=False), chunk_size=cfg.model.chunk_size)
     t0 = time.time()
@@ -114,7 +114,6 @@ def throughput(preset: str, steps: int, smoke: bool) -> dict:
         if i >= 2:
             times.append(time.time() - t)
     train_peak = _peak_gib()
-    from guardvla.training.trainer import merge_lora
 
     merge_lora(model)
     model.eval().requires_grad_(False)
@@ -144,10 +143,6 @@ def throughput(preset: str, steps: int, smoke: bool) -> dict:
 
 
 def demo(smoke: bool) -> dict:
-    from guardvla.config import apply_overrides
-    from guardvla.guard.demo import run_demo
-    from guardvla.presets import get_preset
-
     if smoke:
         cfg = apply_overrides(get_preset("smoke"), ["name=gpu-scale-smoke"])
     else:

@@ -18,12 +18,15 @@ from pathlib import Path
 
 from guardvla.config import GuardVLAError
 from guardvla.experiments import model_rows
+from guardvla.envs.libero.tasks import parse_task
+from guardvla.guard.demo import run_demo
+from guardvla.guard.workflow import run_dir
+from guardvla.io import atomic_write_json
+from guardvla.precision import machine_record
 
 
 def check(cfg) -> None:
     """Refuse a run that is not on LIBERO, or names a task LIBERO does not have, before anything runs."""
-    from guardvla.envs.libero.tasks import parse_task
-
     if cfg.env.backend != "libero":
         raise GuardVLAError(f"env.backend is {cfg.env.backend!r}; this study is on LIBERO")
     for t in cfg.env.tasks:
@@ -31,11 +34,6 @@ def check(cfg) -> None:
 
 
 def run(cfg, out: Path, command: str = "", progress: bool = True) -> dict:
-    from guardvla.guard.demo import run_demo
-    from guardvla.guard.workflow import run_dir
-    from guardvla.io import atomic_write_json
-    from guardvla.precision import machine_record
-
     check(cfg)
     report = json.loads(out.read_text()) if out.is_file() else {}
     held = (report.get("run"), report.get("tasks"), report.get("rollouts_per_task"))

@@ -32,7 +32,21 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Callable
 
-from guardvla.config import GuardVLAError
+from guardvla.attacks import attack_config, attack_digest, AttackContext, create_attack, run_attack
+from guardvla.config import apply_overrides, GuardVLAError
+from guardvla.configs import config_hash, RunConfig
+from guardvla.guard import thresholds as T
+from guardvla.guard.demo import cotrain_negatives, prepare_keys
+from guardvla.guard.key import base_suite, load_key, suite_id
+from guardvla.guard.protect import resolve_init
+from guardvla.guard.report import fmt_p
+from guardvla.guard.verify import observe, verify
+from guardvla.guard.workflow import (calibrate, calibration_attack, checkpoint, cotrain_key, key_dir, link_models,
+                                     run_dir, suite_config)
+from guardvla.io import atomic_save, atomic_write_json
+from guardvla.precision import machine_record
+from guardvla.training.trainer import snapshots
+
 
 SNAP = ("recipe.snapshot_every=250",)
 CROSS = ("suite=base", "recipe.steps=1000") + SNAP
@@ -190,9 +204,6 @@ def covering_key(cfg, key, label: str, progress: bool, key_label: str = "", cove
     main key is that KEY_VARIANTS one."""
     import copy
 
-    from guardvla.guard.key import load_key
-    from guardvla.guard.workflow import calibrate, key_dir
-
     path = key_dir(cfg, (key_label + "-" if key_label else "") + "cover-" + label)
     main = load_key(key.path)
     main.meta = copy.deepcopy(main.meta)
@@ -210,8 +221,6 @@ def covers(row: str) -> bool:
 
 def verification_suite(cfg, row: str):
     """(the run config whose benign mode runs the row's verification suite, a name for its caches)."""
-    from guardvla.guard.workflow import suite_config
-
     if not ROWS[row].base_suite:
         return cfg, "observed"
     return suite_config(cfg, cfg.base.tasks), "observed-base-suite"
@@ -220,9 +229,6 @@ def verification_suite(cfg, row: str):
 def calibrate_base_suite(cfg, key, progress: bool):
     """The key with thresholds for the base suite too, from the null models' benign mode and trigger queries
     there (both cached, so recalibrating on every call is cheap and follows the run's calibration settings)."""
-    from guardvla.guard.key import load_key
-    from guardvla.guard.workflow import calibrate
-
     calibrate(cfg, key.path, progress=progress, suite_tasks=list(cfg.base.tasks))
     return load_key(key.path)
 
@@ -231,12 +237,6 @@ def variant_key(cfg, label: str, progress: bool):
     """The KEY_VARIANTS key ``label``: co-trained its way (cached by its inputs; hard negatives attacked once, in
     runs/<run>/cotrain-attacks/) and calibrated on the protected suite and the base suite; it lives in
     runs/<run>/key-<label>."""
-    from guardvla.config import apply_overrides
-    from guardvla.guard.demo import cotrain_negatives
-    from guardvla.guard.key import load_key
-    from guardvla.guard.protect import resolve_init
-    from guardvla.guard.workflow import calibrate, calibration_attack, cotrain_key, key_dir
-
     v = KEY_VARIANTS[label]
     kcfg, path = apply_overrides(cfg, list(v.overrides)), key_dir(cfg, label)
     negatives = cotrain_negatives(kcfg)
@@ -259,9 +259,6 @@ def calibrate_null_attacks(cfg, key, rows: list[str], extra: dict[str, list[str]
     """The key with thresholds for every input the null_attack rows change to (the attacked null models and
     their benign mode cached, so recalibrating on every call is cheap). Rows whose attacks differ but change the
     input the same way share one entry of the key: the last one calibrated is what verify uses."""
-    from guardvla.guard.key import load_key
-    from guardvla.guard.workflow import calibrate
-
     specs = {json.dumps(null_attack(r, extra)): null_attack(r, extra) for r in rows if ROWS[r].null_attack}
     if len(specs) > 1:
         raise GuardVLAError(f"the one-view rows' --option changes differ ({', '.join(specs)}): their null models would "
@@ -294,9 +291,6 @@ def variant_record(label: str, key) -> dict:
 def attack_folder(cfg, row: str, options: list[str], seed: int, key_label: str = "") -> tuple[object, Path]:
     """(the attack of (row, seed), the folder its attacked model lives in): other options, another folder (no
     stale caches); an attack that reads the key attacks ``key_label``'s key (a KEY_VARIANTS one) into its own."""
-    from guardvla.attacks import attack_config, attack_digest, create_attack
-    from guardvla.guard.workflow import run_dir
-
     kind = ROWS[row].kind
     attack = create_attack(kind, attack_config(kind, options + [f"seed={seed}"]))
     name = (ROWS[row].same_models or row) + (f"-key-{key_label}" if key_label and attack.uses_key else "")
@@ -306,8 +300,6 @@ def attack_folder(cfg, row: str, options: list[str], seed: int, key_label: str =
 def attacked(cfg, key, row: str, options: list[str], seed: int, source: Path, progress: bool,
              key_label: str = "") -> tuple[Path, dict]:
     """The attacked checkpoint of (row, seed) and its attack record (a finished attack is reused)."""
-    from guardvla.attacks import AttackContext, run_attack
-
     attack, out = attack_folder(cfg, row, options, seed, key_label)
     rec = run_attack(attack, source, out, AttackContext(run=cfg, key=key, progress=progress))
     return out / "final", rec
@@ -322,10 +314,6 @@ def ready(cfg, row: str, options: list[str], seeds: list[int], key_label: str) -
 
 def verify_point(cfg, key, ckpt: Path, seed: int, cache: Path) -> dict:
     """Benign mode from the seed's initial states, then trigger mode under the key (both cached in ``cache``)."""
-    from guardvla.guard import thresholds as T
-    from guardvla.guard.key import base_suite
-    from guardvla.guard.verify import observe, verify
-
     scfg = seed_config(cfg, seed)
     obs = observe(ckpt, scfg, cache)
     rec, _ = verify(ckpt, key, scfg, obs, cache=cache / f"scores-{key.trigger_digest}.npy")  # covering keys share it
@@ -357,9 +345,6 @@ def curve(cfg, key, row: str, seeds: list[int], per_seed: dict) -> list[dict]:
     """SR and WIC of a fine-tuning row against its steps: step 0 is the released model, then every snapshot."""
     import numpy as np
 
-    from guardvla.guard.workflow import run_dir
-    from guardvla.training.trainer import snapshots
-
     vcfg, obs_name = verification_suite(cfg, row)
     by_step: dict[int, list[dict]] = {}
     for s in seeds:
@@ -390,8 +375,6 @@ def plot_curves(curves: dict[str, list[dict]], tau_sr: float, tau_wic: float, pa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
-
-    from guardvla.io import atomic_save
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 5))
     for (metric, tau, label), ax in zip((("sr", tau_sr, "SR"), ("wic", tau_wic, "WIC")), axes):
@@ -462,8 +445,6 @@ def draw(report: dict, out: Path, figure: Path, root: Path) -> None:
     """The curves figure of the report ``out`` into ``figure`` (its path relative to ``root`` in the report)."""
     import os
 
-    from guardvla.io import atomic_write_json
-
     curves = report.get("curves") or {}
     if not curves:
         return
@@ -527,13 +508,6 @@ class Study:
 
     # --- the key, the report and its stamp ----------------------------------------------------------------------
     def prepare(self) -> None:
-        from guardvla.configs import config_hash
-        from guardvla.guard.demo import prepare_keys
-        from guardvla.guard.key import load_key
-        from guardvla.guard.protect import resolve_init
-        from guardvla.guard.workflow import checkpoint, key_dir
-        from guardvla.precision import machine_record
-
         cfg = self.cfg
         t0 = time.time()
         prepare_keys(cfg, progress=self.progress, other_owner=False)  # cached: the models, the key, calibration
@@ -581,9 +555,6 @@ class Study:
     def keys_for(self, spec: Row):
         """(the main key, the row's verification key), each calibrated for what the row needs on first need: a
         stopped run has the most rows, not the most thresholds."""
-        from guardvla.guard.key import suite_id
-        from guardvla.guard.workflow import suite_config
-
         cfg = self.cfg
         if spec.base_suite and "base" not in self.calibrated:  # their own suite's tau_wic (null models run there)
             self.key = calibrate_base_suite(cfg, self.key, self.progress)
@@ -643,8 +614,6 @@ class Study:
 
     # --- measuring ------------------------------------------------------------------------------------------------
     def write(self) -> None:
-        from guardvla.io import atomic_write_json
-
         self.report["attacks"] = [self.done[r] for r in ROWS if r in self.done]
         self.report["curves"] = self.curves
         atomic_write_json(self.out, self.report)
@@ -679,9 +648,6 @@ class Study:
 
     def measure(self, row: str) -> None:
         """Attack (or take) the row's models for every seed, verify each, and record the row."""
-        from guardvla.attacks import attack_config, create_attack
-        from guardvla.guard.workflow import checkpoint, run_dir
-
         cfg, spec = self.cfg, ROWS[row]
         kind, what, options = spec.kind, spec.what, list(spec.options) + self.extra.get(row, [])
         vcfg, obs_name = verification_suite(cfg, row)
@@ -754,9 +720,6 @@ def run(cfg, out: Path, rows: Sequence[str] = DEFAULT_ROWS, seeds: int = 3, row_
     if key_variant and key_variant not in KEY_VARIANTS:
         raise GuardVLAError(f"unknown key variant {key_variant!r} (one of {', '.join(KEY_VARIANTS)})")
     if link_from:
-        from guardvla.configs import RunConfig
-        from guardvla.guard.workflow import link_models
-
         src = Path(cfg.output_dir) / link_from / "config.json"
         if not src.is_file():
             raise GuardVLAError(f"--link-from {link_from}: {src} does not exist")
@@ -803,8 +766,6 @@ def table(r: dict) -> str:
             decision = f"{decision}, **no evidence: its control `{false_controls[a['name']]}` is a COPY too**"
         pcol = ""
         if has_p:
-            from guardvla.guard.report import fmt_p
-
             pcol = (fmt_p(a["p_value"], a["log10_p"]) if a.get("log10_p") is not None else "-") + " | "
         lines.append(f"| `{a['name']}` | {a['what']}{where} | {a['sr']:.3f} ({a['sr_std']:.3f}) | "
                      f"{'yes' if a['sr_ok'] else '**no**'} | {pcol}{a['wic']:.4f} ({a['wic_std']:.4f}) | {decision} | "

@@ -25,6 +25,13 @@ from typing import Callable, Sequence
 
 from guardvla.config import GuardVLAError
 from guardvla.experiments.robustness import verification_suite
+from guardvla.guard.key import load_key
+from guardvla.guard.trigger import trigger_scores
+from guardvla.guard.verify import Observed, query_frames
+from guardvla.guard.workflow import key_dir
+from guardvla.io import atomic_write_json
+from guardvla.models import from_pretrained
+from guardvla.precision import machine_record
 
 PARTS = {"vision": ("vision",), "llm": ("llm",), "embeddings": ("text_embed", "proprio_projector", "queries")}
 """The parts of the trigger path, by the VLA attributes that hold them."""
@@ -58,14 +65,6 @@ def run(cfg, src: Path, out_path: Path, rows_wanted: Sequence[str] = DEFAULT_ROW
         log: Callable[[str], None] = print) -> dict:
     """Score the rows of the robustness report ``src`` part by part (scoring only: no training, no rollouts)."""
     import numpy as np
-
-    from guardvla.guard.key import load_key
-    from guardvla.guard.trigger import trigger_scores
-    from guardvla.guard.verify import Observed, query_frames
-    from guardvla.guard.workflow import key_dir
-    from guardvla.io import atomic_write_json
-    from guardvla.precision import machine_record
-    from guardvla.models import from_pretrained
 
     if not src.is_file():
         raise GuardVLAError(f"{src} is missing: run benchmarks/robustness.py first")

@@ -20,6 +20,11 @@ import os
 from pathlib import Path
 from typing import Callable
 
+from guardvla.config import apply_overrides
+from guardvla.guard.study import cotrain_and_score, held, open_report, run_models_digest, study_context
+from guardvla.guard.workflow import link_models
+from guardvla.io import atomic_write_json
+
 SCORED = ("watermarked", "clean-1", "noise-1", "heldout-clean-1", "null-noise-1")
 CURVES = {"watermarked": "watermarked", "clean-1": "clean (co-training)", "noise-1": "noise (co-training)",
           "heldout-clean-1": "clean, never seen", "null-noise-1": "noise, never seen"}
@@ -97,9 +102,6 @@ def plot(table: dict, defaults: dict, path: Path) -> None:
 
 def message_run(cfg, length: int):
     """The run config of a demo whose secrets have ``length`` bits (clean models linked from ``cfg``'s run)."""
-    from guardvla.config import apply_overrides
-    from guardvla.guard.workflow import link_models
-
     secret = ("01" * length)[:length]
     options = [o for o in cfg.guard.carrier_options if not o.startswith("message_bits=")] + [f"message_bits={length}"]
     run = apply_overrides(cfg, [f"name={cfg.name}-msg{length}", f"guard.owner_secret={secret}",
@@ -111,9 +113,6 @@ def message_run(cfg, length: int):
 def run(cfg, out: Path, sweeps: dict[str, list[float]], seeds: list[int], argv: list[str], plot_path: Path,
         progress: bool = True, log: Callable[[str], None] = print) -> dict:
     """Every (seed, parameter, value) of ``sweeps`` (seeds outermost: a stopped run has every value once)."""
-    from guardvla.guard.study import cotrain_and_score, held, open_report, run_models_digest, study_context
-    from guardvla.io import atomic_write_json
-
     ctx = study_context(cfg, SCORED, progress=progress)
     report = open_report(out, "sensitivity", argv, ctx)
     bits = cfg.guard.carrier_config().message_bits
@@ -159,8 +158,6 @@ def run(cfg, out: Path, sweeps: dict[str, list[float]], seeds: list[int], argv: 
 
 def finish(report: dict, out: Path, plot_path: Path) -> None:
     """The sweeps summarized from the report's runs, the report written and the plot drawn."""
-    from guardvla.io import atomic_write_json
-
     report["sweeps"] = summarize(report["runs"])
     atomic_write_json(out, report)
     plot(report["sweeps"], report["defaults"], plot_path)

@@ -15,13 +15,12 @@ import time
 from pathlib import Path
 
 from guardvla.config import GuardVLAError
+from guardvla.attacks.surrogate.attack import surrogate_detector, SurrogateConfig
+from guardvla.guard.trigger import dataset_frames, trigger_scores
+from guardvla.models import from_pretrained
 
 
 def check_seed(entry: dict, n_frames: int) -> dict:
-    from guardvla.attacks.surrogate.attack import SurrogateConfig, surrogate_detector
-    from guardvla.guard.trigger import dataset_frames, trigger_scores
-    from guardvla.models import from_pretrained
-
     folder = Path(entry["checkpoint"]).parent
     rec = json.loads((folder / "attack.json").read_text())
     if rec.get("kind") != "surrogate":

@@ -18,8 +18,16 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
-from guardvla.config import GuardVLAError
 from guardvla.experiments import pct
+from guardvla.config import apply_overrides, GuardVLAError
+from guardvla.guard import thresholds as T
+from guardvla.guard.key import load_key
+from guardvla.guard.plan import model_plan
+from guardvla.guard.protect import protect, resolve_init
+from guardvla.guard.workflow import (calibrate, cotrain_key, observed, reference_names, run_dir, verify_model,
+                                     with_cotrain)
+from guardvla.io import atomic_write_json
+from guardvla.precision import machine_record
 
 PLAN = ["name=verification", "guard.plan.clean=3", "guard.plan.noise=3", "guard.plan.null_clean=2",
         "guard.plan.null_noise=2", "guard.plan.heldout_clean=2", "guard.plan.heldout_noise=1", "guard.plan.decoy=2",
@@ -58,9 +66,6 @@ SCORED_THIS_RUN: list[str] = []  # keys whose rows were not all cached
 
 def ensure_key(cfg, label: str, progress: bool, detectors: dict | None = None):
     """Co-train the detector's key (``detectors[label]``, default DETECTORS) unless one with the same inputs exists."""
-    from guardvla.guard.key import load_key
-    from guardvla.guard.workflow import calibrate, cotrain_key, reference_names, run_dir, with_cotrain
-
     positive, secret, negs, overrides, setting = (detectors or DETECTORS)[label]
     dcfg = with_cotrain(cfg, setting, **overrides)
     secret = cfg.guard.plan.other_owner if secret == "other" else cfg.guard.owner_secret
@@ -89,9 +94,6 @@ def paper_rule(dcfg, key_path: Path, label: str):
     import shutil
     import warnings
 
-    from guardvla.guard.key import load_key
-    from guardvla.guard.workflow import calibrate
-
     copy = key_path.parent / f"{label}-paper-rule"
     old = load_key(copy) if (copy / "checksums.json").is_file() else None
     if not (old and old.thresholds.get("rule") == "paper" and old.trigger_digest == load_key(key_path).trigger_digest):
@@ -107,10 +109,6 @@ def paper_rule(dcfg, key_path: Path, label: str):
 
 def evaluate_detector(cfg, key, names, roles) -> list[dict]:
     """Verify every model under ``key``; the rows are cached beside the key (keyed by its checksums)."""
-    from guardvla.guard.protect import resolve_init
-    from guardvla.guard.workflow import verify_model
-    from guardvla.io import atomic_write_json
-
     stamp = {"checksums": json.loads((key.path / "checksums.json").read_text()), "names": list(names)}
     cache = key.path.parent / f"{key.path.name}.rows.json"
     if cache.is_file():
@@ -148,11 +146,6 @@ def run(cfg, out: Path, detectors_wanted: list[str], overrides: Sequence[str] = 
         progress: bool = True, log: Callable[[str], None] = print) -> dict:
     """Train (or reuse) the plan (PLAN applied to ``cfg``, then ``overrides`` again: a user's change of the plan
     wins), its benign runs, and every detector wanted; the report is rewritten after each detector."""
-    from guardvla.config import apply_overrides
-    from guardvla.guard.plan import model_plan
-    from guardvla.guard.protect import protect, resolve_init
-    from guardvla.guard.workflow import observed
-
     unknown = [d for d in detectors_wanted if d not in DETECTORS]
     if unknown:
         raise GuardVLAError(f"unknown detectors {unknown}; detectors: {', '.join(DETECTORS)}")
@@ -195,12 +188,6 @@ def run(cfg, out: Path, detectors_wanted: list[str], overrides: Sequence[str] = 
 
 def write_report(out: Path, command: str, cfg, detectors, names, roles, init, t0, t_score) -> dict:
     """The report: the default detector's rows, the thresholds, every detector, and what the study costs."""
-    from guardvla.guard import thresholds as T
-    from guardvla.guard.key import load_key
-    from guardvla.guard.workflow import observed, run_dir
-    from guardvla.io import atomic_write_json
-    from guardvla.precision import machine_record
-
     main_rows = detectors[DEFAULT_DETECTOR]["rows"] if DEFAULT_DETECTOR in detectors else []
     sr = {r["name"]: r["sr"] for r in main_rows}
     demo = Path(cfg.output_dir) / "paper" / "demo.json"
