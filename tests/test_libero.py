@@ -56,7 +56,6 @@ def test_libero_benchmark_records_a_stopped_call_and_refuses_another_run(tmp_pat
     adds its own; a report of other tasks or trials is refused (no LIBERO needed: the demo is replaced)."""
     import json
 
-    import guardvla.guard.demo as demo
     from guardvla.cli.common import add_env_args, add_run_args, resolve
     from guardvla.config import GuardVLAError
     from guardvla.experiments import libero as L
@@ -76,7 +75,7 @@ def test_libero_benchmark_records_a_stopped_call_and_refuses_another_run(tmp_pat
     def stop(cfg, progress=True):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(demo, "run_demo", stop)
+    monkeypatch.setattr(L, "run_demo", stop)
     for _ in range(2):
         with pytest.raises(KeyboardInterrupt):
             L.run(cfg_of(args), out, "libero_demo.py", progress=False)
