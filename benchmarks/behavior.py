@@ -2,21 +2,11 @@
 
     python benchmarks/behavior.py [--preset paper] [--set behavior.FIELD=VALUE ...]
 
-On the demo's models (runs/<preset>, made by ``guardvla demo`` if missing; linked into runs/<preset>-behavior,
-which adds held-out models: two clean, two noise), it
-
-1. trains P_t so that the watermarked model follows the verification motion under the trigger while clean-1
-   and noise-1 keep their benign actions (the paper's three models),
-2. replays the verification motion open loop from every initial state (the verification trajectories),
-3. runs trigger-mode rollouts of every model (rollouts_per_task per task, horizon steps) and scores each
-   rollout by its end-effector distance to the verification trajectory,
-4. calibrates the threshold on the null models' per-rollout scores (null-clean-1, null-noise-1), and decides
-   every model with the benign SR gate of the demo's key,
-5. plots end-effector paths in benign and trigger mode (docs/img/behavior_trajectories.png), the per-rollout
-   scores (docs/img/behavior_scores.png), and saves rollout GIFs (docs/img/behavior/).
-
-The study is guardvla.experiments.behavior. Writes benchmarks/results/behavior.json and the figures (docs/img by
-default). Trained P_t and recorded paths are cached in the run folder.
+On the demo's models (runs/<preset>, made by ``guardvla demo`` if missing; held-out models added in
+runs/<preset>-behavior): P_t trained to make the watermarked model follow the verification motion under the
+trigger, trigger-mode rollouts of every model scored by their distance to that motion, a threshold from the null
+models' rollouts, and the plots. The study is guardvla.experiments.behavior. Writes benchmarks/results/behavior.json
+and the figures (docs/img by default). Trained P_t and recorded paths are cached in the run folder.
 """
 
 from __future__ import annotations
