@@ -244,7 +244,7 @@ def test_timed_out_work_is_cancelled_and_the_queue_is_bounded():
 
 # --- remote against local verification -------------------------------------------------------------------------
 def test_remote_and_local_verification_agree(smoke_demo, smoke_cfg, tmp_path, capsys):
-    from guardvla.audit.registry import Registry
+    from guardvla.ledger import Registry
     from guardvla.audit.server import ServerConfig, build_server
     from guardvla.cli.main import main
     from guardvla.guard.key import load_key
@@ -294,7 +294,7 @@ def _fake_key(folder: Path, tag: str) -> Path:
 
 
 def test_registry_migrates_an_old_file_and_refuses_a_newer_one(tmp_path):
-    from guardvla.audit.registry import SCHEMA_VERSION, Registry
+    from guardvla.ledger import SCHEMA_VERSION, Registry
 
     db = tmp_path / "r.db"
     with Registry(db, upto=1) as old:
@@ -316,13 +316,13 @@ def test_registry_migrates_an_old_file_and_refuses_a_newer_one(tmp_path):
 
 def test_registry_is_safe_under_concurrent_writers(tmp_path):
     db, key = tmp_path / "r.db", _fake_key(tmp_path / "key", "a")
-    code = ("import sys; from guardvla.audit.registry import Registry\n"
+    code = ("import sys; from guardvla.ledger import Registry\n"
             "r = Registry(sys.argv[1])\n"
             "for i in range(25): r.log_audit({'suspect': f'{sys.argv[3]}-{i}', 'decision': 'COPY', 'sr': 1.0,"
             " 'wic': 0.5}, sys.argv[2])\n")
     procs = [subprocess.Popen([sys.executable, "-c", code, str(db), str(key), f"w{w}"]) for w in range(4)]
     assert all(p.wait(120) == 0 for p in procs)
-    from guardvla.audit.registry import Registry
+    from guardvla.ledger import Registry
 
     with Registry(db) as reg:
         rows = reg.audits(limit=1000)
@@ -331,7 +331,7 @@ def test_registry_is_safe_under_concurrent_writers(tmp_path):
 
 
 def test_registry_add_show_and_key_checks(tmp_path, capsys, monkeypatch):
-    from guardvla.audit.registry import Registry
+    from guardvla.ledger import Registry
     from guardvla.guard.config import CotrainConfig
     from guardvla.guard.key import OwnershipKey, architecture
     from guardvla.guard.trigger import new_trigger_modules

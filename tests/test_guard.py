@@ -212,7 +212,7 @@ def test_demo_smoke_end_to_end(smoke_demo, smoke_cfg, capsys, tmp_path):
     assert main(["verify", *base, "--suspect", str(out / "models" / "clean-1" / "final"), "--key", str(out / "key"),
                  "--out", str(out / "cli-verify"), "--format", "html"]) == 0
     assert (out / "cli-verify" / "report.html").is_file()
-    from guardvla.audit.registry import Registry
+    from guardvla.ledger import Registry
 
     with Registry(Path(smoke_cfg.output_dir) / "registry.db") as reg:  # every CLI verification is logged
         assert reg.audits()[0]["suspect"].endswith("clean-1/final") and reg.audits()[0]["mode"] == "local"

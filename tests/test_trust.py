@@ -118,7 +118,7 @@ def test_out_of_range_thresholds_are_refused_even_when_signed(signed_key, tmp_pa
 
 
 def test_registry_pins_the_signer_and_a_folder_cannot_shadow_a_name(signed_key, tmp_path, monkeypatch, capsys):
-    from guardvla.audit.registry import Registry
+    from guardvla.ledger import Registry
     from guardvla.cli.guard import resolve_key
     from guardvla.guard.key import sign_key
     from guardvla.signing import Identity
@@ -155,7 +155,7 @@ def test_replace_and_insert_below_the_head_are_refused_by_the_triggers(tmp_path)
     from guardvla.experiments.fuzz import audit_log
 
     db, receipts = audit_log(tmp_path)
-    from guardvla.audit.registry import Registry
+    from guardvla.ledger import Registry
 
     with Registry(db) as reg:
         assert reg.verify_log(receipts)["ok"]
@@ -187,7 +187,7 @@ def test_every_log_attack_has_its_expected_problem():
 
 @pytest.mark.parametrize("attack", sorted(WANT))
 def test_audit_verify_detects_tampering(tmp_path, attack):
-    from guardvla.audit.registry import Registry
+    from guardvla.ledger import Registry
     from guardvla.experiments.fuzz import LOG_ATTACKS, audit_log, tamper
 
     db, receipts = audit_log(tmp_path)

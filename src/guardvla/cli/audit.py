@@ -63,7 +63,7 @@ def cmd_serve(args) -> None:
 
 
 def registry_path(args) -> Path:
-    from guardvla.audit.registry import default_path
+    from guardvla.ledger import default_path
 
     if getattr(args, "registry", None):
         return Path(args.registry)
@@ -71,7 +71,7 @@ def registry_path(args) -> Path:
 
 
 def cmd_registry(args) -> None:
-    from guardvla.audit.registry import Registry
+    from guardvla.ledger import Registry
 
     with Registry(registry_path(args) if args.action == "add" else existing_registry(args)) as reg:
         if args.action == "add":
@@ -94,7 +94,7 @@ def existing_registry(args) -> Path:
 
 
 def cmd_audit(args) -> int | None:
-    from guardvla.audit.registry import Registry
+    from guardvla.ledger import Registry
 
     with Registry(existing_registry(args)) as reg:
         if args.action == "log":

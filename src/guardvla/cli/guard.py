@@ -72,7 +72,7 @@ def cmd_calibrate(args) -> None:
 
 def cmd_verify(args) -> None:
     from guardvla.audit.client import resolve_token
-    from guardvla.audit.registry import Registry, default_path
+    from guardvla.ledger import Registry, default_path
     from guardvla.cli.audit import read_token_file
     from guardvla.cli.common import resolve
     from guardvla.config import GuardVLAError
@@ -116,7 +116,7 @@ def cmd_verify(args) -> None:
 def resolve_key(name: str, db: Path) -> Path:
     """``--key``: a key folder, or a registered model's name (its newest key); a name that is both is refused
     (a folder in the working directory must not stand in for the registry's key: give ./NAME for the folder)."""
-    from guardvla.audit.registry import Registry
+    from guardvla.ledger import Registry
     from guardvla.config import GuardVLAError
 
     path = Path(name)

@@ -51,7 +51,7 @@ from guardvla import constants as K
 from guardvla.audit import protocol as P
 from guardvla.audit.client import AuditClient
 from guardvla.audit.hostile import HostileServer, MODES
-from guardvla.audit.registry import CHAIN_FIELDS, GENESIS, Registry, row_hash, TRIGGERS
+from guardvla.ledger import CHAIN_FIELDS, GENESIS, Registry, row_hash, TRIGGERS
 from guardvla.audit.server import AuditService, build_server, read_tokens, ServerConfig
 from guardvla.audit.suspect import LocalSuspect
 from guardvla.cli.audit import read_token_file

@@ -1,4 +1,5 @@
-"""The ownership-key registry: protected models, their keys and an append-only log of every verification.
+"""The ownership ledger (``guardvla registry``, ``guardvla audit``): protected models, their signed keys and a
+hash-chained, signed log of every verification.
 
 An embedded SQLite file (``--registry``, else ``$GUARDVLA_REGISTRY``, else ``<output_dir>/registry.db``, i.e.
 ``runs/registry.db``). The schema is versioned with ``PRAGMA user_version`` and migrated forward on open, inside
