@@ -136,6 +136,9 @@ def test_the_floor_rule_needs_an_exact_test(smoke_demo, smoke_cfg, causal_smoke_
     keyed = load_key(tmp_path / "key")  # a copy: calibration rewrites the key
     th = calibrate_key(keyed, {}, 4, 1.0, apply_overrides(causal_smoke_cfg, floor))
     assert th["tau_wic"] == 0.5 and th["null_models"] == [] and th["false_claim_bound"] is None
+    keyed.meta["thresholds"] = th
+    keyed.save(tmp_path / "floor-key")
+    assert load_key(tmp_path / "floor-key", require_signed=True).thresholds["tau_wic"] == 0.5  # loads, signed
 
 
 def test_a_key_tests_only_the_subspace_its_model_was_trained_on(smoke_demo, smoke_cfg, causal_smoke_demo,

@@ -41,7 +41,7 @@ _UNIT = (0.0, 1.0)
 THRESHOLD_RANGES: dict[str, tuple[float, float]] = {
     "tau_wic": _UNIT, "wic_floor": _UNIT, "tau_wic_quantile": _UNIT, "clean_reference_sr": _UNIT,
     "delta_sr": _UNIT, "delta_wic": _UNIT, "p_min": _UNIT, "kappa": _UNIT, "beta": _UNIT,
-    "tau_sr_at_calibration_n": (-1.0, 1.0), "dkw_epsilon": (0.0, float("inf")),
+    "tau_sr_at_calibration_n": (-float("inf"), float("inf")), "dkw_epsilon": (0.0, float("inf")),
     "false_claim_bound": (0.0, float("inf")), "per_query_fpr": _UNIT,
 }
 """The closed range of every numeric threshold field a key may hold (more fields are allowed, unchecked)."""
@@ -169,6 +169,8 @@ def threshold_problems(th: dict[str, Any], where: str = "thresholds") -> list[st
         if name not in th:
             continue
         v = th[name]
+        if v is None and name != "tau_wic":  # not computed (the floor rule has no null models)
+            continue
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             out.append(f"{where}.{name} is {v!r}, not a number")
         elif not math.isfinite(v) or not lo <= v <= hi:
