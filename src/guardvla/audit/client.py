@@ -32,11 +32,6 @@ def bad_reply(url: str, what: str) -> GuardVLAError:
     return GuardVLAError(f"audit server {url} sent a bad reply: {what[:300]}")
 
 
-def _short(v: Any, n: int = 40) -> str:
-    r = repr(v)
-    return r if len(r) <= n else r[: n - 3] + "..."
-
-
 def resolve_token(token: str | None) -> str:
     token = token or os.environ.get(TOKEN_ENV)
     if not token:
@@ -94,7 +89,7 @@ class AuditClient:
             err = rep.get("error") if isinstance(rep.get("error"), dict) else {}
             raise RemoteError(str(err.get("code")), str(err.get("message")))
         if rep.get("id") != self._id:
-            raise bad_reply(self.url, f"the reply is to request {_short(rep.get('id'))}, not {self._id}")
+            raise bad_reply(self.url, f"the reply is to request {P.short(rep.get('id'))}, not {self._id}")
         if not isinstance(rep.get("result"), dict):
             raise bad_reply(self.url, f"the result of {method} is not a map")
         return rep["result"]
@@ -118,7 +113,7 @@ class RemoteSuspect(Suspect):
         self.client = client or AuditClient(url, resolve_token(token), timeout=timeout)
         self.meta = self.client.call("info")
         if self.meta.get("protocol") != P.VERSION:
-            raise GuardVLAError(f"audit server speaks protocol {_short(self.meta.get('protocol'))}, this client "
+            raise GuardVLAError(f"audit server speaks protocol {P.short(self.meta.get('protocol'))}, this client "
                                 f"{P.VERSION}")
         if not isinstance(self.meta.get("architecture"), dict):
             raise bad_reply(url, "info: architecture is not a map")
@@ -129,7 +124,7 @@ class RemoteSuspect(Suspect):
     def _positive(self, field: str) -> int:
         v = self.meta.get(field)
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise bad_reply(self.url, f"info: {field} must be a positive integer, got {_short(v)}")
+            raise bad_reply(self.url, f"info: {field} must be a positive integer, got {P.short(v)}")
         return v
 
     def _array(self, part: dict[str, Any], name: str, shape: tuple) -> np.ndarray:

@@ -31,6 +31,12 @@ class ProtocolError(ValueError):
         self.code = code
 
 
+def short(v: Any, n: int = 40) -> str:
+    """A peer's value as at most ``n`` characters of its repr (never echoed or logged whole)."""
+    r = repr(v)
+    return r if len(r) <= n else r[: n - 3] + "..."
+
+
 def _pack_default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
         if obj.dtype.name not in ALLOWED_DTYPES:

@@ -210,7 +210,7 @@ class AuditService:
 
     def call(self, method: Any, args: Any, cancel: threading.Event | None = None) -> dict[str, Any]:
         if method not in self.METHODS:
-            raise P.ProtocolError(f"unknown method {_short(method)} (one of {', '.join(self.METHODS)})",
+            raise P.ProtocolError(f"unknown method {P.short(method)} (one of {', '.join(self.METHODS)})",
                                   "unknown_method")
         if not isinstance(args, dict):
             raise P.ProtocolError("args must be a map")
@@ -230,12 +230,6 @@ def _float32(a: np.ndarray, name: str) -> np.ndarray:
     if not np.isfinite(out).all():
         raise P.ProtocolError(f"args.{name}: a value is NaN, infinite or beyond float32's range", "non_finite")
     return out
-
-
-def _short(v: Any, n: int = 40) -> str:
-    """A client's value as at most ``n`` characters of its repr (never echoed whole)."""
-    r = repr(v)
-    return r if len(r) <= n else r[: n - 3] + "..."
 
 
 def _echo_id(rid: Any) -> int | str | None:
@@ -353,7 +347,7 @@ class AuditServer:
                 await connection.send(out)
                 self.log_event({"event": "request", "client": name, "id": rid,
                                 "method": method if method in AuditService.METHODS else
-                                (None if method is None else _short(method)), "batch": batch,
+                                (None if method is None else P.short(method)), "batch": batch,
                                 "bytes": len(data), "ms": round(1000 * (time.perf_counter() - t0), 3),
                                 "ok": code is None, "error": code, "message": msg or None})
         except websockets.ConnectionClosed:
