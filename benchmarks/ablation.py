@@ -9,7 +9,7 @@ trigger copy of V instead of P_t, 'projector' = the method), then score every mo
 verification recorded (the same queries ``guardvla verify`` uses). Reported per module: trainable parameters,
 and per model the WIC's mean and spread over seeds; the clean models the modules never saw (held-out and null
 clean models) are the paper's failure case for the head-only design. Writes benchmarks/results/ablation.json,
-resumable per (module, seed) measured on the same models (guard/study.py).
+resumable per (module, seed) measured on the same models (stages/study.py).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ SCORED = ("watermarked", "clean-1", "noise-1", "decoy-1", "heldout-clean-1", "nu
 
 def main() -> int:
     from guardvla.cli.common import resolve
-    from guardvla.guard.study import add_study_args, cotrain_and_score, held, open_report, study_context
+    from guardvla.stages.study import add_study_args, cotrain_and_score, held, open_report, study_context
     from guardvla.io import atomic_write_json
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])

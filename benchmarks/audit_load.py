@@ -22,7 +22,7 @@ def main() -> int:
     from guardvla.experiments import audit_load as A
     from guardvla.experiments.fuzz import task_checkpoint
     from guardvla.io import atomic_write_json
-    from guardvla.presets import get_preset
+    from guardvla.run.presets import get_preset
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clients", type=int, default=8)

@@ -26,8 +26,9 @@ INNOCENT_ROLES = ("clean", "noise", "decoy", "heldout-clean", "other-owner", "ba
 def suspects(cfg) -> list[dict]:
     """name, role, checkpoint and GuardVLA's record for every model to score."""
     from guardvla.guard.plan import model_plan
-    from guardvla.guard.protect import model_path, resolve_init
-    from guardvla.guard.workflow import run_dir
+    from guardvla.run.pipeline import resolve_init
+    from guardvla.stages.protect import model_path
+    from guardvla.stages.workflow import run_dir
 
     init, _ = resolve_init(cfg, False)
     out = []
@@ -53,11 +54,11 @@ def main() -> int:
 
     from guardvla.baselines import available_baselines, create_baseline, query_frames
     from guardvla.cli.common import resolve
-    from guardvla.guard.demo import run_demo
-    from guardvla.guard.workflow import run_dir
+    from guardvla.stages.demo import run_demo
+    from guardvla.stages.workflow import run_dir
     from guardvla.io import atomic_write_json
     from guardvla.models import from_pretrained
-    from guardvla.training.pipeline import ensure_dataset
+    from guardvla.run.pipeline import ensure_dataset
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--preset", default="paper")

@@ -27,7 +27,7 @@ def main() -> int:
 
     from guardvla.cli.common import add_run_args, resolve
     from guardvla.io import atomic_write_json
-    from guardvla.training.pipeline import run_benign
+    from guardvla.run.pipeline import run_benign
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_run_args(p)

@@ -28,8 +28,8 @@ def main() -> int:
     from guardvla.carriers.secrets import OWNER_SECRET, eligible_noise_secrets, parse_message
     from guardvla.carriers.transform import SecretTransform
     from guardvla.io import atomic_write_json
-    from guardvla.presets import get_preset
-    from guardvla.training.pipeline import backend_corpus, ensure_dataset
+    from guardvla.run.presets import get_preset
+    from guardvla.run.pipeline import backend_corpus, ensure_dataset
     from guardvla.training.trainer import train
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

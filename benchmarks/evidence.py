@@ -21,7 +21,7 @@ RESULTS = Path(__file__).parent / "results"
 
 def main() -> int:
     from guardvla.experiments import evidence as E
-    from guardvla.presets import get_preset
+    from guardvla.run.presets import get_preset
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--preset", default="default")

@@ -56,8 +56,9 @@ def main() -> int:
 
     from guardvla.cli.common import add_run_args, resolve
     from guardvla.config import apply_overrides
-    from guardvla.guard.protect import protect, resolve_init
-    from guardvla.guard.workflow import observed, run_dir
+    from guardvla.run.pipeline import resolve_init
+    from guardvla.stages.protect import protect
+    from guardvla.stages.workflow import observed, run_dir
     from guardvla.io import atomic_write_json
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -23,7 +23,7 @@ PLOT = ROOT / "docs" / "img" / "sensitivity.png"
 def main() -> int:
     from guardvla.cli.common import resolve
     from guardvla.experiments import sensitivity as S
-    from guardvla.guard.study import add_study_args
+    from guardvla.stages.study import add_study_args
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_study_args(p, RESULTS / "sensitivity.json")

@@ -21,7 +21,7 @@ torch.set_num_threads(2)
 
 @pytest.fixture(scope="session")
 def smoke_cfg(tmp_path_factory):
-    from guardvla.presets import get_preset
+    from guardvla.run.presets import get_preset
 
     root = tmp_path_factory.mktemp("gv")
     return dataclasses.replace(get_preset("smoke"), output_dir=str(root / "runs"), cache_dir=str(root / "cache"))
@@ -29,7 +29,7 @@ def smoke_cfg(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_dataset(smoke_cfg):
-    from guardvla.training.pipeline import ensure_dataset
+    from guardvla.run.pipeline import ensure_dataset
 
     return ensure_dataset(smoke_cfg, progress=False)
 
@@ -37,7 +37,7 @@ def tiny_dataset(smoke_cfg):
 @pytest.fixture(scope="session")
 def smoke_demo(smoke_cfg):
     """The main job on the smoke preset, run once per test session (its run folder is under smoke_cfg)."""
-    from guardvla.guard.demo import run_demo
+    from guardvla.stages.demo import run_demo
 
     return run_demo(smoke_cfg, progress=False)
 
@@ -47,7 +47,7 @@ def causal_smoke_cfg(tmp_path_factory):
     """The smoke preset with the default's watermark: a keyed-head imprint drawn from a random imprint key (a
     head of 8 units on V's 32 features, so that its subspace leaves room for the exact test)."""
     from guardvla.config import apply_overrides
-    from guardvla.presets import get_preset
+    from guardvla.run.presets import get_preset
 
     root = tmp_path_factory.mktemp("gv-causal")
     return apply_overrides(get_preset("smoke"), [f"output_dir={root / 'runs'}", f"cache_dir={root / 'cache'}",
@@ -57,6 +57,6 @@ def causal_smoke_cfg(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def causal_smoke_demo(causal_smoke_cfg):
-    from guardvla.guard.demo import run_demo
+    from guardvla.stages.demo import run_demo
 
     return run_demo(causal_smoke_cfg, progress=False)

@@ -130,7 +130,7 @@ def test_attack_cli(model, tmp_path, capsys):
 
 def test_finetune_attack_trains_from_the_source_on_clean_data(smoke_cfg, tiny_dataset, tmp_path):
     from guardvla.models import create_model, from_pretrained
-    from guardvla.training.pipeline import backend_corpus
+    from guardvla.run.pipeline import backend_corpus
 
     src = create_model(smoke_cfg.model, backend_corpus("metaworld"))
     src.save_pretrained(tmp_path / "src")
@@ -146,7 +146,7 @@ def test_finetune_attack_trains_from_the_source_on_clean_data(smoke_cfg, tiny_da
 
 def test_one_view_finetune_leaves_a_model_that_reads_the_third_person_view_alone(smoke_cfg, tiny_dataset, tmp_path):
     from guardvla.models import create_model, from_pretrained
-    from guardvla.training.pipeline import backend_corpus
+    from guardvla.run.pipeline import backend_corpus
 
     src = create_model(smoke_cfg.model, backend_corpus("metaworld"))
     src.save_pretrained(tmp_path / "src")
@@ -167,7 +167,7 @@ def test_one_view_finetune_leaves_a_model_that_reads_the_third_person_view_alone
 
 def test_distill_attack_trains_a_lora_student_against_the_frozen_source(smoke_cfg, tiny_dataset, tmp_path):
     from guardvla.models import create_model, from_pretrained
-    from guardvla.training.pipeline import backend_corpus
+    from guardvla.run.pipeline import backend_corpus
 
     create_model(smoke_cfg.model, backend_corpus("metaworld")).save_pretrained(tmp_path / "src")
     attack = create_attack("distill", attack_config("distill", ["recipe.steps=4", "recipe.batch_size=4",
@@ -190,8 +190,9 @@ def test_step_schedule_decays_for_the_last_quarter():
 
 def _key_for(model, secret="010101"):
     from guardvla.carriers import carrier_config
-    from guardvla.guard.config import CotrainConfig
-    from guardvla.guard.key import OwnershipKey, architecture
+    from guardvla.configs.guard import CotrainConfig
+    from guardvla.guard.key import OwnershipKey
+    from guardvla.models.base import architecture
     from guardvla.guard.trigger import build_trigger_modules
 
     cc = CotrainConfig(head_hidden=16)
@@ -209,7 +210,7 @@ def test_adaptive_attack_pushes_the_frozen_detector_down(smoke_cfg, tiny_dataset
     from guardvla.attacks.adaptive.attack import TRIGGER_ROW, TriggerHalf
     from guardvla.guard.trigger import dataset_frames, trigger_scores, with_secret
     from guardvla.models import create_model, from_pretrained
-    from guardvla.training.pipeline import backend_corpus
+    from guardvla.run.pipeline import backend_corpus
 
     src = create_model(smoke_cfg.model, backend_corpus("metaworld"))
     src.save_pretrained(tmp_path / "src")
@@ -249,7 +250,7 @@ def test_adaptive_attack_pushes_the_frozen_detector_down(smoke_cfg, tiny_dataset
 
 
 def test_surrogate_attack_builds_its_own_detector_and_suppresses_it(smoke_cfg, tiny_dataset, tmp_path):
-    from guardvla.guard.protect import resolve_init
+    from guardvla.run.pipeline import resolve_init
 
     start, _ = resolve_init(smoke_cfg, False)
     tiny = ["recipe.batch_size=4", "recipe.warmup_steps=1", "recipe.save_every=2", "recipe.steps=2"]
@@ -303,12 +304,12 @@ def test_every_robustness_row_names_a_registered_attack_with_valid_options():
         where = sorted(at[m] for m in bench.family(r) if m in at)
         assert where == list(range(where[0], where[-1] + 1)), r
     from guardvla.config import apply_overrides
-    from guardvla.presets import get_preset
+    from guardvla.run.presets import get_preset
 
     for name, row in bench.ROWS.items():
         if row.key:
             assert row.key in bench.KEY_VARIANTS and row.same_models, name  # it verifies models another row attacked
-    from guardvla.guard.demo import cotrain_negatives
+    from guardvla.stages.demo import cotrain_negatives
 
     cfg = get_preset("default")
     controls = {row.source for row in bench.ROWS.values() if row.control_of}
@@ -331,7 +332,7 @@ def test_robustness_report_keeps_rows_measured_under_the_same_key(smoke_demo, sm
     from pathlib import Path
 
     from guardvla.config import apply_overrides
-    from guardvla.presets import get_preset
+    from guardvla.run.presets import get_preset
 
     bench = _robustness_bench()
     out = tmp_path / "r.json"

@@ -13,7 +13,7 @@ from guardvla.guard.trigger import Frames
 
 def _tiny(seed):
     from guardvla.models import create_model
-    from guardvla.presets import get_preset
+    from guardvla.run.presets import get_preset
 
     torch.manual_seed(seed)
     return create_model(get_preset("smoke").model, ["close the drawer", "press the button"])

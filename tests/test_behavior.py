@@ -19,7 +19,7 @@ NORM = Normalizer((-1.0, -1.0, -1.0, 0.0, 0.0, 0.0, 1.0), (1.0, 1.0, 1.0, 0.0, 0
 
 def _tiny(seed):
     from guardvla.models import create_model
-    from guardvla.presets import get_preset
+    from guardvla.run.presets import get_preset
 
     torch.manual_seed(seed)
     m = create_model(get_preset("smoke").model, INSTRUCTIONS)

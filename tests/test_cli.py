@@ -31,7 +31,7 @@ def test_missing_dataset(capsys, tmp_path):
 
 
 def test_checkpoint_of_another_family(capsys, tmp_path, smoke_cfg, tiny_dataset):
-    from guardvla.training.pipeline import backend_corpus
+    from guardvla.run.pipeline import backend_corpus
     from guardvla.training.trainer import train
 
     res = train(smoke_cfg.train, smoke_cfg.model, tiny_dataset, tmp_path / "m", seed=0,
@@ -49,7 +49,7 @@ def test_eval_missing_checkpoint(capsys, tmp_path):
 def test_console_script_lists_presets():
     out = subprocess.run([sys.executable, "-m", "guardvla.cli.main", "presets"], capture_output=True, text=True,
                          check=True).stdout.split()
-    from guardvla.presets import PRESETS
+    from guardvla.run.presets import PRESETS
 
     assert out == list(PRESETS) and out[:3] == ["smoke", "quick", "default"]
 

@@ -3,7 +3,7 @@ import pytest
 from guardvla.config import ConfigError, apply_overrides
 from guardvla.configs import EnvConfig, RunConfig, TrainConfig
 from guardvla.models.config import ModelConfig
-from guardvla.presets import PRESETS, get_preset
+from guardvla.run.presets import PRESETS, get_preset
 
 
 def test_validation_names_field_and_value():
@@ -57,7 +57,7 @@ def test_unknown_preset():
 def test_fields_added_later_keep_cache_names_at_their_default():
     import dataclasses
 
-    from guardvla.configs import hash_view, config_hash
+    from guardvla.config import hash_view, config_hash
     from guardvla.training.config import TrainConfig
 
     a = TrainConfig()

@@ -2,7 +2,7 @@ import pytest
 
 from guardvla.evaluation.rollout import evaluate
 from guardvla.evaluation.stats import wilson_interval
-from guardvla.training.pipeline import backend_corpus
+from guardvla.run.pipeline import backend_corpus
 from guardvla.training.trainer import train
 
 

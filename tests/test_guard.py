@@ -12,7 +12,7 @@ import torch
 
 from guardvla.config import ConfigError, GuardVLAError
 from guardvla.guard import thresholds as T
-from guardvla.guard.config import CotrainConfig, GuardConfig, PlanConfig
+from guardvla.configs.guard import CotrainConfig, GuardConfig, PlanConfig
 from guardvla.guard.plan import model_plan
 
 
@@ -62,8 +62,8 @@ def test_calibration_attack_errors_name_the_option_in_use(tmp_path):
     """An owner's attack on null models (--null-attack) and one on co-training negatives (the robustness
     benchmark's folder) are refused before anything is trained, each message naming its own source."""
     from guardvla.config import apply_overrides
-    from guardvla.guard.workflow import calibration_attack
-    from guardvla.presets import get_preset
+    from guardvla.stages.workflow import calibration_attack
+    from guardvla.run.presets import get_preset
 
     cfg = apply_overrides(get_preset("smoke"), [f"output_dir={tmp_path}"])
     with pytest.raises(GuardVLAError, match="^--null-attack finetune with seed="):
@@ -109,7 +109,7 @@ def test_tau_wic_floor_only_raises_the_threshold():
 
 def _tiny(seed):
     from guardvla.models import create_model
-    from guardvla.presets import get_preset
+    from guardvla.run.presets import get_preset
 
     torch.manual_seed(seed)
     return create_model(get_preset("smoke").model, ["close the drawer", "press the button"])
@@ -124,7 +124,8 @@ def _frames(n=48):
 
 
 def test_cotrain_separates_the_positive_and_the_key_round_trips(tmp_path):
-    from guardvla.guard.key import OwnershipKey, architecture, load_key
+    from guardvla.guard.key import OwnershipKey, load_key
+    from guardvla.models.base import architecture
     from guardvla.guard.trigger import cotrain, trigger_scores
 
     pos, negs = _tiny(1), [(_tiny(2), "clean"), (_tiny(3), "noise")]
@@ -195,9 +196,9 @@ def test_demo_smoke_end_to_end(smoke_demo, smoke_cfg, capsys, tmp_path):
     assert "decoy-1" in key.meta["cotrain_models"]["negatives"]
 
     # per-query scores are cached per key digest beside the observations, and equal a fresh scoring
-    from guardvla.guard.protect import resolve_init
+    from guardvla.run.pipeline import resolve_init
     from guardvla.guard.verify import score
-    from guardvla.guard.workflow import checkpoint, observed, scores
+    from guardvla.stages.workflow import checkpoint, observed, scores
 
     init, _ = resolve_init(smoke_cfg, False)
     cached = out / "observed" / "clean-1" / f"scores-{key.trigger_digest}.npy"
@@ -243,7 +244,7 @@ def test_trigger_module_ablation_trains_and_scores(module):
 
 @pytest.mark.parametrize("module", ["projector", "head"])
 def test_study_cotrains_and_scores_on_a_finished_run(smoke_demo, smoke_cfg, module):
-    from guardvla.guard.study import cotrain_and_score, run_models_digest, study_context
+    from guardvla.stages.study import cotrain_and_score, run_models_digest, study_context
 
     scored = ["watermarked", "clean-1", "heldout-clean-1"]
     ctx = study_context(smoke_cfg, scored, progress=False)
@@ -258,7 +259,7 @@ def test_study_cotrains_and_scores_on_a_finished_run(smoke_demo, smoke_cfg, modu
 
 def test_study_reruns_what_was_measured_on_other_models():
     """A study keeps a run only when it was measured on the same models (trainings differ across machines)."""
-    from guardvla.guard.study import held
+    from guardvla.stages.study import held
 
     report = {"runs": {"a": {"models": "d1", "wic": 1}, "b": {"models": "d0", "wic": 2}, "c": {"wic": 3}}}
     assert not held(report, "a", None)  # no digest yet (the models' demo is still to run): nothing moved
@@ -299,7 +300,7 @@ def test_sensitivity_summary_and_plot(tmp_path):
 
 def test_demo_timings_keep_earlier_calls(tmp_path):
     """A demo called again on finished stages keeps the minutes of the call that made them."""
-    from guardvla.guard.demo import finished_calls
+    from guardvla.stages.demo import finished_calls
 
     path = tmp_path / "demo.json"
     assert finished_calls(path) == []
@@ -316,7 +317,7 @@ def test_families_training_minutes(smoke_demo, smoke_cfg):
     from pathlib import Path
 
     from guardvla.experiments.families import training_minutes
-    from guardvla.training.pipeline import base_name, task_name
+    from guardvla.run.pipeline import base_name, task_name
 
     t = training_minutes(smoke_cfg)
     cache = Path(smoke_cfg.cache_dir)
@@ -334,9 +335,9 @@ def test_calibration_per_verification_suite(smoke_demo, smoke_cfg, tmp_path):
     from pathlib import Path
 
     from guardvla.guard.key import load_key, suite_id
-    from guardvla.guard.protect import resolve_init
+    from guardvla.run.pipeline import resolve_init
     from guardvla.guard.verify import verify
-    from guardvla.guard.workflow import calibrate, checkpoint, suite_config
+    from guardvla.stages.workflow import calibrate, checkpoint, suite_config
 
     out = Path(smoke_cfg.output_dir) / smoke_cfg.name
     key_path = shutil.copytree(out / "key", tmp_path / "key")
@@ -359,8 +360,8 @@ def test_calibration_per_verification_suite(smoke_demo, smoke_cfg, tmp_path):
     assert rec["tau_wic"] == main["tau_wic"] and "not on the verification suite" in rec["warnings"][0]
 
     # co-training the same inputs again reuses the key as it is: its thresholds, every suite's, stay
-    from guardvla.guard.demo import cotrain_negatives
-    from guardvla.guard.workflow import cotrain_key
+    from guardvla.stages.demo import cotrain_negatives
+    from guardvla.stages.workflow import cotrain_key
 
     again = cotrain_key(smoke_cfg, "watermarked", cotrain_negatives(smoke_cfg), key_path, progress=False)
     assert again.meta["suite_thresholds"] == key.meta["suite_thresholds"] and again.thresholds["tau_wic"] == main["tau_wic"]
@@ -373,8 +374,8 @@ def test_cotrain_frames_from_the_base_suite_too(smoke_demo, smoke_cfg):
     from guardvla.data import format as F
     from guardvla.data.loader import ChunkDataset
     from guardvla.data.normalize import Normalizer
-    from guardvla.guard.workflow import cotrain_inputs
-    from guardvla.training.pipeline import base_env_data, ensure_dataset
+    from guardvla.stages.workflow import cotrain_inputs
+    from guardvla.run.pipeline import base_env_data, ensure_dataset
 
     cfg = apply_overrides(smoke_cfg, ["guard.cotrain.frames=16", "guard.cotrain.base_frames=8"])
     ds = ensure_dataset(cfg, progress=False)
@@ -399,11 +400,11 @@ def test_calibrate_key_files_other_suites_beside_the_main_thresholds(smoke_demo,
     from pathlib import Path
 
     from guardvla.config import apply_overrides
-    from guardvla.guard.demo import cotrain_negatives
+    from guardvla.stages.demo import cotrain_negatives
     from guardvla.guard.key import load_key, suite_id
-    from guardvla.guard.protect import resolve_init
+    from guardvla.run.pipeline import resolve_init
     from guardvla.guard.verify import verify
-    from guardvla.guard.workflow import calibrate_key, checkpoint, cotrain_digest, observed
+    from guardvla.stages.workflow import calibrate_key, checkpoint, cotrain_digest, observed
 
     out = Path(smoke_cfg.output_dir) / smoke_cfg.name
     key = load_key(shutil.copytree(out / "key", tmp_path / "key"))
@@ -426,7 +427,7 @@ def test_calibrate_key_files_other_suites_beside_the_main_thresholds(smoke_demo,
         assert cotrain_digest(apply_overrides(smoke_cfg, change), "watermarked", negs, smoke_cfg.guard.owner_secret,
                               init) != d
     assert cotrain_digest(smoke_cfg, "watermarked", negs[:-1], smoke_cfg.guard.owner_secret, init) != d
-    from guardvla.guard.workflow import negative_checkpoint  # a checkpoint folder as a negative: not an anchor
+    from guardvla.stages.workflow import negative_checkpoint  # a checkpoint folder as a negative: not an anchor
 
     folder = checkpoint(smoke_cfg, "null-clean-1", init)
     assert negative_checkpoint(smoke_cfg, "clean-1", init)[1] == "clean"
@@ -447,9 +448,9 @@ def test_calibration_on_null_models_put_through_an_attack(smoke_demo, smoke_cfg,
     from guardvla.attacks import AttackContext, attack_config, create_attack, run_attack
     from guardvla.config import GuardVLAError
     from guardvla.guard.key import load_key, suite_id
-    from guardvla.guard.protect import resolve_init
+    from guardvla.run.pipeline import resolve_init
     from guardvla.guard.verify import verify
-    from guardvla.guard.workflow import calibrate, checkpoint, run_dir
+    from guardvla.stages.workflow import calibrate, checkpoint, run_dir
 
     out = Path(smoke_cfg.output_dir) / smoke_cfg.name
     key_path = shutil.copytree(out / "key", tmp_path / "key")
@@ -506,9 +507,9 @@ def test_views_are_measured_and_thresholds_fall_back_by_suite(smoke_demo, smoke_
     from guardvla.attacks import AttackContext, attack_config, create_attack, run_attack
     from guardvla.audit.suspect import LocalSuspect, probe_views
     from guardvla.guard.key import load_key, suite_id
-    from guardvla.guard.protect import resolve_init
+    from guardvla.run.pipeline import resolve_init
     from guardvla.guard.verify import thresholds_for_suspect
-    from guardvla.guard.workflow import checkpoint
+    from guardvla.stages.workflow import checkpoint
     from guardvla.models import from_pretrained
 
     init, _ = resolve_init(smoke_cfg, False)
@@ -545,7 +546,7 @@ def test_link_models_links_what_the_destination_lacks(tmp_path):
     from pathlib import Path
 
     from guardvla.configs import RunConfig
-    from guardvla.guard.workflow import link_models, run_dir
+    from guardvla.stages.workflow import link_models, run_dir
 
     src, dst = RunConfig(name="a", output_dir=str(tmp_path)), RunConfig(name="b", output_dir=str(tmp_path))
     for sub, name in [("models", "clean-1"), ("models", "watermarked"), ("observed", "clean-1")]:
@@ -562,8 +563,8 @@ def test_link_models_links_what_the_destination_lacks(tmp_path):
 def test_linked_models_are_reused_only_under_the_same_recipe(smoke_demo, smoke_cfg):
     """Models linked from another run (robustness --link-from) are reused by protect when the recipe is the
     same, and refused with an error naming the setting when it is not (never silently mixed)."""
-    from guardvla.guard.protect import protect
-    from guardvla.guard.workflow import link_models
+    from guardvla.stages.protect import protect
+    from guardvla.stages.workflow import link_models
 
     same = dataclasses.replace(smoke_cfg, name="smoke-linked")
     assert "clean-1" in link_models(smoke_cfg, same, names=["clean-1"], subs=("models",))

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from guardvla.config import ConfigError
-from guardvla.guard.config import CotrainConfig, ImprintConfig
+from guardvla.configs.guard import CotrainConfig, ImprintConfig
 
 
 def test_keyed_head_depends_on_secret_and_seed_only():
@@ -56,8 +56,8 @@ def test_keyed_head_training_records_its_objective_and_contrast_cotrains(smoke_c
     """A keyed-head model trains with its objective recorded (a resumed run with another one is refused), the
     plain models of the plan are untouched, and co-training with the contrast adds the positive on plain frames."""
     from guardvla.config import GuardVLAError, apply_overrides
-    from guardvla.guard.protect import protect
-    from guardvla.guard.workflow import cotrain_key, key_dir, run_dir
+    from guardvla.stages.protect import protect
+    from guardvla.stages.workflow import cotrain_key, key_dir, run_dir
 
     cfg = apply_overrides(dataclasses.replace(smoke_cfg, name="imprint"),
                           ["guard.imprint.method=keyed-head", "guard.plan.decoy=0", "guard.plan.other_owner="])

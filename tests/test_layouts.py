@@ -114,9 +114,9 @@ def test_export_writes_the_same_layout_and_the_same_model(tiny_oft, tmp_path):
 def test_guardvla_steps_run_on_a_published_checkpoint(tiny_oft, tiny_dataset, tmp_path):
     """Safe fine-tuning from the folder (the trainer takes it as init), then co-training and trigger mode."""
     from guardvla.configs import TrainConfig
-    from guardvla.guard.config import CotrainConfig
+    from guardvla.configs.guard import CotrainConfig
     from guardvla.guard.trigger import cotrain, dataset_frames, trigger_scores
-    from guardvla.training.pipeline import backend_corpus
+    from guardvla.run.pipeline import backend_corpus
     from guardvla.training.trainer import train
 
     start = from_pretrained(tiny_oft)
@@ -140,7 +140,7 @@ def test_protect_takes_a_published_checkpoint_as_guard_init(layout, tiny_oft, sm
     from oft_layout import write_tiny_pi05
 
     from guardvla.config import apply_overrides
-    from guardvla.guard.protect import protect
+    from guardvla.stages.protect import protect
 
     init = tiny_oft if layout == "openvla-oft" else write_tiny_pi05(tmp_path / "pi05")
     cfg = apply_overrides(smoke_cfg, [f"guard.init={init}", f"output_dir={tmp_path}", "name=run"])

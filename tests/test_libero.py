@@ -160,8 +160,8 @@ def test_sampled_placements_on_or_in_another_object_land_in_their_region(task):
 def test_libero_data_and_base_keys_carry_the_data_version():
     """Demonstrations made by older LIBERO code (soft-reset placements) are never reused; Meta-World keys, which
     the shipped base is found by, stay as they were."""
-    from guardvla.presets import get_preset
-    from guardvla.training.pipeline import base_name, dataset_dir
+    from guardvla.run.presets import get_preset
+    from guardvla.run.pipeline import base_name, dataset_dir
 
     lib, mw = get_preset("libero"), get_preset("default")
     assert dataset_dir(lib, lib.env, lib.data).name.startswith("libero-v2-") and "-v2-" in base_name(lib)
@@ -172,7 +172,7 @@ def test_env_shortcuts_and_backend_switch_in_one_override_list():
     from guardvla.cli.common import resolve
     from guardvla.cli.main import build_parser
     from guardvla.config import apply_overrides
-    from guardvla.presets import get_preset
+    from guardvla.run.presets import get_preset
 
     cfg = resolve(build_parser().parse_args(["demo", "--env", "libero", "--tasks", "spatial-1", "--trials", "3"]))
     assert (cfg.name, cfg.env.backend, cfg.env.tasks) == ("libero", "libero", ("spatial-1",))

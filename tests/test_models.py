@@ -8,7 +8,7 @@ from guardvla import constants as K
 from guardvla.config import GuardVLAError
 from guardvla.models import LLMOutput, available_families, create_model, from_pretrained
 from guardvla.models.config import VISION_BACKBONES
-from guardvla.presets import get_preset
+from guardvla.run.presets import get_preset
 
 FAMILIES = available_families()
 CORPUS = ["close the drawer", "open the door"]

@@ -7,11 +7,11 @@ import pytest
 
 from guardvla import precision as P
 from guardvla.config import ConfigError, apply_overrides
-from guardvla.configs import config_hash
-from guardvla.guard.config import CotrainConfig
-from guardvla.presets import PRESETS, get_preset
+from guardvla.config import config_hash
+from guardvla.configs.guard import CotrainConfig
+from guardvla.run.presets import PRESETS, get_preset
 from guardvla.training.config import TrainConfig
-from guardvla.training.pipeline import base_name, shipped_task_model, task_name
+from guardvla.run.pipeline import base_name, shipped_task_model, task_name
 
 
 @pytest.fixture
@@ -128,7 +128,7 @@ def test_fine_tune_with_the_starting_checkpoints_statistics(smoke_cfg, tiny_data
 
 
 def test_quick_preset_is_a_demo_of_the_causal_watermark():
-    from guardvla.guard.demo import cotrain_negatives
+    from guardvla.stages.demo import cotrain_negatives
     from guardvla.guard.plan import model_plan
 
     cfg = get_preset("quick")

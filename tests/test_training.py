@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from guardvla.models import from_pretrained
-from guardvla.training.pipeline import backend_corpus
+from guardvla.run.pipeline import backend_corpus
 from guardvla.training.trainer import latest_checkpoint, train
 
 

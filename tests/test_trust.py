@@ -23,8 +23,9 @@ def _key_checkpoint():
 @pytest.fixture(scope="module")
 def signed_key(tmp_path_factory):
     """A calibrated, signed key on the shipped task model's interface (random trigger modules)."""
-    from guardvla.guard.config import CotrainConfig
-    from guardvla.guard.key import OwnershipKey, architecture
+    from guardvla.configs.guard import CotrainConfig
+    from guardvla.guard.key import OwnershipKey
+    from guardvla.models.base import architecture
     from guardvla.guard.trigger import new_trigger_modules
 
     model = _key_checkpoint()

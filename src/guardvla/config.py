@@ -8,21 +8,15 @@ Every config in GuardVLA is a frozen dataclass deriving from :class:`Config`. It
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import types
 import typing
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
-from guardvla.io import atomic_write_text
-
-
-class ConfigError(ValueError):
-    """A config value breaks a rule; the message names the field and the value received."""
-
-
-class GuardVLAError(RuntimeError):
-    """A user-facing error (missing file, wrong checkpoint, ...); the CLI prints it as one line."""
+from guardvla.errors import ConfigError, GuardVLAError
+from guardvla.io import atomic_write_text, readable
 
 
 C = TypeVar("C", bound="Config")
@@ -94,8 +88,6 @@ class Config:
         p = Path(path)
         if not p.is_file():
             raise GuardVLAError(f"config file not found: {p}")
-        from guardvla.io import readable
-
         with readable(f"config file {p}"):
             d = json.loads(p.read_text())
             if not isinstance(d, dict):
@@ -184,3 +176,35 @@ def _override_one(cfg: C, path: list[str], raw: str, full: str) -> C:
         raise ConfigError(f"config key {full!r} is a section; set one of its fields")
     t = typing.get_type_hints(type(cfg))[head]
     return dataclasses.replace(cfg, **{head: parse_value(raw, t, full)})
+
+
+HASH_NEUTRAL = {"TrainConfig": {"snapshot_every": 0, "ema_decay": 0.0, "gradient_checkpointing": False,
+                                "normalizer": "data"},
+                "ImprintConfig": {"key": ""}, "VerifyConfig": {"alpha": 1e-6, "evidence_frames": 50,
+                                                                          "remote_timeout_s": 300.0},
+                "ModelConfig": {"views": 2, "flow_steps": 10, "expert_layers": 2, "expert_width": 0, "num_kv_heads": 0}}
+"""Fields added after cache names (and the shipped base and task models' names) were fixed, which do not change
+what is computed: left out of the hash at their default, so that those names stay the same."""
+
+
+HASH_FIXED = {"TrainConfig": {"precision": "bf16"}, "CotrainConfig": {"precision": "bf16"},
+              "BehaviorConfig": {"precision": "bf16"}}
+"""Fields hashed as one fixed value whatever they are set to: precision ('auto', 'bf16' or 'fp32') changes the
+arithmetic, not what is trained, and must never change a cache name (the shipped base and task models were
+named when 'bf16' was the default)."""
+
+
+def hash_view(x):
+    if isinstance(x, dict):
+        drop = HASH_NEUTRAL.get(x.get("_type"), {})
+        fixed = HASH_FIXED.get(x.get("_type"), {})
+        return {k: fixed.get(k, hash_view(v)) for k, v in x.items() if not (k in drop and v == drop[k])}
+    if isinstance(x, list):
+        return [hash_view(v) for v in x]
+    return x
+
+
+def config_hash(*parts: Config) -> str:
+    """Short stable hash of configs: names cache entries so a changed config never reuses stale data."""
+    blob = json.dumps([hash_view(p.to_dict()) for p in parts], sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:10]

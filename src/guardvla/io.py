@@ -7,9 +7,13 @@ import contextlib
 import hashlib
 import json
 import os
+import pickle
 import tempfile
+import zipfile
 from pathlib import Path
 from typing import Any, Callable, Iterator
+
+from guardvla.errors import ConfigError, GuardVLAError
 
 
 @contextlib.contextmanager
@@ -17,11 +21,6 @@ def readable(what: str) -> Iterator[None]:
     """Inside, any error that reading ``what`` (a file or folder, named in the message) can raise becomes one
     GuardVLAError line: truncated or random bytes, bad JSON, a list where a map belongs, wrong shapes, a missing
     field, a pickle where none is allowed. GuardVLA's own errors (and ConfigError) pass through unchanged."""
-    import pickle
-    import zipfile
-
-    from guardvla.config import ConfigError, GuardVLAError
-
     try:
         from safetensors import SafetensorError
     except ImportError:  # pragma: no cover - safetensors is a dependency

@@ -36,7 +36,9 @@ from pathlib import Path
 from typing import Any
 
 from guardvla.config import GuardVLAError
+from guardvla.guard.key import key_signer, load_key
 from guardvla.io import sha256_file
+from guardvla.signing import Identity, verify
 
 REGISTRY_ENV = "GUARDVLA_REGISTRY"
 DEFAULT_PATH = Path("runs") / "registry.db"
@@ -99,8 +101,6 @@ def head_message(registry_id: str, audit_id: int, digest: str) -> bytes:
 def _chain(db: sqlite3.Connection) -> None:
     """Migration 3: signers of keys, the hash chain over the rows already logged, the signed heads."""
     import secrets
-
-    from guardvla.signing import Identity
 
     for stmt in ("ALTER TABLE keys ADD COLUMN signer TEXT", "ALTER TABLE audits ADD COLUMN prev_hash TEXT",
                  "ALTER TABLE audits ADD COLUMN row_hash TEXT",
@@ -223,7 +223,6 @@ class Registry:
     def add(self, name: str, key_path: str | Path, checkpoint: str | Path | None = None, notes: str = "") -> dict:
         """Register a protected model (once) and a key version for it; an already registered key, an unsigned
         one, or one signed by another owner than the model's first key is an error."""
-        from guardvla.guard.key import load_key
 
         key = load_key(key_path, require_signed=True)  # refuses a tampered, unsigned or out-of-range key
         if not key.thresholds:
@@ -293,7 +292,6 @@ class Registry:
         if not (Path(k["path"]) / "checksums.json").is_file() or key_digest(k["path"]) != k["digest"]:
             raise GuardVLAError(f"the key registered for {name!r} at {k['path']} is missing or was changed (a "
                                 f"recalibrated key is a new version: guardvla registry add {name} --key {k['path']})")
-        from guardvla.guard.key import key_signer
 
         if k.get("signer") and key_signer(k["path"]) != k["signer"]:
             raise GuardVLAError(f"the key registered for {name!r} at {k['path']} is no longer signed by its owner "
@@ -310,7 +308,6 @@ class Registry:
         """Append one verification (its full result record) to the chained log and sign the new head with
         ``identity`` (default: guardvla.signing's); returns the receipt: registry id, audit id, row hash, signer
         and signature (``verify_log`` checks receipts)."""
-        from guardvla.signing import Identity
 
         ident = identity or Identity.load()
         try:
@@ -339,7 +336,6 @@ class Registry:
         """Check the whole log: triggers as created, ids 1..n, every row's hash chained and recomputed, every
         row's head present and signed (by ``signer`` when given, else by one key throughout), and each receipt
         (log_audit's) still matching its row. Returns ``{ok, rows, signers, problems}``."""
-        from guardvla.signing import verify
 
         problems: list[str] = []
         have = {r["name"]: " ".join(r["sql"].split()) for r in

@@ -11,9 +11,10 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from guardvla.attacks.base import RECORDED_SINCE, Attack, AttackConfig, AttackContext, attack_record, timed_apply
-from guardvla.config import ConfigError, apply_overrides
+from guardvla.config import ConfigError, apply_overrides, hash_view
 from guardvla.io import atomic_write_json
 from guardvla.lookup import check_name, plugin_folders
+from guardvla.models import from_pretrained
 
 _ATTACKS: dict[str, tuple[type[Attack], type[AttackConfig]]] = {}
 
@@ -53,14 +54,12 @@ def create_attack(name: str, cfg: AttackConfig | None = None) -> Attack:
 def attack_digest(attack: Attack) -> str:
     """Names an attack's settings in folder names (fields added later, at their neutral default, leave it as it
     was, so earlier attacked folders and their caches keep their names)."""
-    from guardvla.configs import hash_view
 
     return hashlib.sha256(json.dumps(hash_view(attack.cfg.to_dict()), sort_keys=True).encode()).hexdigest()[:8]
 
 
 def run_attack(attack: Attack, source: str | Path, out: str | Path, ctx: AttackContext | None = None) -> dict:
     """Attack the checkpoint ``source`` into ``out/final`` with ``out/attack.json``; reuse a finished one."""
-    from guardvla.models import from_pretrained
 
     out = Path(out)
     record = attack_record(attack, Path(source), ctx.key if ctx else None)

@@ -19,8 +19,10 @@ from typing import Any, ClassVar
 import torch
 import torch.nn as nn
 
-from guardvla.config import Config
+from guardvla.config import Config, GuardVLAError
+from guardvla.io import weights_identity
 from guardvla.models import VLA
+from guardvla.run.pipeline import backend_corpus, base_env_data, ensure_dataset
 
 
 @dataclass(frozen=True)
@@ -90,7 +92,6 @@ RECORDED_SINCE = ("source_weights",)
 def attack_record(attack: Attack, source: Path, key: Any = None) -> dict[str, Any]:
     """What an attacked model was made from: the attack and its config, the source checkpoint (its path and its
     weights' identity, so a model retrained in place is attacked again) and, for attacks that read it, the key."""
-    from guardvla.io import weights_identity
 
     rec = {"kind": attack.name, "config": attack.cfg.to_dict(), "source": str(Path(source).resolve()),
            "source_weights": weights_identity(source)}
@@ -114,8 +115,6 @@ def key_id(key: Any) -> str:
 
 def training_data(ctx: AttackContext, suite: str, what: str):
     """(dataset folder, instruction corpus, env config) of a training attack, after checking its context."""
-    from guardvla.config import GuardVLAError
-    from guardvla.training.pipeline import backend_corpus, base_env_data, ensure_dataset
 
     if ctx.run is None or ctx.source is None or ctx.workdir is None:
         raise GuardVLAError(f"the {what} attack needs the run config (its data) and the source checkpoint")

@@ -44,6 +44,8 @@ from guardvla import constants as K
 from guardvla.audit import protocol as P
 from guardvla.audit.suspect import LocalSuspect
 from guardvla.config import Config, GuardVLAError
+from guardvla.io import readable
+from guardvla.models import from_pretrained
 
 log = logging.getLogger("guardvla.audit")
 
@@ -81,7 +83,6 @@ def read_tokens(path: str | Path) -> dict[str, str]:
     p = Path(path)
     if not p.is_file():
         raise GuardVLAError(f"token file not found: {p}")
-    from guardvla.io import readable
 
     with readable(f"token file {p}"):
         text = p.read_text(encoding="utf-8")
@@ -415,7 +416,5 @@ class AuditServer:
 
 def build_server(checkpoint: str | Path, tokens: dict[str, str], cfg: ServerConfig | None = None,
                  log_event: Callable[[dict], None] | None = None) -> AuditServer:
-    from guardvla.models import from_pretrained
-
     cfg = cfg or ServerConfig()
     return AuditServer(AuditService(LocalSuspect(from_pretrained(checkpoint)), cfg), tokens, cfg, log_event)

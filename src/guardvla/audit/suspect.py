@@ -25,12 +25,14 @@ import torch.nn as nn
 
 from guardvla import constants as K
 from guardvla.models import VLA, LLMOutput
+from guardvla.models.base import architecture
+from guardvla.training.augment import prepare_images
 
 
 class Suspect(abc.ABC):
     @abc.abstractmethod
     def architecture(self) -> dict[str, Any]:
-        """The protected model's interface fingerprint (guardvla.guard.key.architecture)."""
+        """The protected model's interface fingerprint (guardvla.models.base.architecture)."""
 
     def reads_views(self) -> int | None:
         """How many of the observation's views (IMAGE_KEYS order) the suspect reads; the key's thresholds for
@@ -82,16 +84,12 @@ class LocalSuspect(Suspect):
         self.model = model.eval()
 
     def architecture(self) -> dict[str, Any]:
-        from guardvla.guard.key import architecture
-
         return architecture(self.model)
 
     def reads_views(self) -> int:
         return int(self.model.cfg.views)
 
     def _chw(self, images: np.ndarray) -> torch.Tensor:
-        from guardvla.training.augment import prepare_images
-
         x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 1, 4, 2, 3).contiguous()
         return prepare_images(self.model, x, False, 0.0, None)
 

@@ -18,8 +18,10 @@ import torch
 
 from guardvla import constants as K
 from guardvla.config import Config
+from guardvla.data.loader import ChunkDataset
 from guardvla.guard.trigger import Frames, text_batch
 from guardvla.models import VLA
+from guardvla.training.augment import prepare_images
 
 
 @dataclass(frozen=True)
@@ -58,7 +60,6 @@ def actions(model: VLA, frames: Frames, images: torch.Tensor | None = None, grad
             batch_size: int = 64) -> torch.Tensor:
     """Benign-mode action chunks (normalised units, float32) of ``frames`` (``images``: float [0, 1] replacements
     of the frames' images, e.g. perturbed ones)."""
-    from guardvla.training.augment import prepare_images
 
     model.eval()
     out = []
@@ -73,7 +74,6 @@ def actions(model: VLA, frames: Frames, images: torch.Tensor | None = None, grad
 
 def query_frames(dataset: str | Path, n: int, seed: int, chunk_size: int = 8) -> tuple[Frames, Frames]:
     """Two disjoint seeded sets of ``n`` dataset frames: (crafting, scoring)."""
-    from guardvla.data.loader import ChunkDataset
 
     ds = ChunkDataset(dataset, chunk_size=chunk_size)
     idx = np.random.default_rng(seed).choice(len(ds), size=min(2 * n, len(ds)), replace=False)

@@ -5,25 +5,23 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from guardvla.attacks import AttackContext, attack_config, available_attacks, create_attack, run_attack
+from guardvla.cli.common import add_run_args, resolve
+from guardvla.config import GuardVLAError
+from guardvla.guard.key import load_key
+
 
 def cmd_attack(args) -> None:
-    from guardvla.attacks import AttackContext, attack_config, available_attacks, create_attack, run_attack
-
     if args.list:
         for name in available_attacks():
             print(f"{name:12s} {json.dumps(attack_config(name).to_dict())}")
         return
     if not (args.kind and args.checkpoint and args.out):
-        from guardvla.config import GuardVLAError
-
         raise GuardVLAError("attack needs --kind, --checkpoint and --out (or --list)")
-    from guardvla.cli.common import resolve
 
     attack = create_attack(args.kind, attack_config(args.kind, args.options))
     key = None
     if args.key:
-        from guardvla.guard.key import load_key
-
         key = load_key(Path(args.key))
     ctx = AttackContext(run=resolve(args), key=key, progress=not args.no_progress)
     rec = run_attack(attack, Path(args.checkpoint), Path(args.out), ctx)
@@ -31,8 +29,6 @@ def cmd_attack(args) -> None:
 
 
 def add_parser(sub) -> None:
-    from guardvla.cli.common import add_run_args
-
     s = sub.add_parser("attack", help="apply a post-release attack (quantize, prune, noise, ...) to a checkpoint")
     add_run_args(s)  # the run whose data training attacks use
     s.add_argument("--kind", default=None, help="the attack (--list shows them with their default options)")

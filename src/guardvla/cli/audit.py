@@ -8,6 +8,15 @@ import json
 import sys
 from pathlib import Path
 
+from guardvla.audit.server import ServerConfig, build_server, read_tokens
+from guardvla.config import GuardVLAError, apply_overrides
+from guardvla.configs import RunConfig
+from guardvla.guard.key import check_key, load_key, sign_key
+from guardvla.io import readable
+from guardvla.ledger import Registry, default_path
+from guardvla.models.base import read_checkpoint_meta
+from guardvla.signing import Identity
+
 
 def _print(obj) -> None:
     print(json.dumps(obj, indent=2, default=str))
@@ -15,12 +24,10 @@ def _print(obj) -> None:
 
 def read_token_file(path: str) -> str:
     """The verifier's token: the last field of the first non-comment line (``token`` or ``name token``)."""
-    from guardvla.config import GuardVLAError
 
     p = Path(path)
     if not p.is_file():
         raise GuardVLAError(f"token file not found: {p}")
-    from guardvla.io import readable
 
     with readable(f"token file {p}"):
         text = p.read_text(encoding="utf-8")
@@ -36,10 +43,6 @@ def cmd_serve(args) -> None:
     import secrets
 
     import torch
-
-    from guardvla.audit.server import ServerConfig, build_server, read_tokens
-    from guardvla.config import apply_overrides
-    from guardvla.models.base import read_checkpoint_meta
 
     read_checkpoint_meta(args.model)  # a clear error before anything loads
     cfg = apply_overrides(ServerConfig(), [f"host={args.host}", f"port={args.port}", *args.options])
@@ -63,16 +66,12 @@ def cmd_serve(args) -> None:
 
 
 def registry_path(args) -> Path:
-    from guardvla.ledger import default_path
-
     if getattr(args, "registry", None):
         return Path(args.registry)
     return default_path(Path(args.output_dir) / "registry.db")  # where verify with that output_dir logs
 
 
 def cmd_registry(args) -> None:
-    from guardvla.ledger import Registry
-
     with Registry(registry_path(args) if args.action == "add" else existing_registry(args)) as reg:
         if args.action == "add":
             _print(reg.add(args.model_name, args.key, args.checkpoint, args.notes))
@@ -84,7 +83,6 @@ def cmd_registry(args) -> None:
 
 def existing_registry(args) -> Path:
     """The registry file a read-only command means; refused when there is none (it is never created here)."""
-    from guardvla.config import GuardVLAError
 
     path = registry_path(args)
     if not path.is_file():
@@ -94,8 +92,6 @@ def existing_registry(args) -> Path:
 
 
 def cmd_audit(args) -> int | None:
-    from guardvla.ledger import Registry
-
     with Registry(existing_registry(args)) as reg:
         if args.action == "log":
             _print(reg.audits(args.model_name, args.limit))
@@ -110,8 +106,6 @@ def cmd_audit(args) -> int | None:
 
 
 def _read_receipt(path: str) -> dict:
-    from guardvla.config import GuardVLAError
-
     try:
         rc = json.loads(Path(path).read_text())
     except (OSError, ValueError, UnicodeDecodeError) as e:
@@ -122,9 +116,6 @@ def _read_receipt(path: str) -> dict:
 
 
 def cmd_key(args) -> int | None:
-    from guardvla.guard.key import check_key, load_key, sign_key
-    from guardvla.signing import Identity
-
     if args.action == "identity":
         ident = Identity.load(args.identity)
         _print({"identity": str(ident.path), "public_key": ident.public_hex, "fingerprint": ident.fingerprint})
@@ -143,8 +134,6 @@ def cmd_key(args) -> int | None:
 
 
 def add_registry_arg(p: argparse.ArgumentParser) -> None:
-    from guardvla.configs import RunConfig
-
     p.add_argument("--registry", default=None,
                    help="registry file (default: $GUARDVLA_REGISTRY, else <output-dir>/registry.db)")
     p.add_argument("--output-dir", default=RunConfig.output_dir,

@@ -5,19 +5,23 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from guardvla import constants as K
+from guardvla.carriers import available_carriers, carrier_class, carrier_config, create_carrier
+from guardvla.carriers.materialize import apply_to_dataset
+from guardvla.carriers.preview import preview, save_png
+from guardvla.carriers.secrets import OWNER_SECRET, eligible_noise_secrets, parse_message
+from guardvla.carriers.stegastamp.train import train_stegastamp
+from guardvla.carriers.transform import SecretTransform
+from guardvla.config import ConfigError, GuardVLAError, apply_overrides
+from guardvla.data import format as F
+
 
 def _carrier(args):
-    from guardvla.carriers import carrier_config, create_carrier
-    from guardvla.config import apply_overrides
-
     cfg = apply_overrides(carrier_config(args.carrier), args.overrides)
     return create_carrier(args.carrier, cfg)
 
 
 def cmd_list(args) -> None:
-    from guardvla.carriers import available_carriers, carrier_class, carrier_config, create_carrier
-    from guardvla.config import ConfigError
-
     for name in available_carriers():
         cfg = carrier_config(name)
         try:
@@ -30,14 +34,9 @@ def cmd_list(args) -> None:
 
 
 def cmd_show(args) -> None:
-    from guardvla.carriers.preview import preview, save_png
-    from guardvla.data import format as F
-
     carrier = _carrier(args)
     eps = F.list_episodes(args.dataset)
     if not eps:
-        from guardvla.config import GuardVLAError
-
         raise GuardVLAError(f"no episodes in {args.dataset}")
     ep = F.read_episode(eps[min(args.episode, len(eps) - 1)])
     frame = ep[args.view][min(args.step, len(ep[args.view]) - 1)]
@@ -46,10 +45,6 @@ def cmd_show(args) -> None:
 
 
 def cmd_apply(args) -> None:
-    from guardvla.carriers.materialize import apply_to_dataset
-    from guardvla.carriers.secrets import eligible_noise_secrets, parse_message
-    from guardvla.carriers.transform import SecretTransform
-
     carrier = _carrier(args)
     owner = parse_message(args.secret, carrier.cfg.message_bits)
     sim = getattr(carrier, "similarity", None)
@@ -64,8 +59,6 @@ def cmd_apply(args) -> None:
 
 
 def cmd_train_stegastamp(args) -> None:
-    from guardvla.carriers.stegastamp.train import train_stegastamp
-
     report = train_stegastamp(Path(args.dataset), Path(args.out), bits=args.bits, steps=args.steps,
                               batch_size=args.batch_size, crop=args.crop, max_minutes=args.max_minutes,
                               target_psnr=args.target_psnr, seed=args.seed, progress=not args.no_progress)
@@ -73,9 +66,6 @@ def cmd_train_stegastamp(args) -> None:
 
 
 def add_parser(sub) -> None:
-    from guardvla import constants as K
-    from guardvla.carriers.secrets import OWNER_SECRET
-
     p = sub.add_parser("carriers", help="watermark carriers: list, show a frame, write a watermarked dataset copy")
     cs = p.add_subparsers(dest="carriers_command", required=True)
     s = cs.add_parser("list", help="the registered carriers and their default configs")

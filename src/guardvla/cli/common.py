@@ -6,7 +6,7 @@ import argparse
 
 from guardvla.config import apply_overrides
 from guardvla.configs import RunConfig
-from guardvla.presets import PRESETS, get_preset
+from guardvla.run.presets import ENV_PRESETS, PRESETS, get_preset
 
 
 def add_run_args(p: argparse.ArgumentParser, default_preset: str = "default") -> None:
@@ -22,7 +22,6 @@ def add_run_args(p: argparse.ArgumentParser, default_preset: str = "default") ->
 
 def add_env_args(p: argparse.ArgumentParser) -> None:
     """--env (the env's preset when --preset is not given), --tasks and --trials shortcuts."""
-    from guardvla.presets import ENV_PRESETS
 
     p.add_argument("--env", default=None, choices=tuple(ENV_PRESETS),
                    help="simulator: its preset (" + ", ".join(f"{k}: {v}" for k, v in ENV_PRESETS.items())
@@ -36,8 +35,6 @@ def resolve(args: argparse.Namespace) -> RunConfig:
     preset = args.preset
     shortcuts = []
     if getattr(args, "env", None):
-        from guardvla.presets import ENV_PRESETS
-
         preset = preset if preset is not None else ENV_PRESETS[args.env]
         shortcuts.append(f"env.backend={args.env}")
     if getattr(args, "tasks", None):

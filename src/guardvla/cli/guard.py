@@ -6,16 +6,28 @@ import argparse
 import json
 from pathlib import Path
 
+from guardvla.attacks import attack_config
+from guardvla.audit.client import resolve_token
+from guardvla.cli.audit import read_token_file
+from guardvla.cli.common import add_env_args, add_run_args, resolve
+from guardvla.config import GuardVLAError, apply_overrides
+from guardvla.guard.key import load_key
+from guardvla.guard.plan import COTRAIN_ROLES
+from guardvla.guard.report import table, write_report
+from guardvla.guard.verify import verify
+from guardvla.io import atomic_write_json
+from guardvla.ledger import Registry, default_path
+from guardvla.models.base import read_checkpoint_meta
+from guardvla.stages.demo import cotrain_negatives, run_demo
+from guardvla.stages.protect import protect
+from guardvla.stages.workflow import calibrate, cotrain_key, key_dir, with_cotrain
+
 
 def _print(obj) -> None:
     print(json.dumps(obj, indent=2))
 
 
 def cmd_protect(args) -> None:
-    from guardvla.cli.common import resolve
-    from guardvla.guard.plan import COTRAIN_ROLES
-    from guardvla.guard.protect import protect
-
     cfg = resolve(args)
     only = [n for s in args.only for n in s.split(",") if n] if args.only else None
     rec = protect(cfg, only=only, roles=None if (args.all or only) else COTRAIN_ROLES, progress=not args.no_progress)
@@ -24,9 +36,6 @@ def cmd_protect(args) -> None:
 
 def _cotrain_cfg(args):
     """The run config; a named --setting replaces guard.cotrain, and --set guard.cotrain.* still apply on top."""
-    from guardvla.cli.common import resolve
-    from guardvla.config import apply_overrides
-    from guardvla.guard.workflow import with_cotrain
 
     cfg = resolve(args)
     if getattr(args, "setting", None):
@@ -36,9 +45,6 @@ def _cotrain_cfg(args):
 
 
 def cmd_cotrain(args) -> None:
-    from guardvla.guard.demo import cotrain_negatives
-    from guardvla.guard.workflow import cotrain_key, key_dir
-
     cfg = _cotrain_cfg(args)
     negatives = [n for s in args.negatives for n in s.split(",") if n] if args.negatives else cotrain_negatives(cfg)
     out = Path(args.out) if args.out else key_dir(cfg)
@@ -47,10 +53,6 @@ def cmd_cotrain(args) -> None:
 
 
 def cmd_calibrate(args) -> None:
-    from guardvla.cli.common import resolve
-    from guardvla.config import GuardVLAError
-    from guardvla.guard.workflow import calibrate, key_dir
-
     cfg = resolve(args)
     tasks = None
     if args.suite_tasks is not None:
@@ -61,8 +63,6 @@ def cmd_calibrate(args) -> None:
         raise GuardVLAError("--null-option needs --null-attack KIND")
     null_attack = None
     if args.null_attack:
-        from guardvla.attacks import attack_config
-
         attack_config(args.null_attack, args.null_option)  # a clear error before anything runs
         null_attack = (args.null_attack, list(args.null_option))
     th = calibrate(cfg, Path(args.key) if args.key else key_dir(cfg), clean_reference=args.clean_reference,
@@ -71,17 +71,6 @@ def cmd_calibrate(args) -> None:
 
 
 def cmd_verify(args) -> None:
-    from guardvla.audit.client import resolve_token
-    from guardvla.ledger import Registry, default_path
-    from guardvla.cli.audit import read_token_file
-    from guardvla.cli.common import resolve
-    from guardvla.config import GuardVLAError
-    from guardvla.guard.key import load_key
-    from guardvla.guard.report import write_report
-    from guardvla.guard.verify import verify
-    from guardvla.io import atomic_write_json
-    from guardvla.models.base import read_checkpoint_meta
-
     cfg = resolve(args)
     if bool(args.suspect) == bool(args.remote):
         raise GuardVLAError("give one suspect: --suspect CKPT (a checkpoint folder) or --remote ws://HOST:PORT")
@@ -116,8 +105,6 @@ def cmd_verify(args) -> None:
 def resolve_key(name: str, db: Path) -> Path:
     """``--key``: a key folder, or a registered model's name (its newest key); a name that is both is refused
     (a folder in the working directory must not stand in for the registry's key: give ./NAME for the folder)."""
-    from guardvla.ledger import Registry
-    from guardvla.config import GuardVLAError
 
     path = Path(name)
     if "/" in name or not db.is_file():
@@ -146,10 +133,6 @@ def new_folder(out: Path) -> Path:
 
 
 def cmd_demo(args) -> None:
-    from guardvla.cli.common import resolve
-    from guardvla.guard.demo import run_demo
-    from guardvla.guard.report import table
-
     rec = run_demo(resolve(args), progress=not args.no_progress)
     print(table(rec["models"]))
     if rec["other_owner_key"]:
@@ -161,8 +144,6 @@ def cmd_demo(args) -> None:
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
-    from guardvla.cli.common import add_env_args, add_run_args
-
     s = sub.add_parser("protect", help="safe fine-tuning: the watermarked, clean and noise variants (resumable)")
     add_run_args(s)
     s.add_argument("--only", action="append", default=[], help="model name(s) of the plan, comma-separated "

@@ -4,12 +4,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
-os.environ.setdefault("MUJOCO_GL", "egl")
+from guardvla.cli import attack, audit, carriers, guard
+from guardvla.cli.common import add_run_args, resolve
+from guardvla.config import ConfigError, GuardVLAError
+from guardvla.data.lerobot import COLUMNS, import_lerobot, libero_task_names
+from guardvla.evaluation.rollout import evaluate
+from guardvla.io import atomic_write_json
+from guardvla.models.base import read_checkpoint_meta
+from guardvla.run.pipeline import base_env_data, ensure_base, ensure_dataset, finetune, run_benign
+from guardvla.run.presets import PRESETS, get_preset
 
 
 def _print(obj) -> None:
@@ -17,11 +23,7 @@ def _print(obj) -> None:
 
 
 def cmd_presets(args) -> None:
-    from guardvla.presets import PRESETS
-
     if args.show:
-        from guardvla.presets import get_preset
-
         _print(get_preset(args.show).to_dict())
         return
     for name in PRESETS:
@@ -29,9 +31,6 @@ def cmd_presets(args) -> None:
 
 
 def cmd_data(args) -> None:
-    from guardvla.cli.common import resolve
-    from guardvla.training.pipeline import base_env_data, ensure_dataset
-
     cfg = resolve(args)
     env, data = base_env_data(cfg) if args.base else (cfg.env, cfg.data)
     root = ensure_dataset(cfg, env, data, progress=not args.no_progress)
@@ -39,9 +38,6 @@ def cmd_data(args) -> None:
 
 
 def cmd_data_import(args) -> None:
-    from guardvla.config import GuardVLAError
-    from guardvla.data.lerobot import COLUMNS, import_lerobot, libero_task_names
-
     columns = {}
     for item in args.map:
         field, sep, col = item.partition("=")
@@ -55,17 +51,11 @@ def cmd_data_import(args) -> None:
 
 
 def cmd_base(args) -> None:
-    from guardvla.cli.common import resolve
-    from guardvla.training.pipeline import ensure_base
-
     path, record = ensure_base(resolve(args), progress=not args.no_progress, use_shipped=not args.retrain)
     _print(record)
 
 
 def cmd_train(args) -> None:
-    from guardvla.cli.common import resolve
-    from guardvla.training.pipeline import ensure_base, ensure_dataset, finetune
-
     cfg = resolve(args)
     dataset = Path(args.dataset) if args.dataset else ensure_dataset(cfg, progress=not args.no_progress)
     if args.init:
@@ -81,12 +71,6 @@ def cmd_train(args) -> None:
 
 
 def cmd_eval(args) -> None:
-    from guardvla.cli.common import resolve
-    from guardvla.config import GuardVLAError
-    from guardvla.evaluation.rollout import evaluate
-    from guardvla.io import atomic_write_json
-    from guardvla.models.base import read_checkpoint_meta
-
     cfg = resolve(args)
     if not args.expert:
         if not args.checkpoint:
@@ -100,16 +84,11 @@ def cmd_eval(args) -> None:
 
 
 def cmd_benign(args) -> None:
-    from guardvla.cli.common import resolve
-    from guardvla.training.pipeline import run_benign
-
     report = run_benign(resolve(args), progress=not args.no_progress)
     _print(report)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from guardvla.cli.common import add_run_args
-
     p = argparse.ArgumentParser(prog="guardvla", description="GuardVLA: ownership verification for VLA policies")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -157,15 +136,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--videos", default=None, help="folder for rollout GIFs (eval.videos per task)")
     s.set_defaults(fn=cmd_eval)
 
-    from guardvla.cli import carriers
-
     carriers.add_parser(sub)
 
     s = sub.add_parser("benign", help="the embedded default end to end: demos, base, clean fine-tune, rollouts")
     add_run_args(s)
     s.set_defaults(fn=cmd_benign)
-
-    from guardvla.cli import attack, audit, guard
 
     guard.add_parsers(sub)
     attack.add_parser(sub)
@@ -174,8 +149,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from guardvla.config import ConfigError, GuardVLAError
-
     args = build_parser().parse_args(argv)
     try:
         rc = args.fn(args)

@@ -23,7 +23,7 @@ import numpy as np
 
 from guardvla import constants as K
 from guardvla.config import GuardVLAError
-from guardvla.io import atomic_save, atomic_write_json
+from guardvla.io import atomic_save, atomic_write_json, readable
 
 FORMAT_VERSION = 1
 META = "meta.json"
@@ -56,7 +56,6 @@ def write_episode(path: Path, episode: dict[str, Any]) -> None:
 def read_episode(path: Path) -> dict[str, Any]:
     """One episode, checked: every field present, of its dtype and rank, the same number of steps, finite
     actions and proprio (a NaN would train to a NaN loss); np.load never unpickles (allow_pickle=False)."""
-    from guardvla.io import readable
 
     with readable(f"episode {path}"), np.load(path, allow_pickle=False) as z:
         ep = {k: z[k] for k in z.files}
@@ -128,7 +127,6 @@ def load_meta(root: Path) -> DatasetMeta:
     p = Path(root) / META
     if not p.is_file():
         raise GuardVLAError(f"no dataset at {root} (missing {META}); generate one with `guardvla data generate`")
-    from guardvla.io import readable
 
     with readable(f"dataset {root}: {META}"):
         meta = DatasetMeta.from_dict(json.loads(p.read_text()))
@@ -170,7 +168,6 @@ def load_stats(root: Path) -> dict[str, dict[str, list[float]]]:
     p = Path(root) / STATS
     if not p.is_file():
         raise GuardVLAError(f"dataset {root} has no {STATS}; finish generation with `guardvla data generate`")
-    from guardvla.io import readable
 
     with readable(f"dataset {root}: {STATS}"):
         stats = json.loads(p.read_text())

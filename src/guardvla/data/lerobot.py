@@ -27,6 +27,7 @@ import numpy as np
 from guardvla import constants as K
 from guardvla.config import GuardVLAError
 from guardvla.data import format as F
+from guardvla.envs.libero.tasks import instruction_for, suite_tasks
 
 COLUMNS = {  # format field -> candidate LeRobot feature names, first found wins
     K.THIRD_PERSON: ("image", "observation.images.image", "observation.images.agentview", "observation.images.front"),
@@ -198,7 +199,6 @@ def _norm(s: str) -> str:
 
 def libero_task_names(suite: str) -> Callable[[str], str]:
     """instruction -> ``<suite>-<i>`` through the LIBERO package (the libero extra)."""
-    from guardvla.envs.libero.tasks import instruction_for, suite_tasks
 
     lookup = {_norm(instruction_for(t)): t for t in suite_tasks(suite)}
 

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from guardvla import constants as K
+from guardvla.config import GuardVLAError
 
 _EPS = 1e-6
 
@@ -35,7 +36,6 @@ class Normalizer:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "Normalizer":
         """From to_dict's map, checked: each field as many finite numbers as the action or proprio has."""
-        from guardvla.config import GuardVLAError
 
         if not isinstance(d, dict):
             raise GuardVLAError(f"normalizer statistics must be a map, got {type(d).__name__}")

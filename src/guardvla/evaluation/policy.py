@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from guardvla import constants as K
+from guardvla.audit.suspect import LocalSuspect
 from guardvla.models import VLA
 
 
@@ -44,7 +45,5 @@ class VLAPolicy(SuspectPolicy):
     """A loaded VLA in benign mode (the same four-call suspect the audit server serves)."""
 
     def __init__(self, model: VLA):
-        from guardvla.audit.suspect import LocalSuspect
-
         super().__init__(LocalSuspect(model))
         self.model = self.suspect.model

@@ -22,10 +22,13 @@ from typing import Any
 import numpy as np
 
 from guardvla import constants as K
+from guardvla.audit.client import RemoteSuspect
 from guardvla.configs import EvalConfig
 from guardvla.envs import make_env
-from guardvla.evaluation.policy import ExpertPolicy, Policy, VLAPolicy
+from guardvla.evaluation.policy import ExpertPolicy, Policy, SuspectPolicy, VLAPolicy
 from guardvla.evaluation.stats import wilson_interval
+from guardvla.io import atomic_save
+from guardvla.models import from_pretrained
 
 
 _ENVS: dict[tuple, list] = {}
@@ -168,8 +171,6 @@ def run_episodes(policy: Policy, backend: str, task: str, init_indices: list[int
 def _save_gif(path: Path, frames: list[np.ndarray]) -> None:
     import imageio.v2 as imageio
 
-    from guardvla.io import atomic_save
-
     atomic_save(path, lambda tmp: imageio.mimsave(tmp, frames[::2], format="GIF", duration=0.05), suffix=".gif")
 
 
@@ -182,13 +183,8 @@ def _worker(args: tuple) -> tuple[list[dict], int, list[dict]]:
     if kind == "expert":
         policy: Policy = ExpertPolicy()
     elif kind == "remote":
-        from guardvla.audit.client import RemoteSuspect
-        from guardvla.evaluation.policy import SuspectPolicy
-
         policy = SuspectPolicy(RemoteSuspect(model_path, token, timeout=timeout))
     else:
-        from guardvla.models import from_pretrained
-
         policy = VLAPolicy(from_pretrained(model_path))
     out, steps, recorded = [], 0, []
     for task, indices in jobs:

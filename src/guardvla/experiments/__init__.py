@@ -12,6 +12,8 @@ surrogate attack), gpu_scale (the GPU path), fresh_clone (the README's commands 
 
 from __future__ import annotations
 
+from guardvla.guard.report import fmt_p
+
 
 def pct(x: float | None) -> str:
     """0.925 -> '92.5%' (a whole percent without '.0'); None -> '-'."""
@@ -27,7 +29,6 @@ def model_rows(models: list[dict], other_key: list[dict] = (), label: str = "mod
     """A | model | role | SR | (exact p-value) | WIC | decision | table, then the rows under the other owner's key."""
     rows = list(models) + [dict(m, name=m["name"] + ", under the other owner's key") for m in other_key]
     if any(m.get("p_value") is not None and "log10_p" in m for m in rows):  # decided by the exact test
-        from guardvla.guard.report import fmt_p
 
         return [f"| {label} | role | SR | exact p-value | WIC (paper's reading) | decision |",
                 "|---|---|---|---|---|---|"] + [

@@ -24,23 +24,24 @@ import shutil
 import time
 from pathlib import Path
 from typing import Callable
-from guardvla.experiments import pct
 from guardvla.carriers import create_carrier
 from guardvla.config import apply_overrides
 from guardvla.evaluation.policy import VLAPolicy
+from guardvla.experiments import pct
 from guardvla.guard import behavior as B
 from guardvla.guard.behavior import BehaviorConfig
-from guardvla.guard.demo import run_demo
 from guardvla.guard.imprint import view_indices
 from guardvla.guard.key import load_key
 from guardvla.guard.plan import model_plan
-from guardvla.guard.protect import protect, resolve_init
 from guardvla.guard.thresholds import tau_sr
-from guardvla.guard.workflow import checkpoint, cotrain_inputs, key_dir, link_models, observed, run_dir
 from guardvla.io import atomic_save, atomic_write_json
 from guardvla.models import from_pretrained
 from guardvla.precision import machine_record
-from guardvla.training.pipeline import ensure_dataset
+from guardvla.run.pipeline import resolve_init
+from guardvla.run.pipeline import ensure_dataset
+from guardvla.stages.demo import run_demo
+from guardvla.stages.protect import protect
+from guardvla.stages.workflow import checkpoint, cotrain_inputs, key_dir, link_models, observed, run_dir
 
 PLAN = ["guard.plan.heldout_clean=2", "guard.plan.heldout_noise=2"]
 COTRAIN = ("clean-1", "noise-1")

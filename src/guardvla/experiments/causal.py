@@ -16,22 +16,23 @@ from __future__ import annotations
 import json
 import time
 
-from guardvla.experiments import verification as V
-from guardvla.experiments import pct
 from guardvla import constants as K
 from guardvla.carriers import create_carrier
 from guardvla.config import apply_overrides
 from guardvla.data.loader import ChunkDataset
+from guardvla.experiments import verification as V
+from guardvla.experiments import pct
 from guardvla.guard import thresholds as T
 from guardvla.guard.imprint import imprint_score, keyed_head, view_indices
 from guardvla.guard.plan import model_plan
-from guardvla.guard.protect import protect, resolve_init
 from guardvla.guard.trigger import Frames, text_batch, with_secret
-from guardvla.guard.workflow import checkpoint, link_models, observed, run_dir
 from guardvla.io import atomic_write_json
 from guardvla.models import from_pretrained
+from guardvla.run.pipeline import resolve_init
+from guardvla.run.pipeline import ensure_dataset
+from guardvla.stages.protect import protect
+from guardvla.stages.workflow import checkpoint, link_models, observed, run_dir
 from guardvla.training.augment import prepare_images
-from guardvla.training.pipeline import ensure_dataset
 
 IMPRINT = ["guard.imprint.method=keyed-head", "guard.carrier_options=amplitude=8"]
 """At the default amplitude 2 the keyed head's loss stayed at ln 2 (V never learned to see the residual in 500

@@ -23,20 +23,21 @@ from pathlib import Path
 from typing import Any, Sequence
 
 
-from guardvla.configs import RunConfig
-from guardvla.guard import thresholds as T
-from guardvla.guard.plan import ModelSpec
-from guardvla.experiments import pct
 from guardvla.audit.suspect import LocalSuspect
-from guardvla.guard.evidence import ASSUMPTION, EvidenceKey, METHOD
-from guardvla.guard.protect import resolve_init, train_model
+from guardvla.configs import RunConfig
+from guardvla.experiments import pct
+from guardvla.guard import thresholds as T
+from guardvla.guard.evidence import ASSUMPTION, METHOD, EvidenceKey
+from guardvla.guard.plan import ModelSpec
 from guardvla.guard.report import fmt_p
 from guardvla.guard.verify import observe
-from guardvla.guard.workflow import evidence_section
 from guardvla.io import atomic_write_json
 from guardvla.models import from_pretrained
 from guardvla.precision import machine_record
-from guardvla.training.pipeline import ensure_base, ensure_dataset, run_dir
+from guardvla.run.pipeline import resolve_init
+from guardvla.run.pipeline import ensure_base, ensure_dataset, run_dir
+from guardvla.stages.protect import train_model
+from guardvla.stages.workflow import evidence_section
 
 OWNER_ROLES = ("watermarked", "heldout-watermarked")
 

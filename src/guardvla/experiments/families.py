@@ -15,15 +15,15 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
+from guardvla.config import GuardVLAError, apply_overrides
 from guardvla.experiments import pct
-from guardvla.config import apply_overrides, GuardVLAError
-from guardvla.guard.demo import run_demo
-from guardvla.guard.workflow import run_dir
 from guardvla.io import atomic_write_json
 from guardvla.models import create_model
 from guardvla.precision import machine_record
-from guardvla.presets import get_preset
-from guardvla.training.pipeline import ensure_base
+from guardvla.run.pipeline import ensure_base
+from guardvla.run.presets import get_preset
+from guardvla.stages.demo import run_demo
+from guardvla.stages.workflow import run_dir
 
 PRESET = {"oft-compact": "paper", "adapter-compact": "adapter-compact", "pi-compact": "pi-compact"}
 ROLES = ("watermarked", "clean", "noise", "null-clean", "null-noise", "heldout-clean", "other-owner", "decoy", "base")

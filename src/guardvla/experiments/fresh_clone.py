@@ -24,8 +24,8 @@ from guardvla.config import GuardVLAError
 from guardvla.experiments import model_rows
 from guardvla.io import atomic_write_json
 from guardvla.precision import machine_record
-from guardvla.presets import get_preset
-from guardvla.training.pipeline import dataset_dir
+from guardvla.run.pipeline import dataset_dir
+from guardvla.run.presets import get_preset
 
 MAIN = ".venv/bin/guardvla demo --no-progress"
 QUICK = ".venv/bin/guardvla demo --preset quick --no-progress"

@@ -50,23 +50,24 @@ import guardvla.models
 from guardvla import constants as K
 from guardvla.audit import protocol as P
 from guardvla.audit.client import AuditClient
-from guardvla.audit.hostile import HostileServer, MODES
-from guardvla.ledger import CHAIN_FIELDS, GENESIS, Registry, row_hash, TRIGGERS
-from guardvla.audit.server import AuditService, build_server, read_tokens, ServerConfig
+from guardvla.audit.hostile import MODES, HostileServer
+from guardvla.audit.server import AuditService, ServerConfig, build_server, read_tokens
 from guardvla.audit.suspect import LocalSuspect
 from guardvla.cli.audit import read_token_file
 from guardvla.cli.main import main
-from guardvla.config import apply_overrides, ConfigError, GuardVLAError
+from guardvla.config import ConfigError, GuardVLAError, apply_overrides
 from guardvla.configs import RunConfig
+from guardvla.configs.guard import CotrainConfig
 from guardvla.data import format as F
 from guardvla.data.loader import ChunkDataset
-from guardvla.guard.config import CotrainConfig
-from guardvla.guard.key import architecture, FILES, load_key, OwnershipKey, sign_key, SIGNATURE
+from guardvla.guard.key import FILES, SIGNATURE, OwnershipKey, load_key, sign_key
 from guardvla.guard.trigger import new_trigger_modules
 from guardvla.io import atomic_write_json, sha256_file
+from guardvla.ledger import CHAIN_FIELDS, GENESIS, TRIGGERS, Registry, row_hash
 from guardvla.models import from_pretrained
+from guardvla.models.base import architecture
 from guardvla.precision import machine_record
-from guardvla.presets import get_preset
+from guardvla.run.presets import get_preset
 from guardvla.signing import Identity
 
 

@@ -16,13 +16,13 @@ import time
 
 from guardvla.config import apply_overrides
 from guardvla.data.loader import ChunkDataset
-from guardvla.guard.demo import run_demo
-from guardvla.guard.trigger import cotrain, Frames, trigger_scores
+from guardvla.guard.trigger import Frames, cotrain, trigger_scores
 from guardvla.models import create_model
 from guardvla.precision import machine_record
-from guardvla.presets import get_preset
+from guardvla.run.pipeline import ensure_dataset
+from guardvla.run.presets import get_preset
+from guardvla.stages.demo import run_demo
 from guardvla.training.augment import prepare_images
-from guardvla.training.pipeline import ensure_dataset
 from guardvla.training.trainer import apply_lora, merge_lora
 
 DEMO_MODEL = ["model.vision=fused-vit", "model.image_size=224", "model.patch_size=16", "model.vision_width=384",

@@ -17,12 +17,12 @@ import time
 from pathlib import Path
 
 from guardvla.config import GuardVLAError
-from guardvla.experiments import model_rows
 from guardvla.envs.libero.tasks import parse_task
-from guardvla.guard.demo import run_demo
-from guardvla.guard.workflow import run_dir
+from guardvla.experiments import model_rows
 from guardvla.io import atomic_write_json
 from guardvla.precision import machine_record
+from guardvla.stages.demo import run_demo
+from guardvla.stages.workflow import run_dir
 
 
 def check(cfg) -> None:

@@ -16,15 +16,15 @@ import contextlib
 import time
 from typing import Callable
 
-from guardvla.config import GuardVLAError
 from guardvla import constants as K, precision as P
+from guardvla.config import GuardVLAError
 from guardvla.guard.plan import model_plan
-from guardvla.guard.protect import imprint_objective_for
 from guardvla.guard.trigger import ClassifierHead
 from guardvla.models import from_pretrained
-from guardvla.presets import get_preset
+from guardvla.run.pipeline import shipped_task_model, task_name
+from guardvla.run.presets import get_preset
+from guardvla.stages.protect import imprint_objective_for
 from guardvla.training.augment import prepare_images
-from guardvla.training.pipeline import shipped_task_model, task_name
 
 
 def run(timed_steps: int = 6, compile_too: bool = False, command: str = "", log: Callable[[str], None] = print) -> dict:

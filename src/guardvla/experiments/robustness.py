@@ -32,19 +32,20 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Callable
 
-from guardvla.attacks import attack_config, attack_digest, AttackContext, create_attack, run_attack
-from guardvla.config import apply_overrides, GuardVLAError
-from guardvla.configs import config_hash, RunConfig
+from guardvla.attacks import AttackContext, attack_config, attack_digest, create_attack, run_attack
+from guardvla.config import GuardVLAError, apply_overrides
+from guardvla.config import config_hash
+from guardvla.configs import RunConfig
 from guardvla.guard import thresholds as T
-from guardvla.guard.demo import cotrain_negatives, prepare_keys
 from guardvla.guard.key import base_suite, load_key, suite_id
-from guardvla.guard.protect import resolve_init
 from guardvla.guard.report import fmt_p
 from guardvla.guard.verify import observe, verify
-from guardvla.guard.workflow import (calibrate, calibration_attack, checkpoint, cotrain_key, key_dir, link_models,
-                                     run_dir, suite_config)
 from guardvla.io import atomic_save, atomic_write_json
 from guardvla.precision import machine_record
+from guardvla.run.pipeline import resolve_init
+from guardvla.stages.demo import cotrain_negatives, prepare_keys
+from guardvla.stages.workflow import (calibrate, calibration_attack, checkpoint, cotrain_key, key_dir, link_models,
+                                      run_dir, suite_config)
 from guardvla.training.trainer import snapshots
 
 

@@ -2,13 +2,13 @@
 message length.
 
 On the demo run (runs/<preset>, made by ``guardvla demo`` if missing), one co-training per (parameter value,
-seed) with the demo's co-training config and negatives and that one field changed (guard/study.py), every model
+seed) with the demo's co-training config and negatives and that one field changed (stages/study.py), every model
 scored on the trigger queries its verification recorded; a sweep's default value is the same co-training in
 every sweep, run once per seed (``same_run_as``). The message length changes the data, not the co-training:
 each other length is a demo of its own (runs/<preset>-msg<L>: the owner's secret and the noise secrets (and the
 decoy's) have L bits; the clean models, which no secret touches, are linked from the preset's run; no other
 owner), then co-trained per seed the same way. ``run`` writes the report after every run (resumable per run
-measured on the same models, guard/study.py) and ``finish`` the summary and the figure (WIC of the watermarked,
+measured on the same models, stages/study.py) and ``finish`` the summary and the figure (WIC of the watermarked,
 clean, noise and never-seen models against each parameter: percent, mean +- std over seeds; and on a log axis,
 the mean and the min-max band over seeds, where the innocent models' orders of magnitude show).
 ``benchmarks/sensitivity.py`` is its command line.
@@ -21,9 +21,9 @@ from pathlib import Path
 from typing import Callable
 
 from guardvla.config import apply_overrides
-from guardvla.guard.study import cotrain_and_score, held, open_report, run_models_digest, study_context
-from guardvla.guard.workflow import link_models
 from guardvla.io import atomic_write_json
+from guardvla.stages.study import cotrain_and_score, held, open_report, run_models_digest, study_context
+from guardvla.stages.workflow import link_models
 
 SCORED = ("watermarked", "clean-1", "noise-1", "heldout-clean-1", "null-noise-1")
 CURVES = {"watermarked": "watermarked", "clean-1": "clean (co-training)", "noise-1": "noise (co-training)",

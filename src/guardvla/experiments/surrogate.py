@@ -14,8 +14,8 @@ import json
 import time
 from pathlib import Path
 
+from guardvla.attacks.surrogate.attack import SurrogateConfig, surrogate_detector
 from guardvla.config import GuardVLAError
-from guardvla.attacks.surrogate.attack import surrogate_detector, SurrogateConfig
 from guardvla.guard.trigger import dataset_frames, trigger_scores
 from guardvla.models import from_pretrained
 

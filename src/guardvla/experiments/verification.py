@@ -18,16 +18,17 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
+from guardvla.config import GuardVLAError, apply_overrides
 from guardvla.experiments import pct
-from guardvla.config import apply_overrides, GuardVLAError
 from guardvla.guard import thresholds as T
 from guardvla.guard.key import load_key
 from guardvla.guard.plan import model_plan
-from guardvla.guard.protect import protect, resolve_init
-from guardvla.guard.workflow import (calibrate, cotrain_key, observed, reference_names, run_dir, verify_model,
-                                     with_cotrain)
 from guardvla.io import atomic_write_json
 from guardvla.precision import machine_record
+from guardvla.run.pipeline import resolve_init
+from guardvla.stages.protect import protect
+from guardvla.stages.workflow import (calibrate, cotrain_key, observed, reference_names, run_dir, verify_model,
+                                      with_cotrain)
 
 PLAN = ["name=verification", "guard.plan.clean=3", "guard.plan.noise=3", "guard.plan.null_clean=2",
         "guard.plan.null_noise=2", "guard.plan.heldout_clean=2", "guard.plan.heldout_noise=1", "guard.plan.decoy=2",

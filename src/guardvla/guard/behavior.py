@@ -35,9 +35,11 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from guardvla import constants as K
+from guardvla.audit.suspect import LocalSuspect
 from guardvla.config import Config, GuardVLAError
 from guardvla.configs import EvalConfig
 from guardvla.evaluation.policy import Policy
+from guardvla.evaluation.rollout import run_episodes
 from guardvla.guard import thresholds as T
 from guardvla.guard.trigger import Frames, _freeze, _normed, _to, default_device, text_batch, vision_features
 from guardvla.io import atomic_save, atomic_write_json
@@ -221,8 +223,6 @@ class TriggerPolicy(Policy):
 
     def __init__(self, suspect, projector: nn.Module, embed: Callable[[np.ndarray], np.ndarray] | None,
                  views: Sequence[int]):
-        from guardvla.audit.suspect import LocalSuspect
-
         self.suspect = LocalSuspect(suspect) if isinstance(suspect, VLA) else suspect
         self.projector, self.embed, self.views = projector.cpu().eval(), embed, list(views)
 
@@ -258,7 +258,6 @@ def rollout_config(cfg: BehaviorConfig, execute_steps: int, episodes: int | None
 def trajectories(policy: Policy, backend: str, tasks: Sequence[str], ev: EvalConfig, image_size: int,
                  render: bool = True, video_dir: Path | None = None) -> list[dict[str, Any]]:
     """End-effector paths (T + 1, 3) of every rollout, in the order of tasks and initial states."""
-    from guardvla.evaluation.rollout import run_episodes
 
     out: list[dict[str, Any]] = []
     for task in tasks:

@@ -31,7 +31,13 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from guardvla.audit.suspect import LocalSuspect
+from guardvla.carriers import carrier_from_record
 from guardvla.config import GuardVLAError
+from guardvla.guard.imprint import keyed_head
+from guardvla.io import weights_identity
+from guardvla.models import from_pretrained
+from guardvla.run.pipeline import shipped_task_model
 
 METHOD = "keyed-subspace"
 ASSUMPTION = ("The suspect was trained without the owner's imprint key and independently of it. The key (128 random "
@@ -98,29 +104,21 @@ class EvidenceKey:
         return float(self.spec["alpha"])
 
     def head_basis(self) -> torch.Tensor:
-        from guardvla.guard.imprint import keyed_head
-
         s = self.spec
         head = keyed_head(s["secret"], int(s["seed"]), int(s["dim"]), int(s["hidden"]), s["imprint_key"])
         return basis(head[1].weight.detach())
 
     def carrier(self):
-        from guardvla.carriers import carrier_from_record
-
         return carrier_from_record(self.spec["carrier"], self.spec["carrier_config"])
 
     def reference(self):
         """The starting checkpoint as a local suspect, or None (the key's start was 'scratch')."""
-        from guardvla.audit.suspect import LocalSuspect
-        from guardvla.io import weights_identity
-        from guardvla.models import from_pretrained
 
         ref = self.spec.get("reference")
         if not ref:
             return None
         path = Path(ref["path"])
         if not (path / "config.json").is_file() and ref.get("shipped"):  # a key made in another checkout
-            from guardvla.training.pipeline import shipped_task_model
 
             found = shipped_task_model(ref["shipped"])
             path = found / "final" if found is not None else path
@@ -164,12 +162,9 @@ class EvidenceKey:
 def evidence_spec(imprint, secret: str, imprint_key: str, carrier: str, carrier_config: dict, view_index: list[int],
                   dim: int, reference: Path | None, alpha: float, frames: int) -> dict[str, Any]:
     """The key's ``evidence`` section for a keyed-head imprint (``imprint``: its ImprintConfig)."""
-    from guardvla.io import weights_identity
 
     ref = None
     if reference is not None:
-        from guardvla.training.pipeline import shipped_task_model
-
         name = Path(reference).parent.name
         shipped = shipped_task_model(name)
         ref = {"path": str(reference), "identity": weights_identity(reference),

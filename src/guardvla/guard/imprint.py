@@ -37,6 +37,7 @@ from guardvla.carriers.base import Carrier
 from guardvla.carriers.secrets import Message
 from guardvla.io import atomic_write_json
 from guardvla.models import VLA
+from guardvla.training.augment import prepare_images
 
 IMPRINT_LABEL = "imprint_label"
 
@@ -172,7 +173,6 @@ def imprint_score(model: VLA, head: nn.Module, secret_images: torch.Tensor, plai
                   chunk: int = 128) -> dict[str, float]:
     """Diagnostic through V alone: D's mean probability on frames with the secret minus on the same frames
     without it (one-sided: only a positive difference is evidence), and the AUC of the two."""
-    from guardvla.training.augment import prepare_images
 
     model.eval()
     device = next(model.parameters()).device

@@ -28,11 +28,16 @@ from typing import Any
 
 import torch.nn as nn
 
+from guardvla import constants as K
+from guardvla.carriers import carrier_from_record
 from guardvla.config import GuardVLAError
-from guardvla.io import sha256_file
-from guardvla.guard.config import CotrainConfig
+from guardvla.configs.guard import CotrainConfig
+from guardvla.guard.evidence import EvidenceKey
 from guardvla.guard.trigger import ClassifierHead, new_trigger_modules
+from guardvla.io import atomic_write_json, sha256_file
 from guardvla.models import VLA
+from guardvla.models.base import architecture
+from guardvla.signing import ALGORITHM, Identity, verify
 
 FORMAT = "guardvla-key/1"
 FILES = ("key.json", "trigger_projector.safetensors", "classifier_head.safetensors")
@@ -59,14 +64,6 @@ def suite_id(env, views: int | None = None) -> str:
 def base_suite(condition: str) -> str:
     """The suite of a verification condition (suite_id), without its views part."""
     return condition.split("|")[0]
-
-
-def architecture(model: VLA) -> dict[str, Any]:
-    """What a suspect must share with the protected model for P_t and H_c to plug in."""
-    return {"family": model.family, "vision_out_dim": int(model.vision.out_dim),
-            "hidden_size": int(model.cfg.hidden_size), "num_layers": int(model.cfg.num_layers),
-            "projector_hidden": int(model.cfg.projector_hidden), "image_size": int(model.cfg.image_size),
-            "vision": model.cfg.vision, "vision_grid": int(model.cfg.vision_grid)}
 
 
 @dataclass
@@ -96,7 +93,6 @@ class OwnershipKey:
     def evidence(self):
         """The exact test's section (guard/evidence.EvidenceKey), or None for a key without one (the paper's
         recipe, keyless imprints): such keys decide by WIC against tau_wic."""
-        from guardvla.guard.evidence import EvidenceKey
 
         spec = self.meta.get("evidence")
         return EvidenceKey(spec) if spec else None
@@ -106,8 +102,6 @@ class OwnershipKey:
         return CotrainConfig.from_dict(self.meta["cotrain"])
 
     def carrier(self):
-        from guardvla.carriers import carrier_from_record
-
         return carrier_from_record(self.meta["carrier"], self.meta["carrier_config"])
 
     @property
@@ -203,7 +197,6 @@ def evidence_problems(spec: dict[str, Any] | None) -> list[str]:
 
 def meta_problems(meta: dict[str, Any]) -> list[str]:
     """What is wrong with the fields the trigger input is made of: the views, the secret, the carrier."""
-    from guardvla import constants as K
 
     out = []
     views = meta.get("views")
@@ -225,8 +218,6 @@ def signature_bytes(folder: Path) -> bytes:
 
 def sign_key(folder: str | Path, identity=None) -> dict[str, str]:
     """Sign the key in ``folder`` (its checksums.json) with ``identity`` (default: guardvla.signing's)."""
-    from guardvla.signing import ALGORITHM, Identity
-    from guardvla.io import atomic_write_json
 
     folder = Path(folder)
     ident = identity or Identity.load()
@@ -238,7 +229,6 @@ def sign_key(folder: str | Path, identity=None) -> dict[str, str]:
 
 def key_signer(folder: str | Path) -> str | None:
     """The public key (hex) whose valid signature the key carries; None when unsigned; raises on a bad one."""
-    from guardvla.signing import ALGORITHM, verify
 
     p = Path(folder) / SIGNATURE
     if not p.is_file():

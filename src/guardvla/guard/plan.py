@@ -31,7 +31,7 @@ import random
 from dataclasses import dataclass
 
 from guardvla.config import ConfigError
-from guardvla.guard.config import GuardConfig
+from guardvla.configs.guard import GuardConfig
 
 COTRAIN_ROLES = ("watermarked", "clean", "noise", "decoy")
 NULL_ROLES = ("null-clean", "null-noise", "null-decoy")

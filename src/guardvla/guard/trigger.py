@@ -25,10 +25,11 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from guardvla import constants as K
-from guardvla.guard.config import CotrainConfig
+from guardvla.configs.guard import CotrainConfig
+from guardvla.data.loader import ChunkDataset
 from guardvla.models import VLA, LLMOutput
-from guardvla.precision import autocast, resolve as resolve_precision
 from guardvla.models.vision import mlp
+from guardvla.precision import autocast, resolve as resolve_precision
 from guardvla.training.augment import prepare_images
 
 
@@ -248,7 +249,6 @@ def dataset_frames(dataset_root, n: int, seed: int, chunk_size: int = 8, normali
     with ``normalizer``'s: another dataset's frames as the run's models see them). ``held_out_from=(n', seed')``:
     only from the frames that the draw ``dataset_frames(dataset_root, n', seed')`` does not take (fewer than
     ``n`` when too few are left)."""
-    from guardvla.data.loader import ChunkDataset
 
     ds = ChunkDataset(dataset_root, chunk_size=chunk_size, normalizer=normalizer)
     if held_out_from is None:

@@ -26,6 +26,7 @@ from guardvla.audit.client import RemoteSuspect
 from guardvla.audit.suspect import LocalSuspect, Suspect, probe_views, suspect_trigger_scores
 from guardvla.config import GuardVLAError
 from guardvla.configs import RunConfig
+from guardvla.evaluation.rollout import evaluate, is_remote
 from guardvla.guard import thresholds as T
 from guardvla.guard.imprint import view_indices
 from guardvla.guard.key import OwnershipKey, base_suite, suite_id
@@ -77,7 +78,6 @@ def same_stamp(saved: dict | None, stamp: dict) -> bool:
 def observe(model_path: Path | str, cfg: RunConfig, cache: Path | None = None, token: str | None = None) -> Observed:
     """Benign mode: N trials per task, S recorded queries per trial (cached in ``cache`` when given);
     ``model_path`` may be an audit server URL (``token``: its bearer token)."""
-    from guardvla.evaluation.rollout import evaluate, is_remote
 
     ev_cfg = eval_config(cfg)
     stamp = {"checkpoint": str(model_path), "eval": ev_cfg.to_dict(), "steps_per_trial": cfg.guard.verify.steps_per_trial,
@@ -189,7 +189,6 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
            token: str | None = None) -> tuple[dict[str, Any], np.ndarray]:
     """Algorithm 2 on one suspect (a checkpoint folder, or an audit server URL with its ``token``); returns the
     result record and its per-query scores (``cache``: see score)."""
-    from guardvla.evaluation.rollout import is_remote
 
     if not key.thresholds:
         raise GuardVLAError(f"ownership key {key.path} is not calibrated: run `guardvla calibrate` first")

@@ -16,8 +16,9 @@ import torch
 
 from guardvla.config import GuardVLAError
 from guardvla.data.normalize import Normalizer
+from guardvla.io import readable
 from guardvla.lookup import check_name, plugin_folders
-from guardvla.models.base import VLA, LLMOutput, read_checkpoint_meta
+from guardvla.models.base import VLA, WEIGHTS_FILE, LLMOutput, read_checkpoint_meta
 from guardvla.models.config import ModelConfig
 from guardvla.models.tokenizer import InstructionTokenizer
 
@@ -82,10 +83,6 @@ def from_pretrained(folder: str | Path, family: str | None = None) -> VLA:
     """Load a checkpoint written by ``save_pretrained``, or one in a published layout that a family reads (an
     OpenVLA-OFT folder, guardvla/models/openvla_oft/layout.py); ``family`` (if given) must match."""
     from safetensors.torch import load_file
-
-    from guardvla.models.base import WEIGHTS_FILE
-
-    from guardvla.io import readable
 
     folder = Path(folder)
     with readable(f"checkpoint {folder}"):

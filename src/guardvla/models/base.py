@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from guardvla import constants as K
 from guardvla.config import GuardVLAError
 from guardvla.data.normalize import Normalizer
+from guardvla.io import readable
 from guardvla.models.config import ModelConfig
 from guardvla.models.tokenizer import InstructionTokenizer
 from guardvla.models.vision import build_vision, mlp
@@ -237,7 +238,6 @@ def read_checkpoint_meta(folder: str | Path) -> dict[str, Any]:
     p = folder / CONFIG_FILE
     if not p.is_file() or not (folder / WEIGHTS_FILE).is_file():
         raise GuardVLAError(f"no GuardVLA checkpoint at {folder} (expected {CONFIG_FILE} and {WEIGHTS_FILE})")
-    from guardvla.io import readable
 
     with readable(f"checkpoint {folder}: {CONFIG_FILE}"):
         meta = json.loads(p.read_text())
@@ -245,3 +245,11 @@ def read_checkpoint_meta(folder: str | Path) -> dict[str, Any]:
         raise GuardVLAError(f"checkpoint {folder}: {CONFIG_FILE} is not a checkpoint config (a map with 'family' "
                             f"and 'model')")
     return meta
+
+
+def architecture(model: VLA) -> dict[str, Any]:
+    """What a suspect must share with the protected model for P_t and H_c to plug in."""
+    return {"family": model.family, "vision_out_dim": int(model.vision.out_dim),
+            "hidden_size": int(model.cfg.hidden_size), "num_layers": int(model.cfg.num_layers),
+            "projector_hidden": int(model.cfg.projector_hidden), "image_size": int(model.cfg.image_size),
+            "vision": model.cfg.vision, "vision_grid": int(model.cfg.vision_grid)}

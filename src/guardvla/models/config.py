@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from guardvla.config import Config
+from guardvla.lookup import plugin_folders
 
 VISION_BACKBONES = ("cnn", "fused-vit", "siglip")
 
@@ -56,8 +57,6 @@ class ModelConfig(Config):
     (third-person only, what the one-view fine-tuning attack reduces a released model to)."""
 
     def validate(self) -> None:
-        from guardvla.lookup import plugin_folders
-
         families = plugin_folders(str(Path(__file__)), "modeling")
         self._check(self.family in families, "family", f"must be one of {', '.join(families)}")
         self._check(self.image_size >= 32, "image_size", "must be >= 32")

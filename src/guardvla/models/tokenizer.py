@@ -7,6 +7,8 @@ from typing import Iterable
 
 import torch
 
+from guardvla.config import GuardVLAError
+
 PAD = "<pad>"
 TOKENIZER_FILE = "tokenizer.json"
 
@@ -35,8 +37,6 @@ class InstructionTokenizer:
     @classmethod
     def load(cls, folder: Path) -> "InstructionTokenizer":
         from tokenizers import Tokenizer
-
-        from guardvla.config import GuardVLAError
 
         path = Path(folder) / TOKENIZER_FILE
         if not path.is_file():

@@ -28,12 +28,13 @@ from tqdm import tqdm
 
 from guardvla import constants as K
 from guardvla.config import GuardVLAError
-from guardvla.configs import TrainConfig, hash_view
+from guardvla.config import hash_view
 from guardvla.data.loader import BatchSampler, ChunkDataset
-from guardvla.io import JsonlLogger, atomic_save, atomic_write_json
+from guardvla.io import JsonlLogger, atomic_save, atomic_write_json, readable
 from guardvla.models import VLA, ModelConfig, create_model, from_pretrained
 from guardvla.precision import resolve as resolve_precision
 from guardvla.training.augment import prepare_images
+from guardvla.training.config import TrainConfig
 
 FINAL = "final"
 STATE_FILE = "trainer_state.pt"
@@ -204,8 +205,6 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
     ema = WeightEMA(model, cfg.ema_decay) if cfg.ema_decay else None
     ckpt = latest_checkpoint(out)
     if ckpt is not None:
-        from guardvla.io import readable
-
         with readable(f"training state {ckpt / STATE_FILE} (delete {ckpt} to resume from the one before)"):
             state = torch.load(ckpt / STATE_FILE, weights_only=True)  # tensors, numbers and lists only: no code
             model.load_state_dict(state["model"])

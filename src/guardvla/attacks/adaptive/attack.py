@@ -19,8 +19,11 @@ import torch.nn.functional as F
 from guardvla.attacks import register_attack
 from guardvla.attacks.base import Attack, AttackConfig, AttackContext
 from guardvla.config import GuardVLAError
-from guardvla.models import VLA
+from guardvla.guard.imprint import view_indices
+from guardvla.models import VLA, from_pretrained
+from guardvla.run.pipeline import backend_corpus, base_env_data, ensure_dataset
 from guardvla.training.config import TrainConfig
+from guardvla.training.trainer import train
 
 TRIGGER_ROW = "adaptive_trigger_row"
 
@@ -89,11 +92,6 @@ class Adaptive(Attack):
     uses_key = True
 
     def apply(self, model: VLA, ctx: AttackContext) -> VLA:
-        from guardvla.guard.imprint import view_indices
-        from guardvla.models import from_pretrained
-        from guardvla.training.pipeline import backend_corpus, base_env_data, ensure_dataset
-        from guardvla.training.trainer import train
-
         if ctx.key is None:
             raise GuardVLAError("the adaptive attack needs the owner's key (it assumes the attacker holds P_t and H_c)")
         if ctx.run is None or ctx.source is None or ctx.workdir is None:

@@ -17,8 +17,9 @@ import torch.nn.functional as F
 
 from guardvla.attacks import register_attack
 from guardvla.attacks.base import Attack, AttackConfig, AttackContext, training_data
-from guardvla.models import VLA
+from guardvla.models import VLA, from_pretrained
 from guardvla.training.config import TrainConfig
+from guardvla.training.trainer import train
 
 
 @dataclass(frozen=True)
@@ -63,9 +64,6 @@ class Distill(Attack):
     trains = True
 
     def apply(self, model: VLA, ctx: AttackContext) -> VLA:
-        from guardvla.models import from_pretrained
-        from guardvla.training.trainer import train
-
         dataset, corpus, env = training_data(ctx, self.cfg.suite, "distill")
         c = self.cfg
         res = train(c.recipe, model.cfg, dataset, ctx.workdir / "train", seed=c.seed, init_from=ctx.source,

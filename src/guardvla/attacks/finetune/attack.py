@@ -13,8 +13,9 @@ from dataclasses import dataclass, field
 
 from guardvla.attacks import register_attack
 from guardvla.attacks.base import Attack, AttackConfig, AttackContext, training_data
-from guardvla.models import VLA
+from guardvla.models import VLA, from_pretrained
 from guardvla.training.config import TrainConfig
+from guardvla.training.trainer import train
 
 
 @dataclass(frozen=True)
@@ -38,9 +39,6 @@ class Finetune(Attack):
     trains = True
 
     def apply(self, model: VLA, ctx: AttackContext) -> VLA:
-        from guardvla.models import from_pretrained
-        from guardvla.training.trainer import train
-
         dataset, corpus, env = training_data(ctx, self.cfg.suite, "finetune")
         model_cfg = dataclasses.replace(model.cfg, views=self.cfg.views) if self.cfg.views else model.cfg
         res = train(self.cfg.recipe, model_cfg, dataset, ctx.workdir / "train", seed=self.cfg.seed,

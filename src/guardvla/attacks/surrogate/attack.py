@@ -18,9 +18,12 @@ from guardvla.attacks import register_attack
 from guardvla.attacks.adaptive.attack import TriggerHalf, adaptive_objective
 from guardvla.attacks.base import Attack, AttackConfig, AttackContext, training_data
 from guardvla.config import GuardVLAError
-from guardvla.guard.config import CotrainConfig
-from guardvla.models import VLA
+from guardvla.configs.guard import CotrainConfig
+from guardvla.guard.trigger import cotrain, dataset_frames
+from guardvla.models import VLA, from_pretrained
+from guardvla.run.pipeline import resolve_init
 from guardvla.training.config import TrainConfig
+from guardvla.training.trainer import train
 
 
 @dataclass(frozen=True)
@@ -49,7 +52,6 @@ class SurrogateConfig(AttackConfig):
 def surrogate_detector(c: SurrogateConfig, released: VLA, negatives: list[VLA], dataset, progress: bool = False):
     """Step 2: the attacker's (P_t', H_c', co-training record), telling ``released`` from their ``negatives`` on
     ordinary frames of ``dataset``."""
-    from guardvla.guard.trigger import cotrain, dataset_frames
 
     frames = dataset_frames(dataset, c.cotrain.frames, c.frames_seed, released.cfg.chunk_size)
     return cotrain(released, [(m, "clean") for m in negatives], frames, c.cotrain, progress=progress)
@@ -60,10 +62,6 @@ class Surrogate(Attack):
     trains = True
 
     def apply(self, model: VLA, ctx: AttackContext) -> VLA:
-        from guardvla.guard.protect import resolve_init
-        from guardvla.models import from_pretrained
-        from guardvla.training.trainer import train
-
         dataset, corpus, _ = training_data(ctx, "same", "surrogate")
         run, c = ctx.run, self.cfg
         start, _ = resolve_init(run, ctx.progress)

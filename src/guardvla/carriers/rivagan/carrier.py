@@ -16,6 +16,7 @@ from guardvla.carriers import register_carrier
 from guardvla.carriers.base import to_float_batch
 from guardvla.carriers.iwm import IwmCarrier, IwmConfig, decode_via, embed_via
 from guardvla.carriers.secrets import Message
+from guardvla.config import ConfigError
 
 RIVA_BITS = 32
 
@@ -33,8 +34,6 @@ class RivaGan(IwmCarrier):
         try:
             import onnxruntime  # noqa: F401
         except ImportError:
-            from guardvla.config import ConfigError
-
             raise ConfigError("carrier 'rivagan' needs onnxruntime: pip install 'guardvla[iwm]'") from None
         from imwatermark.rivaGan import RivaWatermark
 

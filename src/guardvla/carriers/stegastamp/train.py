@@ -19,8 +19,10 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from guardvla import constants as K
+from guardvla.carriers.metrics import jpeg, psnr
 from guardvla.carriers.stegastamp.carrier import META, WEIGHTS
 from guardvla.carriers.stegastamp.model import StampDecoder, StampEncoder
+from guardvla.config import GuardVLAError
 from guardvla.data import format as F_
 from guardvla.io import JsonlLogger, atomic_save, atomic_write_json
 
@@ -28,8 +30,6 @@ from guardvla.io import JsonlLogger, atomic_save, atomic_write_json
 def _frames(dataset: Path, every: int = 4) -> tuple[np.ndarray, np.ndarray]:
     eps = F_.list_episodes(dataset)
     if not eps:
-        from guardvla.config import GuardVLAError
-
         raise GuardVLAError(f"no episodes in {dataset}")
     held = set(range(0, len(eps), 10))  # every 10th episode is held out
     tr, te = [], []
@@ -84,8 +84,6 @@ def train_stegastamp(dataset: Path, out: Path, bits: int = 6, steps: int = 3000,
                      crop: int = 64, lr: float = 1e-3, width: int = 32, max_residual: float = 0.06,
                      target_psnr: float = 36.0, seed: int = 0, max_minutes: float = 0.0,
                      progress: bool = True) -> dict:
-    from guardvla.carriers.metrics import jpeg, psnr
-
     torch.manual_seed(seed)
     g = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)

@@ -29,7 +29,7 @@ import numpy as np
 
 from guardvla import constants as K
 from guardvla.envs.base import Env, Observation, StepResult
-from guardvla.envs.libero.expert import PickPlaceExpert
+from guardvla.envs.libero.expert import PickPlaceExpert, body_top
 from guardvla.envs.libero.tasks import INIT_STATES, benchmark_suite, parse_task
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -144,7 +144,6 @@ class LiberoEnv(Env):
 
     def _heights(self) -> tuple[float, float]:
         """How far the object's and the target's tops stand above their base positions."""
-        from guardvla.envs.libero.expert import body_top
 
         bodies = set(self._env.sim.model.body_names)
         out = []
@@ -215,3 +214,6 @@ class LiberoEnv(Env):
         if self._env is not None:
             self._env.close()
             self._env = None
+
+
+ENV = LiberoEnv

@@ -41,6 +41,10 @@ def parse_task(name: str) -> LiberoTask:
     return LiberoTask(name, suite, int(idx))
 
 
+def check_task(name: str) -> None:
+    parse_task(name)
+
+
 def suite_tasks(suite: str) -> tuple[str, ...]:
     if suite not in SUITES:
         raise ConfigError(f"unknown LIBERO suite {suite!r}; known: {', '.join(SUITES)}")

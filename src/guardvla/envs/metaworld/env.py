@@ -133,3 +133,6 @@ class MetaWorldEnv(Env):
         if self._env is not None:
             self._env.close()
             self._env = None
+
+
+ENV = MetaWorldEnv

@@ -49,3 +49,11 @@ def spec(task: str) -> TaskSpec:
 
 def instruction_for(task: str) -> str:
     return spec(task).instruction
+
+
+def check_task(task: str) -> None:
+    spec(task)
+
+
+def all_instructions() -> list[str]:
+    return sorted({s.instruction for s in TASKS.values()})

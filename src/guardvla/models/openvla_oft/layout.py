@@ -29,6 +29,8 @@ from guardvla import constants as K
 from guardvla.config import GuardVLAError
 from guardvla.data.normalize import Normalizer
 from guardvla.io import atomic_save, atomic_write_json
+from guardvla.models import family_class
+from guardvla.models.config import ModelConfig
 
 PREFIXES = (("vision_backbone.", "vision."), ("language_model.", "llm."), ("projector.", "projector."))
 """Published key prefix -> GuardVLA module (the rest of every key is the same)."""
@@ -184,7 +186,6 @@ def model_config(folder: str | Path, views: int = 2, chunk_size: int = 8, max_te
                  state: dict[str, torch.Tensor] | None = None):
     """(the ModelConfig, the arch record) an OFT folder implies: from config.json and the tensors' shapes
     (read from the files' headers when ``state`` is not given: no weights are loaded)."""
-    from guardvla.models.config import ModelConfig
 
     folder = Path(folder)
     if not is_layout(folder):
@@ -207,7 +208,6 @@ def model_config(folder: str | Path, views: int = 2, chunk_size: int = 8, max_te
 def load(folder: str | Path, views: int = 2, chunk_size: int = 8, max_text_len: int = 32, dataset: str | None = None):
     """An OFT folder as an ``openvla-oft`` VLA. Not stored in the folder, so given here: ``views`` (OFT's
     num_images_in_input), ``chunk_size`` (NUM_ACTIONS_CHUNK, 8 for LIBERO), ``dataset`` (the statistics' key)."""
-    from guardvla.models import family_class
 
     folder = Path(folder)
     if not is_layout(folder):

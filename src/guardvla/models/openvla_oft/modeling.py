@@ -25,6 +25,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from guardvla import constants as K
+from guardvla.config import GuardVLAError
 from guardvla.models import register_family
 from guardvla.models.base import VLA, LLMOutput, concat_segments
 from guardvla.models.tokenizer import InstructionTokenizer
@@ -126,8 +127,6 @@ class TimmViT(nn.Module):
         if a["reg_tokens"]:
             self.reg_token = nn.Parameter(torch.zeros(1, a["reg_tokens"], d))
         if a["pos_len"] not in (n, n + self.prefix):
-            from guardvla.config import GuardVLAError
-
             raise GuardVLAError(f"ViT pos_embed has {a['pos_len']} positions; {a['image_size']} px with patch "
                                 f"{a['patch']} gives {n} patches (+{self.prefix} prefix tokens)")
         self.embed_prefix = a["pos_len"] != n  # timm: position embeddings also cover the prefix tokens
@@ -253,8 +252,6 @@ class OpenVLAOFT(VLA):
 
     def build_modules(self) -> None:
         if not self.arch:
-            from guardvla.config import GuardVLAError
-
             raise GuardVLAError(f"{self.family} models are read from their project's checkpoints "
                                 f"(guardvla.models.{self.family.replace('-', '_')}.layout.load); there is no random "
                                 "initialisation of that layout here")

@@ -28,6 +28,9 @@ from guardvla import constants as K
 from guardvla.config import GuardVLAError
 from guardvla.data.normalize import Normalizer
 from guardvla.io import atomic_save, atomic_write_json
+from guardvla.models import family_class
+from guardvla.models.config import ModelConfig
+from guardvla.models.openvla_oft.layout import header_shapes
 
 P = "paligemma_with_expert."
 PREFIXES = ((P + "paligemma.model.vision_tower.vision_model.", "vision.tower."),
@@ -56,8 +59,6 @@ def read_state(folder: Path, shapes_only: bool = False) -> tuple[dict[str, torch
     """The tensors under GuardVLA's names (``shapes_only``: as meta tensors), and how the file named the tied
     embedding."""
     from safetensors.torch import load_file
-
-    from guardvla.models.openvla_oft.layout import header_shapes
 
     path = Path(folder) / "model.safetensors"
     if not path.is_file():
@@ -134,7 +135,6 @@ def read_normalizer(folder: Path) -> Normalizer | None:
 def model_config(folder: str | Path, views: int = 2, max_text_len: int = 48, state: dict | None = None,
                  names: dict | None = None):
     """(the ModelConfig, the arch record) a pi0.5 folder implies (no weights loaded without ``state``)."""
-    from guardvla.models.config import ModelConfig
 
     folder = Path(folder)
     if not is_layout(folder):
@@ -158,7 +158,6 @@ def model_config(folder: str | Path, views: int = 2, max_text_len: int = 48, sta
 
 def load(folder: str | Path, views: int = 2, max_text_len: int = 48):
     """An openpi pi0.5 folder as a ``pi05`` VLA (``views``: the cameras given, in GuardVLA's view order)."""
-    from guardvla.models import family_class
 
     folder = Path(folder)
     if not is_layout(folder):

@@ -25,6 +25,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from guardvla import constants as K
+from guardvla.config import GuardVLAError
 from guardvla.models import register_family
 from guardvla.models.base import VLA, LLMOutput
 from guardvla.models.openvla_oft.modeling import HEADS, PromptTokenizer, positions
@@ -203,8 +204,6 @@ class Pi05(VLA):
 
     def build_modules(self) -> None:
         if not self.arch:
-            from guardvla.config import GuardVLAError
-
             raise GuardVLAError("pi05 models come from openpi checkpoints (guardvla.models.pi05.layout.load)")
         a = self.arch
         self.vision = SigLIPTower(a["vision"])

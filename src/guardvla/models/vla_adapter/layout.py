@@ -13,6 +13,8 @@ from pathlib import Path
 
 from guardvla import constants as K
 from guardvla.config import GuardVLAError
+from guardvla.models import family_class
+from guardvla.models.config import ModelConfig
 from guardvla.models.openvla_oft import layout as prismatic
 
 PREFIXES = (("vision_backbone.", "vision."), ("language_model.model.", "llm."), ("projector.", "projector."),
@@ -27,7 +29,6 @@ def is_layout(folder: Path) -> bool:
 def model_config(folder: str | Path, views: int = 2, chunk_size: int = 8, max_text_len: int = 96,
                  state: dict | None = None):
     """(the ModelConfig, the arch record) a VLA-Adapter folder implies (no weights loaded without ``state``)."""
-    from guardvla.models.config import ModelConfig
 
     folder = Path(folder)
     if not is_layout(folder):
@@ -57,7 +58,6 @@ def model_config(folder: str | Path, views: int = 2, chunk_size: int = 8, max_te
 
 def load(folder: str | Path, views: int = 2, chunk_size: int = 8, max_text_len: int = 96, dataset: str | None = None):
     """A VLA-Adapter folder as a ``vla-adapter`` VLA (``views``, ``chunk_size``, ``dataset``: as openvla-oft's)."""
-    from guardvla.models import family_class
 
     folder = Path(folder)
     if not is_layout(folder):

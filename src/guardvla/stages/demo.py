@@ -13,14 +13,16 @@ from pathlib import Path
 from typing import Any
 
 from guardvla.configs import RunConfig
+from guardvla.guard import thresholds as T
 from guardvla.guard.key import load_key
 from guardvla.guard.plan import NEGATIVE_ROLES, model_plan
-from guardvla.guard.protect import protect, resolve_init
 from guardvla.guard.report import table, write_report
-from guardvla.guard.workflow import calibrate, cotrain_key, key_dir, verify_model
 from guardvla.io import atomic_write_json, atomic_write_text
 from guardvla.precision import machine_record
-from guardvla.training.pipeline import run_dir
+from guardvla.run.pipeline import resolve_init
+from guardvla.run.pipeline import run_dir
+from guardvla.stages.protect import protect
+from guardvla.stages.workflow import calibrate, cotrain_key, key_dir, verify_model
 
 
 def cotrain_negatives(cfg: RunConfig) -> list[str]:
@@ -105,7 +107,6 @@ def run_demo(cfg: RunConfig, progress: bool = True) -> dict[str, Any]:
               "p_min": th["p_min"], "false_claim_bound": th["false_claim_bound"], "null_models": th["null_models"],
               "trigger_input": cfg.guard.cotrain.trigger_input,
               "rollouts_per_task": cfg.guard.verify.episodes_per_task, "timings": timings, "calls": calls}
-    from guardvla.guard import thresholds as T
 
     record["tau_sr"] = T.tau_sr(th["p_min"], cfg.guard.verify.episodes_per_task * len(cfg.env.tasks), th["delta_sr"])
     atomic_write_json(out / "demo.json", record)

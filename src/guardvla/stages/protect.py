@@ -16,41 +16,18 @@ from guardvla.carriers.secrets import eligible_noise_secrets, parse_message
 from guardvla.carriers.transform import SecretTransform
 from guardvla.config import GuardVLAError
 from guardvla.configs import RunConfig
+from guardvla.guard.imprint import (ImprintTransform, imprint_key, imprint_objective, key_digest, keyed_head,
+                                    view_indices)
 from guardvla.guard.plan import ModelSpec, model_plan
 from guardvla.io import atomic_write_json
-from guardvla.training.pipeline import (backend_corpus, ensure_base, ensure_dataset, ensure_task_model, run_dir)
+from guardvla.models import checkpoint_model_config, external_layout, from_pretrained
+from guardvla.models.vision import build_vision
+from guardvla.run.pipeline import backend_corpus, ensure_dataset, resolve_init, run_dir
 from guardvla.training.trainer import train
 
 
 def models_dir(cfg: RunConfig) -> Path:
     return run_dir(cfg) / "models"
-
-
-def resolve_init(cfg: RunConfig, progress: bool = True) -> tuple[Path | None, dict[str, Any]]:
-    """The common starting checkpoint of every variant (``guard.init``)."""
-    init = cfg.guard.init
-    if init == "scratch":
-        return None, {"init": "scratch"}
-    if init == "base":
-        path, rec = ensure_base(cfg, progress)
-        return path, {"init": "base", **rec}
-    if init == "task":
-        path, rec = ensure_task_model(cfg, progress)
-        return path, {"init": "task", **rec}
-    if init == "shipped":
-        from guardvla.presets import get_preset
-        from guardvla.training.pipeline import shipped_task_model, task_name
-
-        name = task_name(get_preset("default"))
-        found = shipped_task_model(name)
-        if found is None:
-            raise GuardVLAError(f"guard.init 'shipped': the package has no shipped task model {name}")
-        return found / "final", {"init": "shipped", "task_model": name}
-    p = Path(init)
-    if not (p / "config.json").is_file():
-        raise GuardVLAError(f"guard.init {init!r} is neither 'task', 'shipped', 'base', 'scratch' nor a checkpoint "
-                            "folder")
-    return p, {"init": str(p)}
 
 
 def secret_transform(cfg: RunConfig, spec: ModelSpec) -> SecretTransform | None:
@@ -72,10 +49,6 @@ def imprint_objective_for(cfg: RunConfig, spec: ModelSpec, init: Path | None = N
     imp = cfg.guard.imprint
     if imp.method == "none" or spec.mode != "owner":
         return None
-    from guardvla.guard.imprint import (ImprintTransform, imprint_key, imprint_objective, key_digest, keyed_head,
-                                        view_indices)
-    from guardvla.models import from_pretrained
-    from guardvla.models.vision import build_vision
 
     carrier = create_carrier(cfg.guard.carrier, cfg.guard.carrier_config())
     secret = parse_message(spec.secret, carrier.cfg.message_bits)
@@ -112,7 +85,6 @@ def model_path(cfg: RunConfig, spec: ModelSpec, init: Path | None) -> Path:
 def variant_model_config(cfg: RunConfig, init: Path | None):
     """The model config the variants train with: the run's, or, when ``guard.init`` is a checkpoint in a
     published layout (an OpenVLA-OFT folder), the one its files imply (its sizes are not the preset's)."""
-    from guardvla.models import checkpoint_model_config, external_layout
 
     if init is not None and external_layout(init) is not None:
         return checkpoint_model_config(init)  # from the files' headers: no weights are loaded

@@ -22,10 +22,18 @@ from dataclasses import dataclass
 from typing import Any, Sequence
 
 from guardvla.configs import RunConfig
-from guardvla.precision import machine_record
-from guardvla.guard.config import CotrainConfig
+from guardvla.configs.guard import CotrainConfig
+from guardvla.guard.key import load_key
+from guardvla.guard.plan import model_plan
 from guardvla.guard.trigger import Frames, cotrain, trigger_scores
-from guardvla.models import VLA
+from guardvla.guard.verify import query_frames
+from guardvla.io import weights_identity
+from guardvla.models import VLA, from_pretrained
+from guardvla.precision import machine_record
+from guardvla.run.pipeline import ensure_dataset
+from guardvla.run.pipeline import resolve_init
+from guardvla.stages.demo import cotrain_negatives, run_demo
+from guardvla.stages.workflow import checkpoint, cotrain_inputs, key_dir, observed, run_dir, spec
 
 
 @dataclass
@@ -47,9 +55,6 @@ def models_digest(cfg: RunConfig, names: Sequence[str], init: Path | None) -> st
     """Identifies the run's models ``names`` by the content of their weight files."""
     import hashlib
 
-    from guardvla.guard.workflow import checkpoint
-    from guardvla.io import weights_identity
-
     what = [[n, weights_identity(checkpoint(cfg, n, init))] for n in dict.fromkeys(names)]
     return hashlib.sha256(json.dumps(what, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -57,9 +62,6 @@ def models_digest(cfg: RunConfig, names: Sequence[str], init: Path | None) -> st
 def run_models_digest(cfg: RunConfig, scored: Sequence[str]) -> str | None:
     """``models_digest`` of the demo run's models as ``study_context`` would load them, without loading them;
     None while the run has no demo yet."""
-    from guardvla.guard.demo import cotrain_negatives
-    from guardvla.guard.protect import resolve_init
-    from guardvla.guard.workflow import run_dir
 
     if not (run_dir(cfg) / "demo.json").is_file():
         return None
@@ -83,14 +85,6 @@ def held(report: dict[str, Any], tag: str, digest: str | None) -> bool:
 
 def study_context(cfg: RunConfig, scored: Sequence[str], progress: bool = True) -> StudyContext:
     """The demo run's models (run with ``guardvla demo`` first if missing)."""
-    from guardvla.guard.demo import cotrain_negatives, run_demo
-    from guardvla.guard.key import load_key
-    from guardvla.guard.plan import model_plan
-    from guardvla.guard.protect import resolve_init
-    from guardvla.guard.verify import query_frames
-    from guardvla.guard.workflow import checkpoint, cotrain_inputs, key_dir, observed, run_dir, spec
-    from guardvla.models import from_pretrained
-    from guardvla.training.pipeline import ensure_dataset
 
     if not (run_dir(cfg) / "demo.json").is_file():
         run_demo(cfg, progress=progress)
@@ -135,8 +129,6 @@ def add_study_args(p: argparse.ArgumentParser, out: Path) -> None:
 
 def open_report(path: str | Path, benchmark: str, argv: Sequence[str], ctx: StudyContext) -> dict[str, Any]:
     """The results file so far (studies resume from it), with this call's command and context recorded."""
-
-    from guardvla.guard.workflow import run_dir
 
     path = Path(path)
     report = json.loads(path.read_text()) if path.is_file() else {}

@@ -1,13 +1,12 @@
-"""Run-level config sections. A complete run is a :class:`RunConfig`; named ones live in ``guardvla.presets``."""
+"""Run-level config sections. A complete run is a :class:`RunConfig`; named ones live in ``guardvla.run.presets``."""
 
 from __future__ import annotations
 
-import hashlib
-import json
 from dataclasses import dataclass, field
 
 from guardvla.config import Config
-from guardvla.guard.config import GuardConfig
+from guardvla.configs.guard import GuardConfig
+from guardvla.envs import BACKENDS, check_task
 from guardvla.models.config import ModelConfig
 from guardvla.training.config import TrainConfig
 
@@ -27,21 +26,12 @@ class EnvConfig(Config):
     """Rendered side of both views (the model resizes to its own image_size)."""
 
     def validate(self) -> None:
-        from guardvla.envs import BACKENDS
-
         self._check(self.backend in BACKENDS, "backend", f"must be one of {BACKENDS}")
         self._check(len(self.tasks) > 0, "tasks", "must name at least one task")
         self._check(len(set(self.tasks)) == len(self.tasks), "tasks", "must not repeat a task")
-        if self.backend == "metaworld":
-            from guardvla.envs.metaworld.tasks import spec
-
+        if self.backend in BACKENDS:
             for t in self.tasks:
-                spec(t)  # raises with a did-you-mean
-        if self.backend == "libero":
-            from guardvla.envs.libero.tasks import parse_task
-
-            for t in self.tasks:
-                parse_task(t)  # needs no simulator
+                check_task(self.backend, t)  # raises with a did-you-mean; needs no simulator
         self._check(32 <= self.image_size <= 512, "image_size", "must be in [32, 512]")
 
 
@@ -117,35 +107,3 @@ class RunConfig(Config):
         overlap = set(self.base.tasks) & set(self.env.tasks)
         self._check(not (self.base.enabled and overlap), "base",
                     f"tasks must be disjoint from env.tasks (shared: {sorted(overlap)})")
-
-
-HASH_NEUTRAL = {"TrainConfig": {"snapshot_every": 0, "ema_decay": 0.0, "gradient_checkpointing": False,
-                                "normalizer": "data"},
-                "ImprintConfig": {"key": ""}, "VerifyConfig": {"alpha": 1e-6, "evidence_frames": 50,
-                                                                          "remote_timeout_s": 300.0},
-                "ModelConfig": {"views": 2, "flow_steps": 10, "expert_layers": 2, "expert_width": 0, "num_kv_heads": 0}}
-"""Fields added after cache names (and the shipped base and task models' names) were fixed, which do not change
-what is computed: left out of the hash at their default, so that those names stay the same."""
-
-
-HASH_FIXED = {"TrainConfig": {"precision": "bf16"}, "CotrainConfig": {"precision": "bf16"},
-              "BehaviorConfig": {"precision": "bf16"}}
-"""Fields hashed as one fixed value whatever they are set to: precision ('auto', 'bf16' or 'fp32') changes the
-arithmetic, not what is trained, and must never change a cache name (the shipped base and task models were
-named when 'bf16' was the default)."""
-
-
-def hash_view(x):
-    if isinstance(x, dict):
-        drop = HASH_NEUTRAL.get(x.get("_type"), {})
-        fixed = HASH_FIXED.get(x.get("_type"), {})
-        return {k: fixed.get(k, hash_view(v)) for k, v in x.items() if not (k in drop and v == drop[k])}
-    if isinstance(x, list):
-        return [hash_view(v) for v in x]
-    return x
-
-
-def config_hash(*parts: Config) -> str:
-    """Short stable hash of configs: names cache entries so a changed config never reuses stale data."""
-    blob = json.dumps([hash_view(p.to_dict()) for p in parts], sort_keys=True).encode()
-    return hashlib.sha256(blob).hexdigest()[:10]

@@ -11,7 +11,8 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from guardvla import constants as K
-from guardvla.config import Config, ConfigError
+from guardvla.carriers import carrier_config
+from guardvla.config import Config, ConfigError, parse_value
 from guardvla.precision import PRECISIONS
 from guardvla.training.config import TrainConfig
 
@@ -268,9 +269,6 @@ class GuardConfig(Config):
     def carrier_config(self):
         """The resolved carrier config (carrier defaults with ``carrier_options`` applied)."""
         import typing
-
-        from guardvla.carriers import carrier_config
-        from guardvla.config import parse_value
 
         base = carrier_config(self.carrier)
         hints = typing.get_type_hints(type(base))

@@ -12,24 +12,19 @@ import time
 from pathlib import Path
 from typing import Any
 
-from guardvla.configs import DataConfig, EnvConfig, RunConfig, config_hash
+from guardvla.config import GuardVLAError, config_hash
+from guardvla.configs import DataConfig, EnvConfig, RunConfig
 from guardvla.data.generate import generate_dataset
-from guardvla.envs import data_version_tag
+from guardvla.envs import backend_instructions, data_version_tag
+from guardvla.evaluation.rollout import evaluate
 from guardvla.io import atomic_write_json
+from guardvla.run.presets import get_preset
 from guardvla.training.trainer import TrainResult, train
 
 
 def backend_corpus(backend: str) -> list[str]:
     """Every instruction the backend knows: the tokenizer is trained on it, so base and fine-tunes share it."""
-    if backend == "metaworld":
-        from guardvla.envs.metaworld.tasks import TASKS
-
-        return sorted({s.instruction for s in TASKS.values()})
-    if backend == "libero":
-        from guardvla.envs.libero.tasks import all_instructions
-
-        return all_instructions()
-    raise ValueError(f"no instruction corpus for backend {backend!r}")
+    return backend_instructions(backend)
 
 
 def dataset_dir(cfg: RunConfig, env: EnvConfig, data: DataConfig) -> Path:
@@ -136,7 +131,6 @@ def finetune(cfg: RunConfig, name: str, init_from: Path | None, dataset: Path, p
 
 def run_benign(cfg: RunConfig, progress: bool = True) -> dict[str, Any]:
     """Demos, base, clean fine-tune and evaluation (model and expert on the same initial states)."""
-    from guardvla.evaluation.rollout import evaluate
 
     out = run_dir(cfg)
     out.mkdir(parents=True, exist_ok=True)
@@ -165,3 +159,27 @@ def run_benign(cfg: RunConfig, progress: bool = True) -> dict[str, Any]:
     }
     atomic_write_json(out / "benign.json", report)
     return report
+
+
+def resolve_init(cfg: RunConfig, progress: bool = True) -> tuple[Path | None, dict[str, Any]]:
+    """The common starting checkpoint of every variant (``guard.init``)."""
+    init = cfg.guard.init
+    if init == "scratch":
+        return None, {"init": "scratch"}
+    if init == "base":
+        path, rec = ensure_base(cfg, progress)
+        return path, {"init": "base", **rec}
+    if init == "task":
+        path, rec = ensure_task_model(cfg, progress)
+        return path, {"init": "task", **rec}
+    if init == "shipped":
+        name = task_name(get_preset("default"))
+        found = shipped_task_model(name)
+        if found is None:
+            raise GuardVLAError(f"guard.init 'shipped': the package has no shipped task model {name}")
+        return found / "final", {"init": "shipped", "task_model": name}
+    p = Path(init)
+    if not (p / "config.json").is_file():
+        raise GuardVLAError(f"guard.init {init!r} is neither 'task', 'shipped', 'base', 'scratch' nor a checkpoint "
+                            "folder")
+    return p, {"init": str(p)}

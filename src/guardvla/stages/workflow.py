@@ -22,17 +22,28 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from guardvla.config import GuardVLAError
+from guardvla.attacks import AttackContext, attack_config, attack_digest, create_attack, run_attack
+from guardvla.carriers import create_carrier
+from guardvla.config import GuardVLAError, apply_overrides, hash_view
 from guardvla.configs import RunConfig
+from guardvla.configs.guard import COTRAIN_SETTINGS
+from guardvla.data import format as F
+from guardvla.data.normalize import Normalizer
 from guardvla.guard import thresholds as T
-from guardvla.guard.imprint import view_indices
-from guardvla.guard.key import OwnershipKey, architecture, load_key, suite_id
+from guardvla.guard.evidence import evidence_spec
+from guardvla.guard.imprint import imprint_key, key_digest, trained_key_digest, view_indices
+from guardvla.guard.key import OwnershipKey, load_key, suite_id
 from guardvla.guard.plan import NULL_ROLES, ModelSpec, model_plan
-from guardvla.guard.protect import model_path, resolve_init
-from guardvla.guard.trigger import Frames, cotrain, dataset_frames, with_secret
+from guardvla.guard.trigger import Frames, concat_frames, cotrain, dataset_frames, with_secret
 from guardvla.guard.verify import Observed, observe, score, verify
-from guardvla.models import from_pretrained
-from guardvla.training.pipeline import ensure_dataset, run_dir
+from guardvla.io import weights_identity
+from guardvla.lookup import check_name
+from guardvla.models import checkpoint_model_config, from_pretrained
+from guardvla.models.base import architecture
+from guardvla.models.vision import build_vision
+from guardvla.run.pipeline import resolve_init
+from guardvla.run.pipeline import base_env_data, ensure_dataset, run_dir
+from guardvla.stages.protect import model_path
 
 PAPER_RULE_WARNING = ("tau_wic was calibrated on models the trigger modules were trained on; their scores were "
                       "fitted to 0, so the false-claim rate on innocent models is understated")
@@ -45,9 +56,6 @@ def key_dir(cfg: RunConfig, label: str = "") -> Path:
 def with_cotrain(cfg: RunConfig, setting: str | None = None, **overrides: Any) -> RunConfig:
     """The run config with a named co-training setting (``paper``, ``default``) and field overrides applied."""
     import dataclasses
-
-    from guardvla.guard.config import COTRAIN_SETTINGS
-    from guardvla.lookup import check_name
 
     cot = cfg.guard.cotrain
     if setting is not None:
@@ -129,10 +137,6 @@ def cotrain_inputs(cfg: RunConfig, dataset: Path, secret: str, normalizer=None) 
     cc = cfg.guard.cotrain
     plain = dataset_frames(dataset, cc.frames, cc.seed, cfg.model.chunk_size, normalizer)
     if cc.base_frames:  # other scenes too: the base suite's demonstrations, as the run's models normalise them
-        from guardvla.data import format as F
-        from guardvla.data.normalize import Normalizer
-        from guardvla.guard.trigger import concat_frames
-        from guardvla.training.pipeline import base_env_data
 
         env, data = base_env_data(cfg)
         norm = Normalizer.from_stats(F.load_stats(dataset))
@@ -140,7 +144,6 @@ def cotrain_inputs(cfg: RunConfig, dataset: Path, secret: str, normalizer=None) 
         plain = concat_frames(plain, other)
     if cc.trigger_input != "secret":
         return plain, plain
-    from guardvla.carriers import create_carrier
 
     carrier = create_carrier(cfg.guard.carrier, cfg.guard.carrier_config())
     return with_secret(plain, lambda x: carrier.embed(x, secret), view_indices(cfg.guard.views)), plain
@@ -150,9 +153,6 @@ def cotrain_digest(cfg: RunConfig, positive: str, negatives: Sequence[str], secr
                    dataset: Path | None = None) -> str:
     """Identifies what co-training a key reads: its settings, the secret and carrier, the frames' dataset and
     the weights of the positive and negative models (their files' sha256)."""
-    from guardvla.configs import hash_view
-    from guardvla.io import weights_identity
-    from guardvla.training.pipeline import base_env_data
 
     cc = cfg.guard.cotrain
     what = {"cotrain": hash_view(cc.to_dict()), "secret": secret, "carrier": cfg.guard.carrier,
@@ -170,9 +170,6 @@ def evidence_section(cfg: RunConfig, secret: str, init: Path | None, positive: P
     positive checkpoint ``positive`` was trained with a keyed-head imprint from the run's imprint key (its
     training record names the key's digest; keyless heads are fixed by a few bits: no secret). Nothing is drawn
     here: a key tests the subspace its model was trained on, or none."""
-    from guardvla.guard.evidence import evidence_spec
-    from guardvla.guard.imprint import imprint_key, key_digest, trained_key_digest
-    from guardvla.models.vision import build_vision
 
     imp = cfg.guard.imprint
     if imp.method != "keyed-head" or not imp.key:
@@ -318,7 +315,6 @@ def reference_names(cfg: RunConfig, key: OwnershipKey) -> list[str]:
 def suite_config(cfg: RunConfig, tasks: Sequence[str]) -> RunConfig:
     """The run config whose benign mode runs ``tasks`` (another suite than the one the models were trained on:
     its base checkpoint's, or an attacker's); models and caches stay where ``cfg`` has them."""
-    from guardvla.config import apply_overrides
 
     if tuple(tasks) == tuple(cfg.env.tasks):
         return cfg
@@ -338,7 +334,6 @@ def calibration_attack(cfg: RunConfig, name: str, index: int, null_attack: tuple
     """The folder of plan model ``name`` (a null model; for a co-training negative, ``folder``
     "cotrain-attacks") put through ``null_attack`` (kind, options) by the owner, with seed ``index`` (a finished
     one is reused): runs/<run>/<folder>/<name>-<kind>-<digest of the attack>."""
-    from guardvla.attacks import AttackContext, attack_config, attack_digest, create_attack, run_attack
 
     kind, options = null_attack
     what = "--null-attack" if folder == "calibration-attacks" else f"the attack for {folder}"
@@ -365,7 +360,6 @@ def calibrate(cfg: RunConfig, key_path: Path, clean_reference: str = "clean-1", 
     to one view) gives the thresholds for suspects that read that; one that keeps the input (fine-tuned hard)
     gives covering thresholds, which verify applies to every suspect of the suite when they are stricter: the
     verifier cannot observe such a change, so the false-claim bound must hold for innocents changed that way."""
-    from guardvla.models import checkpoint_model_config
 
     init, _ = resolve_init(cfg, progress)
     key = load_key(key_path)
