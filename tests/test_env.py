@@ -1,8 +1,11 @@
+import importlib
+
 import numpy as np
 import pytest
 
 from guardvla import constants as K
-from guardvla.envs import make_env
+from guardvla.config import ConfigError
+from guardvla.envs import BACKENDS, Env, backend_instructions, check_task, make_env
 from guardvla.envs.metaworld.env import from_metaworld_action, to_metaworld_action
 
 
@@ -55,3 +58,23 @@ def test_expert_solves_a_task():
             if r.done:
                 break
         assert r.success
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_every_backend_folder_provides_the_registry_interface(backend):
+    """A backend is a folder: env.py exports its Env class as ENV, tasks.py checks names without a simulator."""
+    env_module = importlib.import_module(f"guardvla.envs.{backend}.env")
+    assert issubclass(env_module.ENV, Env)
+    tasks = importlib.import_module(f"guardvla.envs.{backend}.tasks")
+    for fn in ("check_task", "instruction_for", "all_instructions"):
+        assert callable(getattr(tasks, fn)), (backend, fn)
+    with pytest.raises(ConfigError, match="no-such-task"):
+        check_task(backend, "no-such-task")
+
+
+def test_an_unknown_backend_is_one_line_with_a_suggestion():
+    with pytest.raises(ConfigError, match="did you mean 'metaworld'"):
+        make_env("metawrld", "drawer-close")
+    check_task("metaworld", "drawer-close")
+    corpus = backend_instructions("metaworld")
+    assert corpus == sorted(set(corpus)) and len(corpus) >= 10
