@@ -1,8 +1,8 @@
 """The shipped base checkpoint: it loads, and the default preset still names it."""
 
 from guardvla.models import from_pretrained
-from guardvla.run.presets import get_preset
 from guardvla.run.pipeline import base_name, shipped_base
+from guardvla.run.presets import get_preset
 
 
 def test_default_preset_uses_the_shipped_base():

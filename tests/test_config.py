@@ -63,3 +63,19 @@ def test_fields_added_later_keep_cache_names_at_their_default():
     a = TrainConfig()
     assert "snapshot_every" not in hash_view(a.to_dict())  # the shipped base and task models keep their names
     assert config_hash(a) != config_hash(dataclasses.replace(a, snapshot_every=100))
+
+
+def test_the_run_layout_names_every_folder_of_a_run_once():
+    from pathlib import Path
+
+    from guardvla.run.layout import RunLayout
+    from guardvla.run.presets import get_preset
+
+    cfg = get_preset("smoke")
+    lay = RunLayout.of(cfg)
+    assert lay.root == Path(cfg.output_dir) / cfg.name
+    assert lay.model("clean-1") == lay.root / "models" / "clean-1"
+    assert lay.scores("clean-1", "abc") == lay.root / "observed" / "clean-1" / "scores-abc.npy"
+    assert (lay.key(), lay.key("x"), lay.study_key("x")) == (lay.root / "key", lay.root / "key-x", lay.root / "keys" / "x")
+    with pytest.raises(ValueError, match="attack folder"):
+        lay.attacks("elsewhere")

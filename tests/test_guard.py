@@ -11,8 +11,8 @@ import pytest
 import torch
 
 from guardvla.config import ConfigError, GuardVLAError
-from guardvla.guard import thresholds as T
 from guardvla.configs.guard import CotrainConfig, GuardConfig, PlanConfig
+from guardvla.guard import thresholds as T
 from guardvla.guard.plan import model_plan
 
 

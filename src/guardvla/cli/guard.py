@@ -18,6 +18,7 @@ from guardvla.guard.verify import verify
 from guardvla.io import atomic_write_json
 from guardvla.ledger import Registry, default_path
 from guardvla.models.base import read_checkpoint_meta
+from guardvla.run.layout import RunLayout
 from guardvla.stages.demo import cotrain_negatives, run_demo
 from guardvla.stages.protect import protect
 from guardvla.stages.workflow import calibrate, cotrain_key, key_dir, with_cotrain
@@ -87,7 +88,7 @@ def cmd_verify(args) -> None:
     rec["key_signer"] = key.signer
     tag = args.remote.split("://", 1)[1].replace(":", "_").replace("/", "_") if args.remote else \
         Path(args.suspect).parent.name
-    out = new_folder(Path(args.out) if args.out else Path(cfg.output_dir) / cfg.name / "verify" / tag)
+    out = new_folder(Path(args.out) if args.out else RunLayout.of(cfg).verify(tag))
     atomic_write_json(out / "result.json", rec)
     report = write_report(out, rec, scores, key.thresholds_for(rec["verification_suite"])["reference_histogram"],
                           fmt=args.format)

@@ -14,6 +14,7 @@ from guardvla.data.lerobot import COLUMNS, import_lerobot, libero_task_names
 from guardvla.evaluation.rollout import evaluate
 from guardvla.io import atomic_write_json
 from guardvla.models.base import read_checkpoint_meta
+from guardvla.run.layout import RunLayout
 from guardvla.run.pipeline import base_env_data, ensure_base, ensure_dataset, finetune, run_benign
 from guardvla.run.presets import PRESETS, get_preset
 
@@ -64,7 +65,7 @@ def cmd_train(args) -> None:
         init = None
     else:
         init, _ = ensure_base(cfg, progress=not args.no_progress)
-    cfg.save(Path(cfg.output_dir) / cfg.name / "config.json")
+    cfg.save(RunLayout.of(cfg).config)
     res = finetune(cfg, args.variant, init, dataset, progress=not args.no_progress)
     _print({"checkpoint": str(res.checkpoint), "steps": res.steps, "minutes": res.minutes,
             "steps_per_second": res.steps_per_second, "final_loss": res.final_loss})

@@ -37,8 +37,8 @@ from guardvla.guard.thresholds import tau_sr
 from guardvla.io import atomic_save, atomic_write_json
 from guardvla.models import from_pretrained
 from guardvla.precision import machine_record
-from guardvla.run.pipeline import resolve_init
-from guardvla.run.pipeline import ensure_dataset
+from guardvla.run.layout import RunLayout
+from guardvla.run.pipeline import ensure_dataset, resolve_init
 from guardvla.stages.demo import run_demo
 from guardvla.stages.protect import protect
 from guardvla.stages.workflow import checkpoint, cotrain_inputs, key_dir, link_models, observed, run_dir
@@ -60,7 +60,7 @@ def run(source, out: Path, bcfg, figures: Path, command: str = "", progress: boo
     import numpy as np
 
     t0 = time.time()
-    if not (run_dir(source) / "demo.json").is_file():
+    if not RunLayout.of(source).demo_record.is_file():
         run_demo(source, progress=progress)
     cfg = apply_overrides(source, PLAN + [f"name={source.name}-behavior"])
     link_models(source, cfg)
@@ -73,7 +73,7 @@ def run(source, out: Path, bcfg, figures: Path, command: str = "", progress: boo
     benign = {n: observed(cfg, n, init).sr for n in names}
     log(f"models and benign runs ready after {(time.time() - t0) / 60:.1f} min")
 
-    out_dir = run_dir(cfg) / "behavior"
+    out_dir = RunLayout.of(cfg).behavior
     positive = from_pretrained(checkpoint(cfg, "watermarked", init))
     p_t = B.load_behavior_projector(out_dir / "key", positive.projector)
     meta = {"config": bcfg.to_dict(), "positive": "watermarked", "negatives": list(COTRAIN),

@@ -20,18 +20,17 @@ from guardvla import constants as K
 from guardvla.carriers import create_carrier
 from guardvla.config import apply_overrides
 from guardvla.data.loader import ChunkDataset
-from guardvla.experiments import verification as V
-from guardvla.experiments import pct
+from guardvla.experiments import pct, verification as V
 from guardvla.guard import thresholds as T
 from guardvla.guard.imprint import imprint_score, keyed_head, view_indices
 from guardvla.guard.plan import model_plan
 from guardvla.guard.trigger import Frames, text_batch, with_secret
 from guardvla.io import atomic_write_json
 from guardvla.models import from_pretrained
-from guardvla.run.pipeline import resolve_init
-from guardvla.run.pipeline import ensure_dataset
+from guardvla.run.layout import RunLayout
+from guardvla.run.pipeline import ensure_dataset, resolve_init
 from guardvla.stages.protect import protect
-from guardvla.stages.workflow import checkpoint, link_models, observed, run_dir
+from guardvla.stages.workflow import checkpoint, link_models, observed
 from guardvla.training.augment import prepare_images
 
 IMPRINT = ["guard.imprint.method=keyed-head", "guard.carrier_options=amplitude=8"]
@@ -95,7 +94,7 @@ def model_diagnostics(cfg, names: list[str], frames: int = 256) -> dict[str, dic
     import numpy as np
     import torch
 
-    cache = run_dir(cfg) / "diagnostics.json"
+    cache = RunLayout.of(cfg).diagnostics
     stamp = {"imprint": cfg.guard.imprint.to_dict(), "secret": cfg.guard.owner_secret, "frames": frames,
              "names": names}
     if cache.is_file() and json.loads(cache.read_text()).get("stamp") == stamp:
@@ -234,7 +233,7 @@ def stage_minutes(cfg, trained: list[str], names: list[str], roles: dict, detect
     """What the variant costs from nothing, as in verification.json: training and benign runs as measured when
     they ran (linked models count with their own times), co-training of its detectors, and this run's scoring."""
     init, _ = resolve_init(cfg, False)
-    train = sum(json.loads((run_dir(cfg) / "models" / n / "result.json").read_text())["minutes"]
+    train = sum(json.loads((RunLayout.of(cfg).model(n) / "result.json").read_text())["minutes"]
                 for n in trained if roles[n] != "base")
     benign = sum(observed(cfg, n, init).sr["wall_seconds"] for n in names) / 60
     cotrain = sum(d["cotrain_seconds"] for d in detectors.values()) / 60

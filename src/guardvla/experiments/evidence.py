@@ -34,8 +34,8 @@ from guardvla.guard.verify import observe
 from guardvla.io import atomic_write_json
 from guardvla.models import from_pretrained
 from guardvla.precision import machine_record
-from guardvla.run.pipeline import resolve_init
-from guardvla.run.pipeline import ensure_base, ensure_dataset, run_dir
+from guardvla.run.layout import RunLayout
+from guardvla.run.pipeline import ensure_base, ensure_dataset, resolve_init
 from guardvla.stages.protect import train_model
 from guardvla.stages.workflow import evidence_section
 
@@ -99,7 +99,7 @@ def study_config(cfg: RunConfig, row: Row) -> RunConfig:
     recipe = dataclasses.replace(cfg.guard.recipe, **row.train)
     out = dataclasses.replace(cfg, guard=dataclasses.replace(cfg.guard, recipe=recipe))
     if row.name.startswith("decoy-same-message"):
-        out = dataclasses.replace(out, output_dir=str(run_dir(cfg) / "decoys"), name=row.name)
+        out = dataclasses.replace(out, output_dir=str(RunLayout.of(cfg).decoys), name=row.name)
     return out
 
 
@@ -144,7 +144,7 @@ def summary(models: Sequence[dict[str, Any]], alpha: float) -> dict[str, Any]:
 
 def measure_row(cfg: RunConfig, row: Row, ckpt: Path, ev, reference, tau_s: float, progress: bool = True
                 ) -> dict[str, Any]:
-    obs = observe(ckpt, cfg, cache=run_dir(cfg) / "observed" / row.name)
+    obs = observe(ckpt, cfg, cache=RunLayout.of(cfg).observed(row.name))
     t = time.time()
     e = ev.measure(LocalSuspect(from_pretrained(ckpt)), obs.images, reference)
     return {"name": row.name, "role": row.role, "recipe": row.recipe, "init": row.init, "train": row.train,
@@ -175,7 +175,7 @@ def run(cfg: RunConfig, out: Path, rows: Sequence[Row] = ROWS, command: str = ""
         raise ValueError(f"preset {cfg.name!r} has no exact test (guard.imprint.method keyed-head with a key)")
     ev = EvidenceKey(spec)
     reference = ev.reference()
-    ref_obs = observe(start, cfg, cache=run_dir(cfg) / "observed" / "start")
+    ref_obs = observe(start, cfg, cache=RunLayout.of(cfg).observed("start"))
     c = cfg.guard.calibrate
     p_min = T.sr_floor(c.sr_floor, c.p_min, c.kappa, ref_obs.sr["sr"])
     tau_s = T.tau_sr(p_min, ref_obs.sr["episodes"], c.delta_sr)

@@ -20,6 +20,7 @@ from guardvla.experiments import pct
 from guardvla.io import atomic_write_json
 from guardvla.models import create_model
 from guardvla.precision import machine_record
+from guardvla.run.layout import RunLayout
 from guardvla.run.pipeline import ensure_base
 from guardvla.run.presets import get_preset
 from guardvla.stages.demo import run_demo
@@ -63,7 +64,7 @@ def training_minutes(cfg) -> dict:
     """Minutes of the trainings behind a family's demo, each summed over its resumed runs (read from protect.json
     and the cache, so a family read back reports what its trainings cost when they ran): the base pretraining,
     the task model (the variants' start, ``guard.init=task``) and the variants' safe fine-tunes together."""
-    protect = json.loads((run_dir(cfg) / "protect.json").read_text())
+    protect = json.loads(RunLayout.of(cfg).protect_record.read_text())
     init, base, task = protect["init"], {}, {}  # init: the variants' start and what it cost
     if init["init"] == "base":
         base = init

@@ -33,8 +33,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from guardvla.attacks import AttackContext, attack_config, attack_digest, create_attack, run_attack
-from guardvla.config import GuardVLAError, apply_overrides
-from guardvla.config import config_hash
+from guardvla.config import GuardVLAError, apply_overrides, config_hash
 from guardvla.configs import RunConfig
 from guardvla.guard import thresholds as T
 from guardvla.guard.key import base_suite, load_key, suite_id
@@ -42,10 +41,11 @@ from guardvla.guard.report import fmt_p
 from guardvla.guard.verify import observe, verify
 from guardvla.io import atomic_save, atomic_write_json
 from guardvla.precision import machine_record
+from guardvla.run.layout import RunLayout
 from guardvla.run.pipeline import resolve_init
 from guardvla.stages.demo import cotrain_negatives, prepare_keys
 from guardvla.stages.workflow import (calibrate, calibration_attack, checkpoint, cotrain_key, key_dir, link_models,
-                                      run_dir, suite_config)
+                                      suite_config)
 from guardvla.training.trainer import snapshots
 
 
@@ -295,7 +295,7 @@ def attack_folder(cfg, row: str, options: list[str], seed: int, key_label: str =
     kind = ROWS[row].kind
     attack = create_attack(kind, attack_config(kind, options + [f"seed={seed}"]))
     name = (ROWS[row].same_models or row) + (f"-key-{key_label}" if key_label and attack.uses_key else "")
-    return attack, run_dir(cfg) / "attacks" / f"{name}-s{seed}-{attack_digest(attack)}"
+    return attack, RunLayout.of(cfg).attacks() / f"{name}-s{seed}-{attack_digest(attack)}"
 
 
 def attacked(cfg, key, row: str, options: list[str], seed: int, source: Path, progress: bool,
@@ -356,7 +356,7 @@ def curve(cfg, key, row: str, seeds: list[int], per_seed: dict) -> list[dict]:
             start_row = "none" if ROWS[row].source == "watermarked" else "clean-reference"
             start = Path(per_seed[start_row][s]["checkpoint"]) if start_row in per_seed else \
                 Path(json.loads((base / "attack.json").read_text())["source"])
-            by_step.setdefault(0, []).append(verify_point(vcfg, key, start, s, run_dir(cfg) / "attacks"
+            by_step.setdefault(0, []).append(verify_point(vcfg, key, start, s, RunLayout.of(cfg).attacks()
                                                           / f"{start_row}-s{s}" / obs_name))
         for step, folder in snapshots(base / "work" / "train"):
             by_step.setdefault(step, []).append(verify_point(vcfg, key, folder, s, folder / obs_name))
@@ -658,7 +658,7 @@ class Study:
         for s in self.seeds:
             src = self.source if spec.source == "watermarked" else checkpoint(cfg, spec.source, self.init)
             if kind is None:
-                ckpt, cache, rec = src, run_dir(cfg) / "attacks" / f"{row}-s{s}" / "observed", {}
+                ckpt, cache, rec = src, RunLayout.of(cfg).attacks() / f"{row}-s{s}" / "observed", {}
             else:
                 missing = create_attack(kind, attack_config(kind, options)).unavailable()
                 if missing:

@@ -25,10 +25,10 @@ from guardvla.guard.key import load_key
 from guardvla.guard.plan import model_plan
 from guardvla.io import atomic_write_json
 from guardvla.precision import machine_record
+from guardvla.run.layout import RunLayout
 from guardvla.run.pipeline import resolve_init
 from guardvla.stages.protect import protect
-from guardvla.stages.workflow import (calibrate, cotrain_key, observed, reference_names, run_dir, verify_model,
-                                      with_cotrain)
+from guardvla.stages.workflow import calibrate, cotrain_key, observed, reference_names, verify_model, with_cotrain
 
 PLAN = ["name=verification", "guard.plan.clean=3", "guard.plan.noise=3", "guard.plan.null_clean=2",
         "guard.plan.null_noise=2", "guard.plan.heldout_clean=2", "guard.plan.heldout_noise=1", "guard.plan.decoy=2",
@@ -70,7 +70,7 @@ def ensure_key(cfg, label: str, progress: bool, detectors: dict | None = None):
     positive, secret, negs, overrides, setting = (detectors or DETECTORS)[label]
     dcfg = with_cotrain(cfg, setting, **overrides)
     secret = cfg.guard.plan.other_owner if secret == "other" else cfg.guard.owner_secret
-    path = run_dir(cfg) / "keys" / label
+    path = RunLayout.of(cfg).study_key(label)
     key = None
     if (path / "checksums.json").is_file():
         key = load_key(path)
@@ -200,7 +200,7 @@ def write_report(out: Path, command: str, cfg, detectors, names, roles, init, t0
         key0 = load_key(Path(cfg.output_dir) / cfg.name / "keys" / DEFAULT_DETECTOR)
     # what the whole benchmark costs from nothing: training, benign runs and co-training as measured when they
     # ran (a rerun reuses them), plus this run's scoring
-    train_min = sum(json.loads((run_dir(cfg) / "models" / n / "result.json").read_text())["minutes"]
+    train_min = sum(json.loads((RunLayout.of(cfg).model(n) / "result.json").read_text())["minutes"]
                     for n in names if roles[n] != "base")
     benign_min = sum(observed(cfg, n, init).sr["wall_seconds"] for n in names) / 60
     cotrain_min = sum(d["cotrain_seconds"] for d in detectors.values()) / 60

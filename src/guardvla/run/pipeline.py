@@ -18,6 +18,7 @@ from guardvla.data.generate import generate_dataset
 from guardvla.envs import backend_instructions, data_version_tag
 from guardvla.evaluation.rollout import evaluate
 from guardvla.io import atomic_write_json
+from guardvla.run.layout import RunLayout
 from guardvla.run.presets import get_preset
 from guardvla.training.trainer import TrainResult, train
 
@@ -119,13 +120,13 @@ def ensure_task_model(cfg: RunConfig, progress: bool = True, use_shipped: bool =
 
 
 def run_dir(cfg: RunConfig) -> Path:
-    return Path(cfg.output_dir) / cfg.name
+    return RunLayout.of(cfg).root
 
 
 def finetune(cfg: RunConfig, name: str, init_from: Path | None, dataset: Path, progress: bool = True,
              **kwargs: Any) -> TrainResult:
     """One fine-tune of the run's recipe into <run>/<name>/ (the three GuardVLA variants all come through here)."""
-    return train(cfg.train, cfg.model, dataset, run_dir(cfg) / name, seed=cfg.seed, init_from=init_from,
+    return train(cfg.train, cfg.model, dataset, RunLayout.of(cfg).variant(name), seed=cfg.seed, init_from=init_from,
                  corpus=backend_corpus(cfg.env.backend), progress=progress, desc=name, **kwargs)
 
 

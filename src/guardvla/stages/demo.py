@@ -19,8 +19,7 @@ from guardvla.guard.plan import NEGATIVE_ROLES, model_plan
 from guardvla.guard.report import table, write_report
 from guardvla.io import atomic_write_json, atomic_write_text
 from guardvla.precision import machine_record
-from guardvla.run.pipeline import resolve_init
-from guardvla.run.pipeline import run_dir
+from guardvla.run.pipeline import resolve_init, run_dir
 from guardvla.stages.protect import protect
 from guardvla.stages.workflow import calibrate, cotrain_key, key_dir, verify_model
 

@@ -22,12 +22,13 @@ from guardvla.guard.plan import ModelSpec, model_plan
 from guardvla.io import atomic_write_json
 from guardvla.models import checkpoint_model_config, external_layout, from_pretrained
 from guardvla.models.vision import build_vision
+from guardvla.run.layout import RunLayout
 from guardvla.run.pipeline import backend_corpus, ensure_dataset, resolve_init, run_dir
 from guardvla.training.trainer import train
 
 
 def models_dir(cfg: RunConfig) -> Path:
-    return run_dir(cfg) / "models"
+    return RunLayout.of(cfg).models
 
 
 def secret_transform(cfg: RunConfig, spec: ModelSpec) -> SecretTransform | None:
@@ -79,7 +80,7 @@ def model_path(cfg: RunConfig, spec: ModelSpec, init: Path | None) -> Path:
         if init is None:
             raise GuardVLAError("the 'base' role needs a starting checkpoint (guard.init is 'scratch')")
         return init
-    return models_dir(cfg) / spec.name / "final"
+    return RunLayout.of(cfg).model(spec.name) / "final"
 
 
 def variant_model_config(cfg: RunConfig, init: Path | None):
@@ -96,7 +97,7 @@ def train_model(cfg: RunConfig, spec: ModelSpec, init: Path | None, dataset: Pat
         return {"name": spec.name, "role": spec.role, "checkpoint": str(init), "minutes": 0.0}
     imprint = imprint_objective_for(cfg, spec, init)
     transform, objective, objective_config = imprint if imprint else (secret_transform(cfg, spec), None, None)
-    res = train(cfg.guard.recipe, variant_model_config(cfg, init), dataset, models_dir(cfg) / spec.name, seed=spec.seed,
+    res = train(cfg.guard.recipe, variant_model_config(cfg, init), dataset, RunLayout.of(cfg).model(spec.name), seed=spec.seed,
                 init_from=init, corpus=backend_corpus(cfg.env.backend), batch_transform=transform,
                 progress=progress, desc=spec.name, objective=objective, objective_config=objective_config)
     return {"name": spec.name, "role": spec.role, "mode": spec.mode, "secret": spec.secret, "seed": spec.seed,

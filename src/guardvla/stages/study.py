@@ -30,8 +30,8 @@ from guardvla.guard.verify import query_frames
 from guardvla.io import weights_identity
 from guardvla.models import VLA, from_pretrained
 from guardvla.precision import machine_record
-from guardvla.run.pipeline import ensure_dataset
-from guardvla.run.pipeline import resolve_init
+from guardvla.run.layout import RunLayout
+from guardvla.run.pipeline import ensure_dataset, resolve_init
 from guardvla.stages.demo import cotrain_negatives, run_demo
 from guardvla.stages.workflow import checkpoint, cotrain_inputs, key_dir, observed, run_dir, spec
 
@@ -63,7 +63,7 @@ def run_models_digest(cfg: RunConfig, scored: Sequence[str]) -> str | None:
     """``models_digest`` of the demo run's models as ``study_context`` would load them, without loading them;
     None while the run has no demo yet."""
 
-    if not (run_dir(cfg) / "demo.json").is_file():
+    if not RunLayout.of(cfg).demo_record.is_file():
         return None
     init, _ = resolve_init(cfg, False)
     return models_digest(cfg, ["watermarked", *cotrain_negatives(cfg), *scored], init)
@@ -86,7 +86,7 @@ def held(report: dict[str, Any], tag: str, digest: str | None) -> bool:
 def study_context(cfg: RunConfig, scored: Sequence[str], progress: bool = True) -> StudyContext:
     """The demo run's models (run with ``guardvla demo`` first if missing)."""
 
-    if not (run_dir(cfg) / "demo.json").is_file():
+    if not RunLayout.of(cfg).demo_record.is_file():
         run_demo(cfg, progress=progress)
     init, _ = resolve_init(cfg, False)
     key = load_key(key_dir(cfg))

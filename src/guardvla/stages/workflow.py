@@ -41,8 +41,8 @@ from guardvla.lookup import check_name
 from guardvla.models import checkpoint_model_config, from_pretrained
 from guardvla.models.base import architecture
 from guardvla.models.vision import build_vision
-from guardvla.run.pipeline import resolve_init
-from guardvla.run.pipeline import base_env_data, ensure_dataset, run_dir
+from guardvla.run.layout import RunLayout
+from guardvla.run.pipeline import base_env_data, ensure_dataset, resolve_init, run_dir
 from guardvla.stages.protect import model_path
 
 PAPER_RULE_WARNING = ("tau_wic was calibrated on models the trigger modules were trained on; their scores were "
@@ -50,7 +50,7 @@ PAPER_RULE_WARNING = ("tau_wic was calibrated on models the trigger modules were
 
 
 def key_dir(cfg: RunConfig, label: str = "") -> Path:
-    return run_dir(cfg) / ("key" if not label else f"key-{label}")
+    return RunLayout.of(cfg).key(label)
 
 
 def with_cotrain(cfg: RunConfig, setting: str | None = None, **overrides: Any) -> RunConfig:
@@ -80,11 +80,11 @@ def checkpoint(cfg: RunConfig, name: str, init: Path | None) -> Path:
 
 
 def observed(cfg: RunConfig, name: str, init: Path | None) -> Observed:
-    return observe(checkpoint(cfg, name, init), cfg, cache=run_dir(cfg) / "observed" / name)
+    return observe(checkpoint(cfg, name, init), cfg, cache=RunLayout.of(cfg).observed(name))
 
 
 def _score_cache(cfg: RunConfig, name: str, key: OwnershipKey) -> Path:
-    return run_dir(cfg) / "observed" / name / f"scores-{key.trigger_digest}.npy"
+    return RunLayout.of(cfg).scores(name, key.trigger_digest)
 
 
 def scores(cfg: RunConfig, name: str, key: OwnershipKey, init: Path | None) -> np.ndarray:
@@ -323,7 +323,7 @@ def suite_config(cfg: RunConfig, tasks: Sequence[str]) -> RunConfig:
 
 def suite_cache(cfg: RunConfig, vcfg: RunConfig, name: str) -> Path:
     """Where a plan model's benign mode on ``vcfg``'s suite is cached: beside its own observations."""
-    folder = run_dir(cfg) / "observed" / name
+    folder = RunLayout.of(cfg).observed(name)
     if vcfg is cfg:
         return folder
     return folder / ("suite-" + hashlib.sha256(suite_id(vcfg.env).encode()).hexdigest()[:8])
@@ -345,7 +345,7 @@ def calibration_attack(cfg: RunConfig, name: str, index: int, null_attack: tuple
     if attack.uses_key:
         raise GuardVLAError(f"{what} {kind}: an attack against the key is not a change an innocent model "
                             "goes through; use one that changes what the model reads (finetune views=1)")
-    out = run_dir(cfg) / folder / f"{name}-{kind}-{attack_digest(attack)}"
+    out = RunLayout.of(cfg).attacks(folder) / f"{name}-{kind}-{attack_digest(attack)}"
     run_attack(attack, checkpoint(cfg, name, init), out, AttackContext(run=cfg, progress=progress))
     return out
 
@@ -373,7 +373,7 @@ def calibrate(cfg: RunConfig, key_path: Path, clean_reference: str = "clean-1", 
         if null_attack:
             out = calibration_attack(cfg, n, i, null_attack, init, progress)
             ckpt = out / "final"
-            folder = out / "observed" / folder.relative_to(run_dir(cfg) / "observed" / n)
+            folder = out / "observed" / folder.relative_to(RunLayout.of(cfg).observed(n))
             views.add(checkpoint_model_config(ckpt).views)
             if len(views) > 1:
                 raise GuardVLAError(f"--null-attack {null_attack[0]}: the attacked null models read different "

@@ -27,8 +27,7 @@ import torch
 from tqdm import tqdm
 
 from guardvla import constants as K
-from guardvla.config import GuardVLAError
-from guardvla.config import hash_view
+from guardvla.config import GuardVLAError, hash_view
 from guardvla.data.loader import BatchSampler, ChunkDataset
 from guardvla.io import JsonlLogger, atomic_save, atomic_write_json, readable
 from guardvla.models import VLA, ModelConfig, create_model, from_pretrained
