@@ -16,11 +16,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
-DOCS = (ROOT / "README.md", ROOT / "docs" / "carriers.md", ROOT / "docs" / "verification.md",
-        ROOT / "docs" / "causal.md", ROOT / "docs" / "robustness.md", ROOT / "docs" / "audit.md",
-        ROOT / "docs" / "baselines.md", ROOT / "docs" / "ablation.md", ROOT / "docs" / "behavior.md",
-        ROOT / "docs" / "families.md", ROOT / "docs" / "libero.md", ROOT / "docs" / "speed.md",
-        ROOT / "docs" / "evidence.md", ROOT / "docs" / "trust.md")
+DOCS = (ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")))
 
 
 def benign() -> str | None:
@@ -69,6 +65,7 @@ STUDY_TABLES = {  # table name -> (study module, its table function, the results
     "audit_load": ("audit_load", "table", "audit_load.json"),
     **{f"robustness{s}": ("robustness", "table", f"robustness{s}.json")
        for s in ("", "_high_lr_negatives", "_causal", "_default")},
+    "robustness_summary_default": ("robustness", "summary_table", "robustness_default.json"),
     **{f"robustness_covering{s}": ("robustness", "covering_table", f"robustness{s}.json")
        for s in ("", "_high_lr_negatives", "_causal", "_default")},
 }

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -778,6 +779,39 @@ def table(r: dict) -> str:
     lines.append(f"Run `{r['run']}`, {r['rollouts_per_task']} rollouts per task and seed on {len(r['tasks'])} "
                  f"tasks; tau_sr {tau_sr:.3f}, tau_wic {r['tau_wic']:.4f}{under}. `{r['command']}`"
                  + keys_note(r))
+    return "\n".join(lines)
+
+
+def every_row(command: str) -> str:
+    """A call's command without its ``--rows`` choice: the one that measures (or keeps) every row."""
+    return re.sub(r" --rows \S+", "", command)
+
+
+def summary_table(r: dict) -> str:
+    """One line per kind of attack: each variant's decision by the exact p-value on the released model (with its
+    SR), and the decisions on innocent models (ones the key never saw) put through the same attacks."""
+    kinds: dict[str, list[str]] = {}
+    controls: dict[str, list[str]] = {}
+    for a in r["attacks"]:
+        if "skipped" in a or a.get("log10_p") is None or a.get("same_models") or a["name"] == "clean-reference":
+            continue
+        kind = a.get("attack") or "none"
+        label = a["name"].removeprefix(kind).strip("-") or kind
+        if a.get("key_variant"):
+            continue  # measured under another key: in docs/robustness.md
+        label = "unattacked" if kind == "none" else label.replace("-clean", "") if a["source"] != "watermarked" else label
+        cell = f"{label} {a['decision']} (SR {a['sr']:.2f})"
+        (controls if a["source"] != "watermarked" else kinds).setdefault(kind, []).append(cell)
+    lines = ["| attack | on the released model: decision (SR) | on an innocent model, the same attack |",
+             "|---|---|---|"]
+    for kind, cells in kinds.items():
+        lines.append(f"| {kind} | {'; '.join(cells)} | {'; '.join(controls.get(kind, [])) or '-'} |")
+    seeds = max((len(a.get("seeds", [])) for a in r["attacks"]), default=0)
+    missing = [n for n in ROWS if n not in {a["name"] for a in r["attacks"]} and ROWS[n].key is None]
+    lines.append("")
+    lines.append(f"Run `{r['run']}`, {seeds} seed per row; COPY when SR >= tau_sr and p <= alpha, CRASHED when "
+                 f"SR < tau_sr; every row with its p-value in docs/robustness.md. `{every_row(r['command'])}` (rows "
+                 f"kept across calls)" + (f". Not measured yet: {', '.join(missing)}" if missing else ""))
     return "\n".join(lines)
 
 
