@@ -9,11 +9,13 @@ extras=""
 [ "${1:-}" = "--dev" ] && extras="[dev]"
 
 need=()
-for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6; do
+pkgs="libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6"
+[ -n "$extras" ] && pkgs="$pkgs chromium"  # --dev: the headless browser that tests/test_report.py opens reports in
+for pkg in $pkgs; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need+=("$pkg")
 done
 if [ ${#need[@]} -gt 0 ]; then
-  echo "installing offscreen rendering libraries: ${need[*]}"
+  echo "installing system packages: ${need[*]}"
   SUDO=""
   [ "$(id -u)" -ne 0 ] && SUDO="sudo"
   $SUDO apt-get update -qq

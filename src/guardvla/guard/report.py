@@ -6,6 +6,7 @@ import html
 from pathlib import Path
 from typing import Any, Sequence
 
+import markdown
 import numpy as np
 
 from guardvla.io import atomic_save, atomic_write_text
@@ -87,6 +88,27 @@ def _evidence_lines(record: dict[str, Any]) -> list[str]:
             f"- assumption: {ev['assumption']}"]
 
 
+DECISION_COLOURS = {"COPY": "#b3261e", "UNWATERMARKED": "#1e7b34", "CRASHED": "#6b6b6b"}
+STYLE = """body{font-family:Helvetica,Arial,sans-serif;max-width:880px;margin:2em auto;padding:0 1em;color:#222}
+table{border-collapse:collapse;margin:1em 0}th,td{border:1px solid #ccc;padding:4px 10px;text-align:left}
+th{background:#f3f3f3}img{max-width:100%;margin:0.5em 0}code{background:#f3f3f3;padding:0 3px}
+.decision{display:inline-block;color:#fff;font-size:1.6em;font-weight:bold;padding:6px 18px;border-radius:6px}"""
+
+
+def to_html(record: dict[str, Any], markdown_text: str) -> str:
+    """The report's Markdown as a standalone HTML page (Markdown's own renderer, tables included), the decision
+    as a coloured badge."""
+    decision = record["decision"]
+    badge = (f'<p><span class="decision" id="decision" style="background:{DECISION_COLOURS.get(decision, "#333")}">'
+             f'{html.escape(decision)}</span></p>')
+    text = markdown_text.replace(f"**Decision: {decision}**", "<!--decision-->", 1)
+    body = markdown.markdown(text, extensions=["tables"], output_format="html")
+    body = body.replace("<p><!--decision--></p>", badge).replace("<!--decision-->", badge)
+    title = html.escape(f"Verification of {record['suspect']}: {decision}")
+    return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{title}</title>'
+            f"<style>{STYLE}</style></head>\n<body>\n{body}\n</body></html>\n")
+
+
 def write_report(folder: Path, record: dict[str, Any], scores: np.ndarray, reference_histogram: Sequence[int],
                  fmt: str = "md") -> Path:
     """report.md (or report.html) with the two plots, next to result.json."""
@@ -115,15 +137,8 @@ def write_report(folder: Path, record: dict[str, Any], scores: np.ndarray, refer
         *[f"| {e['queries']} | {e['wic']:.4f} | {e['halfwidth95']:.4f} |" for e in record["evolution"]], "",
     ]
     if fmt == "html":
-        body = []
-        for ln in lines:
-            if ln.startswith("!["):
-                src = ln[ln.index("(") + 1 : -1]
-                body.append(f'<img src="{src}">')
-            else:
-                body.append(f"<p>{html.escape(ln)}</p>" if ln else "")
         path = folder / "report.html"
-        atomic_write_text(path, "<html><body>\n" + "\n".join(body) + "\n</body></html>\n")
+        atomic_write_text(path, to_html(record, "\n".join(lines)))
     else:
         path = folder / "report.md"
         atomic_write_text(path, "\n".join(lines))
