@@ -57,3 +57,17 @@ def test_kept_envs_and_pool_give_the_same_rollouts(smoke_cfg, tiny_dataset, tmp_
     assert all(np.allclose(u, v, atol=1e-5) for u, v in zip(fresh[0], pooled[0]))
     R.close_envs()
     assert not R._ENVS
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_rollouts_show_a_progress_bar_of_finished_trials(smoke_cfg, capsys, workers):
+    """progress=True counts every finished trial, from the worker processes too; progress=False prints nothing."""
+    import dataclasses
+
+    ev_cfg = dataclasses.replace(smoke_cfg.eval, episodes_per_task=2, max_steps=20, num_workers=workers, batch_envs=1)
+    tasks = ("drawer-close", "window-open")
+    evaluate(None, "metaworld", tasks, ev_cfg, 64, expert=True, progress=True, desc="probe rollouts")
+    err = capsys.readouterr().err
+    assert "probe rollouts" in err and "4/4" in err, err[-500:]
+    evaluate(None, "metaworld", tasks, ev_cfg, 64, expert=True, progress=False)
+    assert capsys.readouterr().err == ""

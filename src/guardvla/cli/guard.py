@@ -84,7 +84,7 @@ def cmd_verify(args) -> None:
     key_path = resolve_key(args.key, db)
     key = load_key(key_path, require_signed=True)
     suspect = args.remote or Path(args.suspect)
-    rec, scores = verify(suspect, key, cfg, token=token)
+    rec, scores = verify(suspect, key, cfg, token=token, progress=not args.no_progress)
     rec["key_signer"] = key.signer
     tag = args.remote.split("://", 1)[1].replace(":", "_").replace("/", "_") if args.remote else \
         Path(args.suspect).parent.name

@@ -78,7 +78,8 @@ def cmd_eval(args) -> None:
             raise GuardVLAError("give --checkpoint CKPT or --expert")
         read_checkpoint_meta(args.checkpoint)  # a clear error before workers start
     res = evaluate(None if args.expert else Path(args.checkpoint), cfg.env.backend, cfg.env.tasks, cfg.eval,
-                   cfg.env.image_size, expert=args.expert, video_dir=Path(args.videos) if args.videos else None)
+                   cfg.env.image_size, expert=args.expert, video_dir=Path(args.videos) if args.videos else None,
+                   progress=not args.no_progress)
     if args.out:
         atomic_write_json(Path(args.out), res)
     _print(res)

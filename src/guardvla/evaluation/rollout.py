@@ -14,12 +14,14 @@ from __future__ import annotations
 
 import atexit
 import multiprocessing as mp
+import queue as queue_lib
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
+from tqdm import tqdm
 
 from guardvla import constants as K
 from guardvla.audit.client import RemoteSuspect
@@ -103,12 +105,14 @@ class EpisodeResult:
 def run_episodes(policy: Policy, backend: str, task: str, init_indices: list[int], cfg: EvalConfig,
                  image_size: int, render: bool = True, video_dir: Path | None = None,
                  record: int = 0, recorded: list | None = None,
-                 trajectories: list | None = None) -> tuple[list[EpisodeResult], int]:
+                 trajectories: list | None = None,
+                 on_done: Callable[[int], Any] | None = None) -> tuple[list[EpisodeResult], int]:
     """Run the episodes of one task; returns their results and the number of env steps taken. With ``record``
     > 0, the observations at each episode's first ``record`` policy calls are appended to ``recorded`` (as
     dicts with the observation keys plus ``task``, ``init_index`` and ``query``): verification's trigger queries.
     With ``trajectories`` a list, each episode's end-effector path (steps + 1, 3), from proprio, is appended to it
-    as ``{"task", "init_index", "ee"}`` (the behaviour-level watermark's evidence)."""
+    as ``{"task", "init_index", "ee"}`` (the behaviour-level watermark's evidence). ``on_done(n)`` is called
+    after each lockstep group of n episodes (a progress bar)."""
     results: list[EpisodeResult] = []
     n_env = min(cfg.batch_envs, len(init_indices))
     env_steps = 0
@@ -161,6 +165,8 @@ def run_episodes(policy: Policy, backend: str, task: str, init_indices: list[int
                     trajectories.append({"task": task, "init_index": idx, "ee": np.stack(ee[j])})
                 if j in frames:
                     _save_gif(video_dir / f"{task}_{idx:03d}_{'ok' if success[j] else 'fail'}.gif", frames[j])
+            if on_done is not None:
+                on_done(len(group))
     finally:
         if not kept:
             for e in envs:
@@ -174,11 +180,13 @@ def _save_gif(path: Path, frames: list[np.ndarray]) -> None:
     atomic_save(path, lambda tmp: imageio.mimsave(tmp, frames[::2], format="GIF", duration=0.05), suffix=".gif")
 
 
-def _worker(args: tuple) -> tuple[list[dict], int, list[dict]]:
+def _worker(args: tuple, on_done: Callable[[int], Any] | None = None) -> tuple[list[dict], int, list[dict]]:
     import torch
 
     torch.set_num_threads(1)
-    kind, model_path, backend, jobs, cfg_dict, image_size, video_dir, record, token, timeout = args
+    kind, model_path, backend, jobs, cfg_dict, image_size, video_dir, record, token, timeout, queue = args
+    if on_done is None and queue is not None:
+        on_done = queue.put
     cfg = EvalConfig.from_dict(cfg_dict)
     if kind == "expert":
         policy: Policy = ExpertPolicy()
@@ -189,7 +197,8 @@ def _worker(args: tuple) -> tuple[list[dict], int, list[dict]]:
     out, steps, recorded = [], 0, []
     for task, indices in jobs:
         res, n = run_episodes(policy, backend, task, indices, cfg, image_size, render=kind != "expert",
-                              video_dir=Path(video_dir) if video_dir else None, record=record, recorded=recorded)
+                              video_dir=Path(video_dir) if video_dir else None, record=record, recorded=recorded,
+                              on_done=on_done)
         out += [asdict(r) for r in res]
         steps += n
     return out, steps, recorded
@@ -202,11 +211,13 @@ def is_remote(model: Any) -> bool:
 
 def evaluate(model_path: Path | str | None, backend: str, tasks: tuple[str, ...], cfg: EvalConfig, image_size: int,
              expert: bool = False, video_dir: Path | None = None, record_queries: int = 0,
-             token: str | None = None, remote_timeout_s: float = 300.0) -> dict[str, Any]:
+             token: str | None = None, remote_timeout_s: float = 300.0, progress: bool = False,
+             desc: str = "rollouts") -> dict[str, Any]:
     """Success rates of a checkpoint, of a model behind an audit server (``model_path`` a ws:// URL, ``token``
     its bearer token; every worker opens its own connection) or of the scripted expert, over
     ``cfg.episodes_per_task`` per task. With ``record_queries`` = S > 0 the result also holds ``queries``: the
-    observations at the first S policy calls of every episode, ordered by task, initial state and call."""
+    observations at the first S policy calls of every episode, ordered by task, initial state and call.
+    ``progress``: a bar of finished trials (fed by the workers through a queue)."""
     kind = "expert" if expert else "remote" if is_remote(model_path) else "model"
     # Split every task's indices into one slice per worker, so workers stay balanced whatever the tasks cost.
     per_worker: list[list[tuple[str, list[int]]]] = [[] for _ in range(cfg.num_workers)]
@@ -216,14 +227,29 @@ def evaluate(model_path: Path | str | None, backend: str, tasks: tuple[str, ...]
             part = idx[w :: cfg.num_workers]
             if part:
                 per_worker[w].append((task, part))
+    n_workers = sum(1 for jobs in per_worker if jobs)
+    bar = tqdm(total=len(tasks) * cfg.episodes_per_task, desc=desc, unit="trial", leave=False, disable=not progress,
+               mininterval=0)  # a group of trials takes seconds: draw every update
+    manager = mp.get_context("spawn").Manager() if progress and n_workers > 1 else None
+    queue = manager.Queue() if manager is not None else None
     args = [(kind, str(model_path) if model_path else None, backend, jobs, cfg.to_dict(), image_size,
-             str(video_dir) if video_dir and not expert else None, record_queries, token, remote_timeout_s)
+             str(video_dir) if video_dir and not expert else None, record_queries, token, remote_timeout_s, queue)
             for jobs in per_worker if jobs]
     t0 = time.time()
-    if len(args) == 1:
-        parts = [_worker(args[0])]
-    else:
-        parts = _pool(len(args)).map(_worker, args, chunksize=1)
+    try:
+        if len(args) == 1:
+            parts = [_worker(args[0], bar.update if progress else None)]
+        else:
+            pending = _pool(len(args)).map_async(_worker, args, chunksize=1)
+            while queue is not None and not pending.ready():
+                _drain(queue, bar)
+            parts = pending.get()
+            if queue is not None:
+                _drain(queue, bar, wait=0.0)
+    finally:
+        bar.close()
+        if manager is not None:
+            manager.shutdown()
     wall = time.time() - t0
     episodes = [EpisodeResult(**r) for p in parts for r in p[0]]
     env_steps = sum(p[1] for p in parts)
@@ -233,6 +259,16 @@ def evaluate(model_path: Path | str | None, backend: str, tasks: tuple[str, ...]
         result["queries"] = sorted((q for p in parts for q in p[2]),
                                    key=lambda q: (order[q["task"]], q["init_index"], q["query"]))
     return result
+
+
+def _drain(queue, bar, wait: float = 0.2) -> None:
+    """Move the workers' finished-trial counts into the bar (waiting up to ``wait`` s for the first)."""
+    try:
+        bar.update(queue.get(timeout=wait) if wait else queue.get_nowait())
+        while True:
+            bar.update(queue.get_nowait())
+    except queue_lib.Empty:
+        pass
 
 
 def summarize(episodes: list[EpisodeResult], wall: float, env_steps: int, cfg: EvalConfig) -> dict[str, Any]:

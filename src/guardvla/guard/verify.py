@@ -75,7 +75,8 @@ def same_stamp(saved: dict | None, stamp: dict) -> bool:
     return a == b and ca is not None and Path(ca).resolve() == Path(cb).resolve()
 
 
-def observe(model_path: Path | str, cfg: RunConfig, cache: Path | None = None, token: str | None = None) -> Observed:
+def observe(model_path: Path | str, cfg: RunConfig, cache: Path | None = None, token: str | None = None,
+            progress: bool = False, desc: str = "benign mode") -> Observed:
     """Benign mode: N trials per task, S recorded queries per trial (cached in ``cache`` when given);
     ``model_path`` may be an audit server URL (``token``: its bearer token)."""
 
@@ -88,7 +89,7 @@ def observe(model_path: Path | str, cfg: RunConfig, cache: Path | None = None, t
             return obs
     res = evaluate(model_path if is_remote(model_path) else Path(model_path), cfg.env.backend, cfg.env.tasks, ev_cfg,
                    cfg.env.image_size, record_queries=cfg.guard.verify.steps_per_trial, token=token,
-                   remote_timeout_s=cfg.guard.verify.remote_timeout_s)
+                   remote_timeout_s=cfg.guard.verify.remote_timeout_s, progress=progress, desc=desc)
     q = res.pop("queries")
     res["stamp"] = stamp
     obs = Observed(res, np.stack([np.stack([r[k] for k in K.IMAGE_KEYS]) for r in q]).astype(np.uint8),
@@ -186,7 +187,7 @@ def thresholds_for_suspect(key: OwnershipKey, cfg: RunConfig, views: int) -> tup
 
 def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed | None = None,
            name: str | None = None, cache: Path | None = None,
-           token: str | None = None) -> tuple[dict[str, Any], np.ndarray]:
+           token: str | None = None, progress: bool = False) -> tuple[dict[str, Any], np.ndarray]:
     """Algorithm 2 on one suspect (a checkpoint folder, or an audit server URL with its ``token``); returns the
     result record and its per-query scores (``cache``: see score)."""
 
@@ -203,7 +204,7 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
         views, probe_warn = int(model.cfg.views), []  # the loaded model reads what its config says
     suite, th, warn = thresholds_for_suspect(key, cfg, views)
     warn = probe_warn + warn
-    obs = obs if obs is not None else observe(suspect, cfg, token=token)
+    obs = obs if obs is not None else observe(suspect, cfg, token=token, progress=progress)
     t_roll = float(obs.sr["wall_seconds"])
     t1 = time.time()
     ev = key.evidence

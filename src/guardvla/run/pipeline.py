@@ -142,11 +142,12 @@ def run_benign(cfg: RunConfig, progress: bool = True) -> dict[str, Any]:
     base, base_record = ensure_base(cfg, progress)
     res = finetune(cfg, "clean", base, dataset, progress)
     ev = evaluate(res.checkpoint, cfg.env.backend, cfg.env.tasks, cfg.eval, cfg.env.image_size,
-                  video_dir=out / "videos" if cfg.eval.videos else None)
+                  video_dir=out / "videos" if cfg.eval.videos else None, progress=progress)
     atomic_write_json(out / "eval_clean.json", ev)
     expert = None
     if cfg.eval.expert_reference:
-        expert = evaluate(None, cfg.env.backend, cfg.env.tasks, cfg.eval, cfg.env.image_size, expert=True)
+        expert = evaluate(None, cfg.env.backend, cfg.env.tasks, cfg.eval, cfg.env.image_size, expert=True,
+                          progress=progress, desc="expert rollouts")
         atomic_write_json(out / "eval_expert.json", expert)
     report = {
         "preset": cfg.name, "tasks": list(cfg.env.tasks), "rollouts_per_task": cfg.eval.episodes_per_task,

@@ -37,7 +37,7 @@ def verify_all(cfg: RunConfig, key_path: Path, names: list[str], out: Path, prog
     roles = {m.name: m.role for m in model_plan(cfg.guard, cfg.seed)}
     rows = []
     for name in names:
-        rec, scores = verify_model(cfg, name, key, init)
+        rec, scores = verify_model(cfg, name, key, init, progress)
         rec["role"] = roles[name]
         (out / name).mkdir(parents=True, exist_ok=True)
         atomic_write_json(out / name / "result.json", rec)

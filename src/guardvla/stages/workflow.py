@@ -79,8 +79,9 @@ def checkpoint(cfg: RunConfig, name: str, init: Path | None) -> Path:
     return path
 
 
-def observed(cfg: RunConfig, name: str, init: Path | None) -> Observed:
-    return observe(checkpoint(cfg, name, init), cfg, cache=RunLayout.of(cfg).observed(name))
+def observed(cfg: RunConfig, name: str, init: Path | None, progress: bool = False) -> Observed:
+    return observe(checkpoint(cfg, name, init), cfg, cache=RunLayout.of(cfg).observed(name), progress=progress,
+                   desc=f"benign mode: {name}")
 
 
 def _score_cache(cfg: RunConfig, name: str, key: OwnershipKey) -> Path:
@@ -92,9 +93,10 @@ def scores(cfg: RunConfig, name: str, key: OwnershipKey, init: Path | None) -> n
     return score(checkpoint(cfg, name, init), key, observed(cfg, name, init), cache=_score_cache(cfg, name, key))
 
 
-def verify_model(cfg: RunConfig, name: str, key: OwnershipKey, init: Path | None) -> tuple[dict, np.ndarray]:
+def verify_model(cfg: RunConfig, name: str, key: OwnershipKey, init: Path | None,
+                 progress: bool = False) -> tuple[dict, np.ndarray]:
     """Algorithm 2 on a plan model, from its cached observations (and scores, when it was scored before)."""
-    return verify(checkpoint(cfg, name, init), key, cfg, obs=observed(cfg, name, init), name=name,
+    return verify(checkpoint(cfg, name, init), key, cfg, obs=observed(cfg, name, init, progress), name=name,
                   cache=_score_cache(cfg, name, key))
 
 
@@ -378,11 +380,11 @@ def calibrate(cfg: RunConfig, key_path: Path, clean_reference: str = "clean-1", 
             if len(views) > 1:
                 raise GuardVLAError(f"--null-attack {null_attack[0]}: the attacked null models read different "
                                     f"numbers of views ({sorted(views)})")
-        obs = observe(ckpt, vcfg, cache=folder)
+        obs = observe(ckpt, vcfg, cache=folder, progress=progress, desc=f"benign mode: {n}")
         refs[n] = score(ckpt, key, obs, cache=folder / f"scores-{key.trigger_digest}.npy")
     attack = {"kind": null_attack[0], "options": list(null_attack[1])} if null_attack else None
     if vcfg is cfg and not null_attack:
-        clean = observed(cfg, clean_reference, init).sr
+        clean = observed(cfg, clean_reference, init, progress).sr
         return calibrate_key(key, refs, clean["episodes"], clean["sr"], cfg)
     # the SR floor stays the run suite's: the plan's clean models were not trained on the other suite's tasks
     main = key.thresholds
