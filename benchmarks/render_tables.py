@@ -66,6 +66,7 @@ STUDY_TABLES = {  # table name -> (study module, its table function, the results
     **{f"robustness{s}": ("robustness", "table", f"robustness{s}.json")
        for s in ("", "_high_lr_negatives", "_causal", "_default")},
     "robustness_summary_default": ("robustness", "summary_table", "robustness_default.json"),
+    "frontier": ("frontier", "table", "frontier.json"), "frontier_summary": ("frontier", "summary_table", "frontier.json"),
     **{f"robustness_covering{s}": ("robustness", "covering_table", f"robustness{s}.json")
        for s in ("", "_high_lr_negatives", "_causal", "_default")},
 }
