@@ -4,38 +4,22 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import importlib
 import json
 import shutil
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
 
 from guardvla.attacks.base import RECORDED_SINCE, Attack, AttackConfig, AttackContext, attack_record, timed_apply
 from guardvla.config import ConfigError, apply_overrides, hash_view
 from guardvla.io import atomic_write_json
-from guardvla.lookup import check_name, plugin_folders
+from guardvla.lookup import Registry
 from guardvla.models import from_pretrained
 
-_ATTACKS: dict[str, tuple[type[Attack], type[AttackConfig]]] = {}
 
-
-def register_attack(name: str, config_cls: type[AttackConfig]) -> Callable[[type[Attack]], type[Attack]]:
-    def deco(cls: type[Attack]) -> type[Attack]:
-        cls.name = name
-        _ATTACKS[name] = (cls, config_cls)
-        return cls
-
-    return deco
-
-
-def available_attacks() -> list[str]:
-    return plugin_folders(__file__, "attack")
-
-
-def _load(name: str) -> tuple[type[Attack], type[AttackConfig]]:
-    check_name("attack", name, available_attacks())
-    importlib.import_module(f"guardvla.attacks.{name.replace('-', '_')}.attack")
-    return _ATTACKS[name]
+ATTACKS = Registry("attack", __file__, "guardvla.attacks", "attack")
+register_attack = ATTACKS.register  # @register_attack("<name>", <its AttackConfig subclass>)
+available_attacks = ATTACKS.names
+_load = ATTACKS.load
 
 
 def attack_config(name: str, options: Sequence[str] = ()) -> AttackConfig:

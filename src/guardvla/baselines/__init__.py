@@ -3,33 +3,17 @@ method (``<name with _>/method.py``), each a :class:`Baseline` with its own vali
 
 from __future__ import annotations
 
-import importlib
-from typing import Callable, Sequence
+from typing import Sequence
 
 from guardvla.baselines.base import Baseline, BaselineConfig, query_frames
 from guardvla.config import ConfigError, apply_overrides
-from guardvla.lookup import check_name, plugin_folders
-
-_BASELINES: dict[str, tuple[type[Baseline], type[BaselineConfig]]] = {}
+from guardvla.lookup import Registry
 
 
-def register_baseline(name: str, config_cls: type[BaselineConfig]) -> Callable[[type[Baseline]], type[Baseline]]:
-    def deco(cls: type[Baseline]) -> type[Baseline]:
-        cls.name = name
-        _BASELINES[name] = (cls, config_cls)
-        return cls
-
-    return deco
-
-
-def available_baselines() -> list[str]:
-    return plugin_folders(__file__, "method")
-
-
-def _load(name: str) -> tuple[type[Baseline], type[BaselineConfig]]:
-    check_name("baseline", name, available_baselines())
-    importlib.import_module(f"guardvla.baselines.{name.replace('-', '_')}.method")
-    return _BASELINES[name]
+BASELINES = Registry("baseline", __file__, "guardvla.baselines", "method")
+register_baseline = BASELINES.register  # @register_baseline("<name>", <its BaselineConfig subclass>)
+available_baselines = BASELINES.names
+_load = BASELINES.load
 
 
 def create_baseline(name: str, options: Sequence[str] = ()) -> Baseline:

@@ -2,33 +2,15 @@
 
 from __future__ import annotations
 
-import importlib
-from typing import Callable
-
 from guardvla.carriers.base import Carrier, CarrierConfig
 from guardvla.config import ConfigError
-from guardvla.lookup import check_name, plugin_folders
-
-_CARRIERS: dict[str, tuple[type[Carrier], type[CarrierConfig]]] = {}
+from guardvla.lookup import Registry
 
 
-def register_carrier(name: str, config_cls: type[CarrierConfig]) -> Callable[[type[Carrier]], type[Carrier]]:
-    def deco(cls: type[Carrier]) -> type[Carrier]:
-        cls.name = name
-        _CARRIERS[name] = (cls, config_cls)
-        return cls
-
-    return deco
-
-
-def available_carriers() -> list[str]:
-    return plugin_folders(__file__, "carrier")
-
-
-def _load(name: str) -> tuple[type[Carrier], type[CarrierConfig]]:
-    check_name("carrier", name, available_carriers())
-    importlib.import_module(f"guardvla.carriers.{name.replace('-', '_')}.carrier")
-    return _CARRIERS[name]
+CARRIERS = Registry("carrier", __file__, "guardvla.carriers", "carrier")
+register_carrier = CARRIERS.register  # @register_carrier("<name>", <its CarrierConfig subclass>)
+available_carriers = CARRIERS.names
+_load = CARRIERS.load
 
 
 def carrier_class(name: str) -> type[Carrier]:

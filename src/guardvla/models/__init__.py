@@ -10,38 +10,24 @@ from __future__ import annotations
 import importlib
 import json
 from pathlib import Path
-from typing import Callable
 
 import torch
 
 from guardvla.config import GuardVLAError
 from guardvla.data.normalize import Normalizer
 from guardvla.io import readable
-from guardvla.lookup import check_name, plugin_folders
+from guardvla.lookup import Registry, plugin_folders
 from guardvla.models.base import VLA, WEIGHTS_FILE, LLMOutput, read_checkpoint_meta
 from guardvla.models.config import ModelConfig
 from guardvla.models.tokenizer import InstructionTokenizer
 
-_FAMILIES: dict[str, type[VLA]] = {}
-
-
-def register_family(name: str) -> Callable[[type[VLA]], type[VLA]]:
-    def deco(cls: type[VLA]) -> type[VLA]:
-        cls.family = name
-        _FAMILIES[name] = cls
-        return cls
-
-    return deco
-
-
-def available_families() -> list[str]:
-    return plugin_folders(__file__, "modeling")
+FAMILIES = Registry("model family", __file__, "guardvla.models", "modeling", attribute="family")
+register_family = FAMILIES.register  # @register_family("<name>") on a VLA subclass
+available_families = FAMILIES.names
 
 
 def family_class(name: str) -> type[VLA]:
-    check_name("model family", name, available_families())
-    importlib.import_module(f"guardvla.models.{name.replace('-', '_')}.modeling")
-    return _FAMILIES[name]
+    return FAMILIES.load(name)[0]
 
 
 def create_model(cfg: ModelConfig, corpus: list[str], normalizer: Normalizer | None = None) -> VLA:
