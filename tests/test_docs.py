@@ -22,3 +22,22 @@ def test_the_readme_is_short_and_starts_with_commands():
     for doc in ("docs/quickstart.md", "docs/results.md", "docs/img/swap-and-detect.svg"):
         assert doc in text and (ROOT / doc).is_file(), doc
 
+
+
+NOT_YET_REWRITTEN = {"stegastamp_train.json"}
+"""Results files still as an earlier command wrote them, before their benchmark script existed (re-run the
+script to rewrite one, then take it out of this set)."""
+
+
+def test_every_results_file_names_the_benchmark_script_that_writes_it():
+    import json
+
+    for path in sorted((ROOT / "benchmarks" / "results").glob("*.json")):
+        record = json.loads(path.read_text())
+        command = record.get("command", "") if isinstance(record, dict) else ""
+        if path.name in NOT_YET_REWRITTEN:
+            assert not command.startswith("python benchmarks/"), f"{path.name} is rewritten: take it out of the set"
+            continue
+        assert command.startswith("python benchmarks/"), f"{path.name}: no benchmark command ({command[:60]!r})"
+        script = ROOT / command.split()[1]
+        assert script.is_file(), f"{path.name}: {script.name} does not exist"
