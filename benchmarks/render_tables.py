@@ -71,9 +71,22 @@ STUDY_TABLES = {  # table name -> (study module, its table function, the results
        for s in ("", "_high_lr_negatives", "_causal", "_default")},
 }
 TABLES = {"benign": benign, **{name: study(*spec) for name, spec in STUDY_TABLES.items()}}
+STUDY_VALUES = {"demo": ("fresh_clone", "values", "demo.json")}
+"""Prose numbers: ``<!-- v:STUDY.NAME -->text<!-- /v -->`` is rewritten to ``values(results)[NAME]`` of the
+study's module (a number in a sentence cannot drift from its results file either)."""
 
 
 def render(text: str) -> str:
+    for study_name, (module, fn, file) in STUDY_VALUES.items():
+        got = study(module, fn, file)()
+        if got is None:
+            continue
+
+        def value(m, got=got, study_name=study_name):
+            if m.group(1) not in got:
+                raise SystemExit(f"<!-- v:{study_name}.{m.group(1)} -->: {module}.{fn} has no value {m.group(1)!r}")
+            return f"<!-- v:{study_name}.{m.group(1)} -->{got[m.group(1)]}<!-- /v -->"
+        text = re.sub(rf"<!-- v:{study_name}\.(\w+) -->.*?<!-- /v -->", value, text)
     for name, fn in TABLES.items():
         body = fn()
         if body is None:

@@ -142,3 +142,9 @@ def table(r: dict) -> str | None:
     if "quick_models" in r:
         lines += [""] + model_rows(r["quick_models"], r.get("quick_other_owner_key", []), "quick: model")
     return "\n".join(lines)
+
+
+def values(r: dict) -> dict[str, str]:
+    """The numbers that prose quotes from demo.json (docs marked ``<!-- v:demo.NAME -->``)."""
+    return {"main_minutes": f"{r['demo_minutes']:.0f}", "quick_minutes": f"{r['quick_minutes']:.0f}",
+            "install_minutes": f"{r['install_minutes']:.0f}", "test_minutes": f"{r['test_minutes']:.0f}"}
