@@ -424,3 +424,40 @@ def test_a_finished_attack_is_reused_until_its_source_is_retrained(model, tmp_pa
     del old["source_weights"]
     (tmp_path / "n" / "attack.json").write_text(json.dumps(old))
     assert run_attack(attack, tmp_path / "src", tmp_path / "n") == old
+
+
+def test_invariance_attack_pulls_the_features_with_and_without_the_secret_together(smoke_cfg, tiny_dataset,
+                                                                                  tmp_path):
+    """The attack aimed at the exact test: after it, V responds less to the secret than before (what the test
+    reads), measured on held frames."""
+    import torch
+
+    from guardvla.attacks.invariance.attack import SECRET_ROW, SecretPairs, phi
+    from guardvla.models import create_model, from_pretrained
+    from guardvla.run.pipeline import backend_corpus
+
+    torch.manual_seed(0)
+    model = create_model(smoke_cfg.model, backend_corpus("metaworld"))
+    src = tmp_path / "src"
+    model.save_pretrained(src)
+    key = _key_for(model)
+    carrier, secret = key.carrier(), key.meta["owner_secret"]
+    pairs = SecretPairs(lambda x: carrier.embed(x, secret), [0, 1])
+    batch = {"images": torch.randint(0, 255, (3, 2, 3, 64, 64), dtype=torch.uint8), "actions": torch.zeros(3, 8, 7),
+             "instruction": ["a", "b", "c"]}
+    out = pairs(batch)
+    assert out["images"].shape[0] == 6 and out[SECRET_ROW].tolist() == [False] * 3 + [True] * 3
+    assert out["instruction"] == ["a", "b", "c"] * 2 and torch.equal(out["images"][:3], batch["images"])
+
+    def response(model):
+        with torch.no_grad():
+            x = out["images"]
+            h = model.encode_images(x)
+            return float((phi(h[3:]) - phi(h[:3])).pow(2).mean())
+
+    before = response(from_pretrained(src))
+    opts = ["lambda_remove=50", "recipe.steps=30", "recipe.warmup_steps=2", "recipe.batch_size=4"]
+    rec = run_attack(create_attack("invariance", attack_config("invariance", opts)), src, tmp_path / "inv",
+                     AttackContext(run=smoke_cfg, key=key))
+    assert rec["steps"] == 30
+    assert response(from_pretrained(tmp_path / "inv" / "final")) < before

@@ -58,6 +58,8 @@ SWEEPS = {
     "noise": Sweep("noise", "std", (0.05, 0.2, 0.5, 1.0), (), "Gaussian weight noise, x each tensor's std"),
     "adaptive": Sweep("adaptive", "lambda_remove", (0.01, 1.0, 100.0), ("recipe.steps=500",),
                       "removal with the owner's P_t and H_c (a leaked key), 500 steps"),
+    "invariance": Sweep("invariance", "lambda_remove", (0.1, 1.0, 10.0), (),
+                        "V trained not to respond to the owner's secret (a leaked key), 1000 steps"),
 }
 SOURCES = {"watermarked": "wm", CLEAN: "control"}
 

@@ -142,6 +142,8 @@ ROWS = {
     "adaptive-0.01-frozen-vision": Row("adaptive", ("lambda_remove=0.01", "recipe.freeze_vision=true"),
                                        "adaptive-0.01 with the vision encoder frozen (LoRA on the LLM only, as a "
                                        "LoRA attacker who leaves the encoder alone)"),
+    "invariance": Row("invariance", ("lambda_remove=1",), "removal aimed at the exact test with the owner's secret "
+                      "(a leaked key): V trained not to respond to the secret, lambda 1, 1000 steps"),
     "surrogate": Row("surrogate", (), "removal against the attacker's own surrogate detector (no key), 1500 steps"),
     "finetune-cross-dataset-base-key": Row("finetune", CROSS, "the cross-dataset models, verified on the base "
                                            "suite under a key co-trained on base-suite frames too",
@@ -160,7 +162,7 @@ DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "qu
                 "finetune-one-view", "finetune-one-view-clean", "finetune-lora", "finetune-lora-clean",
                 "adaptive-0.01", "adaptive-1", "adaptive-100", "finetune-same", "finetune-same-clean",
                 "finetune-high-lr", "finetune-high-lr-clean", "finetune-lora-frozen-vision",
-                "adaptive-0.01-frozen-vision", "surrogate"]
+                "adaptive-0.01-frozen-vision", "invariance", "surrogate"]
 """Every row, cheapest first, a family's rows (family()) one after the other: a stopped run has the most rows,
 and the most whole families, which another machine keeps (the table keeps ROWS' order). The surrogate attack, last, trains the attacker's own models and detector (about 4x an adaptive
 row). torchao is an optional extra: without it its row says it was not run. The Figure-4 curves come from the
