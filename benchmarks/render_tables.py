@@ -71,7 +71,8 @@ STUDY_TABLES = {  # table name -> (study module, its table function, the results
        for s in ("", "_high_lr_negatives", "_causal", "_default")},
 }
 TABLES = {"benign": benign, **{name: study(*spec) for name, spec in STUDY_TABLES.items()}}
-STUDY_VALUES = {"demo": ("fresh_clone", "values", "demo.json")}
+STUDY_VALUES = {"demo": ("fresh_clone", "values", "demo.json"),
+                "robustness_default": ("robustness", "values", "robustness_default.json")}
 """Prose numbers: ``<!-- v:STUDY.NAME -->text<!-- /v -->`` is rewritten to ``values(results)[NAME]`` of the
 study's module (a number in a sentence cannot drift from its results file either)."""
 
@@ -86,7 +87,7 @@ def render(text: str) -> str:
             if m.group(1) not in got:
                 raise SystemExit(f"<!-- v:{study_name}.{m.group(1)} -->: {module}.{fn} has no value {m.group(1)!r}")
             return f"<!-- v:{study_name}.{m.group(1)} -->{got[m.group(1)]}<!-- /v -->"
-        text = re.sub(rf"<!-- v:{study_name}\.(\w+) -->.*?<!-- /v -->", value, text)
+        text = re.sub(rf"<!-- v:{study_name}\.([\w.-]+) -->.*?<!-- /v -->", value, text)
     for name, fn in TABLES.items():
         body = fn()
         if body is None:

@@ -784,6 +784,22 @@ def table(r: dict) -> str:
     return "\n".join(lines)
 
 
+def values(r: dict) -> dict[str, str]:
+    """The numbers prose quotes from a report: ``<row>.sr``, ``<row>.wic``, ``<row>.p`` (two significant digits) and
+    ``<row>.decision`` of every measured row, and ``tau_sr``."""
+    out = {}
+    for a in r["attacks"]:
+        if "skipped" in a:
+            continue
+        out.update({f"{a['name']}.sr": f"{a['sr']:.2f}", f"{a['name']}.wic": f"{a['wic']:.2g}",
+                    f"{a['name']}.decision": a["decision"]})
+        if a.get("log10_p") is not None:
+            out[f"{a['name']}.p"] = f"1e{a['log10_p']:.0f}" if a["p_value"] == 0 else f"{a['p_value']:.2g}"
+        if "tau_sr" in a:
+            out["tau_sr"] = f"{a['tau_sr']:.3f}"
+    return out
+
+
 def every_row(command: str) -> str:
     """A call's command without its ``--rows`` choice: the one that measures (or keeps) every row."""
     return re.sub(r" --rows \S+", "", command)
