@@ -786,7 +786,7 @@ def table(r: dict) -> str:
 
 def values(r: dict) -> dict[str, str]:
     """The numbers prose quotes from a report: ``<row>.sr``, ``<row>.wic``, ``<row>.p`` (two significant digits) and
-    ``<row>.decision`` of every measured row, and ``tau_sr``."""
+    ``<row>.decision`` of every measured row, and ``tau_sr`` (the unattacked row's: the protected suite's)."""
     out = {}
     for a in r["attacks"]:
         if "skipped" in a:
@@ -795,7 +795,7 @@ def values(r: dict) -> dict[str, str]:
                     f"{a['name']}.decision": a["decision"]})
         if a.get("log10_p") is not None:
             out[f"{a['name']}.p"] = f"1e{a['log10_p']:.0f}" if a["p_value"] == 0 else f"{a['p_value']:.2g}"
-        if "tau_sr" in a:
+        if a["name"] == "none":  # the protected suite's gate (rows verified on the base suite have their own)
             out["tau_sr"] = f"{a['tau_sr']:.3f}"
     return out
 
