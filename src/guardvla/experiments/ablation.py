@@ -17,3 +17,24 @@ def table(r: dict) -> str | None:
                  f"co-trained on {r['positive']} against {', '.join(r['negatives'])}; the other models were never "
                  f"seen by the trigger modules. `{r['command'].strip()}`")
     return "\n".join(lines)
+
+
+UNSEEN_ROLES = ("heldout-clean", "null-clean", "null-noise", "other-owner", "base")
+
+
+def values(r: dict) -> dict[str, str]:
+    """The numbers docs/ablation.md quotes: per module, the highest WIC of a model the trigger modules never saw
+    (over every seed: ``<module>.unseen_max``, with ``_model`` and ``_seed``) and the range of those models' means
+    over seeds (``<module>.unseen_mean_min`` / ``_max``)."""
+    roles = {n: v["role"] for n, v in r["modules"][0]["wic"].items()}
+    unseen = [n for n, role in roles.items() if role in UNSEEN_ROLES]
+    out = {}
+    for m in r["modules"]:
+        mod = m["module"]
+        runs = [v for v in r["runs"].values() if v["module"] == mod]
+        top, model, seed = max((v["wic"][n], n, v["seed"]) for v in runs for n in unseen)
+        means = [m["wic"][n]["mean"] for n in unseen]
+        out.update({f"{mod}.unseen_max": f"{top:.3f}", f"{mod}.unseen_max_model": model,
+                    f"{mod}.unseen_max_seed": str(seed), f"{mod}.unseen_mean_min": f"{min(means):.3f}",
+                    f"{mod}.unseen_mean_max": f"{max(means):.3f}"})
+    return out
