@@ -9,17 +9,23 @@ extras=""
 [ "${1:-}" = "--dev" ] && extras="[dev]"
 
 need=()
-pkgs="libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6"
-[ -n "$extras" ] && pkgs="$pkgs chromium"  # --dev: the headless browser that tests/test_report.py opens reports in
-for pkg in $pkgs; do
+for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need+=("$pkg")
 done
 if [ ${#need[@]} -gt 0 ]; then
-  echo "installing system packages: ${need[*]}"
+  echo "installing offscreen rendering libraries: ${need[*]}"
   SUDO=""
   [ "$(id -u)" -ne 0 ] && SUDO="sudo"
   $SUDO apt-get update -qq
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need[@]}" >/dev/null
+fi
+# --dev: the headless browser that tests/test_report.py opens reports in (its browser check skips without it)
+if [ -n "$extras" ] && ! dpkg -s chromium >/dev/null 2>&1; then
+  echo "installing chromium (for the report test)"
+  SUDO=""
+  [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+  { $SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq chromium >/dev/null; } \
+    || echo "chromium could not be installed: tests/test_report.py's browser check will be skipped"
 fi
 
 PY="${PYTHON:-python3}"
