@@ -259,3 +259,21 @@ def full_table(r: dict) -> str:
     m = r["machine"]
     return (table(r) + f"\n\n`{r['command']}` on {m['cpu']} ({m['cpu_count']} cores, precision "
             f"{m['auto_precision']}); {r['rollouts_per_model']} rollouts per model, tau_sr {r['tau_sr']:.3f}.")
+
+
+def values(r: dict) -> dict[str, str]:
+    """The numbers docs/evidence.md quotes: the owner's models' share of their response inside the subspace
+    (``owner_fraction_min``), the range of the innocents that respond at all (``innocent_fraction_min`` / ``_max``;
+    a frozen encoder's response is none), the owner's largest p
+    (``owner_p_max``), and the two smallest innocent p-values with their recipes (``innocent_p1``,
+    ``innocent_p1_recipe``, ``innocent_p2``, ``innocent_p2_recipe``)."""
+    owner = [m for m in r["models"] if m["role"] != "innocent"]
+    innocent = sorted((m for m in r["models"] if m["role"] == "innocent"), key=lambda m: m["p_value"])
+    top = max(owner, key=lambda m: m["log10_p"])
+    responding = [m["fraction"] for m in innocent if m["fraction"] > 0]
+    return {"owner_fraction_min": f"{100 * min(m['fraction'] for m in owner):.0f}",
+            "innocent_fraction_min": f"{100 * min(responding):.0f}",
+            "innocent_fraction_max": f"{100 * max(responding):.0f}",
+            "owner_p_max": f"{top['p_value']:.2g}",
+            "innocent_p1": f"{innocent[0]['p_value']:.2g}", "innocent_p1_recipe": innocent[0]["recipe"],
+            "innocent_p2": f"{innocent[1]['p_value']:.2g}", "innocent_p2_recipe": innocent[1]["recipe"]}
