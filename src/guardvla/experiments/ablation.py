@@ -1,4 +1,4 @@
-"""The trigger-module ablation (benchmarks/ablation.py). Its tables (its run is still in the script: issue 34 moves it here)."""
+"""The trigger-module ablation (benchmarks/ablation.py). Its tables (its run is still in the benchmark script, not yet moved here)."""
 
 from __future__ import annotations
 

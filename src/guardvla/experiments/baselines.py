@@ -1,4 +1,4 @@
-"""The conventional baselines (benchmarks/baselines.py): fingerprinting and adversarial examples. Its tables (its run is still in the script: issue 34 moves it here)."""
+"""The conventional baselines (benchmarks/baselines.py): fingerprinting and adversarial examples. Its tables (its run is still in the benchmark script, not yet moved here)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The benign study (benchmarks/benign.py): the clean model's SR per task against the scripted expert. Its tables (its run is still in the script: issue 34 moves it here)."""
+"""The benign study (benchmarks/benign.py): the clean model's SR per task against the scripted expert. Its tables (its run is still in the benchmark script, not yet moved here)."""
 
 from __future__ import annotations
 

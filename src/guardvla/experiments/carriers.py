@@ -1,4 +1,4 @@
-"""The carrier study (benchmarks/carriers.py): fidelity, robustness and speed of every carrier. Its tables (its run is still in the script: issue 34 moves it here)."""
+"""The carrier study (benchmarks/carriers.py): fidelity, robustness and speed of every carrier. Its tables (its run is still in the benchmark script, not yet moved here)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The imprint probe (benchmarks/imprint_probe.py): settings of the keyed-head imprint. Its tables (its run is still in the script: issue 34 moves it here)."""
+"""The imprint probe (benchmarks/imprint_probe.py): settings of the keyed-head imprint. Its tables (its run is still in the benchmark script, not yet moved here)."""
 
 from __future__ import annotations
 

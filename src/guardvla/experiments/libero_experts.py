@@ -1,4 +1,4 @@
-"""The LIBERO scripted experts (benchmarks/libero_experts.py): success per task. Its tables (its run is still in the script: issue 34 moves it here)."""
+"""The LIBERO scripted experts (benchmarks/libero_experts.py): success per task. Its tables (its run is still in the benchmark script, not yet moved here)."""
 
 from __future__ import annotations
 
