@@ -64,6 +64,14 @@ class Attack(abc.ABC):
         """Why this attack cannot run on this machine (an optional dependency missing), or None."""
         return None
 
+    def require(self, ctx: AttackContext, holds: str) -> None:
+        """One-line errors for a training attack on the key (``holds``: what the attacker is assumed to hold)
+        that lacks the key, the run config or the source checkpoint."""
+        if ctx.key is None:
+            raise GuardVLAError(f"the {self.name} attack needs the owner's key (it assumes the attacker holds {holds})")
+        if ctx.run is None or ctx.source is None or ctx.workdir is None:
+            raise GuardVLAError(f"the {self.name} attack needs the run config (its data) and the source checkpoint")
+
     @abc.abstractmethod
     def apply(self, model: VLA, ctx: AttackContext) -> VLA:
         """Return the attacked model (``model`` may be changed in place). Weight-space attacks run under

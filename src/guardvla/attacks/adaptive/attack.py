@@ -18,7 +18,6 @@ import torch.nn.functional as F
 
 from guardvla.attacks import register_attack
 from guardvla.attacks.base import Attack, AttackConfig, AttackContext
-from guardvla.config import GuardVLAError
 from guardvla.guard.imprint import view_indices
 from guardvla.models import VLA, from_pretrained
 from guardvla.run.pipeline import backend_corpus, base_env_data, ensure_dataset
@@ -92,10 +91,7 @@ class Adaptive(Attack):
     uses_key = True
 
     def apply(self, model: VLA, ctx: AttackContext) -> VLA:
-        if ctx.key is None:
-            raise GuardVLAError("the adaptive attack needs the owner's key (it assumes the attacker holds P_t and H_c)")
-        if ctx.run is None or ctx.source is None or ctx.workdir is None:
-            raise GuardVLAError("the adaptive attack needs the run config (its data) and the source checkpoint")
+        self.require(ctx, "P_t and H_c")
         key, c, run = ctx.key, self.cfg, ctx.run
         ctx.key.check_compatible(model)
         embed = None

@@ -18,7 +18,6 @@ import torch.nn.functional as F
 
 from guardvla.attacks import register_attack
 from guardvla.attacks.base import Attack, AttackConfig, AttackContext
-from guardvla.config import GuardVLAError
 from guardvla.guard.imprint import view_indices
 from guardvla.models import VLA, from_pretrained
 from guardvla.run.pipeline import backend_corpus, base_env_data, ensure_dataset
@@ -87,10 +86,7 @@ class Invariance(Attack):
     uses_key = True
 
     def apply(self, model: VLA, ctx: AttackContext) -> VLA:
-        if ctx.key is None:
-            raise GuardVLAError("the invariance attack needs the owner's key (it assumes the attacker holds its secret)")
-        if ctx.run is None or ctx.source is None or ctx.workdir is None:
-            raise GuardVLAError("the invariance attack needs the run config (its data) and the source checkpoint")
+        self.require(ctx, "its secret")
         key, c, run = ctx.key, self.cfg, ctx.run
         carrier, secret = key.carrier(), key.meta["owner_secret"]
         env, data = (run.env, run.data) if c.suite == "same" else base_env_data(run)
