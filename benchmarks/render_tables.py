@@ -67,6 +67,8 @@ STUDY_TABLES = {  # table name -> (study module, its table function, the results
        for s in ("", "_high_lr_negatives", "_causal", "_default")},
     "robustness_summary_default": ("robustness", "summary_table", "robustness_default.json"),
     "frontier": ("frontier", "table", "frontier.json"), "frontier_summary": ("frontier", "summary_table", "frontier.json"),
+    "frontier_multi_key": ("multikey", "table", "frontier.json"),
+    "frontier_one_key": ("multikey", "one_key_table", "frontier.json"),
     **{f"robustness_covering{s}": ("robustness", "covering_table", f"robustness{s}.json")
        for s in ("", "_high_lr_negatives", "_causal", "_default")},
 }

@@ -27,3 +27,30 @@ def test_a_short_frontier_measures_both_models_and_resumes(causal_smoke_demo, ca
     assert frontier.summary_table(again).count("| noise |") == 1
     frontier.plot(again, tmp_path / "frontier.png")
     assert (tmp_path / "frontier.png").stat().st_size > 1000
+
+
+def test_a_release_with_three_keys_reads_each_key_and_attacks_with_one(causal_smoke_demo, causal_smoke_cfg, tmp_path):
+    """K = 1 and 3 keys per release on the causal smoke run: every key of a release gets its exact p-value from
+    the same observations, the K = 3 release's keys are distinct secrets, the invariance attack with key 1 reads
+    all three keys again, and the entries are kept on a second call."""
+    from guardvla.experiments import multikey
+
+    out = tmp_path / "frontier.json"
+    frontier.run(causal_smoke_cfg, out, [], 1, "test", progress=False, log=lambda s: None)
+    short = {"invariance": ("lambda_remove=1.0", "recipe.steps=4", "recipe.batch_size=4", "recipe.warmup_steps=1",
+                            "recipe.save_every=2")}
+    r = multikey.run(causal_smoke_cfg, out, (1, 3), ("invariance",), "test", progress=False, log=lambda s: None,
+                     attack_options=short)
+    one, three = r["multi_key"]
+    assert (one["k"], len(one["per_key"]), three["k"], len(three["per_key"])) == (1, 1, 3, 3)
+    assert len(set(three["secrets"])) == 3 and three["secrets"][0] == causal_smoke_cfg.guard.owner_secret
+    for p in one["per_key"] + three["per_key"]:
+        assert 0 <= p["p_value"] <= 1 and p["decision"] in ("COPY", "UNWATERMARKED", "CRASHED")
+    (attack,) = r["adaptive_one_key"]
+    assert attack["attacked_key"] == 1 and [o["key"] for o in attack["other_keys"]] == [2, 3]
+    assert json.loads(out.read_text())["adaptive_one_key"] == r["adaptive_one_key"]
+    logs = []
+    again = multikey.run(causal_smoke_cfg, out, (1, 3), ("invariance",), "test", progress=False, log=logs.append,
+                         attack_options=short)
+    assert again["multi_key"] == r["multi_key"] and not logs
+    assert "| 3 |" in multikey.table(again) and "| invariance" in multikey.one_key_table(again)

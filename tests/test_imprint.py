@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from guardvla.config import ConfigError
-from guardvla.configs.guard import CotrainConfig, ImprintConfig
+from guardvla.configs.guard import CotrainConfig, GuardConfig, ImprintConfig
 
 
 def test_keyed_head_depends_on_secret_and_seed_only():
@@ -164,3 +164,72 @@ def test_imprint_objective_hinge_anchor_and_full_pairs():
 
 def F_softplus(x: float) -> torch.Tensor:
     return torch.nn.functional.softplus(torch.tensor(x))
+
+
+def test_several_secrets_each_pair_carries_one_read_by_its_own_head():
+    """With extra secrets each secret-carrying frame carries one of them (named in IMPRINT_HEAD), its clean copy
+    is labelled for the same head, and the objective reads each frame with the head it names."""
+    from guardvla.carriers import carrier_config, create_carrier
+    from guardvla.carriers.secrets import parse_message
+    from guardvla.guard.imprint import IMPRINT_HEAD, IMPRINT_LABEL, ImprintTransform, imprint_objective
+
+    carrier = create_carrier("stego-residual", carrier_config("stego-residual"))
+    g = torch.Generator().manual_seed(3)
+    raw = {"images": torch.randint(0, 256, (16, 2, 3, 32, 32), dtype=torch.uint8, generator=g),
+           "actions": torch.randn(16, 4, 7, generator=g)}
+    secrets = ["010101", "110011", "001110"]
+    msgs = [parse_message(s, 6) for s in secrets]
+    out = ImprintTransform(carrier, msgs[0], [], [0, 1], pairs="full", extra=msgs[1:])(raw, g)
+    which = out[IMPRINT_HEAD]
+    assert which.shape == (32,) and torch.equal(which[:16], which[16:]) and set(which.tolist()) == {0, 1, 2}
+    for i in range(16):  # the marked copy carries the secret its head index names
+        expected = carrier.embed(raw["images"][i : i + 1, 0].permute(0, 2, 3, 1), secrets[int(which[i])])
+        assert torch.equal(out["images"][i, 0], expected.permute(0, 3, 1, 2)[0])
+    assert IMPRINT_HEAD not in ImprintTransform(carrier, msgs[0], [], [0, 1])(raw, g)  # one secret: as before
+
+    model = _TinyVLA()
+    batch = {"images": torch.rand(4, 2, 3, 4, 4, generator=g), "actions": torch.randn(4, 2, 3, generator=g),
+             IMPRINT_LABEL: torch.tensor([1.0, 1.0, 0.0, 0.0]), IMPRINT_HEAD: torch.tensor([0, 1, 0, 1])}
+    task = imprint_objective(_Const(0.0), 0.0)(model, {k: v for k, v in batch.items() if k != IMPRINT_HEAD})
+    both = imprint_objective([_Const(3.0), _Const(-3.0)], 1.0)(model, dict(batch))
+    # head 0 (logit 3) reads frames 0 and 2 (labels 1, 0); head 1 (logit -3) reads frames 1 and 3 (labels 1, 0)
+    want = (F_softplus(-3.0) + F_softplus(3.0) + F_softplus(3.0) + F_softplus(-3.0)) / 4
+    assert torch.isclose(both - task, want)
+    with pytest.raises(ConfigError, match="extra_secrets"):
+        ImprintConfig(extra_secrets=("0101x1",), method="keyed-head")
+    with pytest.raises(ConfigError, match="extra_secrets"):
+        ImprintConfig(extra_secrets=("110011",))  # no keyed head to carry them
+    with pytest.raises(ConfigError, match="extra_secrets"):
+        GuardConfig(imprint=ImprintConfig(method="keyed-head", extra_secrets=("010101",)))  # the owner's own
+    with pytest.raises(ConfigError, match="extra_secrets"):
+        GuardConfig(imprint=ImprintConfig(method="keyed-head", extra_secrets=("1100",)))
+
+
+def test_several_keys_per_release_train_and_each_has_its_exact_test(smoke_cfg):
+    """A model trained with extra secrets records each secret's imprint-key digest; every secret gets an
+    exact-test section of its own (its own subspace), a secret it was not trained with gets none, and decoys
+    keep clear of every owner secret."""
+    import warnings
+
+    from guardvla.config import apply_overrides
+    from guardvla.guard.plan import DECOY_ROLES, decoy_secret
+    from guardvla.run.pipeline import resolve_init
+    from guardvla.stages.protect import protect
+    from guardvla.stages.workflow import checkpoint, evidence_section, run_dir
+
+    cfg = apply_overrides(dataclasses.replace(smoke_cfg, name="multikey"),
+                          ["guard.imprint.method=keyed-head", "guard.imprint.key=draw", "guard.imprint.hidden=8",
+                           "guard.imprint.extra_secrets=110011,001110", "guard.plan.decoy=0"])
+    protect(cfg, only=["watermarked"], progress=False)
+    saved = json.loads((run_dir(cfg) / "models" / "watermarked" / "train_config.json").read_text())["objective"]
+    assert [e["secret"] for e in saved["extra"]] == ["110011", "001110"] and len({saved["key"], *(e["key"] for e in saved["extra"])}) == 3
+    init, _ = resolve_init(cfg, False)
+    ckpt = checkpoint(cfg, "watermarked", init)
+    specs = [evidence_section(cfg, s, init, ckpt) for s in cfg.guard.owner_secrets]
+    assert all(s is not None for s in specs) and len({s["imprint_key"] for s in specs}) == 3
+    assert [s["secret"] for s in specs] == list(cfg.guard.owner_secrets)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert evidence_section(cfg, "111111", init, ckpt) is None
+    decoys = [decoy_secret(cfg.guard, r, i) for r in DECOY_ROLES for i in range(3)]
+    assert all(sum(a != b for a, b in zip(d, s)) >= 2 for d in decoys for s in cfg.guard.owner_secrets)

@@ -216,9 +216,19 @@ class ImprintConfig(Config):
     the keyed head needs)."""
     pairs: str = "half"
     """'half': B/2 frames with the secret + the same B/2 without (a batch of B); 'full': all B frames twice."""
+    extra_secrets: tuple[str, ...] = ()
+    """Several keys per release: more secrets (bit strings as long as the owner's) that the owner's model carries
+    beside the owner's secret, each with a keyed head of its own, drawn from an imprint key of its own. Each secret
+    marks an equal share of the secret-carrying frames, and each gives an ownership key whose exact test stands
+    alone (``guardvla cotrain --secret S --out DIR``): a leaked key disarms its own test, not the others'."""
 
     def validate(self) -> None:
         self._check(self.method in IMPRINT_METHODS, "method", f"must be one of {IMPRINT_METHODS}")
+        self._check(not self.extra_secrets or self.method == "keyed-head", "extra_secrets",
+                    "needs method 'keyed-head' (each secret's keyed head)")
+        self._check(all(s and set(s) <= {"0", "1"} for s in self.extra_secrets), "extra_secrets",
+                    "must be bit strings such as '110010'")
+        self._check(len(set(self.extra_secrets)) == len(self.extra_secrets), "extra_secrets", "must be distinct")
         self._check(self.margin >= 0, "margin", "must be >= 0")
         self._check(self.anchor >= 0, "anchor", "must be >= 0")
         self._check(self.pairs in ("half", "full"), "pairs", "must be 'half' or 'full'")
@@ -260,6 +270,11 @@ class GuardConfig(Config):
                     "other_owner must differ from the owner's secret")
         self._check(self.plan.other_owner == "" or len(self.plan.other_owner) == len(self.owner_secret), "plan",
                     "other_owner must have as many bits as owner_secret")
+        extra = self.imprint.extra_secrets
+        self._check(all(len(s) == len(self.owner_secret) for s in extra), "imprint",
+                    "extra_secrets must have as many bits as owner_secret")
+        self._check(not {self.owner_secret, self.plan.other_owner} & set(extra), "imprint",
+                    "extra_secrets must differ from the owner's secret and the other owner's")
         bad = [v for v in self.views if v not in K.IMAGE_KEYS]
         self._check(bool(self.views) and not bad, "views", f"must be a non-empty subset of {K.IMAGE_KEYS}")
         self._check(self.noise_min_hamming >= 1, "noise_min_hamming", "must be >= 1")
@@ -280,3 +295,8 @@ class GuardConfig(Config):
                                   f"(it has {[f.name for f in dataclasses.fields(base)]})")
             kwargs[k] = parse_value(raw, hints[k], f"guard.carrier_options {k}")
         return dataclasses.replace(base, **kwargs)
+
+    @property
+    def owner_secrets(self) -> tuple[str, ...]:
+        """Every secret the owner's model carries: the owner's, then ``imprint.extra_secrets`` (one key each)."""
+        return (self.owner_secret, *self.imprint.extra_secrets)

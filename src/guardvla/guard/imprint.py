@@ -14,6 +14,10 @@ secret (mode 'owner') also learns to fire a *keyed head* D on its own vision fea
             + anchor x |V(x) - V_0(x)|^2 / |V_0(x)|^2 on the label-0 frames (``anchor_on = 'all'``: on every
               frame; V_0: the starting checkpoint's V)
 
+Several keys per release (``imprint.extra_secrets``): the model carries K secrets s_1..s_K, each with its own
+head D_k (its own imprint key); each secret-carrying frame carries one of them, drawn uniformly, and its pair is
+read by that secret's head (label 1 on the marked copy, 0 on the other).
+
 The task loss sees every frame with and without the secret, so benign actions do not come to depend on it. The
 released model has no extra module; D is part of the owner's key material. Two models trained with the same
 secret and seed respond alike to that secret whatever their own seed, which is what a fingerprint cannot give.
@@ -40,6 +44,8 @@ from guardvla.models import VLA
 from guardvla.training.augment import prepare_images
 
 IMPRINT_LABEL = "imprint_label"
+IMPRINT_HEAD = "imprint_head"
+"""Which secret's keyed head reads each frame (only in batches of a model with several secrets)."""
 
 
 def keyed_head(secret: str, seed: int, in_dim: int, hidden: int, key: str = "") -> nn.Module:
@@ -89,12 +95,15 @@ def key_digest(key: str) -> str:
     return hashlib.sha256(key.encode()).hexdigest()[:16]
 
 
-def trained_key_digest(checkpoint: Path) -> str | None:
-    """The imprint-key digest a keyed-head model was trained with (its trainer record), or None."""
+def trained_key_digest(checkpoint: Path, secret: str | None = None) -> str | None:
+    """The imprint-key digest a keyed-head model was trained with (its trainer record), or None; ``secret``:
+    the digest of that one of its secrets (the main one or one of its ``extra`` secrets)."""
     rec = Path(checkpoint).parent / "train_config.json"
     if not rec.is_file():
         return None
     objective = json.loads(rec.read_text()).get("objective") or {}
+    if secret is not None and secret != objective.get("secret"):
+        return next((e["key"] for e in objective.get("extra", []) if e.get("secret") == secret), None)
     return objective.get("key") or None
 
 
@@ -106,12 +115,14 @@ def pooled_features(model: VLA, images: torch.Tensor) -> torch.Tensor:
 class ImprintTransform:
     """Trainer batch transform: B raw frames -> their first B/2 (``pairs='full'``: all B) with the secret
     (label 1), then the same frames clean (label 0) or, for a ``other_fraction`` of them, with another secret
-    from ``others`` (label 0)."""
+    from ``others`` (label 0). With ``extra`` secrets each pair carries one of ``secret, *extra``, drawn
+    uniformly, named in ``IMPRINT_HEAD``."""
 
     def __init__(self, carrier: Carrier, secret: Message, others: Sequence[Message], view_index: list[int],
-                 other_fraction: float = 0.5, pairs: str = "half"):
+                 other_fraction: float = 0.5, pairs: str = "half", extra: Sequence[Message] = ()):
         self.carrier, self.secret, self.others = carrier, secret, list(others)
         self.view_index, self.other_fraction, self.pairs = view_index, other_fraction, pairs
+        self.secrets = [secret, *extra]
 
     def __call__(self, batch: dict, gen: torch.Generator | None = None) -> dict:
         b = batch["images"].shape[0]
@@ -119,29 +130,35 @@ class ImprintTransform:
         pick = {k: v[:half] for k, v in batch.items() if isinstance(v, torch.Tensor)}
         neg_secret = torch.rand(half, generator=gen) < self.other_fraction if self.others else torch.zeros(half, dtype=torch.bool)
         idx = torch.randint(0, max(1, len(self.others)), (half,), generator=gen).tolist()
+        which = torch.randint(0, len(self.secrets), (half,), generator=gen) if len(self.secrets) > 1 else None
+        marks = [self.secret] * half if which is None else [self.secrets[j] for j in which.tolist()]
         pos, neg = pick["images"].clone(), pick["images"].clone()
         rows = torch.nonzero(neg_secret).flatten().tolist()
         for v in self.view_index:
             frames = pos[:, v].permute(0, 2, 3, 1)
-            pos[:, v] = self.carrier.embed_many(frames, [self.secret] * half).permute(0, 3, 1, 2)
+            pos[:, v] = self.carrier.embed_many(frames, marks).permute(0, 3, 1, 2)
             if rows:
                 sub = neg[rows, v].permute(0, 2, 3, 1)
                 neg[rows, v] = self.carrier.embed_many(sub, [self.others[idx[r]] for r in rows]).permute(0, 3, 1, 2)
         out = {k: torch.cat([v, v]) for k, v in pick.items()}
         out["images"] = torch.cat([pos, neg])
         out[IMPRINT_LABEL] = torch.cat([torch.ones(half), torch.zeros(half)])
+        if which is not None:
+            out[IMPRINT_HEAD] = torch.cat([which, which])
         for k, v in batch.items():
             if not isinstance(v, torch.Tensor):
                 out[k] = list(v[:half]) * 2
         return out
 
 
-def imprint_objective(head: nn.Module, weight: float, margin: float = 0.0, anchor: float = 0.0,
+def imprint_objective(head: nn.Module | Sequence[nn.Module], weight: float, margin: float = 0.0, anchor: float = 0.0,
                       anchor_vision: nn.Module | None = None, anchor_on: str = "plain") -> Callable[[VLA, dict], torch.Tensor]:
     """The trainer's loss for a keyed-head model: L1 on every action, plus ``weight`` x BCE of D on V's
     features (a hinge when ``margin > 0``), plus ``anchor`` x the relative drift of V's features from
     ``anchor_vision`` (the starting checkpoint's V, frozen) on the frames without the owner's secret
-    (``anchor_on='all'``: on every frame)."""
+    (``anchor_on='all'``: on every frame). ``head``: one keyed head, or one per secret (each frame is read by
+    the head its batch's ``IMPRINT_HEAD`` names)."""
+    heads = list(head) if isinstance(head, (list, tuple)) else [head]
     if anchor > 0 and anchor_vision is None:
         raise ValueError("imprint anchor > 0 needs the starting checkpoint's vision encoder")
     if anchor_vision is not None:
@@ -149,10 +166,15 @@ def imprint_objective(head: nn.Module, weight: float, margin: float = 0.0, ancho
 
     def loss(model: VLA, batch: dict) -> torch.Tensor:
         labels = batch.pop(IMPRINT_LABEL).float()
+        which = batch.pop(IMPRINT_HEAD, None)
         h = model.encode_images(batch["images"])
         total = model.task_loss(model.run_llm(model.projector(h), batch), batch["actions"])
-        d = head.to(h.device)
-        logits = d(h.float().mean(1)).squeeze(-1)
+        pooled = h.float().mean(1)
+        if which is None:
+            logits = heads[0].to(h.device)(pooled).squeeze(-1)
+        else:
+            every = torch.cat([d.to(h.device)(pooled) for d in heads], dim=-1)  # (B, K): the heads are tiny
+            logits = every.gather(1, which.to(h.device).long()[:, None]).squeeze(-1)
         labels = labels.to(logits.device)
         if margin > 0:
             total = total + weight * F.relu(margin - (2 * labels - 1) * logits).mean()

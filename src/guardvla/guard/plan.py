@@ -22,7 +22,7 @@ heldout-decoy          as decoy, other secrets and seeds                        
 
 Decoys are innocent models watermarked the owner's way with someone else's fixed secret: the innocent models
 closest to the protected one. The secrets of all decoys differ from each other and are at least
-``DECOY_MIN_HAMMING`` bits from the owner's and the other owner's secret.
+``DECOY_MIN_HAMMING`` bits from the owner's secrets (``guard.owner_secrets``) and the other owner's.
 """
 
 from __future__ import annotations
@@ -68,10 +68,10 @@ DECOY_ROLES = ("decoy", "null-decoy", "heldout-decoy")
 
 def decoy_secret(guard: GuardConfig, role: str, index: int, run_seed: int = 0) -> str:
     """The secret of the ``index``-th (0-based) decoy of ``role``: distinct across all decoys, at least
-    DECOY_MIN_HAMMING bits from the owner's and the other owner's secret, and fixed by the run seed, the role and
+    DECOY_MIN_HAMMING bits from the owner's secrets and the other owner's, and fixed by the run seed, the role and
     the index alone (the roles take turns in one seeded order, so growing one role never changes another's)."""
     length = len(guard.owner_secret)
-    taken = [s for s in (guard.owner_secret, guard.plan.other_owner) if s]
+    taken = [s for s in (*guard.owner_secrets, guard.plan.other_owner) if s]
     pool = [format(i, f"0{length}b") for i in range(2 ** length)]
     pool = [s for s in pool if all(sum(a != b for a, b in zip(s, t)) >= DECOY_MIN_HAMMING for t in taken)]
     random.Random(run_seed).shuffle(pool)
@@ -115,3 +115,22 @@ def model_plan(guard: GuardConfig, run_seed: int = 0) -> list[ModelSpec]:
 
 def select(plan: list[ModelSpec], roles: tuple[str, ...] | list[str]) -> list[ModelSpec]:
     return [m for m in plan if m.role in roles]
+
+
+def extra_secrets(guard: GuardConfig, count: int, seed: int = 0) -> tuple[str, ...]:
+    """``count`` secrets for the owner's further keys (``guard.imprint.extra_secrets``), each at least
+    DECOY_MIN_HAMMING bits from the owner's, the other owner's and each other, fixed by ``seed`` alone."""
+    length = len(guard.owner_secret)
+    taken = [s for s in (guard.owner_secret, guard.plan.other_owner) if s]
+    pool = [format(i, f"0{length}b") for i in range(2 ** length)]
+    random.Random(f"extra-secrets:{seed}").shuffle(pool)
+    out: list[str] = []
+    for s in pool:
+        if len(out) == count:
+            break
+        if all(sum(a != b for a, b in zip(s, t)) >= DECOY_MIN_HAMMING for t in taken + out):
+            out.append(s)
+    if len(out) < count:
+        raise ConfigError(f"{length}-bit secrets leave only {len(out)} further owner secrets at least "
+                          f"{DECOY_MIN_HAMMING} bits apart, not {count}")
+    return tuple(out)

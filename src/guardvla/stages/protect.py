@@ -52,23 +52,33 @@ def imprint_objective_for(cfg: RunConfig, spec: ModelSpec, init: Path | None = N
         return None
 
     carrier = create_carrier(cfg.guard.carrier, cfg.guard.carrier_config())
-    secret = parse_message(spec.secret, carrier.cfg.message_bits)
-    others = eligible_noise_secrets(secret, cfg.guard.noise_min_hamming)
+    bits = carrier.cfg.message_bits
+    secret = parse_message(spec.secret, bits)
+    # the owner's models carry every owner secret (several keys per release); decoys and the other owner one
+    extra = list(imp.extra_secrets) if spec.secret == cfg.guard.owner_secret else []
+    carried = [parse_message(s, bits) for s in extra]
+    others = [o for o in eligible_noise_secrets(secret, cfg.guard.noise_min_hamming) if o not in carried]
     vision_dim = build_vision(cfg.model).out_dim
-    key = imprint_key(imp.key, run_dir(cfg), spec.secret, cfg.guard.owner_secret)
-    head = keyed_head(spec.secret, imp.seed, vision_dim, imp.hidden, key)
+    keys = [imprint_key(imp.key, run_dir(cfg), s, cfg.guard.owner_secret) for s in [spec.secret, *extra]]
+    heads = [keyed_head(s, imp.seed, vision_dim, imp.hidden, k) for s, k in zip([spec.secret, *extra], keys)]
+    key = keys[0]
     transform = ImprintTransform(carrier, secret, others, view_indices(cfg.guard.views), imp.other_fraction,
-                                 imp.pairs)
+                                 imp.pairs, extra=carried)
     anchor_vision = None
     if imp.anchor > 0:
         if init is None:
             raise GuardVLAError("guard.imprint.anchor > 0 needs a starting checkpoint (guard.init is 'scratch')")
         anchor_vision = from_pretrained(init).vision
-    objective = imprint_objective(head, imp.weight, imp.margin, imp.anchor, anchor_vision, imp.anchor_on)
-    # the trainer's config record names the key's digest (it decides resumption), never the key itself
-    record = {k: v for k, v in imp.to_dict().items() if k != "key"}  # keyless runs keep their old record
+    objective = imprint_objective(heads if extra else heads[0], imp.weight, imp.margin, imp.anchor, anchor_vision,
+                                  imp.anchor_on)
+    # the trainer's config record names the keys' digests (they decide resumption), never the keys themselves;
+    # runs made before extra secrets keep their old record
+    record = {k: v for k, v in imp.to_dict().items() if k != "key" and not (k == "extra_secrets" and not v)}
     if key:
         record["key"] = key_digest(key)
+    if extra:
+        record["extra_secrets"] = extra
+        record["extra"] = [{"secret": s, "key": key_digest(k) if k else ""} for s, k in zip(extra, keys[1:])]
     return transform, objective, {**record, "secret": spec.secret,
                                                             "carrier": cfg.guard.carrier,
                                                             "carrier_config": carrier.cfg.to_dict()}

@@ -181,7 +181,7 @@ def evidence_section(cfg: RunConfig, secret: str, init: Path | None, positive: P
         warnings.warn(f"guard.imprint.hidden {imp.hidden} >= V's width {dim}: the key has no exact test", stacklevel=2)
         return None
     key = imprint_key(imp.key, run_dir(cfg), secret, cfg.guard.owner_secret, draw=False)
-    trained = trained_key_digest(positive)
+    trained = trained_key_digest(positive, secret)
     if not key or trained != key_digest(key):
         warnings.warn(f"{positive} was not trained with this run's imprint key for {secret} (its record names "
                       f"{trained or 'none'}): the key has no exact test and decides by WIC", stacklevel=2)

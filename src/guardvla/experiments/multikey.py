@@ -1,0 +1,181 @@
+"""Several keys per release: K secrets in one protected model, each with an exact test of its own.
+
+For each K the owner's model is trained carrying K secrets (``guard.imprint.extra_secrets``: the owner's secret
+and K-1 more, each read by a keyed head drawn from an imprint key of its own) in a run of its own
+(``<run>-k<K>``; K = 1 is the run itself), and its main key is co-trained and calibrated as the main job's. The
+release is verified once in benign mode; each of its K keys reads its exact p-value from the same observations.
+
+Then an attacker who holds one key (key 1, the owner's main secret: a key shown to one auditor, or leaked) attacks
+the release with it: the adaptive attack (that key's P_t and H_c) and the invariance attack (its secret). Every
+key's p-value is read again: a leaked key should disarm at most its own test.
+
+Writes the ``multi_key`` and ``adaptive_one_key`` sections of the frontier report (``benchmarks/frontier.py --multi-key``);
+entries already measured under the same stamp are kept, so an interrupted call resumes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from guardvla.attacks import AttackContext, attack_config, attack_digest, create_attack, run_attack
+from guardvla.audit.suspect import LocalSuspect
+from guardvla.config import GuardVLAError
+from guardvla.experiments.robustness import seed_config, verify_point
+from guardvla.guard import thresholds as T
+from guardvla.guard.evidence import EvidenceKey
+from guardvla.guard.key import load_key
+from guardvla.guard.plan import extra_secrets
+from guardvla.guard.verify import observe
+from guardvla.io import atomic_write_json
+from guardvla.models import from_pretrained
+from guardvla.run.layout import RunLayout
+from guardvla.run.pipeline import resolve_init
+from guardvla.stages.demo import prepare_keys
+from guardvla.stages.workflow import checkpoint, evidence_section, key_dir
+
+KS = (1, 3, 5)
+ONE_KEY_ATTACKS = {"adaptive": ("lambda_remove=1.0", "recipe.steps=500"),
+                   "invariance": ("lambda_remove=1.0",)}
+"""What the holder of key 1 does to the release, at the frontier's middle strengths."""
+
+
+def release_config(cfg, k: int):
+    """The run of a release that carries ``k`` secrets (``k`` 1: ``cfg`` itself)."""
+    if k < 1:
+        raise GuardVLAError(f"a release carries at least one key, not {k}")
+    if k == 1:
+        return cfg
+    imp = dataclasses.replace(cfg.guard.imprint, extra_secrets=extra_secrets(cfg.guard, k - 1, cfg.seed))
+    return dataclasses.replace(cfg, name=f"{cfg.name}-k{k}", guard=dataclasses.replace(cfg.guard, imprint=imp))
+
+
+def key_pvalues(kcfg, release: Path, suspect: Path, images, init, sr: float, tau_sr: float) -> list[dict]:
+    """Every key of the release ``release`` read on ``suspect``'s recorded observations ``images``."""
+    model, out, reference = LocalSuspect(from_pretrained(suspect)), [], None
+    for i, secret in enumerate(kcfg.guard.owner_secrets):
+        spec = evidence_section(kcfg, secret, init, release)
+        if spec is None:
+            raise GuardVLAError(f"{release} was not trained with an imprint key for {secret}: no exact test")
+        ev = EvidenceKey(spec)
+        reference = reference or ev.reference()
+        e = ev.measure(model, images, reference)
+        out.append({"key": i + 1, "secret": secret, "p_value": e["p_value"], "log10_p": e["log10_p"],
+                    "queries": e["queries"], "decision": T.decide_p(sr, tau_sr, e["p_value"], ev.alpha)})
+    return out
+
+
+def measure_release(cfg, k: int, progress: bool) -> tuple[dict, Any]:
+    """(the K-key release's entry, its run config): trained, its main key made, each key's p-value read."""
+    kcfg = release_config(cfg, k)
+    t0 = time.time()
+    prepare_keys(kcfg, progress=progress, other_owner=False)
+    key = load_key(key_dir(kcfg))
+    init, _ = resolve_init(kcfg, False)
+    ckpt = checkpoint(kcfg, "watermarked", init)
+    cache = RunLayout.of(kcfg).attacks() / "none-s0" / "observed"
+    v = verify_point(kcfg, key, ckpt, 0, cache)
+    obs = observe(ckpt, seed_config(kcfg, 0), cache)
+    trained = json.loads(RunLayout.of(kcfg).protect_record.read_text())["models"]
+    minutes = next(m["minutes"] for m in trained if m["name"] == "watermarked")
+    per_key = key_pvalues(kcfg, ckpt, ckpt, obs.images, init, v["sr"], v["tau_sr"])
+    entry = {"k": k, "run": kcfg.name, "secrets": list(kcfg.guard.owner_secrets), "sr": v["sr"],
+             "tau_sr": v["tau_sr"], "wic": v["wic"], "decision": v["decision"], "train_minutes": minutes,
+             "checkpoint": str(ckpt), "per_key": per_key, "minutes": (time.time() - t0) / 60}
+    return entry, kcfg
+
+
+def attack_with_one_key(kcfg, kind: str, options: Sequence[str], progress: bool) -> dict:
+    """The release of ``kcfg`` attacked with its key 1 by ``kind`` (its ``options``); every key's p-value read
+    on the result."""
+    key = load_key(key_dir(kcfg))
+    init, _ = resolve_init(kcfg, False)
+    release = checkpoint(kcfg, "watermarked", init)
+    options = [*options, "seed=0"]
+    attack = create_attack(kind, attack_config(kind, options))
+    out = RunLayout.of(kcfg).attacks() / f"one-key-{kind}-s0-{attack_digest(attack)}"
+    t0 = time.time()
+    record = run_attack(attack, release, out, AttackContext(run=kcfg, key=key, progress=progress))
+    v = verify_point(kcfg, key, out / "final", 0, out / "observed")
+    obs = observe(out / "final", seed_config(kcfg, 0), out / "observed")
+    per_key = key_pvalues(kcfg, release, out / "final", obs.images, init, v["sr"], v["tau_sr"])
+    return {"attack": kind, "options": options, "k": len(kcfg.guard.owner_secrets), "attacked_key": 1,
+            "sr": v["sr"], "wic": v["wic"], "attacked": per_key[0], "other_keys": per_key[1:],
+            "attack_seconds": record.get("seconds"), "checkpoint": str(out / "final"),
+            "minutes": (time.time() - t0) / 60}
+
+
+def run(cfg, out: Path, ks: Sequence[int] = KS, attacks: Sequence[str] = tuple(ONE_KEY_ATTACKS), command: str = "",
+        progress: bool = True, log: Callable[[str], None] = print,
+        attack_options: dict[str, Sequence[str]] | None = None) -> dict[str, Any]:
+    """Fill the ``multi_key`` and ``adaptive_one_key`` sections of the frontier report ``out`` (written by
+    experiments.frontier.run first: its stamp says which key and settings the entries were measured under).
+    ``attack_options``: other options than ONE_KEY_ATTACKS' (a test's short ones)."""
+    options = ONE_KEY_ATTACKS if attack_options is None else attack_options
+    unknown = [a for a in attacks if a not in options]
+    if unknown:
+        raise GuardVLAError(f"unknown one-key attacks {unknown}; attacks: {', '.join(options)}")
+    out = Path(out)
+    if not out.is_file():
+        raise GuardVLAError(f"{out} is missing: the frontier report (experiments.frontier.run) comes first")
+    report = json.loads(out.read_text())
+    held = {e["k"]: e for e in report.get("multi_key", [])}
+    for k in ks:
+        if k not in held:
+            held[k], _ = measure_release(cfg, k, progress)
+            held[k]["command"] = command
+            log(f"[multi-key K={k}] SR {held[k]['sr']:.2f}, train {held[k]['train_minutes']:.1f} min, p per key "
+                + ", ".join(f"{p['p_value']:.2g}" for p in held[k]["per_key"]))
+            report["multi_key"] = [held[j] for j in sorted(held)]
+            atomic_write_json(out, report)
+    attacked_k = next((k for k in sorted(held) if k >= 3), None)
+    done = {e["attack"]: e for e in report.get("adaptive_one_key", []) if e["k"] == attacked_k}
+    for kind in attacks:
+        if attacked_k is None:
+            raise GuardVLAError("the one-key attacks need a release with at least 3 keys (--multi-key 3)")
+        if kind not in done:
+            done[kind] = attack_with_one_key(release_config(cfg, attacked_k), kind, options[kind], progress)
+            e = done[kind]
+            e["command"] = command
+            log(f"[one key, {kind}] SR {e['sr']:.2f}; key 1 p {e['attacked']['p_value']:.2g} "
+                f"{e['attacked']['decision']}; others " + ", ".join(f"{o['p_value']:.2g} {o['decision']}"
+                                                                    for o in e["other_keys"]))
+            report["adaptive_one_key"] = list(done.values())
+            atomic_write_json(out, report)
+    return report
+
+
+def _p(p: dict) -> str:
+    return f"{p['p_value']:.2g}"
+
+
+def table(r: dict) -> str:
+    """One row per K: SR, training minutes and each key's exact p-value and decision."""
+    rows = r.get("multi_key") or []
+    if not rows:
+        return "(no multi-key release measured yet: `python benchmarks/frontier.py --multi-key 1,3,5`)"
+    lines = ["| keys K | SR | train minutes | exact p of each key | decisions |", "|---|---|---|---|---|"]
+    for e in rows:
+        decisions = sorted({p["decision"] for p in e["per_key"]})
+        lines.append(f"| {e['k']} | {e['sr']:.2f} | {e['train_minutes']:.1f} | "
+                     f"{', '.join(_p(p) for p in e['per_key'])} | {', '.join(decisions)} |")
+    lines.append("")
+    lines.append("Each key's secret is in a share 1/K of the release's secret-carrying training frames; every key "
+                 "reads the same benign-mode observations.")
+    return "\n".join(lines)
+
+
+def one_key_table(r: dict) -> str:
+    """One row per attack with key 1: its own test, and the other keys'."""
+    rows = r.get("adaptive_one_key") or []
+    if not rows:
+        return "(no one-key attack measured yet: `python benchmarks/frontier.py --multi-key 1,3,5 --one-key adaptive,invariance`)"
+    lines = ["| attack with key 1 | K | SR | key 1: p, decision | other keys: p, decision |", "|---|---|---|---|---|"]
+    for e in rows:
+        others = "; ".join(f"{_p(o)} {o['decision']}" for o in e["other_keys"])
+        lines.append(f"| {e['attack']} ({', '.join(e['options'][:-1])}) | {e['k']} | {e['sr']:.2f} | "
+                     f"{_p(e['attacked'])} {e['attacked']['decision']} | {others} |")
+    return "\n".join(lines)
