@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -178,6 +179,29 @@ def test_distill_attack_trains_a_lora_student_against_the_frozen_source(smoke_cf
     assert saved["objective"]["attack"] == "distill" and saved["objective"]["distill_weight"] == 0.9
     before, after = _weights(from_pretrained(tmp_path / "src")), _weights(from_pretrained(tmp_path / "d" / "final"))
     assert any(not torch.equal(before[k], after[k]) for k in before if k.startswith("llm."))
+
+
+def test_distill_extraction_starts_the_student_elsewhere_on_the_attackers_own_data(smoke_cfg, tmp_path):
+    """student='scratch' starts from random weights (not the teacher's) and own_data trains on demonstrations
+    from other initial states than the run's; a bad student is a one-line config error."""
+    from guardvla.attacks.distill.attack import OWN_DATA_SEED
+    from guardvla.models import create_model, from_pretrained
+    from guardvla.run.pipeline import backend_corpus, ensure_dataset
+
+    create_model(smoke_cfg.model, backend_corpus("metaworld")).save_pretrained(tmp_path / "src")
+    opts = ["recipe.steps=2", "recipe.batch_size=4", "recipe.warmup_steps=1", "recipe.save_every=2", "recipe.lora=false",
+            "student=scratch", "own_data=true", "distill_weight=1", "feature_weight=0"]
+    rec = run_attack(create_attack("distill", attack_config("distill", opts)), tmp_path / "src", tmp_path / "x",
+                     AttackContext(run=smoke_cfg))
+    saved = json.loads((tmp_path / "x" / "work" / "train" / "train_config.json").read_text())
+    assert saved["objective"]["student"] == "scratch" and saved["objective"]["own_data"] is True
+    assert saved.get("init_from") in (None, "None", "")
+    own = dataclasses.replace(smoke_cfg, data=dataclasses.replace(smoke_cfg.data, init_seed=OWN_DATA_SEED))
+    assert rec["dataset"] == str(ensure_dataset(own, progress=False)) != str(ensure_dataset(smoke_cfg, progress=False))
+    src, out = _weights(from_pretrained(tmp_path / "src")), _weights(from_pretrained(tmp_path / "x" / "final"))
+    assert sum(torch.equal(src[k], out[k]) for k in src) < len(src) // 2  # not the teacher's weights, moved a bit
+    with pytest.raises(ConfigError, match="student"):
+        attack_config("distill", ["student=teacher"])
 
 
 def test_step_schedule_decays_for_the_last_quarter():

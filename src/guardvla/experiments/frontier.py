@@ -60,7 +60,14 @@ SWEEPS = {
                       "removal with the owner's P_t and H_c (a leaked key), 500 steps"),
     "invariance": Sweep("invariance", "lambda_remove", (0.1, 1.0, 10.0), (),
                         "V trained not to respond to the owner's secret (a leaked key), 1000 steps"),
+    "extraction": Sweep("distill", "student", ("base", "scratch"),
+                        ("own_data=true", "distill_weight=1.0", "feature_weight=0.0", "recipe.lora=false",
+                         "recipe.steps=1000", "recipe.lr=3e-4", "recipe.warmup_steps=50"),
+                        "a student from the public base (or from scratch) trained on the released model's actions "
+                        "on the attacker's own demonstrations of the tasks, 1000 steps, full fine-tuning"),
 }
+EXTRACTION = "extraction"
+"""The family whose points the report also lists as ``extraction`` (student_init, sr, p_value, decision)."""
 SOURCES = {"watermarked": "wm", CLEAN: "control"}
 
 
@@ -152,6 +159,10 @@ def run(cfg, out: Path, families: Sequence[str] = tuple(SWEEPS), seeds: int = 1,
                 log(f"[{family} {sweep.field}={strength} seed {s}] SR {point['sr']:.2f} p {point['p_value']:.3g} "
                     f"{point['decision']}; control SR {point['control_sr']:.2f} {point['control_decision']}")
                 atomic_write_json(out, report)
+    if EXTRACTION in report["families"]:
+        report["extraction"] = [{"student_init": p["strength"], **{k: p[k] for k in p if k.split("control_")[-1] in
+                                 ("sr", "p_value", "log10_p", "wic", "decision")}}
+                                for p in report["families"][EXTRACTION]["points"]]
     atomic_write_json(out, report)
     return report
 
