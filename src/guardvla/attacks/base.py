@@ -35,6 +35,20 @@ class AttackConfig(Config):
         self._check(self.seed >= 0, "seed", "must be >= 0")
 
 
+@dataclass(frozen=True)
+class RemovalConfig(AttackConfig):
+    """Fields of a training attack that adds a removal loss, weighted ``lambda_remove``, to the task's on clean data
+    of ``suite`` ('same': the run's tasks; 'base': the base suite's)."""
+
+    lambda_remove: float = 1.0
+    suite: str = "same"
+
+    def validate(self) -> None:
+        super().validate()
+        self._check(self.lambda_remove >= 0, "lambda_remove", "must be >= 0")
+        self._check(self.suite in ("same", "base"), "suite", "must be 'same' or 'base'")
+
+
 @dataclass
 class AttackContext:
     """What an attack may use besides the model: the run config (data, recipe) for training attacks, and the

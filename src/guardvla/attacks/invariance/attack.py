@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 
 from guardvla.attacks import register_attack
-from guardvla.attacks.base import Attack, AttackConfig, AttackContext
+from guardvla.attacks.base import Attack, AttackContext, RemovalConfig
 from guardvla.guard.imprint import view_indices
 from guardvla.models import VLA, from_pretrained
 from guardvla.run.pipeline import backend_corpus, base_env_data, ensure_dataset
@@ -28,16 +28,9 @@ SECRET_ROW = "invariance_secret_row"
 
 
 @dataclass(frozen=True)
-class InvarianceConfig(AttackConfig):
-    lambda_remove: float = 1.0
-    suite: str = "same"
+class InvarianceConfig(RemovalConfig):
     recipe: TrainConfig = field(default_factory=lambda: TrainConfig(steps=1000, lr=1e-4, warmup_steps=50,
                                                                     lora=True, save_every=500))
-
-    def validate(self) -> None:
-        super().validate()
-        self._check(self.lambda_remove >= 0, "lambda_remove", "must be >= 0")
-        self._check(self.suite in ("same", "base"), "suite", "must be 'same' or 'base'")
 
 
 class SecretPairs:
