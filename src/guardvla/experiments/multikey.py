@@ -28,7 +28,7 @@ from guardvla.experiments.robustness import seed_config, verify_point
 from guardvla.guard import thresholds as T
 from guardvla.guard.evidence import EvidenceKey
 from guardvla.guard.key import load_key
-from guardvla.guard.plan import extra_secrets
+from guardvla.guard.plan import COTRAIN_ROLES, NULL_ROLES, extra_secrets
 from guardvla.guard.verify import observe
 from guardvla.io import atomic_write_json
 from guardvla.models import from_pretrained
@@ -41,6 +41,8 @@ KS = (1, 3, 5)
 ONE_KEY_ATTACKS = {"adaptive": ("lambda_remove=1.0", "recipe.steps=500"),
                    "invariance": ("lambda_remove=1.0",)}
 """What the holder of key 1 does to the release, at the frontier's middle strengths."""
+KEY_ROLES = (*COTRAIN_ROLES, *NULL_ROLES)
+"""The models a K-key release's run trains: the release, the key's co-training negatives and its null models."""
 
 
 def release_config(cfg, k: int):
@@ -72,7 +74,7 @@ def measure_release(cfg, k: int, progress: bool) -> tuple[dict, Any]:
     """(the K-key release's entry, its run config): trained, its main key made, each key's p-value read."""
     kcfg = release_config(cfg, k)
     t0 = time.time()
-    prepare_keys(kcfg, progress=progress, other_owner=False)
+    prepare_keys(kcfg, progress=progress, other_owner=False, roles=KEY_ROLES)  # no held-out model: not needed here
     key = load_key(key_dir(kcfg))
     init, _ = resolve_init(kcfg, False)
     ckpt = checkpoint(kcfg, "watermarked", init)

@@ -48,14 +48,14 @@ def verify_all(cfg: RunConfig, key_path: Path, names: list[str], out: Path, prog
     return rows
 
 
-def prepare_keys(cfg: RunConfig, progress: bool = True, other_owner: bool = True
-                 ) -> tuple[dict[str, Path], dict[str, dict], dict[str, float]]:
-    """Every model of the plan, the owner's key (and the other owner's, when the plan has one and
-    ``other_owner``) co-trained and calibrated on the null models; each stage reused when done. Returns the
-    keys' folders, their thresholds and the minutes of each stage."""
+def prepare_keys(cfg: RunConfig, progress: bool = True, other_owner: bool = True,
+                 roles: tuple[str, ...] | None = None) -> tuple[dict[str, Path], dict[str, dict], dict[str, float]]:
+    """Every model of the plan (``roles``: those of these roles only), the owner's key (and the other owner's,
+    when the plan has one and ``other_owner``) co-trained and calibrated on the null models; each stage reused
+    when done. Returns the keys' folders, their thresholds and the minutes of each stage."""
     t0 = time.time()
     timings: dict[str, float] = {}
-    protect(cfg, progress=progress)
+    protect(cfg, roles=roles, progress=progress)
     timings["protect_minutes"] = (time.time() - t0) / 60
     negatives = cotrain_negatives(cfg)
     t = time.time()
