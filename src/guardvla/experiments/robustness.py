@@ -849,8 +849,10 @@ def keys_note(r: dict, covering: bool = False) -> str:
         what = [f"tau_wic {k['tau_wic']:.4f}"] if "tau_wic" in k else []
         if covering:
             what += [f"covering `{c}` tau_wic {v['tau_wic']:.5f}" for c, v in k.get("covering", {}).items()]
-        if k.get("machine", {}).get("cpu"):
-            what.append(f"trained on {k['machine']['cpu']}")
+        m = k.get("machine", {})
+        if m.get("cpu"):
+            extra = ", ".join(str(m[f]) for f in ("cpu_capability", "auto_precision") if m.get(f))
+            what.append(f"trained on {m['cpu']}" + (f" ({extra})" if extra else ""))
         return f"key `{d}` ({', '.join(what) or 'no record'}): " + ", ".join(f"`{n}`" for n in by_key[d])
 
     return (f" Rows measured under {len(by_key)} keys, each an own training of this recipe on another machine "
