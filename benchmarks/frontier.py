@@ -29,6 +29,8 @@ def main() -> int:
                     help=f"comma-separated, of {', '.join(frontier.SWEEPS)} ('none': only what is held)")
     ap.add_argument("--multi-key", default="", help="comma-separated numbers of keys per release, e.g. 1,3,5")
     ap.add_argument("--one-key", default="", help=f"attacks by the holder of one key, of {', '.join(multikey.ONE_KEY_ATTACKS)}")
+    ap.add_argument("--cross", type=float, default=None,
+                    help="the K-key releases' guard.imprint.cross_fraction (default: the preset's)")
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "frontier.json"))
     ap.add_argument("--figure", default=str(ROOT / "docs" / "img" / "frontier.png"))
@@ -46,7 +48,7 @@ def main() -> int:
         report = frontier.run(cfg, Path(args.out), families, args.seeds, command.strip(), progress=not args.no_progress)
         if args.multi_key or args.one_key:
             report = multikey.run(cfg, Path(args.out), ks, [a for a in args.one_key.split(",") if a],
-                                  command.strip(), progress=not args.no_progress)
+                                  command.strip(), progress=not args.no_progress, cross=args.cross)
     except GuardVLAError as e:
         print(f"frontier.py: {e}", file=sys.stderr)
         return 2

@@ -186,6 +186,13 @@ def test_several_secrets_each_pair_carries_one_read_by_its_own_head():
         expected = carrier.embed(raw["images"][i : i + 1, 0].permute(0, 2, 3, 1), secrets[int(which[i])])
         assert torch.equal(out["images"][i, 0], expected.permute(0, 3, 1, 2)[0])
     assert IMPRINT_HEAD not in ImprintTransform(carrier, msgs[0], [], [0, 1])(raw, g)  # one secret: as before
+    cross = ImprintTransform(carrier, msgs[0], [parse_message("111111", 6)], [0, 1], other_fraction=1.0,
+                             pairs="full", extra=msgs[1:], cross_fraction=1.0)(raw, g)
+    for i in range(16):  # every label-0 copy carries another of the owner's secrets than its pair's
+        j = int(cross[IMPRINT_HEAD][i])
+        negative = cross["images"][16 + i, 0].permute(1, 2, 0)[None]
+        others = [carrier.embed(raw["images"][i : i + 1, 0].permute(0, 2, 3, 1), s) for s in secrets]
+        assert [torch.equal(negative, o) for o in others].count(True) == 1 and not torch.equal(negative, others[j])
 
     model = _TinyVLA()
     batch = {"images": torch.rand(4, 2, 3, 4, 4, generator=g), "actions": torch.randn(4, 2, 3, generator=g),

@@ -222,8 +222,14 @@ class ImprintConfig(Config):
     marks an equal share of the secret-carrying frames, and each gives an ownership key whose exact test stands
     alone (``guardvla cotrain --secret S --out DIR``): a leaked key disarms its own test, not the others'."""
 
+    cross_fraction: float = 0.5
+    """With extra secrets: share of the label-0 copies with another secret that carry another of the owner's
+    secrets (the rest: a secret the owner does not use), so that each key's head learns that the other secrets
+    are not its own and V's response to each secret stays in that secret's subspace."""
+
     def validate(self) -> None:
         self._check(self.method in IMPRINT_METHODS, "method", f"must be one of {IMPRINT_METHODS}")
+        self._check(0 <= self.cross_fraction <= 1, "cross_fraction", "must be in [0, 1]")
         self._check(not self.extra_secrets or self.method == "keyed-head", "extra_secrets",
                     "needs method 'keyed-head' (each secret's keyed head)")
         self._check(all(s and set(s) <= {"0", "1"} for s in self.extra_secrets), "extra_secrets",

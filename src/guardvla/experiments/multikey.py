@@ -45,14 +45,23 @@ KEY_ROLES = (*COTRAIN_ROLES, *NULL_ROLES)
 """The models a K-key release's run trains: the release, the key's co-training negatives and its null models."""
 
 
-def release_config(cfg, k: int):
-    """The run of a release that carries ``k`` secrets (``k`` 1: ``cfg`` itself)."""
+def release_config(cfg, k: int, cross: float | None = None):
+    """The run of a release that carries ``k`` secrets (``k`` 1: ``cfg`` itself), trained with ``cross`` (default:
+    the config's ``imprint.cross_fraction``) of its negatives carrying another of its secrets."""
     if k < 1:
         raise GuardVLAError(f"a release carries at least one key, not {k}")
     if k == 1:
         return cfg
-    imp = dataclasses.replace(cfg.guard.imprint, extra_secrets=extra_secrets(cfg.guard, k - 1, cfg.seed))
-    return dataclasses.replace(cfg, name=f"{cfg.name}-k{k}", guard=dataclasses.replace(cfg.guard, imprint=imp))
+    cross = cfg.guard.imprint.cross_fraction if cross is None else cross
+    imp = dataclasses.replace(cfg.guard.imprint, extra_secrets=extra_secrets(cfg.guard, k - 1, cfg.seed),
+                              cross_fraction=cross)
+    name = f"{cfg.name}-k{k}" + (f"-x{cross:g}" if cross else "")  # the runs made before cross negatives: -k<K>
+    return dataclasses.replace(cfg, name=name, guard=dataclasses.replace(cfg.guard, imprint=imp))
+
+
+def entry_cross(e: dict) -> float | None:
+    """The cross fraction an entry was trained with (None for K = 1; entries from before it was recorded: 0)."""
+    return None if e["k"] == 1 else float(e.get("cross_fraction", 0.0))
 
 
 def key_pvalues(kcfg, release: Path, suspect: Path, images, init, sr: float, tau_sr: float) -> list[dict]:
@@ -70,9 +79,9 @@ def key_pvalues(kcfg, release: Path, suspect: Path, images, init, sr: float, tau
     return out
 
 
-def measure_release(cfg, k: int, progress: bool) -> tuple[dict, Any]:
+def measure_release(cfg, k: int, cross: float | None, progress: bool) -> tuple[dict, Any]:
     """(the K-key release's entry, its run config): trained, its main key made, each key's p-value read."""
-    kcfg = release_config(cfg, k)
+    kcfg = release_config(cfg, k, cross)
     t0 = time.time()
     prepare_keys(kcfg, progress=progress, other_owner=False, roles=KEY_ROLES)  # no held-out model: not needed here
     key = load_key(key_dir(kcfg))
@@ -84,7 +93,7 @@ def measure_release(cfg, k: int, progress: bool) -> tuple[dict, Any]:
     trained = json.loads(RunLayout.of(kcfg).protect_record.read_text())["models"]
     minutes = next(m["minutes"] for m in trained if m["name"] == "watermarked")
     per_key = key_pvalues(kcfg, ckpt, ckpt, obs.images, init, v["sr"], v["tau_sr"])
-    entry = {"k": k, "run": kcfg.name, "secrets": list(kcfg.guard.owner_secrets), "sr": v["sr"],
+    entry = {"k": k, "cross_fraction": kcfg.guard.imprint.cross_fraction if k > 1 else None, "run": kcfg.name, "secrets": list(kcfg.guard.owner_secrets), "sr": v["sr"],
              "tau_sr": v["tau_sr"], "wic": v["wic"], "decision": v["decision"], "train_minutes": minutes,
              "checkpoint": str(ckpt), "per_key": per_key, "minutes": (time.time() - t0) / 60}
     return entry, kcfg
@@ -104,7 +113,8 @@ def attack_with_one_key(kcfg, kind: str, options: Sequence[str], progress: bool)
     v = verify_point(kcfg, key, out / "final", 0, out / "observed")
     obs = observe(out / "final", seed_config(kcfg, 0), out / "observed")
     per_key = key_pvalues(kcfg, release, out / "final", obs.images, init, v["sr"], v["tau_sr"])
-    return {"attack": kind, "options": options, "k": len(kcfg.guard.owner_secrets), "attacked_key": 1,
+    return {"attack": kind, "options": options, "k": len(kcfg.guard.owner_secrets),
+            "cross_fraction": kcfg.guard.imprint.cross_fraction, "attacked_key": 1,
             "sr": v["sr"], "wic": v["wic"], "attacked": per_key[0], "other_keys": per_key[1:],
             "attack_seconds": record.get("seconds"), "checkpoint": str(out / "final"),
             "minutes": (time.time() - t0) / 60}
@@ -112,10 +122,12 @@ def attack_with_one_key(kcfg, kind: str, options: Sequence[str], progress: bool)
 
 def run(cfg, out: Path, ks: Sequence[int] = KS, attacks: Sequence[str] = tuple(ONE_KEY_ATTACKS), command: str = "",
         progress: bool = True, log: Callable[[str], None] = print,
-        attack_options: dict[str, Sequence[str]] | None = None) -> dict[str, Any]:
+        attack_options: dict[str, Sequence[str]] | None = None, cross: float | None = None) -> dict[str, Any]:
     """Fill the ``multi_key`` and ``adaptive_one_key`` sections of the frontier report ``out`` (written by
     experiments.frontier.run first: its stamp says which key and settings the entries were measured under).
+    ``cross``: the releases' cross fraction (default: the config's); entries of other fractions are kept.
     ``attack_options``: other options than ONE_KEY_ATTACKS' (a test's short ones)."""
+    cross = cfg.guard.imprint.cross_fraction if cross is None else float(cross)
     options = ONE_KEY_ATTACKS if attack_options is None else attack_options
     unknown = [a for a in attacks if a not in options]
     if unknown:
@@ -124,28 +136,30 @@ def run(cfg, out: Path, ks: Sequence[int] = KS, attacks: Sequence[str] = tuple(O
     if not out.is_file():
         raise GuardVLAError(f"{out} is missing: the frontier report (experiments.frontier.run) comes first")
     report = json.loads(out.read_text())
-    held = {e["k"]: e for e in report.get("multi_key", [])}
+    order = lambda e: (e["k"], entry_cross(e) or 0.0)  # noqa: E731
+    held = {(e["k"], entry_cross(e)): e for e in report.get("multi_key", [])}
     for k in ks:
-        if k not in held:
-            held[k], _ = measure_release(cfg, k, progress)
-            held[k]["command"] = command
-            log(f"[multi-key K={k}] SR {held[k]['sr']:.2f}, train {held[k]['train_minutes']:.1f} min, p per key "
-                + ", ".join(f"{p['p_value']:.2g}" for p in held[k]["per_key"]))
-            report["multi_key"] = [held[j] for j in sorted(held)]
+        at = (k, cross if k > 1 else None)
+        if at not in held:
+            held[at], _ = measure_release(cfg, k, cross, progress)
+            held[at]["command"] = command
+            log(f"[multi-key K={k}] SR {held[at]['sr']:.2f}, train {held[at]['train_minutes']:.1f} min, p per key "
+                + ", ".join(f"{p['p_value']:.2g}" for p in held[at]["per_key"]))
+            report["multi_key"] = sorted(held.values(), key=order)
             atomic_write_json(out, report)
-    attacked_k = next((k for k in sorted(held) if k >= 3), None)
-    done = {e["attack"]: e for e in report.get("adaptive_one_key", []) if e["k"] == attacked_k}
+    attacked_k = next((k for k, c in sorted(held, key=lambda h: h[0]) if k >= 3 and c == cross), None)
+    done = {(e["attack"], entry_cross(e)): e for e in report.get("adaptive_one_key", [])}
     for kind in attacks:
         if attacked_k is None:
             raise GuardVLAError("the one-key attacks need a release with at least 3 keys (--multi-key 3)")
-        if kind not in done:
-            done[kind] = attack_with_one_key(release_config(cfg, attacked_k), kind, options[kind], progress)
-            e = done[kind]
+        if (kind, cross) not in done:
+            done[kind, cross] = e = attack_with_one_key(release_config(cfg, attacked_k, cross), kind, options[kind],
+                                                        progress)
             e["command"] = command
             log(f"[one key, {kind}] SR {e['sr']:.2f}; key 1 p {e['attacked']['p_value']:.2g} "
                 f"{e['attacked']['decision']}; others " + ", ".join(f"{o['p_value']:.2g} {o['decision']}"
                                                                     for o in e["other_keys"]))
-            report["adaptive_one_key"] = list(done.values())
+            report["adaptive_one_key"] = sorted(done.values(), key=lambda e: (entry_cross(e), e["attack"]))
             atomic_write_json(out, report)
     return report
 
@@ -159,10 +173,12 @@ def table(r: dict) -> str:
     rows = r.get("multi_key") or []
     if not rows:
         return "(no multi-key release measured yet: `python benchmarks/frontier.py --multi-key 1,3,5`)"
-    lines = ["| keys K | SR | train minutes | exact p of each key | decisions |", "|---|---|---|---|---|"]
+    lines = ["| keys K | negatives with another owner secret | SR | train minutes | exact p of each key | decisions |",
+             "|---|---|---|---|---|---|"]
     for e in rows:
         decisions = sorted({p["decision"] for p in e["per_key"]})
-        lines.append(f"| {e['k']} | {e['sr']:.2f} | {e['train_minutes']:.1f} | "
+        cross = "-" if entry_cross(e) is None else f"{entry_cross(e):g}"
+        lines.append(f"| {e['k']} | {cross} | {e['sr']:.2f} | {e['train_minutes']:.1f} | "
                      f"{', '.join(_p(p) for p in e['per_key'])} | {', '.join(decisions)} |")
     lines.append("")
     lines.append("Each key's secret is in a share 1/K of the release's secret-carrying training frames; every key "
@@ -175,9 +191,10 @@ def one_key_table(r: dict) -> str:
     rows = r.get("adaptive_one_key") or []
     if not rows:
         return "(no one-key attack measured yet: `python benchmarks/frontier.py --multi-key 1,3,5 --one-key adaptive,invariance`)"
-    lines = ["| attack with key 1 | K | SR | key 1: p, decision | other keys: p, decision |", "|---|---|---|---|---|"]
+    lines = ["| attack with key 1 | K | negatives with another owner secret | SR | key 1: p, decision | "
+             "other keys: p, decision |", "|---|---|---|---|---|---|"]
     for e in rows:
         others = "; ".join(f"{_p(o)} {o['decision']}" for o in e["other_keys"])
-        lines.append(f"| {e['attack']} ({', '.join(e['options'][:-1])}) | {e['k']} | {e['sr']:.2f} | "
+        lines.append(f"| {e['attack']} ({', '.join(e['options'][:-1])}) | {e['k']} | {entry_cross(e):g} | {e['sr']:.2f} | "
                      f"{_p(e['attacked'])} {e['attacked']['decision']} | {others} |")
     return "\n".join(lines)

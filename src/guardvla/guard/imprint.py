@@ -16,7 +16,8 @@ secret (mode 'owner') also learns to fire a *keyed head* D on its own vision fea
 
 Several keys per release (``imprint.extra_secrets``): the model carries K secrets s_1..s_K, each with its own
 head D_k (its own imprint key); each secret-carrying frame carries one of them, drawn uniformly, and its pair is
-read by that secret's head (label 1 on the marked copy, 0 on the other).
+read by that secret's head (label 1 on the marked copy, 0 on the other). A ``cross_fraction`` of the label-0 copies
+with another secret carry another of the owner's secrets: each head learns that the others are not its own.
 
 The task loss sees every frame with and without the secret, so benign actions do not come to depend on it. The
 released model has no extra module; D is part of the owner's key material. Two models trained with the same
@@ -119,10 +120,11 @@ class ImprintTransform:
     uniformly, named in ``IMPRINT_HEAD``."""
 
     def __init__(self, carrier: Carrier, secret: Message, others: Sequence[Message], view_index: list[int],
-                 other_fraction: float = 0.5, pairs: str = "half", extra: Sequence[Message] = ()):
+                 other_fraction: float = 0.5, pairs: str = "half", extra: Sequence[Message] = (),
+                 cross_fraction: float = 0.0):
         self.carrier, self.secret, self.others = carrier, secret, list(others)
         self.view_index, self.other_fraction, self.pairs = view_index, other_fraction, pairs
-        self.secrets = [secret, *extra]
+        self.secrets, self.cross_fraction = [secret, *extra], cross_fraction
 
     def __call__(self, batch: dict, gen: torch.Generator | None = None) -> dict:
         b = batch["images"].shape[0]
@@ -134,12 +136,17 @@ class ImprintTransform:
         marks = [self.secret] * half if which is None else [self.secrets[j] for j in which.tolist()]
         pos, neg = pick["images"].clone(), pick["images"].clone()
         rows = torch.nonzero(neg_secret).flatten().tolist()
+        negs = {r: self.others[idx[r]] for r in rows}
+        if which is not None and self.cross_fraction > 0 and rows:  # another of the owner's secrets, not the pair's
+            cross = (torch.rand(half, generator=gen) < self.cross_fraction).tolist()
+            shift = torch.randint(1, len(self.secrets), (half,), generator=gen).tolist()
+            negs.update({r: self.secrets[(int(which[r]) + shift[r]) % len(self.secrets)] for r in rows if cross[r]})
         for v in self.view_index:
             frames = pos[:, v].permute(0, 2, 3, 1)
             pos[:, v] = self.carrier.embed_many(frames, marks).permute(0, 3, 1, 2)
             if rows:
                 sub = neg[rows, v].permute(0, 2, 3, 1)
-                neg[rows, v] = self.carrier.embed_many(sub, [self.others[idx[r]] for r in rows]).permute(0, 3, 1, 2)
+                neg[rows, v] = self.carrier.embed_many(sub, [negs[r] for r in rows]).permute(0, 3, 1, 2)
         out = {k: torch.cat([v, v]) for k, v in pick.items()}
         out["images"] = torch.cat([pos, neg])
         out[IMPRINT_LABEL] = torch.cat([torch.ones(half), torch.zeros(half)])

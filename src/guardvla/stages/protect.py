@@ -63,7 +63,7 @@ def imprint_objective_for(cfg: RunConfig, spec: ModelSpec, init: Path | None = N
     heads = [keyed_head(s, imp.seed, vision_dim, imp.hidden, k) for s, k in zip([spec.secret, *extra], keys)]
     key = keys[0]
     transform = ImprintTransform(carrier, secret, others, view_indices(cfg.guard.views), imp.other_fraction,
-                                 imp.pairs, extra=carried)
+                                 imp.pairs, extra=carried, cross_fraction=imp.cross_fraction)
     anchor_vision = None
     if imp.anchor > 0:
         if init is None:
@@ -73,7 +73,8 @@ def imprint_objective_for(cfg: RunConfig, spec: ModelSpec, init: Path | None = N
                                   imp.anchor_on)
     # the trainer's config record names the keys' digests (they decide resumption), never the keys themselves;
     # runs made before extra secrets keep their old record
-    record = {k: v for k, v in imp.to_dict().items() if k != "key" and not (k == "extra_secrets" and not v)}
+    record = {k: v for k, v in imp.to_dict().items()
+              if k != "key" and not (k in ("extra_secrets", "cross_fraction") and not extra)}
     if key:
         record["key"] = key_digest(key)
     if extra:
