@@ -59,16 +59,14 @@ STUDY_TABLES = {  # table name -> (study module, its table function, the results
     "detectors": ("verification", "detectors_table", "verification.json"),
     "diagnostics": ("verification", "diagnostics_table", "verification.json"),
     "causal": ("causal", "table", "causal.json"), "causal_models": ("causal", "models_table", "causal.json"),
-    "causal_actions": ("causal", "actions_table", "causal.json"),
-    "imprint_probe": ("imprint_probe", "table", "imprint_probe.json"),
+    "causal_actions": ("causal", "actions_table", "causal.json"), "imprint_probe": ("imprint_probe", "table", "imprint_probe.json"),
     "robustness_parts": ("robustness_parts", "table", "robustness_parts.json"),
     "audit_load": ("audit_load", "table", "audit_load.json"),
     **{f"robustness{s}": ("robustness", "table", f"robustness{s}.json")
        for s in ("", "_high_lr_negatives", "_causal", "_default")},
     "robustness_summary_default": ("robustness", "summary_table", "robustness_default.json"),
     "frontier": ("frontier", "table", "frontier.json"), "frontier_summary": ("frontier", "summary_table", "frontier.json"),
-    "frontier_multi_key": ("multikey", "table", "frontier.json"),
-    "frontier_one_key": ("multikey", "one_key_table", "frontier.json"),
+    "frontier_multi_key": ("multikey", "table", "frontier.json"), "frontier_one_key": ("multikey", "one_key_table", "frontier.json"),
     **{f"robustness_covering{s}": ("robustness", "covering_table", f"robustness{s}.json")
        for s in ("", "_high_lr_negatives", "_causal", "_default")},
 }
