@@ -214,20 +214,20 @@ def test_several_secrets_each_pair_carries_one_read_by_its_own_head():
 
 def test_several_keys_per_release_train_and_each_has_its_exact_test(smoke_cfg):
     """A model trained with extra secrets records each secret's imprint-key digest; every secret gets an
-    exact-test section of its own (its own subspace), a secret it was not trained with gets none, and decoys
-    keep clear of every owner secret."""
+    exact-test section of its own (its own subspace), and an ownership key of its own through co-training with
+    that secret; a secret it was not trained with gets none, and decoys keep clear of every owner secret."""
     import warnings
 
     from guardvla.config import apply_overrides
     from guardvla.guard.plan import DECOY_ROLES, decoy_secret
     from guardvla.run.pipeline import resolve_init
     from guardvla.stages.protect import protect
-    from guardvla.stages.workflow import checkpoint, evidence_section, run_dir
+    from guardvla.stages.workflow import checkpoint, cotrain_key, evidence_section, run_dir
 
     cfg = apply_overrides(dataclasses.replace(smoke_cfg, name="multikey"),
                           ["guard.imprint.method=keyed-head", "guard.imprint.key=draw", "guard.imprint.hidden=8",
                            "guard.imprint.extra_secrets=110011,001110", "guard.plan.decoy=0"])
-    protect(cfg, only=["watermarked"], progress=False)
+    protect(cfg, only=["watermarked", "clean-1"], progress=False)
     saved = json.loads((run_dir(cfg) / "models" / "watermarked" / "train_config.json").read_text())["objective"]
     assert [e["secret"] for e in saved["extra"]] == ["110011", "001110"] and len({saved["key"], *(e["key"] for e in saved["extra"])}) == 3
     init, _ = resolve_init(cfg, False)
@@ -238,5 +238,7 @@ def test_several_keys_per_release_train_and_each_has_its_exact_test(smoke_cfg):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         assert evidence_section(cfg, "111111", init, ckpt) is None
+    second = cotrain_key(cfg, "watermarked", ["clean-1"], run_dir(cfg) / "key-2", secret="110011", progress=False)
+    assert second.meta["owner_secret"] == "110011" and second.evidence.spec == specs[1]  # a key of its own
     decoys = [decoy_secret(cfg.guard, r, i) for r in DECOY_ROLES for i in range(3)]
     assert all(sum(a != b for a, b in zip(d, s)) >= 2 for d in decoys for s in cfg.guard.owner_secrets)
