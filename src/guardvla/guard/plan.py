@@ -66,6 +66,11 @@ class ModelSpec:
 DECOY_ROLES = ("decoy", "null-decoy", "heldout-decoy")
 
 
+def _apart(secret: str, taken: list[str]) -> bool:
+    """Whether ``secret`` is at least DECOY_MIN_HAMMING bits from every secret in ``taken``."""
+    return all(sum(a != b for a, b in zip(secret, t)) >= DECOY_MIN_HAMMING for t in taken)
+
+
 def decoy_secret(guard: GuardConfig, role: str, index: int, run_seed: int = 0) -> str:
     """The secret of the ``index``-th (0-based) decoy of ``role``: distinct across all decoys, at least
     DECOY_MIN_HAMMING bits from the owner's secrets and the other owner's, and fixed by the run seed, the role and
@@ -73,7 +78,7 @@ def decoy_secret(guard: GuardConfig, role: str, index: int, run_seed: int = 0) -
     length = len(guard.owner_secret)
     taken = [s for s in (*guard.owner_secrets, guard.plan.other_owner) if s]
     pool = [format(i, f"0{length}b") for i in range(2 ** length)]
-    pool = [s for s in pool if all(sum(a != b for a, b in zip(s, t)) >= DECOY_MIN_HAMMING for t in taken)]
+    pool = [s for s in pool if _apart(s, taken)]
     random.Random(run_seed).shuffle(pool)
     slot = index * len(DECOY_ROLES) + DECOY_ROLES.index(role)
     if slot >= len(pool):
@@ -128,7 +133,7 @@ def extra_secrets(guard: GuardConfig, count: int, seed: int = 0) -> tuple[str, .
     for s in pool:
         if len(out) == count:
             break
-        if all(sum(a != b for a, b in zip(s, t)) >= DECOY_MIN_HAMMING for t in taken + out):
+        if _apart(s, taken + out):
             out.append(s)
     if len(out) < count:
         raise ConfigError(f"{length}-bit secrets leave only {len(out)} further owner secrets at least "
