@@ -5,7 +5,7 @@ docs/robustness.md and the figure docs/img/frontier.png. With --multi-key, relea
 points already measured are kept.
 
     python benchmarks/frontier.py [--preset default] [--families prune,noise,...] [--seeds 1]
-    python benchmarks/frontier.py --families none --multi-key 1,3,5 --one-key adaptive,invariance
+    python benchmarks/frontier.py --families none --multi-key 1,3,5 --one-key adaptive,invariance [--budget per-key]
 """
 
 from __future__ import annotations
@@ -31,6 +31,8 @@ def main() -> int:
     ap.add_argument("--one-key", default="", help=f"attacks by the holder of one key, of {', '.join(multikey.ONE_KEY_ATTACKS)}")
     ap.add_argument("--cross", type=float, default=None,
                     help="the K-key releases' guard.imprint.cross_fraction (default: the preset's)")
+    ap.add_argument("--budget", default="fixed", choices=multikey.BUDGETS,
+                    help="the K-key runs' training: the preset's steps, or K times them (per-key)")
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "frontier.json"))
     ap.add_argument("--figure", default=str(ROOT / "docs" / "img" / "frontier.png"))
@@ -48,7 +50,8 @@ def main() -> int:
         report = frontier.run(cfg, Path(args.out), families, args.seeds, command.strip(), progress=not args.no_progress)
         if args.multi_key or args.one_key:
             report = multikey.run(cfg, Path(args.out), ks, [a for a in args.one_key.split(",") if a],
-                                  command.strip(), progress=not args.no_progress, cross=args.cross)
+                                  command.strip(), progress=not args.no_progress, cross=args.cross,
+                                  budget=args.budget)
     except GuardVLAError as e:
         print(f"frontier.py: {e}", file=sys.stderr)
         return 2

@@ -54,3 +54,22 @@ def test_a_release_with_three_keys_reads_each_key_and_attacks_with_one(causal_sm
                          attack_options=short)
     assert again["multi_key"] == r["multi_key"] and not logs
     assert "| 3 |" in multikey.table(again) and "| invariance" in multikey.one_key_table(again)
+
+
+def test_a_per_key_budget_trains_every_model_of_the_run_k_times_longer(causal_smoke_cfg):
+    """release_config: K = 3 on the per-key budget is a run of its own whose recipe is three times the preset's;
+    K = 1 is the run itself on either budget; an unknown budget is refused by name."""
+    import pytest
+
+    from guardvla.config import GuardVLAError
+    from guardvla.experiments import multikey
+
+    r = causal_smoke_cfg.guard.recipe
+    fixed, per_key = (multikey.release_config(causal_smoke_cfg, 3, 0.0, b) for b in ("fixed", "per-key"))
+    assert fixed.guard.recipe == r and per_key.guard.recipe.steps == 3 * r.steps
+    assert per_key.guard.recipe.save_every == 3 * r.save_every
+    assert per_key.name == f"{fixed.name}-n{3 * r.steps}" and per_key.guard.owner_secrets == fixed.guard.owner_secrets
+    assert multikey.release_config(causal_smoke_cfg, 1, None, "per-key") is causal_smoke_cfg
+    with pytest.raises(GuardVLAError, match="unknown training budget 'double'"):
+        multikey.release_config(causal_smoke_cfg, 3, None, "double")
+    assert multikey.entry_at({"k": 3, "cross_fraction": 0.5}) == (3, 0.5, "fixed")
