@@ -1,18 +1,27 @@
-"""Import a LeRobot-format data set (for LIBERO: the parquet releases) into the episode dataset format.
+"""Import a LeRobot-format data set (v2.x or v3.0; images or video) into the episode dataset format.
 
-A LeRobot data set is a folder with ``meta/info.json`` (``codebase_version``, ``fps``, ``features``), the tasks
-(``meta/tasks.jsonl`` in v2.x, ``meta/tasks.parquet`` in v3.0) and parquet files under ``data/`` (one per episode
-in v2.x, several episodes per file in v3.0), each row one frame with ``episode_index``, ``frame_index`` and
-``task_index``. Images must be stored in the parquet files (features of dtype ``image``: a struct of encoded
-``bytes``); video-encoded releases are refused with a message saying so.
+A LeRobot data set is a folder with ``meta/info.json`` (``codebase_version``, ``fps``, ``features``, the path
+templates ``data_path`` and ``video_path``), the tasks (``meta/tasks.jsonl`` in v2.x, ``meta/tasks.parquet`` in
+v3.0) and parquet files under ``data/`` (one per episode in v2.x, several episodes per file in v3.0), each row one
+frame with ``episode_index``, ``frame_index``, ``timestamp`` and ``task_index``. An image view is either stored in
+the parquet files (dtype ``image``: a struct of encoded ``bytes``) or in mp4 files (dtype ``video``): in v2.x one
+file per episode and view (``video_path`` with ``episode_chunk``, ``video_key``, ``episode_index``), in v3.0
+several episodes per file, each episode's offset in it (``videos/<key>/from_timestamp``) and its file
+(``videos/<key>/chunk_index``, ``file_index``) in ``meta/episodes/``. Frames are taken at the episode's
+timestamps (data/video.py decodes with PyAV).
 
 Columns are found by their usual names (``image`` / ``observation.images.image`` for the third-person view,
 ``wrist_image`` / ``observation.images.wrist_image`` for the wrist, ``state`` / ``observation.state``, ``actions``
-/ ``action``) or given explicitly. The LIBERO 8-D state (end-effector position, axis-angle, two gripper joints)
-becomes the 4-D proprio of the format (position and the gripper opening q0 - q1, as the LIBERO env reports it).
-Task names come from ``task_names`` (instruction -> name; for LIBERO, the suite's ``spatial-0`` .. names, so
-that the imported data evaluate in the LIBERO env) or are ``task-<index>``. Each episode is written atomically
-and skipped when already there, so an interrupted import resumes.
+/ ``action``) or given explicitly. State and action of any width are mapped onto the format's 4-D proprio
+(end-effector xyz, gripper opening) and 7-D action by a map (``--state-map``, ``--action-map``): one term per
+output value, each a column index ``i``, a difference ``i-j`` or a constant ``=v``. Without a map, an 8-D state is
+LIBERO's (eef position, axis-angle, two gripper joints: ``0,1,2,6-7``), a 4-D state and a 7-D action are taken
+as they are, and any other width is refused with a message naming the map to give.
+
+Task names come from ``task_names`` (instruction -> name; for LIBERO, the suite's ``spatial-0`` .. names, and for
+any backend the env's own tasks matched by instruction, so that the imported data evaluate in that env) or are
+``task-<index>``. Each episode is written atomically and skipped when already there, so an interrupted import
+resumes.
 """
 
 from __future__ import annotations
@@ -79,9 +88,6 @@ def resolve_columns(info: dict, overrides: Mapping[str, str] | None = None) -> d
         if name is None or name not in features:
             raise GuardVLAError(f"no column for {field!r} in the data set (features: {', '.join(features)}); "
                                 f"name it with --map {field}=COLUMN")
-        if field in (K.THIRD_PERSON, K.WRIST) and features[name].get("dtype") == "video":
-            raise GuardVLAError(f"column {name!r} is video-encoded; only data sets with images stored in the "
-                                "parquet files (dtype 'image', e.g. the LIBERO parquet release) can be imported")
         out[field] = name
     return out
 
@@ -101,28 +107,77 @@ def _decode(cell, size: int, rotate180: bool) -> np.ndarray:
     return a[::-1, ::-1].copy() if rotate180 else a
 
 
-def proprio_from_state(state: np.ndarray) -> np.ndarray:
+LIBERO_STATE_MAP = "0,1,2,6-7"
+"""LIBERO's 8-D state onto the proprio: eef position and the gripper opening q0 - q1, as the LIBERO env reports it."""
+MAP_FLAGS = {"state": "--state-map", K.ACTION: "--action-map"}
+OUT_DIMS = {"state": K.PROPRIO_DIM, K.ACTION: K.ACTION_DIM}
+
+
+def parse_map(spec: str, what: str) -> tuple[tuple, ...]:
+    """``'0,1,2,6-7'`` -> one term per output value: ``('col', i)``, ``('diff', i, j)`` or ``('const', v)``."""
+    terms = []
+    for item in (t.strip() for t in spec.split(",")):
+        try:
+            if item.startswith("="):
+                terms.append(("const", float(item[1:])))
+            elif "-" in item[1:]:
+                a, b = item.split("-", 1) if not item.startswith("-") else (None, None)
+                terms.append(("diff", int(a), int(b)))
+            else:
+                terms.append(("col", int(item)))
+        except (TypeError, ValueError):
+            raise GuardVLAError(f"{MAP_FLAGS[what]} {spec!r}: term {item!r} is not an index i, a difference i-j "
+                                "or a constant =v") from None
+    if len(terms) != OUT_DIMS[what]:
+        raise GuardVLAError(f"{MAP_FLAGS[what]} {spec!r} has {len(terms)} terms; the {what} needs "
+                            f"{OUT_DIMS[what]}")
+    return tuple(terms)
+
+
+def default_map(what: str, width: int) -> str:
+    """The map of a ``width``-wide state or action when none is given; other widths are refused by name."""
+    if width == OUT_DIMS[what]:
+        return ",".join(str(i) for i in range(width))
+    if what == "state" and width == LIBERO_STATE_DIM:
+        return LIBERO_STATE_MAP
+    want = ("4 terms: end-effector x, y, z and the gripper opening" if what == "state" else
+            "7 terms: dx, dy, dz, droll, dpitch, dyaw, gripper")
+    raise GuardVLAError(f"the data set's {what} is {width}-D; map it with {MAP_FLAGS[what]} ({want}; each a column "
+                        "index i, a difference i-j or a constant =v)")
+
+
+def apply_map(x: np.ndarray, terms: tuple[tuple, ...], what: str) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float32)
+    if x.ndim != 2:
+        raise GuardVLAError(f"the {what} column is not one vector per frame (shape {list(x.shape)})")
+    used = [i for t in terms for i in t[1:] if t[0] != "const"]
+    if used and max(used) >= x.shape[1]:
+        raise GuardVLAError(f"{MAP_FLAGS[what]} uses column {max(used)}, the {what} has {x.shape[1]}")
+    cols = [np.full(len(x), t[1], np.float32) if t[0] == "const" else x[:, t[1]] if t[0] == "col"
+            else x[:, t[1]] - x[:, t[2]] for t in terms]
+    return np.stack(cols, axis=1).astype(np.float32)
+
+
+def proprio_from_state(state: np.ndarray, spec: str | None = None) -> np.ndarray:
     s = np.asarray(state, dtype=np.float32)
-    if s.ndim != 2 or s.shape[1] != LIBERO_STATE_DIM:
-        raise GuardVLAError(f"expected the LIBERO {LIBERO_STATE_DIM}-D state (eef position, axis-angle, two gripper "
-                            f"joints), got shape {s.shape[1:]}")
-    return np.concatenate([s[:, :3], s[:, 6:7] - s[:, 7:8]], axis=1)
+    spec = spec or default_map("state", s.shape[1] if s.ndim == 2 else -1)
+    return apply_map(s, parse_map(spec, "state"), "state")
 
 
-def _episodes(src: Path, columns: dict[str, str]):
+def _episodes(src: Path, columns: dict[str, str], extra: tuple[str, ...] = ()):
     """(episode_index, task_index, {column: list}) per episode, frames in frame_index order."""
     pq = _pyarrow()
     files = sorted((Path(src) / "data").rglob("*.parquet"))
     if not files:
         raise GuardVLAError(f"{src} has no parquet files under data/")
-    wanted = list(dict.fromkeys([*columns.values(), "episode_index", "frame_index", "task_index"]))
+    wanted = list(dict.fromkeys([*columns.values(), *extra, "episode_index", "frame_index", "task_index"]))
     pending: dict[int, dict[str, list]] = {}
     for path in files:
-        table = pq.read_table(path)
-        missing = [c for c in wanted if c not in table.column_names]
+        schema = pq.read_schema(path)
+        missing = [c for c in wanted if c not in schema.names]
         if missing:
             raise GuardVLAError(f"{path} lacks columns {missing}")
-        cols = table.select(wanted).to_pydict()
+        cols = pq.read_table(path, columns=wanted).to_pydict()
         for i, ep in enumerate(cols["episode_index"]):
             rows = pending.setdefault(int(ep), {c: [] for c in wanted})
             for c in wanted:
@@ -136,14 +191,77 @@ def _episodes(src: Path, columns: dict[str, str]):
         yield ep, int(tasks.pop()), {c: [rows[c][j] for j in order] for c in wanted}
 
 
+def read_episodes_meta(src: Path) -> dict[int, dict]:
+    """v3.0: episode_index -> its row of meta/episodes/ (where each view's frames lie in which video file)."""
+    files = sorted((Path(src) / "meta" / "episodes").rglob("*.parquet"))
+    if not files:
+        raise GuardVLAError(f"{src}: a v3.0 data set with video needs meta/episodes/*/*.parquet (missing)")
+    out = {}
+    for f in files:
+        t = _pyarrow().read_table(f).to_pydict()
+        for i, ep in enumerate(t["episode_index"]):
+            out[int(ep)] = {k: v[i] for k, v in t.items()}
+    return out
+
+
+class VideoFrames:
+    """The frames of a video view, per episode: v2.x one file per episode, v3.0 episodes at offsets in shared
+    files (the last file decoded is kept, so the episodes of a file decode it once)."""
+
+    def __init__(self, src: Path, info: dict):
+        self.src, self.info, self.fps = Path(src), info, float(info.get("fps", 10))
+        self.v3 = str(info.get("codebase_version", "v2")).startswith("v3")
+        self.template = info.get("video_path")
+        if not self.template:
+            raise GuardVLAError(f"{src}/meta/info.json has video features but no 'video_path'")
+        self.episodes = read_episodes_meta(src) if self.v3 else None
+        self._held: tuple[Path, tuple] | None = None
+
+    def get(self, key: str, ep: int, timestamps) -> np.ndarray:
+        from guardvla.data.video import decode_all, frames_at
+
+        ts = np.asarray(timestamps, dtype=np.float64)
+        if self.v3:
+            row = self.episodes.get(ep)
+            if row is None or f"videos/{key}/from_timestamp" not in row:
+                raise GuardVLAError(f"{self.src}: meta/episodes has no video entry of {key!r} for episode {ep}")
+            rel = self.template.format(video_key=key, chunk_index=int(row[f"videos/{key}/chunk_index"]),
+                                       file_index=int(row[f"videos/{key}/file_index"]))
+            ts = ts + float(row[f"videos/{key}/from_timestamp"])
+        else:
+            rel = self.template.format(episode_chunk=ep // int(self.info.get("chunks_size", 1000)), video_key=key,
+                                       episode_index=ep)
+        path = self.src / rel
+        if self._held is None or self._held[0] != path:
+            self._held = (path, decode_all(path))
+        times, frames = self._held[1]
+        return frames_at(times, frames, ts, self.fps, f"{rel} (episode {ep})")
+
+
+def env_task_names(backend: str, tasks) -> Callable[[str], str]:
+    """instruction -> the name of the one of ``tasks`` (of the env ``backend``) with that instruction."""
+    from guardvla.envs import task_instruction
+
+    lookup = {_norm(task_instruction(backend, t)): t for t in tasks}
+
+    def name_of(s: str) -> str:
+        if _norm(s) not in lookup:
+            raise GuardVLAError(f"instruction {s!r} is not that of any of the tasks {', '.join(tasks)} ({backend})")
+        return lookup[_norm(s)]
+    return name_of
+
+
 def import_lerobot(src: str | Path, out: str | Path, image_size: int = 224, backend: str = "libero",
                    task_names: Callable[[str], str] | Mapping[str, str] | None = None,
                    columns: Mapping[str, str] | None = None, rotate180: bool = False,
-                   max_episodes: int | None = None) -> Path:
+                   max_episodes: int | None = None, state_map: str | None = None,
+                   action_map: str | None = None) -> Path:
     """Convert ``src`` (a LeRobot data set) into the dataset folder ``out``; returns ``out``."""
     src, out = Path(src), Path(out)
     info = read_info(src)
     cols = resolve_columns(info, columns)
+    video = {f: cols[f] for f in (K.THIRD_PERSON, K.WRIST) if info["features"][cols[f]].get("dtype") == "video"}
+    frames = VideoFrames(src, info) if video else None
     instructions = read_tasks(src)
     if callable(task_names):
         name_of = task_names
@@ -169,7 +287,8 @@ def import_lerobot(src: str | Path, out: str | Path, image_size: int = 224, back
     F.save_meta(out, meta)
     per_task: dict[int, int] = {}
     written = 0
-    for ep, ti, rows in _episodes(src, cols):
+    in_parquet = {f: c for f, c in cols.items() if f not in video}
+    for ep, ti, rows in _episodes(src, in_parquet, ("timestamp",) if video else ()):
         if ti not in names:
             raise GuardVLAError(f"episode {ep} has task_index {ti}, which the tasks file does not list")
         index = per_task.get(ti, 0)
@@ -177,13 +296,13 @@ def import_lerobot(src: str | Path, out: str | Path, image_size: int = 224, back
         path = F.episode_path(out, names[ti], index)
         if not path.is_file():
             actions = np.asarray(rows[cols[K.ACTION]], dtype=np.float32)
-            if actions.ndim != 2 or actions.shape[1] != K.ACTION_DIM:
-                raise GuardVLAError(f"episode {ep}: expected {K.ACTION_DIM}-D actions in {cols[K.ACTION]!r}, got "
-                                    f"shape {actions.shape[1:]}")
+            actions = apply_map(actions, parse_map(action_map or default_map(
+                K.ACTION, actions.shape[1] if actions.ndim == 2 else -1), K.ACTION), K.ACTION)
+            views = {f: frames.get(cols[f], ep, rows["timestamp"]) if f in video else rows[cols[f]]
+                     for f in (K.THIRD_PERSON, K.WRIST)}
             F.write_episode(path, {
-                K.THIRD_PERSON: np.stack([_decode(c, image_size, rotate180) for c in rows[cols[K.THIRD_PERSON]]]),
-                K.WRIST: np.stack([_decode(c, image_size, rotate180) for c in rows[cols[K.WRIST]]]),
-                K.PROPRIO: proprio_from_state(np.asarray(rows[cols["state"]], dtype=np.float32)),
+                **{f: np.stack([_decode(c, image_size, rotate180) for c in v]) for f, v in views.items()},
+                K.PROPRIO: proprio_from_state(np.asarray(rows[cols["state"]], dtype=np.float32), state_map),
                 K.ACTION: actions,
                 K.TASK_ID: ids[ti], "init_index": index, K.INSTRUCTION: instructions[ti]})
         written += 1
