@@ -116,9 +116,26 @@ def test_import_resumes_and_refuses_bad_input(tmp_path):
         import_lerobot(tmp_path / "src", tmp_path / "o3", columns={K.WRIST: "nope"})
     with pytest.raises(GuardVLAError, match="not one of the given tasks"):
         import_lerobot(tmp_path / "src", tmp_path / "o4", task_names={TASKS[0]: "spatial-0"})
-    _write(tmp_path / "vid", video=True)
-    with pytest.raises(GuardVLAError, match="video-encoded"):
-        import_lerobot(tmp_path / "vid", tmp_path / "o5")
+    with pytest.raises(GuardVLAError, match=r"state is 8-D.*--state-map|--state-map '0,1' has 2 terms"):
+        import_lerobot(tmp_path / "src", tmp_path / "o5", state_map="0,1")
+    with pytest.raises(GuardVLAError, match="--action-map uses column 9, the action has 7"):
+        import_lerobot(tmp_path / "src", tmp_path / "o6", action_map="0,1,2,3,4,5,9")
+    _write(tmp_path / "vid", video=True)  # video features, but no video files
+    with pytest.raises(GuardVLAError, match="video_path"):
+        import_lerobot(tmp_path / "vid", tmp_path / "o7")
+
+
+def test_maps_take_any_width_onto_the_proprio_and_the_action():
+    from guardvla.data.lerobot import apply_map, default_map, parse_map
+
+    x = np.arange(12, dtype=np.float32).reshape(2, 6)
+    got = apply_map(x, parse_map("5,0,3-1,=0.5", "state"), "state")
+    np.testing.assert_allclose(got, [[5, 0, 2, 0.5], [11, 6, 2, 0.5]])
+    assert default_map("state", 8) == "0,1,2,6-7" and default_map("action", 7) == "0,1,2,3,4,5,6"
+    with pytest.raises(GuardVLAError, match="the data set's action is 6-D; map it with --action-map"):
+        default_map("action", 6)
+    with pytest.raises(GuardVLAError, match="term 'x' is not an index"):
+        parse_map("0,1,2,x", "state")
 
 
 def test_cli_data_import(tmp_path):
@@ -128,3 +145,44 @@ def test_cli_data_import(tmp_path):
     assert main(["data-import", str(tmp_path / "src"), "--out", str(tmp_path / "out"), "--image-size", "16"]) == 0
     assert len(F.list_episodes(tmp_path / "out")) == 3
     assert main(["data-import", str(tmp_path / "src"), "--out", str(tmp_path / "o"), "--map", "bad"]) == 2
+
+
+def test_a_lerobot_video_data_set_goes_through_the_whole_method(tiny_dataset, smoke_cfg, tmp_path):
+    """The smoke suite's demonstrations written as LeRobot v3.0 (AV1) and v2.1 (H.264) video data sets, imported
+    (tasks named by instruction after the env's), two training steps on each; then the v3.0 import protected end
+    to end from the CLI with --dataset: protect, co-train, calibrate and verify all read the user's data."""
+    pytest.importorskip("av")
+    from guardvla.cli.main import main
+    from guardvla.data.lerobot_export import export_lerobot
+
+    run = ["--preset", "smoke", "--set", f"output_dir={tmp_path / 'runs'}", "--set", f"cache_dir={tmp_path / 'cache'}",
+           "--no-progress"]
+    size, tasks = str(smoke_cfg.env.image_size), ",".join(smoke_cfg.env.tasks)
+    source = F.read_episode(F.list_episodes(tiny_dataset)[-1])
+    imported = {}
+    for version, codec in (("v3.0", "libsvtav1"), ("v2.1", "libx264")):
+        src = export_lerobot(tiny_dataset, tmp_path / f"lerobot-{version}", version, video=True, codec=codec)
+        out = tmp_path / f"imported-{version}"
+        assert main(["data-import", str(src), "--out", str(out), "--backend", "metaworld", "--tasks", tasks,
+                     "--image-size", size]) == 0
+        meta = F.load_meta(out)
+        assert meta.tasks == F.load_meta(tiny_dataset).tasks and meta.backend == "metaworld"
+        assert len(F.list_episodes(out)) == len(F.list_episodes(tiny_dataset))
+        back = F.read_episode(F.list_episodes(out)[-1])
+        np.testing.assert_allclose(back[K.ACTION], source[K.ACTION], rtol=1e-6)
+        assert back[K.THIRD_PERSON].shape == source[K.THIRD_PERSON].shape
+        assert np.abs(back[K.THIRD_PERSON].astype(int) - source[K.THIRD_PERSON]).mean() < 8  # lossy, same frames
+        assert main(["train", *run, "--name", f"import-{version}", "--dataset", str(out), "--from-scratch",
+                     "--set", "train.steps=2", "--set", "train.save_every=1"]) == 0
+        imported[version] = out
+    users = ["--dataset", str(imported["v3.0"]), "--name", "users-data"]
+    assert main(["protect", *run, *users, "--all"]) == 0
+    runs = tmp_path / "runs" / "users-data"
+    assert json.loads((runs / "protect.json").read_text())["dataset"] == str(imported["v3.0"])
+    assert main(["cotrain", *run, *users]) == 0
+    assert main(["calibrate", *run, *users]) == 0
+    assert main(["verify", *run, *users, "--suspect", str(runs / "models" / "watermarked" / "final"),
+                 "--key", str(runs / "key"), "--no-log", "--out", str(tmp_path / "verdict")]) == 0
+    verdict = json.loads((tmp_path / "verdict" / "result.json").read_text())
+    assert verdict["decision"] in ("COPY", "UNWATERMARKED", "CRASHED")
+    assert main(["protect", *run, "--dataset", str(tmp_path / "nothing"), "--name", "x"]) == 2

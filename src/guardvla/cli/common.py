@@ -31,6 +31,16 @@ def add_env_args(p: argparse.ArgumentParser) -> None:
                    help="rollouts per task for SR and trigger queries (guard.verify and eval episodes_per_task)")
 
 
+def add_data_args(p: argparse.ArgumentParser) -> None:
+    """--dataset (data.path: the user's dataset instead of the suite's generated demonstrations) and --init
+    (guard.init: the common starting checkpoint of every model the method trains)."""
+    p.add_argument("--dataset", default=None, metavar="DIR",
+                   help="dataset folder to protect on (guardvla data-import); its tasks are the run's env.tasks")
+    p.add_argument("--init", default=None, metavar="CHECKPOINT",
+                   help="starting checkpoint of every model trained (guard.init: a folder, base, task, scratch)")
+    p.set_defaults(data_shortcuts=True)
+
+
 def resolve(args: argparse.Namespace) -> RunConfig:
     preset = args.preset
     shortcuts = []
@@ -41,6 +51,9 @@ def resolve(args: argparse.Namespace) -> RunConfig:
         shortcuts.append(f"env.tasks={args.tasks}")
     if getattr(args, "trials", None):
         shortcuts += [f"guard.verify.episodes_per_task={args.trials}", f"eval.episodes_per_task={args.trials}"]
+    if getattr(args, "data_shortcuts", False):
+        shortcuts += [f"data.path={args.dataset}"] if args.dataset else []
+        shortcuts += [f"guard.init={args.init}"] if args.init else []
     fallback = getattr(args, "default_preset", "default")
     cfg = apply_overrides(get_preset(preset if preset is not None else fallback), shortcuts + args.overrides)
     if args.name:

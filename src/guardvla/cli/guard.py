@@ -9,7 +9,7 @@ from pathlib import Path
 from guardvla.attacks import attack_config
 from guardvla.audit.client import resolve_token
 from guardvla.cli.audit import read_token_file
-from guardvla.cli.common import add_env_args, add_run_args, resolve
+from guardvla.cli.common import add_data_args, add_env_args, add_run_args, resolve
 from guardvla.config import GuardVLAError, apply_overrides
 from guardvla.guard.key import load_key
 from guardvla.guard.plan import COTRAIN_ROLES
@@ -147,6 +147,7 @@ def cmd_demo(args) -> None:
 def add_parsers(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("protect", help="safe fine-tuning: the watermarked, clean and noise variants (resumable)")
     add_run_args(s)
+    add_data_args(s)
     s.add_argument("--only", action="append", default=[], help="model name(s) of the plan, comma-separated "
                    "(e.g. clean-1: one variant per GPU)")
     s.add_argument("--all", action="store_true", help="every model of the plan (null and held-out models too)")
@@ -154,6 +155,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
 
     s = sub.add_parser("cotrain", help="train the trigger projector P_t and classifier head H_c into a key")
     add_run_args(s)
+    add_data_args(s)
     s.add_argument("--setting", default=None, help="named co-training setting: paper or default")
     s.add_argument("--positive", default="watermarked")
     s.add_argument("--negatives", action="append", default=[], help="model names (default: clean-*, noise-* and decoy-*)")
@@ -163,6 +165,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
 
     s = sub.add_parser("calibrate", help="tau_sr (Hoeffding) and tau_wic (quantile + DKW) into the key")
     add_run_args(s)
+    add_data_args(s)
     s.add_argument("--key", default=None)
     s.add_argument("--clean-reference", default="clean-1", help="model whose SR sets a relative floor")
     s.add_argument("--suite-tasks", default=None, metavar="T1,T2,...",
@@ -179,6 +182,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
 
     s = sub.add_parser("verify", help="swap-and-detect a suspect checkpoint: CRASHED / UNWATERMARKED / COPY")
     add_run_args(s)
+    add_data_args(s)
     s.add_argument("--suspect", default=None, help="checkpoint folder")
     s.add_argument("--remote", default=None, help="audit server URL (ws://HOST:PORT) instead of a checkpoint")
     s.add_argument("--token-file", default=None, help="bearer token for --remote (default: $GUARDVLA_AUDIT_TOKEN)")

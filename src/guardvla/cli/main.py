@@ -10,7 +10,7 @@ from pathlib import Path
 from guardvla.cli import attack, audit, carriers, guard
 from guardvla.cli.common import add_run_args, resolve
 from guardvla.config import ConfigError, GuardVLAError
-from guardvla.data.lerobot import COLUMNS, import_lerobot, libero_task_names
+from guardvla.data.lerobot import COLUMNS, env_task_names, import_lerobot, libero_task_names
 from guardvla.evaluation.rollout import evaluate
 from guardvla.io import atomic_write_json
 from guardvla.models.base import read_checkpoint_meta
@@ -45,10 +45,22 @@ def cmd_data_import(args) -> None:
         if not sep or field not in COLUMNS or not col:
             raise GuardVLAError(f"--map {item!r}: expected FIELD=COLUMN with FIELD one of {', '.join(COLUMNS)}")
         columns[field] = col
-    names = libero_task_names(args.suite) if args.suite else None
-    out = import_lerobot(args.source, args.out, image_size=args.image_size, task_names=names, columns=columns,
-                         rotate180=args.rotate180, max_episodes=args.max_episodes)
+    if args.suite and args.tasks:
+        raise GuardVLAError("--suite and --tasks both name the tasks: give one")
+    names = (libero_task_names(args.suite) if args.suite else
+             env_task_names(args.backend, args.tasks.split(",")) if args.tasks else None)
+    out = import_lerobot(args.source, args.out, image_size=args.image_size, backend=args.backend, task_names=names,
+                         columns=columns, rotate180=args.rotate180, max_episodes=args.max_episodes,
+                         state_map=args.state_map, action_map=args.action_map,
+                         task_order=args.tasks.split(",") if args.tasks else ())
     print(out)
+
+
+def cmd_data_export(args) -> None:
+    from guardvla.data.lerobot_export import export_lerobot
+
+    print(export_lerobot(args.dataset, args.out, version=args.version, video=not args.images, codec=args.codec,
+                         max_episodes=args.max_episodes))
 
 
 def cmd_base(args) -> None:
@@ -112,9 +124,26 @@ def build_parser() -> argparse.ArgumentParser:
                                                  "(needs the libero extra), so the data evaluate in the LIBERO env")
     s.add_argument("--map", action="append", default=[], metavar="FIELD=COLUMN",
                    help="the column of a field (image_third, image_wrist, state, action) when not the usual name")
+    s.add_argument("--backend", default="libero", help="the env the data evaluate in (libero, metaworld)")
+    s.add_argument("--tasks", default=None, metavar="T1,T2,...",
+                   help="name the tasks by the env's own tasks of the same instruction (e.g. the preset's env.tasks)")
+    s.add_argument("--state-map", default=None, metavar="TERMS",
+                   help="the 4-D proprio (x, y, z, gripper) from the state: an index i, a difference i-j or a "
+                        "constant =v per value (default: LIBERO's 8-D state 0,1,2,6-7; a 4-D state as it is)")
+    s.add_argument("--action-map", default=None, metavar="TERMS", help="the 7-D action from the action, likewise")
     s.add_argument("--rotate180", action="store_true", help="turn images by 180 degrees (raw LIBERO renders)")
     s.add_argument("--max-episodes", type=int, default=None)
     s.set_defaults(fn=cmd_data_import)
+
+    s = sub.add_parser("data-export", help="write an episode dataset as a LeRobot data set (v3.0 or v2.1, video "
+                                           "or embedded images), e.g. to train on it with LeRobot or openpi")
+    s.add_argument("dataset", help="the dataset folder (guardvla data)")
+    s.add_argument("--out", required=True, help="the LeRobot data set folder to write")
+    s.add_argument("--version", default="v3.0", choices=("v3.0", "v2.1"))
+    s.add_argument("--images", action="store_true", help="embed PNG images in the parquet files instead of mp4")
+    s.add_argument("--codec", default="libsvtav1", help="video codec (LeRobot's default AV1 libsvtav1, or libx264)")
+    s.add_argument("--max-episodes", type=int, default=None)
+    s.set_defaults(fn=cmd_data_export)
 
     s = sub.add_parser("base", help="pretrain (or reuse) the base checkpoint on the base suite")
     add_run_args(s)

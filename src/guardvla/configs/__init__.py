@@ -41,6 +41,9 @@ class DataConfig(Config):
     """Successful expert demonstrations kept per task."""
     init_seed: int = 0
     """Seed of the fixed initial states the demos start from (evaluation uses EvalConfig.init_seed)."""
+    path: str = ""
+    """A dataset folder of the user's (``guardvla data-import``; ``--dataset``) that the run trains, co-trains and
+    calibrates on instead of the generated demonstrations of its suite; its tasks must be the run's env.tasks."""
 
     def validate(self) -> None:
         self._check(self.episodes_per_task > 0, "episodes_per_task", "must be > 0")

@@ -29,7 +29,7 @@ from __future__ import annotations
 import io
 import json
 from pathlib import Path
-from typing import Callable, Mapping
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -255,8 +255,9 @@ def import_lerobot(src: str | Path, out: str | Path, image_size: int = 224, back
                    task_names: Callable[[str], str] | Mapping[str, str] | None = None,
                    columns: Mapping[str, str] | None = None, rotate180: bool = False,
                    max_episodes: int | None = None, state_map: str | None = None,
-                   action_map: str | None = None) -> Path:
-    """Convert ``src`` (a LeRobot data set) into the dataset folder ``out``; returns ``out``."""
+                   action_map: str | None = None, task_order: Sequence[str] = ()) -> Path:
+    """Convert ``src`` (a LeRobot data set) into the dataset folder ``out``; returns ``out``. Task ids follow
+    ``task_order`` (e.g. the env's tasks, so that the dataset is that run's), then the names' order."""
     src, out = Path(src), Path(out)
     info = read_info(src)
     cols = resolve_columns(info, columns)
@@ -277,7 +278,8 @@ def import_lerobot(src: str | Path, out: str | Path, image_size: int = 224, back
     names = {i: name_of(s) if name_of else f"task-{i}" for i, s in sorted(instructions.items())}
     if len(set(names.values())) != len(names):
         raise GuardVLAError(f"two task indices map to the same task name: {names}")
-    order = sorted(names, key=lambda i: names[i])
+    rank = {t: k for k, t in enumerate(task_order)}
+    order = sorted(names, key=lambda i: (rank.get(names[i], len(rank)), names[i]))
     ids = {ti: k for k, ti in enumerate(order)}
     meta = F.DatasetMeta(backend=backend, fps=int(info.get("fps", 10)), image_size=image_size,
                          tasks=tuple(names[i] for i in order), instructions=tuple(instructions[i] for i in order))

@@ -14,6 +14,7 @@ from typing import Any
 
 from guardvla.config import GuardVLAError, config_hash
 from guardvla.configs import DataConfig, EnvConfig, RunConfig
+from guardvla.data.format import load_meta
 from guardvla.data.generate import generate_dataset
 from guardvla.envs import backend_instructions, data_version_tag
 from guardvla.evaluation.rollout import evaluate
@@ -34,8 +35,11 @@ def dataset_dir(cfg: RunConfig, env: EnvConfig, data: DataConfig) -> Path:
 
 def ensure_dataset(cfg: RunConfig, env: EnvConfig | None = None, data: DataConfig | None = None,
                    progress: bool = True) -> Path:
-    """Generate (or finish) the demonstrations for ``env``/``data`` (default: the run's suite)."""
+    """Generate (or finish) the demonstrations for ``env``/``data`` (default: the run's suite); with
+    ``data.path`` set, that dataset, checked against ``env``."""
     env, data = env or cfg.env, data or cfg.data
+    if data.path:
+        return user_dataset(Path(data.path), env)
     root = dataset_dir(cfg, env, data)
     if not (root / "stats.json").is_file():
         generate_dataset(root, env.backend, env.tasks, data.episodes_per_task, env.image_size,
@@ -45,9 +49,25 @@ def ensure_dataset(cfg: RunConfig, env: EnvConfig | None = None, data: DataConfi
     return root
 
 
+def user_dataset(root: Path, env: EnvConfig) -> Path:
+    """The user's dataset ``root`` (data.path), refused by name unless it is a finished dataset of ``env``'s
+    backend, image size and tasks (the models evaluate in that env: its tasks must be the dataset's)."""
+    meta = load_meta(root)
+    if not (root / "stats.json").is_file():
+        raise GuardVLAError(f"dataset {root} is unfinished (no stats.json): run its import again to finish it")
+    if meta.backend != env.backend or meta.image_size != env.image_size:
+        raise GuardVLAError(f"dataset {root} is {meta.backend} at {meta.image_size} px, the run's env is "
+                            f"{env.backend} at {env.image_size} px (--set env.backend=... env.image_size=...)")
+    if tuple(meta.tasks) != tuple(env.tasks):
+        raise GuardVLAError(f"dataset {root} holds the tasks {', '.join(meta.tasks)}; the run's env.tasks are "
+                            f"{', '.join(env.tasks)} (--set env.tasks={','.join(meta.tasks)})")
+    return root
+
+
 def base_env_data(cfg: RunConfig) -> tuple[EnvConfig, DataConfig]:
+    """The base suite's env and data (never the user's dataset: data.path is the run's own suite)."""
     env = dataclasses.replace(cfg.env, tasks=cfg.base.tasks)
-    data = dataclasses.replace(cfg.data, episodes_per_task=cfg.base.episodes_per_task)
+    data = dataclasses.replace(cfg.data, episodes_per_task=cfg.base.episodes_per_task, path="")
     return env, data
 
 

@@ -87,7 +87,8 @@ class Distill(Attack):
         c = self.cfg
         run = ctx.run
         if c.own_data and run is not None:
-            run = dataclasses.replace(run, data=dataclasses.replace(run.data, init_seed=run.data.init_seed + OWN_DATA_SEED))
+            own = dataclasses.replace(run.data, init_seed=run.data.init_seed + OWN_DATA_SEED, path="")
+            run = dataclasses.replace(run, data=own)  # the attacker's demonstrations, never the owner's dataset
         dataset, corpus, env = training_data(dataclasses.replace(ctx, run=run), c.suite, "distill")
         start = ctx.source
         if c.student == "base":
