@@ -34,4 +34,7 @@ PY="${PYTHON:-python3}"
 .venv/bin/python -m pip install -q --upgrade pip >/dev/null 2>&1 || true
 .venv/bin/python -m pip install -q "torch==2.13.0"
 .venv/bin/python -m pip install -q -e ".${extras}"
+# --dev: openpi's own client, for the test that it talks to `guardvla serve --protocol openpi`. Without its
+# dependencies: it pins numpy<2 while using only msgpack, websockets and numpy, all installed above.
+[ -n "$extras" ] && .venv/bin/python -m pip install -q --no-deps "openpi-client==0.1.2"
 .venv/bin/python -c "import torch, guardvla; print('guardvla ready: torch', torch.__version__)"

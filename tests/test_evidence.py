@@ -91,13 +91,15 @@ def test_verification_decides_by_the_exact_p_value_locally_and_remotely(causal_s
     suspect = out / "models" / "watermarked" / "final"
     key = load_key(out / "key")
     local, _ = verify(suspect, key, causal_smoke_cfg)
-    srv = build_server(suspect, {TOKEN: "verifier"}, ServerConfig(port=0), log_event=lambda e: None).start()
-    try:
-        remote, _ = verify(srv.url, key, causal_smoke_cfg, token=TOKEN)
-    finally:
-        srv.stop()
-    assert remote["decision"] == local["decision"]
-    assert remote["log10_p"] == pytest.approx(local["log10_p"], abs=1e-3)
+    for protocol, scheme in (("guardvla", ""), ("openpi", "openpi+")):  # ours, and openpi's framing
+        srv = build_server(suspect, {TOKEN: "verifier"}, ServerConfig(port=0, protocol=protocol),
+                           log_event=lambda e: None).start()
+        try:
+            remote, _ = verify(scheme + srv.url, key, causal_smoke_cfg, token=TOKEN)
+        finally:
+            srv.stop()
+        assert remote["decision"] == local["decision"]
+        assert remote["log10_p"] == pytest.approx(local["log10_p"], abs=1e-3)
 
 
 def test_a_keyless_key_keeps_the_papers_rule(smoke_demo, smoke_cfg):

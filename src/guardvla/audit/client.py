@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from guardvla import constants as K
+from guardvla.audit import openpi as O
 from guardvla.audit import protocol as P
 from guardvla.audit.suspect import Suspect
 from guardvla.config import GuardVLAError
@@ -46,28 +47,40 @@ class AuditClient:
         from websockets.exceptions import InvalidStatus
         from websockets.sync.client import connect
 
-        if not url.startswith(("ws://", "wss://")):
-            raise GuardVLAError(f"audit server URL must start with ws:// or wss:// (got {url!r})")
+        self.openpi = url.startswith(O.SCHEME)  # openpi's framing (audit/openpi.py)
+        wire = url[len(O.SCHEME):] if self.openpi else url
+        if not wire.startswith(("ws://", "wss://")):
+            raise GuardVLAError(f"audit server URL must start with ws://, wss:// or {O.SCHEME}ws:// (got {url!r})")
         self.url, self.timeout, self._id = url, timeout, 0
+        self.metadata: dict[str, Any] | None = None
+        auth = f"Api-Key {token}" if self.openpi else f"Bearer {token}"
         try:
-            self._cm = connect(url, additional_headers={"Authorization": f"Bearer {token}"}, max_size=max_size,
+            self._cm = connect(wire, additional_headers={"Authorization": auth}, max_size=max_size,
                                compression=None, proxy=None, open_timeout=30, ping_timeout=60)
             self.ws = self._cm.__enter__()
+            if self.openpi:  # the server speaks first: its metadata
+                self.metadata = self._decode(self._recv())
         except InvalidStatus as e:
             raise GuardVLAError(f"audit server {url} refused the connection: HTTP {e.response.status_code} "
                                 f"{e.response.body.decode(errors='replace').strip()}") from None
         except OSError as e:
             raise GuardVLAError(f"cannot reach the audit server at {url}: {e}") from None
 
-    def send_raw(self, data: bytes, finite: bool = True) -> dict[str, Any]:
-        """Send one frame and return the decoded reply map (tests use it for malformed requests); every way the
-        server can fail (closing, going silent, sending garbage) is a one-line GuardVLAError. ``finite=False``
-        lets non-finite floats through (actions: the rollout counts such a trial as a failure)."""
+    def _decode(self, raw: bytes | str, finite: bool = True) -> dict[str, Any]:
+        if self.openpi and isinstance(raw, str):  # openpi's servers report an error as a text frame
+            raise RemoteError("server_error", raw)
+        try:
+            return O.unpack(raw, finite=finite) if self.openpi else P.decode(raw, finite=finite)
+        except P.ProtocolError as e:
+            raise bad_reply(self.url, str(e)) from None
+
+    def _recv(self, data: bytes | None = None) -> bytes | str:
         from websockets.exceptions import ConnectionClosed
 
         try:
-            self.ws.send(data)
-            raw = self.ws.recv(timeout=self.timeout)
+            if data is not None:
+                self.ws.send(data)
+            return self.ws.recv(timeout=self.timeout)
         except TimeoutError:
             raise GuardVLAError(f"audit server {self.url} sent no reply within {self.timeout:g} s") from None
         except ConnectionClosed as e:
@@ -75,14 +88,35 @@ class AuditClient:
             raise GuardVLAError(f"audit server {self.url} closed the connection ({why})") from None
         except OSError as e:
             raise GuardVLAError(f"audit server {self.url}: connection lost ({type(e).__name__})") from None
-        try:
-            return P.decode(raw, finite=finite)
-        except P.ProtocolError as e:
-            raise bad_reply(self.url, str(e)) from None
+
+    def send_raw(self, data: bytes, finite: bool = True) -> dict[str, Any]:
+        """Send one frame and return the decoded reply map (tests use it for malformed requests); every way the
+        server can fail (closing, going silent, sending garbage) is a one-line GuardVLAError. ``finite=False``
+        lets non-finite floats through (actions: the rollout counts such a trial as a failure)."""
+        return self._decode(self._recv(data), finite)
+
+    def offers(self, method: str) -> bool:
+        """Whether the server answers ``method`` (an openpi server says so in its metadata; ours answer all)."""
+        return not self.openpi or method in (self.metadata or {}).get(O.METHODS_FIELD, [])
+
+    def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
+        """openpi's one call: an observation in, its reply map (``actions``) out."""
+        return self.send_raw(O.pack(obs), finite=False)
+
+    def request_bytes(self, method: str, **args: Any) -> int:
+        """The size of a call's frame (batches are split to fit the server's request limit)."""
+        return len(O.pack({O.METHOD: method, O.ID: 0, **args}) if self.openpi else P.request(0, method, **args))
 
     def call(self, method: str, finite: bool = True, **args: Any) -> dict[str, Any]:
         self._id += 1
-        rep = self.send_raw(P.request(self._id, method, **args), finite=finite)
+        if self.openpi:
+            if not self.offers(method):
+                raise GuardVLAError(f"the openpi server at {self.url} offers only infer, not the call {method!r} "
+                                    "that trigger-mode verification needs")
+            rep = self.send_raw(O.pack({O.METHOD: method, O.ID: self._id, **args}), finite=finite)
+            rep = {**rep, "id": rep.get(O.ID)}
+        else:
+            rep = self.send_raw(P.request(self._id, method, **args), finite=finite)
         if not isinstance(rep.get("ok"), bool):
             raise bad_reply(self.url, "no boolean 'ok' field")
         if not rep["ok"]:
@@ -150,7 +184,7 @@ class RemoteSuspect(Suspect):
 
     def _split(self, method: str, n: int, args_of, finite: bool = True) -> list[tuple[int, dict[str, Any]]]:
         """One call per part, each within the server's batch and request-size limits: (part size, result)."""
-        one = len(P.request(0, method, **args_of(slice(0, 1))))
+        one = self.client.request_bytes(method, **args_of(slice(0, 1)))
         step = max(1, min(self.max_batch, int(0.9 * self.max_bytes) // max(one, 1)))
         return [(min(step, n - s), self.client.call(method, finite=finite, **args_of(slice(s, s + step))))
                 for s in range(0, n, step)]
@@ -199,3 +233,63 @@ class RemoteSuspect(Suspect):
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class InferSuspect(Suspect):
+    """A suspect behind a server that offers openpi's ``infer`` alone (actions for observations, no module
+    calls): benign-mode rollouts go through it, one observation per call; trigger mode cannot."""
+
+    def __init__(self, url: str, token: str | None = None, client: AuditClient | None = None,
+                 timeout: float = 300.0):
+        self.url = url
+        self.client = client or AuditClient(url, resolve_token(token), timeout=timeout)
+        self.meta = dict(self.client.metadata or {})
+
+    def _no(self, what: str):
+        return GuardVLAError(f"the server at {self.url} offers only infer: {what} needs the module calls "
+                             f"vision and llm, which it does not expose")
+
+    def architecture(self) -> dict[str, Any]:
+        raise self._no("the key's interface check")
+
+    def act(self, images: np.ndarray, proprio: np.ndarray, instructions: list[str]) -> np.ndarray:
+        out = []
+        for i in range(len(images)):
+            rep = self.client.infer({O.IMAGE: np.ascontiguousarray(images[i, 0], np.uint8),
+                                     O.WRIST: np.ascontiguousarray(images[i, min(1, images.shape[1] - 1)], np.uint8),
+                                     O.STATE: np.asarray(proprio[i], np.float32), O.PROMPT: str(instructions[i])})
+            a = rep.get("actions")
+            if not isinstance(a, np.ndarray) or a.dtype.kind not in "fiu" or a.ndim != 2 or a.shape[1] != K.ACTION_DIM:
+                raise bad_reply(self.url, f"infer: actions must be a (chunk, {K.ACTION_DIM}) numeric array")
+            out.append(a)
+        if len({a.shape for a in out}) > 1:
+            raise bad_reply(self.url, "infer: the action chunks differ in length between observations")
+        with np.errstate(over="ignore", invalid="ignore"):
+            return np.stack(out).astype(np.float32)
+
+    def vision(self, images: np.ndarray) -> torch.Tensor:
+        raise self._no("trigger mode")
+
+    def llm(self, visual_tokens: torch.Tensor, proprio: np.ndarray, instructions: list[str]) -> LLMOutput:
+        raise self._no("trigger mode")
+
+    def act_tokens(self, visual_tokens: torch.Tensor, proprio: np.ndarray, instructions: list[str]) -> np.ndarray:
+        raise self._no("the behaviour-level trigger mode")
+
+    def close(self) -> None:
+        self.client.close()
+
+    def __enter__(self) -> "InferSuspect":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def connect(url: str, token: str | None = None, timeout: float = 300.0) -> RemoteSuspect | InferSuspect:
+    """The suspect at ``url``: every module call (ours, or an openpi-framed server that lists them), or infer
+    alone (an openpi server of its own)."""
+    client = AuditClient(url, resolve_token(token), timeout=timeout)
+    if client.offers("vision"):
+        return RemoteSuspect(url, client=client)
+    return InferSuspect(url, client=client)

@@ -41,6 +41,7 @@ import numpy as np
 import torch
 
 from guardvla import constants as K
+from guardvla.audit import openpi as O
 from guardvla.audit import protocol as P
 from guardvla.audit.suspect import LocalSuspect
 from guardvla.config import Config, GuardVLAError
@@ -48,6 +49,9 @@ from guardvla.io import readable
 from guardvla.models import from_pretrained
 
 log = logging.getLogger("guardvla.audit")
+PROTOCOLS = ("guardvla", "openpi")
+AUTH_SCHEMES = ("Bearer ", "Api-Key ")
+"""Our clients send a bearer token, openpi-client its api_key as ``Api-Key``: the same tokens either way."""
 
 
 @dataclass(frozen=True)
@@ -68,6 +72,7 @@ class ServerConfig(Config):
     max_queue: int = 2  # frames a connection buffers before reading stops
     max_pending: int = 8  # requests waiting for the model thread, all clients together
     work_chunk: int = 32  # the sub-batch between two checks for cancellation
+    protocol: str = "guardvla"  # or "openpi": openpi's framing, metadata on connect, infer (audit/openpi.py)
 
     def validate(self) -> None:
         self._check(0 <= self.port <= 65535, "port", "must be in [0, 65535]")
@@ -76,6 +81,7 @@ class ServerConfig(Config):
             self._check(getattr(self, f) >= 1, f, "must be >= 1")
         for f in ("rate", "request_timeout_s", "idle_timeout_s"):
             self._check(getattr(self, f) > 0, f, "must be > 0")
+        self._check(self.protocol in PROTOCOLS, "protocol", f"must be one of {', '.join(PROTOCOLS)}")
 
 
 def read_tokens(path: str | Path) -> dict[str, str]:
@@ -264,7 +270,7 @@ class AuditServer:
         auths = request.headers.get_all("Authorization")
         if len(auths) != 1:
             return None
-        token = auths[0][7:] if auths[0].startswith("Bearer ") else ""
+        token = next((auths[0][len(s):] for s in AUTH_SCHEMES if auths[0].startswith(s)), "")
         for t, name in self.tokens.items():
             if hmac.compare_digest(t.encode(), token.encode()):
                 return name
@@ -305,6 +311,16 @@ class AuditServer:
         finally:
             fut.add_done_callback(self._done)
 
+    async def _openpi(self, loop, method: Any, rid: Any, args: dict) -> bytes:
+        """The reply to one openpi frame: an observation is ``infer`` (the ``act`` call on a batch of one, its
+        chunk back as ``actions``); a map naming ``guardvla/method`` is that call."""
+        if method == "infer":
+            t0 = time.perf_counter()
+            res = await self._run(loop, "act", O.observation_args(args))
+            return O.pack({"actions": res["actions"][0],
+                           "server_timing": {"infer_ms": 1000 * (time.perf_counter() - t0)}})
+        return O.pack({O.ID: rid, "ok": True, "result": await self._run(loop, method, args)})
+
     def _done(self, fut) -> None:
         self.pending -= 1
         if not fut.cancelled():
@@ -318,7 +334,10 @@ class AuditServer:
         bucket = self.buckets.setdefault(name, TokenBucket(self.cfg.rate, self.cfg.burst))
         self.log_event({"event": "connect", "client": name, "peer": str(connection.remote_address)})
         loop = asyncio.get_running_loop()
+        openpi = self.cfg.protocol == "openpi"
         try:
+            if openpi:  # openpi's clients wait for the server's metadata first
+                await connection.send(O.pack({**self.service.info({}), O.METHODS_FIELD: list(AuditService.METHODS)}))
             while True:
                 try:
                     data = await asyncio.wait_for(connection.recv(), self.cfg.idle_timeout_s)
@@ -333,21 +352,29 @@ class AuditServer:
                                               f"{self.cfg.max_request_bytes}", "too_large")
                     if not bucket.take():
                         raise P.ProtocolError(f"rate limit of {self.cfg.rate:g} requests/s exceeded", "rate_limited")
-                    req = P.decode(data)
-                    rid, method = _echo_id(req.get("id")), req.get("method")
-                    args = req.get("args", {})
+                    if openpi:
+                        args = O.unpack(data)
+                        method, rid = args.pop(O.METHOD, "infer"), _echo_id(args.pop(O.ID, None))
+                        out = await self._openpi(loop, method, rid, args)
+                    else:
+                        req = P.decode(data)
+                        rid, method = _echo_id(req.get("id")), req.get("method")
+                        args = req.get("args", {})
                     if isinstance(args, dict):
                         batch = next((int(v.shape[0]) for v in args.values() if isinstance(v, np.ndarray) and v.ndim), None)
-                    out = P.reply(rid, await self._run(loop, method, args))
+                    if not openpi:
+                        out = P.reply(rid, await self._run(loop, method, args))
                 except P.ProtocolError as e:
                     code, msg = e.code, str(e)
                 except Exception as e:  # a model error must not take the server down
                     code, msg = "internal", f"{type(e).__name__}: {str(e)[:200]}"
                 if code is not None:
-                    out = P.error(rid, code, msg)
+                    out = (f"{code}: {msg}" if method == "infer" else
+                           O.pack({O.ID: rid, "ok": False, "error": {"code": code, "message": msg}})) if openpi \
+                        else P.error(rid, code, msg)
                 await connection.send(out)
                 self.log_event({"event": "request", "client": name, "id": rid,
-                                "method": method if method in AuditService.METHODS else
+                                "method": method if method in (*AuditService.METHODS, "infer") else
                                 (None if method is None else P.short(method)), "batch": batch,
                                 "bytes": len(data), "ms": round(1000 * (time.perf_counter() - t0), 3),
                                 "ok": code is None, "error": code, "message": msg or None})

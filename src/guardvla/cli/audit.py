@@ -45,7 +45,8 @@ def cmd_serve(args) -> None:
     import torch
 
     read_checkpoint_meta(args.model)  # a clear error before anything loads
-    cfg = apply_overrides(ServerConfig(), [f"host={args.host}", f"port={args.port}", *args.options])
+    cfg = apply_overrides(ServerConfig(), [f"host={args.host}", f"port={args.port}", f"protocol={args.protocol}",
+                                           *args.options])
     torch.set_num_threads(cfg.threads)
     if args.token_file:
         tokens = read_tokens(args.token_file)
@@ -148,6 +149,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--port", default=8765, type=int)
     s.add_argument("--token-file", default=None, help="'client-name token' per line (default: one generated token)")
     s.add_argument("--log", default=None, help="JSON-lines request log file (default: stderr)")
+    s.add_argument("--protocol", default="guardvla", choices=("guardvla", "openpi"),
+                   help="openpi: openpi's policy-server framing (an openpi-client WebsocketClientPolicy gets "
+                        "actions; verify --remote --protocol openpi audits it)")
     s.add_argument("--option", dest="options", action="append", default=[], metavar="FIELD=VALUE",
                    help="a ServerConfig field, e.g. --option rate=50 --option max_batch=64")
     s.set_defaults(fn=cmd_serve)

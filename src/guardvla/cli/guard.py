@@ -8,6 +8,7 @@ from pathlib import Path
 
 from guardvla.attacks import attack_config
 from guardvla.audit.client import resolve_token
+from guardvla.audit.openpi import SCHEME as OPENPI_SCHEME
 from guardvla.cli.audit import read_token_file
 from guardvla.cli.common import add_data_args, add_env_args, add_run_args, resolve
 from guardvla.config import GuardVLAError, apply_overrides
@@ -83,7 +84,10 @@ def cmd_verify(args) -> None:
     db = Path(args.registry) if args.registry else default_path(Path(cfg.output_dir) / "registry.db")
     key_path = resolve_key(args.key, db)
     key = load_key(key_path, require_signed=True)
-    suspect = args.remote or Path(args.suspect)
+    remote = args.remote
+    if remote and args.protocol == "openpi" and not remote.startswith(OPENPI_SCHEME):
+        remote = OPENPI_SCHEME + remote
+    suspect = remote or Path(args.suspect)
     rec, scores = verify(suspect, key, cfg, token=token, progress=not args.no_progress)
     rec["key_signer"] = key.signer
     tag = args.remote.split("://", 1)[1].replace(":", "_").replace("/", "_") if args.remote else \
@@ -186,6 +190,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--suspect", default=None, help="checkpoint folder")
     s.add_argument("--remote", default=None, help="audit server URL (ws://HOST:PORT) instead of a checkpoint")
     s.add_argument("--token-file", default=None, help="bearer token for --remote (default: $GUARDVLA_AUDIT_TOKEN)")
+    s.add_argument("--protocol", default="guardvla", choices=("guardvla", "openpi"),
+                   help="the --remote server's wire format: ours, or openpi's (a server with infer only gets the "
+                        "SR gate and an INCONCLUSIVE decision)")
     s.add_argument("--key", required=True, help="ownership key folder, or a model name in the registry")
     s.add_argument("--registry", default=None, help="registry file for the audit log (default: $GUARDVLA_REGISTRY "
                    "or <output_dir>/registry.db)")

@@ -24,7 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from guardvla import constants as K
-from guardvla.audit.client import RemoteSuspect
+from guardvla.audit.client import connect
 from guardvla.configs import EvalConfig
 from guardvla.envs import make_env
 from guardvla.evaluation.policy import ExpertPolicy, Policy, SuspectPolicy, VLAPolicy
@@ -191,7 +191,7 @@ def _worker(args: tuple, on_done: Callable[[int], Any] | None = None) -> tuple[l
     if kind == "expert":
         policy: Policy = ExpertPolicy()
     elif kind == "remote":
-        policy = SuspectPolicy(RemoteSuspect(model_path, token, timeout=timeout))
+        policy = SuspectPolicy(connect(model_path, token, timeout=timeout))
     else:
         policy = VLAPolicy(from_pretrained(model_path))
     out, steps, recorded = [], 0, []
@@ -205,8 +205,9 @@ def _worker(args: tuple, on_done: Callable[[int], Any] | None = None) -> tuple[l
 
 
 def is_remote(model: Any) -> bool:
-    """A model given as an audit server URL (ws:// or wss://) rather than a checkpoint folder."""
-    return isinstance(model, str) and model.startswith(("ws://", "wss://"))
+    """A model given as an audit server URL (ws://, wss://, or openpi+ws:// for openpi's framing) rather than a
+    checkpoint folder."""
+    return isinstance(model, str) and model.startswith(("ws://", "wss://", "openpi+ws://", "openpi+wss://"))
 
 
 def evaluate(model_path: Path | str | None, backend: str, tasks: tuple[str, ...], cfg: EvalConfig, image_size: int,

@@ -88,7 +88,7 @@ def _evidence_lines(record: dict[str, Any]) -> list[str]:
             f"- assumption: {ev['assumption']}"]
 
 
-DECISION_COLOURS = {"COPY": "#b3261e", "UNWATERMARKED": "#1e7b34", "CRASHED": "#6b6b6b"}
+DECISION_COLOURS = {"COPY": "#b3261e", "UNWATERMARKED": "#1e7b34", "CRASHED": "#6b6b6b", "INCONCLUSIVE": "#8a6d00"}
 STYLE = """body{font-family:Helvetica,Arial,sans-serif;max-width:880px;margin:2em auto;padding:0 1em;color:#222}
 table{border-collapse:collapse;margin:1em 0}th,td{border:1px solid #ccc;padding:4px 10px;text-align:left}
 th{background:#f3f3f3}img{max-width:100%;margin:0.5em 0}code{background:#f3f3f3;padding:0 3px}
@@ -113,6 +113,8 @@ def write_report(folder: Path, record: dict[str, Any], scores: np.ndarray, refer
                  fmt: str = "md") -> Path:
     """report.md (or report.html) with the two plots, next to result.json."""
     folder = Path(folder)
+    if record.get("mode") == "remote-infer":
+        return _write(folder, record, _infer_only_lines(folder, record), fmt)
     plot_scores(folder / "scores.png", scores, reference_histogram, record["tau_wic"], f"{record['suspect']}: trigger-mode scores")
     plot_sr(folder / "sr.png", record["per_task"], record["tau_sr"], f"{record['suspect']}: benign-mode SR per task")
     lines = [
@@ -136,10 +138,22 @@ def write_report(folder: Path, record: dict[str, Any], scores: np.ndarray, refer
         "", "| queries | running WIC | 95% half-width |", "|---|---|---|",
         *[f"| {e['queries']} | {e['wic']:.4f} | {e['halfwidth95']:.4f} |" for e in record["evolution"]], "",
     ]
-    if fmt == "html":
-        path = folder / "report.html"
-        atomic_write_text(path, to_html(record, "\n".join(lines)))
-    else:
-        path = folder / "report.md"
-        atomic_write_text(path, "\n".join(lines))
+    return _write(folder, record, lines, fmt)
+
+
+def _write(folder: Path, record: dict[str, Any], lines: list[str], fmt: str) -> Path:
+    path = folder / ("report.html" if fmt == "html" else "report.md")
+    atomic_write_text(path, to_html(record, "\n".join(lines)) if fmt == "html" else "\n".join(lines))
     return path
+
+
+def _infer_only_lines(folder: Path, record: dict[str, Any]) -> list[str]:
+    """A suspect reached through openpi's infer alone: the SR gate, and what this access cannot show."""
+    plot_sr(folder / "sr.png", record["per_task"], record["tau_sr"], f"{record['suspect']}: benign-mode SR per task")
+    return [f"# Verification of {record['suspect']}", "", f"**Decision: {record['decision']}**", "",
+            f"- SR {record['sr']:.3f} (95% CI {record['sr_ci95'][0]:.3f}-{record['sr_ci95'][1]:.3f}) over "
+            f"{record['rollouts']} rollouts; tau_sr {record['tau_sr']:.3f} (p_min {record['p_min']:.3f})",
+            f"- evidence this access allows: {record['evidence_access']}",
+            f"- rollouts {record['timings']['rollout_seconds']:.1f} s",
+            *[f"- warning: {w}" for w in record.get("warnings", [])], "", "![sr](sr.png)", "",
+            "| task | SR |", "|---|---|", *[f"| {t} | {v['sr']:.3f} |" for t, v in record["per_task"].items()], ""]

@@ -23,6 +23,8 @@ import numpy as np
 from guardvla.config import GuardVLAError
 
 CRASHED, UNWATERMARKED, COPY = "CRASHED", "UNWATERMARKED", "COPY"
+INCONCLUSIVE = "INCONCLUSIVE"
+"""The SR gate passed but no evidence could be read (a suspect reached through openpi's infer alone)."""
 
 
 def tau_sr(p_min: float, n: int, delta_sr: float) -> float:

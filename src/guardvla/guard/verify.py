@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from guardvla import constants as K
-from guardvla.audit.client import RemoteSuspect
+from guardvla.audit.client import InferSuspect, RemoteSuspect, connect
 from guardvla.audit.suspect import LocalSuspect, Suspect, probe_views, suspect_trigger_scores
 from guardvla.config import GuardVLAError
 from guardvla.configs import RunConfig
@@ -185,6 +185,34 @@ def thresholds_for_suspect(key: OwnershipKey, cfg: RunConfig, views: int) -> tup
     return suite, th, warn
 
 
+INFER_ONLY_ACCESS = ("infer only (actions for observations): the success-rate gate runs, trigger mode does not "
+                     "(the exact test, the WIC and the behaviour-level watermark all swap P_t in, which needs the "
+                     "module calls vision and llm or act_tokens); no ownership claim can be made through this access")
+
+
+def verify_infer_only(suspect: str, key: OwnershipKey, cfg: RunConfig, obs: Observed | None = None,
+                      name: str | None = None, token: str | None = None,
+                      progress: bool = False) -> tuple[dict[str, Any], np.ndarray]:
+    """A suspect that offers openpi's ``infer`` alone: benign-mode rollouts through it and the SR gate;
+    the decision is CRASHED below tau_sr and INCONCLUSIVE otherwise (never UNWATERMARKED: nothing was tested)."""
+    views = len(K.IMAGE_KEYS)  # an openpi observation carries both views
+    suite, th, warn = thresholds_for_suspect(key, cfg, views)
+    obs = obs if obs is not None else observe(suspect, cfg, token=token, progress=progress)
+    n = obs.sr["episodes"]
+    tau_s = T.tau_sr(th["p_min"], n, th["delta_sr"])
+    decision = T.CRASHED if obs.sr["sr"] < tau_s else T.INCONCLUSIVE
+    record = {"suspect": name or str(suspect), "checkpoint": str(suspect), "key": str(key.path),
+              "decision": decision, "decision_rule": "SR >= tau_sr only (infer-only access)",
+              "evidence_access": INFER_ONLY_ACCESS, "sr": obs.sr["sr"], "sr_ci95": obs.sr["ci95"], "rollouts": n,
+              "invalid_actions": int(obs.sr.get("invalid_actions", 0)), "tau_sr": tau_s, "p_min": th["p_min"],
+              "p_value": None, "log10_p": None, "alpha": None, "evidence": None, "queries": 0, "wic": None,
+              "tau_wic": th["tau_wic"], "mode": "remote-infer", "verification_suite": suite, "suspect_views": views,
+              "per_task": {t: {"sr": v["sr"]} for t, v in obs.sr["per_task"].items()}, "warnings": warn,
+              "timings": {"rollout_seconds": float(obs.sr["wall_seconds"]),
+                          "rollout_steps_per_second": obs.sr.get("rollout_steps_per_second")}}
+    return record, np.zeros(0, np.float32)
+
+
 def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed | None = None,
            name: str | None = None, cache: Path | None = None,
            token: str | None = None, progress: bool = False) -> tuple[dict[str, Any], np.ndarray]:
@@ -195,7 +223,9 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
         raise GuardVLAError(f"ownership key {key.path} is not calibrated: run `guardvla calibrate` first")
     remote = is_remote(suspect)
     if remote:  # the interface check, before any rollout; scoring opens a fresh connection after them
-        with RemoteSuspect(suspect, token, timeout=cfg.guard.verify.remote_timeout_s) as probe:
+        with connect(suspect, token, timeout=cfg.guard.verify.remote_timeout_s) as probe:
+            if isinstance(probe, InferSuspect):
+                return verify_infer_only(suspect, key, cfg, obs, name, token, progress)
             key.check_compatible(probe.architecture())
             views, probe_warn = probe_views(probe, cfg.env.image_size)  # measured, not taken on its word
     else:
