@@ -11,6 +11,7 @@ from guardvla.cli import attack, audit, carriers, guard
 from guardvla.cli.common import add_run_args, resolve
 from guardvla.config import ConfigError, GuardVLAError
 from guardvla.data.lerobot import COLUMNS, env_task_names, import_lerobot, libero_task_names
+from guardvla.data.lerobot_export import export_lerobot
 from guardvla.evaluation.rollout import evaluate
 from guardvla.io import atomic_write_json
 from guardvla.models.base import read_checkpoint_meta
@@ -57,8 +58,6 @@ def cmd_data_import(args) -> None:
 
 
 def cmd_data_export(args) -> None:
-    from guardvla.data.lerobot_export import export_lerobot
-
     print(export_lerobot(args.dataset, args.out, version=args.version, video=not args.images, codec=args.codec,
                          max_episodes=args.max_episodes))
 

@@ -36,6 +36,8 @@ import numpy as np
 from guardvla import constants as K
 from guardvla.config import GuardVLAError
 from guardvla.data import format as F
+from guardvla.data.video import decode_all, frames_at
+from guardvla.envs import task_instruction
 from guardvla.envs.libero.tasks import instruction_for, suite_tasks
 
 COLUMNS = {  # format field -> candidate LeRobot feature names, first found wins
@@ -218,8 +220,6 @@ class VideoFrames:
         self._held: tuple[Path, tuple] | None = None
 
     def get(self, key: str, ep: int, timestamps) -> np.ndarray:
-        from guardvla.data.video import decode_all, frames_at
-
         ts = np.asarray(timestamps, dtype=np.float64)
         if self.v3:
             row = self.episodes.get(ep)
@@ -240,8 +240,6 @@ class VideoFrames:
 
 def env_task_names(backend: str, tasks) -> Callable[[str], str]:
     """instruction -> the name of the one of ``tasks`` (of the env ``backend``) with that instruction."""
-    from guardvla.envs import task_instruction
-
     lookup = {_norm(task_instruction(backend, t)): t for t in tasks}
 
     def name_of(s: str) -> str:

@@ -21,6 +21,8 @@ import numpy as np
 from guardvla import constants as K
 from guardvla.config import GuardVLAError
 from guardvla.data import format as F
+from guardvla.data.lerobot import _pyarrow
+from guardvla.data.video import encode
 from guardvla.io import atomic_save, atomic_write_json
 
 VIEW_KEYS = {K.THIRD_PERSON: "observation.images.image", K.WRIST: "observation.images.wrist_image"}
@@ -37,10 +39,8 @@ def _png(a: np.ndarray) -> bytes:
 
 
 def _write_parquet(path: Path, columns: dict) -> None:
-    from guardvla.data.lerobot import _pyarrow
-
     pq = _pyarrow()
-    import pyarrow as pa
+    import pyarrow as pa  # the lerobot extra (_pyarrow names it when missing)
 
     atomic_save(path, lambda tmp: pq.write_table(pa.table(columns), tmp), suffix=".parquet")
 
@@ -95,8 +95,6 @@ def export_lerobot(dataset: str | Path, out: str | Path, version: str = "v3.0", 
         else:
             _write_parquet(out / f"data/chunk-000/episode_{e:06d}.parquet", part)
     if video:
-        from guardvla.data.video import encode
-
         for key, frames in clips.items():
             if v3:
                 encode(out / f"videos/{key}/chunk-000/file-000.mp4", np.concatenate(frames), meta.fps, codec)

@@ -5,7 +5,8 @@
 its own (its own token, so the per-client limits apply to each) on its own connection, each sending ``requests``
 requests that cycle act / vision / llm on batches of ``batch`` observations at the given image size (the calls a
 remote verification makes). It counts every error reply or failure, and reports requests/s and latency
-percentiles.
+percentiles. With ``protocol="openpi"`` the server speaks openpi's framing (audit/openpi.py) and the cycle adds
+openpi's own call, ``infer`` on one observation, beside the module calls in that framing.
 """
 
 from __future__ import annotations
@@ -21,15 +22,19 @@ from pathlib import Path
 
 import numpy as np
 
+from guardvla.audit import openpi as O
 from guardvla.audit.client import AuditClient
 from guardvla.precision import machine_record
 
 TOKEN = "load-benchmark-token-0123456789"
 
 
-def _start_server(checkpoint: Path, token_file: Path, log: Path) -> tuple[subprocess.Popen, int]:
+PROTOCOLS = ("guardvla", "openpi")
+
+
+def _start_server(checkpoint: Path, token_file: Path, log: Path, protocol: str = "guardvla") -> tuple[subprocess.Popen, int]:
     cmd = [sys.executable, "-m", "guardvla.cli.main", "serve", "--model", str(checkpoint), "--port", "0",
-           "--token-file", str(token_file), "--log", str(log)]
+           "--token-file", str(token_file), "--log", str(log), "--protocol", protocol]
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
     t0 = time.time()
     while time.time() - t0 < 120:
@@ -56,11 +61,14 @@ def _client(url: str, token: str, n: int, batch: int, side: int, seed: int, out:
         v = g.normal(size=(batch, *tokens)).astype(np.float32)
         calls = [("act", dict(images=images, proprio=proprio, instructions=ins)), ("vision", dict(images=images)),
                  ("llm", dict(visual_tokens=v, proprio=proprio, instructions=ins))]
+        if c.openpi:  # openpi's own call: one observation, its action chunk back
+            calls.append(("infer", {O.IMAGE: images[0, 0], O.WRIST: images[0, 1], O.STATE: proprio[0],
+                                    O.PROMPT: ins[0]}))
         for i in range(n):
             method, args = calls[i % len(calls)]
             t0 = time.perf_counter()
             try:
-                c.call(method, **args)
+                c.infer(args) if method == "infer" else c.call(method, **args)
                 out.append((method, 1000 * (time.perf_counter() - t0)))
             except Exception as e:  # an error reply or a dropped connection: counted, the run goes on
                 errors.append(f"{method}: {e}")
@@ -70,14 +78,14 @@ def _client(url: str, token: str, n: int, batch: int, side: int, seed: int, out:
 
 
 def run(checkpoint: Path, clients: int, requests: int, batch: int, image_side: int, root: Path,
-        command: str = "") -> dict:
+        command: str = "", protocol: str = "guardvla") -> dict:
     tokens = [f"{TOKEN}-{i}" for i in range(clients)]
     with tempfile.TemporaryDirectory() as tmp:
         tok, log = Path(tmp) / "tokens", Path(tmp) / "server.jsonl"
         tok.write_text("".join(f"verifier-{i} {t}\n" for i, t in enumerate(tokens)))
-        proc, port = _start_server(checkpoint, tok, log)
+        proc, port = _start_server(checkpoint, tok, log, protocol)
         try:
-            url = f"ws://127.0.0.1:{port}"
+            url = ("openpi+" if protocol == "openpi" else "") + f"ws://127.0.0.1:{port}"
             lat: list = []
             errors: list = []
             threads = [threading.Thread(target=_client, args=(url, tokens[i], requests, batch, image_side, i, lat,
@@ -96,9 +104,9 @@ def run(checkpoint: Path, clients: int, requests: int, batch: int, image_side: i
     per_method = {m: {"requests": int(sum(1 for k, _ in lat if k == m)),
                       "p50_ms": float(np.percentile([x for k, x in lat if k == m], 50)),
                       "p99_ms": float(np.percentile([x for k, x in lat if k == m], 99))}
-                  for m in ("act", "vision", "llm") if any(k == m for k, _ in lat)}
+                  for m in ("act", "vision", "llm", "infer") if any(k == m for k, _ in lat)}
     server_ms = np.array([e["ms"] for e in served if e.get("event") == "request" and e["ok"]])
-    return {"benchmark": "audit_load", "command": command,
+    return {"benchmark": "audit_load", "command": command, "protocol": protocol,
             "clients": clients, "requests": int(len(lat) + len(errors)), "errors": len(errors),
             "error_samples": errors[:5], "rps": float(len(lat) / wall), "wall_seconds": wall,
             "p50_ms": float(np.percentile(ms, 50)) if len(ms) else None,
@@ -113,16 +121,22 @@ def run(checkpoint: Path, clients: int, requests: int, batch: int, image_side: i
 
 # --- tables -----------------------------------------------------------------------------------------------
 def table(r: dict) -> str | None:
-    lines = ["| clients | requests | errors | requests/s | p50 ms | p90 ms | p99 ms | max ms |",
-             "|---|---|---|---|---|---|---|---|",
-             f"| {r['clients']} | {r['requests']} | {r['errors']} | {r['rps']:.1f} | {r['p50_ms']:.1f} | "
-             f"{r['p90_ms']:.1f} | {r['p99_ms']:.1f} | {r['max_ms']:.1f} |", "",
-             "| call | requests | p50 ms | p99 ms |", "|---|---|---|---|"]
-    for m, v in r["per_method"].items():
-        lines.append(f"| `{m}` | {v['requests']} | {v['p50_ms']:.1f} | {v['p99_ms']:.1f} |")
+    """One row per protocol (ours; openpi's framing, measured beside it under ``openpi``), then each call."""
+    runs = [r, *([r["openpi"]] if r.get("openpi") else [])]
+    lines = ["| protocol | clients | requests | errors | requests/s | p50 ms | p90 ms | p99 ms | max ms |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for x in runs:
+        lines.append(f"| {x.get('protocol', 'guardvla')} | {x['clients']} | {x['requests']} | {x['errors']} | "
+                     f"{x['rps']:.1f} | {x['p50_ms']:.1f} | {x['p90_ms']:.1f} | {x['p99_ms']:.1f} | {x['max_ms']:.1f} |")
+    lines += ["", "| protocol | call | requests | p50 ms | p99 ms |", "|---|---|---|---|---|"]
+    for x in runs:
+        for m, v in x["per_method"].items():
+            lines.append(f"| {x.get('protocol', 'guardvla')} | `{m}` | {v['requests']} | {v['p50_ms']:.1f} | "
+                         f"{v['p99_ms']:.1f} |")
     lines.append("")
-    lines.append(f"Batches of {r['batch']} observations ({r['image_side']} px, two views); {r['cpu_count']} CPU cores "
-                 f"shared by the server and the clients. The server's one model thread answers one request at a "
-                 f"time, about {1000 / r['rps']:.0f} ms each, so with {r['clients']} clients most of the latency is "
-                 f"queueing (median from receipt to reply on the server {r['server_p50_ms']:.1f} ms). `{r['command']}`")
+    lines.append(f"Batches of {r['batch']} observations ({r['image_side']} px, two views; openpi's `infer`: one "
+                 f"observation); {r['cpu_count']} CPU cores shared by the server and the clients. The server's one "
+                 f"model thread answers one request at a time, about {1000 / r['rps']:.0f} ms each, so with "
+                 f"{r['clients']} clients most of the latency is queueing (median from receipt to reply on the "
+                 f"server {r['server_p50_ms']:.1f} ms). `{r['command']}`")
     return "\n".join(lines)
