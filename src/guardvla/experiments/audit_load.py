@@ -119,6 +119,11 @@ def run(checkpoint: Path, clients: int, requests: int, batch: int, image_side: i
             "server_connections": sum(1 for e in served if e.get("event") == "connect"), "machine": machine_record()}
 
 
+def _machine(r: dict) -> str:
+    m = r.get("machine") or {}
+    return f"{m.get('cpu', '?')} ({m.get('cpu_capability', '?')})" if m else "machine not recorded"
+
+
 # --- tables -----------------------------------------------------------------------------------------------
 def table(r: dict) -> str | None:
     """One row per protocol (ours; openpi's framing, measured beside it under ``openpi``), then each call."""
@@ -138,5 +143,5 @@ def table(r: dict) -> str | None:
                  f"observation); {r['cpu_count']} CPU cores shared by the server and the clients. The server's one "
                  f"model thread answers one request at a time, about {1000 / r['rps']:.0f} ms each, so with "
                  f"{r['clients']} clients most of the latency is queueing (median from receipt to reply on the "
-                 f"server {r['server_p50_ms']:.1f} ms). `{r['command']}`")
+                 f"server {r['server_p50_ms']:.1f} ms). {_machine(r)}. `{r['command']}`")
     return "\n".join(lines)
