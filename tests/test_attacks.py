@@ -117,6 +117,40 @@ def test_quantize_through_torchao_when_installed(model):
         assert (m.weight - o.weight).abs().max() <= (o.weight.max() - o.weight.min()) / 7
 
 
+def test_quantize_through_bitsandbytes_matches_its_own_layers(model):
+    """NF4 and FP4 (blocks of 64): each layer computes what bitsandbytes' Linear4bit computes with the original
+    weight; INT8: at most 255 levels per row, within half a row-absmax step of the original."""
+    bnb = pytest.importorskip("bitsandbytes")
+    import copy
+
+    with pytest.raises(ConfigError, match="must be 4 or 8"):
+        attack_config("quantize", ["backend=bitsandbytes", "bits=3"])
+    for quant_type in ("nf4", "fp4"):
+        attack = create_attack("quantize", attack_config("quantize", ["backend=bitsandbytes", "group_size=64",
+                                                                      f"quant_type={quant_type}"]))
+        out = attack.apply(copy.deepcopy(model), AttackContext())
+        (name, m), o = next(iter(linear_layers(out).items())), next(iter(linear_layers(model).values()))
+        ref = bnb.nn.Linear4bit(o.in_features, o.out_features, bias=o.bias is not None, quant_type=quant_type,
+                                compute_dtype=torch.float32)
+        ref.weight = bnb.nn.Params4bit(o.weight.data.float().clone(), requires_grad=False, quant_type=quant_type,
+                                       blocksize=64, compress_statistics=False)  # transformers' default: no double quant
+        if o.bias is not None:
+            ref.bias = torch.nn.Parameter(o.bias.data.float().clone())
+        ref = ref.to("cpu")  # quantizes the weight, as loading a model onto its device does
+        x = torch.randn(3, o.in_features)
+        with torch.no_grad():
+            want = ref(x)
+            got = torch.nn.functional.linear(x, m.weight.float(), None if m.bias is None else m.bias.float())
+        assert torch.allclose(got, want, atol=1e-4), name
+        assert not torch.equal(m.weight, o.weight)
+    attack = create_attack("quantize", attack_config("quantize", ["backend=bitsandbytes", "bits=8"]))
+    out = attack.apply(copy.deepcopy(model), AttackContext())
+    for m, o in zip(linear_layers(out).values(), linear_layers(model).values()):
+        step = o.weight.abs().amax(1, keepdim=True) / 127
+        assert ((m.weight - o.weight).abs() <= step / 2 + 2e-3 * o.weight.abs() + 1e-6).all()  # + fp16 rounding
+        assert len(torch.unique(m.weight[0])) <= 255
+
+
 def test_attack_cli(model, tmp_path, capsys):
     from guardvla.cli.main import main
 

@@ -129,6 +129,12 @@ ROWS = {
     "quantize-int4": Row("quantize", ("bits=4", "group_size=32"), "INT4 weight-only, per group of 32, every linear"),
     "quantize-int4-torchao": Row("quantize", ("bits=4", "group_size=32", "backend=torchao"),
                                  "INT4 through torchao's IntxWeightOnlyConfig (needs the attacks extra)"),
+    "quantize-nf4-bitsandbytes": Row("quantize", ("bits=4", "group_size=64", "backend=bitsandbytes"),
+                                     "NF4 through bitsandbytes (load_in_4bit's quantizer, blocks of 64; needs the "
+                                     "attacks extra)"),
+    "quantize-int8-bitsandbytes": Row("quantize", ("bits=8", "backend=bitsandbytes"),
+                                      "LLM.int8's row-wise weights through bitsandbytes (load_in_8bit; the attacks "
+                                      "extra)"),
     "prune-20": Row("prune", ("sparsity=0.2",), "global magnitude pruning of all linear weights, 20%"),
     "prune-50": Row("prune", ("sparsity=0.5",), "global magnitude pruning, 50%"),
     "prune-80": Row("prune", ("sparsity=0.8",), "global magnitude pruning, 80%"),
@@ -154,7 +160,8 @@ ROWS = {
                                                  same_models="finetune-cross-dataset-clean", base_suite=True,
                                                  key="base-frames"),
 }
-DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "quantize-int4-torchao", "prune-20",
+DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "quantize-int4-torchao",
+                "quantize-nf4-bitsandbytes", "quantize-int8-bitsandbytes", "prune-20",
                 "prune-50", "prune-80",
                 "noise-0.05", "noise-0.2", "distill", "finetune-cross-dataset", "finetune-cross-dataset-clean",
                 "finetune-cross-dataset-protected", "finetune-cross-dataset-clean-protected",
@@ -165,7 +172,7 @@ DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "qu
                 "adaptive-0.01-frozen-vision", "invariance", "surrogate"]
 """Every row, cheapest first, a family's rows (family()) one after the other: a stopped run has the most rows,
 and the most whole families, which another machine keeps (the table keeps ROWS' order). The surrogate attack, last, trains the attacker's own models and detector (about 4x an adaptive
-row). torchao is an optional extra: without it its row says it was not run. The Figure-4 curves come from the
+row). torchao and bitsandbytes are optional extras: without one its rows say they were not run. The Figure-4 curves come from the
 rows with snapshots: cross-dataset and the two cross-method rows that change the recipe's structure (one view,
 LoRA)."""
 

@@ -7,6 +7,12 @@ backend 'torchao': torchao's ``IntxWeightOnlyConfig`` (per-group), whose dequant
 the same way (the CPU path that runs on torch 2.13, facts.md; ``pip install torchao``). torchao needs whole
 groups, so a layer whose input width is not a multiple of ``group_size`` gets the reference instead (counted in
 attack.json as ``layers`` - ``torchao_layers``).
+backend 'bitsandbytes': the quantizer VLA users load models with (OpenVLA's instructions: ``load_in_4bit`` /
+``load_in_8bit``; ``pip install bitsandbytes``, which runs on CPU): 4 bits through ``quantize_4bit`` (NF4 or FP4,
+``quant_type``, absmax per block of ``group_size`` consecutive weights of the flattened matrix, as
+``Linear4bit`` stores them), 8 bits through ``int8_vectorwise_quant`` (LLM.int8's row-wise absmax, as
+``Linear8bitLt`` stores them), each dequantized back. Linear4bit computes with exactly these weights; LLM.int8
+also quantizes the activations at inference, which a checkpoint of weights cannot hold.
 """
 
 from __future__ import annotations
@@ -22,6 +28,10 @@ from guardvla.config import GuardVLAError
 from guardvla.models import VLA
 
 
+BACKENDS = ("torch", "torchao", "bitsandbytes")
+BNB_BLOCKS = (32, 64, 128, 256, 512, 1024, 2048, 4096)
+
+
 @dataclass(frozen=True)
 class QuantizeConfig(AttackConfig):
     bits: int = 4
@@ -29,13 +39,20 @@ class QuantizeConfig(AttackConfig):
     """Input columns per quantization group (a row's last group may be shorter)."""
     symmetric: bool = False
     backend: str = "torch"
-    """'torch' (the plain reference) or 'torchao'."""
+    """'torch' (the plain reference), 'torchao' or 'bitsandbytes' (bits 4 or 8)."""
+    quant_type: str = "nf4"
+    """bitsandbytes 4-bit: 'nf4' (its default for load_in_4bit in transformers' configs) or 'fp4'."""
 
     def validate(self) -> None:
         super().validate()
         self._check(2 <= self.bits <= 8, "bits", "must be in [2, 8]")
         self._check(self.group_size >= 2, "group_size", "must be >= 2")
-        self._check(self.backend in ("torch", "torchao"), "backend", "must be 'torch' or 'torchao'")
+        self._check(self.backend in BACKENDS, "backend", f"must be one of {', '.join(BACKENDS)}")
+        self._check(self.backend != "bitsandbytes" or self.bits in (4, 8), "bits",
+                    "must be 4 or 8 with backend 'bitsandbytes' (its load_in_4bit / load_in_8bit)")
+        self._check(self.quant_type in ("nf4", "fp4"), "quant_type", "must be 'nf4' or 'fp4'")
+        self._check(self.backend != "bitsandbytes" or self.bits == 8 or self.group_size in BNB_BLOCKS,
+                    "group_size", f"must be a bitsandbytes block size ({', '.join(map(str, BNB_BLOCKS))})")
         self._check(not (self.backend == "torchao" and self.symmetric), "symmetric",
                     "is not offered with backend 'torchao' here (use the torch reference)")
 
@@ -62,6 +79,26 @@ def fake_quantize(w: torch.Tensor, bits: int, group_size: int, symmetric: bool =
     return q.view(out_f, -1)[:, :in_f].to(w.dtype)
 
 
+def bnb_quantize(w: torch.Tensor, bits: int, block: int, quant_type: str = "nf4") -> torch.Tensor:
+    """A weight through bitsandbytes' quantizer and back (same shape and dtype): 4 bits per block of ``block``
+    weights (NF4 / FP4), or 8 bits with one absmax per row (LLM.int8's weights)."""
+    import os
+
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")  # bitsandbytes looks for a CPU kernel on the hub: never fetch
+    try:
+        import bitsandbytes.functional as B  # optional extra: pip install bitsandbytes
+    except ImportError:
+        raise GuardVLAError("quantize backend 'bitsandbytes' needs bitsandbytes (pip install bitsandbytes)") from None
+    x = w.detach().float().contiguous()
+    if bits == 4:
+        packed, state = B.quantize_4bit(x, blocksize=block, quant_type=quant_type)
+        out = B.dequantize_4bit(packed, state)
+    else:
+        cb, scale, _ = B.int8_vectorwise_quant(x.half())
+        out = cb.float() * scale.float()[:, None] / 127.0
+    return out.reshape(w.shape).to(w.dtype)
+
+
 @register_attack("quantize", QuantizeConfig)
 class Quantize(Attack):
     def unavailable(self) -> str | None:
@@ -69,6 +106,8 @@ class Quantize(Attack):
 
         if self.cfg.backend == "torchao" and importlib.util.find_spec("torchao") is None:
             return "torchao is not installed (pip install guardvla[attacks])"
+        if self.cfg.backend == "bitsandbytes" and importlib.util.find_spec("bitsandbytes") is None:
+            return "bitsandbytes is not installed (pip install guardvla[attacks])"
         return None
 
     @torch.no_grad()
@@ -78,8 +117,11 @@ class Quantize(Attack):
         ao = {n: m for n, m in layers.items() if m.in_features % c.group_size == 0} if c.backend == "torchao" else {}
         if ao:
             self._torchao(ao)
+        if c.backend == "bitsandbytes":
+            for m in layers.values():
+                m.weight.copy_(bnb_quantize(m.weight, c.bits, c.group_size, c.quant_type))
         for n, m in layers.items():
-            if n not in ao:
+            if n not in ao and c.backend != "bitsandbytes":
                 m.weight.copy_(fake_quantize(m.weight, c.bits, c.group_size, c.symmetric))
         self.stats = {"layers": len(layers), "weights": sum(m.weight.numel() for m in layers.values()),
                       "torchao_layers": len(ao)}
