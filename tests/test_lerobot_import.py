@@ -179,7 +179,8 @@ def test_a_lerobot_video_data_set_goes_through_the_whole_method(tiny_dataset, sm
     assert main(["protect", *run, *users, "--all"]) == 0
     runs = tmp_path / "runs" / "users-data"
     assert json.loads((runs / "protect.json").read_text())["dataset"] == str(imported["v3.0"])
-    assert main(["cotrain", *run, *users]) == 0
+    assert main(["cotrain", *run, "--name", "users-data", "--dataset", str(imported["v2.1"])]) == 2  # another one
+    assert main(["cotrain", *run, "--name", "users-data"]) == 0  # none given: protect's
     assert main(["calibrate", *run, *users]) == 0
     assert main(["verify", *run, *users, "--suspect", str(runs / "models" / "watermarked" / "final"),
                  "--key", str(runs / "key"), "--no-log", "--out", str(tmp_path / "verdict")]) == 0

@@ -21,7 +21,7 @@ from guardvla.ledger import Registry, default_path
 from guardvla.models.base import read_checkpoint_meta
 from guardvla.run.layout import RunLayout
 from guardvla.stages.demo import cotrain_negatives, run_demo
-from guardvla.stages.protect import protect
+from guardvla.stages.protect import protect, same_inputs
 from guardvla.stages.workflow import calibrate, cotrain_key, key_dir, with_cotrain
 
 
@@ -31,6 +31,7 @@ def _print(obj) -> None:
 
 def cmd_protect(args) -> None:
     cfg = resolve(args)
+    cfg = same_inputs(cfg, bool(args.dataset), bool(args.init))
     only = [n for s in args.only for n in s.split(",") if n] if args.only else None
     rec = protect(cfg, only=only, roles=None if (args.all or only) else COTRAIN_ROLES, progress=not args.no_progress)
     _print(rec)
@@ -48,6 +49,7 @@ def _cotrain_cfg(args):
 
 def cmd_cotrain(args) -> None:
     cfg = _cotrain_cfg(args)
+    cfg = same_inputs(cfg, bool(args.dataset), bool(args.init))
     negatives = [n for s in args.negatives for n in s.split(",") if n] if args.negatives else cotrain_negatives(cfg)
     out = Path(args.out) if args.out else key_dir(cfg)
     key = cotrain_key(cfg, args.positive, negatives, out, secret=args.secret, progress=not args.no_progress)
@@ -56,6 +58,7 @@ def cmd_cotrain(args) -> None:
 
 def cmd_calibrate(args) -> None:
     cfg = resolve(args)
+    cfg = same_inputs(cfg, bool(args.dataset), bool(args.init))
     tasks = None
     if args.suite_tasks is not None:
         tasks = [t.strip() for t in args.suite_tasks.split(",") if t.strip()]

@@ -14,7 +14,7 @@ from typing import Any
 from guardvla.carriers import create_carrier
 from guardvla.carriers.secrets import eligible_noise_secrets, parse_message
 from guardvla.carriers.transform import SecretTransform
-from guardvla.config import GuardVLAError
+from guardvla.config import GuardVLAError, apply_overrides
 from guardvla.configs import RunConfig
 from guardvla.guard.imprint import (ImprintTransform, imprint_key, imprint_objective, key_digest, keyed_head,
                                     view_indices)
@@ -23,7 +23,7 @@ from guardvla.io import atomic_write_json
 from guardvla.models import checkpoint_model_config, external_layout, from_pretrained
 from guardvla.models.vision import build_vision
 from guardvla.run.layout import RunLayout
-from guardvla.run.pipeline import backend_corpus, ensure_dataset, resolve_init, run_dir
+from guardvla.run.pipeline import backend_corpus, dataset_dir, ensure_dataset, resolve_init, run_dir
 from guardvla.training.trainer import train
 
 
@@ -116,6 +116,28 @@ def train_model(cfg: RunConfig, spec: ModelSpec, init: Path | None, dataset: Pat
             "steps_per_second": res.steps_per_second, "final_loss": res.final_loss}
 
 
+def same_inputs(cfg: RunConfig, dataset_given: bool = True, init_given: bool = True) -> RunConfig:
+    """``cfg`` with the dataset and start its run's models were trained on (protect.json): a later command given
+    no --dataset or --init takes protect's; one given others is refused by name (its key and thresholds would
+    mix models of two recipes)."""
+    rec_path = RunLayout.of(cfg).protect_record
+    if not rec_path.is_file():
+        return cfg
+    rec = json.loads(rec_path.read_text())
+    adopt = [f"data.path={rec['data_path']}"] if not dataset_given and rec.get("data_path") else []
+    adopt += [f"guard.init={rec['guard_init']}"] if not init_given and rec.get("guard_init") else []
+    cfg = apply_overrides(cfg, adopt) if adopt else cfg
+    have = Path(cfg.data.path) if cfg.data.path else dataset_dir(cfg, cfg.env, cfg.data)
+    want, init = rec.get("dataset"), (rec.get("init") or {}).get("init")
+    if want and Path(want).resolve() != have.resolve():
+        raise GuardVLAError(f"run {cfg.name} was protected on the dataset {want}; this command reads {have}: give "
+                            f"it the same --dataset as protect")
+    if init and init != cfg.guard.init:
+        raise GuardVLAError(f"run {cfg.name} was protected from --init {init}; this command has {cfg.guard.init}: "
+                            f"give it the same --init as protect")
+    return cfg
+
+
 def protect(cfg: RunConfig, only: list[str] | None = None, roles: tuple[str, ...] | None = None,
             progress: bool = True) -> dict[str, Any]:
     """Train the plan's models (or those named in ``only`` / with a role in ``roles``); finished ones are reused."""
@@ -134,7 +156,8 @@ def protect(cfg: RunConfig, only: list[str] | None = None, roles: tuple[str, ...
     dataset = ensure_dataset(cfg, progress=progress)
     init, init_record = resolve_init(cfg, progress)
     rows = [train_model(cfg, m, init, dataset, progress) for m in plan]
-    record = {"init": init_record, "dataset": str(dataset), "models": rows, "minutes": (time.time() - t0) / 60}
+    record = {"init": init_record, "dataset": str(dataset), "data_path": cfg.data.path, "guard_init": cfg.guard.init,
+              "models": rows, "minutes": (time.time() - t0) / 60}
     # protect.json keeps one row per model over every call (variants may be trained by separate commands)
     old = json.loads((out / "protect.json").read_text()) if (out / "protect.json").is_file() else {}
     merged = {r["name"]: r for r in old.get("models", [])} | {r["name"]: r for r in rows}
