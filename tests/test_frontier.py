@@ -24,6 +24,18 @@ def test_a_short_frontier_measures_both_models_and_resumes(causal_smoke_demo, ca
     again = frontier.run(causal_smoke_cfg, out, ["noise"], 1, "test", progress=False, log=logs.append, sweeps=sweeps)
     assert again["families"]["noise"]["points"] == pts and not logs  # kept, nothing measured again
     assert "| noise | std=0.01 |" in frontier.table(again)
+    digest = again["key_digest"]
+    assert all(p["key"] == digest for p in pts) and list(again["keys"]) == [digest]
+    # a report from before points named their key: migrated under its one key, its points kept, not redone
+    old = json.loads(out.read_text())
+    old["stamp"]["key_digest"] = "0123456789abcdef"
+    for p in old["families"]["noise"]["points"]:
+        del p["key"]
+    del old["keys"], old["key_digest"]
+    out.write_text(json.dumps(old))
+    mixed = frontier.run(causal_smoke_cfg, out, ["noise"], 1, "test", progress=False, log=logs.append, sweeps=sweeps)
+    assert not logs and [p["key"] for p in mixed["families"]["noise"]["points"]] == ["0123456789abcdef"] * 2
+    assert set(mixed["keys"]) == {"0123456789abcdef", digest} and "`01234567`" in frontier.summary_table(mixed)
     assert frontier.summary_table(again).count("| noise |") == 1
     frontier.plot(again, tmp_path / "frontier.png")
     assert (tmp_path / "frontier.png").stat().st_size > 1000

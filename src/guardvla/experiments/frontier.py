@@ -71,6 +71,23 @@ EXTRACTION = "extraction"
 SOURCES = {"watermarked": "wm", CLEAN: "control"}
 
 
+def with_keys(report: dict) -> dict:
+    """A report from before points named their key (one ``stamp.key_digest`` for all): each point and the
+    unattacked rows moved under that key, so that points measured under a later training of the preset keep
+    theirs (one report, several keys, each with its machine)."""
+    old = (report.get("stamp") or {}).pop("key_digest", None)
+    if old is None:
+        return report
+    report.setdefault("keys", {})[old] = {"machine": report.get("machine"), "key": report.get("key"),
+                                          "unattacked": report.get("unattacked", {})}
+    for fam in report.get("families", {}).values():
+        for p in fam["points"]:
+            p.setdefault("key", old)
+    for e in (*report.get("multi_key", []), *report.get("adaptive_one_key", [])):
+        e.setdefault("key", old)
+    return report
+
+
 def attack_point(cfg, key, sweep: Sweep, family: str, strength, seed: int, source_name: str, init,
                  progress: bool) -> tuple[Path, dict]:
     """The attacked checkpoint of (family, strength, seed) from the plan model ``source_name`` and its record; a
@@ -124,35 +141,40 @@ def run(cfg, out: Path, families: Sequence[str] = tuple(SWEEPS), seeds: int = 1,
     if key.evidence is None:
         raise GuardVLAError(f"the key {key.path} has no exact test: the frontier reads p-values (a causal preset)")
     init, _ = resolve_init(cfg, False)
-    stamp = {"key_digest": key.trigger_digest, "tasks": list(cfg.env.tasks), "eval": cfg.eval.to_dict(),
+    digest = key.trigger_digest
+    stamp = {"tasks": list(cfg.env.tasks), "eval": cfg.eval.to_dict(),
              "verify": {k: v for k, v in cfg.guard.verify.to_dict().items() if k != "remote_timeout_s"},
              "recipe": config_hash(dataclasses.replace(cfg, output_dir="", cache_dir=""))}
     stamp = json.loads(json.dumps(stamp))
-    report = json.loads(out.read_text()) if out.is_file() else {}
+    report = with_keys(json.loads(out.read_text())) if out.is_file() else {}
     if report and report.get("stamp") != stamp:
-        log(f"{out} was measured under another key or settings: its points are measured again")
+        log(f"{out} was measured under other settings: its points are measured again")
         report = {}
     report.update(benchmark="frontier", command=command, run=cfg.name, machine=machine_record(), stamp=stamp,
-                  key=str(key.path), alpha=cfg.guard.verify.alpha, tau_sr=None, control=CLEAN)
-    report.setdefault("unattacked", {})
+                  key=str(key.path), key_digest=digest, alpha=cfg.guard.verify.alpha, tau_sr=None, control=CLEAN)
+    report.setdefault("keys", {})
     report.setdefault("families", {})
+    held_key = report["keys"].setdefault(digest, {"machine": report["machine"], "key": str(key.path),
+                                                  "unattacked": {}})
     for s in range(seeds):
-        if str(s) not in report["unattacked"]:
+        if str(s) not in held_key["unattacked"]:
             src = checkpoint(cfg, "watermarked", init)
             v = verify_point(cfg, key, src, s, RunLayout.of(cfg).attacks() / f"none-s{s}" / "observed")
-            report["unattacked"][str(s)] = {k: v[k] for k in ("sr", "p_value", "log10_p", "wic", "decision", "tau_sr")}
+            held_key["unattacked"][str(s)] = {k: v[k] for k in ("sr", "p_value", "log10_p", "wic", "decision", "tau_sr")}
+            report["unattacked"] = held_key["unattacked"]
             atomic_write_json(out, report)
+    report["unattacked"] = held_key["unattacked"]  # the current key's (each point names its key)
     report["tau_sr"] = report["unattacked"]["0"]["tau_sr"]
     for family in families:
         sweep = sweeps[family]
         fam = report["families"].setdefault(family, {"kind": sweep.kind, "field": sweep.field, "about": sweep.about,
                                                      "points": []})
-        held = {(json.dumps(p["options"]), p["seed"]) for p in fam["points"]}
+        held = {(json.dumps(p["options"]), p["seed"]) for p in fam["points"]}  # under any key: kept, not redone
         for strength in sweep.strengths:
             for s in range(seeds):
                 if (json.dumps(sweep.options(strength)), s) in held:
                     continue
-                point = measure_point(cfg, key, sweep, family, strength, s, init, progress)
+                point = {**measure_point(cfg, key, sweep, family, strength, s, init, progress), "key": digest}
                 fam["points"].append(point)
                 fam["points"].sort(key=lambda p: (sweep.strengths.index(p["strength"])
                                                   if p["strength"] in sweep.strengths else 99, p["seed"]))
@@ -172,30 +194,51 @@ def _p(p: float, log10_p: float) -> str:
     return f"1e{log10_p:.0f}" if p == 0.0 else f"{p:.2g}"
 
 
+def _keyed(r: dict) -> dict:
+    return with_keys(json.loads(json.dumps(r)))
+
+
+def keys_note(r: dict) -> str:
+    """Each key (a training of the preset) with its machine and its unattacked release."""
+    out = []
+    for digest, k in _keyed(r)["keys"].items():
+        m, u = k.get("machine") or {}, k["unattacked"].get("0", {})
+        out.append(f"key `{digest[:8]}`: trained on {m.get('cpu', '?')} ({m.get('cpu_capability', '?')}, "
+                   f"{m.get('auto_precision', '?')}), unattacked SR {u.get('sr', float('nan')):.2f} p "
+                   f"{_p(u['p_value'], u['log10_p']) if u else '-'}")
+    return "; ".join(out)
+
+
 def table(r: dict) -> str:
-    """One row per point: the released model's SR, p and decision beside the control's."""
-    lines = ["| family | strength | SR | exact p | decision | control SR | control p | control decision |",
-             "|---|---|---|---|---|---|---|---|"]
-    base = r["unattacked"]["0"]
-    lines.append(f"| unattacked | - | {base['sr']:.2f} | {_p(base['p_value'], base['log10_p'])} | {base['decision']} "
-                 f"| - | - | - |")
+    """One row per point: the released model's SR, p and decision beside the control's, and the key (the
+    training of the preset) it was measured under."""
+    r = _keyed(r)
+    lines = ["| family | strength | SR | exact p | decision | control SR | control p | control decision | key |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for digest, k in r["keys"].items():
+        base = k["unattacked"].get("0")
+        if base:
+            lines.append(f"| unattacked | - | {base['sr']:.2f} | {_p(base['p_value'], base['log10_p'])} | "
+                         f"{base['decision']} | - | - | - | `{digest[:8]}` |")
     for family, fam in r["families"].items():
         for p in fam["points"]:
             lines.append(f"| {family} | {fam['field']}={p['strength']} | {p['sr']:.2f} | "
                          f"{_p(p['p_value'], p['log10_p'])} | {p['decision']} | {p['control_sr']:.2f} | "
-                         f"{_p(p['control_p_value'], p['control_log10_p'])} | {p['control_decision']} |")
+                         f"{_p(p['control_p_value'], p['control_log10_p'])} | {p['control_decision']} | "
+                         f"`{p['key'][:8]}` |")
     lines.append("")
     lines.append(f"Run `{r['run']}`, alpha {r['alpha']:g}, tau_sr {r['tau_sr']:.3f}; control `{r['control']}` (never "
-                 f"seen by the key). `{r['command']}`")
+                 f"seen by the key). {keys_note(r)}. `{r['command']}`")
     return "\n".join(lines)
 
 
 def summary_table(r: dict) -> str:
     """Per family: the strongest point that keeps the released model COPY, the first that loses the watermark
-    and the SR there (against the unattacked SR), and how many innocent controls were called a COPY."""
-    base = r["unattacked"]["0"]["sr"]
-    lines = [f"| attack | still COPY up to | watermark lost at | SR there (unattacked {base:.2f}) | controls COPY |",
-             "|---|---|---|---|---|"]
+    and the SR there (against the unattacked SR of the key it was measured under), and how many innocent
+    controls were called a COPY."""
+    r = _keyed(r)
+    lines = ["| attack | still COPY up to | watermark lost at | SR there (unattacked) | controls COPY | key |",
+             "|---|---|---|---|---|---|"]
     for family, fam in r["families"].items():
         pts = fam["points"]
         kept = [p for p in pts if p["decision"] == "COPY"]
@@ -204,9 +247,11 @@ def summary_table(r: dict) -> str:
         field = fam["field"]
         up_to = f"{field}={kept[-1]['strength']}" if kept else "-"
         at = f"{field}={lost['strength']}" if lost else "never (CRASHED first)" if crashed else "never"
-        sr_there = f"{lost['sr']:.2f}" if lost else "-"
+        base = r["keys"][lost["key"]]["unattacked"]["0"]["sr"] if lost else None
+        sr_there = f"{lost['sr']:.2f} ({base:.2f})" if lost else "-"
         false_claims = sum(p["control_decision"] == "COPY" for p in pts)
-        lines.append(f"| {family} | {up_to} | {at} | {sr_there} | {false_claims} of {len(pts)} |")
+        keys = ", ".join(f"`{k[:8]}`" for k in dict.fromkeys(p["key"] for p in pts))
+        lines.append(f"| {family} | {up_to} | {at} | {sr_there} | {false_claims} of {len(pts)} | {keys} |")
     return "\n".join(lines)
 
 

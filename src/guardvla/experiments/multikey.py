@@ -117,7 +117,7 @@ def measure_release(cfg, k: int, cross: float | None, progress: bool, budget: st
     per_key = key_pvalues(kcfg, ckpt, ckpt, obs.images, init, v["sr"], v["tau_sr"])
     entry = {"k": k, "cross_fraction": kcfg.guard.imprint.cross_fraction if k > 1 else None,
              "budget": budget if k > 1 else "fixed", "recipe_steps": kcfg.guard.recipe.steps, "run": kcfg.name,
-             "secrets": list(kcfg.guard.owner_secrets), "sr": v["sr"],
+             "secrets": list(kcfg.guard.owner_secrets), "key": key.trigger_digest, "sr": v["sr"],
              "tau_sr": v["tau_sr"], "wic": v["wic"], "decision": v["decision"], "train_minutes": minutes,
              "checkpoint": str(ckpt), "per_key": per_key, "minutes": (time.time() - t0) / 60}
     return entry, kcfg
@@ -139,6 +139,7 @@ def attack_with_one_key(kcfg, kind: str, options: Sequence[str], progress: bool,
     per_key = key_pvalues(kcfg, release, out / "final", obs.images, init, v["sr"], v["tau_sr"])
     return {"attack": kind, "options": options, "k": len(kcfg.guard.owner_secrets),
             "cross_fraction": kcfg.guard.imprint.cross_fraction, "budget": budget, "run": kcfg.name,
+            "key": key.trigger_digest,
             "attacked_key": 1,
             "sr": v["sr"], "wic": v["wic"], "attacked": per_key[0], "other_keys": per_key[1:],
             "attack_seconds": record.get("seconds"), "checkpoint": str(out / "final"),
