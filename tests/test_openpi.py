@@ -156,3 +156,23 @@ def test_verify_audits_an_openpi_server_and_says_what_infer_alone_allows(smoke_d
     finally:
         box["loop"].call_soon_threadsafe(box["stop"].set)
         thread.join(10)
+
+
+def test_guardvla_serve_protocol_openpi_answers_openpi_client(tmp_path):
+    """The command line itself (`guardvla serve --protocol openpi`, a subprocess) and openpi-client's policy."""
+    from guardvla.experiments.audit_load import _start_server
+
+    tok, log = tmp_path / "tokens", tmp_path / "log.jsonl"
+    tok.write_text(f"openpi-user {TOKEN}\n")
+    proc, port = _start_server(_task_checkpoint(), tok, log, protocol="openpi")
+    try:
+        policy = WebsocketClientPolicy(host="127.0.0.1", port=port, api_key=TOKEN)
+        actions = policy.infer(_observation())["actions"]
+        assert actions.dtype == np.float32 and actions.shape[1] == 7 and np.isfinite(actions).all()
+        with pytest.raises(Exception):  # no key: refused before the websocket opens (HTTP 401)
+            WebsocketClientPolicy(host="127.0.0.1", port=port, api_key="wrong-token-0123456789")
+    finally:
+        proc.terminate()
+        proc.wait(30)
+    events = [json.loads(x) for x in log.read_text().splitlines()]
+    assert any(e["event"] == "request" and e["method"] == "infer" and e["ok"] for e in events)
