@@ -27,3 +27,13 @@ def table(reports: list[tuple[str, dict]]) -> str | None:
                  f"(seed {r0['config']['eval']['init_seed']}); base model: {r0['base'].get('train_minutes', 0):.1f} "
                  f"min of pretraining on {len(r0['base'].get('tasks', []))} other tasks.")
     return "\n".join(lines)
+
+
+def values(r: dict) -> dict[str, str]:
+    """The numbers docs/results.md quotes from a benign report: ``sr`` and ``expert`` overall, per task
+    ``<task>.sr`` and ``<task>.expert`` (as percentages), ``train_minutes``."""
+    out = {"sr": pct(r["sr_clean"]), "expert": pct(r["sr_expert"]), "train_minutes": f"{r['train_minutes']:.1f}"}
+    for t, v in r["per_task"].items():
+        out[f"{t}.sr"], out[f"{t}.expert"] = pct(v["sr_clean"]), pct(v["sr_expert"])
+        out[f"{t}.gap"] = pct(1 - v["sr_clean"])
+    return out
