@@ -235,9 +235,10 @@ class RemoteSuspect(Suspect):
         self.close()
 
 
-class InferSuspect(Suspect):
+class InferSuspect(RemoteSuspect):
     """A suspect behind a server that offers openpi's ``infer`` alone (actions for observations, no module
-    calls): benign-mode rollouts go through it, one observation per call; trigger mode cannot."""
+    calls): benign-mode rollouts go through it, one observation per call; trigger mode cannot (its connection
+    and closing are RemoteSuspect's; nothing else is)."""
 
     def __init__(self, url: str, token: str | None = None, client: AuditClient | None = None,
                  timeout: float = 300.0):
@@ -276,14 +277,6 @@ class InferSuspect(Suspect):
     def act_tokens(self, visual_tokens: torch.Tensor, proprio: np.ndarray, instructions: list[str]) -> np.ndarray:
         raise self._no("the behaviour-level trigger mode")
 
-    def close(self) -> None:
-        self.client.close()
-
-    def __enter__(self) -> "InferSuspect":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 def connect(url: str, token: str | None = None, timeout: float = 300.0) -> RemoteSuspect | InferSuspect:
