@@ -61,7 +61,7 @@ STUDY_TABLES = {  # table name -> (study module, its table function, the results
     "causal": ("causal", "table", "causal.json"), "causal_models": ("causal", "models_table", "causal.json"),
     "causal_actions": ("causal", "actions_table", "causal.json"), "imprint_probe": ("imprint_probe", "table", "imprint_probe.json"),
     "robustness_parts": ("robustness_parts", "table", "robustness_parts.json"),
-    "audit_load": ("audit_load", "table", "audit_load.json"),
+    "audit_load": ("audit_load", "table", "audit_load.json"), "own_data": ("own_data", "table", "own_data.json"),
     **{f"robustness{s}": ("robustness", "table", f"robustness{s}.json")
        for s in ("", "_high_lr_negatives", "_causal", "_default")},
     "robustness_summary_default": ("robustness", "summary_table", "robustness_default.json"),
