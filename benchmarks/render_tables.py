@@ -48,20 +48,14 @@ def load(file: str) -> dict | None:
 
 
 STUDY_TABLES = {  # table name -> (study module, its table function, the results file it reads)
+    **{n: (n, "table", f"{n}.json") for n in (
+        "precision", "libero", "libero_experts", "behavior", "families", "ablation", "sensitivity", "baselines",
+        "carriers", "verification", "causal", "imprint_probe", "robustness_parts", "audit_load", "own_data")},
     "fuzz": ("fuzz", "summary_table", "fuzz.json"), "evidence": ("evidence", "full_table", "evidence.json"),
     "evidence_summary": ("evidence", "summary_table", "evidence.json"), "demo": ("fresh_clone", "table", "demo.json"),
-    "precision": ("precision", "table", "precision.json"), "libero": ("libero", "table", "libero.json"),
-    "libero_experts": ("libero_experts", "table", "libero_experts.json"),
-    "behavior": ("behavior", "table", "behavior.json"), "families": ("families", "table", "families.json"),
-    "ablation": ("ablation", "table", "ablation.json"), "sensitivity": ("sensitivity", "table", "sensitivity.json"),
-    "baselines": ("baselines", "table", "baselines.json"), "carriers": ("carriers", "table", "carriers.json"),
-    "verification": ("verification", "table", "verification.json"),
     "detectors": ("verification", "detectors_table", "verification.json"),
     "diagnostics": ("verification", "diagnostics_table", "verification.json"),
-    "causal": ("causal", "table", "causal.json"), "causal_models": ("causal", "models_table", "causal.json"),
-    "causal_actions": ("causal", "actions_table", "causal.json"), "imprint_probe": ("imprint_probe", "table", "imprint_probe.json"),
-    "robustness_parts": ("robustness_parts", "table", "robustness_parts.json"),
-    "audit_load": ("audit_load", "table", "audit_load.json"), "own_data": ("own_data", "table", "own_data.json"),
+    "causal_models": ("causal", "models_table", "causal.json"), "causal_actions": ("causal", "actions_table", "causal.json"),
     **{f"robustness{s}": ("robustness", "table", f"robustness{s}.json")
        for s in ("", "_high_lr_negatives", "_causal", "_default")},
     "robustness_summary_default": ("robustness", "summary_table", "robustness_default.json"),

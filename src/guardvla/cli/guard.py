@@ -207,4 +207,5 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     s = sub.add_parser("demo", help="the embedded default end to end: variants, negatives, key, verification")
     add_run_args(s)
     add_env_args(s)
+    add_data_args(s)
     s.set_defaults(fn=cmd_demo)
