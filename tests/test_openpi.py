@@ -176,3 +176,27 @@ def test_guardvla_serve_protocol_openpi_answers_openpi_client(tmp_path):
         proc.wait(30)
     events = [json.loads(x) for x in log.read_text().splitlines()]
     assert any(e["event"] == "request" and e["method"] == "infer" and e["ok"] for e in events)
+
+
+def test_openpi_errors_reach_openpi_client_as_text_and_calls_stay_framed():
+    """A frame that fails to decode (a dtype outside the allowed ones, a NaN state) is a text error, which
+    openpi-client raises; a named call that fails is a framed error map; the server keeps serving."""
+    from guardvla.audit.client import AuditClient
+    from guardvla.config import GuardVLAError
+
+    srv = _serve(_task_checkpoint())
+    try:
+        policy = WebsocketClientPolicy(host="127.0.0.1", port=srv.port, api_key=TOKEN)
+        with pytest.raises(RuntimeError, match="not one of"):
+            policy.infer({**_observation(), O.STATE: np.zeros(4, np.int16)})
+        with pytest.raises(RuntimeError, match="NaN"):
+            policy.infer({**_observation(), O.STATE: np.full(4, np.nan, np.float32)})
+        with AuditClient(O.SCHEME + srv.url, TOKEN) as c:
+            rep = c.send_raw(O.pack({O.METHOD: "weights", O.ID: 5}))
+            assert rep[O.ID] == 5 and not rep["ok"] and rep["error"]["code"] == "unknown_method"
+            with pytest.raises(GuardVLAError, match="does not offer the call 'weights'"):
+                c.call("weights")
+            assert c.call("info")["visual_tokens"]
+        assert policy.infer(_observation())["actions"].shape[1] == 7
+    finally:
+        srv.stop()

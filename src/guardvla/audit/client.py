@@ -40,6 +40,10 @@ def resolve_token(token: str | None) -> str:
     return token
 
 
+METADATA_TIMEOUT_S = 30.0
+"""How long an openpi-framed connection waits for the server's metadata (a server of ours sends none)."""
+
+
 class AuditClient:
     """One websocket connection; ``call(method, **args)`` returns the result map or raises RemoteError."""
 
@@ -58,13 +62,20 @@ class AuditClient:
             self._cm = connect(wire, additional_headers={"Authorization": auth}, max_size=max_size,
                                compression=None, proxy=None, open_timeout=30, ping_timeout=60)
             self.ws = self._cm.__enter__()
-            if self.openpi:  # the server speaks first: its metadata
-                self.metadata = self._decode(self._recv())
         except InvalidStatus as e:
             raise GuardVLAError(f"audit server {url} refused the connection: HTTP {e.response.status_code} "
                                 f"{e.response.body.decode(errors='replace').strip()}") from None
         except OSError as e:
             raise GuardVLAError(f"cannot reach the audit server at {url}: {e}") from None
+        if self.openpi:  # the server speaks first: its metadata (a server of our framing never does)
+            timeout, self.timeout = self.timeout, min(self.timeout, METADATA_TIMEOUT_S)
+            try:
+                self.metadata = self._decode(self._recv())
+            except GuardVLAError:
+                self.close()
+                raise
+            finally:
+                self.timeout = timeout
 
     def _decode(self, raw: bytes | str, finite: bool = True) -> dict[str, Any]:
         if self.openpi and isinstance(raw, str):  # openpi's servers report an error as a text frame
@@ -111,8 +122,9 @@ class AuditClient:
         self._id += 1
         if self.openpi:
             if not self.offers(method):
-                raise GuardVLAError(f"the openpi server at {self.url} offers only infer, not the call {method!r} "
-                                    "that trigger-mode verification needs")
+                offered = (self.metadata or {}).get(O.METHODS_FIELD) or ["infer"]
+                raise GuardVLAError(f"the openpi server at {self.url} does not offer the call {method!r} (it offers "
+                                    f"{', '.join(map(str, offered))[:200]})")
             rep = self.send_raw(O.pack({O.METHOD: method, O.ID: self._id, **args}), finite=finite)
             rep = {**rep, "id": rep.get(O.ID)}
         else:

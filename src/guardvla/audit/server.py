@@ -239,6 +239,13 @@ def _float32(a: np.ndarray, name: str) -> np.ndarray:
     return out
 
 
+def _batch(args: Any) -> int | None:
+    """The batch of a call's arguments (its first array's leading size), for the request log."""
+    if not isinstance(args, dict):
+        return None
+    return next((int(v.shape[0]) for v in args.values() if isinstance(v, np.ndarray) and v.ndim), None)
+
+
 def _echo_id(rid: Any) -> int | str | None:
     """The request id echoed in the reply and the log: an integer, or a string of at most 64 characters."""
     if isinstance(rid, bool):
@@ -355,21 +362,22 @@ class AuditServer:
                     if openpi:
                         args = O.unpack(data)
                         method, rid = args.pop(O.METHOD, "infer"), _echo_id(args.pop(O.ID, None))
+                        method = method if isinstance(method, str) else P.short(method)
+                        batch = 1 if method == "infer" else _batch(args)
                         out = await self._openpi(loop, method, rid, args)
                     else:
                         req = P.decode(data)
                         rid, method = _echo_id(req.get("id")), req.get("method")
                         args = req.get("args", {})
-                    if isinstance(args, dict):
-                        batch = next((int(v.shape[0]) for v in args.values() if isinstance(v, np.ndarray) and v.ndim), None)
-                    if not openpi:
+                        batch = _batch(args)
                         out = P.reply(rid, await self._run(loop, method, args))
                 except P.ProtocolError as e:
                     code, msg = e.code, str(e)
                 except Exception as e:  # a model error must not take the server down
                     code, msg = "internal", f"{type(e).__name__}: {str(e)[:200]}"
                 if code is not None:
-                    out = (f"{code}: {msg}" if method == "infer" else
+                    # openpi's clients raise on a text frame only: anything that is not a named call of ours
+                    out = (f"{code}: {msg}" if method in (None, "infer") else
                            O.pack({O.ID: rid, "ok": False, "error": {"code": code, "message": msg}})) if openpi \
                         else P.error(rid, code, msg)
                 await connection.send(out)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from guardvla.config import apply_overrides
 from guardvla.configs import RunConfig
@@ -41,6 +42,14 @@ def add_data_args(p: argparse.ArgumentParser) -> None:
     p.set_defaults(data_shortcuts=True)
 
 
+INIT_NAMES = ("task", "shipped", "base", "scratch")
+
+
+def given(args: argparse.Namespace, field: str, flag: str) -> bool:
+    """Whether the command line sets the config ``field`` (its shortcut ``flag`` or a --set of it)."""
+    return bool(getattr(args, flag, None)) or any(o.split("=", 1)[0].strip() == field for o in args.overrides)
+
+
 def resolve(args: argparse.Namespace) -> RunConfig:
     preset = args.preset
     shortcuts = []
@@ -51,9 +60,10 @@ def resolve(args: argparse.Namespace) -> RunConfig:
         shortcuts.append(f"env.tasks={args.tasks}")
     if getattr(args, "trials", None):
         shortcuts += [f"guard.verify.episodes_per_task={args.trials}", f"eval.episodes_per_task={args.trials}"]
-    if getattr(args, "data_shortcuts", False):
-        shortcuts += [f"data.path={args.dataset}"] if args.dataset else []
-        shortcuts += [f"guard.init={args.init}"] if args.init else []
+    if getattr(args, "data_shortcuts", False):  # folders made absolute: a run's record must not depend on the cwd
+        shortcuts += [f"data.path={Path(args.dataset).resolve()}"] if args.dataset else []
+        init = args.init if args.init in INIT_NAMES or not args.init else str(Path(args.init).resolve())
+        shortcuts += [f"guard.init={init}"] if init else []
     fallback = getattr(args, "default_preset", "default")
     cfg = apply_overrides(get_preset(preset if preset is not None else fallback), shortcuts + args.overrides)
     if args.name:

@@ -10,7 +10,7 @@ from guardvla.attacks import attack_config
 from guardvla.audit.client import resolve_token
 from guardvla.audit.openpi import SCHEME as OPENPI_SCHEME
 from guardvla.cli.audit import read_token_file
-from guardvla.cli.common import add_data_args, add_env_args, add_run_args, resolve
+from guardvla.cli.common import add_data_args, add_env_args, add_run_args, given, resolve
 from guardvla.config import GuardVLAError, apply_overrides
 from guardvla.guard.key import load_key
 from guardvla.guard.plan import COTRAIN_ROLES
@@ -31,7 +31,7 @@ def _print(obj) -> None:
 
 def cmd_protect(args) -> None:
     cfg = resolve(args)
-    cfg = same_inputs(cfg, bool(args.dataset), bool(args.init))
+    cfg = same_inputs(cfg, given(args, "data.path", "dataset"), given(args, "guard.init", "init"))
     only = [n for s in args.only for n in s.split(",") if n] if args.only else None
     rec = protect(cfg, only=only, roles=None if (args.all or only) else COTRAIN_ROLES, progress=not args.no_progress)
     _print(rec)
@@ -49,7 +49,7 @@ def _cotrain_cfg(args):
 
 def cmd_cotrain(args) -> None:
     cfg = _cotrain_cfg(args)
-    cfg = same_inputs(cfg, bool(args.dataset), bool(args.init))
+    cfg = same_inputs(cfg, given(args, "data.path", "dataset"), given(args, "guard.init", "init"))
     negatives = [n for s in args.negatives for n in s.split(",") if n] if args.negatives else cotrain_negatives(cfg)
     out = Path(args.out) if args.out else key_dir(cfg)
     key = cotrain_key(cfg, args.positive, negatives, out, secret=args.secret, progress=not args.no_progress)
@@ -58,7 +58,7 @@ def cmd_cotrain(args) -> None:
 
 def cmd_calibrate(args) -> None:
     cfg = resolve(args)
-    cfg = same_inputs(cfg, bool(args.dataset), bool(args.init))
+    cfg = same_inputs(cfg, given(args, "data.path", "dataset"), given(args, "guard.init", "init"))
     tasks = None
     if args.suite_tasks is not None:
         tasks = [t.strip() for t in args.suite_tasks.split(",") if t.strip()]

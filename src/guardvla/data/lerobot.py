@@ -127,20 +127,23 @@ def parse_map(spec: str, what: str) -> tuple[tuple, ...]:
                 terms.append(("diff", int(a), int(b)))
             else:
                 terms.append(("col", int(item)))
+            if any(isinstance(v, int) and v < 0 for v in terms[-1][1:]) or not np.isfinite(terms[-1][-1]):
+                raise ValueError(item)
         except (TypeError, ValueError):
-            raise GuardVLAError(f"{MAP_FLAGS[what]} {spec!r}: term {item!r} is not an index i, a difference i-j "
-                                "or a constant =v") from None
+            raise GuardVLAError(f"{MAP_FLAGS[what]} {spec!r}: term {item!r} is not an index i >= 0, a difference "
+                                "i-j or a finite constant =v") from None
     if len(terms) != OUT_DIMS[what]:
         raise GuardVLAError(f"{MAP_FLAGS[what]} {spec!r} has {len(terms)} terms; the {what} needs "
                             f"{OUT_DIMS[what]}")
     return tuple(terms)
 
 
-def default_map(what: str, width: int) -> str:
-    """The map of a ``width``-wide state or action when none is given; other widths are refused by name."""
+def default_map(what: str, width: int, backend: str = "libero") -> str:
+    """The map of a ``width``-wide state or action when none is given (an 8-D state is LIBERO's only for LIBERO
+    data); other widths are refused by name."""
     if width == OUT_DIMS[what]:
         return ",".join(str(i) for i in range(width))
-    if what == "state" and width == LIBERO_STATE_DIM:
+    if what == "state" and width == LIBERO_STATE_DIM and backend == "libero":
         return LIBERO_STATE_MAP
     want = ("4 terms: end-effector x, y, z and the gripper opening" if what == "state" else
             "7 terms: dx, dy, dz, droll, dpitch, dyaw, gripper")
@@ -160,9 +163,9 @@ def apply_map(x: np.ndarray, terms: tuple[tuple, ...], what: str) -> np.ndarray:
     return np.stack(cols, axis=1).astype(np.float32)
 
 
-def proprio_from_state(state: np.ndarray, spec: str | None = None) -> np.ndarray:
+def proprio_from_state(state: np.ndarray, spec: str | None = None, backend: str = "libero") -> np.ndarray:
     s = np.asarray(state, dtype=np.float32)
-    spec = spec or default_map("state", s.shape[1] if s.ndim == 2 else -1)
+    spec = spec or default_map("state", s.shape[1] if s.ndim == 2 else -1, backend)
     return apply_map(s, parse_map(spec, "state"), "state")
 
 
@@ -208,7 +211,7 @@ def read_episodes_meta(src: Path) -> dict[int, dict]:
 
 class VideoFrames:
     """The frames of a video view, per episode: v2.x one file per episode, v3.0 episodes at offsets in shared
-    files (the last file decoded is kept, so the episodes of a file decode it once)."""
+    files (each episode's window decoded on its own, after a seek: never a whole shared file in memory)."""
 
     def __init__(self, src: Path, info: dict):
         self.src, self.info, self.fps = Path(src), info, float(info.get("fps", 10))
@@ -217,7 +220,6 @@ class VideoFrames:
         if not self.template:
             raise GuardVLAError(f"{src}/meta/info.json has video features but no 'video_path'")
         self.episodes = read_episodes_meta(src) if self.v3 else None
-        self._held: tuple[Path, tuple] | None = None
 
     def get(self, key: str, ep: int, timestamps) -> np.ndarray:
         ts = np.asarray(timestamps, dtype=np.float64)
@@ -231,10 +233,8 @@ class VideoFrames:
         else:
             rel = self.template.format(episode_chunk=ep // int(self.info.get("chunks_size", 1000)), video_key=key,
                                        episode_index=ep)
-        path = self.src / rel
-        if self._held is None or self._held[0] != path:
-            self._held = (path, decode_all(path))
-        times, frames = self._held[1]
+        half = 0.5 / self.fps  # the episode's window of the file, with the lookup's tolerance
+        times, frames = decode_all(self.src / rel, float(ts.min()) - half, float(ts.max()) + half)
         return frames_at(times, frames, ts, self.fps, f"{rel} (episode {ep})")
 
 
@@ -302,7 +302,7 @@ def import_lerobot(src: str | Path, out: str | Path, image_size: int = 224, back
                      for f in (K.THIRD_PERSON, K.WRIST)}
             F.write_episode(path, {
                 **{f: np.stack([_decode(c, image_size, rotate180) for c in v]) for f, v in views.items()},
-                K.PROPRIO: proprio_from_state(np.asarray(rows[cols["state"]], dtype=np.float32), state_map),
+                K.PROPRIO: proprio_from_state(np.asarray(rows[cols["state"]], dtype=np.float32), state_map, backend),
                 K.ACTION: actions,
                 K.TASK_ID: ids[ti], "init_index": index, K.INSTRUCTION: instructions[ti]})
         written += 1

@@ -28,6 +28,8 @@ from guardvla.io import atomic_save, atomic_write_json
 VIEW_KEYS = {K.THIRD_PERSON: "observation.images.image", K.WRIST: "observation.images.wrist_image"}
 STATE, ACTION = "observation.state", "action"
 VERSIONS = ("v3.0", "v2.1")
+CHUNK = 1000
+"""Files per chunk folder (LeRobot's chunks_size): v2.1's episode i lies in chunk i // CHUNK."""
 
 
 def _png(a: np.ndarray) -> bytes:
@@ -38,11 +40,23 @@ def _png(a: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def _write_parquet(path: Path, columns: dict) -> None:
+def _write_parquet(path: Path, columns: dict, index: str | None = None) -> None:
+    """``columns`` as a parquet file; ``index``: that column is the pandas index (what pandas writes for a
+    DataFrame with a named index: LeRobot reads its tasks file's task strings from the index)."""
     pq = _pyarrow()
     import pyarrow as pa  # the lerobot extra (_pyarrow names it when missing)
 
-    atomic_save(path, lambda tmp: pq.write_table(pa.table(columns), tmp), suffix=".parquet")
+    table = pa.table(columns)
+    if index is not None:
+        cols = [{"name": n, "field_name": n, "pandas_type": "int64" if pa.types.is_integer(table.schema.field(n).type)
+                 else "unicode", "numpy_type": "int64" if pa.types.is_integer(table.schema.field(n).type)
+                 else "object", "metadata": None} for n in table.column_names]
+        meta = {"index_columns": [index], "column_indexes": [{"name": None, "field_name": None, "pandas_type":
+                "unicode", "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}], "columns": cols,
+                "attributes": {}, "creator": {"library": "pyarrow", "version": pa.__version__},
+                "pandas_version": "2.2.0"}
+        table = table.replace_schema_metadata({b"pandas": json.dumps(meta).encode()})
+    atomic_save(path, lambda tmp: pq.write_table(table, tmp), suffix=".parquet")
 
 
 def _features(size: int, video: bool, fps: int, codec: str) -> dict:
@@ -93,7 +107,7 @@ def export_lerobot(dataset: str | Path, out: str | Path, version: str = "v3.0", 
             for k, v in part.items():
                 rows[k].extend(v)
         else:
-            _write_parquet(out / f"data/chunk-000/episode_{e:06d}.parquet", part)
+            _write_parquet(out / f"data/chunk-{e // CHUNK:03d}/episode_{e:06d}.parquet", part)
     if video:
         for key, frames in clips.items():
             if v3:
@@ -106,11 +120,11 @@ def export_lerobot(dataset: str | Path, out: str | Path, version: str = "v3.0", 
                     offset += len(f) / meta.fps
             else:
                 for e, f in enumerate(frames):
-                    encode(out / f"videos/chunk-000/{key}/episode_{e:06d}.mp4", f, meta.fps, codec)
+                    encode(out / f"videos/chunk-{e // CHUNK:03d}/{key}/episode_{e:06d}.mp4", f, meta.fps, codec)
     tasks = list(meta.instructions)
     if v3:
         _write_parquet(out / "data/chunk-000/file-000.parquet", rows)
-        _write_parquet(out / "meta/tasks.parquet", {"task_index": list(range(len(tasks))), "task": tasks})
+        _write_parquet(out / "meta/tasks.parquet", {"task_index": list(range(len(tasks))), "task": tasks}, index="task")
         for ep in eps:
             ep.update({"data/chunk_index": 0, "data/file_index": 0})
         _write_parquet(out / "meta/episodes/chunk-000/file-000.parquet", {k: [ep[k] for ep in eps] for k in eps[0]})
@@ -126,7 +140,7 @@ def export_lerobot(dataset: str | Path, out: str | Path, version: str = "v3.0", 
         video_path = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
     atomic_write_json(out / "meta" / "info.json", {
         "codebase_version": version, "robot_type": meta.backend, "total_episodes": len(eps), "total_frames": start,
-        "total_tasks": len(tasks), "chunks_size": 1000, "fps": meta.fps, "splits": {"train": f"0:{len(eps)}"},
+        "total_tasks": len(tasks), "chunks_size": CHUNK, "fps": meta.fps, "splits": {"train": f"0:{len(eps)}"},
         "data_path": data_path, "video_path": video_path if video else None,
         "features": _features(meta.image_size, video, meta.fps, codec)})
     return out

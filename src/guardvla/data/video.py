@@ -26,8 +26,10 @@ def _av():
     return av
 
 
-def decode_all(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(presentation times in seconds (N,), frames uint8 (N, H, W, 3)) of the first video stream of ``path``."""
+def decode_all(path: Path, start: float | None = None, stop: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(presentation times in seconds (N,), frames uint8 (N, H, W, 3)) of the first video stream of ``path``;
+    with ``start``/``stop`` only the frames in that window (seconds), reached by seeking to the key frame before
+    it (a v3.0 file holds many episodes: decoding one episode's frames never holds the whole file)."""
     av = _av()
     if not Path(path).is_file():
         raise GuardVLAError(f"video file {path} is missing")
@@ -35,8 +37,15 @@ def decode_all(path: Path) -> tuple[np.ndarray, np.ndarray]:
     try:
         with av.open(str(path)) as box:
             stream = box.streams.video[0]
+            if start is not None and start > 0 and stream.time_base:
+                box.seek(int(start / stream.time_base), stream=stream, backward=True, any_frame=False)
             for frame in box.decode(stream):
-                times.append(float(frame.pts * stream.time_base) if frame.pts is not None else float(frame.time))
+                t = float(frame.pts * stream.time_base) if frame.pts is not None else float(frame.time)
+                if start is not None and t < start:
+                    continue
+                if stop is not None and t > stop:
+                    break
+                times.append(t)
                 frames.append(frame.to_ndarray(format="rgb24"))
     except av.FFmpegError as e:
         raise GuardVLAError(f"cannot decode video {path}: {e}") from None

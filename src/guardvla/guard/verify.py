@@ -224,10 +224,12 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
     remote = is_remote(suspect)
     if remote:  # the interface check, before any rollout; scoring opens a fresh connection after them
         with connect(suspect, token, timeout=cfg.guard.verify.remote_timeout_s) as probe:
-            if isinstance(probe, InferSuspect):
-                return verify_infer_only(suspect, key, cfg, obs, name, token, progress)
-            key.check_compatible(probe.architecture())
-            views, probe_warn = probe_views(probe, cfg.env.image_size)  # measured, not taken on its word
+            infer_only = isinstance(probe, InferSuspect)
+            if not infer_only:
+                key.check_compatible(probe.architecture())
+                views, probe_warn = probe_views(probe, cfg.env.image_size)  # measured, not taken on its word
+        if infer_only:  # after the probe's connection is closed: the rollouts open their own
+            return verify_infer_only(suspect, key, cfg, obs, name, token, progress)
     else:
         model = from_pretrained(suspect)
         key.check_compatible(model)

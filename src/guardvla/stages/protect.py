@@ -128,7 +128,7 @@ def same_inputs(cfg: RunConfig, dataset_given: bool = True, init_given: bool = T
     adopt += [f"guard.init={rec['guard_init']}"] if not init_given and rec.get("guard_init") else []
     cfg = apply_overrides(cfg, adopt) if adopt else cfg
     have = Path(cfg.data.path) if cfg.data.path else dataset_dir(cfg, cfg.env, cfg.data)
-    want, init = rec.get("dataset"), (rec.get("init") or {}).get("init")
+    want, init = rec.get("dataset"), rec.get("guard_init", (rec.get("init") or {}).get("init"))
     if want and Path(want).resolve() != have.resolve():
         raise GuardVLAError(f"run {cfg.name} was protected on the dataset {want}; this command reads {have}: give "
                             f"it the same --dataset as protect")

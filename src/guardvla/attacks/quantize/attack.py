@@ -51,6 +51,8 @@ class QuantizeConfig(AttackConfig):
         self._check(self.backend != "bitsandbytes" or self.bits in (4, 8), "bits",
                     "must be 4 or 8 with backend 'bitsandbytes' (its load_in_4bit / load_in_8bit)")
         self._check(self.quant_type in ("nf4", "fp4"), "quant_type", "must be 'nf4' or 'fp4'")
+        self._check(not (self.backend == "bitsandbytes" and self.symmetric), "symmetric",
+                    "is not offered with backend 'bitsandbytes' (its 4-bit types and LLM.int8 are absmax)")
         self._check(self.backend != "bitsandbytes" or self.bits == 8 or self.group_size in BNB_BLOCKS,
                     "group_size", f"must be a bitsandbytes block size ({', '.join(map(str, BNB_BLOCKS))})")
         self._check(not (self.backend == "torchao" and self.symmetric), "symmetric",
