@@ -94,7 +94,7 @@ class LocalSuspect(Suspect):
         return prepare_images(self.model, x, False, 0.0, None)
 
     def _text(self, proprio: np.ndarray, instructions: list[str]) -> dict[str, torch.Tensor]:
-        p = self.model.normalizer.normalize_proprio(torch.as_tensor(np.asarray(proprio, dtype=np.float32))).float()
+        p = self.model.normalizer.normalize_proprio(torch.as_tensor(np.array(proprio, dtype=np.float32))).float()
         ids, mask = self.model.tokenizer(list(instructions), self.model.cfg.max_text_len)
         return {K.PROPRIO: p, "text_ids": ids, "text_mask": mask}
 
