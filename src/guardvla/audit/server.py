@@ -1,9 +1,10 @@
 """The audit server the suspect's provider runs: ``guardvla serve --model CKPT``.
 
-Transport: websockets with msgpack-encoded arrays, openpi's policy-server convention (a long-lived connection per
-client, binary frames, one reply per request), so a provider who already serves an openpi policy knows the shape.
-It exposes the four calls of :mod:`guardvla.audit.suspect` and nothing else: no weights, no data, no config beyond
-the interface fingerprint.
+Transport: websockets with msgpack-encoded arrays after openpi's policy-server convention (a long-lived connection
+per client, binary frames, one reply per request) in our framing (audit/protocol.py), or with ``protocol="openpi"``
+in openpi's own (audit/openpi.py: an unmodified openpi-client gets actions, and the module calls travel in the same
+framing). It exposes the four calls of :mod:`guardvla.audit.suspect` and nothing else: no weights, no data, no
+config beyond the interface fingerprint.
 
 Guards, each answered with an error reply while the server keeps serving:
 - authentication: ``Authorization: Bearer <token>`` checked before the websocket upgrade (HTTP 401 otherwise);
