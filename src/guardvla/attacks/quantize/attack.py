@@ -84,10 +84,7 @@ def fake_quantize(w: torch.Tensor, bits: int, group_size: int, symmetric: bool =
 def bnb_quantize(w: torch.Tensor, bits: int, block: int, quant_type: str = "nf4") -> torch.Tensor:
     """A weight through bitsandbytes' quantizer and back (same shape and dtype): 4 bits per block of ``block``
     weights (NF4 / FP4), or 8 bits with one absmax per row (LLM.int8's weights)."""
-    import os
-
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")  # bitsandbytes looks for a CPU kernel on the hub: never fetch
-    try:
+    try:  # (guardvla/__init__.py keeps the hub offline: bitsandbytes looks for a CPU kernel there)
         import bitsandbytes.functional as B  # optional extra: pip install bitsandbytes
     except ImportError:
         raise GuardVLAError("quantize backend 'bitsandbytes' needs bitsandbytes (pip install bitsandbytes)") from None
