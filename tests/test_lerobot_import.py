@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 from pathlib import Path
@@ -17,6 +18,8 @@ from guardvla.config import GuardVLAError  # noqa: E402
 from guardvla.data import format as F  # noqa: E402
 from guardvla.data.lerobot import import_lerobot  # noqa: E402
 from guardvla.data.loader import ChunkDataset  # noqa: E402
+from guardvla.run.pipeline import ensure_dataset  # noqa: E402
+from guardvla.run.presets import get_preset  # noqa: E402
 
 TASKS = ["pick up the black bowl next to the plate and place it on the plate",
          "pick up the black bowl on the stove and place it on the plate"]
@@ -147,27 +150,32 @@ def test_cli_data_import(tmp_path):
     assert main(["data-import", str(tmp_path / "src"), "--out", str(tmp_path / "o"), "--map", "bad"]) == 2
 
 
-def test_a_lerobot_video_data_set_goes_through_the_whole_method(tiny_dataset, smoke_cfg, tmp_path):
-    """The smoke suite's demonstrations written as LeRobot v3.0 (AV1) and v2.1 (H.264) video data sets, imported
+@pytest.mark.parametrize("preset", ["smoke", pytest.param("quick", marks=pytest.mark.slow)])
+def test_a_lerobot_video_data_set_goes_through_the_whole_method(preset, tiny_dataset, smoke_cfg, tmp_path):
+    """The preset's demonstrations written as LeRobot v3.0 (AV1) and v2.1 (H.264) video data sets, imported
     (tasks named by instruction after the env's), two training steps on each; then the v3.0 import protected end
-    to end from the CLI with --dataset: protect, co-train, calibrate and verify all read the user's data."""
+    to end from the CLI with --dataset: protect, co-train, calibrate and verify all read the user's data. On the
+    smoke preset (CI, seconds) the decision is only read; on quick (``pytest -m slow``, minutes) the watermarked
+    model must be COPY and a held-out clean one UNWATERMARKED."""
     pytest.importorskip("av")
     from guardvla.cli.main import main
     from guardvla.data.lerobot_export import export_lerobot
 
-    run = ["--preset", "smoke", "--set", f"output_dir={tmp_path / 'runs'}", "--set", f"cache_dir={tmp_path / 'cache'}",
+    run = ["--preset", preset, "--set", f"output_dir={tmp_path / 'runs'}", "--set", f"cache_dir={tmp_path / 'cache'}",
            "--no-progress"]
-    size, tasks = str(smoke_cfg.env.image_size), ",".join(smoke_cfg.env.tasks)
-    source = F.read_episode(F.list_episodes(tiny_dataset)[-1])
+    cfg = dataclasses.replace(get_preset(preset), output_dir=str(tmp_path / "runs"), cache_dir=str(tmp_path / "cache"))
+    dataset = tiny_dataset if preset == "smoke" else ensure_dataset(cfg, progress=False)
+    size, tasks = str(cfg.env.image_size), ",".join(cfg.env.tasks)
+    source = F.read_episode(F.list_episodes(dataset)[-1])
     imported = {}
     for version, codec in (("v3.0", "libsvtav1"), ("v2.1", "libx264")):
-        src = export_lerobot(tiny_dataset, tmp_path / f"lerobot-{version}", version, video=True, codec=codec)
+        src = export_lerobot(dataset, tmp_path / f"lerobot-{version}", version, video=True, codec=codec)
         out = tmp_path / f"imported-{version}"
         assert main(["data-import", str(src), "--out", str(out), "--backend", "metaworld", "--tasks", tasks,
                      "--image-size", size]) == 0
         meta = F.load_meta(out)
-        assert meta.tasks == F.load_meta(tiny_dataset).tasks and meta.backend == "metaworld"
-        assert len(F.list_episodes(out)) == len(F.list_episodes(tiny_dataset))
+        assert meta.tasks == F.load_meta(dataset).tasks and meta.backend == "metaworld"
+        assert len(F.list_episodes(out)) == len(F.list_episodes(dataset))
         back = F.read_episode(F.list_episodes(out)[-1])
         np.testing.assert_allclose(back[K.ACTION], source[K.ACTION], rtol=1e-6)
         assert back[K.THIRD_PERSON].shape == source[K.THIRD_PERSON].shape
@@ -182,8 +190,13 @@ def test_a_lerobot_video_data_set_goes_through_the_whole_method(tiny_dataset, sm
     assert main(["cotrain", *run, "--name", "users-data", "--dataset", str(imported["v2.1"])]) == 2  # another one
     assert main(["cotrain", *run, "--name", "users-data"]) == 0  # none given: protect's
     assert main(["calibrate", *run, *users]) == 0
-    assert main(["verify", *run, *users, "--suspect", str(runs / "models" / "watermarked" / "final"),
-                 "--key", str(runs / "key"), "--no-log", "--out", str(tmp_path / "verdict")]) == 0
-    verdict = json.loads((tmp_path / "verdict" / "result.json").read_text())
-    assert verdict["decision"] in ("COPY", "UNWATERMARKED", "CRASHED")
+    verdicts = {}
+    for model in ("watermarked", "heldout-clean-1"):
+        assert main(["verify", *run, *users, "--suspect", str(runs / "models" / model / "final"),
+                     "--key", str(runs / "key"), "--no-log", "--out", str(tmp_path / model)]) == 0
+        verdicts[model] = json.loads((tmp_path / model / "result.json").read_text())["decision"]
+    if preset == "smoke":
+        assert set(verdicts.values()) <= {"COPY", "UNWATERMARKED", "CRASHED"}
+    else:
+        assert verdicts == {"watermarked": "COPY", "heldout-clean-1": "UNWATERMARKED"}, verdicts
     assert main(["protect", *run, "--dataset", str(tmp_path / "nothing"), "--name", "x"]) == 2
