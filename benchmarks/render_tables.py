@@ -9,6 +9,7 @@ differs from what the result files give (a test runs it, so the README cannot dr
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import re
 import sys
@@ -33,11 +34,7 @@ def study(module: str, fn: str, file: str):
     """A table of a study: ``guardvla.experiments.<module>.<fn>`` of its results file (None while missing)."""
     def table() -> str | None:
         r = load(file)
-        if r is None:
-            return None
-        import importlib
-
-        return getattr(importlib.import_module(f"guardvla.experiments.{module}"), fn)(r)
+        return None if r is None else getattr(importlib.import_module(f"guardvla.experiments.{module}"), fn)(r)
     return table
 
 
@@ -64,7 +61,15 @@ STUDY_TABLES = {  # table name -> (study module, its table function, the results
     **{f"robustness_covering{s}": ("robustness", "covering_table", f"robustness{s}.json")
        for s in ("", "_high_lr_negatives", "_causal", "_default")},
 }
-TABLES = {"benign": benign, **{name: study(*spec) for name, spec in STUDY_TABLES.items()}}
+
+
+def paper() -> dict:
+    """docs/paper.md's tables: the paper's numbers beside ours from the results files (experiments/paper.py)."""
+    from guardvla.experiments.paper import TABLES as PAPER
+    return {name: (lambda fn=fn: fn(load)) for name, fn in PAPER.items()}
+
+
+TABLES = {"benign": benign, **{name: study(*spec) for name, spec in STUDY_TABLES.items()}, **paper()}
 STUDY_VALUES = {"demo": ("fresh_clone", "values", "demo.json"), "ablation": ("ablation", "values", "ablation.json"),
                 "evidence": ("evidence", "values", "evidence.json"),
                 "robustness_default": ("robustness", "values", "robustness_default.json"),

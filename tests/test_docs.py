@@ -130,3 +130,14 @@ def test_prose_numbers_are_values_of_the_results_their_doc_cites():
             if not _shown(number, percent, values) and not any(number in w and w in line for w in allowed):
                 unsourced.append(f"{doc.name}: {number}{'%' * percent} in {line.strip()[:90]!r}")
     assert not unsourced, f"{len(unsourced)} prose numbers in no cited results file:\n" + "\n".join(unsourced)
+
+
+def test_every_paper_table_is_in_docs_paper_and_renders_without_its_results():
+    """docs/paper.md holds each of experiments/paper.py's tables, and each renders (saying what is missing) before
+    its results file exists, as on a fresh clone before the benchmarks ran."""
+    from guardvla.experiments.paper import TABLES
+
+    text = (ROOT / "docs" / "paper.md").read_text()
+    for name, table in TABLES.items():
+        assert f"<!-- table:{name} -->" in text, name
+        assert "not measured yet" in table(lambda file: None) or name == "paper_table8", name
