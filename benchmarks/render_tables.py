@@ -71,11 +71,11 @@ def paper() -> dict:
 
 TABLES = {"benign": benign, **{name: study(*spec) for name, spec in STUDY_TABLES.items()}, **paper()}
 STUDY_VALUES = {"demo": ("fresh_clone", "values", "demo.json"), "ablation": ("ablation", "values", "ablation.json"),
-                "evidence": ("evidence", "values", "evidence.json"),
-                "robustness_default": ("robustness", "values", "robustness_default.json"),
+                "evidence": ("evidence", "values", "evidence.json"), "robustness_default": (
+                    "robustness", "values", "robustness_default.json"),
+                "stegastamp_train": ("carriers", "stegastamp_values", "stegastamp_train.json"),
                 **{f"benign{s}": ("benign", "values", f"benign{s}.json") for s in ("", "_scratch", "_short1500")}}
-"""Prose numbers: ``<!-- v:STUDY.NAME -->text<!-- /v -->`` is rewritten to ``values(results)[NAME]`` of the
-study's module (a number in a sentence cannot drift from its results file either)."""
+"""Prose numbers: ``<!-- v:STUDY.NAME -->text<!-- /v -->`` becomes ``values(results)[NAME]`` of the study."""
 
 
 def render(text: str) -> str:

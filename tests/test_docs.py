@@ -51,8 +51,8 @@ NOT_FROM_RESULTS = {
     "audit.md": {"WIC within 1e-4": SETTING, "local model within 1e-6": SETTING},
     "baselines.md": {"0.990-0.99999 for lightly": HISTORY, "53.1": HISTORY},
     "behavior.md": {"3.5 min to train P_t": HISTORY},
-    "evidence.md": {"p = 1e-12": "an example", "as it does is 1e-12": "an example", "(5.4e-20)": SETTING, "p = 1e-16 and eight innocent models p = 0.35-0.76":
-                    HISTORY},
+    "evidence.md": {"p = 1e-12": "an example", "as it does is 1e-12": "an example", "(5.4e-20)": SETTING,
+                    "p = 1e-16 and eight innocent models p = 0.35-0.76": HISTORY},
     "families.md": {"Beta(1.5, 1)": SETTING, "their model 0.9999 COPY": HISTORY},
     "libero.md": {"(2.1 GB)": SETTING, "about 1.1 s": HISTORY, "about 4.4 s": HISTORY, "landed 0.4 m": HISTORY,
                   "4000 steps 13.8 minutes": HISTORY, "12.7 minutes on 2 cores": HISTORY,

@@ -231,8 +231,9 @@ def table8(load: Load) -> str:
                   f"{st['verify_minutes']:.1f}, {d['demo_minutes']:.1f} in all: `{d['command'].strip()}`."]
     if fam:
         lines.append("The families (minutes): " + "; ".join(
-            f"{r['family']}: variants {r['training_minutes']['variants']:.1f} for {r['training_minutes']['variant_count']}"
-            f", co-training {r['timings']['cotrain_minutes']:.1f}" for r in fam["runs"]) + f" (`{fam['command']}`).")
+            f"{r['family']}: variants {r['training_minutes']['variants']:.1f} for "
+            f"{r['training_minutes']['variant_count']}, co-training {r['timings']['cotrain_minutes']:.1f}"
+            for r in fam["runs"]) + f" (`{fam['command']}`).")
     return "\n".join(lines)
 
 
