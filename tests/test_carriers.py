@@ -153,7 +153,10 @@ def test_stegastamp_trains_and_loads(tiny_dataset, tmp_path, frames):
     with pytest.raises(ConfigError, match="no trained weights"):
         create_carrier("stegastamp", carrier_config("stegastamp", weights=str(tmp_path / "none")))
     report = train_stegastamp(tiny_dataset, tmp_path / "ss", steps=3, batch_size=4, crop=32, progress=False)
-    assert set(report) >= {"heldout_psnr_db", "heldout_bit_acc", "heldout_bit_acc_jpeg75"}
+    assert set(report) >= {"heldout_psnr_db", "heldout_bit_acc", "heldout_bit_acc_jpeg75", "heldout_bit_acc_crop"}
+    assert report["shipped"] is False and "0.99" in report["ship_rule"]  # 3 steps are near chance
+    assert train_stegastamp(tiny_dataset, tmp_path / "ss", steps=3, batch_size=4, crop=32, progress=False) == report
+    assert train_stegastamp(tiny_dataset, tmp_path / "ss", steps=2, batch_size=4, crop=32, progress=False)["steps"] == 2
     c = create_carrier("stegastamp", carrier_config("stegastamp", weights=str(tmp_path / "ss")))
     out = c.embed(frames[:2], OWNER_SECRET)
     assert out.shape == frames[:2].shape and c.decode(out).shape == (2, 6)

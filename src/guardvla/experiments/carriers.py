@@ -24,7 +24,7 @@ def stegastamp_values(r: dict) -> dict[str, str]:
     """The numbers docs/carriers.md quotes from stegastamp_train.json: steps, minutes, held-out PSNR and bit
     accuracy (clean and after JPEG q75), and whether the weights passed the rule for shipping them."""
     return {"steps": str(r["steps"]), "minutes": f"{r['minutes']:.0f}", "psnr": f"{r['heldout_psnr_db']:.1f} dB",
-            "bit_acc": f"{100 * r['heldout_bit_acc']:.1f}%",
+            "bit_acc": f"{100 * r['heldout_bit_acc']:.1f}%", "bit_acc_crop": f"{100 * r['heldout_bit_acc_crop']:.1f}%",
             "bit_acc_jpeg75": f"{100 * r['heldout_bit_acc_jpeg75']:.1f}%",
             "shipped": "passes the rule for shipping weights (at least 99% bits at 35 dB)" if r["shipped"] else
             "is under the 99% bar for shipping weights, so none ship", "cpu": (r.get("machine") or {}).get("cpu", "-")}
