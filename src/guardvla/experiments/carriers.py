@@ -22,9 +22,14 @@ def table(r: dict) -> str | None:
 
 def stegastamp_values(r: dict) -> dict[str, str]:
     """The numbers docs/carriers.md quotes from stegastamp_train.json: steps, minutes, held-out PSNR and bit
-    accuracy (clean and after JPEG q75), and whether the weights passed the rule for shipping them."""
+    accuracy (whole frames, after JPEG q75, the training crop), and whether the weights pass the rule to ship."""
+    from guardvla.carriers.stegastamp.train import ships
+
+    def bits(key: str) -> str:
+        return f"{100 * r[key]:.1f}%" if key in r else "(not measured)"
+
     return {"steps": str(r["steps"]), "minutes": f"{r['minutes']:.0f}", "psnr": f"{r['heldout_psnr_db']:.1f} dB",
-            "bit_acc": f"{100 * r['heldout_bit_acc']:.1f}%", "bit_acc_crop": f"{100 * r['heldout_bit_acc_crop']:.1f}%",
-            "bit_acc_jpeg75": f"{100 * r['heldout_bit_acc_jpeg75']:.1f}%",
-            "shipped": "passes the rule for shipping weights (at least 99% bits at 35 dB)" if r["shipped"] else
-            "is under the 99% bar for shipping weights, so none ship", "cpu": (r.get("machine") or {}).get("cpu", "-")}
+            "bit_acc": bits("heldout_bit_acc"), "bit_acc_jpeg75": bits("heldout_bit_acc_jpeg75"),
+            "bit_acc_crop": bits("heldout_bit_acc_crop"), "cpu": (r.get("machine") or {}).get("cpu", "-"),
+            "shipped": "passes the rule for shipping weights (at least 99% bits at 35 dB)" if ships(r) else
+            "is under the 99% bar for shipping weights, so none ship"}
