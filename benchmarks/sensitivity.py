@@ -1,7 +1,7 @@
 """Sensitivity (the paper's Appendix E, Figure 6): WIC against lambda, the triplet margin and the message length.
 
-    python benchmarks/sensitivity.py [--preset paper] [--lam 0.5,1,2,4,8] [--margin 0.1,0.25,0.5,1,2]
-                                     [--message-bits 4,6,8,12] [--seeds 0,1,2]
+    python benchmarks/sensitivity.py [--preset paper] [--lam 0.5,1,2,4,8] [--lam-cls 0.5,2,8,16]
+                                     [--margin 0.1,0.25,0.5,1,2] [--message-bits 4,6,8,12] [--seeds 0,1,2]
     python benchmarks/sensitivity.py --replot     (the summary and the plot again from the results file)
 
 The study is guardvla.experiments.sensitivity (its docstring says what each run is). Writes
@@ -27,7 +27,8 @@ def main() -> int:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_study_args(p, RESULTS / "sensitivity.json")
-    p.add_argument("--lam", default="0.5,1,2,4,8")
+    p.add_argument("--lam", default="0.5,1,2,4,8", help="lambda on the triplet loss (Eq. 9)")
+    p.add_argument("--lam-cls", default="", help="lambda on the classification loss (the appendix), e.g. 0.5,2,8,16")
     p.add_argument("--margin", default="0.1,0.25,0.5,1,2")
     p.add_argument("--message-bits", default="4,6,8,12")
     p.add_argument("--plot", default=str(PLOT))
@@ -38,7 +39,8 @@ def main() -> int:
         S.finish(json.loads(Path(args.out).read_text()), Path(args.out), Path(args.plot))
         return 0
     sweeps = {name: [float(v) for v in values.split(",") if v]
-              for name, values in (("lam", args.lam), ("margin", args.margin), ("message_bits", args.message_bits))}
+              for name, values in (("lam", args.lam), ("lam_cls", args.lam_cls), ("margin", args.margin),
+                                   ("message_bits", args.message_bits))}
     S.run(resolve(args), Path(args.out), sweeps, [int(s) for s in args.seeds.split(",")], sys.argv[1:],
           Path(args.plot), progress=not args.no_progress, log=lambda line: print(line, flush=True))
     return 0

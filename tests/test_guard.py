@@ -280,6 +280,18 @@ def test_sensitivity_runs_the_default_configuration_once_per_seed():
     assert twin(runs, "margin", 1.0, 0, "d", defaults) is None  # not the default value
     assert twin(runs, "margin", 0.5, 1, "d", defaults) is None  # another seed
     assert twin(runs, "margin", 0.5, 0, "other", defaults) is None  # other models
+    assert twin(runs, "lam_cls", 2.0, 0, "d", {**defaults, "lam_cls": None}) is None  # lambda on L_cls: not it
+
+
+def test_sensitivity_puts_lambda_on_either_loss():
+    from guardvla.experiments.sensitivity import changes_of
+    from guardvla.configs.guard import CotrainConfig
+
+    assert changes_of("lam", 16.0) == {"lam": 16.0, "lam_on": "triplet"}
+    assert changes_of("lam_cls", 16.0) == {"lam": 16.0, "lam_on": "cls"}
+    assert changes_of("margin", 0.25) == {"margin": 0.25}
+    for param in ("lam", "lam_cls"):
+        dataclasses.replace(CotrainConfig(), **changes_of(param, 4.0))  # fields the co-training config has
 
 
 def test_sensitivity_summary_and_plot(tmp_path):
@@ -294,7 +306,8 @@ def test_sensitivity_summary_and_plot(tmp_path):
     w = table["lam"][0]["wic"]["watermarked"]
     assert table["lam"][0]["seeds"] == 2 and (w["min"], w["max"]) == (0.5, 0.6)
     assert w["mean"] == pytest.approx(0.55) and w["std"] == pytest.approx(0.05)
-    bench.plot(table, {"lam": 2.0}, tmp_path / "s.png")
+    table["lam_cls"] = table["lam"]
+    bench.plot(table, {"lam": 2.0, "lam_cls": None}, tmp_path / "s.png")
     assert (tmp_path / "s.png").stat().st_size > 1000
 
 

@@ -206,13 +206,15 @@ def figure7(load: Load) -> str:
     r = load("sensitivity.json")
     if r is None:
         return _missing("sensitivity.json")
-    points = r["sweeps"].get("lam", [])
     names = ("watermarked", "clean-1", "noise-1", "heldout-clean-1")
-    lines = ["| lambda | " + " | ".join(f"our {n} WIC" for n in names) + " |", "|---" * 5 + "|"]
-    for p in points:
-        lines.append(f"| {p['value']:g} | " + " | ".join(_wic(p["wic"].get(n, {}).get("mean")) for n in names) + " |")
-    lines += ["", f"Ours (WIC in %, mean over {points[0]['seeds'] if points else 0} seeds; the weight on the triplet "
-              f"loss): `{r['command']}`."]
+    lines = ["| lambda on | lambda | seeds | " + " | ".join(f"our {n} WIC" for n in names) + " |", "|---" * 7 + "|"]
+    for sweep, on in (("lam", "the triplet loss"), ("lam_cls", "the classification loss")):
+        for p in r["sweeps"].get(sweep, []):
+            lines.append(f"| {on} | {p['value']:g} | {p['seeds']} | " +
+                         " | ".join(_wic(p["wic"].get(n, {}).get("mean")) for n in names) + " |")
+    if "lam_cls" not in r["sweeps"]:
+        lines.append("| the classification loss | (not measured yet: `--lam-cls`) | | | | | |")
+    lines += ["", f"Ours (WIC in %, mean over seeds): `{r['command']}`."]
     return "\n".join(lines)
 
 

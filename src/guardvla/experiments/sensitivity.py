@@ -1,5 +1,6 @@
 """The sensitivity study (the paper's Appendix E, Figure 6): WIC against lambda, the triplet margin and the
-message length.
+message length. Lambda in both placements: ``lam`` weighs the triplet loss (Eq. 9, ``lam_on='triplet'``),
+``lam_cls`` the classification loss (the appendix's wording, ``lam_on='cls'``).
 
 On the demo run (runs/<preset>, made by ``guardvla demo`` if missing), one co-training per (parameter value,
 seed) with the demo's co-training config and negatives and that one field changed (stages/study.py), every model
@@ -25,18 +26,25 @@ from guardvla.io import atomic_write_json
 from guardvla.stages.study import cotrain_and_score, held, open_report, run_models_digest, study_context
 from guardvla.stages.workflow import link_models
 
+PLACEMENT = {"lam": "triplet", "lam_cls": "cls"}
+"""The lambda sweeps and the loss each puts lambda on (guard/trigger.py)."""
 SCORED = ("watermarked", "clean-1", "noise-1", "heldout-clean-1", "null-noise-1")
 CURVES = {"watermarked": "watermarked", "clean-1": "clean (co-training)", "noise-1": "noise (co-training)",
           "heldout-clean-1": "clean, never seen", "null-noise-1": "noise, never seen"}
 
 
+def changes_of(param: str, value: float) -> dict:
+    """The co-training fields a sweep point sets: lambda and its placement for the lambda sweeps."""
+    return {"lam": value, "lam_on": PLACEMENT[param]} if param in PLACEMENT else {param: value}
+
+
 def default_twin(runs: dict, param: str, value: float, seed: int, models: str, defaults: dict) -> str | None:
     """The run already made of the default configuration with this seed on these models, when ``value`` is
     ``param``'s default (every sweep's default is the same co-training)."""
-    if value != defaults[param]:
+    if value != defaults.get(param):
         return None
     return next((t for t, r in runs.items() if r["seed"] == seed and r.get("models") == models
-                 and r["value"] == defaults[r["param"]]), None)
+                 and r["value"] == defaults.get(r["param"])), None)
 
 
 def summarize(runs: dict) -> dict:
@@ -79,7 +87,8 @@ def plot(table: dict, defaults: dict, path: Path) -> None:
             bottom.plot(x, w["mean"], marker="o", label=label)
             bottom.fill_between(x, w["min"], w["max"], alpha=0.2)
         for ax in axes[:, col]:
-            ax.axvline(defaults[param], color="grey", ls=":", lw=1)
+            if defaults.get(param) is not None:
+                ax.axvline(defaults[param], color="grey", ls=":", lw=1)
             if param != "message_bits":
                 ax.set_xscale("log")
             ax.set_xticks(x)
@@ -90,7 +99,8 @@ def plot(table: dict, defaults: dict, path: Path) -> None:
         axes[1][col].set_yscale("log")
         axes[1][col].set_ylim(1e-5, 1.5)
         axes[1][col].set_ylabel("WIC (log scale)")
-        axes[1][col].set_xlabel({"lam": "weighting factor lambda", "margin": "triplet margin alpha",
+        axes[1][col].set_xlabel({"lam": "lambda on the triplet loss", "lam_cls": "lambda on the classification loss",
+                                 "margin": "triplet margin alpha",
                                  "message_bits": "message length (bits)"}.get(param, param))
     axes[0][0].legend(fontsize=7)
     fig.tight_layout()
@@ -116,7 +126,9 @@ def run(cfg, out: Path, sweeps: dict[str, list[float]], seeds: list[int], argv: 
     ctx = study_context(cfg, SCORED, progress=progress)
     report = open_report(out, "sensitivity", argv, ctx)
     bits = cfg.guard.carrier_config().message_bits
-    defaults = {"lam": cfg.guard.cotrain.lam, "margin": cfg.guard.cotrain.margin, "message_bits": bits}
+    cc = cfg.guard.cotrain
+    defaults = {**{p: cc.lam if cc.lam_on == on else None for p, on in PLACEMENT.items()}, "margin": cc.margin,
+                "message_bits": bits}
     report["defaults"] = defaults
     runs = report["runs"]
     contexts = {bits: ctx}  # a message length's context is loaded only when one of its runs is to be made
@@ -131,7 +143,7 @@ def run(cfg, out: Path, sweeps: dict[str, list[float]], seeds: list[int], argv: 
         for param, values in sweeps.items():
             for value in values:
                 tag = f"{param}={value:g}-s{seed}"
-                length, changes = bits, {param: value}
+                length, changes = bits, changes_of(param, value)
                 if param == "message_bits":  # other models: the run's plan trained with that message length
                     length, changes = int(value), {}
                     if length not in runs_of:
@@ -173,7 +185,7 @@ def table(r: dict) -> str | None:
     lines = ["| parameter | value | seeds | " + " | ".join(names) + " |", "|---|---|---|" + "---|" * len(names)]
     for param, rows in r["sweeps"].items():
         for row in rows:
-            mark = " (default)" if row["value"] == r["defaults"][param] else ""
+            mark = " (default)" if row["value"] == r["defaults"].get(param) else ""
             cells = [f"{100 * row['wic'][n]['mean']:.2f} +- {100 * row['wic'][n]['std']:.2f}" for n in names]
             lines.append(f"| {param} | {row['value']:g}{mark} | {row['seeds']} | " + " | ".join(cells) + " |")
     lines.append("")
