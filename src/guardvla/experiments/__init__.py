@@ -7,7 +7,8 @@ attacks) and robustness_parts (which part an attack changed), verification (the 
 plan), causal (the keyed-head imprint against the paper's recipe), sensitivity (lambda, margin, message length),
 behavior (the behaviour-level watermark), families (the compact families), libero (the job on LIBERO), precision
 (steps per second per precision), audit_load (the audit server under load), surrogate (the attacker's view of the
-surrogate attack), gpu_scale (the GPU path), fresh_clone (the README's commands from a fresh clone).
+surrogate attack), gpu_scale (the GPU path), fresh_clone (the README's commands from a fresh clone), warp_oft (the
+paper's Table 7), paper (the paper's tables beside ours, docs/paper.md).
 """
 
 from __future__ import annotations
