@@ -44,6 +44,49 @@ METADATA_TIMEOUT_S = 30.0
 """How long an openpi-framed connection waits for the server's metadata (a server of ours sends none)."""
 
 
+class Framing:
+    """How a server frames its messages: ours (audit/protocol.py). A subclass for each other wire format."""
+
+    auth = "Bearer"
+    speaks_first = False
+    """Whether the server sends a frame (its metadata) before the first request."""
+
+    def decode(self, raw: bytes | str, finite: bool) -> dict[str, Any]:
+        return P.decode(raw, finite=finite)
+
+    def request(self, rid: int, method: str, args: dict[str, Any]) -> bytes:
+        return P.request(rid, method, **args)
+
+    def reply(self, rep: dict[str, Any]) -> dict[str, Any]:
+        """A decoded reply with its request id under ``id``."""
+        return rep
+
+    def offers(self, metadata: dict[str, Any] | None, method: str) -> bool:
+        return True
+
+
+class OpenpiFraming(Framing):
+    """openpi's framing (audit/openpi.py): its metadata on connect, errors as text frames, the module calls
+    listed in the metadata."""
+
+    auth = "Api-Key"
+    speaks_first = True
+
+    def decode(self, raw: bytes | str, finite: bool) -> dict[str, Any]:
+        if isinstance(raw, str):  # openpi's servers report an error as a text frame
+            raise RemoteError("server_error", raw)
+        return O.unpack(raw, finite=finite)
+
+    def request(self, rid: int, method: str, args: dict[str, Any]) -> bytes:
+        return O.pack({O.METHOD: method, O.ID: rid, **args})
+
+    def reply(self, rep: dict[str, Any]) -> dict[str, Any]:
+        return {**rep, "id": rep.get(O.ID)}
+
+    def offers(self, metadata: dict[str, Any] | None, method: str) -> bool:
+        return method in (metadata or {}).get(O.METHODS_FIELD, [])
+
+
 class AuditClient:
     """One websocket connection; ``call(method, **args)`` returns the result map or raises RemoteError."""
 
@@ -51,13 +94,14 @@ class AuditClient:
         from websockets.exceptions import InvalidStatus
         from websockets.sync.client import connect
 
-        self.openpi = url.startswith(O.SCHEME)  # openpi's framing (audit/openpi.py)
+        self.openpi = url.startswith(O.SCHEME)
+        self.framing = OpenpiFraming() if self.openpi else Framing()
         wire = url[len(O.SCHEME):] if self.openpi else url
         if not wire.startswith(("ws://", "wss://")):
             raise GuardVLAError(f"audit server URL must start with ws://, wss:// or {O.SCHEME}ws:// (got {url!r})")
         self.url, self.timeout, self._id = url, timeout, 0
         self.metadata: dict[str, Any] | None = None
-        auth = f"Api-Key {token}" if self.openpi else f"Bearer {token}"
+        auth = f"{self.framing.auth} {token}"
         try:
             self._cm = connect(wire, additional_headers={"Authorization": auth}, max_size=max_size,
                                compression=None, proxy=None, open_timeout=30, ping_timeout=60)
@@ -67,7 +111,7 @@ class AuditClient:
                                 f"{e.response.body.decode(errors='replace').strip()}") from None
         except OSError as e:
             raise GuardVLAError(f"cannot reach the audit server at {url}: {e}") from None
-        if self.openpi:  # the server speaks first: its metadata (a server of our framing never does)
+        if self.framing.speaks_first:  # its metadata
             timeout, self.timeout = self.timeout, min(self.timeout, METADATA_TIMEOUT_S)
             try:
                 self.metadata = self._decode(self._recv())
@@ -78,10 +122,8 @@ class AuditClient:
                 self.timeout = timeout
 
     def _decode(self, raw: bytes | str, finite: bool = True) -> dict[str, Any]:
-        if self.openpi and isinstance(raw, str):  # openpi's servers report an error as a text frame
-            raise RemoteError("server_error", raw)
         try:
-            return O.unpack(raw, finite=finite) if self.openpi else P.decode(raw, finite=finite)
+            return self.framing.decode(raw, finite)
         except P.ProtocolError as e:
             raise bad_reply(self.url, str(e)) from None
 
@@ -108,7 +150,7 @@ class AuditClient:
 
     def offers(self, method: str) -> bool:
         """Whether the server answers ``method`` (an openpi server says so in its metadata; ours answer all)."""
-        return not self.openpi or method in (self.metadata or {}).get(O.METHODS_FIELD, [])
+        return self.framing.offers(self.metadata, method)
 
     def infer(self, obs: dict[str, Any]) -> dict[str, Any]:
         """openpi's one call: an observation in, its reply map (``actions``) out."""
@@ -116,19 +158,15 @@ class AuditClient:
 
     def request_bytes(self, method: str, **args: Any) -> int:
         """The size of a call's frame (batches are split to fit the server's request limit)."""
-        return len(O.pack({O.METHOD: method, O.ID: 0, **args}) if self.openpi else P.request(0, method, **args))
+        return len(self.framing.request(0, method, args))
 
     def call(self, method: str, finite: bool = True, **args: Any) -> dict[str, Any]:
         self._id += 1
-        if self.openpi:
-            if not self.offers(method):
-                offered = (self.metadata or {}).get(O.METHODS_FIELD) or ["infer"]
-                raise GuardVLAError(f"the openpi server at {self.url} does not offer the call {method!r} (it offers "
-                                    f"{', '.join(map(str, offered))[:200]})")
-            rep = self.send_raw(O.pack({O.METHOD: method, O.ID: self._id, **args}), finite=finite)
-            rep = {**rep, "id": rep.get(O.ID)}
-        else:
-            rep = self.send_raw(P.request(self._id, method, **args), finite=finite)
+        if not self.offers(method):
+            offered = (self.metadata or {}).get(O.METHODS_FIELD) or ["infer"]
+            raise GuardVLAError(f"the openpi server at {self.url} does not offer the call {method!r} (it offers "
+                                f"{', '.join(map(str, offered))[:200]})")
+        rep = self.framing.reply(self.send_raw(self.framing.request(self._id, method, args), finite=finite))
         if not isinstance(rep.get("ok"), bool):
             raise bad_reply(self.url, "no boolean 'ok' field")
         if not rep["ok"]:
