@@ -54,6 +54,12 @@ def _robustness_command(names) -> str:
             f"{','.join(names)} --out benchmarks/results/robustness_default.json`")
 
 
+def _attack(a: dict | None) -> str:
+    """A robustness row's SR | WIC | exact p | decision cells."""
+    return f"{pct(a['sr'])} | {_wic(a['wic'])} | {fmt_p(a['p_value'], a['log10_p'])} | {a['decision']}" if a \
+        else "- | - | - | -"
+
+
 def _missing(file: str) -> str:
     return f"(not measured yet: no `benchmarks/results/{file}`)"
 
@@ -108,15 +114,14 @@ def figure4(load: Load) -> str:
         return _missing("robustness_default.json")
     rows = {a["name"]: a for a in r["attacks"]}
     lines = ["| paper's panel | paper: SR at the end | paper: WIC | ours | SR | WIC | exact p | decision |",
-             "|---|---|---|---|---|---|---|---|"]
+             "|---" * 8 + "|"]
     for panel, sr, ours in (("(a) cross-dataset (LIBERO-10 to Spatial)", "about 99%", "finetune-cross-dataset"),
                             ("(b) cross-method (one view)", "85-87%", "finetune-one-view")):
         for name in (ours, f"{ours}-clean"):
             a = rows.get(name)
             if a:
                 lines.append(f"| {panel if name == ours else 'its innocent control'} | {sr if name == ours else '-'}"
-                             f" | {'near 100%' if name == ours else '-'} | {name} | {pct(a['sr'])} | {_wic(a['wic'])}"
-                             f" | {fmt_p(a['p_value'], a['log10_p'])} | {a['decision']} |")
+                             f" | {'near 100%' if name == ours else '-'} | {name} | {_attack(a)} |")
     lines += ["", f"Ours: {_robustness_command(['finetune-cross-dataset', 'finetune-one-view'])} (with their "
               "controls); the curves over steps are in docs/robustness.md."]
     return "\n".join(lines)
@@ -146,13 +151,9 @@ def table5(load: Load) -> str:
     if r is None:
         return _missing("robustness_default.json")
     rows = {a["name"]: a for a in r["attacks"]}
-    lines = ["| attack | paper SR | paper WIC | ours | SR | WIC | exact p | decision |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| attack | paper SR | paper WIC | ours | SR | WIC | exact p | decision |", "|---" * 8 + "|"]
     for label, sr, w, name in TABLE5:
-        a = rows.get(name)
-        ours = f"{pct(a['sr'])} | {_wic(a['wic'])} | {fmt_p(a['p_value'], a['log10_p'])} | {a['decision']}" \
-            if a else "- | - | - | -"
-        lines.append(f"| {label} | {sr:.1f} | {w:.1f} | {name} | {ours} |")
+        lines.append(f"| {label} | {sr:.1f} | {w:.1f} | {name} | {_attack(rows.get(name))} |")
     lines += ["", f"Ours: {_robustness_command([row[3] for row in TABLE5[1:]])}."]
     return "\n".join(lines)
 
