@@ -233,25 +233,26 @@ def table(r: dict) -> str:
 
 
 def summary_table(r: dict) -> str:
-    """Per family: the strongest point that keeps the released model COPY, the first that loses the watermark
-    and the SR there (against the unattacked SR of the key it was measured under), and how many innocent
-    controls were called a COPY."""
+    """Per family: the strongest point that keeps the released model COPY, the first point that is not (the
+    watermark lost, or the model CRASHED below tau_sr) with its decision and the SR the attacker kept there
+    (against the unattacked SR of the key it was measured under), and how many innocent controls were COPY."""
     r = _keyed(r)
-    lines = ["| attack | still COPY up to | watermark lost at | SR there (unattacked) | controls COPY | key |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| attack | still COPY up to | first point not COPY | decision there, SR (unattacked) | evidence there "
+             "(exact p) | controls COPY | key |", "|---|---|---|---|---|---|---|"]
     for family, fam in r["families"].items():
         pts = fam["points"]
         kept = [p for p in pts if p["decision"] == "COPY"]
-        lost = next((p for p in pts if p["decision"] == "UNWATERMARKED"), None)
-        crashed = any(p["decision"] == "CRASHED" for p in pts)
+        lost = next((p for p in pts if p["decision"] != "COPY"), None)
         field = fam["field"]
         up_to = f"{field}={kept[-1]['strength']}" if kept else "-"
-        at = f"{field}={lost['strength']}" if lost else "never (CRASHED first)" if crashed else "never"
+        at = f"{field}={lost['strength']}" if lost else "none measured"
         base = r["keys"][lost["key"]]["unattacked"]["0"]["sr"] if lost else None
-        sr_there = f"{lost['sr']:.2f} ({base:.2f})" if lost else "-"
+        there = f"{lost['decision']}, {lost['sr']:.2f} ({base:.2f})" if lost else "-"
+        evidence = "-" if lost is None else f"{_p(lost['p_value'], lost['log10_p'])} (" + (
+            "held" if lost["p_value"] <= r["alpha"] else "gone") + ")"
         false_claims = sum(p["control_decision"] == "COPY" for p in pts)
         keys = ", ".join(f"`{k[:8]}`" for k in dict.fromkeys(p["key"] for p in pts))
-        lines.append(f"| {family} | {up_to} | {at} | {sr_there} | {false_claims} of {len(pts)} | {keys} |")
+        lines.append(f"| {family} | {up_to} | {at} | {there} | {evidence} | {false_claims} of {len(pts)} | {keys} |")
     return "\n".join(lines)
 
 
