@@ -26,7 +26,7 @@ def test_the_readme_is_short_and_starts_with_commands():
 
 
 
-NOT_YET_REWRITTEN = {"stegastamp_train.json"}
+NOT_YET_REWRITTEN: set[str] = set()
 """Results files still as an earlier command wrote them, before their benchmark script existed (re-run the
 script to rewrite one, then take it out of this set)."""
 
