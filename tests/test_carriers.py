@@ -160,3 +160,16 @@ def test_stegastamp_trains_and_loads(tiny_dataset, tmp_path, frames):
     c = create_carrier("stegastamp", carrier_config("stegastamp", weights=str(tmp_path / "ss")))
     out = c.embed(frames[:2], OWNER_SECRET)
     assert out.shape == frames[:2].shape and c.decode(out).shape == (2, 6)
+
+
+def test_the_shipped_stegastamp_weights_carry_the_owners_secret(frames):
+    """The weights in guardvla/carriers/stegastamp/weights (benchmarks/stegastamp_train.py's, which passed the rule
+    for shipping) load with no weights option and read the owner's secret back from frames they marked."""
+    from guardvla.carriers.stegastamp.carrier import shipped_weights
+
+    assert shipped_weights() is not None
+    c = create_carrier("stegastamp")
+    marked = c.embed(frames, OWNER_SECRET)
+    assert marked.shape == frames.shape and marked.dtype == frames.dtype
+    bits = np.asarray(c.decode(marked))
+    assert (bits == np.asarray(parse_message(OWNER_SECRET, 6))).mean() >= 0.9, bits

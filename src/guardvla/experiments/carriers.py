@@ -31,5 +31,5 @@ def stegastamp_values(r: dict) -> dict[str, str]:
     return {"steps": str(r["steps"]), "minutes": f"{r['minutes']:.0f}", "psnr": f"{r['heldout_psnr_db']:.1f} dB",
             "bit_acc": bits("heldout_bit_acc"), "bit_acc_jpeg75": bits("heldout_bit_acc_jpeg75"),
             "bit_acc_crop": bits("heldout_bit_acc_crop"), "cpu": (r.get("machine") or {}).get("cpu", "-"),
-            "shipped": "passes the rule for shipping weights (at least 99% bits at 35 dB)" if ships(r) else
+            "shipped": "passes the rule for shipping weights (at least 99% bits at 35 dB), so they ship" if ships(r) else
             "is under the 99% bar for shipping weights, so none ship"}

@@ -1,6 +1,7 @@
 """stegastamp: the learned carrier. Weights come from ``guardvla carriers train-stegastamp`` (a folder with
 ``stegastamp.safetensors`` and ``stegastamp.json``), named by the config's ``weights`` path; the package ships
-trained weights only once they reach 99% bit accuracy at 35 dB or more on held-out frames (none ship yet).
+trained weights only once they reach 99% bit accuracy at 35 dB or more on held-out frames (``weights/``: those of
+``benchmarks/stegastamp_train.py``, which did).
 """
 
 from __future__ import annotations
