@@ -23,7 +23,7 @@ def table(r: dict) -> str | None:
 def stegastamp_values(r: dict) -> dict[str, str]:
     """The numbers docs/carriers.md quotes from stegastamp_train.json: steps, minutes, held-out PSNR and bit
     accuracy (whole frames, after JPEG q75, the training crop), and whether the weights pass the rule to ship."""
-    from guardvla.carriers.stegastamp.train import ships
+    from guardvla.carriers.stegastamp.train import ships  # import cost: torch, only for these values
 
     def bits(key: str) -> str:
         return f"{100 * r[key]:.1f}%" if key in r else "(not measured)"

@@ -162,7 +162,7 @@ def train_stegastamp(dataset: Path, out: Path, bits: int = 6, steps: int = 3000,
         if step % 50 == 0:
             log.log(step=step, bce=float(bce), psnr=p, bit_acc=acc, w_img=w_img)
     log.close()
-    _recalibrate_norms(enc, dec, train_fr, bits, max_residual, g, rng)
+    _recalibrate_norms(enc, dec, train_fr, bits, max_residual, g, rng, batch_size=batch_size)
     from safetensors.torch import save_file
 
     state = {**{f"enc.{k}": v for k, v in enc.state_dict().items()}, **{f"dec.{k}": v for k, v in dec.state_dict().items()}}
