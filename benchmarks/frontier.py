@@ -6,6 +6,7 @@ points already measured are kept.
 
     python benchmarks/frontier.py [--preset default] [--families prune,noise,...] [--seeds 1]
     python benchmarks/frontier.py --families none --multi-key 1,3,5 --one-key adaptive,invariance [--budget per-key]
+        [--key-carriers warp,stegastamp]
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ def main() -> int:
                     help="the K-key releases' guard.imprint.cross_fraction (default: the preset's)")
     ap.add_argument("--budget", default="fixed", choices=multikey.BUDGETS,
                     help="the K-key runs' training: the preset's steps, or K times them (per-key)")
+    ap.add_argument("--key-carriers", default="", help="the carriers of keys 2..K in turn, e.g. warp,stegastamp "
+                    "(default: every key on the preset's carrier)")
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "frontier.json"))
     ap.add_argument("--figure", default=str(ROOT / "docs" / "img" / "frontier.png"))
@@ -51,7 +54,7 @@ def main() -> int:
         if args.multi_key or args.one_key:
             report = multikey.run(cfg, Path(args.out), ks, [a for a in args.one_key.split(",") if a],
                                   command.strip(), progress=not args.no_progress, cross=args.cross,
-                                  budget=args.budget)
+                                  budget=args.budget, carriers=[c for c in args.key_carriers.split(",") if c])
     except GuardVLAError as e:
         print(f"frontier.py: {e}", file=sys.stderr)
         return 2

@@ -84,4 +84,21 @@ def test_a_per_key_budget_trains_every_model_of_the_run_k_times_longer(causal_sm
     assert multikey.release_config(causal_smoke_cfg, 1, None, "per-key") is causal_smoke_cfg
     with pytest.raises(GuardVLAError, match="unknown training budget 'double'"):
         multikey.release_config(causal_smoke_cfg, 3, None, "double")
-    assert multikey.entry_at({"k": 3, "cross_fraction": 0.5}) == (3, 0.5, "fixed")
+    assert multikey.entry_at({"k": 3, "cross_fraction": 0.5}) == (3, 0.5, "fixed", ())
+
+
+def test_keys_on_other_carriers_are_a_run_of_their_own(causal_smoke_cfg):
+    """release_config with carriers: keys 2..K take them in turn, each secret names its own carrier (the owner's
+    keeps the run's), the run is named by them, and entries with and without carriers are told apart."""
+    from guardvla.experiments import multikey
+
+    plain = multikey.release_config(causal_smoke_cfg, 5, 0.5)
+    mixed = multikey.release_config(causal_smoke_cfg, 5, 0.5, carriers=["warp", "stegastamp"])
+    g = mixed.guard
+    assert g.imprint.extra_carriers == ("warp", "stegastamp", "warp", "stegastamp")
+    assert g.owner_secrets == plain.guard.owner_secrets and mixed.name == f"{plain.name}-cstegastamp.warp"
+    assert [g.carrier_of(s)[0] for s in g.owner_secrets] == [g.carrier, "warp", "stegastamp", "warp", "stegastamp"]
+    assert g.carrier_of(g.owner_secret) == (g.carrier, g.carrier_config())
+    assert plain.guard.carrier_of(plain.guard.owner_secrets[1])[0] == plain.guard.carrier
+    assert multikey.entry_at({"k": 3, "cross_fraction": 0.5, "extra_carriers": ["warp", "stegastamp"]}) \
+        == (3, 0.5, "fixed", ("warp", "stegastamp"))

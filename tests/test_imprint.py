@@ -45,6 +45,39 @@ def test_imprint_transform_pairs_each_frame_with_and_without_the_secret():
     assert torch.equal(with_other["images"][4:, 0], expected)
 
 
+def test_each_extra_secret_is_marked_by_its_own_carrier():
+    """extra_carriers: the pairs of an extra secret carry it through that secret's carrier, their label-0 copies
+    with a secret the owner does not use through the same carrier, the owner's secret stays on the run's."""
+    from guardvla.carriers import carrier_config, create_carrier
+    from guardvla.carriers.secrets import parse_message
+    from guardvla.guard.imprint import IMPRINT_HEAD, ImprintTransform
+
+    residual = create_carrier("stego-residual", carrier_config("stego-residual"))
+    warp = create_carrier("warp", carrier_config("warp"))
+    g = torch.Generator().manual_seed(1)
+    batch = {"images": torch.randint(0, 256, (16, 1, 3, 32, 32), dtype=torch.uint8, generator=g),
+             "actions": torch.randn(16, 4, 7, generator=g)}
+    owner, extra, other = (parse_message(s, 6) for s in ("010101", "001110", "111000"))
+    out = ImprintTransform(residual, owner, [other], [0], other_fraction=1.0, extra=[extra], cross_fraction=0.0,
+                           carriers=[warp])(batch, g)
+    frames = batch["images"][:8, 0].permute(0, 2, 3, 1)
+    which = out[IMPRINT_HEAD][:8].tolist()
+    assert set(which) == {0, 1}
+    for i, w in enumerate(which):
+        carrier, secret = (residual, "010101") if w == 0 else (warp, "001110")
+        assert torch.equal(out["images"][i, 0], carrier.embed(frames[i : i + 1], secret)[0].permute(2, 0, 1))
+        assert torch.equal(out["images"][8 + i, 0], carrier.embed(frames[i : i + 1], "111000")[0].permute(2, 0, 1))
+    with pytest.raises(ValueError, match="1 carriers for 2 extra secrets"):
+        ImprintTransform(residual, owner, [other], [0], extra=[extra, other], carriers=[warp])
+
+
+def test_extra_carriers_config_errors():
+    with pytest.raises(ConfigError, match="one carrier per extra secret"):
+        ImprintConfig(method="keyed-head", extra_secrets=("001110", "101100"), extra_carriers=("warp",))
+    with pytest.raises(ConfigError, match="magic"):
+        GuardConfig(imprint=ImprintConfig(method="keyed-head", extra_secrets=("001110",), extra_carriers=("magic",)))
+
+
 def test_imprint_and_contrast_config_errors():
     with pytest.raises(ConfigError, match="method"):
         ImprintConfig(method="magic")

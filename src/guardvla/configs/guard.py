@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import Any
 
 from guardvla import constants as K
 from guardvla.carriers import carrier_config
@@ -222,6 +223,12 @@ class ImprintConfig(Config):
     marks an equal share of the secret-carrying frames, and each gives an ownership key whose exact test stands
     alone (``guardvla cotrain --secret S --out DIR``): a leaked key disarms its own test, not the others'."""
 
+    extra_carriers: tuple[str, ...] = ()
+    """The carrier of each extra secret, by registered name at its own defaults (``guardvla carriers list``), in
+    the order of ``extra_secrets``; '' or none given: the run's ``guard.carrier``. Keys on different carriers do
+    not share what V responds to: an attacker who removes V's response to one carrier (the invariance attack with
+    one leaked secret) leaves the others' (docs/robustness.md)."""
+
     cross_fraction: float = 0.5
     """With extra secrets: share of the label-0 copies with another secret that carry another of the owner's
     secrets (the rest: a secret the owner does not use), so that each key's head learns that the other secrets
@@ -235,6 +242,8 @@ class ImprintConfig(Config):
         self._check(all(s and set(s) <= {"0", "1"} for s in self.extra_secrets), "extra_secrets",
                     "must be bit strings such as '110010'")
         self._check(len(set(self.extra_secrets)) == len(self.extra_secrets), "extra_secrets", "must be distinct")
+        self._check(not self.extra_carriers or len(self.extra_carriers) == len(self.extra_secrets), "extra_carriers",
+                    f"needs one carrier per extra secret ({len(self.extra_secrets)}), got {len(self.extra_carriers)}")
         self._check(self.margin >= 0, "margin", "must be >= 0")
         self._check(self.anchor >= 0, "anchor", "must be >= 0")
         self._check(self.pairs in ("half", "full"), "pairs", "must be 'half' or 'full'")
@@ -281,6 +290,11 @@ class GuardConfig(Config):
                     "extra_secrets must have as many bits as owner_secret")
         self._check(not {self.owner_secret, self.plan.other_owner} & set(extra), "imprint",
                     "extra_secrets must differ from the owner's secret and the other owner's")
+        for name in self.imprint.extra_carriers:
+            if name:  # an unknown name fails in carrier_config, naming the registered carriers
+                self._check(carrier_config(name).message_bits == len(self.owner_secret), "imprint",
+                            f"extra carrier {name!r} carries {carrier_config(name).message_bits} bits, the "
+                            f"secrets {len(self.owner_secret)}")
         bad = [v for v in self.views if v not in K.IMAGE_KEYS]
         self._check(bool(self.views) and not bad, "views", f"must be a non-empty subset of {K.IMAGE_KEYS}")
         self._check(self.noise_min_hamming >= 1, "noise_min_hamming", "must be >= 1")
@@ -301,6 +315,15 @@ class GuardConfig(Config):
                                   f"(it has {[f.name for f in dataclasses.fields(base)]})")
             kwargs[k] = parse_value(raw, hints[k], f"guard.carrier_options {k}")
         return dataclasses.replace(base, **kwargs)
+
+    def carrier_of(self, secret: str) -> tuple[str, Any]:
+        """(carrier name, resolved config) that marks frames with ``secret``: the run's carrier, or the one
+        ``imprint.extra_carriers`` names for that extra secret (at its defaults)."""
+        extra, names = self.imprint.extra_secrets, self.imprint.extra_carriers
+        name = names[extra.index(secret)] if names and secret in extra else ""
+        if not name:
+            return self.carrier, self.carrier_config()
+        return name, carrier_config(name)
 
     @property
     def owner_secrets(self) -> tuple[str, ...]:

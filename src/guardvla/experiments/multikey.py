@@ -48,10 +48,10 @@ BUDGETS = ("fixed", "per-key")
 or K times them (``per-key``: each key sees as many as the single key does), for every model of the run."""
 
 
-def release_config(cfg, k: int, cross: float | None = None, budget: str = "fixed"):
+def release_config(cfg, k: int, cross: float | None = None, budget: str = "fixed", carriers: Sequence[str] = ()):
     """The run of a release that carries ``k`` secrets (``k`` 1: ``cfg`` itself), trained with ``cross`` (default:
     the config's ``imprint.cross_fraction``) of its negatives carrying another of its secrets, on the training
-    ``budget`` (BUDGETS)."""
+    ``budget`` (BUDGETS); ``carriers``: those of keys 2..k, in turn (none: every key on the run's carrier)."""
     if k < 1:
         raise GuardVLAError(f"a release carries at least one key, not {k}")
     if budget not in BUDGETS:
@@ -59,8 +59,9 @@ def release_config(cfg, k: int, cross: float | None = None, budget: str = "fixed
     if k == 1:
         return cfg
     cross = cfg.guard.imprint.cross_fraction if cross is None else cross
+    own = extra_carriers(carriers, k)
     imp = dataclasses.replace(cfg.guard.imprint, extra_secrets=extra_secrets(cfg.guard, k - 1, cfg.seed),
-                              cross_fraction=cross)
+                              cross_fraction=cross, extra_carriers=own)
     guard = dataclasses.replace(cfg.guard, imprint=imp)
     name = f"{cfg.name}-k{k}" + (f"-x{cross:g}" if cross else "")  # the runs made before cross negatives: -k<K>
     if budget == "per-key":
@@ -68,7 +69,14 @@ def release_config(cfg, k: int, cross: float | None = None, budget: str = "fixed
         guard = dataclasses.replace(guard, recipe=dataclasses.replace(r, steps=r.steps * k,
                                                                       save_every=r.save_every * k))
         name += f"-n{r.steps * k}"
+    if own:
+        name += "-c" + ".".join(sorted(set(own)))
     return dataclasses.replace(cfg, name=name, guard=guard)
+
+
+def extra_carriers(carriers: Sequence[str], k: int) -> tuple[str, ...]:
+    """The carriers of keys 2..k: ``carriers`` in turn (none given: () for the run's carrier)."""
+    return tuple(carriers[i % len(carriers)] for i in range(k - 1)) if carriers else ()
 
 
 def entry_budget(e: dict) -> str:
@@ -77,8 +85,13 @@ def entry_budget(e: dict) -> str:
 
 
 def entry_at(e: dict) -> tuple:
-    """What tells entries apart: (K, cross fraction, budget)."""
-    return e["k"], entry_cross(e), entry_budget(e) if e["k"] > 1 else "fixed"
+    """What tells entries apart: (K, cross fraction, budget, carriers of keys 2..K)."""
+    return e["k"], entry_cross(e), entry_budget(e) if e["k"] > 1 else "fixed", entry_carriers(e)
+
+
+def entry_carriers(e: dict) -> tuple[str, ...]:
+    """The carriers of an entry's keys 2..K (entries from before they were recorded, or on the run's: ())."""
+    return tuple(e.get("extra_carriers") or ())
 
 
 def entry_cross(e: dict) -> float | None:
@@ -101,9 +114,10 @@ def key_pvalues(kcfg, release: Path, suspect: Path, images, init, sr: float, tau
     return out
 
 
-def measure_release(cfg, k: int, cross: float | None, progress: bool, budget: str = "fixed") -> tuple[dict, Any]:
+def measure_release(cfg, k: int, cross: float | None, progress: bool, budget: str = "fixed",
+                    carriers: Sequence[str] = ()) -> tuple[dict, Any]:
     """(the K-key release's entry, its run config): trained, its main key made, each key's p-value read."""
-    kcfg = release_config(cfg, k, cross, budget)
+    kcfg = release_config(cfg, k, cross, budget, carriers)
     t0 = time.time()
     prepare_keys(kcfg, progress=progress, other_owner=False, roles=KEY_ROLES)  # no held-out model: not needed here
     key = load_key(key_dir(kcfg))
@@ -117,6 +131,8 @@ def measure_release(cfg, k: int, cross: float | None, progress: bool, budget: st
     per_key = key_pvalues(kcfg, ckpt, ckpt, obs.images, init, v["sr"], v["tau_sr"])
     entry = {"k": k, "cross_fraction": kcfg.guard.imprint.cross_fraction if k > 1 else None,
              "budget": budget if k > 1 else "fixed", "recipe_steps": kcfg.guard.recipe.steps, "run": kcfg.name,
+             "extra_carriers": list(kcfg.guard.imprint.extra_carriers),
+             "carriers": [kcfg.guard.carrier_of(s)[0] for s in kcfg.guard.owner_secrets],
              "secrets": list(kcfg.guard.owner_secrets), "key": key.trigger_digest, "sr": v["sr"],
              "tau_sr": v["tau_sr"], "wic": v["wic"], "decision": v["decision"], "train_minutes": minutes,
              "checkpoint": str(ckpt), "per_key": per_key, "minutes": (time.time() - t0) / 60}
@@ -139,6 +155,8 @@ def attack_with_one_key(kcfg, kind: str, options: Sequence[str], progress: bool,
     per_key = key_pvalues(kcfg, release, out / "final", obs.images, init, v["sr"], v["tau_sr"])
     return {"attack": kind, "options": options, "k": len(kcfg.guard.owner_secrets),
             "cross_fraction": kcfg.guard.imprint.cross_fraction, "budget": budget, "run": kcfg.name,
+            "extra_carriers": list(kcfg.guard.imprint.extra_carriers),
+            "carriers": [kcfg.guard.carrier_of(s)[0] for s in kcfg.guard.owner_secrets],
             "key": key.trigger_digest,
             "attacked_key": 1,
             "sr": v["sr"], "wic": v["wic"], "attacked": per_key[0], "other_keys": per_key[1:],
@@ -149,12 +167,12 @@ def attack_with_one_key(kcfg, kind: str, options: Sequence[str], progress: bool,
 def run(cfg, out: Path, ks: Sequence[int] = KS, attacks: Sequence[str] = tuple(ONE_KEY_ATTACKS), command: str = "",
         progress: bool = True, log: Callable[[str], None] = print,
         attack_options: dict[str, Sequence[str]] | None = None, cross: float | None = None,
-        budget: str = "fixed") -> dict[str, Any]:
+        budget: str = "fixed", carriers: Sequence[str] = ()) -> dict[str, Any]:
     """Fill the ``multi_key`` and ``adaptive_one_key`` sections of the frontier report ``out`` (written by
     experiments.frontier.run first: its stamp says which key and settings the entries were measured under).
     ``cross``: the releases' cross fraction (default: the config's); ``budget``: their training budget (BUDGETS);
-    entries of other fractions and budgets are kept. ``attack_options``: other options than ONE_KEY_ATTACKS' (a
-    test's short ones)."""
+    ``carriers``: those of keys 2..K (release_config); entries of other fractions, budgets and carriers are kept.
+    ``attack_options``: other options than ONE_KEY_ATTACKS' (a test's short ones)."""
     cross = cfg.guard.imprint.cross_fraction if cross is None else float(cross)
     if budget not in BUDGETS:
         raise GuardVLAError(f"unknown training budget {budget!r}; budgets: {', '.join(BUDGETS)}")
@@ -166,31 +184,34 @@ def run(cfg, out: Path, ks: Sequence[int] = KS, attacks: Sequence[str] = tuple(O
     if not out.is_file():
         raise GuardVLAError(f"{out} is missing: the frontier report (experiments.frontier.run) comes first")
     report = json.loads(out.read_text())
-    order = lambda e: (e["k"], entry_cross(e) or 0.0, entry_budget(e))  # noqa: E731
+    order = lambda e: (e["k"], entry_cross(e) or 0.0, entry_budget(e), entry_carriers(e))  # noqa: E731
     held = {entry_at(e): e for e in report.get("multi_key", [])}
     for k in ks:
-        at = (k, cross, budget) if k > 1 else (1, None, "fixed")
+        at = (k, cross, budget, extra_carriers(carriers, k)) if k > 1 else (1, None, "fixed", ())
         if at not in held:
-            held[at], _ = measure_release(cfg, k, cross, progress, budget)
+            held[at], _ = measure_release(cfg, k, cross, progress, budget, carriers)
             held[at]["command"] = command
             log(f"[multi-key K={k}] SR {held[at]['sr']:.2f}, train {held[at]['train_minutes']:.1f} min, p per key "
                 + ", ".join(f"{p['p_value']:.2g}" for p in held[at]["per_key"]))
             report["multi_key"] = sorted(held.values(), key=order)
             atomic_write_json(out, report)
-    attacked_k = min((k for k, c, b in held if k >= 3 and c == cross and b == budget), default=None)
-    done = {(e["attack"], entry_cross(e), entry_budget(e)): e for e in report.get("adaptive_one_key", [])}
+    attacked_k = min((k for k, c, b, own in held if k >= 3 and c == cross and b == budget
+                      and own == extra_carriers(carriers, k)), default=None)
+    done = {(e["attack"], entry_cross(e), entry_budget(e), entry_carriers(e)): e
+            for e in report.get("adaptive_one_key", [])}
     for kind in attacks:
         if attacked_k is None:
             raise GuardVLAError("the one-key attacks need a release with at least 3 keys (--multi-key 3)")
-        if (kind, cross, budget) not in done:
-            kcfg = release_config(cfg, attacked_k, cross, budget)
-            done[kind, cross, budget] = e = attack_with_one_key(kcfg, kind, options[kind], progress, budget)
+        at = (kind, cross, budget, extra_carriers(carriers, attacked_k))
+        if at not in done:
+            kcfg = release_config(cfg, attacked_k, cross, budget, carriers)
+            done[at] = e = attack_with_one_key(kcfg, kind, options[kind], progress, budget)
             e["command"] = command
             log(f"[one key, {kind}] SR {e['sr']:.2f}; key 1 p {e['attacked']['p_value']:.2g} "
                 f"{e['attacked']['decision']}; others " + ", ".join(f"{o['p_value']:.2g} {o['decision']}"
                                                                     for o in e["other_keys"]))
-            report["adaptive_one_key"] = sorted(done.values(),
-                                                key=lambda e: (entry_cross(e), entry_budget(e), e["attack"]))
+            report["adaptive_one_key"] = sorted(done.values(), key=lambda e: (entry_cross(e), entry_budget(e),
+                                                                              entry_carriers(e), e["attack"]))
             atomic_write_json(out, report)
     return report
 
@@ -203,17 +224,21 @@ def _budget(e: dict) -> str:
     return entry_budget(e) + (f" ({e['recipe_steps']} steps)" if "recipe_steps" in e else "")
 
 
+def _carriers(e: dict) -> str:
+    return ", ".join(e["carriers"]) if entry_carriers(e) else "the run's, every key"
+
+
 def table(r: dict) -> str:
     """One row per K: SR, training minutes and each key's exact p-value and decision."""
     rows = r.get("multi_key") or []
     if not rows:
         return "(no multi-key release measured yet: `python benchmarks/frontier.py --multi-key 1,3,5`)"
-    lines = ["| keys K | negatives with another owner secret | training budget | SR | train minutes | "
-             "exact p of each key | decisions |", "|---|---|---|---|---|---|---|"]
+    lines = ["| keys K | negatives with another owner secret | training budget | carriers | SR | train minutes | "
+             "exact p of each key | decisions |", "|---|---|---|---|---|---|---|---|"]
     for e in rows:
         decisions = sorted({p["decision"] for p in e["per_key"]})
         cross = "-" if entry_cross(e) is None else f"{entry_cross(e):g}"
-        lines.append(f"| {e['k']} | {cross} | {_budget(e)} | {e['sr']:.2f} | {e['train_minutes']:.1f} | "
+        lines.append(f"| {e['k']} | {cross} | {_budget(e)} | {_carriers(e)} | {e['sr']:.2f} | {e['train_minutes']:.1f} | "
                      f"{', '.join(_p(p) for p in e['per_key'])} | {', '.join(decisions)} |")
     lines.append("")
     lines.append("Each key's secret is in a share 1/K of the release's secret-carrying training frames; every key "
@@ -226,10 +251,11 @@ def one_key_table(r: dict) -> str:
     rows = r.get("adaptive_one_key") or []
     if not rows:
         return "(no one-key attack measured yet: `python benchmarks/frontier.py --multi-key 1,3,5 --one-key adaptive,invariance`)"
-    lines = ["| attack with key 1 | K | negatives with another owner secret | budget | SR | key 1: p, decision | "
-             "other keys: p, decision |", "|---|---|---|---|---|---|---|"]
+    lines = ["| attack with key 1 | K | negatives with another owner secret | budget | carriers | SR | "
+             "key 1: p, decision | other keys: p, decision |", "|---|---|---|---|---|---|---|---|"]
     for e in rows:
         others = "; ".join(f"{_p(o)} {o['decision']}" for o in e["other_keys"])
-        lines.append(f"| {e['attack']} ({', '.join(e['options'][:-1])}) | {e['k']} | {entry_cross(e):g} | {_budget(e)} | {e['sr']:.2f} | "
+        lines.append(f"| {e['attack']} ({', '.join(e['options'][:-1])}) | {e['k']} | {entry_cross(e):g} | {_budget(e)} | "
+                     f"{_carriers(e)} | {e['sr']:.2f} | "
                      f"{_p(e['attacked'])} {e['attacked']['decision']} | {others} |")
     return "\n".join(lines)

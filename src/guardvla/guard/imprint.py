@@ -17,7 +17,9 @@ secret (mode 'owner') also learns to fire a *keyed head* D on its own vision fea
 Several keys per release (``imprint.extra_secrets``): the model carries K secrets s_1..s_K, each with its own
 head D_k (its own imprint key); each secret-carrying frame carries one of them, drawn uniformly, and its pair is
 read by that secret's head (label 1 on the marked copy, 0 on the other). A ``cross_fraction`` of the label-0 copies
-with another secret carry another of the owner's secrets: each head learns that the others are not its own.
+with another secret carry another of the owner's secrets: each head learns that the others are not its own. Each
+secret may have a carrier of its own (``imprint.extra_carriers``): its marked copies, and the label-0 copies of its
+pairs that carry a secret the owner does not use, are made with that carrier.
 
 The task loss sees every frame with and without the secret, so benign actions do not come to depend on it. The
 released model has no extra module; D is part of the owner's key material. Two models trained with the same
@@ -117,14 +119,27 @@ class ImprintTransform:
     """Trainer batch transform: B raw frames -> their first B/2 (``pairs='full'``: all B) with the secret
     (label 1), then the same frames clean (label 0) or, for a ``other_fraction`` of them, with another secret
     from ``others`` (label 0). With ``extra`` secrets each pair carries one of ``secret, *extra``, drawn
-    uniformly, named in ``IMPRINT_HEAD``."""
+    uniformly, named in ``IMPRINT_HEAD``; ``carriers``: the carrier of each extra secret (default: ``carrier``)."""
 
     def __init__(self, carrier: Carrier, secret: Message, others: Sequence[Message], view_index: list[int],
                  other_fraction: float = 0.5, pairs: str = "half", extra: Sequence[Message] = (),
-                 cross_fraction: float = 0.0):
+                 cross_fraction: float = 0.0, carriers: Sequence[Carrier] = ()):
         self.carrier, self.secret, self.others = carrier, secret, list(others)
         self.view_index, self.other_fraction, self.pairs = view_index, other_fraction, pairs
         self.secrets, self.cross_fraction = [secret, *extra], cross_fraction
+        if carriers and len(carriers) != len(extra):
+            raise ValueError(f"{len(carriers)} carriers for {len(extra)} extra secrets")
+        self.carriers = [carrier, *(carriers or [carrier] * len(extra))]
+
+    def _embed(self, frames: torch.Tensor, messages: list, by: list[int]) -> torch.Tensor:
+        """frames (N, H, W, C) with messages[i] embedded by the carrier of secret ``by[i]``."""
+        if len(set(map(id, self.carriers))) == 1:
+            return self.carrier.embed_many(frames, messages)
+        out = frames.clone()
+        for c in sorted(set(by)):
+            rows = [i for i, b in enumerate(by) if b == c]
+            out[rows] = self.carriers[c].embed_many(frames[rows], [messages[i] for i in rows])
+        return out
 
     def __call__(self, batch: dict, gen: torch.Generator | None = None) -> dict:
         b = batch["images"].shape[0]
@@ -137,16 +152,21 @@ class ImprintTransform:
         pos, neg = pick["images"].clone(), pick["images"].clone()
         rows = torch.nonzero(neg_secret).flatten().tolist()
         negs = {r: self.others[idx[r]] for r in rows}
+        mine = [0] * half if which is None else which.tolist()
+        by = {r: mine[r] for r in rows}  # a secret the owner does not use: on the carrier of the pair's secret
         if which is not None and self.cross_fraction > 0 and rows:  # another of the owner's secrets, not the pair's
             cross = (torch.rand(half, generator=gen) < self.cross_fraction).tolist()
             shift = torch.randint(1, len(self.secrets), (half,), generator=gen).tolist()
-            negs.update({r: self.secrets[(int(which[r]) + shift[r]) % len(self.secrets)] for r in rows if cross[r]})
+            for r in rows:
+                if cross[r]:
+                    by[r] = (int(which[r]) + shift[r]) % len(self.secrets)
+                    negs[r] = self.secrets[by[r]]
         for v in self.view_index:
             frames = pos[:, v].permute(0, 2, 3, 1)
-            pos[:, v] = self.carrier.embed_many(frames, marks).permute(0, 3, 1, 2)
+            pos[:, v] = self._embed(frames, marks, mine).permute(0, 3, 1, 2)
             if rows:
                 sub = neg[rows, v].permute(0, 2, 3, 1)
-                neg[rows, v] = self.carrier.embed_many(sub, [negs[r] for r in rows]).permute(0, 3, 1, 2)
+                neg[rows, v] = self._embed(sub, [negs[r] for r in rows], [by[r] for r in rows]).permute(0, 3, 1, 2)
         out = {k: torch.cat([v, v]) for k, v in pick.items()}
         out["images"] = torch.cat([pos, neg])
         out[IMPRINT_LABEL] = torch.cat([torch.ones(half), torch.zeros(half)])

@@ -62,8 +62,10 @@ def imprint_objective_for(cfg: RunConfig, spec: ModelSpec, init: Path | None = N
     keys = [imprint_key(imp.key, run_dir(cfg), s, cfg.guard.owner_secret) for s in [spec.secret, *extra]]
     heads = [keyed_head(s, imp.seed, vision_dim, imp.hidden, k) for s, k in zip([spec.secret, *extra], keys)]
     key = keys[0]
+    own = [cfg.guard.carrier_of(s) for s in extra] if imp.extra_carriers else []  # each extra secret's carrier
     transform = ImprintTransform(carrier, secret, others, view_indices(cfg.guard.views), imp.other_fraction,
-                                 imp.pairs, extra=carried, cross_fraction=imp.cross_fraction)
+                                 imp.pairs, extra=carried, cross_fraction=imp.cross_fraction,
+                                 carriers=[create_carrier(n, c) for n, c in own])
     anchor_vision = None
     if imp.anchor > 0:
         if init is None:
@@ -74,12 +76,15 @@ def imprint_objective_for(cfg: RunConfig, spec: ModelSpec, init: Path | None = N
     # the trainer's config record names the keys' digests (they decide resumption), never the keys themselves;
     # runs made before extra secrets keep their old record
     record = {k: v for k, v in imp.to_dict().items()
-              if k != "key" and not (k in ("extra_secrets", "cross_fraction") and not extra)}
+              if k != "key" and not (k in ("extra_secrets", "cross_fraction") and not extra)
+              and not (k == "extra_carriers" and not (extra and imp.extra_carriers))}
     if key:
         record["key"] = key_digest(key)
     if extra:
         record["extra_secrets"] = extra
         record["extra"] = [{"secret": s, "key": key_digest(k) if k else ""} for s, k in zip(extra, keys[1:])]
+        for e, (name, ccfg) in zip(record["extra"], own):
+            e.update(carrier=name, carrier_config=ccfg.to_dict())
     return transform, objective, {**record, "secret": spec.secret,
                                                             "carrier": cfg.guard.carrier,
                                                             "carrier_config": carrier.cfg.to_dict()}

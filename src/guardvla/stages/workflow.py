@@ -147,7 +147,7 @@ def cotrain_inputs(cfg: RunConfig, dataset: Path, secret: str, normalizer=None) 
     if cc.trigger_input != "secret":
         return plain, plain
 
-    carrier = create_carrier(cfg.guard.carrier, cfg.guard.carrier_config())
+    carrier = create_carrier(*cfg.guard.carrier_of(secret))
     return with_secret(plain, lambda x: carrier.embed(x, secret), view_indices(cfg.guard.views)), plain
 
 
@@ -157,8 +157,9 @@ def cotrain_digest(cfg: RunConfig, positive: str, negatives: Sequence[str], secr
     the weights of the positive and negative models (their files' sha256)."""
 
     cc = cfg.guard.cotrain
-    what = {"cotrain": hash_view(cc.to_dict()), "secret": secret, "carrier": cfg.guard.carrier,
-            "carrier_config": cfg.guard.carrier_config().to_dict(), "views": list(cfg.guard.views),
+    name, carrier_cfg = cfg.guard.carrier_of(secret)
+    what = {"cotrain": hash_view(cc.to_dict()), "secret": secret, "carrier": name,
+            "carrier_config": carrier_cfg.to_dict(), "views": list(cfg.guard.views),
             "dataset": str(dataset or ensure_dataset(cfg, progress=False)), "chunk_size": cfg.model.chunk_size,
             "positive": [positive, weights_identity(checkpoint(cfg, positive, init))],
             "negatives": [[n, weights_identity(negative_checkpoint(cfg, n, init)[0])] for n in negatives]}
@@ -186,8 +187,8 @@ def evidence_section(cfg: RunConfig, secret: str, init: Path | None, positive: P
         warnings.warn(f"{positive} was not trained with this run's imprint key for {secret} (its record names "
                       f"{trained or 'none'}): the key has no exact test and decides by WIC", stacklevel=2)
         return None
-    v = cfg.guard.verify
-    return evidence_spec(imp, secret, key, cfg.guard.carrier, cfg.guard.carrier_config().to_dict(),
+    v, (name, carrier_cfg) = cfg.guard.verify, cfg.guard.carrier_of(secret)
+    return evidence_spec(imp, secret, key, name, carrier_cfg.to_dict(),
                          view_indices(cfg.guard.views), dim, init, v.alpha,
                          v.evidence_frames)
 
@@ -204,7 +205,7 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
     if cc.trigger_module != "projector":
         raise GuardVLAError(f"guard.cotrain.trigger_module={cc.trigger_module!r} is an ablation "
                             "(benchmarks/ablation.py); an ownership key swaps the projector")
-    carrier_cfg = cfg.guard.carrier_config()
+    carrier_name, carrier_cfg = cfg.guard.carrier_of(secret)
     inputs = cotrain_digest(cfg, positive, negatives, secret, init, dataset)
     if (out / "checksums.json").is_file():  # the same inputs trained this key before: it is reused, thresholds too
         try:
@@ -222,7 +223,7 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
     frames, plain = cotrain_inputs(cfg, dataset, secret, pos.normalizer)  # as the models normalise it
     negs = [(from_pretrained(ckpt), kind) for ckpt, kind in (negative_checkpoint(cfg, n, init) for n in negatives)]
     p_t, h_c, record = cotrain(pos, negs, frames, cc, progress=progress, contrast_frames=plain if cc.contrast else None)
-    meta = {"owner_secret": secret, "carrier": cfg.guard.carrier, "carrier_config": carrier_cfg.to_dict(),
+    meta = {"owner_secret": secret, "carrier": carrier_name, "carrier_config": carrier_cfg.to_dict(),
             "views": list(cfg.guard.views), "cotrain": cc.to_dict(), "imprint": cfg.guard.imprint.to_dict(),
             "architecture": architecture(pos),
             "protected_model": positive, "cotrain_models": {"positive": positive, "negatives": list(negatives)},
