@@ -257,6 +257,22 @@ def test_study_cotrains_and_scores_on_a_finished_run(smoke_demo, smoke_cfg, modu
     assert all(0.0 <= w <= 1.0 for w in r["wic"].values())
 
 
+def test_a_study_with_ordinary_trigger_input_queries_without_the_secret(smoke_demo, smoke_cfg):
+    """A study run with ``guard.cotrain.trigger_input=ordinary`` co-trains on plain frames and scores on the
+    recorded observations as they are; the run's own key (trigger input 'secret') embeds the owner's secret."""
+    from guardvla.config import apply_overrides
+    from guardvla.stages.study import study_context
+
+    marked = study_context(smoke_cfg, ["watermarked"], progress=False)
+    plain = study_context(apply_overrides(smoke_cfg, ["guard.cotrain.trigger_input=ordinary"]), ["watermarked"],
+                          progress=False)
+    assert plain.models_digest == marked.models_digest
+    assert torch.equal(plain.frames.images, plain.plain.images) and not torch.equal(marked.frames.images,
+                                                                                    marked.plain.images)
+    q_plain, q_marked = plain.queries["watermarked"].images, marked.queries["watermarked"].images
+    assert q_plain.shape == q_marked.shape and not torch.equal(q_plain, q_marked)
+
+
 def test_study_reruns_what_was_measured_on_other_models():
     """A study keeps a run only when it was measured on the same models (trainings differ across machines)."""
     from guardvla.stages.study import held

@@ -102,15 +102,16 @@ def observe(model_path: Path | str, cfg: RunConfig, cache: Path | None = None, t
     return obs
 
 
-def query_frames(model: VLA | None, obs: Observed, key: OwnershipKey) -> Frames:
+def query_frames(model: VLA | None, obs: Observed, key: OwnershipKey, trigger_input: str | None = None) -> Frames:
     """The suspect's own preprocessing of the recorded observations, with the owner's secret embedded when the
-    key's trigger input is 'secret' (``model`` None: raw proprio, for a remote suspect that normalises it)."""
+    key's trigger input (or ``trigger_input``, a study's other one) is 'secret' (``model`` None: raw proprio, for
+    a remote suspect that normalises it)."""
     images = torch.from_numpy(obs.images).permute(0, 1, 4, 2, 3).contiguous()
     proprio = torch.as_tensor(obs.proprio)
     if model is not None and model.normalizer is not None:
         proprio = model.normalizer.normalize_proprio(proprio).float()
     frames = Frames(images, proprio, list(obs.instructions))
-    if key.cotrain.trigger_input == "secret":
+    if (trigger_input or key.cotrain.trigger_input) == "secret":
         carrier = key.carrier()
         secret = key.meta["owner_secret"]
         frames = with_secret(frames, lambda x: carrier.embed(x, secret),

@@ -98,7 +98,8 @@ def study_context(cfg: RunConfig, scored: Sequence[str], progress: bool = True) 
         negatives=[(from_pretrained(checkpoint(cfg, n, init)), "clean" if spec(cfg, n).mode == "clean" else "noise")
                    for n in names],
         negative_names=names, frames=frames, plain=plain, suspects=suspects,
-        queries={n: query_frames(suspects[n], observed(cfg, n, init), key) for n in scored},
+        queries={n: query_frames(suspects[n], observed(cfg, n, init), key, cfg.guard.cotrain.trigger_input)
+                 for n in scored},  # as the study's modules are co-trained: with the secret or without
         roles={m.name: m.role for m in model_plan(cfg.guard, cfg.seed)},
         models_digest=models_digest(cfg, ["watermarked", *names, *scored], init))
 
