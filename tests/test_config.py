@@ -65,6 +65,26 @@ def test_fields_added_later_keep_cache_names_at_their_default():
     assert config_hash(a) != config_hash(dataclasses.replace(a, snapshot_every=100))
 
 
+PRESET_HASHES = {"smoke": "efe5929d06", "quick": "767bdbb9d0", "default": "fd49c95275", "paper": "65aa423d06",
+                 "causal": "b5c9359216", "adapter-compact": "5af9dbf0f3", "pi-compact": "f361c07279",
+                 "oft-paper-size": "b3ba7fc6f4", "adapter-paper-size": "0789a987f4", "pi-paper-size": "c6050d3d69",
+                 "libero": "9762fc19e0"}
+"""Every preset's config hash (output and cache folders left out), as the benchmarks' stamps hold it."""
+
+
+def test_a_new_config_field_at_its_default_leaves_every_presets_hash():
+    """The results files' stamps (frontier.json, robustness*.json) and cache names hold these hashes: a field
+    added to a config must be in HASH_NEUTRAL at its default, or every measured point is dropped as measured under
+    other settings. A preset changed on purpose changes its hash here too (and its runs are measured again)."""
+    import dataclasses
+
+    from guardvla.config import config_hash
+    from guardvla.run.presets import PRESETS
+
+    got = {n: config_hash(dataclasses.replace(c, output_dir="", cache_dir="")) for n, c in PRESETS.items()}
+    assert got == PRESET_HASHES
+
+
 def test_the_run_layout_names_every_folder_of_a_run_once():
     from pathlib import Path
 
