@@ -3,6 +3,8 @@ control at each strength, resumes without measuring again, and its tables and fi
 
 import json
 
+import pytest
+
 from guardvla.experiments import frontier
 
 
@@ -102,3 +104,15 @@ def test_keys_on_other_carriers_are_a_run_of_their_own(causal_smoke_cfg):
     assert plain.guard.carrier_of(plain.guard.owner_secrets[1])[0] == plain.guard.carrier
     assert multikey.entry_at({"k": 3, "cross_fraction": 0.5, "extra_carriers": ["warp", "stegastamp"]}) \
         == (3, 0.5, "fixed", ("warp", "stegastamp"))
+
+
+@pytest.mark.parametrize("name", sorted(frontier.SWEEPS))
+def test_every_sweep_point_is_a_valid_attack_config(name):
+    """Each family's every strength, with its fixed options, is a config its attack accepts (a typo in a field
+    name fails here, not an hour into a sweep)."""
+    from guardvla.attacks import attack_config
+
+    sweep = frontier.SWEEPS[name]
+    assert len(sweep.strengths) >= 2 and sweep.about
+    for strength in sweep.strengths:
+        attack_config(sweep.kind, sweep.options(strength))
