@@ -40,8 +40,7 @@ def study(module: str, fn: str, file: str):
 
 def load(file: str) -> dict | None:
     """A results file, or None when it was not made yet (its table stays as it is)."""
-    p = RESULTS / file
-    return json.loads(p.read_text()) if p.is_file() else None
+    return json.loads((RESULTS / file).read_text()) if (RESULTS / file).is_file() else None
 
 
 STUDY_TABLES = {  # table name -> (study module, its table function, the results file it reads)
@@ -51,6 +50,7 @@ STUDY_TABLES = {  # table name -> (study module, its table function, the results
     "fuzz": ("fuzz", "summary_table", "fuzz.json"), "evidence": ("evidence", "full_table", "evidence.json"),
     "evidence_summary": ("evidence", "summary_table", "evidence.json"), "demo": ("fresh_clone", "table", "demo.json"),
     "detectors": ("verification", "detectors_table", "verification.json"),
+    "ablation_ordinary": ("ablation", "table", "ablation_ordinary.json"),
     "diagnostics": ("verification", "diagnostics_table", "verification.json"),
     "causal_models": ("causal", "models_table", "causal.json"), "causal_actions": ("causal", "actions_table", "causal.json"),
     **{f"robustness{s}": ("robustness", "table", f"robustness{s}.json")
