@@ -1,6 +1,7 @@
 """Trigger-module ablation (the paper's Table 4): what is swapped in trigger mode besides the head.
 
     python benchmarks/ablation.py [--preset paper] [--seeds 0,1,2] [--modules head,featurizer,projector]
+                                  [--separability]
 
 On the demo run (runs/<preset>, made by ``guardvla demo`` if missing), for each trigger module and co-training
 seed: co-train on the demo's positive (watermarked) and negatives with the demo's co-training config but
@@ -8,8 +9,10 @@ seed: co-train on the demo's positive (watermarked) and negatives with the demo'
 trigger copy of V instead of P_t, 'projector' = the method), then score every model on the trigger queries its
 verification recorded (the same queries ``guardvla verify`` uses). Reported per module: trainable parameters,
 and per model the WIC's mean and spread over seeds; the clean models the modules never saw (held-out and null
-clean models) are the paper's failure case for the head-only design. Writes benchmarks/results/ablation.json,
-resumable per (module, seed) measured on the same models (stages/study.py).
+clean models) are the paper's failure case for the head-only design. ``--separability`` also measures what
+the head alone has to read (experiments/ablation.py: how far each model's pooled LLM states lie from the
+watermarked model's on the same frames, and a linear probe's held-out accuracy). Writes
+benchmarks/results/ablation.json, resumable per (module, seed) measured on the same models (stages/study.py).
 """
 
 from __future__ import annotations
@@ -32,6 +35,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_study_args(p, RESULTS / "ablation.json")
     p.add_argument("--modules", default="head,featurizer,projector")
+    p.add_argument("--separability", action="store_true", help="measure what a head alone reads, per model")
+    p.add_argument("--frames", type=int, default=1024, help="co-training frames --separability reads")
     args = p.parse_args()
     ctx = study_context(resolve(args), SCORED, progress=not args.no_progress)
     out = Path(args.out)
@@ -51,6 +56,14 @@ def main() -> int:
             report["modules"] = summarize(runs, ctx.roles)
             atomic_write_json(out, report)
     report["modules"] = summarize(runs, ctx.roles)
+    if args.separability:
+        from guardvla.experiments.ablation import separability  # loads nine models' states: only when asked
+
+        frames = {"plain": ctx.plain.take(slice(0, args.frames))}
+        if ctx.cfg.guard.cotrain.trigger_input == "secret":
+            frames = {"secret": ctx.frames.take(slice(0, args.frames)), **frames}
+        report["separability"] = {"models": ctx.models_digest, **separability(
+            ctx.suspects, "watermarked", frames, ctx.cfg.guard.cotrain.pool, ctx.roles)}
     atomic_write_json(out, report)
     return 0
 

@@ -1,11 +1,12 @@
 """Conventional baselines against GuardVLA (the paper's Table 8): fingerprinting and adversarial examples.
 
     python benchmarks/baselines.py [--preset paper] [--queries 128] [--option fingerprint:eps=0.05 ...]
+                                   [--robustness benchmarks/results/robustness_baselines.json]
 
 Both baselines (guardvla/baselines/) are built on the released watermarked model of the demo run
 (runs/<preset>, made by ``guardvla demo`` if missing) and score every model of the demo's plan plus the
-post-release attacks of the robustness benchmark found in runs/<preset>/attacks (post fine-tuning and the
-others, seed 0). GuardVLA's WIC and decision for the same models come from their verification records. A
+post-release attacks of a robustness results file (--robustness, made on the same demo run) whose seed-0
+models are in runs/<preset>/attacks (post fine-tuning and the others). GuardVLA's WIC and decision for the same models come from their verification records. A
 baseline "claims" a suspect when its score exceeds every null model's (the models calibration uses), the
 same references GuardVLA's tau_wic comes from. Writes benchmarks/results/baselines.json.
 """
@@ -23,7 +24,7 @@ ROBUSTNESS = RESULTS / "robustness.json"
 INNOCENT_ROLES = ("clean", "noise", "decoy", "heldout-clean", "other-owner", "base", "null-clean", "null-noise")
 
 
-def suspects(cfg) -> list[dict]:
+def suspects(cfg, robustness: Path = ROBUSTNESS) -> list[dict]:
     """name, role, checkpoint and GuardVLA's record for every model to score."""
     from guardvla.guard.plan import model_plan
     from guardvla.run.pipeline import resolve_init
@@ -37,7 +38,7 @@ def suspects(cfg) -> list[dict]:
         r = json.loads(rec.read_text()) if rec.is_file() else {}
         out.append({"name": m.name, "role": m.role, "checkpoint": str(model_path(cfg, m, init)),
                     "guardvla": {"sr": r.get("sr"), "wic": r.get("wic"), "decision": r.get("decision")}})
-    rows = json.loads(ROBUSTNESS.read_text())["attacks"] if ROBUSTNESS.is_file() else []
+    rows = json.loads(robustness.read_text())["attacks"] if robustness.is_file() else []
     for row in rows:
         if not row.get("attack"):
             continue
@@ -66,6 +67,7 @@ def main() -> int:
     p.add_argument("--name", default=None)
     p.add_argument("--queries", type=int, default=128)
     p.add_argument("--option", action="append", default=[], help="BASELINE:FIELD=VALUE")
+    p.add_argument("--robustness", default=str(ROBUSTNESS), help="the robustness results file of the attacked models")
     p.add_argument("--out", default=str(RESULTS / "baselines.json"))
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args()
@@ -73,7 +75,7 @@ def main() -> int:
     t0 = time.time()
     if not (run_dir(cfg) / "demo.json").is_file():
         run_demo(cfg, progress=not args.no_progress)
-    rows = suspects(cfg)
+    rows = suspects(cfg, Path(args.robustness))
     protected = next(r for r in rows if r["role"] == "watermarked")
     craft, score = query_frames(ensure_dataset(cfg, progress=False), args.queries, cfg.seed, cfg.model.chunk_size)
     options: dict[str, list[str]] = {}
@@ -81,7 +83,8 @@ def main() -> int:
         name, sep, kv = o.partition(":")
         options.setdefault(name, []).append(kv)
     report = {"benchmark": "baselines", "command": "python benchmarks/baselines.py " + " ".join(sys.argv[1:]),
-              "run": str(run_dir(cfg)), "protected": protected["name"], "queries": args.queries,
+              "run": str(run_dir(cfg)), "robustness": args.robustness, "protected": protected["name"],
+              "queries": args.queries,
               "machine": machine_record(), "baselines": {}}
     models = {r["name"]: from_pretrained(r["checkpoint"]) for r in rows}  # loaded once, scored by every baseline
     for name in available_baselines():

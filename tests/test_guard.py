@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
@@ -240,6 +241,33 @@ def test_trigger_module_ablation_trains_and_scores(module):
     assert s_pos.mean() > max(s.mean() for s in s_neg)
     assert pos.action_head is not h_c and pos.vision is not p_t  # benign modules back after the swap
     assert all(torch.equal(a, b) for a, b in zip(vis_before, pos.vision.parameters()))  # V stayed frozen
+
+
+def test_a_linear_probe_tells_apart_what_differs_and_not_what_does_not():
+    from guardvla.experiments.ablation import probe_accuracy
+
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.randn(400, 16, generator=g), torch.randn(400, 16, generator=g)
+    assert probe_accuracy(a, b + 0.8 * torch.eye(16)[3]) > 0.6  # a shift along one direction: found
+    assert probe_accuracy(a, b + 3.0 * torch.eye(16)[3]) > 0.9
+    assert abs(probe_accuracy(a, b) - 0.5) < 0.1  # the same distribution: chance
+
+
+def test_separability_measures_each_model_against_the_positive():
+    """The head-only design's input: the same model twice is no shift and chance for the probe; another model
+    shifts its states and the probe tells it apart."""
+    from guardvla.experiments.ablation import head_inputs, separability, separability_table
+
+    pos, other = _tiny(1), _tiny(2)
+    frames = _frames(64)
+    z = head_inputs(pos, frames, "mean")
+    assert z.shape == (64, pos.cfg.hidden_size) and torch.allclose(z.mean(1), torch.zeros(64), atol=1e-4)
+    r = separability({"w": pos, "same": copy.deepcopy(pos), "other": other}, "w", {"plain": frames}, "mean",
+                     {"w": "watermarked", "same": "clean", "other": "noise"})
+    same, diff = r["models"]["same"]["plain"], r["models"]["other"]["plain"]
+    assert same["shift"] < 1e-4 and diff["shift"] > 0.1 and diff["probe"] > same["probe"]
+    table = separability_table({"separability": r})
+    assert "| other | noise |" in table and separability_table({}) is None
 
 
 @pytest.mark.parametrize("module", ["projector", "head"])

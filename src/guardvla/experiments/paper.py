@@ -142,6 +142,13 @@ def table4(load: Load) -> str:
             if m else "- | - | - | -"
         lines.append(f"| {module} | {params} | {paper} | {mine} |")
     lines += ["", f"Ours (WIC in %, mean ± std over seeds): `{r['command']}`." if r else _missing("ablation.json")]
+    o = load("ablation_ordinary.json")
+    if o is not None:
+        m = next(m for m in o["modules"] if m["module"] == "head")
+        lines.insert(3, "| head, on ordinary observations | - | - | - | - | " + " | ".join(
+            [f"{m['trainable_params']:,}"] + [f"{100 * m['wic'][n]['mean']:.2f} ± {100 * m['wic'][n]['std']:.2f}"
+                                              for n in ("clean-1", "watermarked", "noise-1")]) + " |")
+        lines.append(f"The head on ordinary observations (no secret in the trigger queries): `{o['command']}`.")
     return "\n".join(lines)
 
 

@@ -43,13 +43,16 @@ class ClassifierHead(nn.Module):
                                  nn.Linear(head_hidden, 1))
 
     def forward(self, out: LLMOutput) -> torch.Tensor:
-        h = out.last.float()
-        if self.pool == "mean":
-            m = out.attention_mask.to(h.dtype).unsqueeze(-1)
-            z = (h * m).sum(1) / m.sum(1).clamp_min(1.0)
-        else:
-            z = h[:, out.segments[self.pool]].mean(1)
-        return self.net(z).squeeze(-1)
+        return self.net(pooled(out, self.pool)).squeeze(-1)
+
+
+def pooled(out: LLMOutput, pool: str) -> torch.Tensor:
+    """What H_c reads: L's last hidden states, averaged over the attended tokens ('mean') or a segment."""
+    h = out.last.float()
+    if pool == "mean":
+        m = out.attention_mask.to(h.dtype).unsqueeze(-1)
+        return (h * m).sum(1) / m.sum(1).clamp_min(1.0)
+    return h[:, out.segments[pool]].mean(1)
 
 
 def new_trigger_modules(vision_dim: int, projector_hidden: int, hidden_size: int,
