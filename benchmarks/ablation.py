@@ -43,7 +43,7 @@ def main() -> int:
     report = open_report(out, "ablation", sys.argv[1:], ctx)
     runs = report["runs"]
     for seed in [int(s) for s in args.seeds.split(",")]:  # seeds outermost: a stopped run has every module once
-        for module in args.modules.split(","):
+        for module in [m for m in args.modules.split(",") if m]:
             tag = f"{module}-s{seed}"
             if held(report, tag, ctx.models_digest):
                 continue

@@ -50,8 +50,8 @@ STUDY_TABLES = {  # table name -> (study module, its table function, the results
     "fuzz": ("fuzz", "summary_table", "fuzz.json"), "evidence": ("evidence", "full_table", "evidence.json"),
     "evidence_summary": ("evidence", "summary_table", "evidence.json"), "demo": ("fresh_clone", "table", "demo.json"),
     **{n: ("verification", f"{n}_table", "verification.json") for n in ("detectors", "diagnostics")},
-    **{f"ablation{s}": ("ablation", fn, f) for s, fn, f in (("_ordinary", "table", "ablation_ordinary.json"),
-                                                            ("_separability", "separability_table", "ablation.json"))},
+    **{f"ablation{s}": ("ablation", "table", f"ablation{s}.json") for s in ("_ordinary", "_head_steps")},
+    "ablation_separability": ("ablation", "separability_table", "ablation.json"),
     "causal_models": ("causal", "models_table", "causal.json"), "causal_actions": ("causal", "actions_table", "causal.json"),
     **{f"robustness{s}": ("robustness", "table", f"robustness{s}.json")
        for s in ("", "_high_lr_negatives", "_causal", "_default")},

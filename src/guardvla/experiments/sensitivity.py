@@ -9,7 +9,8 @@ every sweep, run once per seed (``same_run_as``). The message length changes the
 each other length is a demo of its own (runs/<preset>-msg<L>: the owner's secret and the noise secrets (and the
 decoy's) have L bits; the clean models, which no secret touches, are linked from the preset's run; no other
 owner), then co-trained per seed the same way. ``run`` writes the report after every run (resumable per run
-measured on the same models, stages/study.py) and ``finish`` the summary and the figure (WIC of the watermarked,
+measured on the same models, stages/study.py; a run on other models, swept in this call or not, goes aside
+under ``earlier_models``) and ``finish`` the summary and the figure (WIC of the watermarked,
 clean, noise and never-seen models against each parameter: percent, mean +- std over seeds; and on a log axis,
 the mean and the min-max band over seeds, where the innocent models' orders of magnitude show).
 ``benchmarks/sensitivity.py`` is its command line.
@@ -131,6 +132,9 @@ def run(cfg, out: Path, sweeps: dict[str, list[float]], seeds: list[int], argv: 
                 "message_bits": bits}
     report["defaults"] = defaults
     runs = report["runs"]
+    for tag, r in list(runs.items()):  # every run on this run's models, swept now or not: others go aside
+        if r["param"] != "message_bits" or r["value"] == bits:  # (other lengths are demos of their own)
+            held(report, tag, ctx.models_digest)
     contexts = {bits: ctx}  # a message length's context is loaded only when one of its runs is to be made
     runs_of = {bits: cfg}  # and its run config made once
 
