@@ -117,3 +117,11 @@ def test_gradient_checkpointing_trains(smoke_cfg, tiny_dataset, tmp_path):
     cfg = dataclasses.replace(smoke_cfg, train=dataclasses.replace(smoke_cfg.train, steps=2, gradient_checkpointing=True))
     res = _train(cfg, tiny_dataset, tmp_path / "gc")
     assert res.steps == 2 and res.final_loss > 0
+
+
+def test_trainings_of_other_precisions_follow_each_other_in_one_process(smoke_cfg, tiny_dataset, tmp_path):
+    """accelerate keeps one state per process: a bf16 training, then an fp32 one (and back) must all run (a test
+    session or a benchmark on a machine where 'auto' is bf16)."""
+    for i, precision in enumerate(("bf16", "fp32", "bf16")):
+        cfg = dataclasses.replace(smoke_cfg, train=dataclasses.replace(smoke_cfg.train, steps=1, precision=precision))
+        assert _train(cfg, tiny_dataset, tmp_path / f"run{i}").steps == 1

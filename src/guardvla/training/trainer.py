@@ -164,6 +164,7 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
     """Train (or resume, or return the finished result of) one run into ``out``. ``objective`` replaces the
     model's own loss (``objective_config`` describes it, so that a resumed run checks it is the same)."""
     from accelerate import Accelerator
+    from accelerate.state import AcceleratorState
     from accelerate.utils import set_seed
 
     out = Path(out)
@@ -180,7 +181,12 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
 
     # --- setup -------------------------------------------------------------------------------------------
     precision = resolve_precision(cfg.precision)  # 'auto' -> what is faster here (guardvla.precision)
-    accel = Accelerator(mixed_precision="bf16" if precision == "bf16" else "no")
+    mixed = "bf16" if precision == "bf16" else "no"
+    if AcceleratorState._shared_state.get("_mixed_precision", mixed) != mixed:
+        # accelerate keeps one state per process and refuses another precision later (a bf16 training, then an
+        # fp32 one: a test session, a benchmark); this process trains one model at a time, so the old one goes
+        AcceleratorState._reset_state()
+    accel = Accelerator(mixed_precision=mixed)
     set_seed(seed)
     normalizer = None
     if cfg.normalizer == "init":  # the starting checkpoint's statistics, for the targets and the model alike
