@@ -1,6 +1,6 @@
 """Sensitivity (the paper's Appendix E, Figure 6): WIC against lambda, the triplet margin and the message length.
 
-    python benchmarks/sensitivity.py [--preset paper] [--lam 0.5,1,2,4,8] [--lam-cls 0.5,2,8,16]
+    python benchmarks/sensitivity.py [--preset paper] [--lam 0.5,1,2,4,8,12,16] [--lam-cls 0.5,1,2,4,8,12,16]
                                      [--margin 0.1,0.25,0.5,1,2] [--message-bits 4,6,8,12] [--seeds 0,1,2]
     python benchmarks/sensitivity.py --replot     (the summary and the plot again from the results file)
 
@@ -27,8 +27,8 @@ def main() -> int:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_study_args(p, RESULTS / "sensitivity.json")
-    p.add_argument("--lam", default="0.5,1,2,4,8", help="lambda on the triplet loss (Eq. 9)")
-    p.add_argument("--lam-cls", default="", help="lambda on the classification loss (the appendix), e.g. 0.5,2,8,16")
+    p.add_argument("--lam", default="0.5,1,2,4,8,12,16", help="lambda on the triplet loss (Eq. 9)")
+    p.add_argument("--lam-cls", default="0.5,1,2,4,8,12,16", help="lambda on the classification loss (the appendix)")
     p.add_argument("--margin", default="0.1,0.25,0.5,1,2")
     p.add_argument("--message-bits", default="4,6,8,12")
     p.add_argument("--plot", default=str(PLOT))

@@ -64,7 +64,8 @@ def summarize(runs: dict) -> dict:
                                      "min": float(np.min([w[n] for w in wics])),
                                      "max": float(np.max([w[n] for w in wics]))} for n in wics[0]}})
         table[param] = rows
-    return table
+    order = [*PLACEMENT, "margin", "message_bits"]  # the lambdas first, then the rest as they ran
+    return dict(sorted(table.items(), key=lambda kv: order.index(kv[0]) if kv[0] in order else len(order)))
 
 
 def plot(table: dict, defaults: dict, path: Path) -> None:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shlex
 import time
 from pathlib import Path
 from dataclasses import dataclass
@@ -133,7 +134,7 @@ def open_report(path: str | Path, benchmark: str, argv: Sequence[str], ctx: Stud
 
     path = Path(path)
     report = json.loads(path.read_text()) if path.is_file() else {}
-    report.update(benchmark=benchmark, command=f"python benchmarks/{benchmark}.py " + " ".join(argv),
+    report.update(benchmark=benchmark, command=f"python benchmarks/{benchmark}.py " + shlex.join(argv),
                   run=str(run_dir(ctx.cfg)), positive="watermarked", negatives=ctx.negative_names,
                   cotrain=ctx.cfg.guard.cotrain.to_dict(),
                   machine=machine_record())
