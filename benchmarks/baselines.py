@@ -6,7 +6,8 @@
 Both baselines (guardvla/baselines/) are built on the released watermarked model of the demo run
 (runs/<preset>, made by ``guardvla demo`` if missing) and score every model of the demo's plan plus the
 post-release attacks of a robustness results file (--robustness, made on the same demo run) whose seed-0
-models are in runs/<preset>/attacks (post fine-tuning and the others). GuardVLA's WIC and decision for the same models come from their verification records. A
+models are in runs/<preset>/attacks (post fine-tuning and the others). GuardVLA's WIC and decision for the
+same models come from their verification records. A
 baseline "claims" a suspect when its score exceeds every null model's (the models calibration uses), the
 same references GuardVLA's tau_wic comes from. Writes benchmarks/results/baselines.json.
 """

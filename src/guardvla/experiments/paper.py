@@ -133,21 +133,22 @@ def table4(load: Load) -> str:
     lines = ["| module | paper params | paper clean | paper watermarked | paper noise | our params | our clean-1 | "
              "our watermarked | our noise-1 |", "|---" * 9 + "|"]
     ours = {} if r is None else {m["module"]: m for m in r["modules"]}
+
+    def mine(m: dict | None) -> str:
+        if m is None:
+            return "- | - | - | -"
+        return " | ".join([f"{m['trainable_params']:,}"] + [
+            f"{100 * m['wic'][n]['mean']:.2f} ± {100 * m['wic'][n]['std']:.2f}" for n in ("clean-1", "watermarked",
+                                                                                         "noise-1")])
+
     for module, (params, *wics) in TABLE4.items():
         paper = " | ".join(f"{m:.2f} ± {s:.2f}" for m, s in wics)
-        m = ours.get(module)
-        mine = " | ".join([f"{m['trainable_params']:,}"] + [
-            f"{100 * m['wic'][n]['mean']:.2f} ± {100 * m['wic'][n]['std']:.2f}" for n in ("clean-1", "watermarked",
-                                                                                         "noise-1")]) \
-            if m else "- | - | - | -"
-        lines.append(f"| {module} | {params} | {paper} | {mine} |")
+        lines.append(f"| {module} | {params} | {paper} | {mine(ours.get(module))} |")
     lines += ["", f"Ours (WIC in %, mean ± std over seeds): `{r['command']}`." if r else _missing("ablation.json")]
     o = load("ablation_ordinary.json")
     if o is not None:
-        m = next(m for m in o["modules"] if m["module"] == "head")
-        lines.insert(3, "| head, on ordinary observations | - | - | - | - | " + " | ".join(
-            [f"{m['trainable_params']:,}"] + [f"{100 * m['wic'][n]['mean']:.2f} ± {100 * m['wic'][n]['std']:.2f}"
-                                              for n in ("clean-1", "watermarked", "noise-1")]) + " |")
+        head = next(m for m in o["modules"] if m["module"] == "head")
+        lines.insert(3, f"| head, on ordinary observations | - | - | - | - | {mine(head)} |")
         lines.append(f"The head on ordinary observations (no secret in the trigger queries): `{o['command']}`.")
     return "\n".join(lines)
 
