@@ -7,7 +7,8 @@ Both baselines (guardvla/baselines/) are built on the released watermarked model
 (runs/<preset>, made by ``guardvla demo`` if missing) and score every model of the demo's plan plus the
 post-release attacks of a robustness results file (--robustness, made on the same demo run) whose seed-0
 models are in runs/<preset>/attacks (post fine-tuning and the others). GuardVLA's WIC and decision for the
-same models come from their verification records. A
+same models come from their verification records; an attack's innocent control (its source is not the
+watermarked model) counts among the innocent models. A
 baseline "claims" a suspect when its score exceeds every null model's (the models calibration uses), the
 same references GuardVLA's tau_wic comes from. Writes benchmarks/results/baselines.json.
 """
@@ -22,39 +23,12 @@ from pathlib import Path
 
 RESULTS = Path(__file__).parent / "results"
 ROBUSTNESS = RESULTS / "robustness.json"
-INNOCENT_ROLES = ("clean", "noise", "decoy", "heldout-clean", "other-owner", "base", "null-clean", "null-noise")
-
-
-def suspects(cfg, robustness: Path = ROBUSTNESS) -> list[dict]:
-    """name, role, checkpoint and GuardVLA's record for every model to score."""
-    from guardvla.guard.plan import model_plan
-    from guardvla.run.pipeline import resolve_init
-    from guardvla.stages.protect import model_path
-    from guardvla.stages.workflow import run_dir
-
-    init, _ = resolve_init(cfg, False)
-    out = []
-    for m in model_plan(cfg.guard, cfg.seed):
-        rec = run_dir(cfg) / "verify" / m.name / "result.json"
-        r = json.loads(rec.read_text()) if rec.is_file() else {}
-        out.append({"name": m.name, "role": m.role, "checkpoint": str(model_path(cfg, m, init)),
-                    "guardvla": {"sr": r.get("sr"), "wic": r.get("wic"), "decision": r.get("decision")}})
-    rows = json.loads(robustness.read_text())["attacks"] if robustness.is_file() else []
-    for row in rows:
-        if not row.get("attack"):
-            continue
-        s0 = next((s for s in row["per_seed"] if s["seed"] == 0), None)
-        if s0 and Path(s0["checkpoint"]).is_dir():
-            out.append({"name": row["name"], "role": "attacked", "checkpoint": s0["checkpoint"],
-                        "guardvla": {"sr": s0["sr"], "wic": s0["wic"], "decision": s0["decision"]}})
-    return out
-
-
 def main() -> int:
     from guardvla.precision import machine_record
 
 
     from guardvla.baselines import available_baselines, create_baseline, query_frames
+    from guardvla.experiments.baselines import INNOCENT_ROLES, suspects
     from guardvla.cli.common import resolve
     from guardvla.stages.demo import run_demo
     from guardvla.stages.workflow import run_dir
@@ -110,6 +84,8 @@ def main() -> int:
                                                 and not r["baselines"][name]["claims"]]}
         print(f"[{name}] " + json.dumps({k: v for k, v in report["baselines"][name].items() if k != "config"}),
               flush=True)
+    report["guardvla"] = {"false_claims": [r["name"] for r in rows if r["role"] in INNOCENT_ROLES
+                                           and r["guardvla"]["decision"] == "COPY"]}
     report["models"] = rows
     report["minutes"] = (time.time() - t0) / 60
     atomic_write_json(Path(args.out), report)

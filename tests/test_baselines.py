@@ -48,3 +48,34 @@ def test_baseline_builds_and_scores(name):
         assert own["deviation"] > 0 and 0.0 <= own["asr"] <= 1.0 and 0.0 <= theirs["asr"] <= 1.0
         assert b.state["delta"].abs().max() <= b.cfg.eps + 1e-6
     assert b.score(protected) == own  # deterministic
+
+
+def test_suspects_count_an_attacks_innocent_control_as_innocent(tmp_path):
+    """A robustness row whose source is not the watermarked model (the innocent control of an attack) is scored as
+    an innocent model, so a baseline's or GuardVLA's claim on it counts as a false claim; rows whose model is gone are
+    left out."""
+    import json
+
+    from guardvla.config import apply_overrides
+    from guardvla.experiments.baselines import INNOCENT_ROLES, suspects
+    from guardvla.run.presets import get_preset
+
+    (tmp_path / "init").mkdir()
+    (tmp_path / "init" / "config.json").write_text("{}")  # a starting checkpoint, for the plan's base role
+    cfg = apply_overrides(get_preset("smoke"), [f"output_dir={tmp_path}", f"guard.init={tmp_path / 'init'}"])
+    (tmp_path / "a").mkdir()
+    (tmp_path / "c").mkdir()
+
+    def row(name, source, ckpt):
+        return {"name": name, "attack": "finetune", "source": source,
+                "per_seed": [{"seed": 0, "checkpoint": str(ckpt), "sr": 1.0, "wic": 0.5, "decision": "COPY"}]}
+
+    rob = tmp_path / "robustness.json"
+    rob.write_text(json.dumps({"attacks": [{"name": "none", "attack": None}, row("ft", "watermarked", tmp_path / "a"),
+                                           row("ft-clean", "heldout-clean-1", tmp_path / "c"),
+                                           row("gone", "watermarked", tmp_path / "missing")]}))
+    rows = {r["name"]: r for r in suspects(cfg, rob)}
+    assert rows["ft"]["role"] == "attacked" and rows["ft-clean"]["role"] == "control"
+    assert "control" in INNOCENT_ROLES and "attacked" not in INNOCENT_ROLES
+    assert "gone" not in rows and "none" not in rows
+    assert any(r["role"] == "watermarked" for r in rows.values())

@@ -172,7 +172,7 @@ def table6(load: Load) -> str:
     if r is None:
         return _missing("baselines.json")
     rows = _rows(r["models"])
-    post = next((n for n in rows if n.startswith("finetune")), None)
+    post = next((n for n, m in rows.items() if n.startswith("finetune") and m["role"] == "attacked"), None)
     names = ("watermarked", "clean-1", "noise-1", post)
 
     def ours(method: str, name: str | None) -> str:
