@@ -49,7 +49,6 @@ HISTORY = "measured at an earlier commit; no results file keeps it"
 NOT_FROM_RESULTS = {
     "ablation.md": {"only 0.21 above": DERIVED},
     "audit.md": {"WIC within 1e-4": SETTING, "local model within 1e-6": SETTING},
-    "baselines.md": {"0.990-0.99999 for lightly": HISTORY, "53.1": HISTORY},
     "behavior.md": {"3.5 min to train P_t": HISTORY},
     "evidence.md": {"p = 1e-12": "an example", "as it does is 1e-12": "an example", "(5.4e-20)": SETTING,
                     "p = 1e-16 and eight innocent models p = 0.35-0.76": HISTORY},
