@@ -6,6 +6,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from guardvla.guard.plan import model_plan
+from guardvla.run.pipeline import resolve_init
+from guardvla.stages.protect import model_path
+from guardvla.stages.workflow import run_dir
+
 INNOCENT_ROLES = ("clean", "noise", "decoy", "heldout-clean", "other-owner", "base", "null-clean", "null-noise",
                   "control")
 
@@ -13,11 +18,6 @@ INNOCENT_ROLES = ("clean", "noise", "decoy", "heldout-clean", "other-owner", "ba
 def suspects(cfg, robustness: Path) -> list[dict]:
     """name, role, checkpoint and GuardVLA's record for every model of the demo's plan and every attack of a
     robustness report (its seed-0 model; an attack of an innocent source is a ``control``)."""
-    from guardvla.guard.plan import model_plan
-    from guardvla.run.pipeline import resolve_init
-    from guardvla.stages.protect import model_path
-    from guardvla.stages.workflow import run_dir
-
     init, _ = resolve_init(cfg, False)
     out = []
     for m in model_plan(cfg.guard, cfg.seed):
