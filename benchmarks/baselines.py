@@ -24,13 +24,11 @@ from pathlib import Path
 RESULTS = Path(__file__).parent / "results"
 ROBUSTNESS = RESULTS / "robustness.json"
 def main() -> int:
-    from guardvla.precision import machine_record
-
-
     from guardvla.baselines import available_baselines, create_baseline, query_frames
     from guardvla.experiments.baselines import INNOCENT_ROLES, suspects
     from guardvla.cli.common import resolve
     from guardvla.stages.demo import run_demo
+    from guardvla.precision import machine_record
     from guardvla.stages.workflow import run_dir
     from guardvla.io import atomic_write_json
     from guardvla.models import from_pretrained
