@@ -79,11 +79,51 @@ def test_libero_benchmark_records_a_stopped_call_and_refuses_another_run(tmp_pat
     for _ in range(2):
         with pytest.raises(KeyboardInterrupt):
             L.run(cfg_of(args), out, "libero_demo.py", progress=False)
-    rec = json.loads(out.read_text())
+    rec = json.loads(out.read_text())["runs"]["smoke"]
     assert [c["finished"] for c in rec["calls"]] == [False, False] and "models" not in rec
     assert rec["minutes"] == sum(c["minutes"] for c in rec["calls"]) and rec["tasks"] == ["spatial-0"]
+    assert rec["suite"] == "spatial"
     with pytest.raises(GuardVLAError, match="holds another run"):
         L.run(cfg_of(args + ["--trials", "3"]), out, "libero_demo.py", progress=False)
+    with pytest.raises(GuardVLAError, match="span the suites goal, spatial"):
+        L.run(cfg_of(args[:5] + ["spatial-0,goal-1"] + args[6:]), out, "libero_demo.py", progress=False)
+
+    def demo(cfg, progress=True):
+        return {"models": [{"name": "watermarked", "role": "watermarked", "sr": 0.5, "wic": 0.9, "decision": "COPY",
+                            "p_value": 1e-9, "log10_p": -9.0, "queries": 40}], "tau_sr": 0.1, "tau_wic": 0.5,
+                "decision_rule": "exact", "alpha": 1e-3, "imprint_method": "keyed-head",
+                "timings": {"total_minutes": 7.0}}
+
+    monkeypatch.setattr(L, "run_demo", demo)  # a second suite's run is filed beside the first
+    L.run(cfg_of(args[:5] + ["object-1"] + args[6:] + ["--name", "smoke-object"]), out, "x", progress=False)
+    runs = json.loads(out.read_text())["runs"]
+    assert sorted(runs) == ["smoke", "smoke-object"] and runs["smoke-object"]["suite"] == "object"
+    assert runs["smoke-object"]["models"][0]["p_value"] == 1e-9 and "queries" not in runs["smoke-object"]["models"][0]
+    assert "LIBERO-Object" in L.table(json.loads(out.read_text())) and "7 min" in L.table(json.loads(out.read_text()))
+
+
+def test_a_one_run_libero_report_is_filed_under_its_run_name(tmp_path):
+    """libero.json of the older layout (one run at the top level) keeps its rows when the next run is filed."""
+    import json
+
+    from guardvla.experiments import libero as L
+
+    old = {"benchmark": "libero", "command": "c", "machine": {"cpu_count": 2}, "run": "runs/libero",
+           "tasks": ["spatial-0"], "rollouts_per_task": 10, "calls": [], "minutes": 3.0, "tau_sr": 0.4, "tau_wic": 0.9,
+           "models": [{"name": "watermarked", "role": "watermarked", "sr": 0.7, "wic": 0.99, "decision": "COPY"}]}
+    (tmp_path / "l.json").write_text(json.dumps(old))
+    runs = L.load(tmp_path / "l.json")["runs"]
+    assert list(runs) == ["libero"] and runs["libero"]["suite"] == "spatial" and runs["libero"]["preset"] == "libero"
+    assert runs["libero"]["models"] == old["models"] and "LIBERO-Spatial, preset `libero`" in L.table(old)
+
+
+def test_suite_option_takes_the_suites_tasks_with_scripted_demonstrations():
+    from guardvla.envs.libero.tasks import EXPERT_TASKS, expert_tasks
+
+    assert expert_tasks("goal")[:3] == ("goal-1", "goal-2", "goal-4") and expert_tasks("10") == ()
+    assert all(len(v) <= 10 for v in EXPERT_TASKS.values())
+    with pytest.raises(ConfigError, match="unknown LIBERO suite"):
+        expert_tasks("kitchen")
 
 
 def _libero():
@@ -126,6 +166,24 @@ def test_expert_succeeds_on_two_init_states():
             ep, ok = record_expert_episode(env, i)
             assert ok, env.last_plan
             assert ep["action"].shape[1] == 7 and len(ep["action"]) < env.max_steps
+
+
+@pytest.mark.slow
+def test_goal_expert_places_onto_a_region_and_refuses_a_task_it_has_no_plan_for():
+    """goal-1 (the bowl onto the stove's cook region, a site, not an object) succeeds; goal-0 (open a drawer)
+    builds as an env but has no scripted expert."""
+    _libero()
+    from guardvla.data.generate import record_expert_episode
+    from guardvla.envs import make_env
+    from guardvla.errors import GuardVLAError
+
+    with make_env("libero", "goal-1", image_size=32) as env:
+        ep, ok = record_expert_episode(env, 0)
+        assert ok, env.last_plan
+    with make_env("libero", "goal-0", image_size=32) as env:
+        env.reset(0)
+        with pytest.raises(GuardVLAError, match="goal-0 .* has no scripted expert"):
+            env.expert_action()
 
 
 @pytest.mark.slow
@@ -202,8 +260,8 @@ def test_demo_runs_end_to_end_on_libero(tmp_path):
                     "--set", "base.tasks=object-0", "--set", f"output_dir={tmp_path / 'runs'}", "--set",
                     f"cache_dir={tmp_path / 'cache'}", "--no-progress", "--out", str(out)], check=True, timeout=3600)
     assert json.loads((tmp_path / "runs" / "smoke" / "demo.json").read_text())["models"]
-    rec = json.loads(out.read_text())
+    rec = json.loads(out.read_text())["runs"]["smoke"]
     assert {r["name"] for r in rec["models"]} >= {"watermarked", "clean-1", "noise-1"}
     assert rec["tasks"] == ["spatial-0"] and rec["calls"][0]["finished"] and rec["minutes"] > 0
-    assert set(rec["models"][0]) == {"name", "role", "sr", "wic", "decision"}
+    assert set(rec["models"][0]) >= {"name", "role", "sr", "wic", "decision"} and rec["suite"] == "spatial"
     assert all(r["decision"] in ("CRASHED", "UNWATERMARKED", "COPY") for r in rec["models"])

@@ -8,6 +8,7 @@ from __future__ import annotations
 from typing import Callable
 
 from guardvla.experiments import pct
+from guardvla.experiments.libero import SUITE_TITLES, sorted_runs
 from guardvla.guard.report import fmt_p
 
 Load = Callable[[str], "dict | None"]
@@ -66,13 +67,11 @@ def _missing(file: str) -> str:
 
 def table2(load: Load) -> str:
     """Table 2: OpenVLA-OFT and VLA-Adapter on LIBERO's four suites; ours: the compact families on Meta-World
-    (families.json) and the default compact on LIBERO-Spatial (libero.json)."""
+    (families.json), then every LIBERO run of libero.json beside the paper's OpenVLA-OFT on its suite."""
     fam, lib = load("families.json"), load("libero.json")
     head = ["| paper's model | scenario | " + " | ".join(f"{s} SR | {s} WIC" for s in SUITES) +
-            " | ours: compact on Meta-World SR | WIC | decision | ours: LIBERO-Spatial SR | WIC | decision |",
-            "|---" * 16 + "|"]
+            " | ours: compact on Meta-World SR | WIC | decision |", "|---" * 13 + "|"]
     by_family = {} if fam is None else {r["family"]: _rows(r["rows"]) for r in fam["runs"]}
-    libero = {} if lib is None else _rows(lib["models"])
     lines = list(head)
     for model, scen in TABLE2.items():
         ours_mw = by_family.get(FAMILY_OF[model], {})
@@ -80,15 +79,37 @@ def table2(load: Load) -> str:
             paper = " | ".join(f"{sr:.1f} | {w:.2f}" for sr, w in scen[label])
             m = ours_mw.get(name)
             mw = f"{pct(m['sr'])} | {_wic(m['wic'])} | {m['decision']}" if m else "- | - | -"
-            ml = libero.get(name) if model == "OpenVLA-OFT" else None
-            lb = f"{pct(ml['sr'])} | {_wic(ml['wic'])} | {ml['decision']}" if ml else "- | - | -"
-            lines.append(f"| {model} | {label} | {paper} | {mw} | {lb} |")
-    lines.append("")
-    lines.append("Ours: " + ("; ".join(f"{FAMILY_OF[m]} `{fam['command']}`" for m in TABLE2) if fam else
-                            _missing("families.json")) + ("; LIBERO-Spatial (the default compact, "
-                 f"{len(lib['tasks'])} tasks) `{lib['command']}`" if lib else "; " + _missing("libero.json")) +
-                 ". The paper's Goal, Object and 10 suites and VLA-Adapter on LIBERO are not measured here yet.")
+            lines.append(f"| {model} | {label} | {paper} | {mw} |")
+    lines += ["", "Ours: " + ("; ".join(f"{FAMILY_OF[m]} `{fam['command']}`" for m in TABLE2) if fam else
+                             _missing("families.json")) + ".", ""] + _libero_rows(lib)
     return "\n".join(lines)
+
+
+def _libero_rows(lib: dict | None) -> list[str]:
+    """Table 2 on LIBERO: per suite run of libero.json (oft-compact at 64 pixels), the paper's OpenVLA-OFT beside
+    ours; evidence is the exact p-value where the run's key decides by it, WIC (%) otherwise."""
+    if lib is None:
+        return [_missing("libero.json")]
+    lines = ["| suite | scenario | paper OpenVLA-OFT SR | WIC | ours: preset (tasks x trials) | SR | evidence | "
+             "decision |", "|---" * 8 + "|"]
+    scenarios = SCENARIOS + (("Held-out clean", "heldout-clean-1"),)
+    commands = []
+    for _, run in sorted_runs(lib):
+        title = SUITE_TITLES[run["suite"]].split("-", 1)[1]
+        paper = TABLE2["OpenVLA-OFT"]
+        rows = _rows(run["models"])
+        for label, name in scenarios:
+            m = rows.get(name)
+            if m is None:
+                continue
+            sr, w = (f"{x:.{d}f}" for x, d in zip(paper[label][SUITES.index(title)], (1, 2))) if label in paper \
+                else ("-", "-")
+            ev = fmt_p(m["p_value"], m["log10_p"]) if m.get("p_value") is not None else f"WIC {_wic(m['wic'])}"
+            lines.append(f"| {title} | {label} | {sr} | {w} | `{run['preset']}` ({len(run['tasks'])} x "
+                         f"{run['rollouts_per_task']}) | {pct(m['sr'])} | {ev} | {m['decision']} |")
+        commands.append(f"`{run['command'].strip()}`")
+    return lines + ["", "Ours on LIBERO: " + "; ".join(commands) + ". VLA-Adapter (adapter-compact) and LIBERO-10 "
+                    "(no scripted experts for its two-goal tasks) are not measured on LIBERO here."]
 
 
 def table3(load: Load) -> str:

@@ -25,6 +25,10 @@
   base up).
 - ``libero``: ``paper`` on LIBERO-Spatial (the libero extra, docs/libero.md): expert demonstrations from
   sampled placements, a base model pretrained on LIBERO-Object, 64-pixel views for the CPU, 10 trials per task.
+- ``libero-default``: the default's causal watermark and exact p-value on a CPU cut of a LIBERO suite (three tasks,
+  10 demonstrations each, no base: the task model trains from scratch for 2,500 steps; a clean, a noise model and
+  the untouched task model as co-training negatives, a held-out clean model, no null models; 4 trials per task).
+  ``benchmarks/libero_demo.py --suite object`` runs it on another suite.
 """
 
 from __future__ import annotations
@@ -137,6 +141,20 @@ PRESETS: dict[str, RunConfig] = {
         train=TrainConfig(max_minutes=30.0),
         eval=EvalConfig(episodes_per_task=10, batch_envs=5, expert_reference=False),
         guard=GuardConfig(verify=VerifyConfig(episodes_per_task=10)),
+    ),
+    "libero-default": RunConfig(
+        name="libero-default",
+        env=EnvConfig(backend="libero", tasks=suite_tasks("spatial")[:3], image_size=64),
+        data=DataConfig(episodes_per_task=10),
+        base=BaseConfig(enabled=False),
+        model=ModelConfig(image_size=64),
+        train=TrainConfig(steps=2500, max_minutes=30.0),
+        eval=EvalConfig(episodes_per_task=4, batch_envs=4, expert_reference=False),
+        guard=GuardConfig(**{**_CAUSAL, "cotrain": _FAST_COTRAIN,
+                             "calibrate": CalibrateConfig(rule="floor", wic_floor=0.5)},
+                          recipe=_DEMO_RECIPE,
+                          plan=PlanConfig(null_clean=0, null_noise=0, decoy=0, other_owner="", base_negative=True),
+                          verify=VerifyConfig(episodes_per_task=4)),
     ),
 }
 ENV_PRESETS = {"metaworld": "default", "libero": "libero"}

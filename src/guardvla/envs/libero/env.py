@@ -31,6 +31,7 @@ from guardvla import constants as K
 from guardvla.envs.base import Env, Observation, StepResult
 from guardvla.envs.libero.expert import PickPlaceExpert, body_top
 from guardvla.envs.libero.tasks import INIT_STATES, benchmark_suite, parse_task
+from guardvla.errors import GuardVLAError
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -84,8 +85,14 @@ class LiberoEnv(Env):
                                use_camera_obs=self.render, has_offscreen_renderer=self.render,
                                hard_reset=self.init_seed != FIXED_INIT_SEED)
         self._init_states = self._suite.get_task_init_states(self._task.index)
-        obj, target = self._env.env.obj_of_interest[:2]
-        self._expert = PickPlaceExpert(obj, target)
+        interest = list(self._env.env.obj_of_interest)
+        # "object on / in target" (Spatial, Object, six of Goal's tasks); a drawer to open or a stove to turn on
+        # names one object of interest and has no scripted expert
+        self._expert = PickPlaceExpert(*interest[:2]) if len(interest) == 2 else None
+        sites = self._env.sim.model.site_names
+        target = interest[1] if self._expert else None
+        self._region = self._env.sim.model.site_name2id(target) if target in sites else None
+        """Site id when the target is a region (LIBERO-Goal: 'flat_stove_1_cook_region'), not an object."""
         self._site = self._env.sim.model.site_name2id("gripper0_grip_site")
         self._raw: dict | None = None
         self._planned = False
@@ -148,9 +155,17 @@ class LiberoEnv(Env):
         bodies = set(self._env.sim.model.body_names)
         out = []
         for name in (self._expert.obj, self._expert.target):
+            if name == self._expert.target and self._region is not None:
+                out.append(0.0)  # a region's site lies on the surface the object goes onto
+                continue
             body = f"{name}_main" if f"{name}_main" in bodies else name
             out.append(body_top(self._env.sim, body) - float(self._raw[f"{name}_pos"][2]))
         return out[0], out[1]
+
+    def _locate_region(self) -> None:
+        """A region target has no ``<name>_pos`` observation: put its site's position where the expert reads it."""
+        if self._region is not None:
+            self._raw[f"{self._expert.target}_pos"] = self._env.sim.data.site_xpos[self._region].copy()
 
     def _snapshot(self) -> tuple:
         grippers = [np.copy(getattr(r.gripper, "current_action", 0.0)) for r in self._env.env.robots]
@@ -164,6 +179,7 @@ class LiberoEnv(Env):
         self._raw = self._env.regenerate_obs_from_state(state)
         env.timestep, env.done = timestep, False
         self._sync_controllers(grippers)
+        self._locate_region()
 
     def _sync_controllers(self, grippers: list | None = None) -> None:
         """Controller state is not part of the simulator's saved state: bring it in line (a fresh episode's
@@ -178,6 +194,10 @@ class LiberoEnv(Env):
     def plan_expert(self) -> dict:
         """Try the expert's candidate grasps from the current state in simulation (cameras off) and keep the
         first that succeeds within the step limit; the state is restored. Returns what was tried."""
+        if self._expert is None:
+            raise GuardVLAError(f"{self.task} ({self.instruction!r}) has no scripted expert: only pick-and-place tasks "
+                                f"have one (envs/libero/tasks.py EXPERT_TASKS)")
+        self._locate_region()
         self._expert.heights = self._heights()
         snap = self._snapshot()
         tried, chosen = [], None

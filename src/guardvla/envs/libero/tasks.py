@@ -15,6 +15,10 @@ from guardvla.config import ConfigError
 SUITES = {"spatial": ("libero_spatial", 220), "object": ("libero_object", 280), "goal": ("libero_goal", 300),
           "10": ("libero_10", 520)}
 TASKS_PER_SUITE = 10
+EXPERT_TASKS = {"spatial": tuple(range(10)), "object": tuple(range(10)), "goal": (1, 2, 4, 6, 8, 9), "10": ()}
+"""Task indices of each suite that the scripted pick-and-place expert does (an object onto or into a target
+object or region; results/libero_experts.json). Goal's others open a drawer first, push a plate or turn on the
+stove; LIBERO-10's tasks chain two goals."""
 INIT_STATES = 50
 
 
@@ -49,6 +53,12 @@ def suite_tasks(suite: str) -> tuple[str, ...]:
     if suite not in SUITES:
         raise ConfigError(f"unknown LIBERO suite {suite!r}; known: {', '.join(SUITES)}")
     return tuple(f"{suite}-{i}" for i in range(TASKS_PER_SUITE))
+
+
+def expert_tasks(suite: str) -> tuple[str, ...]:
+    """The suite's tasks that have scripted demonstrations (EXPERT_TASKS), in order."""
+    suite_tasks(suite)
+    return tuple(f"{suite}-{i}" for i in EXPERT_TASKS[suite])
 
 
 def configure() -> None:
