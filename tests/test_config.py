@@ -68,7 +68,7 @@ def test_fields_added_later_keep_cache_names_at_their_default():
 PRESET_HASHES = {"smoke": "efe5929d06", "quick": "767bdbb9d0", "default": "fd49c95275", "paper": "65aa423d06",
                  "causal": "b5c9359216", "adapter-compact": "5af9dbf0f3", "pi-compact": "f361c07279",
                  "oft-paper-size": "b3ba7fc6f4", "adapter-paper-size": "0789a987f4", "pi-paper-size": "c6050d3d69",
-                 "libero": "9762fc19e0"}
+                 "libero": "9762fc19e0", "libero-default": "f822bc5bd8"}
 """Every preset's config hash (output and cache folders left out), as the benchmarks' stamps hold it."""
 
 
