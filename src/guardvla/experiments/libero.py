@@ -3,7 +3,7 @@
 
 ``run`` runs ``guardvla demo`` on one suite's tasks (the ``libero`` preset: the paper's recipe on all of Spatial;
 ``libero-default``: the default method on a CPU cut of a suite, docs/libero.md) and files its report in the results
-file under ``runs[<run name>]``, so that one file holds every suite: ``suite``, ``preset``, ``tasks``,
+file under ``runs[<run name>]``, so that one file holds every suite: ``suite``, ``preset``, ``family``, ``tasks``,
 ``rollouts_per_task``, ``models`` (per model: ``name``, ``role``, ``sr``, ``wic``, ``decision``, and ``p_value``,
 ``log10_p`` where the exact test decides), the thresholds and decision rule, ``stage_minutes`` (the demo's own,
 summed over every call that ran a stage) and ``calls`` (each benchmark call's wall-clock minutes, a stopped one too:
@@ -60,7 +60,7 @@ def run(cfg, out: Path, command: str = "", progress: bool = True, preset: str = 
         raise GuardVLAError(f"{out} holds another run named {name} (run, tasks, rollouts per task: {held}): "
                             f"name another --out or --name")
     rec.update(command=command, machine=machine_record(), run=str(run_dir(cfg)), suite=suite_of(cfg.env.tasks),
-               preset=preset or rec.get("preset") or cfg.name, tasks=list(cfg.env.tasks),
+               preset=preset or rec.get("preset") or cfg.name, family=cfg.model.family, tasks=list(cfg.env.tasks),
                rollouts_per_task=cfg.guard.verify.episodes_per_task)
     calls = rec.setdefault("calls", [])
     call = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "minutes": 0.0, "finished": False}
@@ -106,7 +106,8 @@ def table(r: dict) -> str | None:
     lines: list[str] = []
     for name, run_ in sorted_runs(r):
         minutes = run_.get("stage_minutes", {}).get("total_minutes", run_["minutes"])
-        lines += [f"**{SUITE_TITLES[run_['suite']]}, preset `{run_['preset']}`** (run `{name}`)", ""]
+        lines += [f"**{SUITE_TITLES[run_['suite']]}, preset `{run_['preset']}`, {run_.get('family', 'oft-compact')}** "
+                  f"(run `{name}`)", ""]
         lines += model_rows(run_["models"])
         lines += ["", f"{len(run_['tasks'])} tasks ({', '.join(run_['tasks'])}), {run_['rollouts_per_task']} "
                       f"rollouts per task; {run_.get('decision_rule', 'WIC >= tau_wic')}; tau_sr "

@@ -86,30 +86,35 @@ def table2(load: Load) -> str:
 
 
 def _libero_rows(lib: dict | None) -> list[str]:
-    """Table 2 on LIBERO: per suite run of libero.json (oft-compact at 64 pixels), the paper's OpenVLA-OFT beside
-    ours; evidence is the exact p-value where the run's key decides by it, WIC (%) otherwise."""
+    """Table 2 on LIBERO: per suite run of libero.json (64 pixels), the paper's model of the run's family on that
+    suite beside ours; evidence is the exact p-value where the run's key decides by it, WIC (%) otherwise."""
     if lib is None:
         return [_missing("libero.json")]
-    lines = ["| suite | scenario | paper OpenVLA-OFT SR | WIC | ours: preset (tasks x trials) | SR | evidence | "
-             "decision |", "|---" * 8 + "|"]
+    lines = ["| suite | scenario | paper's model | SR | WIC | ours: preset, family (tasks x trials) | SR | evidence | "
+             "decision |", "|---" * 9 + "|"]
     scenarios = SCENARIOS + (("Held-out clean", "heldout-clean-1"),)
-    commands = []
+    paper_model = {family: model for model, family in FAMILY_OF.items()}
+    commands, families = [], set()
     for _, run in sorted_runs(lib):
         title = SUITE_TITLES[run["suite"]].split("-", 1)[1]
-        paper = TABLE2["OpenVLA-OFT"]
-        rows = _rows(run["models"])
+        family = run.get("family", "oft-compact")
+        model = paper_model[family]
+        families.add(family)
         for label, name in scenarios:
-            m = rows.get(name)
+            m = _rows(run["models"]).get(name)
             if m is None:
                 continue
-            sr, w = (f"{x:.{d}f}" for x, d in zip(paper[label][SUITES.index(title)], (1, 2))) if label in paper \
-                else ("-", "-")
-            ev = fmt_p(m["p_value"], m["log10_p"]) if m.get("p_value") is not None else f"WIC {_wic(m['wic'])}"
-            lines.append(f"| {title} | {label} | {sr} | {w} | `{run['preset']}` ({len(run['tasks'])} x "
-                         f"{run['rollouts_per_task']}) | {pct(m['sr'])} | {ev} | {m['decision']} |")
+            paper = TABLE2.get(model, {}).get(label)
+            sr, w = (f"{x:.{d}f}" for x, d in zip(paper[SUITES.index(title)], (1, 2))) if paper else ("-", "-")
+            ev = f"p {fmt_p(m['p_value'], m['log10_p'])}" if m.get("p_value") is not None else f"WIC {_wic(m['wic'])}"
+            lines.append(f"| {title} | {label} | {model} | {sr} | {w} | `{run['preset']}`, {family} "
+                         f"({len(run['tasks'])} x {run['rollouts_per_task']}) | {pct(m['sr'])} | {ev} | "
+                         f"{m['decision']} |")
         commands.append(f"`{run['command'].strip()}`")
-    return lines + ["", "Ours on LIBERO: " + "; ".join(commands) + ". VLA-Adapter (adapter-compact) and LIBERO-10 "
-                    "(no scripted experts for its two-goal tasks) are not measured on LIBERO here."]
+    missing = [f for f in ("adapter-compact",) if f not in families]
+    return lines + ["", "Ours on LIBERO: " + "; ".join(commands) + ". " + (
+        f"{', '.join(missing)} is not measured on LIBERO here; " if missing else "") +
+        "LIBERO-10 has no scripted experts (its tasks chain two goals)."]
 
 
 def table3(load: Load) -> str:
