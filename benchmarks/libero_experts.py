@@ -6,8 +6,8 @@
 For every task of each suite and each of its first --inits fixed init states, the expert plans its grasp in
 simulation (guardvla/envs/libero/expert.py) and runs one episode without cameras; success is LIBERO's own goal
 check within the suite's step limit. Writes benchmarks/results/libero_experts.json (``overall``: suite -> success
-rate over the tasks measured, ``measured``: suite -> tasks and episodes so far, ``per_task``: task -> rate and the
-grasp directions tried) after every task, and resumes from it. Shards in parallel processes: each with its own
+rate over the tasks measured, ``measured``: suite -> tasks and episodes so far, ``per_task``: task -> rate, the
+grasp directions tried, its minutes and the machine that measured them) after every task, and resumes from it. Shards in parallel processes: each with its own
 --out (e.g. ``--suites object --out runs/experts-object.json``), then ``--merge`` them into the report (that call
 then runs whatever of --suites, --tasks and --inits the report still lacks).
 """
@@ -29,6 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def run_task(task: str, inits: int) -> dict:
     from guardvla.envs import make_env
+    from guardvla.precision import machine_record
 
     rows = []
     t0 = time.time()
@@ -47,7 +48,7 @@ def run_task(task: str, inits: int) -> dict:
             print(f"  {task} init {i}: {'ok' if ok else 'FAILED'} ({steps} steps, {len(plan['tried'])} grasps tried)",
                   flush=True)
     return {"task": task, "instruction": env.instruction, "success_rate": float(np.mean([r["success"] for r in rows])),
-            "inits": len(rows), "minutes": (time.time() - t0) / 60, "episodes": rows}
+            "inits": len(rows), "minutes": (time.time() - t0) / 60, "machine": machine_record(), "episodes": rows}
 
 
 def main() -> int:
