@@ -96,6 +96,7 @@ def test_libero_benchmark_records_a_stopped_call_and_refuses_another_run(tmp_pat
 
     monkeypatch.setattr(L, "run_demo", demo)  # a second suite's run is filed beside the first
     L.run(cfg_of(args[:5] + ["object-1"] + args[6:] + ["--name", "smoke-object"]), out, "x", progress=False)
+    assert json.loads(out.read_text())["command"] == "x"  # the file names the script that writes it
     runs = json.loads(out.read_text())["runs"]
     assert sorted(runs) == ["smoke", "smoke-object"] and runs["smoke-object"]["suite"] == "object"
     assert runs["smoke-object"]["models"][0]["p_value"] == 1e-9 and "queries" not in runs["smoke-object"]["models"][0]
