@@ -75,7 +75,7 @@ def run(cfg, out: Path, command: str = "", progress: bool = True, preset: str = 
     previous = signal.signal(signal.SIGTERM, stopped)
     try:
         demo = run_demo(cfg, progress=progress)
-        keep = ("name", "role", "sr", "wic", "decision", "p_value", "log10_p")
+        keep = ("name", "role", "sr", "wic", "wic_decision", "decision", "p_value", "log10_p")
         rec.update(models=[{k: m[k] for k in keep if k in m} for m in demo["models"]],
                    tau_sr=demo["tau_sr"], tau_wic=demo["tau_wic"], decision_rule=demo["decision_rule"],
                    alpha=demo["alpha"], imprint_method=demo["imprint_method"], stage_minutes=demo["timings"])
