@@ -47,7 +47,8 @@ def check(cfg) -> None:
 def load(out: Path) -> dict:
     """The results file in the layout of several runs (an older one-run file moved under its run's name)."""
     old = json.loads(out.read_text()) if out.is_file() else {}
-    return {"benchmark": "libero", "command": old.get("command", ""), "runs": load_runs(old)}
+    return {"benchmark": "libero", "command": old.get("command", ""), "machine": old.get("machine", {}),
+            "runs": load_runs(old)}
 
 
 def run(cfg, out: Path, command: str = "", progress: bool = True, preset: str = "") -> dict:
@@ -60,7 +61,7 @@ def run(cfg, out: Path, command: str = "", progress: bool = True, preset: str = 
     if rec and held != (str(run_dir(cfg)), list(cfg.env.tasks), cfg.guard.verify.episodes_per_task):
         raise GuardVLAError(f"{out} holds another run named {name} (run, tasks, rollouts per task: {held}): "
                             f"name another --out or --name")
-    report["command"] = command  # the last call's; each run keeps its own
+    report.update(command=command, machine=machine_record())  # the last call's; each run keeps its own
     rec.update(command=command, machine=machine_record(), run=str(run_dir(cfg)), suite=suite_of(cfg.env.tasks),
                preset=preset or rec.get("preset") or cfg.name, family=cfg.model.family, tasks=list(cfg.env.tasks),
                rollouts_per_task=cfg.guard.verify.episodes_per_task)
