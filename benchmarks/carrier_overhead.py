@@ -25,7 +25,8 @@ def main() -> int:
     from guardvla.precision import machine_record
 
     from guardvla.carriers import create_carrier
-    from guardvla.carriers.secrets import OWNER_SECRET, eligible_noise_secrets, parse_message
+    from guardvla.carriers.secrets import eligible_noise_secrets, parse_message
+    from guardvla.run.presets import PAPER_SECRET as OWNER_SECRET  # the paper's example message
     from guardvla.carriers.transform import SecretTransform
     from guardvla.io import atomic_write_json
     from guardvla.run.presets import get_preset

@@ -48,7 +48,8 @@ def main() -> int:
     from guardvla.carriers import available_carriers, create_carrier
     from guardvla.carriers import metrics as M
     from guardvla.carriers.preview import preview, save_png
-    from guardvla.carriers.secrets import OWNER_SECRET, parse_message
+    from guardvla.carriers.secrets import parse_message
+    from guardvla.run.presets import PAPER_SECRET as OWNER_SECRET  # the paper's example message
     from guardvla.config import ConfigError
     from guardvla.configs import DEFAULT_SUITE
     from guardvla.io import atomic_write_json

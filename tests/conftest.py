@@ -24,7 +24,11 @@ def smoke_cfg(tmp_path_factory):
     from guardvla.run.presets import get_preset
 
     root = tmp_path_factory.mktemp("gv")
-    return dataclasses.replace(get_preset("smoke"), output_dir=str(root / "runs"), cache_dir=str(root / "cache"))
+    from guardvla.run.ownership import resolve_secrets
+
+    # the run's secret and carrier key drawn now (as the first stage of a run does), so tests can name them
+    return resolve_secrets(dataclasses.replace(get_preset("smoke"), output_dir=str(root / "runs"),
+                                               cache_dir=str(root / "cache")))
 
 
 @pytest.fixture(scope="session")
@@ -50,9 +54,11 @@ def causal_smoke_cfg(tmp_path_factory):
     from guardvla.run.presets import get_preset
 
     root = tmp_path_factory.mktemp("gv-causal")
-    return apply_overrides(get_preset("smoke"), [f"output_dir={root / 'runs'}", f"cache_dir={root / 'cache'}",
-                                                 "guard.imprint.method=keyed-head", "guard.imprint.key=draw",
-                                                 "guard.imprint.hidden=8", "guard.imprint.anchor=1"])
+    from guardvla.run.ownership import resolve_secrets
+
+    return resolve_secrets(apply_overrides(get_preset("smoke"), [
+        f"output_dir={root / 'runs'}", f"cache_dir={root / 'cache'}", "guard.imprint.method=keyed-head",
+        "guard.imprint.key=draw", "guard.imprint.hidden=8", "guard.imprint.anchor=1"]))
 
 
 @pytest.fixture(scope="session")

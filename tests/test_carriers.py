@@ -6,11 +6,14 @@ import torch
 
 from guardvla import constants as K
 from guardvla.carriers import available_carriers, carrier_config, create_carrier
-from guardvla.carriers.secrets import (OWNER_SECRET, eligible_noise_secrets, hamming, message_space, parse_message,
+from guardvla.carriers.secrets import (eligible_noise_secrets, hamming, message_space, parse_message,
                                        sample_noise_secrets)
 from guardvla.carriers.transform import SecretTransform
 from guardvla.config import ConfigError
 from guardvla.data import format as F
+
+OWNER_SECRET = "010101"  # the paper's example message
+
 
 def _usable(name):
     try:

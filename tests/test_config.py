@@ -65,11 +65,12 @@ def test_fields_added_later_keep_cache_names_at_their_default():
     assert config_hash(a) != config_hash(dataclasses.replace(a, snapshot_every=100))
 
 
-PRESET_HASHES = {"smoke": "efe5929d06", "quick": "767bdbb9d0", "default": "fd49c95275", "paper": "65aa423d06",
-                 "causal": "b5c9359216", "adapter-compact": "5af9dbf0f3", "pi-compact": "f361c07279",
-                 "oft-paper-size": "b3ba7fc6f4", "adapter-paper-size": "0789a987f4", "pi-paper-size": "c6050d3d69",
-                 "libero": "9762fc19e0", "libero-default": "f822bc5bd8"}
-"""Every preset's config hash (output and cache folders left out), as the benchmarks' stamps hold it."""
+PRESET_HASHES = {"smoke": "d080159871", "quick": "b09586ae1b", "default": "60c8ee5d9a", "paper": "65aa423d06",
+                 "causal": "d3a6605263", "adapter-compact": "a9e6bd8ce1", "pi-compact": "6a56a1ede7",
+                 "oft-paper-size": "9214aa924d", "adapter-paper-size": "b55d2283e8", "pi-paper-size": "2a3b691eea",
+                 "libero": "a99b6128e7", "libero-default": "f75d3f72bb"}
+"""Every preset's config hash (output and cache folders left out), as the benchmarks' stamps hold it. Every
+preset but paper changed on purpose when it began to draw its secret and carrier key (issue 51)."""
 
 
 def test_a_new_config_field_at_its_default_leaves_every_presets_hash():

@@ -181,7 +181,8 @@ def _override_one(cfg: C, path: list[str], raw: str, full: str) -> C:
 HASH_NEUTRAL = {"TrainConfig": {"snapshot_every": 0, "ema_decay": 0.0, "gradient_checkpointing": False,
                                 "normalizer": "data"},
                 "ImprintConfig": {"key": "", "extra_secrets": [], "cross_fraction": 0.5, "extra_carriers": []},
-                "DistillConfig": {"student": "self", "own_data": False}, "QuantizeConfig": {"quant_type": "nf4"}, "VerifyConfig": {"alpha": 1e-6, "evidence_frames": 50,
+                "GuardConfig": {"carrier_key": ""}, "InvarianceConfig": {"secret": "leaked"},
+                "DistillConfig": {"student": "self", "own_data": False}, "QuantizeConfig": {"quant_type": "nf4"}, "VerifyConfig": {"alpha": 1e-6, "evidence_frames": 50, "align": True,
                                                                           "remote_timeout_s": 300.0},
                 "DataConfig": {"path": ""}, "ModelConfig": {"views": 2, "flow_steps": 10, "expert_layers": 2, "expert_width": 0, "num_kv_heads": 0}}
 """Fields added after cache names (and the shipped base and task models' names) were fixed, which do not change

@@ -29,7 +29,7 @@ class CarrierConfig(Config):
 
     def validate(self) -> None:
         self._check(1 <= self.message_bits <= 64, "message_bits", "must be in [1, 64]")
-        self._check(self.key >= 0, "key", "must be >= 0")
+        self._check(0 <= self.key < 2 ** 256, "key", "must be in [0, 2^256)")
 
 
 def to_float_batch(images) -> tuple[torch.Tensor, str, bool]:

@@ -15,11 +15,10 @@ import numpy as np
 from guardvla.config import ConfigError
 
 Message = tuple[int, ...]
-OWNER_SECRET = "010101"
 
 
 def parse_message(message: str | Sequence[int], bits: int) -> Message:
-    """'010101' or [0, 1, 0, 1, 0, 1] -> (0, 1, 0, 1, 0, 1); one-line errors on wrong length or symbols."""
+    """'011001' or [0, 1, 1, 0, 0, 1] -> (0, 1, 1, 0, 0, 1); one-line errors on wrong length or symbols."""
     if isinstance(message, str):
         if any(c not in "01" for c in message):
             raise ConfigError(f"message {message!r} must be a string of 0s and 1s")

@@ -9,11 +9,12 @@ from guardvla import constants as K
 from guardvla.carriers import available_carriers, carrier_class, carrier_config, create_carrier
 from guardvla.carriers.materialize import apply_to_dataset
 from guardvla.carriers.preview import preview, save_png
-from guardvla.carriers.secrets import OWNER_SECRET, eligible_noise_secrets, parse_message
+from guardvla.carriers.secrets import eligible_noise_secrets, parse_message
 from guardvla.carriers.stegastamp.train import train_stegastamp
 from guardvla.carriers.transform import SecretTransform
 from guardvla.config import ConfigError, GuardVLAError, apply_overrides
 from guardvla.data import format as F
+from guardvla.run.presets import PAPER_SECRET
 
 
 def _carrier(args):
@@ -73,7 +74,8 @@ def add_parser(sub) -> None:
 
     def common(s):
         s.add_argument("--carrier", default="stego-residual")
-        s.add_argument("--secret", default=OWNER_SECRET)
+        s.add_argument("--secret", default=PAPER_SECRET, help="the message to embed (default: the paper's public "
+                       "example; a run's own secret is in <run>/owner-secrets.json)")
         s.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                        help="carrier config field, e.g. --set amplitude=3")
         s.add_argument("--dataset", required=True, help="episode dataset folder")

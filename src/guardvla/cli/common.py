@@ -7,6 +7,7 @@ from pathlib import Path
 
 from guardvla.config import apply_overrides
 from guardvla.configs import RunConfig
+from guardvla.run.ownership import resolve_secrets
 from guardvla.run.presets import ENV_PRESETS, PRESETS, get_preset
 
 
@@ -68,4 +69,4 @@ def resolve(args: argparse.Namespace) -> RunConfig:
     cfg = apply_overrides(get_preset(preset if preset is not None else fallback), shortcuts + args.overrides)
     if args.name:
         cfg = apply_overrides(cfg, [f"name={args.name}"])
-    return cfg
+    return resolve_secrets(cfg)

@@ -13,7 +13,7 @@ from typing import Any
 
 from guardvla import constants as K
 from guardvla.carriers import carrier_config
-from guardvla.config import Config, ConfigError, parse_value
+from guardvla.config import Config, ConfigError, GuardVLAError, parse_value
 from guardvla.precision import PRECISIONS
 from guardvla.training.config import TrainConfig
 
@@ -22,6 +22,10 @@ TRIGGER_INPUTS = ("ordinary", "secret")
 POOLINGS = ("mean", "query", "visual")
 LAMBDA_ON = ("triplet", "cls")
 TRIGGER_MODULES = ("projector", "head", "featurizer")
+SECRET_DRAW = "draw"
+"""``guard.owner_secret`` / ``guard.carrier_key``: drawn at random per run (guardvla/run/ownership.py)."""
+CARRIER_KEY_HEX = 32
+"""A carrier key given by hand has at least 32 hex digits (128 bits)."""
 
 
 @dataclass(frozen=True)
@@ -132,6 +136,10 @@ class VerifyConfig(Config):
     """Observations the exact test reads, each queried with and without the secret (2 x this many queries)."""
     remote_timeout_s: float = 300.0
     """``verify --remote``: seconds to wait for each reply of the audit server before giving up (one-line error)."""
+    align: bool = True
+    """The exact test maps the suspect's vision features into the reference model's coordinates first, by a map
+    fitted on plain frames alone (guard/align.py): permuted, rotated or widened copies are still read; False: the
+    features as the suspect gives them (the unaligned p is recorded either way)."""
 
     def validate(self) -> None:
         self._check(0 < self.alpha < 1, "alpha", "must be in (0, 1)")
@@ -258,8 +266,15 @@ class ImprintConfig(Config):
 
 @dataclass(frozen=True)
 class GuardConfig(Config):
-    owner_secret: str = "010101"
+    owner_secret: str = SECRET_DRAW
+    """The owner's secret message: 'draw' (drawn at random the first time a run needs it and kept in
+    ``<run>/owner-secrets.json``, guardvla/run/ownership.py) or a 0/1 string (the paper's printed '010101' only
+    in ``--preset paper``: a public secret is no secret)."""
     carrier: str = "stego-residual"
+    carrier_key: str = SECRET_DRAW
+    """The carrier's secret key: 'draw' (128 random bits, drawn with the secret and kept beside it), a hex string
+    of at least 32 digits (128 bits, the owner's own), or '' (the carrier config's ``key``, 0 unless
+    ``carrier_options`` sets it: the paper preset's public default)."""
     carrier_options: tuple[str, ...] = ()
     """Carrier config fields as 'field=value' (e.g. 'amplitude=4'); the rest keep the carrier's defaults."""
     views: tuple[str, ...] = K.IMAGE_KEYS
@@ -279,30 +294,56 @@ class GuardConfig(Config):
     verify: VerifyConfig = field(default_factory=VerifyConfig)
 
     def validate(self) -> None:
-        self._check(set(self.owner_secret) <= {"0", "1"} and len(self.owner_secret) > 0, "owner_secret",
-                    "must be a string of 0s and 1s")
+        self._check(self.owner_secret == SECRET_DRAW or (set(self.owner_secret) <= {"0", "1"}
+                                                         and len(self.owner_secret) > 0), "owner_secret",
+                    "must be 'draw' or a string of 0s and 1s")
+        hexkey = len(self.carrier_key) >= CARRIER_KEY_HEX and all(c in "0123456789abcdef"
+                                                                  for c in self.carrier_key.lower())
+        self._check(self.carrier_key in ("", SECRET_DRAW) or hexkey, "carrier_key",
+                    f"must be 'draw', '' or a hex string of at least {CARRIER_KEY_HEX} digits (128 bits)")
         self._check(self.plan.other_owner != self.owner_secret, "plan",
                     "other_owner must differ from the owner's secret")
-        self._check(self.plan.other_owner == "" or len(self.plan.other_owner) == len(self.owner_secret), "plan",
-                    "other_owner must have as many bits as owner_secret")
+        bits = self.message_bits
+        self._check(self.plan.other_owner == "" or len(self.plan.other_owner) == bits, "plan",
+                    f"other_owner must have as many bits as owner_secret ({bits})")
         extra = self.imprint.extra_secrets
-        self._check(all(len(s) == len(self.owner_secret) for s in extra), "imprint",
-                    "extra_secrets must have as many bits as owner_secret")
+        self._check(all(len(s) == bits for s in extra), "imprint",
+                    f"extra_secrets must have as many bits as owner_secret ({bits})")
         self._check(not {self.owner_secret, self.plan.other_owner} & set(extra), "imprint",
                     "extra_secrets must differ from the owner's secret and the other owner's")
         for name in self.imprint.extra_carriers:
             if name:  # an unknown name fails in carrier_config, naming the registered carriers
-                self._check(carrier_config(name).message_bits == len(self.owner_secret), "imprint",
+                self._check(carrier_config(name).message_bits == bits, "imprint",
                             f"extra carrier {name!r} carries {carrier_config(name).message_bits} bits, the "
-                            f"secrets {len(self.owner_secret)}")
+                            f"secrets {bits}")
         bad = [v for v in self.views if v not in K.IMAGE_KEYS]
         self._check(bool(self.views) and not bad, "views", f"must be a non-empty subset of {K.IMAGE_KEYS}")
         self._check(self.noise_min_hamming >= 1, "noise_min_hamming", "must be >= 1")
         for opt in self.carrier_options:
             self._check("=" in opt, "carrier_options", "entries must look like field=value")
 
+    @property
+    def message_bits(self) -> int:
+        """Bits of the owner's secret: the given secret's length, or the carrier's message size when drawn."""
+        if self.owner_secret != SECRET_DRAW:
+            return len(self.owner_secret)
+        opts = dict(o.split("=", 1) for o in self.carrier_options if "=" in o)
+        return int(opts.get("message_bits", carrier_config(self.carrier).message_bits))
+
+    @property
+    def drawn(self) -> bool:
+        """Whether the secret and the carrier key are fixed (nothing left to draw: guardvla/run/ownership.py)."""
+        return SECRET_DRAW not in (self.owner_secret, self.carrier_key)
+
+    def _keyed(self, cfg):
+        """``cfg`` (a carrier config) with the run's carrier key (``carrier_key``) in its ``key`` field."""
+        if self.carrier_key == SECRET_DRAW:
+            raise GuardVLAError("guard.carrier_key 'draw' has not been drawn for this run yet (a stage resolves it "
+                                "with guardvla.run.ownership.resolve_secrets before it marks a frame)")
+        return dataclasses.replace(cfg, key=int(self.carrier_key, 16)) if self.carrier_key else cfg
+
     def carrier_config(self):
-        """The resolved carrier config (carrier defaults with ``carrier_options`` applied)."""
+        """The resolved carrier config (carrier defaults with ``carrier_options`` applied, the run's carrier key)."""
         import typing
 
         base = carrier_config(self.carrier)
@@ -314,7 +355,7 @@ class GuardConfig(Config):
                 raise ConfigError(f"carrier {self.carrier!r} has no option {k!r} "
                                   f"(it has {[f.name for f in dataclasses.fields(base)]})")
             kwargs[k] = parse_value(raw, hints[k], f"guard.carrier_options {k}")
-        return dataclasses.replace(base, **kwargs)
+        return self._keyed(dataclasses.replace(base, **kwargs))
 
     def carrier_of(self, secret: str) -> tuple[str, Any]:
         """(carrier name, resolved config) that marks frames with ``secret``: the run's carrier, or the one
@@ -323,7 +364,7 @@ class GuardConfig(Config):
         name = names[extra.index(secret)] if names and secret in extra else ""
         if not name:
             return self.carrier, self.carrier_config()
-        return name, carrier_config(name)
+        return name, self._keyed(carrier_config(name))
 
     @property
     def owner_secrets(self) -> tuple[str, ...]:

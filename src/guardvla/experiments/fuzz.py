@@ -341,7 +341,7 @@ def owner_key(folder: Path) -> Path:
           "n0": 100, "delta_wic": 0.01, "dkw_epsilon": 0.1, "false_claim_bound": 0.11, "beta": 0.05,
           "per_query_fpr": 0.0, "null_models": ["n1"], "null_wics": [0.01], "null_wic_by_model": {"n1": 0.01},
           "warnings": [], "reference_histogram": [1] * 20, "views": 2}
-    meta = {"owner_secret": "010101", "carrier": "stego-residual", "carrier_config": {"_type": "StegoResidualConfig"},
+    meta = {"owner_secret": "110100", "carrier": "stego-residual", "carrier_config": {"_type": "StegoResidualConfig"},
             "views": list(K.IMAGE_KEYS), "cotrain": CotrainConfig().to_dict(), "architecture": architecture(model),
             "cotrain_models": {}, "thresholds": th}
     OwnershipKey(meta, p_t, h_c).save(folder)

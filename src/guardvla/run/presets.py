@@ -14,7 +14,8 @@
   300-step safe fine-tunes of batch 16: the main job, within 30 minutes on 2 CPU cores.
 - ``paper``: the embedded default with the paper's recipe (no imprint: the evidence is a fingerprint of the
   released checkpoint, docs/verification.md) and 500-step fine-tunes of batch 32, as the paper-recipe benchmarks
-  measured it (they ran when it was called ``default``).
+  measured it (they ran when it was called ``default``); the paper's public secret ``010101`` and carrier key 0,
+  to reproduce the paper (every other preset draws both per run).
 - ``causal``: the causal watermark with the 500 x 32 recipe, as the causal benchmarks measured it.
 - ``adapter-compact``: ``paper`` with the VLA-Adapter-like family (Qwen2 decoder, bridge-attention head).
 - ``pi-compact``: ``paper`` with the pi0.5-like family (SigLIP ViT, Gemma decoder, flow-matching action expert
@@ -75,6 +76,9 @@ _DEMO_RECIPE = TrainConfig(steps=300, batch_size=16, lr=1e-4, warmup_steps=25, s
 """The default's safe fine-tune: 300 steps of batch 16 (the causal step is the batch twice, with and without the
 secret), a fifth of the samples of the 500 x 32 recipe, so that the main job fits 30 minutes on 2 CPU cores."""
 _SHIPPED_TASK = "shipped"
+PAPER_SECRET = "010101"
+"""The paper's printed secret, with the carrier's key 0: public, so only ``--preset paper`` (kept to reproduce the
+paper) uses it; every other preset draws its secret and carrier key per run (guardvla/run/ownership.py)."""
 
 PRESETS: dict[str, RunConfig] = {
     "smoke": RunConfig(
@@ -109,7 +113,8 @@ PRESETS: dict[str, RunConfig] = {
                          guard=GuardConfig(**{**_CAUSAL, "cotrain": _FAST_COTRAIN}, recipe=_DEMO_RECIPE,
                                            plan=PlanConfig(base_negative=True), verify=VerifyConfig(episodes_per_task=8))),
     "paper": RunConfig(name="paper", train=TrainConfig(max_minutes=30.0),
-                       guard=GuardConfig(verify=VerifyConfig(episodes_per_task=8))),
+                       guard=GuardConfig(owner_secret=PAPER_SECRET, carrier_key="",
+                                         verify=VerifyConfig(episodes_per_task=8))),
     "causal": RunConfig(name="causal", train=TrainConfig(max_minutes=30.0),
                         guard=GuardConfig(**_CAUSAL, verify=VerifyConfig(episodes_per_task=8))),
     "adapter-compact": RunConfig(name="adapter-compact", model=ModelConfig(family="adapter-compact"),

@@ -19,6 +19,7 @@ from guardvla.guard.plan import NEGATIVE_ROLES, model_plan
 from guardvla.guard.report import table, write_report
 from guardvla.io import atomic_write_json, atomic_write_text
 from guardvla.precision import machine_record
+from guardvla.run.ownership import resolve_secrets
 from guardvla.run.pipeline import resolve_init, run_dir
 from guardvla.stages.protect import protect
 from guardvla.stages.workflow import calibrate, cotrain_key, key_dir, verify_model
@@ -53,6 +54,7 @@ def prepare_keys(cfg: RunConfig, progress: bool = True, other_owner: bool = True
     """Every model of the plan (``roles``: those of these roles only), the owner's key (and the other owner's,
     when the plan has one and ``other_owner``) co-trained and calibrated on the null models; each stage reused
     when done. Returns the keys' folders, their thresholds and the minutes of each stage."""
+    cfg = resolve_secrets(cfg)
     t0 = time.time()
     timings: dict[str, float] = {}
     protect(cfg, roles=roles, progress=progress)
@@ -83,6 +85,7 @@ def finished_calls(path: Path) -> list[dict[str, float]]:
 def run_demo(cfg: RunConfig, progress: bool = True) -> dict[str, Any]:
     """The whole demo; ``timings`` in demo.json sum the stage minutes over every finished call (``calls``), so
     a call that reuses finished stages keeps the minutes of the call that made them."""
+    cfg = resolve_secrets(cfg)
     t0 = time.time()
     out = run_dir(cfg)
     keys, thresholds, timings = prepare_keys(cfg, progress)

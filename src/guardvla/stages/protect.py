@@ -23,6 +23,7 @@ from guardvla.io import atomic_write_json
 from guardvla.models import checkpoint_model_config, external_layout, from_pretrained
 from guardvla.models.vision import build_vision
 from guardvla.run.layout import RunLayout
+from guardvla.run.ownership import resolve_secrets
 from guardvla.run.pipeline import backend_corpus, dataset_dir, ensure_dataset, resolve_init, run_dir
 from guardvla.training.trainer import train
 
@@ -146,6 +147,7 @@ def same_inputs(cfg: RunConfig, dataset_given: bool = True, init_given: bool = T
 def protect(cfg: RunConfig, only: list[str] | None = None, roles: tuple[str, ...] | None = None,
             progress: bool = True) -> dict[str, Any]:
     """Train the plan's models (or those named in ``only`` / with a role in ``roles``); finished ones are reused."""
+    cfg = resolve_secrets(cfg)
     plan = model_plan(cfg.guard, cfg.seed)
     if only:
         unknown = [n for n in only if n not in {m.name for m in plan}]

@@ -32,6 +32,7 @@ from guardvla.io import weights_identity
 from guardvla.models import VLA, from_pretrained
 from guardvla.precision import machine_record
 from guardvla.run.layout import RunLayout
+from guardvla.run.ownership import resolve_secrets
 from guardvla.run.pipeline import ensure_dataset, resolve_init
 from guardvla.stages.demo import cotrain_negatives, run_demo
 from guardvla.stages.workflow import checkpoint, cotrain_inputs, key_dir, observed, run_dir, spec
@@ -87,6 +88,7 @@ def held(report: dict[str, Any], tag: str, digest: str | None) -> bool:
 def study_context(cfg: RunConfig, scored: Sequence[str], progress: bool = True) -> StudyContext:
     """The demo run's models (run with ``guardvla demo`` first if missing)."""
 
+    cfg = resolve_secrets(cfg)
     if not RunLayout.of(cfg).demo_record.is_file():
         run_demo(cfg, progress=progress)
     init, _ = resolve_init(cfg, False)

@@ -23,7 +23,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from guardvla.attacks import AttackContext, attack_config, attack_digest, create_attack, run_attack
-from guardvla.carriers import create_carrier
+from guardvla.carriers import carrier_class, create_carrier
 from guardvla.config import GuardVLAError, apply_overrides, hash_view
 from guardvla.configs import RunConfig
 from guardvla.configs.guard import COTRAIN_SETTINGS
@@ -42,6 +42,7 @@ from guardvla.models import checkpoint_model_config, from_pretrained
 from guardvla.models.base import architecture
 from guardvla.models.vision import build_vision
 from guardvla.run.layout import RunLayout
+from guardvla.run.ownership import resolve_secrets, secret_strength
 from guardvla.run.pipeline import base_env_data, ensure_dataset, resolve_init, run_dir
 from guardvla.stages.protect import model_path
 
@@ -190,7 +191,7 @@ def evidence_section(cfg: RunConfig, secret: str, init: Path | None, positive: P
     v, (name, carrier_cfg) = cfg.guard.verify, cfg.guard.carrier_of(secret)
     return evidence_spec(imp, secret, key, name, carrier_cfg.to_dict(),
                          view_indices(cfg.guard.views), dim, init, v.alpha,
-                         v.evidence_frames)
+                         v.evidence_frames, vision=cfg.model.vision, align=v.align)
 
 
 def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Path, secret: str | None = None,
@@ -198,6 +199,7 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
     """Phase II: P_t and H_c for ``positive`` against ``negatives`` (model names of the plan, or checkpoint
     folders: negative_checkpoint); an uncalibrated key, or the key already at ``out`` when it was co-trained from
     the same inputs (cotrain_digest)."""
+    cfg = resolve_secrets(cfg)
     init, _ = resolve_init(cfg, progress)
     dataset = ensure_dataset(cfg, progress=progress)
     secret = secret or cfg.guard.owner_secret
@@ -224,6 +226,7 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
     negs = [(from_pretrained(ckpt), kind) for ckpt, kind in (negative_checkpoint(cfg, n, init) for n in negatives)]
     p_t, h_c, record = cotrain(pos, negs, frames, cc, progress=progress, contrast_frames=plain if cc.contrast else None)
     meta = {"owner_secret": secret, "carrier": carrier_name, "carrier_config": carrier_cfg.to_dict(),
+            "secret_strength": secret_strength(secret, carrier_cfg.key, carrier_class(carrier_name).keyed),
             "views": list(cfg.guard.views), "cotrain": cc.to_dict(), "imprint": cfg.guard.imprint.to_dict(),
             "architecture": architecture(pos),
             "protected_model": positive, "cotrain_models": {"positive": positive, "negatives": list(negatives)},
@@ -364,6 +367,7 @@ def calibrate(cfg: RunConfig, key_path: Path, clean_reference: str = "clean-1", 
     gives covering thresholds, which verify applies to every suspect of the suite when they are stricter: the
     verifier cannot observe such a change, so the false-claim bound must hold for innocents changed that way."""
 
+    cfg = resolve_secrets(cfg)
     init, _ = resolve_init(cfg, progress)
     key = load_key(key_path)
     vcfg = suite_config(cfg, suite_tasks) if suite_tasks else cfg

@@ -10,6 +10,7 @@ luma with each P_i; a positive correlation reads 1.
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -88,9 +89,17 @@ class StegoResidual(Carrier):
         return (self.correlations(images) > 0).astype(np.int64)
 
 
+def pattern_seed(key: int, h: int, w: int) -> int:
+    """The patterns' generator seed: small keys as they always were (key 0 is the paper preset's public default);
+    a key of 32 bits or more (a drawn 128-bit key) through 64 bits of sha256, so that all its bits count."""
+    if key < 2 ** 32:
+        return key * 1_000_003 + h * 1_009 + w
+    return int.from_bytes(hashlib.sha256(f"stego-residual:{key}:{h}:{w}".encode()).digest()[:8], "little") % 2 ** 63
+
+
 @lru_cache(maxsize=64)
 def _patterns(key: int, bits: int, h: int, w: int, chip: int) -> torch.Tensor:
-    g = torch.Generator().manual_seed(key * 1_000_003 + h * 1_009 + w)
+    g = torch.Generator().manual_seed(pattern_seed(key, h, w))
     hc, wc = -(-h // chip), -(-w // chip)
     p = torch.randint(0, 2, (bits, hc, wc), generator=g).float() * 2 - 1
     p = p.repeat_interleave(chip, 1).repeat_interleave(chip, 2)[:, :h, :w]
