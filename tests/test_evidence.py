@@ -150,7 +150,8 @@ def test_a_key_tests_only_the_subspace_its_model_was_trained_on(smoke_demo, smok
 
     init, _ = resolve_init(causal_smoke_cfg, progress=False)
     ours = Path(causal_smoke_cfg.output_dir) / causal_smoke_cfg.name / "models" / "watermarked" / "final"
-    assert evidence_section(causal_smoke_cfg, "010101", init, ours)["key_bits"] == 128
+    secret = causal_smoke_cfg.guard.owner_secret  # the run's own, drawn
+    assert evidence_section(causal_smoke_cfg, secret, init, ours)["key_bits"] == 128
     keyless = Path(smoke_cfg.output_dir) / smoke_cfg.name / "models" / "watermarked" / "final"
     with pytest.warns(UserWarning, match="not trained with this run's imprint key"):
-        assert evidence_section(causal_smoke_cfg, "010101", init, keyless) is None
+        assert evidence_section(causal_smoke_cfg, secret, init, keyless) is None

@@ -35,6 +35,7 @@ from guardvla.io import atomic_write_json
 from guardvla.models import from_pretrained
 from guardvla.precision import machine_record
 from guardvla.run.layout import RunLayout
+from guardvla.run.ownership import resolve_secrets
 from guardvla.run.pipeline import ensure_base, ensure_dataset, resolve_init
 from guardvla.stages.protect import train_model
 from guardvla.stages.workflow import evidence_section
@@ -59,7 +60,8 @@ class Row:
     """Overrides of the default safe fine-tuning recipe (TrainConfig fields)."""
 
 
-OWNER = "010101"
+OWNER = "owner"
+"""A row's secret that stands for the run's own (drawn) secret, ``guard.owner_secret`` once resolved."""
 
 
 def _rows() -> list[Row]:
@@ -113,7 +115,8 @@ def _init(cfg: RunConfig, row: Row, progress: bool) -> Path | None:
 
 def train_row(cfg: RunConfig, row: Row, dataset: Path, progress: bool = True) -> dict[str, Any]:
     rcfg = study_config(cfg, row)
-    spec = ModelSpec(row.name, "watermarked" if row.mode == "owner" else "clean", row.mode, row.secret, row.seed)
+    secret = cfg.guard.owner_secret if row.secret == OWNER else row.secret
+    spec = ModelSpec(row.name, "watermarked" if row.mode == "owner" else "clean", row.mode, secret, row.seed)
     rec = train_model(rcfg, spec, _init(cfg, row, progress), dataset, progress)
     rec["checkpoint"] = str(Path(rec["checkpoint"]))
     return rec
@@ -150,6 +153,7 @@ def measure_row(cfg: RunConfig, row: Row, ckpt: Path, ev, reference, tau_s: floa
     return {"name": row.name, "role": row.role, "recipe": row.recipe, "init": row.init, "train": row.train,
             "mode": row.mode, "key_saw": False, "sr": obs.sr["sr"], "rollouts": obs.sr["episodes"],
             "p_value": e["p_value"], "log10_p": e["log10_p"], "fraction": e["fraction"],
+            "raw_p_value": e.get("raw_p_value"), "alignment": e.get("alignment", {}).get("kind"),
             "response_norm": e["response_norm"], "queries": e["queries"],
             "decision": T.decide_p(obs.sr["sr"], tau_s, e["p_value"], ev.alpha),
             "evidence_seconds": time.time() - t}
@@ -166,11 +170,12 @@ def run(cfg: RunConfig, out: Path, rows: Sequence[Row] = ROWS, command: str = ""
     import hashlib
     import json
 
+    cfg = resolve_secrets(cfg)
     dataset = ensure_dataset(cfg, progress=progress)
     start = _init(cfg, _start_row(), progress)
     owner = next(r for r in ROWS if r.role == "watermarked")  # trained first: it draws the owner's imprint key
     owner_ckpt = Path(train_row(cfg, owner, dataset, progress)["checkpoint"])
-    spec = evidence_section(cfg, OWNER, start, owner_ckpt)
+    spec = evidence_section(cfg, cfg.guard.owner_secret, start, owner_ckpt)
     if spec is None:
         raise ValueError(f"preset {cfg.name!r} has no exact test (guard.imprint.method keyed-head with a key)")
     ev = EvidenceKey(spec)

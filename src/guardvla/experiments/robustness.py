@@ -140,6 +140,20 @@ ROWS = {
     "prune-80": Row("prune", ("sparsity=0.8",), "global magnitude pruning, 80%"),
     "noise-0.05": Row("noise", ("std=0.05",), "Gaussian weight noise, 0.05 x each tensor's std"),
     "noise-0.2": Row("noise", ("std=0.2",), "Gaussian weight noise, 0.2 x each tensor's std"),
+    "permute": Row("permute", (), "function-equivalence: V's channels permuted, the projector's input columns "
+                   "permuted back (no action changes; no key, no training)"),
+    "permute-clean": Row("permute", (), "control: the same permutation of an innocent clean model (heldout-clean-1)",
+                         source=CLEAN, control_of="permute"),
+    "widen": Row("widen", (), "function-equivalence: V widened with dummy channels the projector ignores, then "
+                 "permuted"),
+    "widen-clean": Row("widen", (), "control: the same widening of an innocent clean model (heldout-clean-1)",
+                       source=CLEAN, control_of="widen"),
+    "rotate": Row("rotate", (), "function-equivalence: a ViT's residual stream rotated, the LayerNorm gains folded "
+                  "(ViT backbones only: not a row of the CNN presets' default list)"),
+    "lowpass": Row("lowpass", ("sigma=1",), "input purification folded into the weights: V's first-layer kernels "
+                   "low-passed (Gaussian, sigma 1 kernel pixel)"),
+    "lowpass-clean": Row("lowpass", ("sigma=1",), "control: the same low-pass of an innocent clean model "
+                         "(heldout-clean-1)", source=CLEAN, control_of="lowpass"),
     "distill": Row("distill", (), "self-distillation (Appendix F): LoRA student, frozen teacher, 0.9/0.1, 400 steps"),
     "adaptive-0.01": Row("adaptive", ("lambda_remove=0.01",), "projector-invariant removal with our P_t, H_c "
                          "(Appendix F), lambda 0.01, 1500 steps"),
@@ -163,7 +177,8 @@ ROWS = {
 DEFAULT_ROWS = ["none", "clean-reference", "quantize-int8", "quantize-int4", "quantize-int4-torchao",
                 "quantize-nf4-bitsandbytes", "quantize-int8-bitsandbytes", "prune-20",
                 "prune-50", "prune-80",
-                "noise-0.05", "noise-0.2", "distill", "finetune-cross-dataset", "finetune-cross-dataset-clean",
+                "noise-0.05", "noise-0.2", "permute", "permute-clean", "widen", "widen-clean", "lowpass",
+                "lowpass-clean", "distill", "finetune-cross-dataset", "finetune-cross-dataset-clean",
                 "finetune-cross-dataset-protected", "finetune-cross-dataset-clean-protected",
                 "finetune-cross-dataset-base-key", "finetune-cross-dataset-clean-base-key",
                 "finetune-one-view", "finetune-one-view-clean", "finetune-lora", "finetune-lora-clean",

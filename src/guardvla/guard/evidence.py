@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 import torch
@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from guardvla.audit.suspect import LocalSuspect
 from guardvla.carriers import carrier_from_record
 from guardvla.config import GuardVLAError
+from guardvla.guard.align import Alignment, fit_alignment, kinds_for
 from guardvla.guard.imprint import keyed_head
 from guardvla.io import weights_identity
 from guardvla.models import from_pretrained
@@ -94,6 +95,21 @@ def query_index(count: int, frames: int) -> np.ndarray:
 
 
 @dataclass
+class Features:
+    """V's tokens (B, N, D) of one model on the plain query frames and on the same frames with the secret."""
+
+    plain: torch.Tensor
+    marked: torch.Tensor
+
+    def response(self) -> torch.Tensor:
+        """mean_i phi(marked_i) - phi(plain_i)."""
+        return (phi(self.marked) - phi(self.plain)).mean(0)
+
+    def aligned(self, alignment: Alignment) -> "Features":
+        return Features(alignment.apply(self.plain), alignment.apply(self.marked))
+
+
+@dataclass
 class EvidenceKey:
     """What the exact test needs of an ownership key (its ``evidence`` section)."""
 
@@ -135,32 +151,84 @@ class EvidenceKey:
             out[:, v] = carrier.embed(np.ascontiguousarray(images[:, v]), self.spec["secret"])
         return out
 
+    def features(self, suspect, images: np.ndarray, marked: np.ndarray, chunk: int = 25) -> Features:
+        """V's tokens on the plain frames and on the marked ones through the suspect's vision call (2 x
+        len(images) queries)."""
+        plain, mark = [], []
+        for s in range(0, len(images), chunk):
+            plain.append(suspect.vision(images[s : s + chunk]).detach().double())
+            mark.append(suspect.vision(marked[s : s + chunk]).detach().double())
+        return Features(torch.cat(plain), torch.cat(mark))
+
     def response(self, suspect, images: np.ndarray, marked: np.ndarray, chunk: int = 25) -> torch.Tensor:
         """mean phi(marked) - phi(plain) through the suspect's vision call (2 x len(images) queries)."""
-        total = torch.zeros((), dtype=torch.float64)
-        for s in range(0, len(images), chunk):
-            diff = phi(suspect.vision(marked[s : s + chunk])) - phi(suspect.vision(images[s : s + chunk]))
-            total = total + diff.sum(0)
-        return total / len(images)
+        return self.features(suspect, images, marked, chunk).response()
 
-    def measure(self, suspect, observations: np.ndarray, reference=None) -> dict[str, Any]:
+    def measure(self, suspect, observations: np.ndarray, reference=None, align: bool | None = None) -> dict[str, Any]:
+        """The exact test's record (``measure_aligned`` without the fitted map)."""
+        return self.measure_aligned(suspect, observations, reference, align)[0]
+
+    def measure_aligned(self, suspect, observations: np.ndarray, reference=None, align: bool | None = None,
+                        kinds: Sequence[str] | None = None) -> tuple[dict[str, Any], Alignment | None]:
         """The exact p-value of ``suspect`` (guardvla.audit.suspect.Suspect) from its recorded observations;
-        ``reference``: the key's start as a Suspect (``self.reference()`` when left out)."""
+        ``reference``: the key's start as a Suspect (``self.reference()`` when left out). ``align``: the
+        suspect's features are first mapped into the reference's coordinates by a map fitted on the plain frames
+        alone (guard/align.py; the test stays exact); the unaligned p is recorded beside it as ``raw_p_value``.
+        None: as the key says (``align``, on for keys made before it). ``kinds``: the candidate maps (default:
+        those of the key's backbone, guard/align.py)."""
+        align = bool(self.spec.get("align", True)) if align is None else align
         idx = query_index(len(observations), int(self.spec["frames"]))
         images = np.ascontiguousarray(observations[idx])
         marked = self.marked(images)
-        r = self.response(suspect, images, marked)
+        sus = self.features(suspect, images, marked)
         ref = self.reference() if reference is None else reference
-        if ref is not None:
-            r = r - self.response(ref, images, marked)
-        out = subspace_pvalue(r, self.head_basis())
+        ref_feat = self.features(ref, images, marked) if ref is not None else None
+        r_ref = ref_feat.response() if ref_feat is not None else 0.0
+        q = self.head_basis()
+        same_dim = sus.plain.shape[-1] == q.shape[0]
+        raw = subspace_pvalue(sus.response() - r_ref, q) if same_dim else None
+        alignment = None
+        if align and ref_feat is not None:
+            alignment = fit_alignment(sus.plain, ref_feat.plain,
+                                      kinds if kinds is not None else kinds_for(self.spec.get("vision")))
+        if alignment is not None and not alignment.identity:
+            r = sus.aligned(alignment).response() - r_ref
+            out = subspace_pvalue(r, q)
+        elif raw is not None:
+            r, out = sus.response() - r_ref, raw
+        else:
+            raise GuardVLAError(f"the suspect's vision features have {sus.plain.shape[-1]} channels, the key's "
+                                f"subspace {q.shape[0]}: verify with alignment on")
         return {"method": METHOD, **out, "alpha": self.alpha, "frames": int(len(idx)), "queries": 2 * int(len(idx)),
                 "response_norm": float(r.norm()), "reference": (self.spec.get("reference") or {}).get("path"),
-                "assumption": ASSUMPTION}
+                "raw_p_value": raw["p_value"] if raw else None, "raw_log10_p": raw["log10_p"] if raw else None,
+                "alignment": alignment.record() if alignment is not None else {"kind": "off"},
+                "assumption": ASSUMPTION}, alignment
+
+
+def null_pvalues(ev: EvidenceKey, suspect, observations: np.ndarray, imprint_keys: Sequence[str],
+                 reference=None, align: bool = True) -> dict[str, Any]:
+    """The exact test of one model under many imprint keys (each a fresh subspace S): the features are read once
+    and aligned once (the alignment never sees S), then each key's subspace gives a p-value. For a model made
+    without any of the keys these are uniform draws: a check that the aligned test is exact."""
+    idx = query_index(len(observations), int(ev.spec["frames"]))
+    images = np.ascontiguousarray(observations[idx])
+    marked = ev.marked(images)
+    sus = ev.features(suspect, images, marked)
+    ref = ev.reference() if reference is None else reference
+    ref_feat = ev.features(ref, images, marked)
+    alignment = fit_alignment(sus.plain, ref_feat.plain, kinds_for(ev.spec.get("vision"))) if align else None
+    feats = sus.aligned(alignment) if alignment is not None and not alignment.identity else sus
+    r = feats.response() - ref_feat.response()
+    s = ev.spec
+    ps = [subspace_pvalue(r, basis(keyed_head(s["secret"], int(s["seed"]), int(s["dim"]), int(s["hidden"]),
+                                              k)[1].weight.detach()))["p_value"] for k in imprint_keys]
+    return {"p_values": ps, "alignment": alignment.record() if alignment is not None else {"kind": "off"}}
 
 
 def evidence_spec(imprint, secret: str, imprint_key: str, carrier: str, carrier_config: dict, view_index: list[int],
-                  dim: int, reference: Path | None, alpha: float, frames: int) -> dict[str, Any]:
+                  dim: int, reference: Path | None, alpha: float, frames: int, vision: str = "",
+                  align: bool = True) -> dict[str, Any]:
     """The key's ``evidence`` section for a keyed-head imprint (``imprint``: its ImprintConfig)."""
 
     ref = None
@@ -173,4 +241,5 @@ def evidence_spec(imprint, secret: str, imprint_key: str, carrier: str, carrier_
     return {"method": METHOD, "secret": secret, "imprint_key": imprint_key, "seed": int(imprint.seed),
             "hidden": int(imprint.hidden), "dim": int(dim), "carrier": carrier, "carrier_config": carrier_config,
             "view_index": list(view_index), "reference": ref, "alpha": float(alpha), "frames": int(frames),
+            "vision": vision, "align": bool(align),
             "key_bits": 4 * len(imprint_key), "head_seed_bits": HEAD_SEED_BITS}

@@ -120,10 +120,13 @@ class OwnershipKey:
         m = self.meta
         return [m["cotrain"]["trigger_input"], m["owner_secret"], m["carrier"], m["carrier_config"], m["views"]]
 
-    def check_compatible(self, model: VLA | dict[str, Any]) -> None:
-        """``model``: a loaded suspect or its architecture record (a remote suspect's ``info``)."""
+    def check_compatible(self, model: VLA | dict[str, Any], wider_vision: bool = False) -> None:
+        """``model``: a loaded suspect or its architecture record (a remote suspect's ``info``); ``wider_vision``:
+        V may have more output channels than the key's (an alignment maps them back, guard/align.py)."""
         want, got = self.meta["architecture"], model if isinstance(model, dict) else architecture(model)
-        diff = [f"{k}={got.get(k)!r} (key: {v!r})" for k, v in want.items() if got.get(k) != v]
+        loose = ("vision_out_dim",) if wider_vision else ()
+        diff = [f"{k}={got.get(k)!r} (key: {v!r})" for k, v in want.items() if got.get(k) != v
+                and not (k in loose and isinstance(got.get(k), int) and got[k] >= v)]
         if diff:
             raise GuardVLAError(f"the suspect does not fit this key's trigger modules: {', '.join(diff)}")
 

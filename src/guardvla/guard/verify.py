@@ -11,6 +11,7 @@ guardvla.audit): the same steps then run through the server's act / vision / llm
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import time
@@ -20,19 +21,23 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.nn as nn
 
 from guardvla import constants as K
 from guardvla.audit.client import InferSuspect, RemoteSuspect, connect
 from guardvla.audit.suspect import LocalSuspect, Suspect, probe_views, suspect_trigger_scores
+from guardvla.carriers import available_carriers, carrier_class
 from guardvla.config import GuardVLAError
 from guardvla.configs import RunConfig
 from guardvla.evaluation.rollout import evaluate, is_remote
 from guardvla.guard import thresholds as T
+from guardvla.guard.align import Alignment
 from guardvla.guard.imprint import view_indices
 from guardvla.guard.key import OwnershipKey, base_suite, suite_id
 from guardvla.guard.trigger import Frames, trigger_scores, with_secret
 from guardvla.io import atomic_save, atomic_write_json
 from guardvla.models import VLA, from_pretrained
+from guardvla.run.ownership import PUBLIC_SECRETS, secret_strength
 
 EVOLUTION_POINTS = (10, 20, 50, 100, 200, 500, 1000, 2000, 5000)
 
@@ -119,22 +124,40 @@ def query_frames(model: VLA | None, obs: Observed, key: OwnershipKey, trigger_in
     return frames
 
 
-def score(model: VLA | Path | Suspect, key: OwnershipKey, obs: Observed, cache: Path | None = None) -> np.ndarray:
+def secret_warnings(key: OwnershipKey) -> list[str]:
+    """A key whose secret anyone could embed: the paper's public message, or a keyed carrier with a short key."""
+    meta = key.meta
+    strength = meta.get("secret_strength") or secret_strength(
+        meta.get("owner_secret", ""), int((meta.get("carrier_config") or {}).get("key", 0)),
+        carrier_class(meta["carrier"]).keyed if meta.get("carrier") in available_carriers() else True)
+    if not strength.get("low_entropy"):
+        return []
+    return [f"this key's secret is guessable (message of {strength['message_bits']} bits"
+            + (", the paper's public one" if meta.get("owner_secret") in PUBLIC_SECRETS else "")
+            + f", carrier key of {strength['carrier_key_bits']} bits): anyone can embed it, and the invariance "
+            "attack needs nothing leaked; protect with a drawn secret (guard.owner_secret=draw, guard.carrier_key=draw)"]
+
+
+def score(model: VLA | Path | Suspect, key: OwnershipKey, obs: Observed, cache: Path | None = None,
+          alignment: Alignment | None = None) -> np.ndarray:
     """Per-query watermark probabilities of a model in trigger mode (read from / written to ``cache``, a .npy
-    file that must belong to this model, these observations and this key's trigger modules)."""
+    file that must belong to this model, these observations and this key's trigger modules). ``alignment``: P_t
+    reads the suspect's features through it (mapped into the reference's coordinates, guard/align.py)."""
     if cache is not None and cache.is_file():
         s = np.load(cache)
         if len(s) == len(obs.images):
             return s
+    aligned = alignment is not None and not alignment.identity
+    projector = nn.Sequential(alignment.module(), key.projector) if aligned else key.projector
     if isinstance(model, Suspect):
-        key.check_compatible(model.architecture())
+        key.check_compatible(model.architecture(), wider_vision=aligned)
         f = query_frames(None, obs, key)
-        s = suspect_trigger_scores(model, key.projector, key.head, f.images.permute(0, 1, 3, 4, 2).numpy(),
+        s = suspect_trigger_scores(model, projector, key.head, f.images.permute(0, 1, 3, 4, 2).numpy(),
                                    f.proprio.numpy(), f.instructions)
     else:
         model = from_pretrained(model) if not isinstance(model, VLA) else model
-        key.check_compatible(model)
-        s = trigger_scores(model, key.projector, key.head, query_frames(model, obs, key))
+        key.check_compatible(model, wider_vision=aligned)
+        s = trigger_scores(model, projector, key.head, query_frames(model, obs, key))
     if cache is not None:
         atomic_save(cache, lambda tmp: np.save(tmp, s), suffix=".npy")
     return s
@@ -227,31 +250,29 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
         with connect(suspect, token, timeout=cfg.guard.verify.remote_timeout_s) as probe:
             infer_only = isinstance(probe, InferSuspect)
             if not infer_only:
-                key.check_compatible(probe.architecture())
+                key.check_compatible(probe.architecture(), wider_vision=key.evidence is not None)
                 views, probe_warn = probe_views(probe, cfg.env.image_size)  # measured, not taken on its word
         if infer_only:  # after the probe's connection is closed: the rollouts open their own
             return verify_infer_only(suspect, key, cfg, obs, name, token, progress)
     else:
         model = from_pretrained(suspect)
-        key.check_compatible(model)
+        key.check_compatible(model, wider_vision=key.evidence is not None)
         views, probe_warn = int(model.cfg.views), []  # the loaded model reads what its config says
     suite, th, warn = thresholds_for_suspect(key, cfg, views)
-    warn = probe_warn + warn
+    warn = probe_warn + warn + secret_warnings(key)
     obs = obs if obs is not None else observe(suspect, cfg, token=token, progress=progress)
     t_roll = float(obs.sr["wall_seconds"])
     t1 = time.time()
     ev = key.evidence
     evidence = None
-    if remote:
-        with RemoteSuspect(suspect, token, timeout=cfg.guard.verify.remote_timeout_s) as model:
-            s = score(model, key, obs, cache)
-            t_trig = time.time() - t1
-            evidence = ev.measure(model, obs.images) if ev is not None else None
-    else:
-        s = score(model, key, obs, cache)
-        t_trig = time.time() - t1
-        evidence = ev.measure(LocalSuspect(model), obs.images) if ev is not None else None
-    t_ev = time.time() - t1 - t_trig
+    alignment = None
+    with (RemoteSuspect(suspect, token, timeout=cfg.guard.verify.remote_timeout_s) if remote
+          else contextlib.nullcontext(LocalSuspect(model))) as client:
+        if ev is not None:  # first: its alignment (fitted on plain frames) also feeds P_t
+            evidence, alignment = ev.measure_aligned(client, obs.images)
+        t_ev = time.time() - t1
+        s = score(client if remote else model, key, obs, cache, alignment)
+        t_trig = time.time() - t1 - t_ev
     n = obs.sr["episodes"]
     tau_s = T.tau_sr(th["p_min"], n, th["delta_sr"])
     wic = float(s.mean())

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-ATTACK_FOLDERS = ("attacks", "calibration-attacks", "cotrain-attacks")
+ATTACK_FOLDERS = ("attacks", "calibration-attacks", "cotrain-attacks", "adversary")
 
 
 @dataclass(frozen=True)
