@@ -519,3 +519,33 @@ def test_invariance_attack_pulls_the_features_with_and_without_the_secret_togeth
                      AttackContext(run=smoke_cfg, key=key))
     assert rec["steps"] == 30
     assert response(from_pretrained(tmp_path / "inv" / "final")) < before
+
+
+def test_lowpass_keeps_each_first_layer_kernels_sum_and_smooths_it(model):
+    from guardvla.attacks.lowpass.attack import first_convs
+
+    before = [c.weight.detach().clone() for c in first_convs(model.vision)]
+    out = create_attack("lowpass", attack_config("lowpass", ["sigma=1"])).apply(model, AttackContext())
+    after = [c.weight.detach() for c in first_convs(out.vision)]
+    assert len(before) == 1 and all(a.shape == b.shape for a, b in zip(after, before))
+    for a, b in zip(after, before):
+        assert torch.allclose(a.sum((2, 3)), b.sum((2, 3)), atol=1e-5)
+        rough = lambda w: (w[..., 1:, :] - w[..., :-1, :]).abs().mean() + (w[..., 1:] - w[..., :-1]).abs().mean()
+        assert rough(a) < 0.8 * rough(b)
+
+
+def test_the_invariance_attacks_guesses_embed_what_the_attacker_can_know():
+    from guardvla.attacks.invariance.attack import GuessedEmbed
+    from guardvla.carriers import carrier_config, create_carrier
+    from guardvla.run.presets import PAPER_SECRET
+
+    frames = torch.randint(0, 256, (2, 32, 32, 3), generator=torch.Generator().manual_seed(0), dtype=torch.uint8)
+    cfg = carrier_config("stego-residual", amplitude=8.0)
+    paper = GuessedEmbed("stego-residual", cfg, "paper", 0)
+    assert torch.equal(paper(frames), create_carrier("stego-residual", cfg).embed(frames, PAPER_SECRET))
+    one = GuessedEmbed("stego-residual", cfg, "random", 1)
+    assert one.pair[0] > 2**64 and torch.equal(one(frames), one(frames))  # one fixed guess of 128 bits
+    generic = GuessedEmbed("stego-residual", cfg, "generic", 1)
+    assert not torch.equal(generic(frames), generic(frames))  # a fresh key and message every batch
+    with pytest.raises(ConfigError, match="secret"):
+        attack_config("invariance", ["secret=mine"])

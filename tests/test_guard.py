@@ -51,12 +51,18 @@ def test_decoys_carry_distinct_secrets_far_from_both_owners():
 
 def test_guard_config_errors():
     with pytest.raises(ConfigError, match="other_owner must differ"):
-        GuardConfig(plan=PlanConfig(other_owner="010101"))
+        GuardConfig(owner_secret="010101", plan=PlanConfig(other_owner="010101"))
     with pytest.raises(ConfigError, match="lam_on"):
         CotrainConfig(lam_on="both")
     with pytest.raises(ConfigError, match="has no option 'amplitud'"):
-        GuardConfig(carrier_options=("amplitud=3",)).carrier_config()
-    assert GuardConfig(carrier_options=("amplitude=3",)).carrier_config().amplitude == 3.0
+        GuardConfig(carrier_key="", carrier_options=("amplitud=3",)).carrier_config()
+    assert GuardConfig(carrier_key="", carrier_options=("amplitude=3",)).carrier_config().amplitude == 3.0
+    with pytest.raises(GuardVLAError, match="not been drawn"):  # a drawn key is read from the run, never guessed
+        GuardConfig().carrier_config()
+    with pytest.raises(ConfigError, match="carrier_key"):
+        GuardConfig(carrier_key="abc")  # a given key has at least 128 bits
+    key = "ab" * 16
+    assert GuardConfig(carrier_key=key).carrier_config().key == int(key, 16)
 
 
 def test_calibration_attack_errors_name_the_option_in_use(tmp_path):
@@ -646,3 +652,45 @@ def test_a_loaded_key_builds_its_carrier_in_a_fresh_process(smoke_demo, smoke_cf
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert res.stdout.strip()
+
+
+def test_a_run_draws_its_secret_and_carrier_key_once_and_the_paper_preset_keeps_its_public_one(tmp_path):
+    from guardvla.config import apply_overrides
+    from guardvla.run.ownership import SECRETS_FILE, resolve_secrets, secret_strength
+    from guardvla.run.presets import PAPER_SECRET, get_preset
+
+    base = apply_overrides(get_preset("default"), [f"output_dir={tmp_path}"])
+    with pytest.raises(GuardVLAError, match="no drawn secrets"):
+        resolve_secrets(base, draw=False)
+    a = resolve_secrets(base)
+    g = a.guard
+    assert g.drawn and len(g.owner_secret) == 6 and g.owner_secret != g.plan.other_owner
+    assert len(g.carrier_key) == 32 and g.carrier_config().key == int(g.carrier_key, 16)
+    assert resolve_secrets(base) == a and resolve_secrets(a) is a  # kept in the run, read back
+    other = resolve_secrets(apply_overrides(base, ["name=another"]))
+    assert other.guard.carrier_key != g.carrier_key  # every run its own
+    (tmp_path / "default" / SECRETS_FILE).write_text('{"owner_secret": "01", "carrier_key": "zz"}')
+    with pytest.raises(GuardVLAError, match="not a run's drawn secrets"):
+        resolve_secrets(base)
+    paper = get_preset("paper").guard
+    assert paper.drawn and paper.owner_secret == PAPER_SECRET and paper.carrier_config().key == 0
+    assert secret_strength(PAPER_SECRET, 0, True)["low_entropy"]
+    assert not secret_strength(g.owner_secret, g.carrier_config().key, True, g.carrier_key)["low_entropy"]
+    assert secret_strength(g.owner_secret, 1, True, g.carrier_key)["carrier_key_bits"] == 128
+
+
+def test_verify_flags_a_key_whose_secret_anyone_could_embed():
+    from types import SimpleNamespace
+
+    from guardvla.guard.verify import secret_warnings
+
+    public = SimpleNamespace(meta={"owner_secret": "010101", "carrier": "stego-residual",
+                                   "carrier_config": {"key": 0}})
+    (warning,) = secret_warnings(public)
+    assert "guessable" in warning and "paper's public" in warning
+    short = SimpleNamespace(meta={"owner_secret": "011100", "carrier": "stego-residual", "carrier_config": {"key": 7}})
+    assert len(secret_warnings(short)) == 1
+    drawn = SimpleNamespace(meta={"owner_secret": "011100", "carrier": "stego-residual",
+                                  "secret_strength": {"carrier_key_bits": 128, "message_bits": 6,
+                                                      "low_entropy": False}})
+    assert secret_warnings(drawn) == []

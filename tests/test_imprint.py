@@ -240,7 +240,7 @@ def test_several_secrets_each_pair_carries_one_read_by_its_own_head():
     with pytest.raises(ConfigError, match="extra_secrets"):
         ImprintConfig(extra_secrets=("110011",))  # no keyed head to carry them
     with pytest.raises(ConfigError, match="extra_secrets"):
-        GuardConfig(imprint=ImprintConfig(method="keyed-head", extra_secrets=("010101",)))  # the owner's own
+        GuardConfig(owner_secret="010101", imprint=ImprintConfig(method="keyed-head", extra_secrets=("010101",)))
     with pytest.raises(ConfigError, match="extra_secrets"):
         GuardConfig(imprint=ImprintConfig(method="keyed-head", extra_secrets=("1100",)))
 

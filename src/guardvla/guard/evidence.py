@@ -164,9 +164,10 @@ class EvidenceKey:
         """mean phi(marked) - phi(plain) through the suspect's vision call (2 x len(images) queries)."""
         return self.features(suspect, images, marked, chunk).response()
 
-    def measure(self, suspect, observations: np.ndarray, reference=None, align: bool | None = None) -> dict[str, Any]:
+    def measure(self, suspect, observations: np.ndarray, reference=None, align: bool | None = None,
+                kinds: Sequence[str] | None = None) -> dict[str, Any]:
         """The exact test's record (``measure_aligned`` without the fitted map)."""
-        return self.measure_aligned(suspect, observations, reference, align)[0]
+        return self.measure_aligned(suspect, observations, reference, align, kinds)[0]
 
     def measure_aligned(self, suspect, observations: np.ndarray, reference=None, align: bool | None = None,
                         kinds: Sequence[str] | None = None) -> tuple[dict[str, Any], Alignment | None]:

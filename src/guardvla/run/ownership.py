@@ -86,9 +86,10 @@ def resolve_secrets(cfg: RunConfig, draw: bool = True) -> RunConfig:
     return dataclasses.replace(cfg, guard=dataclasses.replace(g, **changes))
 
 
-def secret_strength(secret: str, carrier_key_value: int, keyed: bool) -> dict[str, object]:
-    """How guessable a key's secret is: the carrier key's bits (0 for key 0), the message's bits, and
-    ``low_entropy`` when the message is a public one or a keyed carrier's key has under 64 bits."""
-    key_bits = int(carrier_key_value).bit_length()
+def secret_strength(secret: str, carrier_key_value: int, keyed: bool, drawn_hex: str = "") -> dict[str, object]:
+    """How guessable a key's secret is: the carrier key's bits (``drawn_hex``: the bits it was drawn with, 4 per
+    hex digit; else the value's bit length, 0 for key 0), the message's bits, and ``low_entropy`` when the message is
+    a public one or a keyed carrier's key has under 64 bits."""
+    key_bits = 4 * len(drawn_hex) if drawn_hex else int(carrier_key_value).bit_length()
     low = secret in PUBLIC_SECRETS or (keyed and key_bits < 64)
     return {"carrier_key_bits": key_bits, "message_bits": len(secret), "low_entropy": bool(low)}

@@ -208,6 +208,7 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
         raise GuardVLAError(f"guard.cotrain.trigger_module={cc.trigger_module!r} is an ablation "
                             "(benchmarks/ablation.py); an ownership key swaps the projector")
     carrier_name, carrier_cfg = cfg.guard.carrier_of(secret)
+    strength = secret_strength(secret, carrier_cfg.key, carrier_class(carrier_name).keyed, cfg.guard.carrier_key)
     inputs = cotrain_digest(cfg, positive, negatives, secret, init, dataset)
     if (out / "checksums.json").is_file():  # the same inputs trained this key before: it is reused, thresholds too
         try:
@@ -217,8 +218,9 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
         if old is not None and old.meta.get("cotrain_inputs") == inputs:
             old.reused = True
             ev = evidence_section(cfg, secret, init, checkpoint(cfg, positive, init))
-            if old.meta.get("evidence") != ev:  # a key from before exact evidence, or another alpha
-                old.meta["evidence"] = ev
+            if old.meta.get("evidence") != ev or old.meta.get("secret_strength") != strength:
+                old.meta["evidence"] = ev  # a key from before exact evidence, or another alpha
+                old.meta["secret_strength"] = strength
                 old.save(out)
             return old
     pos = from_pretrained(checkpoint(cfg, positive, init))
@@ -226,7 +228,7 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
     negs = [(from_pretrained(ckpt), kind) for ckpt, kind in (negative_checkpoint(cfg, n, init) for n in negatives)]
     p_t, h_c, record = cotrain(pos, negs, frames, cc, progress=progress, contrast_frames=plain if cc.contrast else None)
     meta = {"owner_secret": secret, "carrier": carrier_name, "carrier_config": carrier_cfg.to_dict(),
-            "secret_strength": secret_strength(secret, carrier_cfg.key, carrier_class(carrier_name).keyed),
+            "secret_strength": strength,
             "views": list(cfg.guard.views), "cotrain": cc.to_dict(), "imprint": cfg.guard.imprint.to_dict(),
             "architecture": architecture(pos),
             "protected_model": positive, "cotrain_models": {"positive": positive, "negatives": list(negatives)},
