@@ -206,18 +206,28 @@ def run(cfg: RunConfig, out: Path, rows: list[str] | None = None, null_keys: int
 
 
 def table(report: dict[str, Any]) -> str:
-    """One line per row and family: the released model's decision and p beside its control's."""
-    lines = ["| family | attack | SR | exact p (aligned) | alignment | decision | max action diff | control: SR | "
-             "control: p | control: decision |", "|---|---|---|---|---|---|---|---|---|---|"]
+    """One line per row and family: the released model's decision and p (aligned, and as read without alignment)
+    beside its control's; under it the aligned test's null check."""
+    lines = ["| family | attack | SR | exact p (aligned) | p without alignment | alignment | decision | max action diff "
+             "| control: SR | control: p | control: decision |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for fam, u in report.get("unattacked", {}).items():
-        lines.append(f"| {fam} | none | - | {fmt_p(u['aligned_p'])} (raw {fmt_p(u['raw_p'])}) | "
-                     f"{u['alignment']['kind']} | - | - | - | - | - |")
+        lines.append(f"| {fam} | none | - | {fmt_p(u['aligned_p'])} | {fmt_p(u['raw_p'])} | {u['alignment']['kind']} "
+                     f"| - | - | - | - | - |")
     for r in report.get("rows", []):
         diff = "-" if r.get("max_action_diff") is None else f"{r['max_action_diff']:.1e}"
         c = r["control"]
-        lines.append(f"| {r['family']} | {r['name']} | {r['sr']:.2f} | {fmt_p(r['p_value'])} | {r['alignment']} | "
-                     f"{r['decision']} | {diff} | {c['sr']:.2f} | {fmt_p(c['p_value'])} | {c['decision']} |")
-    return "\n".join(lines)
+        raw = fmt_p(r["raw_p_value"]) if r.get("raw_p_value") is not None else "- (wider V)"
+        lines.append(f"| {r['family']} | {r['name']} | {r['sr']:.2f} | {fmt_p(r['p_value'])} | {raw} | "
+                     f"{r['alignment']} | {r['decision']} | {diff} | {c['sr']:.2f} | {fmt_p(c['p_value'])} | "
+                     f"{c['decision']} |")
+    nulls = [f"{fam} {label}: KS p {v['ks_p']:.3g}, smallest p {fmt_p(v['min_p'])} over {v['keys']} keys "
+             f"({v['alignment']})" for fam, n in report.get("alignment_null", {}).items()
+             for label, v in n.items() if isinstance(v, dict) and "ks_p" in v]
+    out = "\n".join(lines)
+    if nulls:
+        out += "\n\nThe aligned test under freshly drawn imprint keys (innocent control): " + "; ".join(nulls) + "."
+    cmds = sorted({r["measured_under"]["command"] for r in report.get("rows", [])})
+    return out + ("\n\n" + ", ".join(f"`{c}`" for c in cmds) if cmds else "")
 
 
 __all__ = ["ROWS", "DEFAULT_ROWS", "run", "table"]
