@@ -138,3 +138,40 @@ def test_a_permuted_or_widened_copy_keeps_its_exact_p_value(causal_smoke_demo, c
         else:  # a dummy channel can stand in for a real one it nearly copies: nearly the same response
             assert ev["raw_p_value"] is None and ev["alignment"]["suspect_dim"] == 2 * ev["alignment"]["reference_dim"]
             assert ev["log10_p"] == pytest.approx(plain["log10_p"], abs=0.3)
+
+
+@pytest.fixture(scope="module")
+def vit_run(tmp_path_factory):
+    """A causal smoke run of the pi-compact family on a SigLIP V (the fewest models a key needs)."""
+    from guardvla.config import apply_overrides
+    from guardvla.run.ownership import resolve_secrets
+    from guardvla.run.presets import get_preset
+    from guardvla.stages.demo import prepare_keys
+
+    root = tmp_path_factory.mktemp("gv-vit")
+    cfg = resolve_secrets(apply_overrides(get_preset("smoke"), [
+        f"output_dir={root / 'runs'}", f"cache_dir={root / 'cache'}", "guard.imprint.method=keyed-head",
+        "guard.imprint.key=draw", "guard.imprint.hidden=16", "guard.imprint.anchor=1", "model.family=pi-compact",
+        "model.vision=siglip", "model.vision_width=64", "model.vision_layers=2", "guard.plan.decoy=0",
+        "guard.plan.null_clean=0", "guard.plan.null_noise=0", "guard.plan.heldout_clean=0", "guard.plan.other_owner=",
+        "guard.calibrate.rule=floor", "guard.calibrate.wic_floor=0.5"]))
+    prepare_keys(cfg, progress=False, other_owner=False)
+    return cfg
+
+
+def test_a_rotated_permuted_or_widened_vit_copy_is_read_as_the_released_model(vit_run, tmp_path):
+    from guardvla.guard.key import load_key
+    from guardvla.guard.verify import verify
+
+    out = Path(vit_run.output_dir) / vit_run.name
+    key = load_key(out / "key")
+    src = out / "models" / "watermarked" / "final"
+    plain, _ = verify(src, key, vit_run)
+    for name in ("permute", "rotate", "widen"):
+        run_attack(create_attack(name), src, tmp_path / name)
+        res, _ = verify(tmp_path / name / "final", key, vit_run)
+        ev = res["evidence"]
+        assert ev["alignment"]["kind"] in ("permutation", "orthogonal"), name
+        # the map is fitted on plain frames: up to the fine-tune's own drift it undoes the symmetry, so the copy's
+        # aligned response is the released model's (with dummy channels, nearly: a dummy can stand in for a real one)
+        assert ev["log10_p"] == pytest.approx(plain["log10_p"], abs=0.3 if name == "widen" else 0.05), name
