@@ -138,6 +138,19 @@ def test_a_permuted_or_widened_copy_keeps_its_exact_p_value(causal_smoke_demo, c
         else:  # a dummy channel can stand in for a real one it nearly copies: nearly the same response
             assert ev["raw_p_value"] is None and ev["alignment"]["suspect_dim"] == 2 * ev["alignment"]["reference_dim"]
             assert ev["log10_p"] == pytest.approx(plain["log10_p"], abs=0.3)
+            # the same through the audit server's four calls: the alignment is fitted on what `vision` answers
+            from guardvla.audit.server import ServerConfig, build_server
+
+            from test_audit import TOKEN
+
+            srv = build_server(tmp_path / name / "final", {TOKEN: "verifier"}, ServerConfig(port=0),
+                               log_event=lambda e: None).start()
+            try:
+                remote, _ = verify(srv.url, key, causal_smoke_cfg, token=TOKEN)
+            finally:
+                srv.stop()
+            assert remote["evidence"]["alignment"]["kind"] == "permutation"
+            assert remote["log10_p"] == pytest.approx(res["log10_p"], abs=1e-3) and remote["decision"] == res["decision"]
 
 
 @pytest.fixture(scope="module")
