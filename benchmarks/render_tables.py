@@ -45,9 +45,8 @@ def load(file: str) -> dict | None:
 
 STUDY_TABLES = {  # table name -> (study module, its table function, the results file it reads)
     **{n: (n, "table", f"{n}.json") for n in (
-        "precision", "libero", "libero_experts", "behavior", "families", "ablation", "sensitivity", "baselines",
-        "carriers", "verification", "causal", "imprint_probe", "robustness_parts", "audit_load", "own_data",
-        "adversary")},
+        "precision", "libero", "libero_experts", "behavior", "families", "ablation", "sensitivity", "baselines", "carriers",
+        "verification", "causal", "imprint_probe", "robustness_parts", "audit_load", "own_data", "adversary")},
     "fuzz": ("fuzz", "summary_table", "fuzz.json"), "evidence": ("evidence", "full_table", "evidence.json"),
     "evidence_summary": ("evidence", "summary_table", "evidence.json"), "demo": ("fresh_clone", "table", "demo.json"),
     **{n: ("verification", f"{n}_table", "verification.json") for n in ("detectors", "diagnostics")},
