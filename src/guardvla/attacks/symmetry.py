@@ -83,10 +83,7 @@ def permute_cnn(model: VLA, gen: torch.Generator) -> dict:
         if perm is not None:  # this conv reads the previous stage's permuted channels
             conv.weight.data = conv.weight.data[:, perm]
         perm = group_permutation(conv.out_channels, gn.num_groups, gen)
-        conv.weight.data = conv.weight.data[perm]
-        conv.bias.data = conv.bias.data[perm]
-        gn.weight.data = gn.weight.data[perm]
-        gn.bias.data = gn.bias.data[perm]
+        _permute_stage(conv, gn, perm)
     d = stages[-1][0].out_channels
     a = torch.eye(d, dtype=torch.float64)[perm]
     # V's tokens are pooled GELU outputs (permuted now) plus the view embedding: permute that, undo in P
@@ -140,7 +137,7 @@ def widen_cnn(model: VLA, gen: torch.Generator, dummy_scale: float = 1.0) -> dic
     # new output o = (widened output)[perm]; the originals y_j sit at new position inv[keep[j]]
     inv = torch.empty_like(perm)
     inv[perm] = torch.arange(len(perm))
-    vision.net = _permute_last(vision.net, perm)
+    _permute_stage(*cnn_stages(vision)[-1], perm)
     a = torch.zeros(2 * c_old, c_old, dtype=torch.float64)  # o = A y on the originals; dummies are not in A's image
     a[inv[keep], torch.arange(c_old)] = 1.0
     # the view embedding of a dummy channel: anything (random), the projector never reads it
@@ -154,14 +151,10 @@ def widen_cnn(model: VLA, gen: torch.Generator, dummy_scale: float = 1.0) -> dic
     return {"stages": len(stages), "output_channels": 2 * c_old, "dummy_channels": int(dummy.sum())}
 
 
-def _permute_last(net: nn.Sequential, perm: torch.Tensor) -> nn.Sequential:
-    mods = list(net)
-    conv, gn = mods[-3], mods[-2]
-    conv.weight.data = conv.weight.data[perm]
-    conv.bias.data = conv.bias.data[perm]
-    gn.weight.data = gn.weight.data[perm]
-    gn.bias.data = gn.bias.data[perm]
-    return nn.Sequential(*mods)
+def _permute_stage(conv: nn.Conv2d, gn: nn.GroupNorm, perm: torch.Tensor) -> None:
+    """A stage's output channels in the order ``perm``: its conv's filters and its GroupNorm's affine."""
+    conv.weight.data, conv.bias.data = conv.weight.data[perm], conv.bias.data[perm]
+    gn.weight.data, gn.bias.data = gn.weight.data[perm], gn.bias.data[perm]
 
 
 # --- the ViTs ---------------------------------------------------------------------------------------------------

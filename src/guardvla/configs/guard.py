@@ -268,7 +268,7 @@ class ImprintConfig(Config):
 class GuardConfig(Config):
     owner_secret: str = SECRET_DRAW
     """The owner's secret message: 'draw' (drawn at random the first time a run needs it and kept in
-    ``<run>/owner-secrets.json``, guardvla/run/ownership.py) or a 0/1 string (the paper's printed '010101' only
+    ``<run>/owner-secrets.json``, guardvla/run/ownership.py) or a 0/1 string (the paper's printed secret, PAPER_SECRET, only
     in ``--preset paper``: a public secret is no secret)."""
     carrier: str = "stego-residual"
     carrier_key: str = SECRET_DRAW

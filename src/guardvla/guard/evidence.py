@@ -187,7 +187,8 @@ class EvidenceKey:
         r_ref = ref_feat.response() if ref_feat is not None else 0.0
         q = self.head_basis()
         same_dim = sus.plain.shape[-1] == q.shape[0]
-        raw = subspace_pvalue(sus.response() - r_ref, q) if same_dim else None
+        r_raw = sus.response() - r_ref if same_dim else None
+        raw = subspace_pvalue(r_raw, q) if same_dim else None
         alignment = None
         if align and ref_feat is not None:
             alignment = fit_alignment(sus.plain, ref_feat.plain,
@@ -196,7 +197,7 @@ class EvidenceKey:
             r = sus.aligned(alignment).response() - r_ref
             out = subspace_pvalue(r, q)
         elif raw is not None:
-            r, out = sus.response() - r_ref, raw
+            r, out = r_raw, raw
         else:
             raise GuardVLAError(f"the suspect's vision features have {sus.plain.shape[-1]} channels, the key's "
                                 f"subspace {q.shape[0]}: verify with alignment on")

@@ -1,7 +1,7 @@
 """The owner's secrets of a run, drawn at random: the secret message and the carrier key.
 
 An adversary who knows the paper, this code and every default can embed a public secret themselves: with the
-paper's printed ``010101`` and the carrier's key 0, the invariance attack needs nothing leaked. So every preset but
+paper's printed message (``PAPER_SECRET``) and the carrier's key 0, the invariance attack needs nothing leaked. So every preset but
 ``paper`` has ``guard.owner_secret = 'draw'`` and ``guard.carrier_key = 'draw'``: the first stage of a run that
 needs them draws a message of the carrier's size and 128 bits of carrier key with ``secrets`` (the OS's CSPRNG)
 and keeps them in ``<run>/owner-secrets.json``; every later stage of the run reads them back. The ownership key

@@ -11,7 +11,7 @@ to measure, so it bounds what one leaked secret can cost the owner.
 ``secret`` says what the attacker embeds, from what they hold:
 
 - ``leaked``: the owner's secret and carrier key, read from the owner's key (a leaked key);
-- ``paper``: the guess anyone can make from the paper and the package: its printed message ``010101`` on the
+- ``paper``: the guess anyone can make from the paper and the package: its printed message (``PAPER_SECRET``) on the
   run's carrier with the carrier's default key 0;
 - ``random``: one carrier key and message of the attacker's own (drawn from the attack's seed), on the run's
   carrier: what a guess of the secret is worth when it is wrong;
