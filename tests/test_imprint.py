@@ -257,9 +257,10 @@ def test_several_keys_per_release_train_and_each_has_its_exact_test(smoke_cfg):
     from guardvla.stages.protect import protect
     from guardvla.stages.workflow import checkpoint, cotrain_key, evidence_section, run_dir
 
+    # the run's drawn secret is not one of the extra secrets (a fixed owner's secret here: drawn, it could be)
     cfg = apply_overrides(dataclasses.replace(smoke_cfg, name="multikey"),
-                          ["guard.imprint.method=keyed-head", "guard.imprint.key=draw", "guard.imprint.hidden=8",
-                           "guard.imprint.extra_secrets=110011,001110", "guard.plan.decoy=0"])
+                          ["guard.owner_secret=010111", "guard.imprint.method=keyed-head", "guard.imprint.key=draw",
+                           "guard.imprint.hidden=8", "guard.imprint.extra_secrets=110011,001110", "guard.plan.decoy=0"])
     protect(cfg, only=["watermarked", "clean-1"], progress=False)
     saved = json.loads((run_dir(cfg) / "models" / "watermarked" / "train_config.json").read_text())["objective"]
     assert [e["secret"] for e in saved["extra"]] == ["110011", "001110"] and len({saved["key"], *(e["key"] for e in saved["extra"])}) == 3
