@@ -70,6 +70,24 @@ def test_reusing_a_run_folder_with_other_settings_is_refused(smoke_cfg, tiny_dat
     assert again.steps == smoke_cfg.train.steps
 
 
+def test_a_moved_base_is_the_same_start_and_another_base_is_refused(smoke_cfg, tiny_dataset, tmp_path):
+    """The starting checkpoint compares by its weights: a checkout moved elsewhere (the same base at another
+    path) reuses its runs; a base with other weights is another run."""
+    import shutil
+
+    from guardvla.config import GuardVLAError
+
+    base = _train(smoke_cfg, tiny_dataset, tmp_path / "base")
+    _train(smoke_cfg, tiny_dataset, tmp_path / "run", init_from=base.checkpoint)
+    moved = tmp_path / "elsewhere" / "final"
+    shutil.copytree(base.checkpoint, moved)
+    assert _train(smoke_cfg, tiny_dataset, tmp_path / "run", init_from=moved).steps == smoke_cfg.train.steps
+    other = _train(dataclasses.replace(smoke_cfg, train=dataclasses.replace(smoke_cfg.train, lr=1e-2)),
+                   tiny_dataset, tmp_path / "other-base")
+    with pytest.raises(GuardVLAError, match="started from other weights"):
+        _train(smoke_cfg, tiny_dataset, tmp_path / "run", init_from=other.checkpoint)
+
+
 def test_snapshots_are_kept_loadable_and_merged(smoke_cfg, tiny_dataset, tmp_path):
     from guardvla.training.trainer import snapshots
 

@@ -29,7 +29,7 @@ from tqdm import tqdm
 from guardvla import constants as K
 from guardvla.config import GuardVLAError, hash_view
 from guardvla.data.loader import BatchSampler, ChunkDataset
-from guardvla.io import JsonlLogger, atomic_save, atomic_write_json, readable
+from guardvla.io import JsonlLogger, atomic_save, atomic_write_json, readable, sha256_file
 from guardvla.models import VLA, ModelConfig, create_model, from_pretrained
 from guardvla.precision import resolve as resolve_precision
 from guardvla.training.augment import prepare_images
@@ -171,7 +171,8 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     inputs = {"train": cfg.to_dict(), "model": model_cfg.to_dict(), "dataset": str(dataset_root),
-              "init_from": str(init_from) if init_from else None, "seed": seed}
+              "init_from": str(init_from) if init_from else None,
+              "init_digest": weights_digest(init_from) if init_from else None, "seed": seed}
     if objective_config is not None:
         inputs["objective"] = objective_config
     _check_same_run(out, inputs)
@@ -300,13 +301,34 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
     return result
 
 
+def weights_digest(folder: Path | str) -> str | None:
+    """sha256 (16 hex) of a checkpoint folder's weights: what a run started from, wherever the folder lies."""
+    w = Path(folder) / "model.safetensors"
+    return sha256_file(w)[:16] if w.is_file() else None
+
+
+def _same_init(saved: dict, inputs: dict) -> bool:
+    """The same starting checkpoint: the same weights (a run folder from before digests were recorded: its saved
+    path's weights, when that path still exists), or, without weights to compare, the same path."""
+    old = saved.get("init_digest") or (weights_digest(saved["init_from"]) if saved.get("init_from") else None)
+    new = inputs.get("init_digest")
+    if old is not None and new is not None:
+        return old == new
+    return saved.get("init_from") == inputs.get("init_from")
+
+
 def _check_same_run(out: Path, inputs: dict) -> None:
-    """A run folder holds one run: resuming or reusing it with other settings is an error, not a silent mix."""
+    """A run folder holds one run: resuming or reusing it with other settings is an error, not a silent mix. The
+    starting checkpoint compares by its weights, so a moved checkout (another path to the same base) resumes."""
     p = out / "train_config.json"
     if not p.is_file():
         return
     saved = hash_view(json.loads(p.read_text()))
     inputs = hash_view(inputs)  # fields added later compare equal to their default
+    if not _same_init(saved, inputs):
+        raise GuardVLAError(f"{out} holds a run that started from other weights (init_from {saved.get('init_from')}, "
+                            f"now {inputs.get('init_from')}); choose another run name or delete the folder")
+    saved, inputs = ({k: v for k, v in d.items() if k not in ("init_from", "init_digest")} for d in (saved, inputs))
     # settings that do not change what is trained (precision: the arithmetic, not the recipe; HASH_FIXED)
     ignore = {"max_minutes", "save_every", "snapshot_every", "log_every", "num_threads", "precision"}
     for key, new in inputs.items():
