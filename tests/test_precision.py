@@ -32,13 +32,25 @@ def test_auto_is_fp32_without_native_bf16(monkeypatch, fresh_auto):
     assert P.resolve("auto", "cpu") == "fp32"
 
 
-def test_auto_follows_the_probe_with_native_bf16(monkeypatch, fresh_auto):
+def test_auto_is_bf16_with_native_bf16_and_never_times_anything(monkeypatch, fresh_auto):
     monkeypatch.setattr(P, "native_bf16", lambda: True)
-    monkeypatch.setattr(P, "probe", lambda: {"fp32_s": 1.0, "bf16_s": 0.5})
+    monkeypatch.setattr(P, "probe", lambda: pytest.fail("auto must not depend on a timing"))
     assert P.auto_precision("cpu") == "bf16"
-    P.auto_precision.cache_clear()
-    monkeypatch.setattr(P, "probe", lambda: {"fp32_s": 1.0, "bf16_s": 0.95})  # not 10% faster: fp32
-    assert P.auto_precision("cpu") == "fp32"
+
+
+def test_two_fresh_processes_resolve_auto_alike(monkeypatch):
+    """The same machine, two processes: the same precision (it once came from a timing probe, which could differ
+    between two runs of one recipe and give two different models for one config)."""
+    import subprocess
+    import sys
+
+    monkeypatch.delenv("GUARDVLA_PRECISION", raising=False)
+    code = "from guardvla.precision import auto_precision, native_bf16; print(auto_precision('cpu'), native_bf16())"
+    got = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+           for _ in range(2)}
+    assert len(got) == 1
+    precision, native = got.pop().split()
+    assert precision == ("bf16" if native == "True" else "fp32")
 
 
 def test_environment_override_and_bad_values(monkeypatch, fresh_auto):

@@ -49,6 +49,25 @@ def test_two_steps_then_resume_matches_uninterrupted(smoke_cfg, tiny_dataset, tm
     assert json.loads((tmp_path / "resumed" / "train_config.json").read_text())["seed"] == 0
 
 
+def test_a_resumed_run_keeps_the_precision_it_started_in(smoke_cfg, tiny_dataset, tmp_path, monkeypatch):
+    """A run started in one precision and resumed where 'auto' means the other finishes in the one it started in."""
+    from guardvla import precision as P
+
+    cfg = dataclasses.replace(smoke_cfg, train=dataclasses.replace(smoke_cfg.train, steps=4, save_every=2,
+                                                                   precision="auto"))
+    _crash_at_step_3(cfg, tiny_dataset, tmp_path / "run")
+    saved = json.loads((tmp_path / "run" / "train_config.json").read_text())["precision_resolved"]
+    other = "fp32" if saved == "bf16" else "bf16"
+    monkeypatch.setenv("GUARDVLA_PRECISION", other)
+    P.auto_precision.cache_clear()
+    try:
+        assert P.resolve("auto", "cpu") == other
+        assert _train(cfg, tiny_dataset, tmp_path / "run").steps == 4
+    finally:
+        P.auto_precision.cache_clear()
+    assert json.loads((tmp_path / "run" / "train_config.json").read_text())["precision_resolved"] == saved
+
+
 def test_lora_and_base_init(smoke_cfg, tiny_dataset, tmp_path):
     base = _train(smoke_cfg, tiny_dataset, tmp_path / "base")
     cfg = dataclasses.replace(smoke_cfg, train=dataclasses.replace(smoke_cfg.train, lora=True, freeze_vision=True))

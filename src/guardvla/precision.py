@@ -1,13 +1,16 @@
-"""Numeric precision and the machine record: ``precision='auto'`` resolved once per process.
+"""Numeric precision and the machine record: ``precision='auto'`` resolved from the hardware's capabilities.
 
 Every config that picks a precision (training recipes, co-training, the behaviour watermark) takes 'auto' (the
-default), 'bf16' (autocast) or 'fp32'. 'auto' resolves here, once per process and device:
+default), 'bf16' (autocast) or 'fp32'. 'auto' resolves here from capabilities alone, never from a timing, so the
+same recipe on the same kind of machine always trains in the same precision (one config, one model):
 
 - CUDA: bf16 where the GPU supports it (``torch.cuda.is_bf16_supported()``), else fp32.
-- CPU without native bf16 (no AVX512-BF16 and no AMX: ``torch.cpu``'s capability checks, which read CPUID):
-  fp32. There bf16 autocast is emulated and about 18x slower (facts.md: 11.4 s against 0.6 s per training step).
-- CPU with native bf16: a short probe (a 256-512-256 MLP forward and backward on 2,048 rows, best of 3 after a
-  warm-up) in both precisions; bf16 only where it is at least 10% faster.
+- CPU: bf16 where it computes bf16 natively (AVX512-BF16 or AMX: ``torch.cpu``'s capability checks, which read
+  CPUID), else fp32. Without them bf16 autocast is emulated and about 18x slower (facts.md: 11.4 s against 0.6 s
+  per training step).
+
+A resumed training run keeps the precision it started in (training/trainer.py reads its train_config.json).
+``probe`` times both precisions on this CPU for the precision benchmark; no decision reads it.
 
 The choice never changes what a cache entry is called (``configs.HASH_FIXED``): a model trained in bf16 on one
 machine is the same cache entry as in fp32 on another. What a run resolved to is written beside its config
@@ -27,8 +30,6 @@ from pathlib import Path
 import torch
 
 PRECISIONS = ("auto", "bf16", "fp32")
-BF16_MARGIN = 0.9
-"""bf16 is chosen only where the probe's bf16 time is below this fraction of fp32's."""
 
 
 def native_bf16() -> bool:
@@ -80,10 +81,7 @@ def auto_precision(device_type: str = "cpu") -> str:
         return env
     if device_type == "cuda":
         return "bf16" if torch.cuda.is_available() and torch.cuda.is_bf16_supported() else "fp32"
-    if not native_bf16():
-        return "fp32"
-    p = probe()
-    return "bf16" if p["bf16_s"] < BF16_MARGIN * p["fp32_s"] else "fp32"
+    return "bf16" if native_bf16() else "fp32"
 
 
 def resolve(precision: str, device: torch.device | str | None = None) -> str:

@@ -181,7 +181,10 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
         return TrainResult(out / FINAL, r["steps"], r["minutes"], r["steps_per_second"], r["final_loss"])
 
     # --- setup -------------------------------------------------------------------------------------------
-    precision = resolve_precision(cfg.precision)  # 'auto' -> what is faster here (guardvla.precision)
+    precision = resolve_precision(cfg.precision)  # 'auto' -> what this hardware computes natively
+    started = _started_precision(out)
+    if cfg.precision == "auto" and started is not None and latest_checkpoint(out) is not None:
+        precision = started  # a resumed run keeps the arithmetic it started in, wherever it resumes
     mixed = "bf16" if precision == "bf16" else "no"
     if AcceleratorState._shared_state.get("_mixed_precision", mixed) != mixed:
         # accelerate keeps one state per process and refuses another precision later (a bf16 training, then an
@@ -299,6 +302,13 @@ def train(cfg: TrainConfig, model_cfg: ModelConfig, dataset_root: Path, out: Pat
                                                 "final_loss": result.final_loss})
         shutil.rmtree(out / "checkpoints", ignore_errors=True)
     return result
+
+
+def _started_precision(out: Path) -> str | None:
+    """The precision a run folder's training resolved to when it started (None: not started, or not recorded)."""
+    p = out / "train_config.json"
+    got = json.loads(p.read_text()).get("precision_resolved") if p.is_file() else None
+    return got if got in ("bf16", "fp32") else None
 
 
 def weights_digest(folder: Path | str) -> str | None:
