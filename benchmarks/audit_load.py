@@ -21,8 +21,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def main() -> int:
     from guardvla.experiments import audit_load as A
-    from guardvla.experiments.fuzz import task_checkpoint
     from guardvla.io import atomic_write_json
+    from guardvla.run.pipeline import shipped_task_checkpoint as task_checkpoint
     from guardvla.run.presets import get_preset
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

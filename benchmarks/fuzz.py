@@ -1,5 +1,6 @@
 """Bad inputs at every boundary (checkpoints, data sets, keys, configs, tokens, registries, server frames, hostile
-servers), each with what must happen: guardvla.experiments.fuzz.
+servers), each with what must happen: the harness guardvla_fuzz.harness (a test tool beside the library, which never
+imports it; its cases also run as tests/test_fuzz.py).
 
     python benchmarks/fuzz.py [--kinds checkpoint,key,...] [--seed 0] [--out benchmarks/results/fuzz.json]
 
@@ -19,7 +20,7 @@ RESULTS = Path(__file__).parent / "results"
 
 
 def main() -> int:
-    from guardvla.experiments import fuzz as Z
+    from guardvla_fuzz import harness as Z
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--kinds", default=",".join(Z.KINDS), help=f"comma-separated, of {', '.join(Z.KINDS)}")

@@ -31,10 +31,10 @@ def benign() -> str | None:
 
 
 def study(module: str, fn: str, file: str):
-    """A table of a study: ``guardvla.experiments.<module>.<fn>`` of its results file (None while missing)."""
+    """A table of a study: ``guardvla.experiments.<module>.<fn>`` (or a dotted module's) of its results file."""
     def table() -> str | None:
-        r = load(file)
-        return None if r is None else getattr(importlib.import_module(f"guardvla.experiments.{module}"), fn)(r)
+        r, mod = load(file), module if "." in module else f"guardvla.experiments.{module}"
+        return None if r is None else getattr(importlib.import_module(mod), fn)(r)
     return table
 
 
@@ -47,7 +47,7 @@ STUDY_TABLES = {  # table name -> (study module, its table function, the results
     **{n: (n, "table", f"{n}.json") for n in (
         "precision", "libero", "libero_experts", "behavior", "families", "ablation", "sensitivity", "baselines", "carriers",
         "verification", "causal", "imprint_probe", "robustness_parts", "audit_load", "own_data", "adversary")},
-    "fuzz": ("fuzz", "summary_table", "fuzz.json"), "evidence": ("evidence", "full_table", "evidence.json"),
+    "fuzz": ("guardvla_fuzz.harness", "summary_table", "fuzz.json"), "evidence": ("evidence", "full_table", "evidence.json"),
     "evidence_summary": ("evidence", "summary_table", "evidence.json"), "demo": ("fresh_clone", "table", "demo.json"),
     **{n: ("verification", f"{n}_table", "verification.json") for n in ("detectors", "diagnostics")},
     **{f"ablation{s}": ("ablation", "table", f"ablation{s}.json") for s in ("_ordinary", "_head_steps")},

@@ -1,4 +1,4 @@
-"""The fuzz study's cases (guardvla.experiments.fuzz) as tests: every bad input ends as expected."""
+"""The fuzz study's cases (guardvla_fuzz.harness) as tests: every bad input ends as expected."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from guardvla.experiments import fuzz as Z
+from guardvla_fuzz import harness as Z
 
 
 @pytest.fixture(scope="module")

@@ -153,7 +153,7 @@ def _attacker(db: Path) -> sqlite3.Connection:
 
 
 def test_replace_and_insert_below_the_head_are_refused_by_the_triggers(tmp_path):
-    from guardvla.experiments.fuzz import audit_log
+    from guardvla_fuzz.harness import audit_log
 
     db, receipts = audit_log(tmp_path)
     from guardvla.ledger import Registry
@@ -181,7 +181,7 @@ WANT = {"replace": "audit 1 was changed", "delete-middle": "ids jump", "dropped-
 
 
 def test_every_log_attack_has_its_expected_problem():
-    from guardvla.experiments.fuzz import LOG_ATTACKS
+    from guardvla_fuzz.harness import LOG_ATTACKS
 
     assert set(WANT) == set(LOG_ATTACKS)
 
@@ -189,7 +189,7 @@ def test_every_log_attack_has_its_expected_problem():
 @pytest.mark.parametrize("attack", sorted(WANT))
 def test_audit_verify_detects_tampering(tmp_path, attack):
     from guardvla.ledger import Registry
-    from guardvla.experiments.fuzz import LOG_ATTACKS, audit_log, tamper
+    from guardvla_fuzz.harness import LOG_ATTACKS, audit_log, tamper
 
     db, receipts = audit_log(tmp_path)
     tamper(db, attack)
@@ -202,7 +202,7 @@ def test_audit_verify_detects_tampering(tmp_path, attack):
 
 def test_audit_verify_on_the_command_line(tmp_path):
     from guardvla.cli.main import main
-    from guardvla.experiments.fuzz import audit_log, tamper
+    from guardvla_fuzz.harness import audit_log, tamper
 
     db, receipts = audit_log(tmp_path)
     rc = tmp_path / "receipt.json"

@@ -120,6 +120,16 @@ def shipped_task_model(name: str) -> Path | None:
     return p if (p / "final" / "config.json").is_file() and (p / "result.json").is_file() else None
 
 
+def shipped_task_checkpoint() -> Path:
+    """The final folder of the first task model the package ships (a real checkpoint for tools and tests)."""
+    from importlib.resources import files
+
+    found = sorted(Path(str(files("guardvla") / "assets" / "task")).glob("*/final"))
+    if not found:
+        raise GuardVLAError("this install ships no task model (src/guardvla/assets/task is empty)")
+    return found[0]
+
+
 def ensure_task_model(cfg: RunConfig, progress: bool = True, use_shipped: bool = True) -> tuple[Path, dict[str, Any]]:
     """The suite's clean fine-tune of the base with the run's recipe (``guardvla benign`` trains the same model):
     the common starting point of the GuardVLA variants on the embedded default. Shipped for the default preset,

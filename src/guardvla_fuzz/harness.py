@@ -46,7 +46,6 @@ from typing import Any, Callable
 
 import numpy as np
 
-import guardvla.models
 from guardvla import constants as K
 from guardvla.audit import protocol as P
 from guardvla.audit.client import AuditClient
@@ -62,11 +61,13 @@ from guardvla.data import format as F
 from guardvla.data.loader import ChunkDataset
 from guardvla.guard.key import FILES, SIGNATURE, OwnershipKey, load_key, sign_key
 from guardvla.guard.trigger import new_trigger_modules
+from guardvla.guard.verdict import COPY, CRASHED, Verdict
 from guardvla.io import atomic_write_json, sha256_file
 from guardvla.ledger import CHAIN_FIELDS, GENESIS, TRIGGERS, Registry, row_hash
 from guardvla.models import from_pretrained
 from guardvla.models.base import architecture
 from guardvla.precision import machine_record
+from guardvla.run.pipeline import shipped_task_checkpoint
 from guardvla.run.presets import get_preset
 from guardvla.signing import Identity
 
@@ -88,7 +89,7 @@ class Case:
 
 
 def task_checkpoint() -> Path:
-    return next((Path(guardvla.models.__file__).parents[1] / "assets" / "task").glob("*/final"))
+    return shipped_task_checkpoint()
 
 
 def _one_line(fn: Callable[[], Any]) -> tuple[str, str]:
@@ -740,8 +741,8 @@ def audit_log(folder: Path, n: int = 5) -> tuple[Path, list[dict[str, Any]]]:
     db, receipts = folder / "log.db", []
     with Registry(db) as reg:
         for i in range(n):
-            receipts.append(reg.log_audit({"suspect": f"s{i}", "decision": ["CRASHED", "COPY"][i % 2],
-                                           "sr": 0.5 + i / 10, "wic": 0.1 * i}, key))
+            receipts.append(reg.log_audit(Verdict(suspect=f"s{i}", decision=[CRASHED, COPY][i % 2], rule="fuzz",
+                                                  sr=0.5 + i / 10, tau_sr=0.6, mode="local", wic=0.1 * i), key))
     return db, receipts
 
 
@@ -893,7 +894,7 @@ __all__ = ["Case", "KINDS", "LOG_ATTACKS", "run", "table", "cli", "owner_key", "
 
 
 def summary_table(r: dict) -> str:
-    """The fuzz study by kind (experiments/fuzz.table) with its totals."""
+    """The fuzz study by kind (table) with its totals."""
     m = r["machine"]
     return (table(r) + f"\n\ntracebacks {r['tracebacks']}, accepted bad {r['accepted_bad']}, server errors "
             f"{r['server_errors']}, lost {r['lost']}; the server answering after all of it: "
