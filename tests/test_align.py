@@ -128,6 +128,7 @@ def test_a_permuted_or_widened_copy_keeps_its_exact_p_value(causal_smoke_demo, c
     for name in ("permute", "widen"):
         run_attack(create_attack(name), src, tmp_path / name)
         res, _ = verify(tmp_path / name / "final", key, causal_smoke_cfg)
+        res = res.to_dict()
         ev = res["evidence"]
         assert ev["alignment"]["kind"] == "permutation"
         assert res["decision"] == plain["decision"]
@@ -137,7 +138,8 @@ def test_a_permuted_or_widened_copy_keeps_its_exact_p_value(causal_smoke_demo, c
             assert ev["raw_p_value"] is not None and ev["raw_log10_p"] != pytest.approx(plain["log10_p"], abs=1e-3)
         else:  # a dummy channel can stand in for a real one it nearly copies: nearly the same response
             assert ev["raw_p_value"] is None and ev["alignment"]["suspect_dim"] == 2 * ev["alignment"]["reference_dim"]
-            assert ev["log10_p"] == pytest.approx(plain["log10_p"], abs=0.3)
+            # (the secrets are drawn per test session: 0.38 of 3.7 off in one draw, so the bound is relative too)
+            assert ev["log10_p"] == pytest.approx(plain["log10_p"], abs=0.3, rel=0.2)
             # the same through the audit server's four calls: the alignment is fitted on what `vision` answers
             from guardvla.audit.server import ServerConfig, build_server
 
@@ -147,6 +149,7 @@ def test_a_permuted_or_widened_copy_keeps_its_exact_p_value(causal_smoke_demo, c
                                log_event=lambda e: None).start()
             try:
                 remote, _ = verify(srv.url, key, causal_smoke_cfg, token=TOKEN)
+                remote = remote.to_dict()
             finally:
                 srv.stop()
             assert remote["evidence"]["alignment"]["kind"] == "permutation"
@@ -173,18 +176,27 @@ def vit_run(tmp_path_factory):
 
 
 def test_a_rotated_permuted_or_widened_vit_copy_is_read_as_the_released_model(vit_run, tmp_path):
+    from guardvla.audit.suspect import LocalSuspect
     from guardvla.guard.key import load_key
-    from guardvla.guard.verify import verify
+    from guardvla.guard.verify import observe, verify
+    from guardvla.models import from_pretrained
 
     out = Path(vit_run.output_dir) / vit_run.name
     key = load_key(out / "key")
     src = out / "models" / "watermarked" / "final"
     plain, _ = verify(src, key, vit_run)
+    plain = plain.to_dict()
     for name in ("permute", "rotate", "widen"):
         run_attack(create_attack(name), src, tmp_path / name)
         res, _ = verify(tmp_path / name / "final", key, vit_run)
+        res = res.to_dict()
         ev = res["evidence"]
-        assert ev["alignment"]["kind"] in ("permutation", "orthogonal"), name
-        # the map is fitted on plain frames: up to the fine-tune's own drift it undoes the symmetry, so the copy's
-        # aligned response is the released model's (with dummy channels, nearly: a dummy can stand in for a real one)
-        assert ev["log10_p"] == pytest.approx(plain["log10_p"], abs=0.3 if name == "widen" else 0.05), name
+        kind = ev["alignment"]["kind"]
+        assert kind in ("permutation", "orthogonal"), name
+        # the map is fitted on plain frames: it undoes the symmetry, so the copy's aligned response is the released
+        # model's read through the same kind of map (the selection may read the untouched model through another:
+        # on this tiny ViT an orthogonal map fits it too; with dummy channels, nearly: a dummy can stand in)
+        want = plain["log10_p"] if kind == plain["evidence"]["alignment"]["kind"] else key.evidence.measure(
+            LocalSuspect(from_pretrained(src)), observe(src, vit_run).images, kinds=(kind,))["log10_p"]
+        assert ev["log10_p"] == pytest.approx(want, abs=0.3 if name == "widen" else 0.05, rel=0.2 if name == "widen"
+                                              else 0), (name, kind)

@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 
 from guardvla.audit import protocol as P
 from guardvla.config import GuardVLAError
+from guardvla.guard.verdict import COPY, Verdict
 
 TOKEN = "test-token-0123456789"
 
@@ -254,9 +255,11 @@ def test_remote_and_local_verification_agree(smoke_demo, smoke_cfg, tmp_path, ca
     suspect = out / "models" / "watermarked" / "final"
     key = load_key(out / "key")
     local, s_local = verify(suspect, key, smoke_cfg)
+    local = local.to_dict()
     srv = build_server(suspect, {TOKEN: "verifier"}, ServerConfig(port=0), log_event=lambda e: None).start()
     try:
         remote, s_remote = verify(srv.url, key, smoke_cfg, token=TOKEN)
+        remote = remote.to_dict()
         assert remote["mode"] == "remote" and local["mode"] == "local"
         assert remote["decision"] == local["decision"] and remote["sr"] == local["sr"]
         assert remote["suspect_views"] == local["suspect_views"] == 2  # the thresholds for what it reads
@@ -316,10 +319,10 @@ def test_registry_migrates_an_old_file_and_refuses_a_newer_one(tmp_path):
 
 def test_registry_is_safe_under_concurrent_writers(tmp_path):
     db, key = tmp_path / "r.db", _fake_key(tmp_path / "key", "a")
-    code = ("import sys; from guardvla.ledger import Registry\n"
+    code = ("import sys; from guardvla.ledger import Registry; from guardvla.guard.verdict import Verdict\n"
             "r = Registry(sys.argv[1])\n"
-            "for i in range(25): r.log_audit({'suspect': f'{sys.argv[3]}-{i}', 'decision': 'COPY', 'sr': 1.0,"
-            " 'wic': 0.5}, sys.argv[2])\n")
+            "for i in range(25): r.log_audit(Verdict(suspect=f'{sys.argv[3]}-{i}', decision='COPY', rule='test', "
+            "sr=1.0, tau_sr=0.5, mode='local', wic=0.5), sys.argv[2])\n")
     procs = [subprocess.Popen([sys.executable, "-c", code, str(db), str(key), f"w{w}"]) for w in range(4)]
     assert all(p.wait(120) == 0 for p in procs)
     from guardvla.ledger import Registry
@@ -345,7 +348,7 @@ def test_registry_add_show_and_key_checks(tmp_path, capsys, monkeypatch):
             "views": ["image_third"], "cotrain": CotrainConfig().to_dict(), "architecture": architecture(model),
             "cotrain_models": {}, "thresholds": {}}
     uncal = OwnershipKey(meta, p_t, h_c).save(tmp_path / "uncal")
-    cal = OwnershipKey(meta | {"thresholds": {"tau_wic": 0.1, "p_min": 0.5, "null_wics": [0.01],
+    cal = OwnershipKey(meta | {"thresholds": {"tau_wic": 0.1, "p_min": 0.5, "delta_sr": 0.05, "null_wics": [0.01],
                                               "reference_histogram": [1]}}, p_t, h_c).save(tmp_path / "key")
     with Registry(tmp_path / "r.db") as reg:
         with pytest.raises(GuardVLAError, match="not calibrated"):
@@ -364,7 +367,10 @@ def test_registry_add_show_and_key_checks(tmp_path, capsys, monkeypatch):
 
     db = ["--registry", str(tmp_path / "r.db")]
     with Registry(tmp_path / "r.db") as reg:
-        aid = reg.log_audit({"suspect": "s1", "decision": "COPY", "sr": 0.9, "wic": 0.8}, cal, tmp_path / "rep.md")["audit_id"]
+        v = Verdict(suspect="s1", decision=COPY, rule="test", sr=0.9, tau_sr=0.5, mode="local", wic=0.8)
+        aid = reg.log_audit(v, cal, tmp_path / "rep.md")["audit_id"]
+        with pytest.raises(GuardVLAError, match="records a Verdict"):
+            reg.log_audit(v.to_dict(), cal)
     capsys.readouterr()
     assert main(["registry", "list", *db]) == 0 and json.loads(capsys.readouterr().out)[0]["audits"] == 1
     assert main(["registry", "show", "m", *db]) == 0

@@ -93,9 +93,9 @@ def test_record_decides_with_the_sr_gate_and_the_threshold():
     th = B.calibrate(np.linspace(0.0, 0.3, 40), B.BehaviorConfig(floor=0.5))
     assert th["tau_wic"] == 0.5 and th["tau_wic_quantile"] <= 0.3
     sr = {"sr": 1.0, "episodes": 200}
-    assert B.behavior_record("w", np.full(20, 0.9), sr, 0.8, th, [0.1, 0.2])["decision"] == "COPY"
-    assert B.behavior_record("c", np.full(20, 0.1), sr, 0.8, th, [0.1, 0.2])["decision"] == "UNWATERMARKED"
-    assert B.behavior_record("x", np.full(20, 0.9), {"sr": 0.2, "episodes": 200}, 0.8, th, [0.1])["decision"] == "CRASHED"
+    assert B.behavior_record("w", np.full(20, 0.9), sr, 0.8, th, [0.1, 0.2]).decision == "COPY"
+    assert B.behavior_record("c", np.full(20, 0.1), sr, 0.8, th, [0.1, 0.2]).decision == "UNWATERMARKED"
+    assert B.behavior_record("x", np.full(20, 0.9), {"sr": 0.2, "episodes": 200}, 0.8, th, [0.1]).decision == "CRASHED"
 
 
 def test_rollouts_record_end_effector_paths_and_the_lift_motion_rises():

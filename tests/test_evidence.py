@@ -50,13 +50,14 @@ def test_imprint_keys_are_drawn_once_per_secret_and_change_the_head(tmp_path):
         ImprintConfig(key="abc")
 
 
-def test_decide_p():
-    from guardvla.guard import thresholds as T
+def test_decide_by_the_exact_p_value():
+    from guardvla.guard.verdict import COPY, CRASHED, UNWATERMARKED, decide
 
-    assert T.decide_p(0.1, 0.5, 1e-9, 1e-6) == T.CRASHED
-    assert T.decide_p(0.9, 0.5, 1e-9, 1e-6) == T.COPY
-    assert T.decide_p(0.9, 0.5, 1e-6, 1e-6) == T.COPY
-    assert T.decide_p(0.9, 0.5, 2e-6, 1e-6) == T.UNWATERMARKED
+    assert decide(0.1, 0.5, p_value=1e-9, alpha=1e-6) == CRASHED
+    assert decide(0.9, 0.5, p_value=1e-9, alpha=1e-6) == COPY
+    assert decide(0.9, 0.5, p_value=1e-6, alpha=1e-6) == COPY
+    assert decide(0.9, 0.5, p_value=2e-6, alpha=1e-6) == UNWATERMARKED
+    assert decide(0.9, 0.5, p_value=2e-6, alpha=1e-6, wic=1.0, tau_wic=0.5) == UNWATERMARKED  # exact test first
 
 
 def test_the_reference_itself_has_no_evidence(causal_smoke_demo, causal_smoke_cfg):
@@ -91,11 +92,13 @@ def test_verification_decides_by_the_exact_p_value_locally_and_remotely(causal_s
     suspect = out / "models" / "watermarked" / "final"
     key = load_key(out / "key")
     local, _ = verify(suspect, key, causal_smoke_cfg)
+    local = local.to_dict()
     for protocol, scheme in (("guardvla", ""), ("openpi", "openpi+")):  # ours, and openpi's framing
         srv = build_server(suspect, {TOKEN: "verifier"}, ServerConfig(port=0, protocol=protocol),
                            log_event=lambda e: None).start()
         try:
             remote, _ = verify(scheme + srv.url, key, causal_smoke_cfg, token=TOKEN)
+            remote = remote.to_dict()
         finally:
             srv.stop()
         assert remote["decision"] == local["decision"]
@@ -137,10 +140,10 @@ def test_the_floor_rule_needs_an_exact_test(smoke_demo, smoke_cfg, causal_smoke_
     shutil.copytree(Path(causal_smoke_cfg.output_dir) / causal_smoke_cfg.name / "key", tmp_path / "key")
     keyed = load_key(tmp_path / "key")  # a copy: calibration rewrites the key
     th = calibrate_key(keyed, {}, 4, 1.0, apply_overrides(causal_smoke_cfg, floor))
-    assert th["tau_wic"] == 0.5 and th["null_models"] == [] and th["false_claim_bound"] is None
-    keyed.meta["thresholds"] = th
+    assert th.tau_wic == 0.5 and th.null_models == () and th.false_claim_bound is None
+    keyed.meta["thresholds"] = th.to_dict()
     keyed.save(tmp_path / "floor-key")
-    assert load_key(tmp_path / "floor-key", require_signed=True).thresholds["tau_wic"] == 0.5  # loads, signed
+    assert load_key(tmp_path / "floor-key", require_signed=True).thresholds.tau_wic == 0.5  # loads, signed
 
 
 def test_a_key_tests_only_the_subspace_its_model_was_trained_on(smoke_demo, smoke_cfg, causal_smoke_demo,

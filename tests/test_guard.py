@@ -14,6 +14,7 @@ import torch
 from guardvla.config import ConfigError, GuardVLAError
 from guardvla.configs.guard import CotrainConfig, GuardConfig, PlanConfig
 from guardvla.guard import thresholds as T
+from guardvla.guard.verdict import COPY, CRASHED, INCONCLUSIVE, UNWATERMARKED, decide
 from guardvla.guard.plan import model_plan
 
 
@@ -97,9 +98,10 @@ def test_tau_wic_quantile_dkw_and_p_value():
     assert r["false_claim_bound"] == pytest.approx(0.01 + r["dkw_epsilon"])
     assert T.rank_p_value(0.9, [0.1, 0.2, 0.95]) == pytest.approx(2 / 4)
     assert T.rank_p_value(0.99, [0.1, 0.2, 0.3]) == pytest.approx(1 / 4)
-    assert T.decide(0.1, 0.5, 1.0, 0.2) == T.CRASHED
-    assert T.decide(0.9, 0.5, 0.1, 0.2) == T.UNWATERMARKED
-    assert T.decide(0.9, 0.5, 0.3, 0.2) == T.COPY
+    assert decide(0.1, 0.5, wic=1.0, tau_wic=0.2) == CRASHED
+    assert decide(0.9, 0.5, wic=0.1, tau_wic=0.2) == UNWATERMARKED
+    assert decide(0.9, 0.5, wic=0.3, tau_wic=0.2) == COPY
+    assert decide(0.9, 0.5) == INCONCLUSIVE  # nothing read
     with pytest.raises(GuardVLAError):
         T.tau_wic([], 0.01, 0.05)
 
@@ -108,8 +110,8 @@ def test_tau_wic_floor_only_raises_the_threshold():
     tiny = np.full(500, 2e-5)  # a detector so sure of its nulls that the quantile rule alone claims WIC 5e-4
     r = T.tau_wic(tiny, 0.01, 0.05, floor=0.5)
     assert r["tau_wic_quantile"] == pytest.approx(2e-5) and r["tau_wic"] == 0.5 and r["wic_floor"] == 0.5
-    assert T.decide(0.9, 0.5, 5e-4, r["tau_wic"]) == T.UNWATERMARKED
-    assert T.decide(0.9, 0.5, 5e-4, T.tau_wic(tiny, 0.01, 0.05)["tau_wic"]) == T.COPY
+    assert decide(0.9, 0.5, wic=5e-4, tau_wic=r["tau_wic"]) == UNWATERMARKED
+    assert decide(0.9, 0.5, wic=5e-4, tau_wic=T.tau_wic(tiny, 0.01, 0.05)["tau_wic"]) == COPY
     s = np.linspace(0, 1, 1001)  # a floor below the quantile changes nothing
     assert T.tau_wic(s, 0.01, 0.05, floor=0.5)["tau_wic"] == pytest.approx(0.99)
 
@@ -192,10 +194,10 @@ def test_demo_smoke_end_to_end(smoke_demo, smoke_cfg, capsys, tmp_path):
     rec = smoke_demo
     names = {r["name"] for r in rec["models"]}
     assert {"watermarked", "clean-1", "noise-1", "null-clean-1", "heldout-clean-1", "other-owner", "base"} <= names
-    assert all(r["decision"] in (T.CRASHED, T.UNWATERMARKED, T.COPY) for r in rec["models"])
+    assert all(r["decision"] in (CRASHED, UNWATERMARKED, COPY) for r in rec["models"])
     out = Path(smoke_cfg.output_dir) / smoke_cfg.name
     key = load_key(out / "key")
-    assert key.thresholds["null_models"] == ["null-clean-1", "null-noise-1"]
+    assert key.thresholds.null_models == ("null-clean-1", "null-noise-1")
     res = json.loads((out / "verify" / "watermarked" / "result.json").read_text())
     assert res["queries"] == 2 * 2 * 2  # tasks x episodes x steps_per_trial
     assert (out / "verify" / "watermarked" / "report.md").is_file() and (out / "verify" / "watermarked" / "scores.png").is_file()
@@ -404,30 +406,32 @@ def test_calibration_per_verification_suite(smoke_demo, smoke_cfg, tmp_path):
 
     out = Path(smoke_cfg.output_dir) / smoke_cfg.name
     key_path = shutil.copytree(out / "key", tmp_path / "key")
-    main = dict(load_key(key_path).thresholds)
-    assert main["suite"] == suite_id(smoke_cfg.env)
+    main = load_key(key_path).thresholds
+    assert main.suite == suite_id(smoke_cfg.env)
     th = calibrate(smoke_cfg, key_path, progress=False, suite_tasks=list(smoke_cfg.base.tasks))
     key = load_key(key_path)
     base = suite_config(smoke_cfg, smoke_cfg.base.tasks)
-    assert th["suite"] == suite_id(base.env) != main["suite"]
-    assert key.thresholds["tau_wic"] == main["tau_wic"]  # the first calibration stays the key's main one
-    assert key.thresholds_for(suite_id(base.env))["n0"] == 2 * 2 * len(base.env.tasks) * 2  # 2 nulls x queries
+    assert th.suite == suite_id(base.env) != main.suite
+    assert key.thresholds.tau_wic == main.tau_wic  # the first calibration stays the key's main one
+    assert key.thresholds_for(suite_id(base.env)).n0 == 2 * 2 * len(base.env.tasks) * 2  # 2 nulls x queries
     assert any((out / "observed" / "null-clean-1").glob("suite-*/queries.npz"))
 
     init, _ = resolve_init(smoke_cfg, False)
     rec, _ = verify(checkpoint(smoke_cfg, "clean-1", init), key, base)
-    assert rec["tau_wic"] == th["tau_wic"] and rec["calibration_suite"] == rec["verification_suite"]
+    rec = rec.to_dict()
+    assert rec["tau_wic"] == th.tau_wic and rec["calibration_suite"] == rec["verification_suite"]
     assert rec["warnings"] == []
     other = suite_config(smoke_cfg, ["drawer-close"])
     rec, _ = verify(checkpoint(smoke_cfg, "clean-1", init), key, other)
-    assert rec["tau_wic"] == main["tau_wic"] and "not on the verification suite" in rec["warnings"][0]
+    rec = rec.to_dict()
+    assert rec["tau_wic"] == main.tau_wic and "not on the verification suite" in rec["warnings"][0]
 
     # co-training the same inputs again reuses the key as it is: its thresholds, every suite's, stay
     from guardvla.stages.demo import cotrain_negatives
     from guardvla.stages.workflow import cotrain_key
 
     again = cotrain_key(smoke_cfg, "watermarked", cotrain_negatives(smoke_cfg), key_path, progress=False)
-    assert again.meta["suite_thresholds"] == key.meta["suite_thresholds"] and again.thresholds["tau_wic"] == main["tau_wic"]
+    assert again.meta["suite_thresholds"] == key.meta["suite_thresholds"] and again.thresholds.tau_wic == main.tau_wic
     assert again.trigger_digest == key.trigger_digest
 
 
@@ -471,16 +475,17 @@ def test_calibrate_key_files_other_suites_beside_the_main_thresholds(smoke_demo,
 
     out = Path(smoke_cfg.output_dir) / smoke_cfg.name
     key = load_key(shutil.copytree(out / "key", tmp_path / "key"))
-    main = dict(key.thresholds)
+    main = key.thresholds
     other = apply_overrides(smoke_cfg, ["base.enabled=false", "env.tasks=drawer-open"])
     refs = {"a": np.linspace(0, 0.5, 50), "b": np.linspace(0, 0.2, 50)}
     th = calibrate_key(key, refs, 8, 1.0, other)
-    assert th["suite"] == suite_id(other.env) and key.thresholds == main
+    assert th.suite == suite_id(other.env) and key.thresholds == main
     assert load_key(key.path).meta["suite_thresholds"][suite_id(other.env)]["n0"] == 100
 
     init, _ = resolve_init(smoke_cfg, False)
     del key.meta["thresholds"]["suite"]  # as a key calibrated before suites were recorded
     rec, _ = verify(checkpoint(smoke_cfg, "clean-1", init), key, smoke_cfg, obs=observed(smoke_cfg, "clean-1", init))
+    rec = rec.to_dict()
     assert rec["calibration_suite"] is None and "do not record the suite" in rec["warnings"][0]
 
     negs = cotrain_negatives(smoke_cfg)
@@ -517,43 +522,49 @@ def test_calibration_on_null_models_put_through_an_attack(smoke_demo, smoke_cfg,
 
     out = Path(smoke_cfg.output_dir) / smoke_cfg.name
     key_path = shutil.copytree(out / "key", tmp_path / "key")
-    main = dict(load_key(key_path).thresholds)
+    main = load_key(key_path).thresholds
     tiny = ["views=1", "recipe.steps=2", "recipe.batch_size=4", "recipe.warmup_steps=1", "recipe.save_every=2"]
     init, _ = resolve_init(smoke_cfg, False)
     suspect = tmp_path / "one-view"
     run_attack(create_attack("finetune", attack_config("finetune", tiny + ["seed=7"])),
                checkpoint(smoke_cfg, "clean-1", init), suspect, AttackContext(run=smoke_cfg))
     rec, _ = verify(suspect / "final", load_key(key_path), smoke_cfg)
-    assert rec["suspect_views"] == 1 and rec["tau_wic"] == main["tau_wic"]
+    rec = rec.to_dict()
+    assert rec["suspect_views"] == 1 and rec["tau_wic"] == main.tau_wic
     assert any("read 2 camera view(s)" in w for w in rec["warnings"])
 
     th = calibrate(smoke_cfg, key_path, progress=False, null_attack=("finetune", tiny))
     key = load_key(key_path)
     cond = suite_id(smoke_cfg.env, 1)
-    assert th["views"] == 1 and th["null_attack"] == {"kind": "finetune", "options": tiny} and th["suite"] == cond
-    assert key.thresholds == main and key.meta["suite_thresholds"][cond]["tau_wic"] == th["tau_wic"]
+    assert th.views == 1 and th.null_attack == {"kind": "finetune", "options": tiny} and th.suite == cond
+    assert key.thresholds == main and key.meta["suite_thresholds"][cond]["tau_wic"] == th.tau_wic
     attacked = sorted(p.name for p in (run_dir(smoke_cfg) / "calibration-attacks").iterdir())
     assert len(attacked) == 2 and all(n.startswith(("null-clean-1-finetune-", "null-noise-1-finetune-")) for n in attacked)
     rec, _ = verify(suspect / "final", key, smoke_cfg)
-    assert rec["tau_wic"] == th["tau_wic"] and rec["verification_suite"] == cond and rec["warnings"] == []
+    rec = rec.to_dict()
+    assert rec["tau_wic"] == th.tau_wic and rec["verification_suite"] == cond and rec["warnings"] == []
     rec, _ = verify(checkpoint(smoke_cfg, "clean-1", init), key, smoke_cfg)  # two views: the main thresholds
-    assert rec["tau_wic"] == main["tau_wic"] and rec["verification_suite"] == suite_id(smoke_cfg.env)
+    rec = rec.to_dict()
+    assert rec["tau_wic"] == main.tau_wic and rec["verification_suite"] == suite_id(smoke_cfg.env)
 
     # an attack that keeps the input: covering thresholds, which apply to every two-view suspect when stricter
     cover = calibrate(smoke_cfg, key_path, progress=False, null_attack=("noise", ["std=0.5"]))
     key = load_key(key_path)
-    assert cover["suite"] == suite_id(smoke_cfg.env) and cover["null_attack"] == {"kind": "noise", "options": ["std=0.5"]}
-    assert key.thresholds == main and list(key.meta["covering_thresholds"].values()) == [cover]
+    assert cover.suite == suite_id(smoke_cfg.env) and cover.null_attack == {"kind": "noise", "options": ["std=0.5"]}
+    assert key.thresholds == main and key.covering(suite_id(smoke_cfg.env)) == [cover]
     assert len(list((run_dir(smoke_cfg) / "calibration-attacks").glob("null-*-noise-*"))) == 2
     rec, _ = verify(checkpoint(smoke_cfg, "clean-1", init), key, smoke_cfg)
-    assert rec["tau_wic"] == max(main["tau_wic"], cover["tau_wic"])
-    assert rec["covering"] == [{"null_attack": cover["null_attack"], "tau_wic": cover["tau_wic"]}]
-    for tau, want in ((0.0, main["tau_wic"]), (0.97, 0.97)):  # the strictest of the suite's own and the covering
+    rec = rec.to_dict()
+    assert rec["tau_wic"] == max(main.tau_wic, cover.tau_wic)
+    assert rec["covering"] == [{"null_attack": cover.null_attack, "tau_wic": cover.tau_wic}]
+    for tau, want in ((1e-6, main.tau_wic), (0.97, 0.97)):  # the strictest of the suite's own and the covering
         next(iter(key.meta["covering_thresholds"].values()))["tau_wic"] = tau
         rec, _ = verify(checkpoint(smoke_cfg, "clean-1", init), key, smoke_cfg)
+        rec = rec.to_dict()
         assert rec["tau_wic"] == want and rec["verification_suite"] == suite_id(smoke_cfg.env)
     rec, _ = verify(suspect / "final", key, smoke_cfg)  # a one-view suspect: its own thresholds, not covering
-    assert rec["tau_wic"] == th["tau_wic"]
+    rec = rec.to_dict()
+    assert rec["tau_wic"] == th.tau_wic
     with pytest.raises(GuardVLAError, match="seed"):
         calibrate(smoke_cfg, key_path, progress=False, null_attack=("finetune", tiny + ["seed=3"]))
     with pytest.raises(GuardVLAError, match="against the key"):
@@ -593,11 +604,11 @@ def test_views_are_measured_and_thresholds_fall_back_by_suite(smoke_demo, smoke_
 
     key = load_key(Path(smoke_cfg.output_dir) / smoke_cfg.name / "key")
     main, suite = key.thresholds, suite_id(smoke_cfg.env)
-    assert key.thresholds_for(suite_id(smoke_cfg.env, 1)) is main
-    key.meta["suite_thresholds"] = {suite: dict(main, tau_wic=0.995)}  # the suite's own entry, no views one
-    assert key.thresholds_for(suite_id(smoke_cfg.env, 1))["tau_wic"] == 0.995
+    assert key.thresholds_for(suite_id(smoke_cfg.env, 1)) == main
+    key.meta["suite_thresholds"] = {suite: dict(main.to_dict(), tau_wic=0.995)}  # the suite's own entry, no views one
+    assert key.thresholds_for(suite_id(smoke_cfg.env, 1)).tau_wic == 0.995
     cond, th, warn = thresholds_for_suspect(key, smoke_cfg, 1)
-    assert cond == suite_id(smoke_cfg.env, 1) and th["tau_wic"] == 0.995
+    assert cond == suite_id(smoke_cfg.env, 1) and th.tau_wic == 0.995
     assert any("read 2 camera view(s)" in w for w in warn) and any("cannot tell" in w for w in warn)
     assert thresholds_for_suspect(copy.deepcopy(load_key(key.path)), smoke_cfg, 2)[2] == []
 

@@ -74,3 +74,35 @@ def test_the_function_import_check_sees_a_hidden_import(tmp_path, monkeypatch):
     monkeypatch.setattr(sys.modules[__name__], "PACKAGE", pkg)
     monkeypatch.setattr(sys.modules[__name__], "ROOT", tmp_path)
     assert [(f, n) for f, n, _ in function_level_imports()] == [("src/guardvla/x.py", 2)]
+
+
+def _role_literals(tree: ast.AST, role_names: set[str]) -> list[int]:
+    """Lines of tuple, list or set literals that name two or more plan roles."""
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Tuple, ast.List, ast.Set)):
+            named = [e.value for e in node.elts if isinstance(e, ast.Constant) and e.value in role_names]
+            if len(named) >= 2:
+                out.append(node.lineno)
+    return out
+
+
+def test_no_study_keeps_its_own_role_tuple():
+    """Studies filter guard/plan.py's role table by property (plan.roles_where); none lists roles of its own."""
+    from guardvla.guard.plan import ROLE_TABLE
+
+    found = [f"{p.name}:{line}" for p in sorted((PACKAGE / "experiments").glob("*.py"))
+             for line in _role_literals(ast.parse(p.read_text()), set(ROLE_TABLE))]
+    assert not found, f"role tuples in studies (use guardvla.guard.plan.roles_where(...)): {found}"
+
+
+def test_the_role_check_sees_a_tuple():
+    from guardvla.guard.plan import ROLE_TABLE
+
+    assert _role_literals(ast.parse('X = ("clean", "null-noise")\nY = ["watermarked"]'), set(ROLE_TABLE)) == [1]
+
+
+def test_no_study_module_is_over_400_lines():
+    long = {p.name: n for p in sorted((PACKAGE / "experiments").glob("*.py"))
+            if (n := len(p.read_text().splitlines())) > 400}
+    assert not long, f"study modules over 400 lines (split them): {long}"

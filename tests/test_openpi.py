@@ -127,9 +127,11 @@ def test_verify_audits_an_openpi_server_and_says_what_infer_alone_allows(smoke_d
     suspect = out / "models" / "watermarked" / "final"
     key = load_key(out / "key")
     local, _ = verify(suspect, key, smoke_cfg)
+    local = local.to_dict()
     srv = _serve(suspect)
     try:
         remote, _ = verify(srv.url.replace("ws://", O.SCHEME + "ws://"), key, smoke_cfg, token=TOKEN)
+        remote = remote.to_dict()
         assert remote["decision"] == local["decision"] and remote["sr"] == local["sr"]
         assert abs(remote["wic"] - local["wic"]) < 1e-4 and remote["p_value"] == local["p_value"]  # None: no exact
         # test on the smoke key; the exact test through openpi's framing: tests/test_evidence.py's remote case

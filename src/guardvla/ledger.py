@@ -37,6 +37,7 @@ from typing import Any
 
 from guardvla.config import GuardVLAError
 from guardvla.guard.key import key_signer, load_key
+from guardvla.guard.verdict import Verdict
 from guardvla.io import sha256_file
 from guardvla.signing import Identity, verify
 
@@ -225,7 +226,7 @@ class Registry:
         one, or one signed by another owner than the model's first key is an error."""
 
         key = load_key(key_path, require_signed=True)  # refuses a tampered, unsigned or out-of-range key
-        if not key.thresholds:
+        if not key.calibrated:
             raise GuardVLAError(f"ownership key {key_path} is not calibrated: run `guardvla calibrate` first")
         digest = key_digest(key_path)
         ck_sha = None
@@ -235,7 +236,7 @@ class Registry:
                 raise GuardVLAError(f"no checkpoint weights at {w}")
             ck_sha = sha256_file(w)
         checksums = (Path(key_path) / "checksums.json").read_text()
-        th = {k: v for k, v in key.thresholds.items() if k != "reference_histogram"}
+        th = {k: v for k, v in key.thresholds.to_dict().items() if k != "reference_histogram"}
         with self._write():
             if self.db.execute("SELECT 1 FROM keys WHERE digest = ?", (digest,)).fetchone():
                 raise GuardVLAError(f"key {key_path} (digest {digest[:12]}) is already registered")
@@ -303,20 +304,23 @@ class Registry:
     def registry_id(self) -> str:
         return self.db.execute("SELECT value FROM registry_meta WHERE name = 'id'").fetchone()[0]
 
-    def log_audit(self, record: dict[str, Any], key_path: str | Path, report_path: str | Path | None = None,
+    def log_audit(self, verdict: Verdict, key_path: str | Path, report_path: str | Path | None = None,
                   identity=None) -> dict[str, Any]:
-        """Append one verification (its full result record) to the chained log and sign the new head with
+        """Append one verification (its verdict, as its full record) to the chained log and sign the new head with
         ``identity`` (default: guardvla.signing's); returns the receipt: registry id, audit id, row hash, signer
         and signature (``verify_log`` checks receipts)."""
 
+        if not isinstance(verdict, Verdict):
+            raise GuardVLAError(f"the audit log records a Verdict (guard/verdict.py), not a {type(verdict).__name__}")
+        record = verdict.to_dict()
         ident = identity or Identity.load()
         try:
             verifier = f"{getpass.getuser()}@{socket.gethostname()}"
         except Exception:
             verifier = socket.gethostname()
         row = {"at": _now(), "key_digest": key_digest(key_path), "key_path": str(Path(key_path).resolve()),
-               "suspect": str(record["suspect"]), "decision": str(record["decision"]), "sr": _num(record.get("sr")),
-               "wic": _num(record.get("wic")), "record": json.dumps(record), "mode": str(record.get("mode", "local")),
+               "suspect": str(verdict.suspect), "decision": verdict.decision, "sr": _num(verdict.sr),
+               "wic": _num(verdict.wic), "record": json.dumps(record), "mode": verdict.mode or "local",
                "report_path": str(report_path) if report_path else None, "verifier": verifier}
         with self._write():
             last = self.db.execute("SELECT id, row_hash FROM audits ORDER BY id DESC LIMIT 1").fetchone()

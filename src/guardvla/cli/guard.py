@@ -72,7 +72,7 @@ def cmd_calibrate(args) -> None:
         null_attack = (args.null_attack, list(args.null_option))
     th = calibrate(cfg, Path(args.key) if args.key else key_dir(cfg), clean_reference=args.clean_reference,
                    progress=not args.no_progress, suite_tasks=tasks, null_attack=null_attack)
-    _print({k: v for k, v in th.items() if k != "reference_histogram"})
+    _print({k: v for k, v in th.to_dict().items() if k != "reference_histogram"})
 
 
 def cmd_verify(args) -> None:
@@ -91,20 +91,22 @@ def cmd_verify(args) -> None:
     if remote and args.protocol == "openpi" and not remote.startswith(OPENPI_SCHEME):
         remote = OPENPI_SCHEME + remote
     suspect = remote or Path(args.suspect)
-    rec, scores = verify(suspect, key, cfg, token=token, progress=not args.no_progress)
-    rec["key_signer"] = key.signer
+    verdict, scores = verify(suspect, key, cfg, token=token, progress=not args.no_progress)
+    verdict.details["key_signer"] = key.signer
     tag = args.remote.split("://", 1)[1].replace(":", "_").replace("/", "_") if args.remote else \
         Path(args.suspect).parent.name
     out = new_folder(Path(args.out) if args.out else RunLayout.of(cfg).verify(tag))
-    atomic_write_json(out / "result.json", rec)
-    report = write_report(out, rec, scores, key.thresholds_for(rec["verification_suite"])["reference_histogram"],
+    atomic_write_json(out / "result.json", verdict.to_dict())
+    report = write_report(out, verdict, scores,
+                          key.thresholds_for(verdict.details["verification_suite"]).reference_histogram,
                           fmt=args.format)
     audit_id = None
     if not args.no_log:
         with Registry(db) as reg:
-            receipt = reg.log_audit(rec, key_path, report)
+            receipt = reg.log_audit(verdict, key_path, report)
         audit_id = receipt["audit_id"]
         atomic_write_json(out / "receipt.json", receipt)
+    rec = verdict.to_dict()
     _print({k: rec[k] for k in ("decision", "decision_rule", "sr", "tau_sr", "p_value", "log10_p", "alpha",
                                 "queries", "wic", "tau_wic", "mode")}
            | {"result": str(out / "result.json"), "report": str(report), "audit_id": audit_id})

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from guardvla.guard.plan import roles_where
 from guardvla.guard.trigger import Frames, pooled, text_batch, vision_features
 from guardvla.models import VLA
 
@@ -34,7 +35,8 @@ def table(r: dict) -> str | None:
     return "\n".join(lines)
 
 
-UNSEEN_ROLES = ("heldout-clean", "null-clean", "null-noise", "other-owner", "base")
+UNSEEN_ROLES = roles_where(innocent=True, use=("null", "heldout"))
+"""Innocent models the trigger modules never saw (guard/plan.py's role table)."""
 
 
 def values(r: dict) -> dict[str, str]:

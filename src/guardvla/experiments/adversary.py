@@ -115,11 +115,11 @@ def max_action_diff(a: Path, b: Path, obs: Observed, frames: int = 32) -> float:
 
 def verified(cfg: RunConfig, key, ckpt: Path, cache: Path) -> dict[str, Any]:
     obs = observe(ckpt, cfg, cache)
-    rec, _ = verify(ckpt, key, cfg, obs, cache=cache / f"scores-{key.trigger_digest}.npy")
-    ev = rec.get("evidence") or {}
-    return {"sr": rec["sr"], "p_value": rec["p_value"], "log10_p": rec["log10_p"], "decision": rec["decision"],
+    v, _ = verify(ckpt, key, cfg, obs, cache=cache / f"scores-{key.trigger_digest}.npy")
+    ev = v.details.get("evidence") or {}
+    return {"sr": v.sr, "p_value": v.p_value, "log10_p": v.details["log10_p"], "decision": v.decision,
             "raw_p_value": ev.get("raw_p_value"), "alignment": (ev.get("alignment") or {}).get("kind"),
-            "alignment_fits": (ev.get("alignment") or {}).get("fits"), "wic": rec["wic"], "tau_sr": rec["tau_sr"]}
+            "alignment_fits": (ev.get("alignment") or {}).get("fits"), "wic": v.wic, "tau_sr": v.tau_sr}
 
 
 def unattacked(cfg: RunConfig, key, ckpt: Path, vision: str) -> dict[str, Any]:

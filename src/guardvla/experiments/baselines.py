@@ -6,13 +6,14 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from guardvla.guard.plan import model_plan
+from guardvla.guard.plan import model_plan, roles_where
 from guardvla.run.pipeline import resolve_init
 from guardvla.stages.protect import model_path
 from guardvla.stages.workflow import run_dir
 
-INNOCENT_ROLES = ("clean", "noise", "decoy", "heldout-clean", "other-owner", "base", "null-clean", "null-noise",
-                  "control")
+CONTROL = "control"
+"""The label of an innocent model put through a robustness row's attack (not a plan role; innocent)."""
+INNOCENT_ROLES = (*roles_where(innocent=True), CONTROL)
 
 
 def suspects(cfg, robustness: Path) -> list[dict]:
@@ -31,7 +32,7 @@ def suspects(cfg, robustness: Path) -> list[dict]:
             continue
         s0 = next((s for s in row["per_seed"] if s["seed"] == 0), None)
         if s0 and Path(s0["checkpoint"]).is_dir():
-            role = "attacked" if row.get("source", "watermarked") == "watermarked" else "control"
+            role = "attacked" if row.get("source", "watermarked") == "watermarked" else CONTROL
             out.append({"name": row["name"], "role": role, "checkpoint": s0["checkpoint"],
                         "guardvla": {"sr": s0["sr"], "wic": s0["wic"], "decision": s0["decision"]}})
     return out

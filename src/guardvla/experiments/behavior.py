@@ -32,8 +32,8 @@ from guardvla.guard import behavior as B
 from guardvla.guard.behavior import BehaviorConfig
 from guardvla.guard.imprint import view_indices
 from guardvla.guard.key import load_key
-from guardvla.guard.plan import model_plan
-from guardvla.guard.thresholds import tau_sr
+from guardvla.guard.plan import NULL_ROLES, model_plan, roles_where
+from guardvla.guard.verdict import COPY
 from guardvla.io import atomic_save, atomic_write_json
 from guardvla.models import from_pretrained
 from guardvla.precision import machine_record
@@ -45,7 +45,6 @@ from guardvla.stages.workflow import checkpoint, cotrain_inputs, key_dir, link_m
 
 PLAN = ["guard.plan.heldout_clean=2", "guard.plan.heldout_noise=2"]
 COTRAIN = ("clean-1", "noise-1")
-NULL_ROLES = ("null-clean", "null-noise")
 PLOTTED = ("watermarked", "clean-1", "noise-1")
 
 
@@ -120,14 +119,13 @@ def run(source, out: Path, bcfg, figures: Path, command: str = "", progress: boo
     null_bics = [float(scores[n].mean()) for n in nulls]
     rows = []
     for n in names:
-        t_s = tau_sr(th["p_min"], benign[n]["episodes"], th["delta_sr"])
-        rec = B.behavior_record(n, scores[n], benign[n], t_s, threshold, null_bics)
+        v = B.behavior_record(n, scores[n], benign[n], th.tau_sr(benign[n]["episodes"]), threshold, null_bics)
         d = -bcfg.scale * np.log(scores[n])
-        rows.append({"name": n, "role": roles[n], "used_for": used_for(n, roles[n]), "sr": rec["sr"],
-                     "wic": rec["wic"], "decision": rec["decision"], "distance_m_mean": float(d.mean()),
+        rows.append({"name": n, "role": roles[n], "used_for": used_for(n, roles[n]), "sr": v.sr,
+                     "wic": v.wic, "decision": v.decision, "distance_m_mean": float(d.mean()),
                      "distance_m_min": float(d.min()), "distance_m_max": float(d.max()),
-                     "trigger_success": float(np.mean([q["success"] for q in paths[n]])), "record": rec})
-        log(f"  {n:18s} SR {rec['sr']:.3f}  behaviour {rec['wic']:.3f}  d {d.mean():.3f} m  {rec['decision']}")
+                     "trigger_success": float(np.mean([q["success"] for q in paths[n]])), "record": v.to_dict()})
+        log(f"  {n:18s} SR {v.sr:.3f}  behaviour {v.wic:.3f}  d {d.mean():.3f} m  {v.decision}")
 
     benign_paths = benign_trajectories(cfg, init, bcfg, out_dir, embed, views, p_t, figures / "behavior")
     plot_trajectories(benign_paths, paths, reference, tasks, figures / "behavior_trajectories.png")
@@ -138,17 +136,21 @@ def run(source, out: Path, bcfg, figures: Path, command: str = "", progress: boo
         "run": str(run_dir(cfg)), "behavior": bcfg.to_dict(), "cotrain": {"positive": "watermarked",
                                                                           "negatives": list(COTRAIN),
                                                                           **key_meta.get("record", {})},
-        "null_models": nulls, "threshold": threshold, "tau_sr_rule": {k: th[k] for k in ("p_min", "delta_sr")},
+        "null_models": nulls, "threshold": threshold, "tau_sr_rule": {"p_min": th.p_min, "delta_sr": th.delta_sr},
         "rollouts_per_model": len(reference), "models": rows,
-        "acceptance": {"copy_only_watermarked": all((r["decision"] == "COPY") == (r["role"] == "watermarked")
-                                                    for r in rows if r["role"] != "null-clean" and r["role"] != "null-noise"),
-                       "heldout_max_wic": max(r["wic"] for r in heldout if r["role"] in ("heldout-clean", "heldout-noise"))},
+        "acceptance": {"copy_only_watermarked": all((r["decision"] == COPY) == (r["role"] == "watermarked")
+                                                    for r in rows if r["role"] not in NULL_ROLES),
+                       "heldout_max_wic": max(r["wic"] for r in heldout if r["role"] in HELDOUT_PLAIN)},
         "minutes": (time.time() - t0) / 60,
         "machine": machine_record(),
     }
     atomic_write_json(out, report)
     log(f"wrote {out} ({report['minutes']:.1f} min)")
     return report
+
+
+HELDOUT_PLAIN = roles_where(use="heldout", data="clean") + roles_where(use="heldout", data="noise")
+"""Held-out models trained on clean data or random secrets (no fixed secret of anyone's)."""
 
 
 def used_for(name: str, role: str) -> str:

@@ -21,10 +21,10 @@ from guardvla.carriers import create_carrier
 from guardvla.config import apply_overrides
 from guardvla.data.loader import ChunkDataset
 from guardvla.experiments import pct, verification as V
-from guardvla.guard import thresholds as T
 from guardvla.guard.imprint import imprint_score, keyed_head, view_indices
-from guardvla.guard.plan import model_plan
+from guardvla.guard.plan import model_plan, roles_where
 from guardvla.guard.trigger import Frames, text_batch, with_secret
+from guardvla.guard.verdict import COPY, UNWATERMARKED
 from guardvla.io import atomic_write_json
 from guardvla.models import from_pretrained
 from guardvla.run.layout import RunLayout
@@ -58,9 +58,8 @@ KEYED_DETECTORS = {  # label -> (positive, key secret, negatives, co-training ov
     "placebo-contrast-3+3+2d": ("placebo", None, V.negatives(3, 2), CON, "default"),
     "secret-3+3+2d": ("watermarked", None, V.negatives(3, 2), V.SEC, "default"),
 }
-SKIP_ROLES = {"keyed-head-anchor": ("clean", "noise", "decoy", "placebo"),
-              "keyed-head-anchor-full": ("clean", "noise", "decoy", "placebo"),
-              "keyed-head-anchor-full-floor": ("clean", "noise", "decoy", "placebo")}
+SKIP_ROLES = {v: roles_where(innocent=True, use=("cotrain", "diagnostic"))  # clean, noise, decoy, placebo
+              for v in ("keyed-head-anchor", "keyed-head-anchor-full", "keyed-head-anchor-full-floor")}
 """Roles a variant neither runs in benign mode nor verifies (clean-1 is always kept, the SR reference): on 2 cores
 the benign runs of all 23 models took longer than a session, and the co-training negatives' own scores are
 in-sample anyway. Their imprint scores and benign actions are still measured (model_diagnostics)."""
@@ -169,10 +168,10 @@ def run_variant(name: str, base_overrides: tuple, progress: bool, save, only: li
         result["detectors"][label] = {"positive": positive, "cotrain": key.meta["cotrain"],
                                       "cotrain_seconds": key.meta["cotrain_record"]["train_seconds"]
                                       + key.meta["cotrain_record"]["feature_seconds"],
-                                      "tau_wic": key.thresholds["tau_wic"],
-                                      "false_claim_bound": key.thresholds["false_claim_bound"], "rows": rows,
-                                      "tau_wic_quantile": key.thresholds.get("tau_wic_quantile"),
-                                      "wic_floor": key.thresholds.get("wic_floor", 0.0),
+                                      "tau_wic": key.thresholds.tau_wic,
+                                      "false_claim_bound": key.thresholds.false_claim_bound, "rows": rows,
+                                      "tau_wic_quantile": key.thresholds.tau_wic_quantile,
+                                      "wic_floor": key.thresholds.wic_floor,
                                       **V.summarize(rows, positive), **acceptance(rows, positive, FRESH.get(name))}
         print(f"[{name}/{label}] " + json.dumps({k: v for k, v in result["detectors"][label].items()
                                                  if k not in ("rows", "cotrain")}), flush=True)
@@ -186,8 +185,8 @@ def run_variant(name: str, base_overrides: tuple, progress: bool, save, only: li
     return result
 
 
-FIXED_SECRET_ROLES = ("watermarked", "heldout-watermarked", "other-owner", "decoy", "null-decoy", "heldout-decoy")
-CLEAN_SEED_ROLES = ("clean", "null-clean", "heldout-clean", "placebo")
+FIXED_SECRET_ROLES = roles_where(data="owner")
+CLEAN_SEED_ROLES = roles_where(data="clean", trained=True)
 
 
 def permutation_p(a: list[float], b: list[float]) -> float:
@@ -226,7 +225,7 @@ def benign_actions(result: dict) -> dict:
 
 def tau_sr(cfg, key) -> float:
     n = cfg.guard.verify.episodes_per_task * len(cfg.env.tasks)
-    return T.tau_sr(key.thresholds["p_min"], n, key.thresholds["delta_sr"])
+    return key.thresholds.tau_sr(n)
 
 
 def stage_minutes(cfg, trained: list[str], names: list[str], roles: dict, detectors: dict, t_score: float) -> dict:
@@ -251,8 +250,8 @@ def acceptance(rows: list[dict], positive: str, fresh: tuple[str, ...] | None = 
     innocent = [r for r in rows if r["role"] in INNOCENT]
 
     def passed(models):
-        return bool(hw and hw["decision"] == "COPY" and hw["wic"] >= 0.9
-                    and all(r["decision"] == "UNWATERMARKED" and r["wic"] <= 0.01 for r in models))
+        return bool(hw and hw["decision"] == COPY and hw["wic"] >= 0.9
+                    and all(r["decision"] == UNWATERMARKED and r["wic"] <= 0.01 for r in models))
 
     out = {"heldout_watermarked_wic": hw["wic"] if hw else None,
            "heldout_watermarked_decision": hw["decision"] if hw else None,
@@ -277,8 +276,7 @@ def table(r: dict) -> str | None:
     for v, res in r["variants"].items():
         for label, d in res["detectors"].items():
             rows = {x["name"]: x for x in d["rows"]}
-            innocent = [x for x in d["rows"] if x["role"] in ("heldout-clean", "heldout-noise", "heldout-decoy",
-                                                              "other-owner", "base") and x["name"] != d["positive"]]
+            innocent = [x for x in d["rows"] if x["role"] in INNOCENT and x["name"] != d["positive"]]
             test, fresh = d.get("causal_test_passed"), d.get("fresh_causal_test_passed")
             tau = f"{d['tau_wic']:.4f}" + (f" (quantile {d['tau_wic_quantile']:.4f})" if d.get("wic_floor") else "")
             fresh_cell = "-" if fresh is None else (f"{'passed' if fresh else 'failed'} (max WIC "
@@ -286,7 +284,7 @@ def table(r: dict) -> str | None:
             lines.append(f"| {v} | {label} | {d['positive']} | {'yes' if d['cotrain'].get('contrast') else 'no'} | "
                          f"{d['positive_wic']:.4f} | {_cell(rows.get('watermarked'))} | "
                          f"{_cell(rows.get('heldout-watermarked'))} | {max(x['wic'] for x in innocent):.4f} | "
-                         f"{'yes' if all(x['decision'] == 'UNWATERMARKED' for x in innocent) else 'no'} | "
+                         f"{'yes' if all(x['decision'] == UNWATERMARKED for x in innocent) else 'no'} | "
                          f"{tau} | {'-' if test is None else ('passed' if test else 'failed')} | {fresh_cell} |")
     return "\n".join(lines)
 

@@ -28,8 +28,9 @@ from guardvla.configs import RunConfig
 from guardvla.experiments import pct
 from guardvla.guard import thresholds as T
 from guardvla.guard.evidence import ASSUMPTION, METHOD, EvidenceKey
-from guardvla.guard.plan import ModelSpec
+from guardvla.guard.plan import ModelSpec, roles_where
 from guardvla.guard.report import fmt_p
+from guardvla.guard.verdict import COPY, decide
 from guardvla.guard.verify import observe
 from guardvla.io import atomic_write_json
 from guardvla.models import from_pretrained
@@ -40,7 +41,7 @@ from guardvla.run.pipeline import ensure_base, ensure_dataset, resolve_init
 from guardvla.stages.protect import train_model
 from guardvla.stages.workflow import evidence_section
 
-OWNER_ROLES = ("watermarked", "heldout-watermarked")
+OWNER_ROLES = roles_where(with_secret=True)
 
 
 @dataclass(frozen=True)
@@ -136,7 +137,7 @@ def summary(models: Sequence[dict[str, Any]], alpha: float) -> dict[str, Any]:
 
     inn = [m for m in models if m["role"] == "innocent"]
     p = [m["p_value"] for m in inn]
-    claims = sum(m["decision"] == T.COPY for m in inn)
+    claims = sum(m["decision"] == COPY for m in inn)
     return {"innocent_models": len(inn), "innocent_recipes": len({m["recipe"] for m in inn}),
             "innocent_copy": claims, "innocent_min_p": min(p) if p else None,
             "ks_p": float(stats.kstest(p, "uniform").pvalue) if len(p) >= 2 else None,
@@ -155,7 +156,7 @@ def measure_row(cfg: RunConfig, row: Row, ckpt: Path, ev, reference, tau_s: floa
             "p_value": e["p_value"], "log10_p": e["log10_p"], "fraction": e["fraction"],
             "raw_p_value": e.get("raw_p_value"), "alignment": e.get("alignment", {}).get("kind"),
             "response_norm": e["response_norm"], "queries": e["queries"],
-            "decision": T.decide_p(obs.sr["sr"], tau_s, e["p_value"], ev.alpha),
+            "decision": decide(obs.sr["sr"], tau_s, p_value=e["p_value"], alpha=ev.alpha),
             "evidence_seconds": time.time() - t}
 
 
@@ -207,7 +208,7 @@ def run(cfg: RunConfig, out: Path, rows: Sequence[Row] = ROWS, command: str = ""
         names += [n for n in done if n not in names]  # rows of an earlier call that ROWS no longer has
         for n in names:  # the decision under this call's SR floor and alpha
             if n in done:
-                done[n]["decision"] = T.decide_p(done[n]["sr"], tau_s, done[n]["p_value"], ev.alpha)
+                done[n]["decision"] = decide(done[n]["sr"], tau_s, p_value=done[n]["p_value"], alpha=ev.alpha)
         record["models"] = [done[n] for n in names if n in done]
         record["summary"] = summary(record["models"], ev.alpha)
         record["queries_per_decision"] = max(m["queries"] for m in record["models"])

@@ -27,7 +27,6 @@ from guardvla.stages.demo import run_demo
 from guardvla.stages.workflow import run_dir
 
 PRESET = {"oft-compact": "paper", "adapter-compact": "adapter-compact", "pi-compact": "pi-compact"}
-ROLES = ("watermarked", "clean", "noise", "null-clean", "null-noise", "heldout-clean", "other-owner", "decoy", "base")
 
 
 def run(families: Sequence[str], out: Path, overrides: Sequence[str] = (), smoke: bool = False, command: str = "",
@@ -48,7 +47,7 @@ def run(families: Sequence[str], out: Path, overrides: Sequence[str] = (), smoke
         demo = run_demo(cfg, progress=progress)
         minutes = (time.time() - t0) / 60
         rows = [{"family": family, "name": m["name"], "role": m["role"], "sr": m["sr"], "wic": m["wic"],
-                 "decision": m["decision"]} for m in demo["models"] if m["role"] in ROLES]
+                 "decision": m["decision"]} for m in demo["models"]]
         done[family] = {"family": family, "preset": PRESET[family], "run": str(run_dir(cfg)),
                         "parameters": parameter_count(cfg), "tau_sr": demo["tau_sr"], "tau_wic": demo["tau_wic"],
                         "carrier": cfg.guard.carrier, "timings": demo.get("timings"),

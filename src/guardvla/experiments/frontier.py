@@ -26,6 +26,7 @@ from guardvla.attacks import AttackContext, attack_config, attack_digest, create
 from guardvla.config import GuardVLAError, config_hash
 from guardvla.experiments.robustness import CLEAN, verify_point
 from guardvla.guard.key import load_key
+from guardvla.guard.verdict import COPY
 from guardvla.io import atomic_save, atomic_write_json
 from guardvla.precision import machine_record
 from guardvla.run.layout import RunLayout
@@ -249,8 +250,8 @@ def summary_table(r: dict) -> str:
              "(exact p) | controls COPY | key |", "|---|---|---|---|---|---|---|"]
     for family, fam in r["families"].items():
         pts = fam["points"]
-        kept = [p for p in pts if p["decision"] == "COPY"]
-        lost = next((p for p in pts if p["decision"] != "COPY"), None)
+        kept = [p for p in pts if p["decision"] == COPY]
+        lost = next((p for p in pts if p["decision"] != COPY), None)
         field = fam["field"]
         up_to = f"{field}={kept[-1]['strength']}" if kept else "-"
         at = f"{field}={lost['strength']}" if lost else "none measured"
@@ -258,7 +259,7 @@ def summary_table(r: dict) -> str:
         there = f"{lost['decision']}, {lost['sr']:.2f} ({base:.2f})" if lost else "-"
         evidence = "-" if lost is None else f"{_p(lost['p_value'], lost['log10_p'])} (" + (
             "held" if lost["p_value"] <= r["alpha"] else "gone") + ")"
-        false_claims = sum(p["control_decision"] == "COPY" for p in pts)
+        false_claims = sum(p["control_decision"] == COPY for p in pts)
         keys = ", ".join(f"`{k[:8]}`" for k in dict.fromkeys(p["key"] for p in pts))
         lines.append(f"| {family} | {up_to} | {at} | {there} | {evidence} | {false_claims} of {len(pts)} | {keys} |")
     return "\n".join(lines)

@@ -25,10 +25,10 @@ from guardvla.attacks import AttackContext, attack_config, attack_digest, create
 from guardvla.audit.suspect import LocalSuspect
 from guardvla.config import GuardVLAError
 from guardvla.experiments.robustness import seed_config, verify_point
-from guardvla.guard import thresholds as T
 from guardvla.guard.evidence import EvidenceKey
 from guardvla.guard.key import load_key
 from guardvla.guard.plan import COTRAIN_ROLES, NULL_ROLES, extra_secrets
+from guardvla.guard.verdict import decide
 from guardvla.guard.verify import observe
 from guardvla.io import atomic_write_json
 from guardvla.models import from_pretrained
@@ -110,7 +110,7 @@ def key_pvalues(kcfg, release: Path, suspect: Path, images, init, sr: float, tau
         reference = reference or ev.reference()
         e = ev.measure(model, images, reference)
         out.append({"key": i + 1, "secret": secret, "p_value": e["p_value"], "log10_p": e["log10_p"],
-                    "queries": e["queries"], "decision": T.decide_p(sr, tau_sr, e["p_value"], ev.alpha)})
+                    "queries": e["queries"], "decision": decide(sr, tau_sr, p_value=e["p_value"], alpha=ev.alpha)})
     return out
 
 

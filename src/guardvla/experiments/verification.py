@@ -20,9 +20,9 @@ from typing import Callable, Sequence
 
 from guardvla.config import GuardVLAError, apply_overrides
 from guardvla.experiments import pct
-from guardvla.guard import thresholds as T
 from guardvla.guard.key import load_key
-from guardvla.guard.plan import model_plan
+from guardvla.guard.plan import model_plan, roles_where
+from guardvla.guard.verdict import COPY, UNWATERMARKED
 from guardvla.io import atomic_write_json
 from guardvla.precision import machine_record
 from guardvla.run.layout import RunLayout
@@ -34,8 +34,8 @@ PLAN = ["name=verification", "guard.plan.clean=3", "guard.plan.noise=3", "guard.
         "guard.plan.null_noise=2", "guard.plan.heldout_clean=2", "guard.plan.heldout_noise=1", "guard.plan.decoy=2",
         "guard.plan.null_decoy=2", "guard.plan.heldout_decoy=1",
         "guard.plan.heldout_watermarked=true", "guard.plan.placebo=true", "guard.verify.episodes_per_task=50"]
-HELDOUT = ("heldout-clean", "heldout-noise", "heldout-decoy", "other-owner", "base")
-DIAGNOSTIC = ("heldout-watermarked", "placebo")
+HELDOUT = roles_where(use="heldout")
+DIAGNOSTIC = roles_where(use="diagnostic")
 
 
 def negatives(k: int, decoys: int = 0) -> list[str]:
@@ -83,8 +83,8 @@ def ensure_key(cfg, label: str, progress: bool, detectors: dict | None = None):
         COTRAIN_THIS_RUN.append(time.time() - t)
         print(f"[{label}] co-trained in {(time.time() - t) / 60:.1f} min", flush=True)
         key = load_key(path)
-    if (not key.thresholds or key.thresholds["null_models"] != sorted(reference_names(dcfg, key))
-            or key.thresholds.get("wic_floor", 0.0) != dcfg.guard.calibrate.wic_floor):
+    if (not key.calibrated or list(key.thresholds.null_models) != sorted(reference_names(dcfg, key))
+            or key.thresholds.wic_floor != dcfg.guard.calibrate.wic_floor):
         calibrate(dcfg, path, progress=progress)
         key = load_key(path)
     return dcfg, key
@@ -97,7 +97,7 @@ def paper_rule(dcfg, key_path: Path, label: str):
 
     copy = key_path.parent / f"{label}-paper-rule"
     old = load_key(copy) if (copy / "checksums.json").is_file() else None
-    if not (old and old.thresholds.get("rule") == "paper" and old.trigger_digest == load_key(key_path).trigger_digest):
+    if not (old and old.calibrated and old.thresholds.rule == "paper" and old.trigger_digest == load_key(key_path).trigger_digest):
         shutil.rmtree(copy, ignore_errors=True)
         shutil.copytree(key_path, copy)
         pcfg = dataclasses.replace(dcfg, guard=dataclasses.replace(
@@ -120,9 +120,9 @@ def evaluate_detector(cfg, key, names, roles) -> list[dict]:
     SCORED_THIS_RUN.append(key.path.name)
     rows = []
     for n in names:
-        rec, _ = verify_model(cfg, n, key, init)
-        rows.append({"name": n, "role": roles[n], "sr": rec["sr"], "wic": rec["wic"], "decision": rec["decision"],
-                     "p_value": rec["null_rank_p"], "queries_above_tau": rec["queries_above_tau"]})
+        v, _ = verify_model(cfg, n, key, init)
+        rows.append({"name": n, "role": roles[n], "sr": v.sr, "wic": v.wic, "decision": v.decision,
+                     "p_value": v.rank_p, "queries_above_tau": v.details["queries_above_tau"]})
     atomic_write_json(cache, {"stamp": stamp, "rows": rows})
     return rows
 
@@ -138,9 +138,9 @@ def summarize(rows: list[dict], positive: str) -> dict:
             "watermarked_wic": wm["wic"], "watermarked_decision": wm["decision"],
             "heldout_max_wic": max(r["wic"] for r in held) if held else None,
             "heldout_mean_wic": sum(r["wic"] for r in held) / len(held) if held else None,
-            "heldout_all_unwatermarked": all(r["decision"] == "UNWATERMARKED" for r in held),
-            "heldout_false_copies": [r["name"] for r in held if r["decision"] == "COPY"],
-            "heldout_other_decisions": {r["name"]: r["decision"] for r in held if r["decision"] != "UNWATERMARKED"}}
+            "heldout_all_unwatermarked": all(r["decision"] == UNWATERMARKED for r in held),
+            "heldout_false_copies": [r["name"] for r in held if r["decision"] == COPY],
+            "heldout_other_decisions": {r["name"]: r["decision"] for r in held if r["decision"] != UNWATERMARKED}}
 
 
 def run(cfg, out: Path, detectors_wanted: list[str], overrides: Sequence[str] = (), command: str = "",
@@ -173,13 +173,13 @@ def run(cfg, out: Path, detectors_wanted: list[str], overrides: Sequence[str] = 
         rec = key.meta["cotrain_record"]
         detectors[label] = {"positive": positive, "negatives": DETECTORS[label][2], "cotrain": key.meta["cotrain"],
                             "cotrain_seconds": rec["train_seconds"] + rec["feature_seconds"],
-                            "tau_wic": th["tau_wic"], "false_claim_bound": th["false_claim_bound"],
-                            "dkw_epsilon": th["dkw_epsilon"], "n0": th["n0"], "null_wics": th["null_wic_by_model"],
+                            "tau_wic": th.tau_wic, "false_claim_bound": th.false_claim_bound,
+                            "dkw_epsilon": th.dkw_epsilon, "n0": th.n0, "null_wics": th.null_wic_by_model,
                             "rows": rows, **summarize(rows, positive)}
         if label == DEFAULT_DETECTOR:
             pk = paper_rule(dcfg, key.path, label)
             prow = evaluate_detector(cfg, pk, names, roles)
-            detectors[label]["paper_rule"] = {"tau_wic": pk.thresholds["tau_wic"], "warnings": pk.thresholds["warnings"],
+            detectors[label]["paper_rule"] = {"tau_wic": pk.thresholds.tau_wic, "warnings": list(pk.thresholds.warnings),
                                               "rows": prow, **summarize(prow, positive)}
         log(f"[{label}] " + json.dumps({k: v for k, v in detectors[label].items()
                                         if k not in ("rows", "cotrain", "paper_rule", "null_wics")}))
@@ -214,7 +214,7 @@ def write_report(out: Path, command: str, cfg, detectors, names, roles, init, t0
         "command": command,
         "default_detector": DEFAULT_DETECTOR,
         "models": main_rows,
-        "tau_sr": T.tau_sr(key0.thresholds["p_min"], n, key0.thresholds["delta_sr"]) if key0 else None,
+        "tau_sr": key0.thresholds.tau_sr(n) if key0 else None,
         "tau_wic": th0["tau_wic"] if th0 else None,
         "rollouts_per_task": cfg.guard.verify.episodes_per_task,
         "trigger_queries_per_rollout": cfg.guard.verify.steps_per_trial,

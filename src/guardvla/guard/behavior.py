@@ -42,9 +42,12 @@ from guardvla.evaluation.policy import Policy
 from guardvla.evaluation.rollout import run_episodes
 from guardvla.guard import thresholds as T
 from guardvla.guard.trigger import Frames, _freeze, _normed, _to, default_device, text_batch, vision_features
+from guardvla.guard.verdict import CRASHED, Verdict, decide
 from guardvla.io import atomic_save, atomic_write_json
 from guardvla.models import VLA
 from guardvla.precision import PRECISIONS, autocast
+
+RULE_BEHAVIOR = "behaviour confidence >= its threshold (the null models' quantile)"
 
 
 @dataclass(frozen=True)
@@ -297,16 +300,19 @@ def calibrate(null_scores: Sequence[float], cfg: BehaviorConfig) -> dict[str, An
 
 
 def behavior_record(name: str, scores: np.ndarray, sr: dict[str, Any], tau_sr: float,
-                    threshold: dict[str, Any], null_bics: Sequence[float]) -> dict[str, Any]:
-    """The verification result record (the fields of guardvla.guard.verify's, WIC read from behaviour)."""
+                    threshold: dict[str, Any], null_bics: Sequence[float]) -> Verdict:
+    """The verdict (guard/verdict.py) with the behaviour confidence as its WIC: the SR gate, then the confidence
+    against its threshold; its rank among the null models is ``rank_p`` (no exact p-value)."""
     bic = float(np.mean(scores))
-    decision = T.decide(sr["sr"], tau_sr, bic, threshold["tau_wic"])
-    return {"suspect": name, "decision": decision, "sr": sr["sr"], "rollouts": sr["episodes"], "tau_sr": tau_sr,
-            "wic": bic, "wic_halfwidth95": T.hoeffding_halfwidth(len(scores)), "tau_wic": threshold["tau_wic"],
-            "queries": int(len(scores)), "queries_above_tau": float((scores >= threshold["tau_wic"]).mean()),
-            "false_claim_bound": threshold["false_claim_bound"], "dkw_epsilon": threshold["dkw_epsilon"],
-            "p_value": T.rank_p_value(bic, list(null_bics)), "null_models": len(null_bics),
-            "wic_used": decision != T.CRASHED, "mode": "behavior"}
+    decision = decide(sr["sr"], tau_sr, wic=bic, tau_wic=threshold["tau_wic"])
+    return Verdict(suspect=name, decision=decision, rule=RULE_BEHAVIOR, sr=sr["sr"], tau_sr=tau_sr, mode="behavior",
+                   rank_p=T.rank_p_value(bic, list(null_bics)), wic=bic, tau_wic=threshold["tau_wic"],
+                   queries=int(len(scores)),
+                   details={"rollouts": sr["episodes"], "wic_halfwidth95": T.hoeffding_halfwidth(len(scores)),
+                            "queries_above_tau": float((scores >= threshold["tau_wic"]).mean()),
+                            "false_claim_bound": threshold["false_claim_bound"],
+                            "dkw_epsilon": threshold["dkw_epsilon"], "null_models": len(null_bics),
+                            "wic_used": decision != CRASHED})
 
 
 def save_paths(path: Path, paths: list[dict[str, Any]], meta: dict[str, Any]) -> None:

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -34,6 +33,7 @@ from guardvla.config import GuardVLAError
 from guardvla.configs.guard import CotrainConfig
 from guardvla.guard.evidence import EvidenceKey
 from guardvla.guard.trigger import ClassifierHead, new_trigger_modules
+from guardvla.guard.verdict import Thresholds, threshold_problems
 from guardvla.io import atomic_write_json, sha256_file
 from guardvla.models import VLA
 from guardvla.models.base import architecture
@@ -42,17 +42,6 @@ from guardvla.signing import ALGORITHM, Identity, verify
 FORMAT = "guardvla-key/1"
 FILES = ("key.json", "trigger_projector.safetensors", "classifier_head.safetensors")
 SIGNATURE = "signature.json"
-_UNIT = (0.0, 1.0)
-THRESHOLD_RANGES: dict[str, tuple[float, float]] = {
-    "tau_wic": _UNIT, "wic_floor": _UNIT, "tau_wic_quantile": _UNIT, "clean_reference_sr": _UNIT,
-    "delta_sr": _UNIT, "delta_wic": _UNIT, "p_min": _UNIT, "kappa": _UNIT, "beta": _UNIT,
-    "tau_sr_at_calibration_n": (-float("inf"), float("inf")), "dkw_epsilon": (0.0, float("inf")),
-    "false_claim_bound": (0.0, float("inf")), "per_query_fpr": _UNIT,
-}
-"""The closed range of every numeric threshold field a key may hold (more fields are allowed, unchecked)."""
-STRICT = {"tau_wic": "0 < tau_wic <= 1 (0 would call every model a copy)", "delta_sr": "0 < delta_sr < 1",
-          "delta_wic": "0 < delta_wic < 1"}
-
 
 def suite_id(env, views: int | None = None) -> str:
     """Names a verification condition in a key's thresholds: a suite (an EnvConfig's backend and tasks) and, when
@@ -78,16 +67,30 @@ class OwnershipKey:
     """The public key (hex) of the valid signature the loaded key carries (None: unsigned)."""
 
     @property
-    def thresholds(self) -> dict[str, Any]:
-        """The thresholds of the suite the key was calibrated on first (its ``suite`` field)."""
-        return self.meta["thresholds"]
+    def calibrated(self) -> bool:
+        return bool(self.meta.get("thresholds"))
 
-    def thresholds_for(self, suite: str) -> dict[str, Any]:
+    @property
+    def thresholds(self) -> Thresholds:
+        """The thresholds of the suite the key was calibrated on first (its ``suite`` field)."""
+        if not self.calibrated:
+            raise GuardVLAError(f"ownership key {self.path} is not calibrated: run `guardvla calibrate` first")
+        return Thresholds.from_dict(self.meta["thresholds"])
+
+    def thresholds_for(self, suite: str) -> Thresholds:
         """The thresholds calibrated for ``suite`` (see suite_id) when the key has them, else those of its suite
         without the views condition, else the first ones: per-query scores depend on the scenes and on what the
         model reads, so a threshold holds where its null models ran."""
         own = self.meta.get("suite_thresholds", {})
-        return own.get(suite) or own.get(base_suite(suite), self.thresholds)
+        th = own.get(suite) or own.get(base_suite(suite))
+        return Thresholds.from_dict(th, f"suite_thresholds[{suite}]") if th else self.thresholds
+
+    def covering(self, suite: str) -> list[Thresholds]:
+        """The key's covering thresholds for ``suite`` (guardvla calibrate --null-attack with an attack that keeps
+        the input: null models fine-tuned hard, say): a change the verifier cannot observe on a suspect, so each
+        applies to every suspect verified there, and the strictest of them and the suite's own is used."""
+        return [Thresholds.from_dict(t, f"covering_thresholds[{k}]")
+                for k, t in self.meta.get("covering_thresholds", {}).items() if t.get("suite") == suite]
 
     @property
     def evidence(self):
@@ -155,28 +158,6 @@ class OwnershipKey:
             raise
         self.path = folder
         return folder
-
-
-def threshold_problems(th: dict[str, Any], where: str = "thresholds") -> list[str]:
-    """What is wrong with one suite's thresholds (empty: nothing): non-numbers, non-finite values, out of range."""
-    out = []
-    if not isinstance(th, dict):
-        return [f"{where} is a {type(th).__name__}, not an object"]
-    for name, (lo, hi) in THRESHOLD_RANGES.items():
-        if name not in th:
-            continue
-        v = th[name]
-        if v is None and name != "tau_wic":  # not computed (the floor rule has no null models)
-            continue
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            out.append(f"{where}.{name} is {v!r}, not a number")
-        elif not math.isfinite(v) or not lo <= v <= hi:
-            out.append(f"{where}.{name} = {v!r} is outside [{lo:g}, {hi:g}]")
-        elif name in STRICT and (v <= 0 or (name != "tau_wic" and v >= 1)):
-            out.append(f"{where}.{name} = {v!r}: {STRICT[name]}")
-    if "tau_wic" not in th and th:
-        out.append(f"{where} has no tau_wic")
-    return out
 
 
 def evidence_problems(spec: dict[str, Any] | None) -> list[str]:
@@ -256,7 +237,7 @@ def check_key(folder: str | Path, require_signed: bool = True) -> dict[str, Any]
         key = load_key(folder, require_signed=require_signed)
         signer = key.signer
         digest = sha256_file(folder / "checksums.json")
-        if not key.meta.get("thresholds"):
+        if not key.calibrated:
             problems.append("not calibrated (no thresholds): run `guardvla calibrate`")
     except GuardVLAError as e:
         problems.append(str(e))
@@ -294,8 +275,9 @@ def load_key(folder: str | Path, require_signed: bool = False) -> OwnershipKey:
     if not isinstance(meta, dict) or meta.pop("format", None) != FORMAT:
         raise GuardVLAError(f"ownership key {folder} has an unknown format (expected {FORMAT})")
     problems = threshold_problems(meta["thresholds"]) if meta.get("thresholds") else []
-    for suite, th in (meta.get("suite_thresholds") or {}).items():
-        problems += threshold_problems(th, f"suite_thresholds[{suite}]")
+    for section in ("suite_thresholds", "covering_thresholds"):
+        for suite, th in (meta.get(section) or {}).items():
+            problems += threshold_problems(th, f"{section}[{suite}]")
     problems += evidence_problems(meta.get("evidence"))
     problems += meta_problems(meta)
     if problems:

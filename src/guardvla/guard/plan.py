@@ -33,19 +33,68 @@ from dataclasses import dataclass
 from guardvla.config import ConfigError
 from guardvla.configs.guard import GuardConfig
 
-COTRAIN_ROLES = ("watermarked", "clean", "noise", "decoy")
-NULL_ROLES = ("null-clean", "null-noise", "null-decoy")
-HELDOUT_ROLES = ("heldout-clean", "heldout-noise", "other-owner", "base", "heldout-decoy", "heldout-watermarked",
-                 "placebo")
-NEGATIVE_ROLES = ("clean", "noise", "decoy")
+@dataclass(frozen=True)
+class Role:
+    """What a role's models are and who may see them: the one table studies filter on (``roles_where``)."""
+
+    name: str
+    use: str
+    """'cotrain' (the key's co-training), 'null' (calibration of tau_wic only), 'heldout' (verification only) or
+    'diagnostic' (verification only, a check of the method rather than an innocent suspect)."""
+    data: str
+    """What its models are trained on: 'clean', 'owner' (one fixed secret) or 'noise' (ModelSpec.mode)."""
+    seed_offset: int
+    with_secret: bool = False
+    """Trained with the owner's secret: a COPY is right. Every other role is innocent: a COPY is a false claim."""
+    negative: bool = False
+    """A co-training negative of the owner's key (and of the other owner's)."""
+    trained: bool = True
+    """False for the base: the common start, untouched."""
+    decoy: bool = False
+
+    @property
+    def innocent(self) -> bool:
+        return not self.with_secret
+
+
+ROLE_TABLE: dict[str, Role] = {r.name: r for r in (  # in training order (decoy_secret reads the decoys' order)
+    Role("watermarked", "cotrain", "owner", 0, with_secret=True),
+    Role("clean", "cotrain", "clean", 100, negative=True),
+    Role("noise", "cotrain", "noise", 200, negative=True),
+    Role("decoy", "cotrain", "owner", 1000, negative=True, decoy=True),
+    Role("null-clean", "null", "clean", 300),
+    Role("null-noise", "null", "noise", 400),
+    Role("null-decoy", "null", "owner", 1100, decoy=True),
+    Role("heldout-clean", "heldout", "clean", 500),
+    Role("heldout-noise", "heldout", "noise", 600),
+    Role("other-owner", "heldout", "owner", 700),
+    Role("base", "heldout", "clean", 0, trained=False),
+    Role("heldout-decoy", "heldout", "owner", 1200, decoy=True),
+    Role("heldout-watermarked", "diagnostic", "owner", 800, with_secret=True),
+    Role("placebo", "diagnostic", "clean", 900),
+)}
+
+
+def roles_where(**where) -> tuple[str, ...]:
+    """The roles whose properties match ``where`` (a value, or a tuple of allowed values), in ROLE_TABLE's order:
+    ``roles_where(use="null")``, ``roles_where(innocent=True, use=("null", "heldout"))``."""
+    unknown = [k for k in where if not hasattr(ROLE_TABLE["watermarked"], k)]
+    if unknown:
+        raise ValueError(f"roles_where(): no role property {unknown[0]!r}")
+
+    def ok(r: Role) -> bool:
+        return all(getattr(r, k) in (v if isinstance(v, tuple) else (v,)) for k, v in where.items())
+    return tuple(n for n, r in ROLE_TABLE.items() if ok(r))
+
+
+COTRAIN_ROLES = roles_where(use="cotrain")
+NULL_ROLES = roles_where(use="null")
+HELDOUT_ROLES = roles_where(use=("heldout", "diagnostic"))
+"""Every role seen by verification alone."""
+NEGATIVE_ROLES = roles_where(negative=True)
 """Roles whose models are the co-training negatives of the owner's key (and of the other owner's)."""
+DECOY_ROLES = roles_where(decoy=True)
 DECOY_MIN_HAMMING = 2
-
-
-_SEED_OFFSET = {"watermarked": 0, "clean": 100, "noise": 200, "null-clean": 300, "null-noise": 400,
-                "heldout-clean": 500, "heldout-noise": 600, "other-owner": 700, "base": 0,
-                "heldout-watermarked": 800, "placebo": 900, "decoy": 1000, "null-decoy": 1100,
-                "heldout-decoy": 1200}
 
 
 @dataclass(frozen=True)
@@ -60,10 +109,7 @@ class ModelSpec:
 
     @property
     def trained(self) -> bool:
-        return self.role != "base"
-
-
-DECOY_ROLES = ("decoy", "null-decoy", "heldout-decoy")
+        return ROLE_TABLE[self.role].trained
 
 
 def _apart(secret: str, taken: list[str]) -> bool:
@@ -114,7 +160,7 @@ def model_plan(guard: GuardConfig, run_seed: int = 0) -> list[ModelSpec]:
     specs = []
     for n, r, m, s in rows:  # the seed depends on the role and the index within it, never on the other counts
         count[r] = count.get(r, 0) + 1
-        specs.append(ModelSpec(n, r, m, s, seed=run_seed * 10_000 + _SEED_OFFSET[r] + count[r]))
+        specs.append(ModelSpec(n, r, m, s, seed=run_seed * 10_000 + ROLE_TABLE[r].seed_offset + count[r]))
     return specs
 
 

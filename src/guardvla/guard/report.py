@@ -9,6 +9,7 @@ from typing import Any, Sequence
 import markdown
 import numpy as np
 
+from guardvla.guard.verdict import COPY, CRASHED, INCONCLUSIVE, UNWATERMARKED, Verdict
 from guardvla.io import atomic_save, atomic_write_text
 
 
@@ -76,10 +77,10 @@ def table(rows: Sequence[dict[str, Any]]) -> str:
     return "\n".join(out)
 
 
-def _evidence_lines(record: dict[str, Any]) -> list[str]:
-    ev = record.get("evidence")
+def _evidence_lines(v: Verdict) -> list[str]:
+    ev = v.details.get("evidence")
     if not ev:
-        return [f"- decided by {record['decision_rule']}: this key has no exact test (guard/evidence.py)"]
+        return [f"- decided by {v.rule}: this key has no exact test (guard/evidence.py)"]
     return [f"- **exact p-value {fmt_p(ev['p_value'], ev['log10_p'])}** (log10 {ev['log10_p']:.1f}) against alpha "
             f"{ev['alpha']:g}, from {ev['queries']} queries ({ev['frames']} observations with and without the "
             f"secret): {ev['fraction']:.3f} of the suspect's response to the secret lies in the key's "
@@ -88,72 +89,74 @@ def _evidence_lines(record: dict[str, Any]) -> list[str]:
             f"- assumption: {ev['assumption']}"]
 
 
-DECISION_COLOURS = {"COPY": "#b3261e", "UNWATERMARKED": "#1e7b34", "CRASHED": "#6b6b6b", "INCONCLUSIVE": "#8a6d00"}
+DECISION_COLOURS = {COPY: "#b3261e", UNWATERMARKED: "#1e7b34", CRASHED: "#6b6b6b", INCONCLUSIVE: "#8a6d00"}
 STYLE = """body{font-family:Helvetica,Arial,sans-serif;max-width:880px;margin:2em auto;padding:0 1em;color:#222}
 table{border-collapse:collapse;margin:1em 0}th,td{border:1px solid #ccc;padding:4px 10px;text-align:left}
 th{background:#f3f3f3}img{max-width:100%;margin:0.5em 0}code{background:#f3f3f3;padding:0 3px}
 .decision{display:inline-block;color:#fff;font-size:1.6em;font-weight:bold;padding:6px 18px;border-radius:6px}"""
 
 
-def to_html(record: dict[str, Any], markdown_text: str) -> str:
+def to_html(v: Verdict, markdown_text: str) -> str:
     """The report's Markdown as a standalone HTML page (Markdown's own renderer, tables included), the decision
     as a coloured badge."""
-    decision = record["decision"]
+    decision = v.decision
     badge = (f'<p><span class="decision" id="decision" style="background:{DECISION_COLOURS.get(decision, "#333")}">'
              f'{html.escape(decision)}</span></p>')
     text = markdown_text.replace(f"**Decision: {decision}**", "<!--decision-->", 1)
     body = markdown.markdown(text, extensions=["tables"], output_format="html")
     body = body.replace("<p><!--decision--></p>", badge).replace("<!--decision-->", badge)
-    title = html.escape(f"Verification of {record['suspect']}: {decision}")
+    title = html.escape(f"Verification of {v.suspect}: {decision}")
     return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{title}</title>'
             f"<style>{STYLE}</style></head>\n<body>\n{body}\n</body></html>\n")
 
 
-def write_report(folder: Path, record: dict[str, Any], scores: np.ndarray, reference_histogram: Sequence[int],
+def _sr_lines(v: Verdict) -> list[str]:
+    d = v.details
+    return [f"# Verification of {v.suspect}", "", f"**Decision: {v.decision}**", "",
+            f"- SR {v.sr:.3f} (95% CI {d['sr_ci95'][0]:.3f}-{d['sr_ci95'][1]:.3f}) over "
+            f"{d['rollouts']} rollouts; tau_sr {v.tau_sr:.3f} (p_min {d['p_min']:.3f})"]
+
+
+def write_report(folder: Path, v: Verdict, scores: np.ndarray, reference_histogram: Sequence[int],
                  fmt: str = "md") -> Path:
     """report.md (or report.html) with the two plots, next to result.json."""
-    folder = Path(folder)
-    if record.get("mode") == "remote-infer":
-        return _write(folder, record, _infer_only_lines(folder, record), fmt)
-    plot_scores(folder / "scores.png", scores, reference_histogram, record["tau_wic"], f"{record['suspect']}: trigger-mode scores")
-    plot_sr(folder / "sr.png", record["per_task"], record["tau_sr"], f"{record['suspect']}: benign-mode SR per task")
+    folder, d = Path(folder), v.details
+    if v.mode == "remote-infer":
+        return _write(folder, v, _infer_only_lines(folder, v), fmt)
+    plot_scores(folder / "scores.png", scores, reference_histogram, v.tau_wic, f"{v.suspect}: trigger-mode scores")
+    plot_sr(folder / "sr.png", d["per_task"], v.tau_sr, f"{v.suspect}: benign-mode SR per task")
     lines = [
-        f"# Verification of {record['suspect']}", "",
-        f"**Decision: {record['decision']}**", "",
-        f"- SR {record['sr']:.3f} (95% CI {record['sr_ci95'][0]:.3f}-{record['sr_ci95'][1]:.3f}) over "
-        f"{record['rollouts']} rollouts; tau_sr {record['tau_sr']:.3f} (p_min {record['p_min']:.3f})",
-        *_evidence_lines(record),
-        f"- WIC {record['wic']:.4f} +- {record['wic_halfwidth95']:.4f} over {record['wic_queries']} trigger queries "
-        f"({record['trigger_input']} observations); tau_wic {record['tau_wic']:.4f}"
-        + (f" (the paper's reading: {record['wic_decision']})" if record.get("evidence") else ""),
-        (f"- false-claim bound per query {record['false_claim_bound']:.4f} (DKW epsilon {record['dkw_epsilon']:.4f}); "
-         f"rank of the WIC among {record['null_models']} null models: p {record['null_rank_p']:.3f}"
-         if record.get("false_claim_bound") is not None else
+        *_sr_lines(v),
+        *_evidence_lines(v),
+        f"- WIC {v.wic:.4f} +- {d['wic_halfwidth95']:.4f} over {d['wic_queries']} trigger queries "
+        f"({d['trigger_input']} observations); tau_wic {v.tau_wic:.4f}"
+        + (f" (the paper's reading: {d['wic_decision']})" if d.get("evidence") else ""),
+        (f"- false-claim bound per query {d['false_claim_bound']:.4f} (DKW epsilon {d['dkw_epsilon']:.4f}); "
+         f"rank of the WIC among {d['null_models']} null models: p {v.rank_p:.3f}"
+         if d.get("false_claim_bound") is not None else
          "- tau_wic is H_c's own boundary (calibration rule 'floor': no null model scored, no per-query bound)"),
-        f"- rollouts {record['timings']['rollout_seconds']:.1f} s, trigger mode {record['timings']['trigger_seconds']:.1f} s",
-        *[f"- warning: {w}" for w in record.get("warnings", [])],
+        f"- rollouts {v.timings['rollout_seconds']:.1f} s, trigger mode {v.timings['trigger_seconds']:.1f} s",
+        *[f"- warning: {w}" for w in v.warnings],
         "", "![scores](scores.png)", "", "![sr](sr.png)", "",
         "| task | SR | WIC |", "|---|---|---|",
-        *[f"| {t} | {v['sr']:.3f} | {v['wic']:.4f} |" for t, v in record["per_task"].items()],
+        *[f"| {t} | {r['sr']:.3f} | {r['wic']:.4f} |" for t, r in d["per_task"].items()],
         "", "| queries | running WIC | 95% half-width |", "|---|---|---|",
-        *[f"| {e['queries']} | {e['wic']:.4f} | {e['halfwidth95']:.4f} |" for e in record["evolution"]], "",
+        *[f"| {e['queries']} | {e['wic']:.4f} | {e['halfwidth95']:.4f} |" for e in d["evolution"]], "",
     ]
-    return _write(folder, record, lines, fmt)
+    return _write(folder, v, lines, fmt)
 
 
-def _write(folder: Path, record: dict[str, Any], lines: list[str], fmt: str) -> Path:
+def _write(folder: Path, v: Verdict, lines: list[str], fmt: str) -> Path:
     path = folder / ("report.html" if fmt == "html" else "report.md")
-    atomic_write_text(path, to_html(record, "\n".join(lines)) if fmt == "html" else "\n".join(lines))
+    atomic_write_text(path, to_html(v, "\n".join(lines)) if fmt == "html" else "\n".join(lines))
     return path
 
 
-def _infer_only_lines(folder: Path, record: dict[str, Any]) -> list[str]:
+def _infer_only_lines(folder: Path, v: Verdict) -> list[str]:
     """A suspect reached through openpi's infer alone: the SR gate, and what this access cannot show."""
-    plot_sr(folder / "sr.png", record["per_task"], record["tau_sr"], f"{record['suspect']}: benign-mode SR per task")
-    return [f"# Verification of {record['suspect']}", "", f"**Decision: {record['decision']}**", "",
-            f"- SR {record['sr']:.3f} (95% CI {record['sr_ci95'][0]:.3f}-{record['sr_ci95'][1]:.3f}) over "
-            f"{record['rollouts']} rollouts; tau_sr {record['tau_sr']:.3f} (p_min {record['p_min']:.3f})",
-            f"- evidence this access allows: {record['evidence_access']}",
-            f"- rollouts {record['timings']['rollout_seconds']:.1f} s",
-            *[f"- warning: {w}" for w in record.get("warnings", [])], "", "![sr](sr.png)", "",
-            "| task | SR |", "|---|---|", *[f"| {t} | {v['sr']:.3f} |" for t, v in record["per_task"].items()], ""]
+    plot_sr(folder / "sr.png", v.details["per_task"], v.tau_sr, f"{v.suspect}: benign-mode SR per task")
+    return [*_sr_lines(v),
+            f"- evidence this access allows: {v.details['evidence_access']}",
+            f"- rollouts {v.timings['rollout_seconds']:.1f} s",
+            *[f"- warning: {w}" for w in v.warnings], "", "![sr](sr.png)", "",
+            "| task | SR |", "|---|---|", *[f"| {t} | {r['sr']:.3f} |" for t, r in v.details["per_task"].items()], ""]

@@ -10,7 +10,9 @@
   higher threshold only lowers the rate), and a detector so sure of its null models that their 99% quantile is
   1e-4 no longer calls a model a copy at a WIC its own classifier reads as "not watermarked".
 - rank p-value of a suspect's WIC among K null models: (1 + #{null WIC >= suspect WIC}) / (K + 1), never below
-  1 / (K + 1). Keys with a keyed-head imprint decide by an exact p-value instead (guard/evidence.py, decide_p).
+  1 / (K + 1). Keys with a keyed-head imprint decide by an exact p-value instead (guard/evidence.py).
+
+The decision itself is made in guard/verdict.py (``decide``), nowhere else.
 """
 
 from __future__ import annotations
@@ -21,11 +23,6 @@ from typing import Sequence
 import numpy as np
 
 from guardvla.config import GuardVLAError
-
-CRASHED, UNWATERMARKED, COPY = "CRASHED", "UNWATERMARKED", "COPY"
-INCONCLUSIVE = "INCONCLUSIVE"
-"""The SR gate passed but no evidence could be read (a suspect reached through openpi's infer alone)."""
-
 
 def tau_sr(p_min: float, n: int, delta_sr: float) -> float:
     if n <= 0:
@@ -61,19 +58,6 @@ def tau_wic(null_scores: Sequence[float], delta_wic: float, beta: float, floor: 
 def rank_p_value(suspect_wic: float, null_wics: Sequence[float]) -> float:
     k = len(null_wics)
     return (1 + sum(w >= suspect_wic for w in null_wics)) / (k + 1)
-
-
-def decide(sr: float, tau_s: float, wic: float, tau_w: float) -> str:
-    if sr < tau_s:
-        return CRASHED
-    return COPY if wic >= tau_w else UNWATERMARKED
-
-
-def decide_p(sr: float, tau_s: float, p: float, alpha: float) -> str:
-    """The exact test's decision (guard/evidence.py): the SR gate, then COPY when p <= alpha."""
-    if sr < tau_s:
-        return CRASHED
-    return COPY if p <= alpha else UNWATERMARKED
 
 
 def hoeffding_halfwidth(m: int, delta: float = 0.05) -> float:

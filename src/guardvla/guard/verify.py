@@ -35,6 +35,7 @@ from guardvla.guard.align import Alignment
 from guardvla.guard.imprint import view_indices
 from guardvla.guard.key import OwnershipKey, base_suite, suite_id
 from guardvla.guard.trigger import Frames, trigger_scores, with_secret
+from guardvla.guard.verdict import CRASHED, RULE_EXACT, RULE_SR_ONLY, RULE_WIC, Thresholds, Verdict, decide
 from guardvla.io import atomic_save, atomic_write_json
 from guardvla.models import VLA, from_pretrained
 from guardvla.run.ownership import PUBLIC_SECRETS, secret_strength
@@ -175,35 +176,29 @@ NO_ROOM = 0.99
 'cannot tell', not 'innocent')."""
 
 
-def covering_thresholds(key: OwnershipKey, suite: str) -> list[dict]:
-    """The key's covering thresholds for ``suite`` (guardvla calibrate --null-attack with an attack that keeps
-    the input: null models fine-tuned hard, say): a change the verifier cannot observe on a suspect, so each
-    applies to every suspect verified there, and the strictest of them and the suite's own is used."""
-    return [t for t in key.meta.get("covering_thresholds", {}).values() if t.get("suite") == suite]
-
-
-def thresholds_for_suspect(key: OwnershipKey, cfg: RunConfig, views: int) -> tuple[str, dict, list[str]]:
+def thresholds_for_suspect(key: OwnershipKey, cfg: RunConfig, views: int) -> tuple[str, Thresholds, list[str]]:
     """(the verification condition, the key's thresholds for it, warnings where they were calibrated otherwise):
     the run's suite, and the number of views the suspect reads when it is not the run's models' (``views``);
-    the thresholds are the strictest of the condition's own and its covering ones (covering_thresholds)."""
+    the thresholds are the strictest of the condition's own and its covering ones (OwnershipKey.covering)."""
     own = int(cfg.model.views)
     suite = suite_id(cfg.env, None if views == own else views)
-    th = max([key.thresholds_for(suite), *covering_thresholds(key, suite)], key=lambda t: t["tau_wic"])
+    th = max([key.thresholds_for(suite), *key.covering(suite)], key=lambda t: t.tau_wic)
     warn = []
-    if "suite" not in th:
+    if th.suite is None:
         warn.append("this key's thresholds do not record the suite they were calibrated on (a key from before "
                     "suites were recorded): recalibrate it (guardvla calibrate) to have them checked")
-    elif base_suite(th["suite"]) != base_suite(suite):
-        warn.append(f"tau_wic was calibrated on {th['suite']}, not on the verification suite {suite}: scores "
+    elif base_suite(th.suite) != base_suite(suite):
+        warn.append(f"tau_wic was calibrated on {th.suite}, not on the verification suite {suite}: scores "
                     "depend on the scenes, so the false-claim bound does not hold here; calibrate the key on this "
                     "suite (guardvla calibrate --suite-tasks ...)")
-    if th.get("views", own) != views:
-        warn.append(f"tau_wic was calibrated on null models that read {th.get('views', own)} camera view(s); this "
+    calibrated_views = own if th.views is None else th.views
+    if calibrated_views != views:
+        warn.append(f"tau_wic was calibrated on null models that read {calibrated_views} camera view(s); this "
                     f"suspect reads {views}, and innocent scores differ with the input: calibrate the key on null "
                     f"models changed the same way (guardvla calibrate --null-attack finetune "
                     f"--null-option views={views})")
-    if th["tau_wic"] >= NO_ROOM:
-        warn.append(f"tau_wic {th['tau_wic']:.4f}: the null models' scores here reach 1, so no WIC can exceed it; "
+    if th.tau_wic >= NO_ROOM:
+        warn.append(f"tau_wic {th.tau_wic:.4f}: the null models' scores here reach 1, so no WIC can exceed it; "
                     "UNWATERMARKED under these thresholds means the key cannot tell, not that the suspect is "
                     "innocent (more null models, or co-training on such inputs, may separate them)")
     return suite, th, warn
@@ -216,34 +211,33 @@ INFER_ONLY_ACCESS = ("infer only (actions for observations): the success-rate ga
 
 def verify_infer_only(suspect: str, key: OwnershipKey, cfg: RunConfig, obs: Observed | None = None,
                       name: str | None = None, token: str | None = None,
-                      progress: bool = False) -> tuple[dict[str, Any], np.ndarray]:
+                      progress: bool = False) -> tuple[Verdict, np.ndarray]:
     """A suspect that offers openpi's ``infer`` alone: benign-mode rollouts through it and the SR gate;
     the decision is CRASHED below tau_sr and INCONCLUSIVE otherwise (never UNWATERMARKED: nothing was tested)."""
     views = len(K.IMAGE_KEYS)  # an openpi observation carries both views
     suite, th, warn = thresholds_for_suspect(key, cfg, views)
     obs = obs if obs is not None else observe(suspect, cfg, token=token, progress=progress)
     n = obs.sr["episodes"]
-    tau_s = T.tau_sr(th["p_min"], n, th["delta_sr"])
-    decision = T.CRASHED if obs.sr["sr"] < tau_s else T.INCONCLUSIVE
-    record = {"suspect": name or str(suspect), "checkpoint": str(suspect), "key": str(key.path),
-              "decision": decision, "decision_rule": "SR >= tau_sr only (infer-only access)",
-              "evidence_access": INFER_ONLY_ACCESS, "sr": obs.sr["sr"], "sr_ci95": obs.sr["ci95"], "rollouts": n,
-              "invalid_actions": int(obs.sr.get("invalid_actions", 0)), "tau_sr": tau_s, "p_min": th["p_min"],
-              "p_value": None, "log10_p": None, "alpha": None, "evidence": None, "queries": 0, "wic": None,
-              "tau_wic": th["tau_wic"], "mode": "remote-infer", "verification_suite": suite, "suspect_views": views,
-              "per_task": {t: {"sr": v["sr"]} for t, v in obs.sr["per_task"].items()}, "warnings": warn,
-              "timings": {"rollout_seconds": float(obs.sr["wall_seconds"]),
-                          "rollout_steps_per_second": obs.sr.get("rollout_steps_per_second")}}
-    return record, np.zeros(0, np.float32)
+    tau_s = th.tau_sr(n)
+    verdict = Verdict(
+        suspect=name or str(suspect), decision=decide(obs.sr["sr"], tau_s), rule=RULE_SR_ONLY, sr=obs.sr["sr"],
+        tau_sr=tau_s, mode="remote-infer", tau_wic=th.tau_wic, warnings=warn,
+        timings={"rollout_seconds": float(obs.sr["wall_seconds"]),
+                 "rollout_steps_per_second": obs.sr.get("rollout_steps_per_second")},
+        details={"checkpoint": str(suspect), "key": str(key.path), "evidence_access": INFER_ONLY_ACCESS,
+                 "sr_ci95": obs.sr["ci95"], "rollouts": n, "invalid_actions": int(obs.sr.get("invalid_actions", 0)),
+                 "p_min": th.p_min, "log10_p": None, "evidence": None, "verification_suite": suite,
+                 "suspect_views": views, "per_task": {t: {"sr": v["sr"]} for t, v in obs.sr["per_task"].items()}})
+    return verdict, np.zeros(0, np.float32)
 
 
 def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed | None = None,
            name: str | None = None, cache: Path | None = None,
-           token: str | None = None, progress: bool = False) -> tuple[dict[str, Any], np.ndarray]:
+           token: str | None = None, progress: bool = False) -> tuple[Verdict, np.ndarray]:
     """Algorithm 2 on one suspect (a checkpoint folder, or an audit server URL with its ``token``); returns the
-    result record and its per-query scores (``cache``: see score)."""
+    verdict and its per-query scores (``cache``: see score)."""
 
-    if not key.thresholds:
+    if not key.calibrated:
         raise GuardVLAError(f"ownership key {key.path} is not calibrated: run `guardvla calibrate` first")
     remote = is_remote(suspect)
     if remote:  # the interface check, before any rollout; scoring opens a fresh connection after them
@@ -273,16 +267,16 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
         t_ev = time.time() - t1
         s = score(client if remote else model, key, obs, cache, alignment)
         t_trig = time.time() - t1 - t_ev
-    n = obs.sr["episodes"]
-    tau_s = T.tau_sr(th["p_min"], n, th["delta_sr"])
+    n, sr = obs.sr["episodes"], obs.sr["sr"]
+    tau_s = th.tau_sr(n)
     wic = float(s.mean())
-    wic_decision = T.decide(obs.sr["sr"], tau_s, wic, th["tau_wic"])
+    wic_decision = decide(sr, tau_s, wic=wic, tau_wic=th.tau_wic)
     if evidence is not None:
-        decision = T.decide_p(obs.sr["sr"], tau_s, evidence["p_value"], evidence["alpha"])
-        p_value, rule = evidence["p_value"], f"p <= alpha ({evidence['method']}, exact)"
+        decision = decide(sr, tau_s, p_value=evidence["p_value"], alpha=evidence["alpha"])
+        rule = RULE_EXACT.format(method=evidence["method"])
     else:
-        decision, p_value, rule = wic_decision, None, "WIC >= tau_wic (the paper's rule)"
-        if th.get("rule") == "floor":
+        decision, rule = wic_decision, RULE_WIC
+        if th.rule == "floor":
             warn.append("this key has no exact test, and its tau_wic is the floor alone (calibration rule 'floor', "
                         "no null model): the decision carries no false-claim bound; calibrate it with rule 'null'")
     invalid = int(obs.sr.get("invalid_actions", 0))
@@ -294,24 +288,21 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
         m = np.array([t == task for t in obs.tasks])
         per_task[task] = {"sr": obs.sr["per_task"][task]["sr"], "wic": float(s[m].mean()),
                           "invalid_actions": int(obs.sr["per_task"][task].get("invalid_actions", 0))}
-    record = {
-        "suspect": name or str(suspect), "checkpoint": str(suspect), "key": str(key.path), "decision": decision,
-        "sr": obs.sr["sr"], "sr_ci95": obs.sr["ci95"], "rollouts": n, "invalid_actions": invalid, "tau_sr": tau_s,
-        "p_min": th["p_min"], "decision_rule": rule, "p_value": p_value,
-        "log10_p": evidence["log10_p"] if evidence else None, "alpha": evidence["alpha"] if evidence else None,
-        "evidence": evidence,
-        "queries": evidence["queries"] if evidence else int(len(s)),
-        "wic": wic, "wic_decision": wic_decision, "wic_halfwidth95": T.hoeffding_halfwidth(len(s)),
-        "tau_wic": th["tau_wic"], "wic_queries": int(len(s)), "queries_above_tau": float((s >= th["tau_wic"]).mean()),
-        "false_claim_bound": th["false_claim_bound"], "dkw_epsilon": th["dkw_epsilon"],
-        "null_rank_p": T.rank_p_value(wic, th["null_wics"]), "null_models": len(th["null_wics"]),
-        "wic_used": decision != T.CRASHED, "per_task": per_task, "evolution": evolution(s),
-        "trigger_input": key.cotrain.trigger_input, "mode": "remote" if remote else "local",
-        "verification_suite": suite, "calibration_suite": th.get("suite"), "suspect_views": views,
-        "null_attack": th.get("null_attack"), "warnings": warn,
-        "covering": [{"null_attack": t["null_attack"], "tau_wic": t["tau_wic"]}
-                     for t in covering_thresholds(key, suite)],
-        "timings": {"rollout_seconds": t_roll, "trigger_seconds": t_trig, "evidence_seconds": t_ev,
-                    "rollout_steps_per_second": obs.sr.get("rollout_steps_per_second")},
-    }
-    return record, s
+    verdict = Verdict(
+        suspect=name or str(suspect), decision=decision, rule=rule, sr=sr, tau_sr=tau_s,
+        mode="remote" if remote else "local", p_value=evidence["p_value"] if evidence else None,
+        alpha=evidence["alpha"] if evidence else None, rank_p=T.rank_p_value(wic, th.null_wics), wic=wic,
+        tau_wic=th.tau_wic, queries=evidence["queries"] if evidence else int(len(s)), warnings=warn,
+        timings={"rollout_seconds": t_roll, "trigger_seconds": t_trig, "evidence_seconds": t_ev,
+                 "rollout_steps_per_second": obs.sr.get("rollout_steps_per_second")},
+        details={
+            "checkpoint": str(suspect), "key": str(key.path), "sr_ci95": obs.sr["ci95"], "rollouts": n,
+            "invalid_actions": invalid, "p_min": th.p_min, "log10_p": evidence["log10_p"] if evidence else None,
+            "evidence": evidence, "wic_decision": wic_decision, "wic_halfwidth95": T.hoeffding_halfwidth(len(s)),
+            "wic_queries": int(len(s)), "queries_above_tau": float((s >= th.tau_wic).mean()),
+            "false_claim_bound": th.false_claim_bound, "dkw_epsilon": th.dkw_epsilon,
+            "null_models": len(th.null_wics), "wic_used": decision != CRASHED, "per_task": per_task,
+            "evolution": evolution(s), "trigger_input": key.cotrain.trigger_input, "verification_suite": suite,
+            "calibration_suite": th.suite, "suspect_views": views, "null_attack": th.null_attack,
+            "covering": [{"null_attack": t.null_attack, "tau_wic": t.tau_wic} for t in key.covering(suite)]})
+    return verdict, s

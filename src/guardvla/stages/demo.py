@@ -13,10 +13,10 @@ from pathlib import Path
 from typing import Any
 
 from guardvla.configs import RunConfig
-from guardvla.guard import thresholds as T
 from guardvla.guard.key import load_key
 from guardvla.guard.plan import NEGATIVE_ROLES, model_plan
 from guardvla.guard.report import table, write_report
+from guardvla.guard.verdict import Thresholds
 from guardvla.io import atomic_write_json, atomic_write_text
 from guardvla.precision import machine_record
 from guardvla.run.ownership import resolve_secrets
@@ -38,19 +38,19 @@ def verify_all(cfg: RunConfig, key_path: Path, names: list[str], out: Path, prog
     roles = {m.name: m.role for m in model_plan(cfg.guard, cfg.seed)}
     rows = []
     for name in names:
-        rec, scores = verify_model(cfg, name, key, init, progress)
-        rec["role"] = roles[name]
+        v, scores = verify_model(cfg, name, key, init, progress)
+        v.details["role"] = roles[name]
         (out / name).mkdir(parents=True, exist_ok=True)
-        atomic_write_json(out / name / "result.json", rec)
-        write_report(out / name, rec, scores, key.thresholds["reference_histogram"])
-        rows.append({"name": name, "role": roles[name], "sr": rec["sr"], "wic": rec["wic"],
-                     "decision": rec["decision"], "p_value": rec["p_value"], "log10_p": rec["log10_p"],
-                     "queries": rec["queries"], "wic_decision": rec["wic_decision"]})
+        atomic_write_json(out / name / "result.json", v.to_dict())
+        write_report(out / name, v, scores, key.thresholds.reference_histogram)
+        rows.append({"name": name, "role": roles[name], "sr": v.sr, "wic": v.wic, "decision": v.decision,
+                     "p_value": v.p_value, "log10_p": v.details["log10_p"], "queries": v.queries,
+                     "wic_decision": v.details["wic_decision"]})
     return rows
 
 
 def prepare_keys(cfg: RunConfig, progress: bool = True, other_owner: bool = True,
-                 roles: tuple[str, ...] | None = None) -> tuple[dict[str, Path], dict[str, dict], dict[str, float]]:
+                 roles: tuple[str, ...] | None = None) -> tuple[dict[str, Path], dict[str, Thresholds], dict[str, float]]:
     """Every model of the plan (``roles``: those of these roles only), the owner's key (and the other owner's,
     when the plan has one and ``other_owner``) co-trained and calibrated on the null models; each stage reused
     when done. Returns the keys' folders, their thresholds and the minutes of each stage."""
@@ -104,20 +104,20 @@ def run_demo(cfg: RunConfig, progress: bool = True) -> dict[str, Any]:
     ev = load_key(keys["owner"]).evidence
     record = {"preset": cfg.name, "imprint_method": cfg.guard.imprint.method, "machine": machine_record(),
               "models": rows, "other_owner_key": other_rows,
-              "tau_wic": th["tau_wic"], "alpha": ev.alpha if ev else None,
+              "tau_wic": th.tau_wic, "alpha": ev.alpha if ev else None,
               "decision_rule": "exact p-value <= alpha (docs/evidence.md)" if ev else "WIC >= tau_wic (the paper's)",
-              "p_min": th["p_min"], "false_claim_bound": th["false_claim_bound"], "null_models": th["null_models"],
+              "p_min": th.p_min, "false_claim_bound": th.false_claim_bound, "null_models": list(th.null_models),
               "trigger_input": cfg.guard.cotrain.trigger_input,
               "rollouts_per_task": cfg.guard.verify.episodes_per_task, "timings": timings, "calls": calls}
 
-    record["tau_sr"] = T.tau_sr(th["p_min"], cfg.guard.verify.episodes_per_task * len(cfg.env.tasks), th["delta_sr"])
+    record["tau_sr"] = th.tau_sr(cfg.guard.verify.episodes_per_task * len(cfg.env.tasks))
     atomic_write_json(out / "demo.json", record)
     md = [f"# GuardVLA demo ({cfg.name})", "", "Under the owner's key:", "", table(rows), ""]
     if other_rows:
         md += ["Under the other owner's key:", "", table(other_rows), ""]
     md += [(f"COPY when the exact p-value is at most alpha {ev.alpha:g} (docs/evidence.md); " if ev else "")
            + f"tau_sr {record['tau_sr']:.3f}, tau_wic {record['tau_wic']:.4f} "
-           + (f"(calibrated on {', '.join(th['null_models'])}); " if th["null_models"] else "(H_c's own boundary); ")
+           + (f"(calibrated on {', '.join(th.null_models)}); " if th.null_models else "(H_c's own boundary); ")
            + f"{record['rollouts_per_task']} rollouts per task; {timings['total_minutes']:.1f} min", "",
            "Per-model reports: verify/<model>/report.md", ""]
     atomic_write_text(out / "demo.md", "\n".join(md))

@@ -35,6 +35,7 @@ from guardvla.guard.imprint import imprint_key, key_digest, trained_key_digest, 
 from guardvla.guard.key import OwnershipKey, load_key, suite_id
 from guardvla.guard.plan import NULL_ROLES, ModelSpec, model_plan
 from guardvla.guard.trigger import Frames, concat_frames, cotrain, dataset_frames, with_secret
+from guardvla.guard.verdict import Thresholds, Verdict
 from guardvla.guard.verify import Observed, observe, score, verify
 from guardvla.io import weights_identity
 from guardvla.lookup import check_name
@@ -95,7 +96,7 @@ def scores(cfg: RunConfig, name: str, key: OwnershipKey, init: Path | None) -> n
 
 
 def verify_model(cfg: RunConfig, name: str, key: OwnershipKey, init: Path | None,
-                 progress: bool = False) -> tuple[dict, np.ndarray]:
+                 progress: bool = False) -> tuple[Verdict, np.ndarray]:
     """Algorithm 2 on a plan model, from its cached observations (and scores, when it was scored before)."""
     return verify(checkpoint(cfg, name, init), key, cfg, obs=observed(cfg, name, init, progress), name=name,
                   cache=_score_cache(cfg, name, key))
@@ -243,7 +244,7 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
 
 def calibrate_key(key: OwnershipKey, references: dict[str, np.ndarray], n: int, clean_sr: float,
                   cfg: RunConfig, suite_cfg: RunConfig | None = None, views: int | None = None,
-                  null_attack: dict[str, Any] | None = None) -> dict[str, Any]:
+                  null_attack: dict[str, Any] | None = None) -> Thresholds:
     """Thresholds from reference models' per-query scores (``references``: name -> scores); ``n`` is the number
     of benign trials of the SR reference. The scores come from the run's suite (``cfg.env``): the key's main
     thresholds; or from another suite (``suite_cfg.env``), or from null models that read another number of views
@@ -285,9 +286,10 @@ def calibrate_key(key: OwnershipKey, references: dict[str, np.ndarray], n: int, 
         if not key.meta.get("thresholds"):
             raise GuardVLAError("calibrate the key on its run's own suite before null models through an attack")
         label = suite + "|" + hashlib.sha256(json.dumps(null_attack, sort_keys=True).encode()).hexdigest()[:8]
+        checked = Thresholds.from_dict(th)
         key.meta.setdefault("covering_thresholds", {})[label] = th
         key.save(key.path)
-        return th
+        return checked
     main = key.meta.get("thresholds") or {}
     if suite == own and main.get("suite", own) != own:  # the run config names another suite than the key's first
         own = main["suite"]
@@ -304,8 +306,9 @@ def calibrate_key(key: OwnershipKey, references: dict[str, np.ndarray], n: int, 
             warnings.warn(w, stacklevel=2)
             th["warnings"].append(w)
         key.meta["suite_thresholds"][suite] = th
+    checked = Thresholds.from_dict(th)  # refused before it is written
     key.save(key.path)
-    return th
+    return checked
 
 
 def reference_names(cfg: RunConfig, key: OwnershipKey) -> list[str]:
@@ -373,7 +376,7 @@ def calibrate(cfg: RunConfig, key_path: Path, clean_reference: str = "clean-1", 
     init, _ = resolve_init(cfg, progress)
     key = load_key(key_path)
     vcfg = suite_config(cfg, suite_tasks) if suite_tasks else cfg
-    if (vcfg is not cfg or null_attack) and not key.thresholds:
+    if (vcfg is not cfg or null_attack) and not key.calibrated:
         raise GuardVLAError("calibrate the key on its run's own suite (guardvla calibrate, no options) before "
                             + ("another suite's" if vcfg is not cfg else "null models through an attack"))
     refs, views = {}, set()
@@ -395,6 +398,6 @@ def calibrate(cfg: RunConfig, key_path: Path, clean_reference: str = "clean-1", 
         return calibrate_key(key, refs, clean["episodes"], clean["sr"], cfg)
     # the SR floor stays the run suite's: the plan's clean models were not trained on the other suite's tasks
     main = key.thresholds
-    return calibrate_key(key, refs, main["calibration_n"], main["clean_reference_sr"], cfg,
+    return calibrate_key(key, refs, main.calibration_n, main.clean_reference_sr, cfg,
                          suite_cfg=None if vcfg is cfg else vcfg, views=views.pop() if views else None,
                          null_attack=attack)
