@@ -29,7 +29,7 @@ def main() -> int:
     from guardvla.cli.common import resolve
     from guardvla.stages.demo import run_demo
     from guardvla.precision import machine_record
-    from guardvla.stages.workflow import run_dir
+    from guardvla.stages.method import run_dir
     from guardvla.io import atomic_write_json
     from guardvla.models import from_pretrained
     from guardvla.run.pipeline import ensure_dataset

@@ -51,7 +51,7 @@ def main() -> int:
     from guardvla.carriers.secrets import parse_message
     from guardvla.run.presets import PAPER_SECRET as OWNER_SECRET  # the paper's example message
     from guardvla.config import ConfigError
-    from guardvla.configs import DEFAULT_SUITE
+    from guardvla.runconfig import DEFAULT_SUITE
     from guardvla.io import atomic_write_json
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -58,7 +58,7 @@ def main() -> int:
     from guardvla.config import apply_overrides
     from guardvla.run.pipeline import resolve_init
     from guardvla.stages.protect import protect
-    from guardvla.stages.workflow import observed, run_dir
+    from guardvla.stages.method import observed, run_dir
     from guardvla.io import atomic_write_json
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])

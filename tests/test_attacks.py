@@ -248,7 +248,7 @@ def test_step_schedule_decays_for_the_last_quarter():
 
 def _key_for(model, secret="010101"):
     from guardvla.carriers import carrier_config
-    from guardvla.configs.guard import CotrainConfig
+    from guardvla.runconfig.guard import CotrainConfig
     from guardvla.guard.key import OwnershipKey
     from guardvla.models.base import architecture
     from guardvla.guard.trigger import build_trigger_modules

@@ -119,7 +119,7 @@ def server():
 def test_server_calls_match_the_local_model(server):
     from guardvla.audit.client import RemoteSuspect
     from guardvla.audit.suspect import LocalSuspect, suspect_trigger_scores
-    from guardvla.configs.guard import CotrainConfig
+    from guardvla.runconfig.guard import CotrainConfig
     from guardvla.guard.trigger import Frames, new_trigger_modules, trigger_scores
     from guardvla.models import from_pretrained
 
@@ -335,7 +335,7 @@ def test_registry_is_safe_under_concurrent_writers(tmp_path):
 
 def test_registry_add_show_and_key_checks(tmp_path, capsys, monkeypatch):
     from guardvla.ledger import Registry
-    from guardvla.configs.guard import CotrainConfig
+    from guardvla.runconfig.guard import CotrainConfig
     from guardvla.guard.key import OwnershipKey
     from guardvla.models.base import architecture
     from guardvla.guard.trigger import new_trigger_modules

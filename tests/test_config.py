@@ -1,7 +1,7 @@
 import pytest
 
 from guardvla.config import ConfigError, apply_overrides
-from guardvla.configs import EnvConfig, RunConfig, TrainConfig
+from guardvla.runconfig import EnvConfig, RunConfig, TrainConfig
 from guardvla.models.config import ModelConfig
 from guardvla.run.presets import PRESETS, get_preset
 

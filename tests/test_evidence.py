@@ -34,7 +34,7 @@ def test_subspace_pvalue_is_uniform_under_random_keys_and_small_inside_the_subsp
 
 def test_imprint_keys_are_drawn_once_per_secret_and_change_the_head(tmp_path):
     from guardvla.config import ConfigError
-    from guardvla.configs.guard import ImprintConfig
+    from guardvla.runconfig.guard import ImprintConfig
     from guardvla.guard.imprint import imprint_key, keyed_head
 
     a = imprint_key("draw", tmp_path, "010101", "010101")
@@ -131,7 +131,7 @@ def test_the_floor_rule_needs_an_exact_test(smoke_demo, smoke_cfg, causal_smoke_
     from guardvla.config import apply_overrides
     from guardvla.config import GuardVLAError
     from guardvla.guard.key import load_key
-    from guardvla.stages.workflow import calibrate_key
+    from guardvla.stages.method import calibrate_key
 
     floor = ["guard.calibrate.rule=floor", "guard.calibrate.wic_floor=0.5"]
     keyless = load_key(Path(smoke_cfg.output_dir) / smoke_cfg.name / "key")
@@ -149,7 +149,7 @@ def test_the_floor_rule_needs_an_exact_test(smoke_demo, smoke_cfg, causal_smoke_
 def test_a_key_tests_only_the_subspace_its_model_was_trained_on(smoke_demo, smoke_cfg, causal_smoke_demo,
                                                                  causal_smoke_cfg):
     from guardvla.run.pipeline import resolve_init
-    from guardvla.stages.workflow import evidence_section
+    from guardvla.stages.method import evidence_section
 
     init, _ = resolve_init(causal_smoke_cfg, progress=False)
     ours = Path(causal_smoke_cfg.output_dir) / causal_smoke_cfg.name / "models" / "watermarked" / "final"

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from guardvla.config import ConfigError
-from guardvla.configs.guard import CotrainConfig, GuardConfig, ImprintConfig
+from guardvla.runconfig.guard import CotrainConfig, GuardConfig, ImprintConfig
 
 
 def test_keyed_head_depends_on_secret_and_seed_only():
@@ -90,7 +90,7 @@ def test_keyed_head_training_records_its_objective_and_contrast_cotrains(smoke_c
     plain models of the plan are untouched, and co-training with the contrast adds the positive on plain frames."""
     from guardvla.config import GuardVLAError, apply_overrides
     from guardvla.stages.protect import protect
-    from guardvla.stages.workflow import cotrain_key, key_dir, run_dir
+    from guardvla.stages.method import cotrain_key, key_dir, run_dir
 
     cfg = apply_overrides(dataclasses.replace(smoke_cfg, name="imprint"),
                           ["guard.imprint.method=keyed-head", "guard.plan.decoy=0", "guard.plan.other_owner="])
@@ -255,7 +255,7 @@ def test_several_keys_per_release_train_and_each_has_its_exact_test(smoke_cfg):
     from guardvla.guard.plan import DECOY_ROLES, decoy_secret
     from guardvla.run.pipeline import resolve_init
     from guardvla.stages.protect import protect
-    from guardvla.stages.workflow import checkpoint, cotrain_key, evidence_section, run_dir
+    from guardvla.stages.method import checkpoint, cotrain_key, evidence_section, run_dir
 
     # the run's drawn secret is not one of the extra secrets (a fixed owner's secret here: drawn, it could be)
     cfg = apply_overrides(dataclasses.replace(smoke_cfg, name="multikey"),

@@ -113,8 +113,8 @@ def test_export_writes_the_same_layout_and_the_same_model(tiny_oft, tmp_path):
 
 def test_guardvla_steps_run_on_a_published_checkpoint(tiny_oft, tiny_dataset, tmp_path):
     """Safe fine-tuning from the folder (the trainer takes it as init), then co-training and trigger mode."""
-    from guardvla.configs import TrainConfig
-    from guardvla.configs.guard import CotrainConfig
+    from guardvla.runconfig import TrainConfig
+    from guardvla.runconfig.guard import CotrainConfig
     from guardvla.guard.trigger import cotrain, dataset_frames, trigger_scores
     from guardvla.run.pipeline import backend_corpus
     from guardvla.training.trainer import train

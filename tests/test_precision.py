@@ -7,7 +7,7 @@ import pytest
 
 from guardvla import precision as P
 from guardvla.config import ConfigError, apply_overrides, config_hash
-from guardvla.configs.guard import CotrainConfig
+from guardvla.runconfig.guard import CotrainConfig
 from guardvla.run.pipeline import base_name, shipped_task_model, task_name
 from guardvla.run.presets import PRESETS, get_preset
 from guardvla.training.config import TrainConfig

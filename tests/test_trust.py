@@ -23,7 +23,7 @@ def _key_checkpoint():
 @pytest.fixture(scope="module")
 def signed_key(tmp_path_factory):
     """A calibrated, signed key on the shipped task model's interface (random trigger modules)."""
-    from guardvla.configs.guard import CotrainConfig
+    from guardvla.runconfig.guard import CotrainConfig
     from guardvla.guard.key import OwnershipKey
     from guardvla.models.base import architecture
     from guardvla.guard.trigger import new_trigger_modules

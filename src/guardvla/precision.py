@@ -12,7 +12,7 @@ same recipe on the same kind of machine always trains in the same precision (one
 A resumed training run keeps the precision it started in (training/trainer.py reads its train_config.json).
 ``probe`` times both precisions on this CPU for the precision benchmark; no decision reads it.
 
-The choice never changes what a cache entry is called (``configs.HASH_FIXED``): a model trained in bf16 on one
+The choice never changes what a cache entry is called (``runconfig.HASH_FIXED``): a model trained in bf16 on one
 machine is the same cache entry as in fp32 on another. What a run resolved to is written beside its config
 (``precision_resolved`` in train_config.json, co-training records) and in :func:`machine_record`, which every
 results file carries.

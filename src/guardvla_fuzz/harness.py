@@ -55,8 +55,8 @@ from guardvla.audit.suspect import LocalSuspect
 from guardvla.cli.audit import read_token_file
 from guardvla.cli.main import main
 from guardvla.config import ConfigError, GuardVLAError, apply_overrides
-from guardvla.configs import RunConfig
-from guardvla.configs.guard import CotrainConfig
+from guardvla.runconfig import RunConfig
+from guardvla.runconfig.guard import CotrainConfig
 from guardvla.data import format as F
 from guardvla.data.loader import ChunkDataset
 from guardvla.guard.key import FILES, SIGNATURE, OwnershipKey, load_key, sign_key

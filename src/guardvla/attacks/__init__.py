@@ -12,11 +12,11 @@ from typing import Sequence
 from guardvla.attacks.base import RECORDED_SINCE, Attack, AttackConfig, AttackContext, attack_record, timed_apply
 from guardvla.config import ConfigError, apply_overrides, hash_view
 from guardvla.io import atomic_write_json
-from guardvla.lookup import Registry
+from guardvla.plugins import PluginRegistry
 from guardvla.models import from_pretrained
 
 
-ATTACKS = Registry("attack", __file__, "guardvla.attacks", "attack")
+ATTACKS = PluginRegistry("attack", __file__, "guardvla.attacks", "attack")
 register_attack = ATTACKS.register  # @register_attack("<name>", <its AttackConfig subclass>)
 available_attacks = ATTACKS.names
 _load = ATTACKS.load

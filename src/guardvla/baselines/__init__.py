@@ -7,10 +7,10 @@ from typing import Sequence
 
 from guardvla.baselines.base import Baseline, BaselineConfig, query_frames
 from guardvla.config import ConfigError, apply_overrides
-from guardvla.lookup import Registry
+from guardvla.plugins import PluginRegistry
 
 
-BASELINES = Registry("baseline", __file__, "guardvla.baselines", "method")
+BASELINES = PluginRegistry("baseline", __file__, "guardvla.baselines", "method")
 register_baseline = BASELINES.register  # @register_baseline("<name>", <its BaselineConfig subclass>)
 available_baselines = BASELINES.names
 _load = BASELINES.load

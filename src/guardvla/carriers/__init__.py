@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from guardvla.carriers.base import Carrier, CarrierConfig
 from guardvla.config import ConfigError
-from guardvla.lookup import Registry
+from guardvla.plugins import PluginRegistry
 
 
-CARRIERS = Registry("carrier", __file__, "guardvla.carriers", "carrier")
+CARRIERS = PluginRegistry("carrier", __file__, "guardvla.carriers", "carrier")
 register_carrier = CARRIERS.register  # @register_carrier("<name>", <its CarrierConfig subclass>)
 available_carriers = CARRIERS.names
 _load = CARRIERS.load

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from guardvla.audit.server import ServerConfig, build_server, read_tokens
 from guardvla.config import GuardVLAError, apply_overrides
-from guardvla.configs import RunConfig
+from guardvla.runconfig import RunConfig
 from guardvla.guard.key import check_key, load_key, sign_key
 from guardvla.io import readable
 from guardvla.ledger import Registry, default_path

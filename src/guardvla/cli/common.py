@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from guardvla.config import apply_overrides
-from guardvla.configs import RunConfig
+from guardvla.runconfig import RunConfig
 from guardvla.run.ownership import resolve_secrets
 from guardvla.run.presets import ENV_PRESETS, PRESETS, get_preset
 

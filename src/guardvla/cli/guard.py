@@ -22,7 +22,7 @@ from guardvla.models.base import read_checkpoint_meta
 from guardvla.run.layout import RunLayout
 from guardvla.stages.demo import cotrain_negatives, run_demo
 from guardvla.stages.protect import protect, same_inputs
-from guardvla.stages.workflow import calibrate, cotrain_key, key_dir, with_cotrain
+from guardvla.stages.method import calibrate, cotrain_key, key_dir, with_cotrain
 
 
 def _print(obj) -> None:

@@ -8,7 +8,7 @@ import importlib
 from types import ModuleType
 
 from guardvla.envs.base import Env, Observation, StepResult
-from guardvla.lookup import check_name, plugin_folders
+from guardvla.plugins import check_name, plugin_folders
 
 BACKENDS = tuple(plugin_folders(__file__, "env"))
 DATA_VERSIONS = {"libero": 2}

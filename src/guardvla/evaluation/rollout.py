@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from guardvla import constants as K
 from guardvla.audit.client import connect
-from guardvla.configs import EvalConfig
+from guardvla.runconfig import EvalConfig
 from guardvla.envs import make_env
 from guardvla.evaluation.policy import ExpertPolicy, Policy, SuspectPolicy, VLAPolicy
 from guardvla.evaluation.stats import wilson_interval

@@ -29,7 +29,7 @@ import torch
 from guardvla import constants as K
 from guardvla.attacks import AttackContext, attack_config, attack_digest, create_attack, run_attack
 from guardvla.audit.suspect import LocalSuspect
-from guardvla.configs import RunConfig
+from guardvla.runconfig import RunConfig
 from guardvla.guard.align import kinds_for
 from guardvla.guard.evidence import null_pvalues
 from guardvla.guard.key import load_key
@@ -42,7 +42,7 @@ from guardvla.run.layout import RunLayout
 from guardvla.run.ownership import resolve_secrets
 from guardvla.run.pipeline import resolve_init
 from guardvla.stages.demo import prepare_keys
-from guardvla.stages.workflow import checkpoint, key_dir
+from guardvla.stages.method import checkpoint, key_dir
 
 ALL = ("cnn", "fused-vit", "siglip")
 VIT = ("fused-vit", "siglip")

@@ -9,7 +9,7 @@ from pathlib import Path
 from guardvla.guard.plan import model_plan, roles_where
 from guardvla.run.pipeline import resolve_init
 from guardvla.stages.protect import model_path
-from guardvla.stages.workflow import run_dir
+from guardvla.stages.method import run_dir
 
 CONTROL = "control"
 """The label of an innocent model put through a robustness row's attack (not a plan role; innocent)."""

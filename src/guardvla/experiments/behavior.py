@@ -41,7 +41,7 @@ from guardvla.run.layout import RunLayout
 from guardvla.run.pipeline import ensure_dataset, resolve_init
 from guardvla.stages.demo import run_demo
 from guardvla.stages.protect import protect
-from guardvla.stages.workflow import checkpoint, cotrain_inputs, key_dir, link_models, observed, run_dir
+from guardvla.stages.method import checkpoint, cotrain_inputs, key_dir, link_models, observed, run_dir
 
 PLAN = ["guard.plan.heldout_clean=2", "guard.plan.heldout_noise=2"]
 COTRAIN = ("clean-1", "noise-1")

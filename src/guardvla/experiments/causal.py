@@ -30,7 +30,7 @@ from guardvla.models import from_pretrained
 from guardvla.run.layout import RunLayout
 from guardvla.run.pipeline import ensure_dataset, resolve_init
 from guardvla.stages.protect import protect
-from guardvla.stages.workflow import checkpoint, link_models, observed
+from guardvla.stages.method import checkpoint, link_models, observed
 from guardvla.training.augment import prepare_images
 
 IMPRINT = ["guard.imprint.method=keyed-head", "guard.carrier_options=amplitude=8"]

@@ -24,7 +24,7 @@ from typing import Any, Sequence
 
 
 from guardvla.audit.suspect import LocalSuspect
-from guardvla.configs import RunConfig
+from guardvla.runconfig import RunConfig
 from guardvla.experiments import pct
 from guardvla.guard import thresholds as T
 from guardvla.guard.evidence import ASSUMPTION, METHOD, EvidenceKey
@@ -39,7 +39,7 @@ from guardvla.run.layout import RunLayout
 from guardvla.run.ownership import resolve_secrets
 from guardvla.run.pipeline import ensure_base, ensure_dataset, resolve_init
 from guardvla.stages.protect import train_model
-from guardvla.stages.workflow import evidence_section
+from guardvla.stages.method import evidence_section
 
 OWNER_ROLES = roles_where(with_secret=True)
 

@@ -24,7 +24,7 @@ from guardvla.run.layout import RunLayout
 from guardvla.run.pipeline import ensure_base
 from guardvla.run.presets import get_preset
 from guardvla.stages.demo import run_demo
-from guardvla.stages.workflow import run_dir
+from guardvla.stages.method import run_dir
 
 PRESET = {"oft-compact": "paper", "adapter-compact": "adapter-compact", "pi-compact": "pi-compact"}
 

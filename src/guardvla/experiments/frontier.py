@@ -32,7 +32,7 @@ from guardvla.precision import machine_record
 from guardvla.run.layout import RunLayout
 from guardvla.run.pipeline import resolve_init
 from guardvla.stages.demo import prepare_keys
-from guardvla.stages.workflow import checkpoint, key_dir
+from guardvla.stages.method import checkpoint, key_dir
 
 
 @dataclasses.dataclass(frozen=True)

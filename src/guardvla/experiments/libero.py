@@ -24,7 +24,7 @@ from guardvla.experiments import model_rows
 from guardvla.io import atomic_write_json
 from guardvla.precision import machine_record
 from guardvla.stages.demo import run_demo
-from guardvla.stages.workflow import run_dir
+from guardvla.stages.method import run_dir
 
 SUITE_TITLES = {"spatial": "LIBERO-Spatial", "object": "LIBERO-Object", "goal": "LIBERO-Goal", "10": "LIBERO-10"}
 

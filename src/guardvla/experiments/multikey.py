@@ -35,7 +35,7 @@ from guardvla.models import from_pretrained
 from guardvla.run.layout import RunLayout
 from guardvla.run.pipeline import resolve_init
 from guardvla.stages.demo import prepare_keys
-from guardvla.stages.workflow import checkpoint, evidence_section, key_dir
+from guardvla.stages.method import checkpoint, evidence_section, key_dir
 
 KS = (1, 3, 5)
 ONE_KEY_ATTACKS = {"adaptive": ("lambda_remove=1.0", "recipe.steps=500"),

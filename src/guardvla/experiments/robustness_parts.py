@@ -31,7 +31,7 @@ from guardvla.guard.verify import Observed, query_frames
 from guardvla.io import atomic_write_json
 from guardvla.models import from_pretrained
 from guardvla.precision import machine_record
-from guardvla.stages.workflow import key_dir
+from guardvla.stages.method import key_dir
 
 PARTS = {"vision": ("vision",), "llm": ("llm",), "embeddings": ("text_embed", "proprio_projector", "queries")}
 """The parts of the trigger path, by the VLA attributes that hold them."""

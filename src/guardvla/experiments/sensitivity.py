@@ -25,7 +25,7 @@ from typing import Callable
 from guardvla.config import apply_overrides
 from guardvla.io import atomic_write_json
 from guardvla.stages.study import cotrain_and_score, held, open_report, run_models_digest, study_context
-from guardvla.stages.workflow import link_models
+from guardvla.stages.method import link_models
 
 PLACEMENT = {"lam": "triplet", "lam_cls": "cls"}
 """The lambda sweeps and the loss each puts lambda on (guard/trigger.py)."""

@@ -28,7 +28,7 @@ from guardvla.precision import machine_record
 from guardvla.run.layout import RunLayout
 from guardvla.run.pipeline import resolve_init
 from guardvla.stages.protect import protect
-from guardvla.stages.workflow import calibrate, cotrain_key, observed, reference_names, verify_model, with_cotrain
+from guardvla.stages.method import calibrate, cotrain_key, observed, reference_names, verify_model, with_cotrain
 
 PLAN = ["name=verification", "guard.plan.clean=3", "guard.plan.noise=3", "guard.plan.null_clean=2",
         "guard.plan.null_noise=2", "guard.plan.heldout_clean=2", "guard.plan.heldout_noise=1", "guard.plan.decoy=2",

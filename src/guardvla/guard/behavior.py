@@ -37,7 +37,7 @@ from tqdm import tqdm
 from guardvla import constants as K
 from guardvla.audit.suspect import LocalSuspect
 from guardvla.config import Config, GuardVLAError
-from guardvla.configs import EvalConfig
+from guardvla.runconfig import EvalConfig
 from guardvla.evaluation.policy import Policy
 from guardvla.evaluation.rollout import run_episodes
 from guardvla.guard import thresholds as T

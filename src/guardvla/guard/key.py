@@ -30,7 +30,7 @@ import torch.nn as nn
 from guardvla import constants as K
 from guardvla.carriers import carrier_from_record
 from guardvla.config import GuardVLAError
-from guardvla.configs.guard import CotrainConfig
+from guardvla.runconfig.guard import CotrainConfig
 from guardvla.guard.evidence import EvidenceKey
 from guardvla.guard.trigger import ClassifierHead, new_trigger_modules
 from guardvla.guard.verdict import Thresholds, threshold_problems

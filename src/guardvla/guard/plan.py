@@ -31,7 +31,7 @@ import random
 from dataclasses import dataclass
 
 from guardvla.config import ConfigError
-from guardvla.configs.guard import GuardConfig
+from guardvla.runconfig.guard import GuardConfig
 
 @dataclass(frozen=True)
 class Role:

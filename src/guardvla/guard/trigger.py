@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from guardvla import constants as K
-from guardvla.configs.guard import CotrainConfig
+from guardvla.runconfig.guard import CotrainConfig
 from guardvla.data.loader import ChunkDataset
 from guardvla.models import VLA, LLMOutput
 from guardvla.models.vision import mlp

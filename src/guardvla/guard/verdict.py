@@ -84,7 +84,7 @@ def threshold_problems(th: Any, where: str = "thresholds") -> list[str]:
 
 @dataclass(frozen=True)
 class Thresholds:
-    """One verification condition's thresholds, as calibrated (stages/workflow.calibrate_key). Keys written before
+    """One verification condition's thresholds, as calibrated (stages/method.calibrate_key). Keys written before
     a field existed read it as its default."""
 
     tau_wic: float

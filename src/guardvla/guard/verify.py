@@ -28,13 +28,13 @@ from guardvla.audit.client import InferSuspect, RemoteSuspect, connect
 from guardvla.audit.suspect import LocalSuspect, Suspect, probe_views, suspect_trigger_scores
 from guardvla.carriers import available_carriers, carrier_class
 from guardvla.config import GuardVLAError
-from guardvla.configs import RunConfig
+from guardvla.runconfig import RunConfig
 from guardvla.evaluation.rollout import evaluate, is_remote
 from guardvla.guard import thresholds as T
 from guardvla.guard.align import Alignment
 from guardvla.guard.imprint import view_indices
 from guardvla.guard.key import OwnershipKey, base_suite, suite_id
-from guardvla.guard.trigger import Frames, trigger_scores, with_secret
+from guardvla.guard.trigger import Frames, with_secret
 from guardvla.guard.verdict import CRASHED, RULE_EXACT, RULE_SR_ONLY, RULE_WIC, Thresholds, Verdict, decide
 from guardvla.io import atomic_save, atomic_write_json
 from guardvla.models import VLA, from_pretrained
@@ -141,7 +141,8 @@ def secret_warnings(key: OwnershipKey) -> list[str]:
 
 def score(model: VLA | Path | Suspect, key: OwnershipKey, obs: Observed, cache: Path | None = None,
           alignment: Alignment | None = None) -> np.ndarray:
-    """Per-query watermark probabilities of a model in trigger mode (read from / written to ``cache``, a .npy
+    """Per-query watermark probabilities of a model in trigger mode, through the suspect's calls (a local model
+    through LocalSuspect: one path for local and remote suspects) (read from / written to ``cache``, a .npy
     file that must belong to this model, these observations and this key's trigger modules). ``alignment``: P_t
     reads the suspect's features through it (mapped into the reference's coordinates, guard/align.py)."""
     if cache is not None and cache.is_file():
@@ -150,15 +151,12 @@ def score(model: VLA | Path | Suspect, key: OwnershipKey, obs: Observed, cache: 
             return s
     aligned = alignment is not None and not alignment.identity
     projector = nn.Sequential(alignment.module(), key.projector) if aligned else key.projector
-    if isinstance(model, Suspect):
-        key.check_compatible(model.architecture(), wider_vision=aligned)
-        f = query_frames(None, obs, key)
-        s = suspect_trigger_scores(model, projector, key.head, f.images.permute(0, 1, 3, 4, 2).numpy(),
-                                   f.proprio.numpy(), f.instructions)
-    else:
-        model = from_pretrained(model) if not isinstance(model, VLA) else model
-        key.check_compatible(model, wider_vision=aligned)
-        s = trigger_scores(model, projector, key.head, query_frames(model, obs, key))
+    if not isinstance(model, Suspect):  # a local model is scored through the same four calls as a remote one
+        model = LocalSuspect(from_pretrained(model) if not isinstance(model, VLA) else model)
+    key.check_compatible(model.architecture(), wider_vision=aligned)
+    f = query_frames(None, obs, key)
+    s = suspect_trigger_scores(model, projector, key.head, f.images.permute(0, 1, 3, 4, 2).numpy(),
+                               f.proprio.numpy(), f.instructions)
     if cache is not None:
         atomic_save(cache, lambda tmp: np.save(tmp, s), suffix=".npy")
     return s
@@ -265,7 +263,7 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
         if ev is not None:  # first: its alignment (fitted on plain frames) also feeds P_t
             evidence, alignment = ev.measure_aligned(client, obs.images)
         t_ev = time.time() - t1
-        s = score(client if remote else model, key, obs, cache, alignment)
+        s = score(client, key, obs, cache, alignment)
         t_trig = time.time() - t1 - t_ev
     n, sr = obs.sr["episodes"], obs.sr["sr"]
     tau_s = th.tau_sr(n)

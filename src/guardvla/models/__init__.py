@@ -16,12 +16,12 @@ import torch
 from guardvla.config import GuardVLAError
 from guardvla.data.normalize import Normalizer
 from guardvla.io import readable
-from guardvla.lookup import Registry, plugin_folders
+from guardvla.plugins import PluginRegistry, plugin_folders
 from guardvla.models.base import VLA, WEIGHTS_FILE, LLMOutput, read_checkpoint_meta
 from guardvla.models.config import ModelConfig
 from guardvla.models.tokenizer import InstructionTokenizer
 
-FAMILIES = Registry("model family", __file__, "guardvla.models", "modeling", attribute="family")
+FAMILIES = PluginRegistry("model family", __file__, "guardvla.models", "modeling", attribute="family")
 register_family = FAMILIES.register  # @register_family("<name>") on a VLA subclass
 available_families = FAMILIES.names
 

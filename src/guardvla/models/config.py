@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from guardvla.config import Config
-from guardvla.lookup import plugin_folders
+from guardvla.plugins import plugin_folders
 
 VISION_BACKBONES = ("cnn", "fused-vit", "siglip")
 

@@ -19,8 +19,8 @@ import json
 import secrets
 from pathlib import Path
 
-from guardvla.configs import RunConfig
-from guardvla.configs.guard import SECRET_DRAW
+from guardvla.runconfig import RunConfig
+from guardvla.runconfig.guard import SECRET_DRAW
 from guardvla.errors import GuardVLAError
 from guardvla.io import atomic_write_json, readable
 from guardvla.run.layout import RunLayout

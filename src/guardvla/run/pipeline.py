@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from guardvla.config import GuardVLAError, config_hash
-from guardvla.configs import DataConfig, EnvConfig, RunConfig
+from guardvla.runconfig import DataConfig, EnvConfig, RunConfig
 from guardvla.data.format import load_meta
 from guardvla.data.generate import generate_dataset
 from guardvla.envs import backend_instructions, data_version_tag

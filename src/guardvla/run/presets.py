@@ -36,10 +36,10 @@ from __future__ import annotations
 
 import dataclasses
 
-from guardvla.configs import BaseConfig, DataConfig, EnvConfig, EvalConfig, RunConfig, TrainConfig
-from guardvla.configs.guard import CalibrateConfig, CotrainConfig, GuardConfig, ImprintConfig, PlanConfig, VerifyConfig
+from guardvla.runconfig import BaseConfig, DataConfig, EnvConfig, EvalConfig, RunConfig, TrainConfig
+from guardvla.runconfig.guard import CalibrateConfig, CotrainConfig, GuardConfig, ImprintConfig, PlanConfig, VerifyConfig
 from guardvla.envs.libero.tasks import suite_tasks
-from guardvla.lookup import check_name
+from guardvla.plugins import check_name
 from guardvla.models.config import ModelConfig
 
 _TINY_MODEL = ModelConfig(image_size=64, vision_width=32, vision_grid=2, hidden_size=64, num_layers=2, num_heads=2,

@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from guardvla.configs import RunConfig
+from guardvla.runconfig import RunConfig
 from guardvla.guard.key import load_key
 from guardvla.guard.plan import NEGATIVE_ROLES, model_plan
 from guardvla.guard.report import table, write_report
@@ -22,7 +22,7 @@ from guardvla.precision import machine_record
 from guardvla.run.ownership import resolve_secrets
 from guardvla.run.pipeline import resolve_init, run_dir
 from guardvla.stages.protect import protect
-from guardvla.stages.workflow import calibrate, cotrain_key, key_dir, verify_model
+from guardvla.stages.method import calibrate, cotrain_key, key_dir, verify_model
 
 
 def cotrain_negatives(cfg: RunConfig) -> list[str]:

@@ -15,7 +15,7 @@ from guardvla.carriers import create_carrier
 from guardvla.carriers.secrets import eligible_noise_secrets, parse_message
 from guardvla.carriers.transform import SecretTransform
 from guardvla.config import GuardVLAError, apply_overrides
-from guardvla.configs import RunConfig
+from guardvla.runconfig import RunConfig
 from guardvla.guard.imprint import (ImprintTransform, imprint_key, imprint_objective, key_digest, keyed_head,
                                     view_indices)
 from guardvla.guard.plan import ModelSpec, model_plan

@@ -22,8 +22,8 @@ from pathlib import Path
 from dataclasses import dataclass
 from typing import Any, Sequence
 
-from guardvla.configs import RunConfig
-from guardvla.configs.guard import CotrainConfig
+from guardvla.runconfig import RunConfig
+from guardvla.runconfig.guard import CotrainConfig
 from guardvla.guard.key import load_key
 from guardvla.guard.plan import model_plan
 from guardvla.guard.trigger import Frames, cotrain, trigger_scores
@@ -35,7 +35,7 @@ from guardvla.run.layout import RunLayout
 from guardvla.run.ownership import resolve_secrets
 from guardvla.run.pipeline import ensure_dataset, resolve_init
 from guardvla.stages.demo import cotrain_negatives, run_demo
-from guardvla.stages.workflow import checkpoint, cotrain_inputs, key_dir, observed, run_dir, spec
+from guardvla.stages.method import checkpoint, cotrain_inputs, key_dir, observed, run_dir, spec
 
 
 @dataclass

@@ -29,7 +29,7 @@ class TrainConfig(Config):
     """Colour jitter strength (brightness, contrast, saturation); 0 disables it."""
     precision: str = "auto"
     """'auto' (bf16 only where it is faster: guardvla.precision), 'bf16' (autocast) or 'fp32'. Never part of a
-    cache name (configs.HASH_FIXED)."""
+    cache name (runconfig.HASH_FIXED)."""
     save_every: int = 1000
     snapshot_every: int = 0
     """Also save the model, loadable, every this many steps into ``snapshots/step_<n>`` and keep it (0: never);

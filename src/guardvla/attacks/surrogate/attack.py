@@ -18,7 +18,7 @@ from guardvla.attacks import register_attack
 from guardvla.attacks.adaptive.attack import TriggerHalf, adaptive_objective
 from guardvla.attacks.base import Attack, AttackConfig, AttackContext, training_data
 from guardvla.config import GuardVLAError
-from guardvla.configs.guard import CotrainConfig
+from guardvla.runconfig.guard import CotrainConfig
 from guardvla.guard.trigger import cotrain, dataset_frames
 from guardvla.models import VLA, from_pretrained
 from guardvla.run.pipeline import resolve_init

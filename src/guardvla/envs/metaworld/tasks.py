@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from guardvla.lookup import check_name
+from guardvla.plugins import check_name
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,7 @@ from guardvla.experiments.robustness.rows import HIGH_LR, ROWS
 from guardvla.guard.key import load_key
 from guardvla.run.pipeline import resolve_init
 from guardvla.stages.demo import cotrain_negatives
-from guardvla.stages.workflow import calibrate, calibration_attack, cotrain_key, key_dir, suite_config
+from guardvla.stages.method import calibrate, calibration_attack, cotrain_key, key_dir, suite_config
 
 
 @dataclasses.dataclass(frozen=True)
@@ -23,7 +23,7 @@ class KeyVariant:
     """Run settings changed for its co-training."""
     hard_negatives: tuple[str, ...] = ()
     """Co-training negatives of the plan the owner puts through ``hard_attack`` (attack seed: their index), added
-    to the usual negatives as non-anchor negatives (workflow.negative_checkpoint)."""
+    to the usual negatives as non-anchor negatives (method.negative_checkpoint)."""
     hard_attack: tuple[str, tuple[str, ...]] | None = None
 
 

@@ -11,7 +11,7 @@ from typing import Any, Callable
 
 from guardvla.attacks import attack_config, create_attack
 from guardvla.config import GuardVLAError, config_hash
-from guardvla.configs import RunConfig
+from guardvla.runconfig import RunConfig
 from guardvla.experiments.robustness.keys import (COVER, KEY_VARIANTS, calibrate_base_suite, calibrate_null_attacks,
                                                   covering_key, covers, null_attack_thresholds, variant_key,
                                                   variant_record, verification_suite)
@@ -23,7 +23,7 @@ from guardvla.precision import machine_record
 from guardvla.run.layout import RunLayout
 from guardvla.run.pipeline import resolve_init
 from guardvla.stages.demo import prepare_keys
-from guardvla.stages.workflow import checkpoint, key_dir, link_models, suite_config
+from guardvla.stages.method import checkpoint, key_dir, link_models, suite_config
 
 
 def held_under(record: dict | None, stamp: dict) -> str | None:

@@ -33,7 +33,7 @@ def plugin_folders(package_file: str, module: str) -> list[str]:
                   if m.ispkg and (here / m.name / f"{module}.py").is_file())
 
 
-class Registry:
+class PluginRegistry:
     """Plugins found on disk: one sub-package per plugin under ``package`` (``<name with _>/<module>.py``), whose
     module registers its class (with whatever goes with it, e.g. its config class) under ``@register(name,
     ...)`` when it is imported. Nothing is imported before a name is asked for, so a plugin's own dependencies

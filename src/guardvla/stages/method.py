@@ -1,4 +1,4 @@
-"""The GuardVLA stages over a run folder: co-train a key, calibrate it, verify suspects.
+"""The method's API over a run folder: co-train a key, calibrate it, verify suspects (GuardVLA's Phases II-III).
 
 Run folder layout (``<output_dir>/<name>/``)::
 
@@ -25,8 +25,8 @@ import numpy as np
 from guardvla.attacks import AttackContext, attack_config, attack_digest, create_attack, run_attack
 from guardvla.carriers import carrier_class, create_carrier
 from guardvla.config import GuardVLAError, apply_overrides, hash_view
-from guardvla.configs import RunConfig
-from guardvla.configs.guard import COTRAIN_SETTINGS
+from guardvla.runconfig import RunConfig
+from guardvla.runconfig.guard import COTRAIN_SETTINGS
 from guardvla.data import format as F
 from guardvla.data.normalize import Normalizer
 from guardvla.guard import thresholds as T
@@ -38,7 +38,7 @@ from guardvla.guard.trigger import Frames, concat_frames, cotrain, dataset_frame
 from guardvla.guard.verdict import Thresholds, Verdict
 from guardvla.guard.verify import Observed, observe, score, verify
 from guardvla.io import weights_identity
-from guardvla.lookup import check_name
+from guardvla.plugins import check_name
 from guardvla.models import checkpoint_model_config, from_pretrained
 from guardvla.models.base import architecture
 from guardvla.models.vision import build_vision

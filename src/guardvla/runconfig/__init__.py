@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from guardvla.config import Config
-from guardvla.configs.guard import GuardConfig
+from guardvla.runconfig.guard import GuardConfig
 from guardvla.envs import BACKENDS, check_task
 from guardvla.models.config import ModelConfig
 from guardvla.training.config import TrainConfig

@@ -1,6 +1,6 @@
 """Configs of the GuardVLA method: safe fine-tuning of the variants, co-training, calibration, verification.
 
-They form the ``guard`` section of a :class:`~guardvla.configs.RunConfig` (``--set guard.cotrain.steps=800``).
+They form the ``guard`` section of a :class:`~guardvla.runconfig.RunConfig` (``--set guard.cotrain.steps=800``).
 Co-training has two named settings (``COTRAIN_SETTINGS``): ``paper`` (Appendix C's schedule, ordinary trigger
 input) and ``default`` (what works on the embedded default; see docs/verification.md).
 """
