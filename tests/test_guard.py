@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from guardvla.config import ConfigError, GuardVLAError
-from guardvla.configs.guard import CotrainConfig, GuardConfig, PlanConfig
+from guardvla.runconfig.guard import CotrainConfig, GuardConfig, PlanConfig
 from guardvla.guard import thresholds as T
 from guardvla.guard.verdict import COPY, CRASHED, INCONCLUSIVE, UNWATERMARKED, decide
 from guardvla.guard.plan import model_plan
@@ -70,7 +70,7 @@ def test_calibration_attack_errors_name_the_option_in_use(tmp_path):
     """An owner's attack on null models (--null-attack) and one on co-training negatives (the robustness
     benchmark's folder) are refused before anything is trained, each message naming its own source."""
     from guardvla.config import apply_overrides
-    from guardvla.stages.workflow import calibration_attack
+    from guardvla.stages.method import calibration_attack
     from guardvla.run.presets import get_preset
 
     cfg = apply_overrides(get_preset("smoke"), [f"output_dir={tmp_path}"])
@@ -184,8 +184,29 @@ def test_lambda_on_changes_the_objective():
     assert hb["loss"] == pytest.approx(4.0 * hb["l_cls"] + hb["l_tri"], rel=1e-5)
 
 
+def test_the_quick_main_job_separates_a_copy_from_innocents(tmp_path_factory):
+    """The main job end to end on the quick preset (real training from the shipped task model, real Meta-World
+    rollouts, secrets drawn for this run): the watermarked model is COPY at the exact test's alpha and no held-out
+    clean model is (each is a false claim with probability at most alpha). The smoke preset trains too little to
+    separate (its watermarked model's p is uniform); this is the test that the method works."""
+    from guardvla.config import apply_overrides
+    from guardvla.run.ownership import resolve_secrets
+    from guardvla.run.presets import get_preset
+    from guardvla.stages.demo import run_demo
+
+    root = tmp_path_factory.mktemp("gv-quick")
+    cfg = resolve_secrets(apply_overrides(get_preset("quick"), [f"output_dir={root / 'runs'}",
+                                                               f"cache_dir={root / 'cache'}"]))
+    rec = run_demo(cfg, progress=False)
+    by = {m["name"]: m for m in rec["models"]}
+    assert by["watermarked"]["decision"] == COPY and by["watermarked"]["p_value"] <= rec["alpha"], by["watermarked"]
+    held = [m for m in rec["models"] if m["role"] == "heldout-clean"]
+    assert len(held) == 2 and all(m["decision"] != COPY for m in held), held
+
+
 def test_demo_smoke_end_to_end(smoke_demo, smoke_cfg, capsys, tmp_path):
-    """The CI smoke test of the main job: every stage runs and writes its records (not the separation)."""
+    """The CI smoke test of the main job: every stage runs and writes its records (the separation: the quick
+    preset's test above)."""
     import shutil
     from pathlib import Path
 
@@ -207,7 +228,7 @@ def test_demo_smoke_end_to_end(smoke_demo, smoke_cfg, capsys, tmp_path):
     # per-query scores are cached per key digest beside the observations, and equal a fresh scoring
     from guardvla.run.pipeline import resolve_init
     from guardvla.guard.verify import score
-    from guardvla.stages.workflow import checkpoint, observed, scores
+    from guardvla.stages.method import checkpoint, observed, scores
 
     init, _ = resolve_init(smoke_cfg, False)
     cached = out / "observed" / "clean-1" / f"scores-{key.trigger_digest}.npy"
@@ -337,7 +358,7 @@ def test_sensitivity_runs_the_default_configuration_once_per_seed():
 
 def test_sensitivity_puts_lambda_on_either_loss():
     from guardvla.experiments.sensitivity import changes_of
-    from guardvla.configs.guard import CotrainConfig
+    from guardvla.runconfig.guard import CotrainConfig
 
     assert changes_of("lam", 16.0) == {"lam": 16.0, "lam_on": "triplet"}
     assert changes_of("lam_cls", 16.0) == {"lam": 16.0, "lam_on": "cls"}
@@ -402,7 +423,7 @@ def test_calibration_per_verification_suite(smoke_demo, smoke_cfg, tmp_path):
     from guardvla.guard.key import load_key, suite_id
     from guardvla.run.pipeline import resolve_init
     from guardvla.guard.verify import verify
-    from guardvla.stages.workflow import calibrate, checkpoint, suite_config
+    from guardvla.stages.method import calibrate, checkpoint, suite_config
 
     out = Path(smoke_cfg.output_dir) / smoke_cfg.name
     key_path = shutil.copytree(out / "key", tmp_path / "key")
@@ -428,7 +449,7 @@ def test_calibration_per_verification_suite(smoke_demo, smoke_cfg, tmp_path):
 
     # co-training the same inputs again reuses the key as it is: its thresholds, every suite's, stay
     from guardvla.stages.demo import cotrain_negatives
-    from guardvla.stages.workflow import cotrain_key
+    from guardvla.stages.method import cotrain_key
 
     again = cotrain_key(smoke_cfg, "watermarked", cotrain_negatives(smoke_cfg), key_path, progress=False)
     assert again.meta["suite_thresholds"] == key.meta["suite_thresholds"] and again.thresholds.tau_wic == main.tau_wic
@@ -441,7 +462,7 @@ def test_cotrain_frames_from_the_base_suite_too(smoke_demo, smoke_cfg):
     from guardvla.data import format as F
     from guardvla.data.loader import ChunkDataset
     from guardvla.data.normalize import Normalizer
-    from guardvla.stages.workflow import cotrain_inputs
+    from guardvla.stages.method import cotrain_inputs
     from guardvla.run.pipeline import base_env_data, ensure_dataset
 
     cfg = apply_overrides(smoke_cfg, ["guard.cotrain.frames=16", "guard.cotrain.base_frames=8"])
@@ -471,7 +492,7 @@ def test_calibrate_key_files_other_suites_beside_the_main_thresholds(smoke_demo,
     from guardvla.guard.key import load_key, suite_id
     from guardvla.run.pipeline import resolve_init
     from guardvla.guard.verify import verify
-    from guardvla.stages.workflow import calibrate_key, checkpoint, cotrain_digest, observed
+    from guardvla.stages.method import calibrate_key, checkpoint, cotrain_digest, observed
 
     out = Path(smoke_cfg.output_dir) / smoke_cfg.name
     key = load_key(shutil.copytree(out / "key", tmp_path / "key"))
@@ -495,7 +516,7 @@ def test_calibrate_key_files_other_suites_beside_the_main_thresholds(smoke_demo,
         assert cotrain_digest(apply_overrides(smoke_cfg, change), "watermarked", negs, smoke_cfg.guard.owner_secret,
                               init) != d
     assert cotrain_digest(smoke_cfg, "watermarked", negs[:-1], smoke_cfg.guard.owner_secret, init) != d
-    from guardvla.stages.workflow import negative_checkpoint  # a checkpoint folder as a negative: not an anchor
+    from guardvla.stages.method import negative_checkpoint  # a checkpoint folder as a negative: not an anchor
 
     folder = checkpoint(smoke_cfg, "null-clean-1", init)
     assert negative_checkpoint(smoke_cfg, "clean-1", init)[1] == "clean"
@@ -518,7 +539,7 @@ def test_calibration_on_null_models_put_through_an_attack(smoke_demo, smoke_cfg,
     from guardvla.guard.key import load_key, suite_id
     from guardvla.run.pipeline import resolve_init
     from guardvla.guard.verify import verify
-    from guardvla.stages.workflow import calibrate, checkpoint, run_dir
+    from guardvla.stages.method import calibrate, checkpoint, run_dir
 
     out = Path(smoke_cfg.output_dir) / smoke_cfg.name
     key_path = shutil.copytree(out / "key", tmp_path / "key")
@@ -583,7 +604,7 @@ def test_views_are_measured_and_thresholds_fall_back_by_suite(smoke_demo, smoke_
     from guardvla.guard.key import load_key, suite_id
     from guardvla.run.pipeline import resolve_init
     from guardvla.guard.verify import thresholds_for_suspect
-    from guardvla.stages.workflow import checkpoint
+    from guardvla.stages.method import checkpoint
     from guardvla.models import from_pretrained
 
     init, _ = resolve_init(smoke_cfg, False)
@@ -619,8 +640,8 @@ def test_link_models_links_what_the_destination_lacks(tmp_path):
     import os
     from pathlib import Path
 
-    from guardvla.configs import RunConfig
-    from guardvla.stages.workflow import link_models, run_dir
+    from guardvla.runconfig import RunConfig
+    from guardvla.stages.method import link_models, run_dir
 
     src, dst = RunConfig(name="a", output_dir=str(tmp_path)), RunConfig(name="b", output_dir=str(tmp_path))
     for sub, name in [("models", "clean-1"), ("models", "watermarked"), ("observed", "clean-1")]:
@@ -638,7 +659,7 @@ def test_linked_models_are_reused_only_under_the_same_recipe(smoke_demo, smoke_c
     """Models linked from another run (robustness --link-from) are reused by protect when the recipe is the
     same, and refused with an error naming the setting when it is not (never silently mixed)."""
     from guardvla.stages.protect import protect
-    from guardvla.stages.workflow import link_models
+    from guardvla.stages.method import link_models
 
     same = dataclasses.replace(smoke_cfg, name="smoke-linked")
     assert "clean-1" in link_models(smoke_cfg, same, names=["clean-1"], subs=("models",))

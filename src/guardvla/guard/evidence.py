@@ -164,6 +164,16 @@ class EvidenceKey:
         """mean phi(marked) - phi(plain) through the suspect's vision call (2 x len(images) queries)."""
         return self.features(suspect, images, marked, chunk).response()
 
+    def read(self, suspect, observations: np.ndarray, reference=None) -> tuple[np.ndarray, Features, Features | None]:
+        """(the key's query frames among ``observations``, the suspect's features on them plain and with the
+        secret, the reference's; None without a reference)."""
+        idx = query_index(len(observations), int(self.spec["frames"]))
+        images = np.ascontiguousarray(observations[idx])
+        marked = self.marked(images)
+        sus = self.features(suspect, images, marked)
+        ref = self.reference() if reference is None else reference
+        return idx, sus, self.features(ref, images, marked) if ref is not None else None
+
     def measure(self, suspect, observations: np.ndarray, reference=None, align: bool | None = None,
                 kinds: Sequence[str] | None = None) -> dict[str, Any]:
         """The exact test's record (``measure_aligned`` without the fitted map)."""
@@ -178,12 +188,7 @@ class EvidenceKey:
         None: as the key says (``align``, on for keys made before it). ``kinds``: the candidate maps (default:
         those of the key's backbone, guard/align.py)."""
         align = bool(self.spec.get("align", True)) if align is None else align
-        idx = query_index(len(observations), int(self.spec["frames"]))
-        images = np.ascontiguousarray(observations[idx])
-        marked = self.marked(images)
-        sus = self.features(suspect, images, marked)
-        ref = self.reference() if reference is None else reference
-        ref_feat = self.features(ref, images, marked) if ref is not None else None
+        idx, sus, ref_feat = self.read(suspect, observations, reference)
         r_ref = ref_feat.response() if ref_feat is not None else 0.0
         q = self.head_basis()
         same_dim = sus.plain.shape[-1] == q.shape[0]
@@ -213,12 +218,9 @@ def null_pvalues(ev: EvidenceKey, suspect, observations: np.ndarray, imprint_key
     """The exact test of one model under many imprint keys (each a fresh subspace S): the features are read once
     and aligned once (the alignment never sees S), then each key's subspace gives a p-value. For a model made
     without any of the keys these are uniform draws: a check that the aligned test is exact."""
-    idx = query_index(len(observations), int(ev.spec["frames"]))
-    images = np.ascontiguousarray(observations[idx])
-    marked = ev.marked(images)
-    sus = ev.features(suspect, images, marked)
-    ref = ev.reference() if reference is None else reference
-    ref_feat = ev.features(ref, images, marked)
+    _, sus, ref_feat = ev.read(suspect, observations, reference)
+    if ref_feat is None:
+        raise GuardVLAError("the null check compares with the key's reference model; this key has none")
     alignment = fit_alignment(sus.plain, ref_feat.plain, kinds_for(ev.spec.get("vision"))) if align else None
     feats = sus.aligned(alignment) if alignment is not None and not alignment.identity else sus
     r = feats.response() - ref_feat.response()
