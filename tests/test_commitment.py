@@ -1,0 +1,97 @@
+"""Commitments (guard/commitment.py): a round trip, and each way one fails to support a claim."""
+
+import datetime as dt
+import json
+import secrets
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from guardvla.errors import GuardVLAError
+from guardvla.guard import commitment as C
+from guardvla.signing import Identity
+
+T0 = dt.datetime(2026, 12, 25, 10, 0, tzinfo=dt.timezone.utc)
+
+
+@pytest.fixture
+def release(tmp_path):
+    folder = tmp_path / "released"
+    folder.mkdir()
+    (folder / "model.safetensors").write_bytes(secrets.token_bytes(256))
+    return folder
+
+
+@pytest.fixture
+def made(release, tmp_path):
+    keys = [secrets.token_hex(16) for _ in range(3)]
+    c = C.commit(keys, release, Identity.generate(), now=T0)
+    return keys, C.save(c, tmp_path / "commitment.json")
+
+
+def test_a_commitment_round_trips_and_supports_its_keys(made):
+    keys, path = made
+    c = C.load(path)
+    assert c == C.load(C.save(c, path)) and c.signed()
+    assert all(c.problems(k) == [] for k in keys)
+    assert c.problems(keys[0], suspect_seen=T0 + dt.timedelta(days=1)) == []
+    assert c.digest in c.line() and "3 imprint key(s)" in c.line() and not any(k in path.read_text() for k in keys)
+
+
+def test_a_tampered_commitment_is_refused(made):
+    keys, path = made
+    d = json.loads(path.read_text())
+    d["committed_at"] = "2020-01-01T00:00:00+00:00"  # back-dated after signing
+    path.write_text(json.dumps(d))
+    assert any("signature does not hold" in p for p in C.load(path).problems(keys[0]))
+
+
+def test_a_commitment_for_another_key_or_after_the_suspect_is_refused(made):
+    keys, path = made
+    c = C.load(path)
+    (why,) = c.problems(secrets.token_hex(16))
+    assert "another key" in why and "\n" not in why
+    (why,) = c.problems(keys[1], suspect_seen=T0 - dt.timedelta(hours=1))
+    assert "not before the suspect was first seen" in why
+    assert c.problems(keys[1], suspect_seen=T0) != []  # the same second is not before
+    assert "no imprint key" in c.problems(None)[0]
+
+
+@pytest.mark.parametrize("text, message", [
+    ("{", "not valid JSON"), ("[1]", "not an object"), ('{"format": "x"}', "unknown format"),
+    (json.dumps({"format": C.FORMAT}), "has no imprint_keys"),
+    (json.dumps({"format": C.FORMAT, "imprint_keys": ["ab"], "weights_sha256": "", "committed_at": "2026-01-01",
+                 "signer": "", "signature": ""}), "sha256 hex digests"),
+    (json.dumps({"format": C.FORMAT, "imprint_keys": [], "weights_sha256": "", "committed_at": "yesterday",
+                 "signer": "", "signature": ""}), "not an ISO-8601")])
+def test_bad_commitment_files_are_refused_on_one_line(tmp_path, text, message):
+    p = tmp_path / "c.json"
+    p.write_text(text)
+    with pytest.raises(GuardVLAError, match=message) as e:
+        C.load(p)
+    assert "\n" not in str(e.value)
+
+
+def test_commit_needs_keys_and_weights(tmp_path, release):
+    with pytest.raises(GuardVLAError, match="at least one imprint key"):
+        C.commit([], release, Identity.generate())
+    with pytest.raises(GuardVLAError, match="no released weights"):
+        C.commit(["ab"], tmp_path, Identity.generate())
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])  # read only
+@given(field=st.sampled_from(["imprint_keys", "weights_sha256", "committed_at", "signer", "signature", "algorithm"]),
+       value=st.one_of(st.none(), st.integers(), st.text(max_size=8), st.lists(st.text(max_size=64), max_size=2)))
+def test_a_generated_change_is_refused_or_breaks_the_signature(made, field, value):
+    keys, path = made
+    d = json.loads(path.read_text())
+    if d.get(field) == value:
+        return
+    d[field] = value
+    try:
+        c = C.Commitment.from_dict(d)
+    except GuardVLAError as e:
+        assert "\n" not in str(e)
+        return
+    assert c.problems(keys[0]) != []
