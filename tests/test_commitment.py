@@ -95,3 +95,35 @@ def test_a_generated_change_is_refused_or_breaks_the_signature(made, field, valu
         assert "\n" not in str(e)
         return
     assert c.problems(keys[0]) != []
+
+
+def test_protect_commits_the_release_and_verify_reports_it(causal_smoke_demo, causal_smoke_cfg, tmp_path):
+    """The demo's protect stage commits the release's imprint keys as soon as the watermarked model exists; the
+    key carries the commitment through calibration, and verify's record says it supports the claim. A copy of
+    the key without it, or asked about a suspect seen before it, says why not."""
+    import shutil
+    from pathlib import Path
+
+    from guardvla.cli.main import main
+    from guardvla.guard.key import load_key
+    from guardvla.guard.verify import verify
+
+    out = Path(causal_smoke_cfg.output_dir) / causal_smoke_cfg.name
+    key = load_key(out / "key")
+    run_c, key_c = C.load(out / C.FILE), C.load(key.commitment_path)
+    assert run_c == key_c and run_c.problems(key.imprint_key) == []
+    src = out / "models" / "watermarked" / "final"
+    v, _ = verify(src, key, causal_smoke_cfg)
+    assert v.details["commitment"]["supports_claim"] and v.details["commitment"]["digest"] == run_c.digest
+    assert not any(w.startswith("commitment:") for w in v.warnings)
+    early = run_c.time - dt.timedelta(days=1)
+    v, _ = verify(src, key, causal_smoke_cfg, suspect_seen=early)
+    assert v.details["commitment"]["predates_suspect"] is False and not v.details["commitment"]["supports_claim"]
+    assert any("not before the suspect was first seen" in w for w in v.warnings)
+
+    bare = shutil.copytree(out / "key", tmp_path / "key")
+    (bare / C.FILE).unlink()
+    v, _ = verify(src, load_key(bare), causal_smoke_cfg)
+    assert not v.details["commitment"]["present"] and any("no prior commitment" in w for w in v.warnings)
+    assert main(["key", "commit", str(bare), "--model", str(src)]) == 0  # the owner commits (now): it holds again
+    assert C.load(bare / C.FILE).problems(key.imprint_key) == []

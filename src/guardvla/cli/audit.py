@@ -10,11 +10,14 @@ from pathlib import Path
 
 from guardvla.audit.server import ServerConfig, build_server, read_tokens
 from guardvla.config import GuardVLAError, apply_overrides
-from guardvla.runconfig import RunConfig
+from guardvla.guard.commitment import commit
+from guardvla.guard.commitment import load as load_commitment
+from guardvla.guard.commitment import save as save_commitment
 from guardvla.guard.key import check_key, load_key, sign_key
 from guardvla.io import readable
 from guardvla.ledger import Registry, default_path
 from guardvla.models.base import read_checkpoint_meta
+from guardvla.runconfig import RunConfig
 from guardvla.signing import Identity
 
 
@@ -121,6 +124,19 @@ def cmd_key(args) -> int | None:
         ident = Identity.load(args.identity)
         _print({"identity": str(ident.path), "public_key": ident.public_hex, "fingerprint": ident.fingerprint})
         return None
+    if args.action == "commit":
+        key = load_key(args.key)
+        keys = [key.imprint_key] if key.imprint_key else []
+        for f in args.imprint_keys:  # the release's other imprint keys (a K-key release commits all K)
+            keys += [k.strip() for k in Path(f).read_text().split() if k.strip()]
+        if not keys:
+            raise GuardVLAError(f"ownership key {args.key} has no imprint key (no exact test) and no "
+                                "--imprint-keys were given: nothing to commit to")
+        c = save_commitment(commit(keys, Path(args.model), Identity.load(args.identity)), key.commitment_path)
+        made = load_commitment(c)
+        _print({"commitment": str(c), "imprint_keys": len(made.imprint_keys), "committed_at": made.committed_at,
+                "publish": made.line()})
+        return None
     if args.action == "sign":
         load_key(args.key)  # intact files and sane thresholds before the owner's name goes on it
         rec = sign_key(args.key, Identity.load(args.identity))
@@ -185,7 +201,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         add_registry_arg(p)
     s.set_defaults(fn=cmd_audit)
 
-    s = sub.add_parser("key", help="ownership keys: verify KEY | sign KEY | identity")
+    s = sub.add_parser("key", help="ownership keys: verify KEY | sign KEY | commit KEY | identity")
     ksub = s.add_subparsers(dest="action", required=True)
     a = ksub.add_parser("verify", help="check a key folder: files, checksums, signature, thresholds (exit 1: bad)")
     a.add_argument("key")
@@ -194,7 +210,13 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     a2 = ksub.add_parser("sign", help="sign a key folder with your identity (its owner's act)")
     a2.add_argument("key")
     a3 = ksub.add_parser("identity", help="your signing identity (made on first use): path and public key")
-    for p in (a2, a3):
+    a4 = ksub.add_parser("commit", help="commit to the key's imprint key for a release (signed, dated; publish the "
+                         "printed line with the release): verify makes no claim without it")
+    a4.add_argument("key")
+    a4.add_argument("--model", required=True, help="the released checkpoint folder (its weights are named)")
+    a4.add_argument("--imprint-keys", action="append", default=[], metavar="FILE",
+                    help="a file of the release's other imprint keys (hex, whitespace-separated; repeatable)")
+    for p in (a2, a3, a4):
         p.add_argument("--identity", default=None, help="signing key file (default: $GUARDVLA_SIGNING_KEY, else "
                        "~/.config/guardvla/signing-key.pem)")
     s.set_defaults(fn=cmd_key)

@@ -12,6 +12,7 @@ from guardvla.audit.openpi import SCHEME as OPENPI_SCHEME
 from guardvla.cli.audit import read_token_file
 from guardvla.cli.common import add_data_args, add_env_args, add_run_args, given, resolve
 from guardvla.config import GuardVLAError, apply_overrides
+from guardvla.guard.commitment import parse_time
 from guardvla.guard.key import load_key
 from guardvla.guard.plan import COTRAIN_ROLES
 from guardvla.guard.report import table, write_report
@@ -91,7 +92,8 @@ def cmd_verify(args) -> None:
     if remote and args.protocol == "openpi" and not remote.startswith(OPENPI_SCHEME):
         remote = OPENPI_SCHEME + remote
     suspect = remote or Path(args.suspect)
-    verdict, scores = verify(suspect, key, cfg, token=token, progress=not args.no_progress)
+    seen = parse_time(args.suspect_seen, "--suspect-seen") if args.suspect_seen else None
+    verdict, scores = verify(suspect, key, cfg, token=token, progress=not args.no_progress, suspect_seen=seen)
     verdict.details["key_signer"] = key.signer
     tag = args.remote.split("://", 1)[1].replace(":", "_").replace("/", "_") if args.remote else \
         Path(args.suspect).parent.name
@@ -201,6 +203,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--key", required=True, help="ownership key folder, or a model name in the registry")
     s.add_argument("--registry", default=None, help="registry file for the audit log (default: $GUARDVLA_REGISTRY "
                    "or <output_dir>/registry.db)")
+    s.add_argument("--suspect-seen", default=None, metavar="DATE",
+                   help="when the suspect first appeared (ISO-8601): the record says whether the key's commitment "
+                        "predates it")
     s.add_argument("--no-log", action="store_true", help="do not append this verification to the audit log")
     s.add_argument("--out", default=None, help="folder for result.json and the report")
     s.add_argument("--format", default="md", choices=("md", "html"))

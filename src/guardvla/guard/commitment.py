@@ -134,6 +134,35 @@ def commit(imprint_keys: list[str], weights: Path, identity: Identity | None = N
     return dataclasses.replace(unsigned, signature=ident.sign(unsigned.body()))
 
 
+FILE = "commitment.json"
+"""Where a key folder (or a run folder, for the release) keeps its commitment."""
+NO_COMMITMENT = ("no prior commitment: a key chosen after seeing the suspect can match any model (commit the "
+                 "release's imprint keys before release: guardvla key commit, and publish its line)")
+TIME_SOURCE = "the owner's clock, signed; the published line with its public place dates it"
+
+
+def status(path: Path | None, imprint_key: str | None, suspect_seen: dt.datetime | None = None) -> dict[str, Any]:
+    """What verification reports of a key's commitment (``path``: its commitment.json; None: an unsaved key, which
+    has none): whether there is one,
+    its digest and time, whether it predates the suspect (None: not asked), and whether it supports a claim."""
+    out: dict[str, Any] = {"present": False, "supports_claim": False, "digest": None, "committed_at": None,
+                           "time_source": None, "predates_suspect": None,
+                           "suspect_seen": suspect_seen.isoformat() if suspect_seen else None, "problems": []}
+    if path is None or not Path(path).is_file():
+        out["problems"] = [NO_COMMITMENT]
+        return out
+    try:
+        c = load(path)
+    except GuardVLAError as e:
+        out["problems"] = [str(e)]
+        return out
+    problems = c.problems(imprint_key, suspect_seen)
+    out.update(present=True, digest=c.digest, committed_at=c.committed_at, time_source=TIME_SOURCE,
+               predates_suspect=None if suspect_seen is None else c.time < suspect_seen,
+               supports_claim=not problems, problems=problems, line=c.line())
+    return out
+
+
 def save(c: Commitment, path: Path) -> Path:
     atomic_write_json(Path(path), c.to_dict())
     return Path(path)
@@ -150,4 +179,4 @@ def load(path: Path) -> Commitment:
     return Commitment.from_dict(d, f"commitment {path}")
 
 
-__all__ = ["Commitment", "FORMAT", "commit", "key_hash", "load", "parse_time", "save"]
+__all__ = ["Commitment", "FILE", "FORMAT", "NO_COMMITMENT", "commit", "key_hash", "load", "parse_time", "save", "status"]

@@ -6,6 +6,7 @@
     <key>/classifier_head.safetensors
     <key>/checksums.json             sha256 of the three files above
     <key>/signature.json             the owner's Ed25519 signature of checksums.json (guardvla.signing)
+    <key>/commitment.json            the release's commitment to its imprint keys (guard/commitment.py), when made
 
 A key is content-addressed: its digest is the sha256 of checksums.json, so any change is another key. The
 checksums alone only catch accidents (anyone can recompute them); the signature says who made the key, and the
@@ -31,6 +32,7 @@ from guardvla import constants as K
 from guardvla.carriers import carrier_from_record
 from guardvla.config import GuardVLAError
 from guardvla.runconfig.guard import CotrainConfig
+from guardvla.guard.commitment import FILE as COMMITMENT
 from guardvla.guard.evidence import EvidenceKey
 from guardvla.guard.trigger import ClassifierHead, new_trigger_modules
 from guardvla.guard.verdict import Thresholds, threshold_problems
@@ -101,6 +103,16 @@ class OwnershipKey:
         return EvidenceKey(spec) if spec else None
 
     @property
+    def imprint_key(self) -> str | None:
+        """The imprint key the exact test reads (None: no exact test)."""
+        spec = self.meta.get("evidence")
+        return spec.get("imprint_key") or None if spec else None
+
+    @property
+    def commitment_path(self) -> Path | None:
+        return None if self.path is None else self.path / COMMITMENT
+
+    @property
     def cotrain(self) -> CotrainConfig:
         return CotrainConfig.from_dict(self.meta["cotrain"])
 
@@ -150,6 +162,8 @@ class OwnershipKey:
             (tmp / "checksums.json").write_text(json.dumps({f: sha256_file(tmp / f) for f in FILES}, indent=2) + "\n")
             self.signer = None if identity is False else sign_key(tmp, identity)["public_key"]
             tmp.chmod(0o755)
+            if (folder / COMMITMENT).is_file():  # the release's commitment outlives a recalibration
+                shutil.copy2(folder / COMMITMENT, tmp / COMMITMENT)
             if folder.exists():
                 shutil.rmtree(folder)
             tmp.rename(folder)

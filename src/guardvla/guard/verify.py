@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import datetime as dt
 import json
 import time
 from dataclasses import dataclass
@@ -32,6 +33,7 @@ from guardvla.runconfig import RunConfig
 from guardvla.evaluation.rollout import evaluate, is_remote
 from guardvla.guard import thresholds as T
 from guardvla.guard.align import Alignment
+from guardvla.guard.commitment import status as commitment_status
 from guardvla.guard.imprint import view_indices
 from guardvla.guard.key import OwnershipKey, base_suite, suite_id
 from guardvla.guard.trigger import Frames, with_secret
@@ -231,9 +233,12 @@ def verify_infer_only(suspect: str, key: OwnershipKey, cfg: RunConfig, obs: Obse
 
 def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed | None = None,
            name: str | None = None, cache: Path | None = None,
-           token: str | None = None, progress: bool = False) -> tuple[Verdict, np.ndarray]:
+           token: str | None = None, progress: bool = False,
+           suspect_seen: dt.datetime | None = None) -> tuple[Verdict, np.ndarray]:
     """Algorithm 2 on one suspect (a checkpoint folder, or an audit server URL with its ``token``); returns the
-    verdict and its per-query scores (``cache``: see score)."""
+    verdict and its per-query scores (``cache``: see score). The record says whether the key's imprint key was
+    committed to (guard/commitment.py), and with ``suspect_seen`` (when the suspect first appeared) whether that
+    commitment predates it."""
 
     if not key.calibrated:
         raise GuardVLAError(f"ownership key {key.path} is not calibrated: run `guardvla calibrate` first")
@@ -251,7 +256,9 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
         key.check_compatible(model, wider_vision=key.evidence is not None)
         views, probe_warn = int(model.cfg.views), []  # the loaded model reads what its config says
     suite, th, warn = thresholds_for_suspect(key, cfg, views)
-    warn = probe_warn + warn + secret_warnings(key)
+    committed = commitment_status(key.commitment_path, key.imprint_key, suspect_seen)
+    warn = probe_warn + warn + secret_warnings(key) + ([] if committed["supports_claim"] or key.evidence is None
+                                                       else [f"commitment: {p}" for p in committed["problems"]])
     obs = obs if obs is not None else observe(suspect, cfg, token=token, progress=progress)
     t_roll = float(obs.sr["wall_seconds"])
     t1 = time.time()
@@ -302,5 +309,6 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
             "null_models": len(th.null_wics), "wic_used": decision != CRASHED, "per_task": per_task,
             "evolution": evolution(s), "trigger_input": key.cotrain.trigger_input, "verification_suite": suite,
             "calibration_suite": th.suite, "suspect_views": views, "null_attack": th.null_attack,
+            "commitment": committed,
             "covering": [{"null_attack": t.null_attack, "tau_wic": t.tau_wic} for t in key.covering(suite)]})
     return verdict, s

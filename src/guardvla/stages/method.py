@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 import time
 import warnings
 from pathlib import Path
@@ -30,6 +31,8 @@ from guardvla.runconfig.guard import COTRAIN_SETTINGS
 from guardvla.data import format as F
 from guardvla.data.normalize import Normalizer
 from guardvla.guard import thresholds as T
+from guardvla.guard.commitment import FILE as COMMITMENT
+from guardvla.guard.commitment import load as load_commitment
 from guardvla.guard.evidence import evidence_spec
 from guardvla.guard.imprint import imprint_key, key_digest, trained_key_digest, view_indices
 from guardvla.guard.key import OwnershipKey, load_key, suite_id
@@ -223,6 +226,7 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
                 old.meta["evidence"] = ev  # a key from before exact evidence, or another alpha
                 old.meta["secret_strength"] = strength
                 old.save(out)
+            attach_commitment(cfg, old)
             return old
     pos = from_pretrained(checkpoint(cfg, positive, init))
     frames, plain = cotrain_inputs(cfg, dataset, secret, pos.normalizer)  # as the models normalise it
@@ -239,7 +243,20 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     key = OwnershipKey(meta, p_t, h_c)
     key.save(out)
+    attach_commitment(cfg, key)
     return key
+
+
+def attach_commitment(cfg: RunConfig, key: OwnershipKey) -> bool:
+    """The run's release commitment copied into the key folder when it names the key's imprint key (a key of
+    another secret, the other owner's, is not the release's)."""
+    src = run_dir(cfg) / COMMITMENT
+    if key.path is None or key.imprint_key is None or not src.is_file():
+        return False
+    if load_commitment(src).problems(key.imprint_key):
+        return False
+    shutil.copy2(src, key.path / COMMITMENT)
+    return True
 
 
 def calibrate_key(key: OwnershipKey, references: dict[str, np.ndarray], n: int, clean_sr: float,

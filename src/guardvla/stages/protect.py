@@ -18,8 +18,12 @@ from guardvla.config import GuardVLAError, apply_overrides
 from guardvla.runconfig import RunConfig
 from guardvla.guard.imprint import (ImprintTransform, imprint_key, imprint_objective, key_digest, keyed_head,
                                     view_indices)
+from guardvla.guard.commitment import FILE as COMMITMENT
+from guardvla.guard.commitment import commit, key_hash
+from guardvla.guard.commitment import load as load_commitment
+from guardvla.guard.commitment import save as save_commitment
 from guardvla.guard.plan import ModelSpec, model_plan
-from guardvla.io import atomic_write_json
+from guardvla.io import atomic_write_json, sha256_file
 from guardvla.models import checkpoint_model_config, external_layout, from_pretrained
 from guardvla.models.vision import build_vision
 from guardvla.run.layout import RunLayout
@@ -144,6 +148,37 @@ def same_inputs(cfg: RunConfig, dataset_given: bool = True, init_given: bool = T
     return cfg
 
 
+def release_imprint_keys(cfg: RunConfig) -> list[str]:
+    """The imprint keys of the owner's secrets (a keyed-head run's release; none for a keyless imprint)."""
+    if not cfg.guard.imprint.key:
+        return []
+    keys = [imprint_key(cfg.guard.imprint.key, run_dir(cfg), s, cfg.guard.owner_secret, draw=False)
+            for s in cfg.guard.owner_secrets]
+    return [k for k in keys if k]
+
+
+def commit_release(cfg: RunConfig) -> dict[str, Any] | None:
+    """The release's commitment (runs/<run>/commitment.json, guard/commitment.py), made as soon as the watermarked
+    model exists: the imprint keys of the owner's secrets and the watermarked weights, signed and dated. One that
+    names the same keys and weights is kept as it is (its time is what counts). Returns its record (None: no
+    watermarked model yet, or no imprint key to commit to)."""
+    weights = RunLayout.of(cfg).model("watermarked") / "final"
+    keys = release_imprint_keys(cfg)
+    if not keys or not (weights / "model.safetensors").is_file():
+        return None
+    path = run_dir(cfg) / COMMITMENT
+    if path.is_file():
+        old = load_commitment(path)
+        if set(old.imprint_keys) == {key_hash(k) for k in keys} and old.weights_sha256 == sha256_file(
+                weights / "model.safetensors") and old.signed():
+            return {"path": str(path), "line": old.line(), "made": False}
+    c = save_commitment(commit(keys, weights), path)
+    made = load_commitment(c)
+    print(f"commitment made; publish this line with the release (model card, release notes):\n  {made.line()}",
+          flush=True)
+    return {"path": str(path), "line": made.line(), "made": True}
+
+
 def protect(cfg: RunConfig, only: list[str] | None = None, roles: tuple[str, ...] | None = None,
             progress: bool = True) -> dict[str, Any]:
     """Train the plan's models (or those named in ``only`` / with a role in ``roles``); finished ones are reused."""
@@ -163,7 +198,8 @@ def protect(cfg: RunConfig, only: list[str] | None = None, roles: tuple[str, ...
     dataset = ensure_dataset(cfg, progress=progress)
     init, init_record = resolve_init(cfg, progress)
     rows = [train_model(cfg, m, init, dataset, progress) for m in plan]
-    record = {"init": init_record, "dataset": str(dataset), "data_path": cfg.data.path, "guard_init": cfg.guard.init,
+    committed = commit_release(cfg)
+    record = {"commitment": committed, "init": init_record, "dataset": str(dataset), "data_path": cfg.data.path, "guard_init": cfg.guard.init,
               "models": rows, "minutes": (time.time() - t0) / 60}
     # protect.json keeps one row per model over every call (variants may be trained by separate commands)
     old = json.loads((out / "protect.json").read_text()) if (out / "protect.json").is_file() else {}
