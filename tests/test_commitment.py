@@ -127,3 +127,25 @@ def test_protect_commits_the_release_and_verify_reports_it(causal_smoke_demo, ca
     assert not v.details["commitment"]["present"] and any("no prior commitment" in w for w in v.warnings)
     assert main(["key", "commit", str(bare), "--model", str(src)]) == 0  # the owner commits (now): it holds again
     assert C.load(bare / C.FILE).problems(key.imprint_key) == []
+
+
+def test_a_release_of_three_keys_decides_at_alpha_over_three(causal_smoke_demo, causal_smoke_cfg, tmp_path):
+    import shutil
+    from pathlib import Path
+
+    from guardvla.cli.main import main
+    from guardvla.guard.key import load_key
+    from guardvla.guard.verdict import decide
+    from guardvla.guard.verify import verify
+
+    out = Path(causal_smoke_cfg.output_dir) / causal_smoke_cfg.name
+    folder = shutil.copytree(out / "key", tmp_path / "key")
+    others = tmp_path / "other-keys.txt"
+    others.write_text(f"{secrets.token_hex(16)}\n{secrets.token_hex(16)}\n")
+    src = out / "models" / "watermarked" / "final"
+    assert main(["key", "commit", str(folder), "--model", str(src), "--imprint-keys", str(others)]) == 0
+    key = load_key(folder)
+    v, _ = verify(src, key, causal_smoke_cfg)
+    assert v.details["tests_counted"] == 3 and v.details["level"] == pytest.approx(key.evidence.alpha / 3)
+    assert v.decision == decide(v.sr, v.tau_sr, p_value=v.p_value, alpha=key.evidence.alpha / 3)
+    assert "3 test(s) counted" in v.rule

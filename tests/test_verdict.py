@@ -43,14 +43,15 @@ def test_the_check_sees_a_literal(tmp_path):
 
 @settings(max_examples=300, deadline=None)
 @given(sr=st.floats(0, 1), tau=st.floats(-1, 2), p=st.one_of(st.none(), st.floats(0, 1)),
-       alpha=st.floats(1e-12, 0.5), wic=st.one_of(st.none(), st.floats(0, 1)), tau_w=st.floats(0, 1))
-def test_decide_gates_on_sr_then_reads_the_exact_test_first(sr, tau, p, alpha, wic, tau_w):
-    d = decide(sr, tau, p_value=p, alpha=alpha, wic=wic, tau_wic=tau_w)
+       alpha=st.floats(1e-12, 0.5), wic=st.one_of(st.none(), st.floats(0, 1)), tau_w=st.floats(0, 1),
+       committed=st.booleans())
+def test_decide_gates_on_sr_then_reads_the_exact_test_first(sr, tau, p, alpha, wic, tau_w, committed):
+    d = decide(sr, tau, p_value=p, alpha=alpha, wic=wic, tau_wic=tau_w, committed=committed)
     assert d in DECISIONS
     if sr < tau:
         assert d == CRASHED
-    elif p is not None:
-        assert d == (COPY if p <= alpha else UNWATERMARKED)
+    elif p is not None:  # no claim without a commitment made before the suspect
+        assert d == (UNWATERMARKED if p > alpha else COPY if committed else INCONCLUSIVE)
     elif wic is not None:
         assert d == (COPY if wic >= tau_w else UNWATERMARKED)
     else:

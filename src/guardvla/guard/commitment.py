@@ -146,6 +146,7 @@ def status(path: Path | None, imprint_key: str | None, suspect_seen: dt.datetime
     has none): whether there is one,
     its digest and time, whether it predates the suspect (None: not asked), and whether it supports a claim."""
     out: dict[str, Any] = {"present": False, "supports_claim": False, "digest": None, "committed_at": None,
+                           "imprint_keys": 0,
                            "time_source": None, "predates_suspect": None,
                            "suspect_seen": suspect_seen.isoformat() if suspect_seen else None, "problems": []}
     if path is None or not Path(path).is_file():
@@ -158,6 +159,7 @@ def status(path: Path | None, imprint_key: str | None, suspect_seen: dt.datetime
         return out
     problems = c.problems(imprint_key, suspect_seen)
     out.update(present=True, digest=c.digest, committed_at=c.committed_at, time_source=TIME_SOURCE,
+               imprint_keys=len(c.imprint_keys),
                predates_suspect=None if suspect_seen is None else c.time < suspect_seen,
                supports_claim=not problems, problems=problems, line=c.line())
     return out

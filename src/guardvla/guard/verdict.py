@@ -7,7 +7,9 @@ watermark, the studies) calls it and returns a ``Verdict``.
 - ``Thresholds``: one verification condition's calibrated thresholds (the paper's Appendix B, guard/thresholds.py
   for the formulas), validated when read from a key; ``tau_sr(n)`` is the SR gate for n rollouts.
 - ``decide``: the SR gate first (SR < tau_sr: CRASHED); then the exact test when there is one (COPY when
-  p <= alpha), else the paper's rule (COPY when WIC >= tau_wic); nothing read: INCONCLUSIVE.
+  p <= alpha / K, K the tests counted, and the key was committed to before the suspect: guard/commitment.py;
+  without that commitment INCONCLUSIVE), else the paper's rule (COPY when WIC >= tau_wic); nothing read:
+  INCONCLUSIVE.
 - ``Verdict``: the decision with the numbers it rests on. ``p_value`` is the exact test's alone; a WIC's rank among
   null models is ``rank_p``. ``to_dict`` gives the flat record the results files hold.
 """
@@ -27,7 +29,7 @@ INCONCLUSIVE = "INCONCLUSIVE"
 """The SR gate passed but no evidence could be read (a suspect reached through openpi's infer alone)."""
 DECISIONS = (CRASHED, UNWATERMARKED, COPY, INCONCLUSIVE)
 
-RULE_EXACT = "p <= alpha ({method}, exact)"
+RULE_EXACT = "p <= alpha / {tests} ({method}, exact; {tests} test(s) counted; a commitment before the suspect)"
 RULE_WIC = "WIC >= tau_wic (the paper's rule)"
 RULE_SR_ONLY = "SR >= tau_sr only (infer-only access)"
 
@@ -44,15 +46,19 @@ STRICT = {"tau_wic": "0 < tau_wic <= 1 (0 would call every model a copy)", "delt
 
 
 def decide(sr: float, tau_sr: float, *, p_value: float | None = None, alpha: float | None = None,
-           wic: float | None = None, tau_wic: float | None = None) -> str:
-    """The decision: CRASHED below the SR gate; else by the exact p-value when given, else by the WIC when
-    given, else INCONCLUSIVE (nothing was tested)."""
+           wic: float | None = None, tau_wic: float | None = None, committed: bool = True) -> str:
+    """The decision: CRASHED below the SR gate; else by the exact p-value when given (``alpha``: the level, the
+    key's alpha divided by the tests counted), else by the WIC when given, else INCONCLUSIVE (nothing was tested).
+    An exact p-value at or below the level without a commitment that predates the suspect (``committed`` False)
+    is INCONCLUSIVE, never COPY: a key chosen after seeing the suspect can match any model."""
     if sr < tau_sr:
         return CRASHED
     if p_value is not None:
         if alpha is None:
             raise GuardVLAError("an exact p-value decides only against a level alpha")
-        return COPY if p_value <= alpha else UNWATERMARKED
+        if p_value > alpha:
+            return UNWATERMARKED
+        return COPY if committed else INCONCLUSIVE
     if wic is not None:
         if tau_wic is None:
             raise GuardVLAError("a WIC decides only against a threshold tau_wic")

@@ -276,9 +276,11 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
     tau_s = th.tau_sr(n)
     wic = float(s.mean())
     wic_decision = decide(sr, tau_s, wic=wic, tau_wic=th.tau_wic)
+    tests = max(1, int(committed["imprint_keys"]))  # every imprint key the release committed to is a test
+    level = evidence["alpha"] / tests if evidence is not None else None
     if evidence is not None:
-        decision = decide(sr, tau_s, p_value=evidence["p_value"], alpha=evidence["alpha"])
-        rule = RULE_EXACT.format(method=evidence["method"])
+        decision = decide(sr, tau_s, p_value=evidence["p_value"], alpha=level, committed=committed["supports_claim"])
+        rule = RULE_EXACT.format(method=evidence["method"], tests=tests)
     else:
         decision, rule = wic_decision, RULE_WIC
         if th.rule == "floor":
@@ -309,6 +311,6 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
             "null_models": len(th.null_wics), "wic_used": decision != CRASHED, "per_task": per_task,
             "evolution": evolution(s), "trigger_input": key.cotrain.trigger_input, "verification_suite": suite,
             "calibration_suite": th.suite, "suspect_views": views, "null_attack": th.null_attack,
-            "commitment": committed,
+            "commitment": committed, "tests_counted": tests if evidence is not None else None, "level": level,
             "covering": [{"null_attack": t.null_attack, "tau_wic": t.tau_wic} for t in key.covering(suite)]})
     return verdict, s

@@ -48,7 +48,7 @@ from guardvla.models.vision import build_vision
 from guardvla.run.layout import RunLayout
 from guardvla.run.ownership import resolve_secrets, secret_strength
 from guardvla.run.pipeline import base_env_data, ensure_dataset, resolve_init, run_dir
-from guardvla.stages.protect import model_path
+from guardvla.stages.protect import RELEASES, model_path
 
 PAPER_RULE_WARNING = ("tau_wic was calibrated on models the trigger modules were trained on; their scores were "
                       "fitted to 0, so the false-claim rate on innocent models is understated")
@@ -248,15 +248,16 @@ def cotrain_key(cfg: RunConfig, positive: str, negatives: Sequence[str], out: Pa
 
 
 def attach_commitment(cfg: RunConfig, key: OwnershipKey) -> bool:
-    """The run's release commitment copied into the key folder when it names the key's imprint key (a key of
-    another secret, the other owner's, is not the release's)."""
-    src = run_dir(cfg) / COMMITMENT
-    if key.path is None or key.imprint_key is None or not src.is_file():
+    """The run's release commitment that names the key's imprint key (the owner's, or the other owner's for
+    theirs: stages/protect.RELEASES), copied into the key folder."""
+    if key.path is None or key.imprint_key is None:
         return False
-    if load_commitment(src).problems(key.imprint_key):
-        return False
-    shutil.copy2(src, key.path / COMMITMENT)
-    return True
+    for name in RELEASES.values():
+        src = run_dir(cfg) / name
+        if src.is_file() and not load_commitment(src).problems(key.imprint_key):
+            shutil.copy2(src, key.path / COMMITMENT)
+            return True
+    return False
 
 
 def calibrate_key(key: OwnershipKey, references: dict[str, np.ndarray], n: int, clean_sr: float,

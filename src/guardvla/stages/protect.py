@@ -148,25 +148,37 @@ def same_inputs(cfg: RunConfig, dataset_given: bool = True, init_given: bool = T
     return cfg
 
 
-def release_imprint_keys(cfg: RunConfig) -> list[str]:
-    """The imprint keys of the owner's secrets (a keyed-head run's release; none for a keyless imprint)."""
+RELEASES = {"watermarked": COMMITMENT, "other-owner": "commitment-other-owner.json"}
+"""The plan's releases, each committed to by its owner: the owner's watermarked model, and the other owner's
+model (a second party of the simulation, with its own key): runs/<run>/<file>."""
+
+
+def release_imprint_keys(cfg: RunConfig, model: str = "watermarked") -> list[str]:
+    """The imprint keys of a release's secrets (the owner's: guard.owner_secrets; the other owner's: its one
+    secret); none for a keyless imprint."""
     if not cfg.guard.imprint.key:
         return []
+    secrets = cfg.guard.owner_secrets if model == "watermarked" else (cfg.guard.plan.other_owner,)
     keys = [imprint_key(cfg.guard.imprint.key, run_dir(cfg), s, cfg.guard.owner_secret, draw=False)
-            for s in cfg.guard.owner_secrets]
+            for s in secrets if s]
     return [k for k in keys if k]
 
 
-def commit_release(cfg: RunConfig) -> dict[str, Any] | None:
-    """The release's commitment (runs/<run>/commitment.json, guard/commitment.py), made as soon as the watermarked
-    model exists: the imprint keys of the owner's secrets and the watermarked weights, signed and dated. One that
-    names the same keys and weights is kept as it is (its time is what counts). Returns its record (None: no
-    watermarked model yet, or no imprint key to commit to)."""
-    weights = RunLayout.of(cfg).model("watermarked") / "final"
-    keys = release_imprint_keys(cfg)
+def commit_releases(cfg: RunConfig) -> dict[str, Any]:
+    """commit_release for each release of the plan whose model exists."""
+    return {m: rec for m in RELEASES if (rec := commit_release(cfg, m)) is not None}
+
+
+def commit_release(cfg: RunConfig, model: str = "watermarked") -> dict[str, Any] | None:
+    """A release's commitment (runs/<run>/commitment.json for the owner's, guard/commitment.py), made as soon as
+    its model exists: the imprint keys of its secrets and its weights, signed and dated. One that names the same
+    keys and weights is kept as it is (its time is what counts). Returns its record (None: the model is not
+    trained yet, or there is no imprint key to commit to)."""
+    weights = RunLayout.of(cfg).model(model) / "final"
+    keys = release_imprint_keys(cfg, model)
     if not keys or not (weights / "model.safetensors").is_file():
         return None
-    path = run_dir(cfg) / COMMITMENT
+    path = run_dir(cfg) / RELEASES[model]
     if path.is_file():
         old = load_commitment(path)
         if set(old.imprint_keys) == {key_hash(k) for k in keys} and old.weights_sha256 == sha256_file(
@@ -174,8 +186,9 @@ def commit_release(cfg: RunConfig) -> dict[str, Any] | None:
             return {"path": str(path), "line": old.line(), "made": False}
     c = save_commitment(commit(keys, weights), path)
     made = load_commitment(c)
-    print(f"commitment made; publish this line with the release (model card, release notes):\n  {made.line()}",
-          flush=True)
+    if model == "watermarked":
+        print(f"commitment made; publish this line with the release (model card, release notes):\n  {made.line()}",
+              flush=True)
     return {"path": str(path), "line": made.line(), "made": True}
 
 
@@ -198,8 +211,8 @@ def protect(cfg: RunConfig, only: list[str] | None = None, roles: tuple[str, ...
     dataset = ensure_dataset(cfg, progress=progress)
     init, init_record = resolve_init(cfg, progress)
     rows = [train_model(cfg, m, init, dataset, progress) for m in plan]
-    committed = commit_release(cfg)
-    record = {"commitment": committed, "init": init_record, "dataset": str(dataset), "data_path": cfg.data.path, "guard_init": cfg.guard.init,
+    committed = commit_releases(cfg)
+    record = {"commitments": committed, "init": init_record, "dataset": str(dataset), "data_path": cfg.data.path, "guard_init": cfg.guard.init,
               "models": rows, "minutes": (time.time() - t0) / 60}
     # protect.json keeps one row per model over every call (variants may be trained by separate commands)
     old = json.loads((out / "protect.json").read_text()) if (out / "protect.json").is_file() else {}
