@@ -7,6 +7,7 @@ can be trained on its own (``guardvla protect --only clean-1``), so the variants
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -188,7 +189,7 @@ def commit_release(cfg: RunConfig, model: str = "watermarked") -> dict[str, Any]
     made = load_commitment(c)
     if model == "watermarked":
         print(f"commitment made; publish this line with the release (model card, release notes):\n  {made.line()}",
-              flush=True)
+              file=sys.stderr, flush=True)  # stdout stays the command's JSON
     return {"path": str(path), "line": made.line(), "made": True}
 
 
