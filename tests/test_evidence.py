@@ -88,7 +88,8 @@ def test_verification_decides_by_the_exact_p_value_locally_and_remotely(causal_s
     res = json.loads((out / "verify" / "watermarked" / "result.json").read_text())
     assert res["decision_rule"].startswith("p <= alpha") and res["alpha"] == 1e-6
     assert res["queries"] == res["evidence"]["queries"] <= 100 and "assumption" in res["evidence"]
-    assert "exact p-value" in (out / "verify" / "watermarked" / "report.md").read_text()
+    report = (out / "verify" / "watermarked" / "report.md").read_text()
+    assert "exact p-value" in report and f"commitment sha256:{res['commitment']['digest'][:16]}" in report
     suspect = out / "models" / "watermarked" / "final"
     key = load_key(out / "key")
     local, _ = verify(suspect, key, causal_smoke_cfg)
@@ -103,6 +104,9 @@ def test_verification_decides_by_the_exact_p_value_locally_and_remotely(causal_s
             srv.stop()
         assert remote["decision"] == local["decision"]
         assert remote["log10_p"] == pytest.approx(local["log10_p"], abs=1e-3)
+        # the commitment is read on the verifier's side: local and remote say the same of it
+        assert remote["commitment"] == local["commitment"] and local["commitment"]["supports_claim"]
+        assert remote["tests_counted"] == local["tests_counted"] == 1 and remote["level"] == local["level"] == 1e-6
 
 
 def test_a_keyless_key_keeps_the_papers_rule(smoke_demo, smoke_cfg):
