@@ -11,7 +11,6 @@ from pathlib import Path
 from guardvla.audit.server import ServerConfig, build_server, read_tokens
 from guardvla.config import GuardVLAError, apply_overrides
 from guardvla.guard.commitment import commit
-from guardvla.guard.commitment import load as load_commitment
 from guardvla.guard.commitment import save as save_commitment
 from guardvla.guard.key import check_key, load_key, sign_key
 from guardvla.io import readable
@@ -132,8 +131,8 @@ def cmd_key(args) -> int | None:
         if not keys:
             raise GuardVLAError(f"ownership key {args.key} has no imprint key (no exact test) and no "
                                 "--imprint-keys were given: nothing to commit to")
-        c = save_commitment(commit(keys, Path(args.model), Identity.load(args.identity)), key.commitment_path)
-        made = load_commitment(c)
+        made = commit(keys, Path(args.model), Identity.load(args.identity))
+        c = save_commitment(made, key.commitment_path)
         _print({"commitment": str(c), "imprint_keys": len(made.imprint_keys), "committed_at": made.committed_at,
                 "publish": made.line()})
         return None

@@ -185,8 +185,8 @@ def commit_release(cfg: RunConfig, model: str = "watermarked") -> dict[str, Any]
         if set(old.imprint_keys) == {key_hash(k) for k in keys} and old.weights_sha256 == sha256_file(
                 weights / "model.safetensors") and old.signed():
             return {"path": str(path), "line": old.line(), "made": False}
-    c = save_commitment(commit(keys, weights), path)
-    made = load_commitment(c)
+    made = commit(keys, weights)
+    save_commitment(made, path)
     if model == "watermarked":
         print(f"commitment made; publish this line with the release (model card, release notes):\n  {made.line()}",
               file=sys.stderr, flush=True)  # stdout stays the command's JSON
