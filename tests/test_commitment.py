@@ -1,5 +1,6 @@
 """Commitments (guard/commitment.py): a round trip, and each way one fails to support a claim."""
 
+import dataclasses
 import datetime as dt
 import json
 import secrets
@@ -149,3 +150,150 @@ def test_a_release_of_three_keys_decides_at_alpha_over_three(causal_smoke_demo, 
     assert v.details["tests_counted"] == 3 and v.details["level"] == pytest.approx(key.evidence.alpha / 3)
     assert v.decision == decide(v.sr, v.tau_sr, p_value=v.p_value, alpha=key.evidence.alpha / 3)
     assert "3 test(s) counted" in v.rule
+
+
+# --- RFC 3161 timestamps, against the tests' own authority (tests/tsa.py) ---------------------------------------
+
+def test_a_timestamp_from_the_tests_authority_verifies_and_one_over_another_hash_does_not():
+    import hashlib
+
+    from tsa import Authority, certificate
+
+    from guardvla import timestamp as TS
+
+    digest, other = hashlib.sha256(b"a commitment").digest(), hashlib.sha256(b"another").digest()
+    with Authority() as tsa:
+        token = TS.stamp(digest, tsa.url)
+        st = TS.check(token, digest, [tsa.cert_pem])
+        assert st.trusted and st.authority == "CN=GuardVLA test TSA" and abs(
+            (st.time - dt.datetime.now(dt.timezone.utc)).total_seconds()) < 60
+        assert not TS.check(token, digest).trusted  # its own certificate alone: signed, but not trusted
+        _, stranger = certificate("another TSA")
+        from cryptography.hazmat.primitives import serialization
+        assert not TS.check(token, digest, [stranger.public_bytes(serialization.Encoding.PEM)]).trusted
+        with pytest.raises(GuardVLAError, match="covers another hash"):
+            TS.check(token, other, [tsa.cert_pem])
+        with pytest.raises(GuardVLAError, match="covers another hash"):  # the authority stamped another digest
+            TS.check(TS.stamp(other, tsa.url), digest, [tsa.cert_pem])
+        tsa.refuse = True
+        with pytest.raises(GuardVLAError, match="refused the request"):
+            TS.stamp(digest, tsa.url)
+
+
+def test_a_timestamp_issued_by_a_trusted_authority_is_trusted():
+    import hashlib
+
+    from cryptography.hazmat.primitives import serialization
+    from tsa import Authority, certificate
+
+    from guardvla import timestamp as TS
+
+    ca_key, ca = certificate("test root")
+    issued = certificate("issued TSA", issuer_key=ca_key, issuer_name=ca.subject)
+    digest = hashlib.sha256(b"x").digest()
+    with Authority(key_cert=issued) as tsa:
+        token = TS.stamp(digest, tsa.url)
+    assert TS.check(token, digest, [ca.public_bytes(serialization.Encoding.PEM)]).trusted
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_a_changed_timestamp_token_is_refused_on_one_line(data):
+    import hashlib
+
+    from tsa import Authority
+
+    from guardvla import timestamp as TS
+
+    digest = hashlib.sha256(b"y").digest()
+    global _TOKEN
+    if "_TOKEN" not in globals():
+        with Authority() as tsa:
+            _TOKEN = (TS.stamp(digest, tsa.url), tsa.cert_pem)
+    token, pem = _TOKEN
+    i = data.draw(st.integers(0, len(token) - 1))
+    bit = data.draw(st.integers(0, 7))
+    changed = bytearray(token)
+    changed[i] ^= 1 << bit
+    try:
+        st_ = TS.check(bytes(changed), digest, [pem])
+    except GuardVLAError as e:
+        assert "\n" not in str(e)
+        return
+    # a few bytes (e.g. inside the certificate's unsigned parts) may change without breaking the signature; then
+    # the time and the signer's verdict must be what the authority signed
+    assert st_.time == TS.check(token, digest, [pem]).time
+
+
+def test_a_trusted_timestamp_dates_the_commitment_and_a_broken_one_is_a_problem(made):
+    from tsa import Authority
+
+    keys, path = made
+    c = C.load(path)  # committed_at T0 by the owner's clock
+    with Authority(clock=lambda: T0 + dt.timedelta(hours=2)) as tsa:
+        s = c.stamped(tsa.url)
+        pem = tsa.cert_pem
+    assert s.digest == c.digest and C.load(C.save(s, path)) == s  # the stamp is outside the signed body
+    seen = T0 + dt.timedelta(hours=1)  # after the owner's time, before the authority's
+    assert s.problems(keys[0], seen) == []  # the authority not trusted: the owner's clock dates it
+    assert "not before the suspect" in s.problems(keys[0], seen, (pem,))[0]  # trusted: the authority's time
+    assert s.problems(keys[0], T0 + dt.timedelta(hours=3), (pem,)) == []
+    assert c.problems(keys[0], seen) == []  # unstamped, the owner's clock dates it
+    at, source = s.dated((pem,))
+    assert at == T0 + dt.timedelta(hours=2) and "trusted authority" in source
+    assert "not checked against a trusted certificate" in s.dated()[1] and s.dated()[0] == T0
+    rec = C.status(path, keys[0], None, (pem,))
+    assert rec["supports_claim"] and rec["dated_at"] == at.isoformat() and rec["timestamp_authority"]
+    other = C.commit(keys, path.parent / "released", Identity.generate(), now=T0)  # another digest
+    moved = dataclasses.replace(other, tsa_url=s.tsa_url, tsa_token=s.tsa_token)  # a stamp moved onto it
+    assert any("covers another hash" in p for p in moved.problems(keys[0]))
+
+
+def test_key_commit_stamps_an_existing_commitment_without_re_dating_it(causal_smoke_demo, causal_smoke_cfg,
+                                                                         tmp_path, capsys):
+    import shutil
+    from pathlib import Path
+
+    from tsa import Authority
+
+    from guardvla.cli.main import main
+
+    out = Path(causal_smoke_cfg.output_dir) / causal_smoke_cfg.name
+    folder = shutil.copytree(out / "key", tmp_path / "key")
+    before = C.load(folder / C.FILE)
+    src = out / "models" / "watermarked" / "final"
+    with Authority() as tsa:
+        assert main(["key", "commit", str(folder), "--model", str(src), "--tsa", tsa.url]) == 0
+        pem = tsa.cert_pem
+    after = C.load(folder / C.FILE)
+    assert after.committed_at == before.committed_at and after.digest == before.digest and after.tsa_token
+    assert after.stamp((pem,)).trusted and "timestamp" in capsys.readouterr().out
+    assert main(["key", "commit", str(folder), "--model", str(src), "--tsa", "http://127.0.0.1:9/none",
+                 "--tsa-timeout", "2"]) == 2  # no authority there: one line, the commitment kept
+    assert C.load(folder / C.FILE) == after
+
+
+def test_repeated_verifications_of_one_suspect_are_counted(causal_smoke_demo, causal_smoke_cfg, tmp_path):
+    import shutil
+    from pathlib import Path
+
+    from guardvla.cli.main import main
+    from guardvla.ledger import Registry
+
+    out = Path(causal_smoke_cfg.output_dir) / causal_smoke_cfg.name
+    src = out / "models" / "watermarked" / "final"
+    renamed = shutil.copytree(src, tmp_path / "renamed" / "final")  # the same weights under another name
+    db = tmp_path / "registry.db"
+    common = ["--preset", "smoke", "--set", f"output_dir={causal_smoke_cfg.output_dir}", "--set",
+              f"cache_dir={causal_smoke_cfg.cache_dir}", "--key", str(out / "key"), "--registry", str(db),
+              "--no-progress"]
+    records = []
+    for i, s in enumerate((src, renamed, src)):
+        assert main(["verify", "--suspect", str(s), "--out", str(tmp_path / f"v{i}"), *common]) == 0
+        records.append(json.loads((tmp_path / f"v{i}" / "result.json").read_text()))
+    assert [r["tests_breakdown"]["earlier_verifications"] for r in records] == [0, 1, 2]
+    assert [r["tests_counted"] for r in records] == [1, 2, 3]
+    assert records[2]["level"] == pytest.approx(records[0]["level"] / 3)
+    with Registry(db) as reg:
+        assert reg.earlier(out / "key", records[0]["suspect_id"]) == 3
+        assert reg.earlier(out / "key", "sha256:" + "0" * 64) == 0

@@ -402,6 +402,13 @@ class Registry:
         q += " ORDER BY a.id DESC LIMIT ?"
         return [dict(r) for r in self.db.execute(q, (*args, limit))]
 
+    def earlier(self, key_path: str | Path, suspect_id: str) -> int:
+        """How many verifications of the suspect ``suspect_id`` (guard.verify.suspect_identity) under the key at
+        ``key_path`` the log holds: each was a test, and the next decision counts them."""
+        return int(self.db.execute(
+            "SELECT COUNT(*) FROM audits WHERE key_digest = ? AND json_extract(record, '$.suspect_id') = ?",
+            (key_digest(key_path), suspect_id)).fetchone()[0])
+
     def audit_record(self, audit_id: int) -> dict[str, Any]:
         r = self.db.execute("SELECT record FROM audits WHERE id = ?", (audit_id,)).fetchone()
         if r is None:

@@ -11,6 +11,7 @@ from pathlib import Path
 from guardvla.audit.server import ServerConfig, build_server, read_tokens
 from guardvla.config import GuardVLAError, apply_overrides
 from guardvla.guard.commitment import commit
+from guardvla.guard.commitment import load as load_commitment
 from guardvla.guard.commitment import save as save_commitment
 from guardvla.guard.key import check_key, load_key, sign_key
 from guardvla.io import readable
@@ -118,6 +119,15 @@ def _read_receipt(path: str) -> dict:
     return rc
 
 
+def _same_commitment(path: Path, made):
+    """The commitment already at ``path`` when it names the same keys and weights, signed by the same owner."""
+    if not path.is_file():
+        return None
+    old = load_commitment(path)
+    same = (old.imprint_keys, old.weights_sha256, old.signer) == (made.imprint_keys, made.weights_sha256, made.signer)
+    return old if same and old.signed() else None
+
+
 def cmd_key(args) -> int | None:
     if args.action == "identity":
         ident = Identity.load(args.identity)
@@ -132,8 +142,18 @@ def cmd_key(args) -> int | None:
             raise GuardVLAError(f"ownership key {args.key} has no imprint key (no exact test) and no "
                                 "--imprint-keys were given: nothing to commit to")
         made = commit(keys, Path(args.model), Identity.load(args.identity))
-        c = save_commitment(made, key.commitment_path)
-        _print({"commitment": str(c), "imprint_keys": len(made.imprint_keys), "committed_at": made.committed_at,
+        old = _same_commitment(key.commitment_path, made)
+        if old is not None:  # the release is committed already: keep its date (a stamp is added, never re-dated)
+            made = old
+        if args.tsa:
+            made = made.stamped(args.tsa, args.tsa_timeout)
+        if old is None or args.tsa:
+            save_commitment(made, key.commitment_path)
+        stamp = made.stamp()
+        _print({"commitment": str(key.commitment_path), "imprint_keys": len(made.imprint_keys),
+                "committed_at": made.committed_at, "made_now": old is None,
+                "timestamp": None if stamp is None else {"authority": stamp.authority, "url": made.tsa_url,
+                                                         "time": stamp.time.isoformat()},
                 "publish": made.line()})
         return None
     if args.action == "sign":
@@ -215,6 +235,10 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     a4.add_argument("--model", required=True, help="the released checkpoint folder (its weights are named)")
     a4.add_argument("--imprint-keys", action="append", default=[], metavar="FILE",
                     help="a file of the release's other imprint keys (hex, whitespace-separated; repeatable)")
+    a4.add_argument("--tsa", default=None, metavar="URL",
+                    help="an RFC 3161 timestamp authority: its signed time over the commitment's digest dates it "
+                         "(an existing commitment for the same keys and weights is stamped, not re-dated)")
+    a4.add_argument("--tsa-timeout", type=float, default=30.0, help="seconds to wait for the authority")
     for p in (a2, a3, a4):
         p.add_argument("--identity", default=None, help="signing key file (default: $GUARDVLA_SIGNING_KEY, else "
                        "~/.config/guardvla/signing-key.pem)")

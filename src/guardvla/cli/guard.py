@@ -16,7 +16,7 @@ from guardvla.guard.commitment import parse_time
 from guardvla.guard.key import load_key
 from guardvla.guard.plan import COTRAIN_ROLES
 from guardvla.guard.report import table, write_report
-from guardvla.guard.verify import verify
+from guardvla.guard.verify import suspect_identity, verify
 from guardvla.io import atomic_write_json
 from guardvla.ledger import Registry, default_path
 from guardvla.models.base import read_checkpoint_meta
@@ -93,7 +93,13 @@ def cmd_verify(args) -> None:
         remote = OPENPI_SCHEME + remote
     suspect = remote or Path(args.suspect)
     seen = parse_time(args.suspect_seen, "--suspect-seen") if args.suspect_seen else None
-    verdict, scores = verify(suspect, key, cfg, token=token, progress=not args.no_progress, suspect_seen=seen)
+    trusted = tuple(read_certificate(f) for f in args.tsa_cert)
+    earlier = 0
+    if db.is_file():  # every earlier verification of this suspect under this key is a test counted
+        with Registry(db) as reg:
+            earlier = reg.earlier(key_path, suspect_identity(suspect))
+    verdict, scores = verify(suspect, key, cfg, token=token, progress=not args.no_progress, suspect_seen=seen,
+                             trusted_tsa=trusted, earlier=earlier)
     verdict.details["key_signer"] = key.signer
     tag = args.remote.split("://", 1)[1].replace(":", "_").replace("/", "_") if args.remote else \
         Path(args.suspect).parent.name
@@ -112,6 +118,17 @@ def cmd_verify(args) -> None:
     _print({k: rec[k] for k in ("decision", "decision_rule", "sr", "tau_sr", "p_value", "log10_p", "alpha",
                                 "queries", "wic", "tau_wic", "mode")}
            | {"result": str(out / "result.json"), "report": str(report), "audit_id": audit_id})
+
+
+def read_certificate(path: str) -> bytes:
+    """``--tsa-cert``: a PEM certificate file."""
+    p = Path(path)
+    if not p.is_file():
+        raise GuardVLAError(f"--tsa-cert {path}: no such file")
+    data = p.read_bytes()
+    if b"-----BEGIN CERTIFICATE-----" not in data:
+        raise GuardVLAError(f"--tsa-cert {path} is not a PEM certificate")
+    return data
 
 
 def resolve_key(name: str, db: Path) -> Path:
@@ -206,6 +223,9 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--suspect-seen", default=None, metavar="DATE",
                    help="when the suspect first appeared (ISO-8601): the record says whether the key's commitment "
                         "predates it")
+    s.add_argument("--tsa-cert", action="append", default=[], metavar="PEM",
+                   help="a timestamp authority's certificate you trust (repeatable): a commitment stamped by it is "
+                        "dated by its time, not the owner's clock")
     s.add_argument("--no-log", action="store_true", help="do not append this verification to the audit log")
     s.add_argument("--out", default=None, help="folder for result.json and the report")
     s.add_argument("--format", default="md", choices=("md", "html"))

@@ -5,7 +5,9 @@ claimant who draws keys after seeing a model can find one that calls any model a
 commitment fixes the keys at release: it holds the sha256 of every imprint key of the release (never the keys
 themselves), the sha256 of the released weights, the time and the owner's Ed25519 signature over all of it. Its
 one-line form (``Commitment.line``) is meant for the model card or the release notes: that published line, and
-the public place it appears, is what dates it; the time inside is the owner's own clock.
+the public place it appears, is what dates it; the time inside is the owner's own clock. An RFC 3161 token
+(``stamped``, guardvla/timestamp.py) dates it independently: a timestamp authority signs the commitment's digest
+with its own time, and a verifier who trusts that authority's certificate uses that time instead.
 
 ``commit`` makes one, ``save`` / ``load`` keep it (atomically; one-line errors), ``problems`` lists why a
 commitment does not support a claim with a given imprint key (empty: it does): a bad signature, a key it does
@@ -14,6 +16,8 @@ not name, a time after the suspect was first seen.
 
 from __future__ import annotations
 
+import base64
+import binascii
 import dataclasses
 import datetime as dt
 import hashlib
@@ -22,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from guardvla import timestamp as TS
 from guardvla.errors import GuardVLAError
 from guardvla.io import atomic_write_json, sha256_file
 from guardvla.signing import ALGORITHM, Identity, verify
@@ -57,6 +62,10 @@ class Commitment:
     signature: str
     algorithm: str = ALGORITHM
     format: str = FORMAT
+    tsa_url: str | None = None
+    """The timestamp authority that stamped the digest (None: not stamped)."""
+    tsa_token: str | None = None
+    """Its RFC 3161 token, base64 DER (outside the signature: the authority's own signature covers the digest)."""
 
     def body(self) -> bytes:
         d = {f: getattr(self, f) for f in FIELDS}
@@ -77,27 +86,64 @@ class Commitment:
         return (f"GuardVLA commitment sha256:{self.digest} ({len(self.imprint_keys)} imprint key(s), weights "
                 f"sha256:{self.weights_sha256[:16]}, {self.committed_at}, signer {self.signer[:16]})")
 
+    def stamped(self, url: str, timeout: float = 30.0) -> "Commitment":
+        """This commitment with an RFC 3161 token from the authority at ``url`` over its digest."""
+        token = TS.stamp(bytes.fromhex(self.digest), url, timeout)
+        return dataclasses.replace(self, tsa_url=url, tsa_token=base64.b64encode(token).decode())
+
+    def stamp(self, trusted: tuple[bytes, ...] = ()) -> TS.Stamp | None:
+        """The checked timestamp (None: not stamped); raises a one-line GuardVLAError when it does not hold."""
+        if self.tsa_token is None:
+            return None
+        try:
+            token = base64.b64decode(self.tsa_token, validate=True)
+        except (binascii.Error, ValueError):
+            raise GuardVLAError("timestamp token is not base64") from None
+        return TS.check(token, bytes.fromhex(self.digest), list(trusted))
+
+    def dated(self, trusted: tuple[bytes, ...] = ()) -> tuple[dt.datetime, str]:
+        """When the commitment existed at the latest, and on whose word: a trusted authority's timestamp, else the
+        owner's clock (an untrusted or broken timestamp dates nothing)."""
+        try:
+            st = self.stamp(trusted)
+        except GuardVLAError:
+            st = None
+        if st is not None and st.trusted:
+            return st.time, f"RFC 3161 timestamp by {st.authority} (a trusted authority), {st.time.isoformat()}"
+        if st is not None:
+            return self.time, (f"{TIME_SOURCE} (its RFC 3161 timestamp by {st.authority} is not checked against a "
+                               "trusted certificate: pass --tsa-cert)")
+        return self.time, TIME_SOURCE
+
     def signed(self) -> bool:
         return self.algorithm == ALGORITHM and verify(self.signer, self.signature, self.body())
 
-    def problems(self, imprint_key: str | None, suspect_seen: dt.datetime | None = None) -> list[str]:
+    def problems(self, imprint_key: str | None, suspect_seen: dt.datetime | None = None,
+                 trusted: tuple[bytes, ...] = ()) -> list[str]:
         """Why this commitment does not support a claim made with ``imprint_key`` (empty: it does); with
-        ``suspect_seen`` (when the suspect first appeared), also when the commitment does not predate it."""
+        ``suspect_seen`` (when the suspect first appeared), also when it does not predate it (by a trusted
+        timestamp when it has one, else by its own time); a timestamp that does not hold is a problem."""
         out = []
         if not self.signed():
             out.append("its signature does not hold (the commitment was changed after it was signed)")
+        try:
+            self.stamp(trusted)
+        except GuardVLAError as e:
+            out.append(f"its {e}")
         if imprint_key is None:
             out.append("the key has no imprint key to commit to (no exact test)")
         elif key_hash(imprint_key) not in self.imprint_keys:
             out.append("it does not name this key's imprint key (a commitment for another key)")
-        if suspect_seen is not None and not self.time < suspect_seen:
-            out.append(f"it was made at {self.committed_at}, not before the suspect was first seen "
+        at, _ = self.dated(trusted)
+        if suspect_seen is not None and not at < suspect_seen:
+            out.append(f"it was made at {at.isoformat()}, not before the suspect was first seen "
                        f"({suspect_seen.isoformat()})")
         return out
 
     def to_dict(self) -> dict[str, Any]:
-        return {**{f.name: getattr(self, f.name) for f in dataclasses.fields(self)},
-                "imprint_keys": list(self.imprint_keys), "digest": self.digest, "line": self.line()}
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if not f.name.startswith("tsa_")}
+        stamp = {"timestamp": {"authority_url": self.tsa_url, "token": self.tsa_token}} if self.tsa_token else {}
+        return {**d, "imprint_keys": list(self.imprint_keys), "digest": self.digest, "line": self.line(), **stamp}
 
     @classmethod
     def from_dict(cls, d: Any, where: str = "commitment") -> "Commitment":
@@ -115,8 +161,13 @@ class Commitment:
             if not isinstance(d[f], str):
                 raise GuardVLAError(f"{where}.{f} is not a string")
         parse_time(d["committed_at"], f"{where}.committed_at")
+        stamp = d.get("timestamp")
+        if stamp is not None and not (isinstance(stamp, dict) and isinstance(stamp.get("token"), str)
+                                      and isinstance(stamp.get("authority_url"), str)):
+            raise GuardVLAError(f"{where}.timestamp is not an object with authority_url and token strings")
         return cls(tuple(keys), d["weights_sha256"], d["committed_at"], d["signer"], d["signature"],
-                   d.get("algorithm", ALGORITHM))
+                   d.get("algorithm", ALGORITHM), tsa_url=stamp["authority_url"] if stamp else None,
+                   tsa_token=stamp["token"] if stamp else None)
 
 
 def commit(imprint_keys: list[str], weights: Path, identity: Identity | None = None,
@@ -141,10 +192,12 @@ NO_COMMITMENT = ("no prior commitment: a key chosen after seeing the suspect can
 TIME_SOURCE = "the owner's clock, signed; the published line with its public place dates it"
 
 
-def status(path: Path | None, imprint_key: str | None, suspect_seen: dt.datetime | None = None) -> dict[str, Any]:
+def status(path: Path | None, imprint_key: str | None, suspect_seen: dt.datetime | None = None,
+           trusted: tuple[bytes, ...] = ()) -> dict[str, Any]:
     """What verification reports of a key's commitment (``path``: its commitment.json; None: an unsaved key, which
-    has none): whether there is one,
-    its digest and time, whether it predates the suspect (None: not asked), and whether it supports a claim."""
+    has none): whether there is one, its digest and time and where that time comes from (``trusted``: PEM
+    certificates of the timestamp authorities the verifier trusts), whether it predates the suspect (None: not
+    asked), and whether it supports a claim."""
     out: dict[str, Any] = {"present": False, "supports_claim": False, "digest": None, "committed_at": None,
                            "imprint_keys": 0,
                            "time_source": None, "predates_suspect": None,
@@ -157,10 +210,11 @@ def status(path: Path | None, imprint_key: str | None, suspect_seen: dt.datetime
     except GuardVLAError as e:
         out["problems"] = [str(e)]
         return out
-    problems = c.problems(imprint_key, suspect_seen)
-    out.update(present=True, digest=c.digest, committed_at=c.committed_at, time_source=TIME_SOURCE,
-               imprint_keys=len(c.imprint_keys),
-               predates_suspect=None if suspect_seen is None else c.time < suspect_seen,
+    problems = c.problems(imprint_key, suspect_seen, trusted)
+    at, source = c.dated(trusted)
+    out.update(present=True, digest=c.digest, committed_at=c.committed_at, dated_at=at.isoformat(),
+               time_source=source, imprint_keys=len(c.imprint_keys), timestamp_authority=c.tsa_url,
+               predates_suspect=None if suspect_seen is None else at < suspect_seen,
                supports_claim=not problems, problems=problems, line=c.line())
     return out
 

@@ -82,11 +82,15 @@ def _evidence_lines(v: Verdict) -> list[str]:
     if not ev:
         return [f"- decided by {v.rule}: this key has no exact test (guard/evidence.py)"]
     tests = v.details.get("tests_counted") or 1
-    commitment = (f"- commitment sha256:{c['digest'][:16]} of {c['committed_at']} ({c['time_source']})"
+    parts = v.details.get("tests_breakdown") or {}
+    counted = (f" ({parts['committed_keys']} committed key(s) x {parts['earlier_verifications'] + 1} "
+               "verification(s) of this suspect)") if parts else ""
+    commitment = (f"- commitment sha256:{c['digest'][:16]} of {c.get('dated_at', c['committed_at'])} "
+                  f"({c['time_source']})"
                   + ("" if c.get("supports_claim") else f": does not support a claim ({'; '.join(c['problems'])})")
                   if c.get("present") else f"- {'; '.join(c.get('problems') or ['no commitment recorded'])}")
     return [f"- **exact p-value {fmt_p(ev['p_value'], ev['log10_p'])}** (log10 {ev['log10_p']:.1f}) against alpha "
-            f"{ev['alpha']:g}" + (f" / {tests} tests = {ev['alpha'] / tests:.3g}" if tests > 1 else "")
+            f"{ev['alpha']:g}" + (f" / {tests} tests{counted} = {ev['alpha'] / tests:.3g}" if tests > 1 else "")
             + f", from {ev['queries']} queries ({ev['frames']} observations with and without the "
             f"secret): {ev['fraction']:.3f} of the suspect's response to the secret lies in the key's "
             f"{ev['k']}-of-{ev['dim']}-dimensional subspace (innocent models: Beta({ev['k']}/2, "

@@ -38,7 +38,7 @@ from guardvla.guard.imprint import view_indices
 from guardvla.guard.key import OwnershipKey, base_suite, suite_id
 from guardvla.guard.trigger import Frames, with_secret
 from guardvla.guard.verdict import CRASHED, RULE_EXACT, RULE_SR_ONLY, RULE_WIC, Thresholds, Verdict, decide
-from guardvla.io import atomic_save, atomic_write_json
+from guardvla.io import atomic_save, atomic_write_json, sha256_file
 from guardvla.models import VLA, from_pretrained
 from guardvla.run.ownership import PUBLIC_SECRETS, secret_strength
 
@@ -231,14 +231,28 @@ def verify_infer_only(suspect: str, key: OwnershipKey, cfg: RunConfig, obs: Obse
     return verdict, np.zeros(0, np.float32)
 
 
+def suspect_identity(suspect: Path | str) -> str:
+    """What the audit log counts repeated verifications by: sha256 of a local suspect's weights (a renamed copy is
+    the same suspect), an audit server's URL."""
+    if is_remote(suspect):
+        return str(suspect)
+    w = Path(suspect) / "model.safetensors"
+    return f"sha256:{sha256_file(w)}" if w.is_file() else str(suspect)
+
+
 def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed | None = None,
            name: str | None = None, cache: Path | None = None,
            token: str | None = None, progress: bool = False,
-           suspect_seen: dt.datetime | None = None) -> tuple[Verdict, np.ndarray]:
+           suspect_seen: dt.datetime | None = None, trusted_tsa: tuple[bytes, ...] = (),
+           earlier: int = 0) -> tuple[Verdict, np.ndarray]:
     """Algorithm 2 on one suspect (a checkpoint folder, or an audit server URL with its ``token``); returns the
     verdict and its per-query scores (``cache``: see score). The record says whether the key's imprint key was
-    committed to (guard/commitment.py), and with ``suspect_seen`` (when the suspect first appeared) whether that
-    commitment predates it."""
+    committed to (guard/commitment.py; ``trusted_tsa``: PEM certificates of the timestamp authorities whose time
+    is taken), and with ``suspect_seen`` (when the suspect first appeared) whether that commitment predates it.
+
+    Every test is counted: the K imprint keys the release committed to, times this and the ``earlier``
+    verifications of the same suspect under the same key (the audit log's count, Registry.earlier): the exact test
+    decides at alpha / (K * (earlier + 1)) (Bonferroni)."""
 
     if not key.calibrated:
         raise GuardVLAError(f"ownership key {key.path} is not calibrated: run `guardvla calibrate` first")
@@ -256,7 +270,7 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
         key.check_compatible(model, wider_vision=key.evidence is not None)
         views, probe_warn = int(model.cfg.views), []  # the loaded model reads what its config says
     suite, th, warn = thresholds_for_suspect(key, cfg, views)
-    committed = commitment_status(key.commitment_path, key.imprint_key, suspect_seen)
+    committed = commitment_status(key.commitment_path, key.imprint_key, suspect_seen, trusted_tsa)
     warn = probe_warn + warn + secret_warnings(key) + ([] if committed["supports_claim"] or key.evidence is None
                                                        else [f"commitment: {p}" for p in committed["problems"]])
     obs = obs if obs is not None else observe(suspect, cfg, token=token, progress=progress)
@@ -276,7 +290,10 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
     tau_s = th.tau_sr(n)
     wic = float(s.mean())
     wic_decision = decide(sr, tau_s, wic=wic, tau_wic=th.tau_wic)
-    tests = max(1, int(committed["imprint_keys"]))  # every imprint key the release committed to is a test
+    if earlier < 0:
+        raise GuardVLAError(f"earlier verifications must be >= 0, got {earlier}")
+    keys_tested = max(1, int(committed["imprint_keys"]))  # every imprint key the release committed to is a test
+    tests = keys_tested * (int(earlier) + 1)  # and so is every earlier verification of this suspect, this key
     level = evidence["alpha"] / tests if evidence is not None else None
     if evidence is not None:
         decision = decide(sr, tau_s, p_value=evidence["p_value"], alpha=level, committed=committed["supports_claim"])
@@ -312,5 +329,7 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
             "evolution": evolution(s), "trigger_input": key.cotrain.trigger_input, "verification_suite": suite,
             "calibration_suite": th.suite, "suspect_views": views, "null_attack": th.null_attack,
             "commitment": committed, "tests_counted": tests if evidence is not None else None, "level": level,
+            "tests_breakdown": {"committed_keys": keys_tested, "earlier_verifications": int(earlier)},
+            "suspect_id": suspect_identity(suspect),
             "covering": [{"null_attack": t.null_attack, "tau_wic": t.tau_wic} for t in key.covering(suite)]})
     return verdict, s
