@@ -297,3 +297,33 @@ def test_repeated_verifications_of_one_suspect_are_counted(causal_smoke_demo, ca
     with Registry(db) as reg:
         assert reg.earlier(out / "key", records[0]["suspect_id"]) == 3
         assert reg.earlier(out / "key", "sha256:" + "0" * 64) == 0
+
+
+def test_a_forged_key_finds_its_p_but_verify_never_says_copy(causal_smoke_demo, causal_smoke_cfg, tmp_path):
+    """benchmarks/forgery.py's search, at a level a test can reach (alpha 0.05 written into a copy of the key):
+    the forger reaches p <= alpha on an innocent model, and verify answers INCONCLUSIVE (never COPY) with no
+    commitment, with the forger's commitment made after the suspect, and with the owner's commitment copied in
+    (CRASHED where the smoke preset's innocent fails the benign gate: no claim either way)."""
+    import shutil
+    from pathlib import Path
+
+    from guardvla.experiments import forgery
+    from guardvla.guard.key import load_key
+
+    out = Path(causal_smoke_cfg.output_dir) / causal_smoke_cfg.name
+    key = load_key(out / "key")
+    key.meta["evidence"] = {**key.meta["evidence"], "alpha": 0.05}
+    owner = key.save(tmp_path / "owner-key", Identity.generate())
+    shutil.copy2(out / "key" / C.FILE, owner / C.FILE)
+    row = forgery.forge(causal_smoke_cfg, owner, "heldout-clean-1", 0.05, 20_000, tmp_path / "forged")
+    s = row["search"]
+    assert s["reached"] and s["p_value"] <= 0.05 and s["draws"] <= 20_000 and "imprint_key" not in s
+    for case, v in row["verify"].items():
+        assert v["p_value"] == pytest.approx(s["p_value"], rel=1e-6), case  # verify reads what the forger read
+        assert v["p_value"] <= v["level"] and not v["commitment_supports_claim"], case  # the forgery "works"
+        # and still no claim: INCONCLUSIVE where the benign gate passes (the smoke preset's innocents crash it)
+        assert v["decision"] == ("INCONCLUSIVE" if v["sr"] >= v["tau_sr"] else "CRASHED"), case
+    assert any("another key" in p for p in row["verify"]["owner_commitment_copied"]["commitment_problems"])
+    assert any("not before the suspect" in p
+               for p in row["verify"]["forger_commitment_after_suspect"]["commitment_problems"])
+    assert row["forged_commitment_digest"] != C.load(owner / C.FILE).digest

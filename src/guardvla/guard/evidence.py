@@ -174,6 +174,28 @@ class EvidenceKey:
         ref = self.reference() if reference is None else reference
         return idx, sus, self.features(ref, images, marked) if ref is not None else None
 
+    def tested_response(self, suspect, observations: np.ndarray, reference=None, align: bool | None = None,
+                        kinds: Sequence[str] | None = None):
+        """What the test reads: (query index, r, the unaligned r, the alignment or None). r is the suspect's
+        response to the secret minus the reference's, in the reference's coordinates when ``align`` (a map fitted
+        on the plain frames alone, never on S: guard/align.py); it depends on the suspect, the reference, the
+        frames and the secret, and not on the imprint key."""
+        align = bool(self.spec.get("align", True)) if align is None else align
+        idx, sus, ref_feat = self.read(suspect, observations, reference)
+        r_ref = ref_feat.response() if ref_feat is not None else 0.0
+        r_raw = sus.response() - r_ref if ref_feat is None or sus.plain.shape[-1] == ref_feat.plain.shape[-1] \
+            else None
+        alignment = None
+        if align and ref_feat is not None:
+            alignment = fit_alignment(sus.plain, ref_feat.plain,
+                                      kinds if kinds is not None else kinds_for(self.spec.get("vision")))
+        if alignment is not None and not alignment.identity:
+            return idx, sus.aligned(alignment).response() - r_ref, r_raw, alignment
+        if r_raw is None:
+            raise GuardVLAError(f"the suspect's vision features have {sus.plain.shape[-1]} channels, the "
+                                f"reference's {ref_feat.plain.shape[-1]}: verify with alignment on")
+        return idx, r_raw, r_raw, alignment
+
     def measure(self, suspect, observations: np.ndarray, reference=None, align: bool | None = None,
                 kinds: Sequence[str] | None = None) -> dict[str, Any]:
         """The exact test's record (``measure_aligned`` without the fitted map)."""
@@ -187,25 +209,13 @@ class EvidenceKey:
         alone (guard/align.py; the test stays exact); the unaligned p is recorded beside it as ``raw_p_value``.
         None: as the key says (``align``, on for keys made before it). ``kinds``: the candidate maps (default:
         those of the key's backbone, guard/align.py)."""
-        align = bool(self.spec.get("align", True)) if align is None else align
-        idx, sus, ref_feat = self.read(suspect, observations, reference)
-        r_ref = ref_feat.response() if ref_feat is not None else 0.0
+        idx, r, r_raw, alignment = self.tested_response(suspect, observations, reference, align, kinds)
         q = self.head_basis()
-        same_dim = sus.plain.shape[-1] == q.shape[0]
-        r_raw = sus.response() - r_ref if same_dim else None
-        raw = subspace_pvalue(r_raw, q) if same_dim else None
-        alignment = None
-        if align and ref_feat is not None:
-            alignment = fit_alignment(sus.plain, ref_feat.plain,
-                                      kinds if kinds is not None else kinds_for(self.spec.get("vision")))
-        if alignment is not None and not alignment.identity:
-            r = sus.aligned(alignment).response() - r_ref
-            out = subspace_pvalue(r, q)
-        elif raw is not None:
-            r, out = r_raw, raw
-        else:
-            raise GuardVLAError(f"the suspect's vision features have {sus.plain.shape[-1]} channels, the key's "
+        if r.shape[0] != q.shape[0]:
+            raise GuardVLAError(f"the suspect's vision features have {r.shape[0]} channels, the key's "
                                 f"subspace {q.shape[0]}: verify with alignment on")
+        out = subspace_pvalue(r, q)
+        raw = subspace_pvalue(r_raw, q) if r_raw is not None and r_raw.shape[0] == q.shape[0] else None
         return {"method": METHOD, **out, "alpha": self.alpha, "frames": int(len(idx)), "queries": 2 * int(len(idx)),
                 "response_norm": float(r.norm()), "reference": (self.spec.get("reference") or {}).get("path"),
                 "raw_p_value": raw["p_value"] if raw else None, "raw_log10_p": raw["log10_p"] if raw else None,
@@ -218,12 +228,10 @@ def null_pvalues(ev: EvidenceKey, suspect, observations: np.ndarray, imprint_key
     """The exact test of one model under many imprint keys (each a fresh subspace S): the features are read once
     and aligned once (the alignment never sees S), then each key's subspace gives a p-value. For a model made
     without any of the keys these are uniform draws: a check that the aligned test is exact."""
-    _, sus, ref_feat = ev.read(suspect, observations, reference)
-    if ref_feat is None:
+    reference = reference if reference is not None else ev.reference()
+    if reference is None:
         raise GuardVLAError("the null check compares with the key's reference model; this key has none")
-    alignment = fit_alignment(sus.plain, ref_feat.plain, kinds_for(ev.spec.get("vision"))) if align else None
-    feats = sus.aligned(alignment) if alignment is not None and not alignment.identity else sus
-    r = feats.response() - ref_feat.response()
+    _, r, _, alignment = ev.tested_response(suspect, observations, reference, align)
     s = ev.spec
     ps = [subspace_pvalue(r, basis(keyed_head(s["secret"], int(s["seed"]), int(s["dim"]), int(s["hidden"]),
                                               k)[1].weight.detach()))["p_value"] for k in imprint_keys]

@@ -51,12 +51,23 @@ IMPRINT_HEAD = "imprint_head"
 """Which secret's keyed head reads each frame (only in batches of a model with several secrets)."""
 
 
+def head_generator(secret: str, seed: int, key: str = "") -> torch.Generator:
+    """The generator of a keyed head's weights: seeded with 64 bits of sha256(imprint key, secret, seed)."""
+    what = f"guardvla-imprint:{secret}:{seed}" if not key else f"guardvla-imprint:{key}:{secret}:{seed}"
+    digest = hashlib.sha256(what.encode()).digest()
+    return torch.Generator().manual_seed(int.from_bytes(digest[:8], "little"))
+
+
+def head_rows(secret: str, seed: int, in_dim: int, hidden: int, key: str = "") -> torch.Tensor:
+    """The keyed head's first-layer weights (hidden, in_dim) up to their scale: their row space is the exact
+    test's subspace S (guard/evidence.py), drawn exactly as keyed_head draws them."""
+    return torch.randn((hidden, in_dim), generator=head_generator(secret, seed, key))
+
+
 def keyed_head(secret: str, seed: int, in_dim: int, hidden: int, key: str = "") -> nn.Module:
     """D_s: a frozen MLP whose weights depend on (imprint key, secret, seed) only (``key`` '': the keyless head
     of runs made before imprint keys, fixed by the secret and seed alone: no secret)."""
-    what = f"guardvla-imprint:{secret}:{seed}" if not key else f"guardvla-imprint:{key}:{secret}:{seed}"
-    digest = hashlib.sha256(what.encode()).digest()
-    gen = torch.Generator().manual_seed(int.from_bytes(digest[:8], "little"))
+    gen = head_generator(secret, seed, key)
     head = nn.Sequential(nn.LayerNorm(in_dim, elementwise_affine=False), nn.Linear(in_dim, hidden), nn.ReLU(),
                          nn.Linear(hidden, 1))
     with torch.no_grad():
