@@ -15,6 +15,7 @@ from guardvla.config import ConfigError, GuardVLAError
 from guardvla.runconfig.guard import CotrainConfig, GuardConfig, PlanConfig
 from guardvla.guard import thresholds as T
 from guardvla.guard.verdict import COPY, CRASHED, INCONCLUSIVE, UNWATERMARKED, decide
+from guardvla.guard.verify import NO_EXACT_TEST
 from guardvla.guard.plan import model_plan
 
 
@@ -441,7 +442,7 @@ def test_calibration_per_verification_suite(smoke_demo, smoke_cfg, tmp_path):
     rec, _ = verify(checkpoint(smoke_cfg, "clean-1", init), key, base)
     rec = rec.to_dict()
     assert rec["tau_wic"] == th.tau_wic and rec["calibration_suite"] == rec["verification_suite"]
-    assert rec["warnings"] == []
+    assert [w for w in rec["warnings"] if w != NO_EXACT_TEST] == []
     other = suite_config(smoke_cfg, ["drawer-close"])
     rec, _ = verify(checkpoint(smoke_cfg, "clean-1", init), key, other)
     rec = rec.to_dict()
@@ -563,7 +564,8 @@ def test_calibration_on_null_models_put_through_an_attack(smoke_demo, smoke_cfg,
     assert len(attacked) == 2 and all(n.startswith(("null-clean-1-finetune-", "null-noise-1-finetune-")) for n in attacked)
     rec, _ = verify(suspect / "final", key, smoke_cfg)
     rec = rec.to_dict()
-    assert rec["tau_wic"] == th.tau_wic and rec["verification_suite"] == cond and rec["warnings"] == []
+    assert rec["tau_wic"] == th.tau_wic and rec["verification_suite"] == cond
+    assert [w for w in rec["warnings"] if w != NO_EXACT_TEST] == []
     rec, _ = verify(checkpoint(smoke_cfg, "clean-1", init), key, smoke_cfg)  # two views: the main thresholds
     rec = rec.to_dict()
     assert rec["tau_wic"] == main.tau_wic and rec["verification_suite"] == suite_id(smoke_cfg.env)

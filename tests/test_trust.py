@@ -86,7 +86,7 @@ def test_tampered_keys_are_refused(signed_key, tmp_path, tamper):
         match = "not signed"
     elif tamper == "garbage-signature":
         (k / "signature.json").write_text('{"algorithm": "ed25519", "public_key": "zz", "signature": 5}')
-        match = "signature does not hold"
+        match = "signature.json: public_key: string should match"  # its schema (guardvla/schema.py)
     else:  # an edit re-signed by someone else: the signature holds, but the signer differs
         _edit_thresholds(k, tau_wic=0.01)
         _recompute_checksums(k)

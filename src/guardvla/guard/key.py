@@ -39,6 +39,7 @@ from guardvla.guard.verdict import Thresholds, threshold_problems
 from guardvla.io import atomic_write_json, sha256_file
 from guardvla.models import VLA
 from guardvla.models.base import architecture
+from guardvla.schema import Checksums, EvidenceSection, Signature, check, load_json, read_json
 from guardvla.signing import ALGORITHM, Identity, verify
 
 FORMAT = "guardvla-key/1"
@@ -175,22 +176,16 @@ class OwnershipKey:
 
 
 def evidence_problems(spec: dict[str, Any] | None) -> list[str]:
-    """What is wrong with a key's evidence section (guard/evidence.evidence_spec)."""
+    """What is wrong with a key's evidence section (its schema: guardvla/schema.EvidenceSection)."""
     if spec is None:
         return []
-    if not isinstance(spec, dict):
-        return [f"evidence is a {type(spec).__name__}, not an object"]
-    out = []
-    alpha, k, d, frames = (spec.get(f) for f in ("alpha", "hidden", "dim", "frames"))
-    if isinstance(alpha, bool) or not isinstance(alpha, (int, float)) or not (0 < alpha < 1):
-        out.append(f"evidence.alpha = {alpha!r}: 0 < alpha < 1")
-    ints = {"hidden": k, "dim": d, "frames": frames}
-    for name, v in ints.items():
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            out.append(f"evidence.{name} = {v!r}: a positive integer")
-    if not out and k >= d:
-        out.append(f"evidence.hidden = {k} must be below evidence.dim = {d}")
-    return out
+    try:
+        check(EvidenceSection, spec, "evidence")
+    except GuardVLAError as e:
+        return [str(e)]
+    if spec["hidden"] >= spec["dim"]:
+        return [f"evidence.hidden = {spec['hidden']} must be below evidence.dim = {spec['dim']}"]
+    return []
 
 
 def meta_problems(meta: dict[str, Any]) -> list[str]:
@@ -231,13 +226,9 @@ def key_signer(folder: str | Path) -> str | None:
     p = Path(folder) / SIGNATURE
     if not p.is_file():
         return None
-    try:
-        rec = json.loads(p.read_text())
-        pub, sig, alg = rec["public_key"], rec["signature"], rec.get("algorithm")
-    except (ValueError, KeyError, TypeError, UnicodeDecodeError):
-        raise GuardVLAError(f"ownership key {folder}: {SIGNATURE} is not a signature record") from None
-    if alg != ALGORITHM or not isinstance(pub, str) or not isinstance(sig, str) or \
-            not verify(pub, sig, signature_bytes(folder)):
+    rec = read_json(p, Signature, f"ownership key {folder}: {SIGNATURE}")
+    pub, sig = rec.public_key, rec.signature
+    if rec.algorithm != ALGORITHM or not verify(pub, sig, signature_bytes(folder)):
         raise GuardVLAError(f"ownership key {folder}: its signature does not hold (the key was changed after "
                             f"{pub[:16] if isinstance(pub, str) else '?'} signed it)")
     return pub
@@ -258,13 +249,6 @@ def check_key(folder: str | Path, require_signed: bool = True) -> dict[str, Any]
     return {"key": str(folder), "ok": not problems, "digest": digest, "signer": signer, "problems": problems}
 
 
-def _read_json(path: Path, what: str, folder: Path) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except (ValueError, UnicodeDecodeError) as e:
-        raise GuardVLAError(f"ownership key {folder}: {what} is not valid JSON ({str(e)[:80]})") from None
-
-
 def load_key(folder: str | Path, require_signed: bool = False) -> OwnershipKey:
     """The key in ``folder``, refused (one-line GuardVLAError) when a file is missing or changed, its signature
     does not hold (or is absent, with ``require_signed``), or its thresholds or evidence are out of range."""
@@ -274,9 +258,8 @@ def load_key(folder: str | Path, require_signed: bool = False) -> OwnershipKey:
     folder = Path(folder)
     if not (folder / "checksums.json").is_file():
         raise GuardVLAError(f"no ownership key at {folder} (expected checksums.json and {', '.join(FILES)})")
-    sums = _read_json(folder / "checksums.json", "checksums.json", folder)
-    if not isinstance(sums, dict):
-        raise GuardVLAError(f"ownership key {folder}: checksums.json is not an object")
+    sums = load_json(folder / "checksums.json", f"ownership key {folder}: checksums.json")
+    check(Checksums, sums, f"ownership key {folder}: checksums.json")
     for f in FILES:
         if not (folder / f).is_file():
             raise GuardVLAError(f"ownership key {folder} is incomplete: {f} is missing")
@@ -285,7 +268,7 @@ def load_key(folder: str | Path, require_signed: bool = False) -> OwnershipKey:
     signer = key_signer(folder)
     if signer is None and require_signed:
         raise GuardVLAError(f"ownership key {folder} is not signed (its owner signs it: guardvla key sign {folder})")
-    meta = _read_json(folder / "key.json", "key.json", folder)
+    meta = load_json(folder / "key.json", f"ownership key {folder}: key.json")
     if not isinstance(meta, dict) or meta.pop("format", None) != FORMAT:
         raise GuardVLAError(f"ownership key {folder} has an unknown format (expected {FORMAT})")
     problems = threshold_problems(meta["thresholds"]) if meta.get("thresholds") else []

@@ -231,6 +231,11 @@ def verify_infer_only(suspect: str, key: OwnershipKey, cfg: RunConfig, obs: Obse
     return verdict, np.zeros(0, np.float32)
 
 
+NO_EXACT_TEST = ("this key has no exact test: the paper's WIC rule commits to nothing, so a claimant who trains "
+                 "trigger modules after seeing a suspect can match it; its COPY is no false-claim bound (use a key "
+                 "with an imprint key, committed before release)")
+
+
 def suspect_identity(suspect: Path | str) -> str:
     """What the audit log counts repeated verifications by: sha256 of a local suspect's weights (a renamed copy is
     the same suspect), an audit server's URL."""
@@ -300,6 +305,7 @@ def verify(suspect: Path | str, key: OwnershipKey, cfg: RunConfig, obs: Observed
         rule = RULE_EXACT.format(method=evidence["method"], tests=tests)
     else:
         decision, rule = wic_decision, RULE_WIC
+        warn.append(NO_EXACT_TEST)
         if th.rule == "floor":
             warn.append("this key has no exact test, and its tau_wic is the floor alone (calibration rule 'floor', "
                         "no null model): the decision carries no false-claim bound; calibrate it with rule 'null'")

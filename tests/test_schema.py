@@ -1,0 +1,96 @@
+"""The schemas of records read from outside (guardvla/schema.py): a key with a field out of its schema is refused
+on one line even when validly re-signed, a nested record gives one line (no RecursionError), and generated
+records are either valid or refused on one line."""
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from guardvla.errors import GuardVLAError
+from guardvla.schema import MAX_DEPTH, EvidenceSection, Receipt, check, depth, load_json
+from guardvla.signing import Identity
+
+
+@pytest.fixture
+def key_copy(causal_smoke_demo, causal_smoke_cfg, tmp_path):
+    out = Path(causal_smoke_cfg.output_dir) / causal_smoke_cfg.name
+    return shutil.copytree(out / "key", tmp_path / "key")
+
+
+def _resign(folder: Path, change) -> None:
+    """Change key.json as ``change`` says, recompute the checksums and re-sign: a key anyone could make."""
+    from guardvla.guard.key import FILES, sign_key
+    from guardvla.io import sha256_file
+
+    meta = json.loads((folder / "key.json").read_text())
+    change(meta)
+    (folder / "key.json").write_text(json.dumps(meta))
+    (folder / "checksums.json").write_text(json.dumps({f: sha256_file(folder / f) for f in FILES}))
+    sign_key(folder, Identity.generate())
+
+
+@pytest.mark.parametrize("field,value,rule", [
+    ("imprint_key", "zz", "imprint_key"), ("method", "evil", "method"), ("alpha", 0.5, "alpha"),
+    ("frames", 10**9, "frames"), ("imprint_key", "ab" * 200, "imprint_key"), ("hidden", "8", "hidden")])
+def test_a_key_out_of_its_schema_fails_key_verify_even_when_validly_signed(key_copy, field, value, rule):
+    from guardvla.guard.key import check_key, load_key
+
+    _resign(key_copy, lambda m: m["evidence"].__setitem__(field, value))
+    rep = check_key(key_copy)
+    assert not rep["ok"] and len(rep["problems"]) == 1
+    assert f"evidence.{rule}" in rep["problems"][0] or f"evidence: {rule}" in rep["problems"][0]
+    assert "\n" not in rep["problems"][0]
+    with pytest.raises(GuardVLAError):
+        load_key(key_copy, require_signed=True)
+
+
+def test_a_nested_signature_gives_one_line(key_copy, capsys):
+    from guardvla.cli.main import main
+
+    (key_copy / "signature.json").write_text("[" * 100_000 + "]" * 100_000)
+    assert main(["key", "verify", str(key_copy)]) == 1
+    out = json.loads(capsys.readouterr().out)
+    assert any(f"nested deeper than {MAX_DEPTH}" in p for p in out["problems"])
+
+
+def test_depth_is_counted_without_recursion():
+    deep: list = []
+    for _ in range(50_000):
+        deep = [deep]
+    assert depth(deep) == MAX_DEPTH + 1 and depth({"a": [1, {"b": []}]}) == 4
+    with pytest.raises(GuardVLAError, match="nested deeper"):
+        check(Receipt, {"x": deep}, "receipt r.json")
+
+
+def test_load_json_refuses_big_and_broken_files_on_one_line(tmp_path):
+    p = tmp_path / "r.json"
+    p.write_bytes(b"\xff\xfe")
+    with pytest.raises(GuardVLAError, match="not valid JSON"):
+        load_json(p, "r.json")
+    with pytest.raises(GuardVLAError, match="cannot be read"):
+        load_json(tmp_path / "none.json", "none.json")
+
+
+GOOD = {"method": "keyed-subspace", "secret": "101001", "imprint_key": "ab" * 16, "seed": 0, "hidden": 8,
+        "dim": 32, "alpha": 1e-6, "frames": 50, "view_index": [0], "carrier": "residual", "carrier_config": {}}
+JSON = st.recursive(st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=20),
+                    lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=8), c, max_size=3),
+                    max_leaves=8)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(field=st.sampled_from(sorted(GOOD)), value=JSON)
+def test_a_generated_evidence_section_is_valid_or_refused_on_one_line(field, value):
+    spec = {**GOOD, field: value}
+    try:
+        got = check(EvidenceSection, spec, "key.json: evidence")
+    except GuardVLAError as e:
+        assert "\n" not in str(e) and str(e).startswith("key.json: evidence: ")
+        return
+    # accepted: every field is within its rule
+    assert 0 < got.alpha <= 0.05 and 1 <= got.frames <= 100_000 and set(got.imprint_key) <= set("0123456789abcdef")
+    assert isinstance(got.hidden, int) and not isinstance(got.hidden, bool)
