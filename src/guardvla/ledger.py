@@ -39,6 +39,7 @@ from guardvla.config import GuardVLAError
 from guardvla.guard.key import key_signer, load_key
 from guardvla.guard.verdict import Verdict
 from guardvla.io import sha256_file
+from guardvla.schema import model_name
 from guardvla.signing import Identity, verify
 
 REGISTRY_ENV = "GUARDVLA_REGISTRY"
@@ -225,6 +226,7 @@ class Registry:
         """Register a protected model (once) and a key version for it; an already registered key, an unsigned
         one, or one signed by another owner than the model's first key is an error."""
 
+        model_name(name)
         key = load_key(key_path, require_signed=True)  # refuses a tampered, unsigned or out-of-range key
         if not key.calibrated:
             raise GuardVLAError(f"ownership key {key_path} is not calibrated: run `guardvla calibrate` first")

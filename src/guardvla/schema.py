@@ -7,12 +7,13 @@ record that fails gets one line naming the file, the field and the rule, e.g.
     ownership key runs/x/key: key.json: evidence.imprint_key: a hex string of 32 to 128 digits (got 'zz')
 
 The records (issue 54): an ownership key's key.json (its exact-test section), checksums.json and signature.json,
-and the audit log's receipts; further surfaces add their models here.
+the audit log's receipts, and registered model names (``model_name``); further surfaces add their models here.
 """
 
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
 
@@ -85,6 +86,20 @@ class Receipt(Record):
     row_hash: Hex64
     public_key: Hex64
     signature: Hex128
+
+
+MODEL_NAME = re.compile(r"[a-z0-9][a-z0-9._-]{0,63}")
+"""A registered model's name: lowercase letters, digits, '.', '_' and '-', starting with a letter or digit, at
+most 64 characters (so never a path, an empty string or a terminal escape)."""
+
+
+def model_name(name: Any) -> str:
+    """``name`` when it follows MODEL_NAME; a one-line error otherwise."""
+    if not isinstance(name, str) or MODEL_NAME.fullmatch(name) is None:
+        shown = repr(name)[:40] if isinstance(name, str) else type(name).__name__
+        raise GuardVLAError(f"model name {shown} is not allowed: lowercase letters, digits, '.', '_' and '-', "
+                            "starting with a letter or digit, at most 64 characters")
+    return name
 
 
 R = TypeVar("R", bound=Record)
@@ -168,5 +183,5 @@ def read_json(path: Path, model: type[R], where: str) -> R:
     return check(model, load_json(path, where), where)
 
 
-__all__ = ["Checksums", "EvidenceSection", "MAX_BYTES", "MAX_DEPTH", "Receipt", "Record", "Signature", "check",
-           "depth", "load_json", "read_json"]
+__all__ = ["Checksums", "EvidenceSection", "MAX_BYTES", "MAX_DEPTH", "MODEL_NAME", "Receipt", "Record", "Signature",
+           "check", "depth", "load_json", "model_name", "read_json"]

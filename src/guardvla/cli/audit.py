@@ -17,6 +17,7 @@ from guardvla.guard.key import check_key, load_key, sign_key
 from guardvla.io import readable
 from guardvla.ledger import Registry, default_path
 from guardvla.models.base import read_checkpoint_meta
+from guardvla.schema import Receipt, read_json
 from guardvla.runconfig import RunConfig
 from guardvla.signing import Identity
 
@@ -110,13 +111,7 @@ def cmd_audit(args) -> int | None:
 
 
 def _read_receipt(path: str) -> dict:
-    try:
-        rc = json.loads(Path(path).read_text())
-    except (OSError, ValueError, UnicodeDecodeError) as e:
-        raise GuardVLAError(f"receipt {path} cannot be read: {type(e).__name__}") from None
-    if not isinstance(rc, dict):
-        raise GuardVLAError(f"receipt {path} is not a JSON object")
-    return rc
+    return read_json(Path(path), Receipt, f"receipt {path}").model_dump()
 
 
 def _same_commitment(path: Path, made):
