@@ -94,3 +94,42 @@ def test_a_generated_evidence_section_is_valid_or_refused_on_one_line(field, val
     # accepted: every field is within its rule
     assert 0 < got.alpha <= 0.05 and 1 <= got.frames <= 100_000 and set(got.imprint_key) <= set("0123456789abcdef")
     assert isinstance(got.hidden, int) and not isinstance(got.hidden, bool)
+
+
+@pytest.mark.parametrize("name", ["../x", "/etc/passwd", "", "a\nb", "\x1b[31mred", "Upper", "a/b", "x" * 65, ".hidden"])
+def test_registry_add_refuses_a_name_outside_the_grammar(key_copy, tmp_path, capsys, name):
+    from guardvla.cli.main import main
+
+    db = tmp_path / "registry.db"
+    assert main(["registry", "add", name, "--key", str(key_copy), "--registry", str(db)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "is not allowed" in err and "\n" not in err
+    assert main(["registry", "add", "quick-wm.v1_2", "--key", str(key_copy), "--registry", str(db)]) == 0
+
+
+@settings(max_examples=200, deadline=None)
+@given(name=st.text(max_size=70))
+def test_a_generated_name_is_refused_or_safe(name):
+    from guardvla.schema import model_name
+
+    try:
+        model_name(name)
+    except GuardVLAError as e:
+        assert "\n" not in str(e)
+        return
+    assert "/" not in name and name not in (".", "..") and name.isascii() and name.isprintable()
+    assert 1 <= len(name) <= 64 and name == name.lower()
+
+
+def test_a_receipt_out_of_its_schema_is_refused_on_one_line(tmp_path, capsys):
+    from guardvla.cli.main import main
+    from guardvla.ledger import Registry
+
+    db = tmp_path / "registry.db"
+    Registry(db).close()
+    bad = tmp_path / "receipt.json"
+    bad.write_text(json.dumps({"format": "guardvla-audit-head/1", "registry_id": "ab" * 16, "audit_id": "1",
+                               "row_hash": "0" * 64, "public_key": "0" * 64, "signature": "0" * 128}))
+    assert main(["audit", "verify", "--registry", str(db), "--receipt", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "audit_id" in err and "\n" not in err
