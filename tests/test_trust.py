@@ -213,3 +213,78 @@ def test_audit_verify_on_the_command_line(tmp_path):
     assert main(["audit", "verify", "--registry", str(db), "--receipt", str(tmp_path / "nope.json")]) == 2
     assert main(["audit", "verify", "--registry", str(tmp_path / "none.db")]) == 2
     assert not (tmp_path / "none.db").exists()  # read-only commands never create a registry
+
+
+def test_a_head_signed_by_a_second_identity_fails_audit_verify_without_signer(tmp_path):
+    """The first head pins the log's signer: a later head by anyone else fails `audit verify` with no --signer,
+    unless the signer handed the log over; a hand-over by anyone else counts for nothing."""
+    import json as _json
+
+    from guardvla.cli.main import main
+    from guardvla.ledger import GENESIS, HANDOVER, Registry, head_message, row_hash
+    from guardvla.signing import Identity
+
+    db = tmp_path / "registry.db"
+    owner, other = Identity.generate(), Identity.generate()
+    with Registry(db) as reg:
+        reg.hand_over(owner.public_hex, owner)  # row 1: signed by the owner (pins it), hands to itself
+        with pytest.raises(GuardVLAError, match="only its signer hands it over"):
+            reg.hand_over(other.public_hex, other)  # not the signer
+        rid = reg.registry_id
+        last = reg.db.execute("SELECT id, row_hash FROM audits ORDER BY id DESC").fetchone()
+        row = {"id": last["id"] + 1, "at": "2026-12-25T00:00:00+00:00", "key_digest": "", "key_path": "",
+               "suspect": "s", "decision": "COPY", "sr": None, "wic": None, "record": "{}", "report_path": None,
+               "mode": "local", "verifier": "x"}
+        h = row_hash(last["row_hash"], row)  # a valid chain link, its head signed by the second identity
+        from guardvla.ledger import CHAIN_FIELDS
+        reg.db.execute(f"INSERT INTO audits ({', '.join(CHAIN_FIELDS)}, prev_hash, row_hash) VALUES "
+                       f"({', '.join('?' * (len(CHAIN_FIELDS) + 2))})", (*[row[f] for f in CHAIN_FIELDS],
+                                                                           last["row_hash"], h))
+        reg.db.execute("INSERT INTO heads VALUES (?,?,?,?,?)", (row["id"], h, other.public_hex,
+                                                                other.sign(head_message(rid, row["id"], h)), "t"))
+        rep = reg.verify_log()
+    assert not rep["ok"] and any("not by the log's signer" in p for p in rep["problems"]), rep
+    assert main(["audit", "verify", "--registry", str(db)]) == 1
+
+    db2 = tmp_path / "handed.db"  # the same, but the owner hands the log to the second identity first
+    with Registry(db2) as reg:
+        reg.hand_over(other.public_hex, owner)
+        reg.hand_over(owner.public_hex, other)  # and back: each hand-over by the signer of its time
+        rep = reg.verify_log()
+        assert rep["ok"] and rep["handovers"] == 2 and rep["signer"] == owner.public_hex[:16], rep
+        assert reg.log_signer() == owner.public_hex
+    assert GENESIS and HANDOVER == "HANDOVER" and _json
+
+
+@pytest.mark.parametrize("damage", ["drop-heads", "zero-4k", "empty"])
+def test_a_damaged_registry_gets_a_verdict_and_reads_never_write(tmp_path, capsys, damage):
+    from guardvla.cli.main import main
+    from guardvla.ledger import Registry
+    from guardvla.signing import Identity
+
+    db = tmp_path / "registry.db"
+    ident = Identity.generate()
+    with Registry(db) as reg:
+        for _ in range(3):
+            reg.hand_over(ident.public_hex, ident)
+        reg.db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    if damage == "drop-heads":
+        import sqlite3
+        con = sqlite3.connect(db)
+        con.execute("DROP TABLE heads")
+        con.commit()
+        con.close()
+    elif damage == "zero-4k":
+        raw = bytearray(db.read_bytes())
+        raw[4096:8192] = bytes(4096)
+        db.write_bytes(bytes(raw))
+    else:
+        db.write_bytes(b"")
+    before = db.read_bytes()
+    for argv in (["audit", "verify"], ["audit", "log"], ["registry", "list"]):
+        code = main([*argv, "--registry", str(db)])
+        out, err = capsys.readouterr()
+        assert "Traceback" not in err and (code != 2 or "\n" not in err.strip()), (argv, out, err)
+        if argv[1] == "verify":  # a verdict: damaged (exit 1), or the file refused on one line (exit 2)
+            assert code == 2 or code == 1 and ("damaged" in out or "missing" in out), (out, err)
+    assert db.read_bytes() == before  # no read command wrote to the file

@@ -162,10 +162,26 @@ def key_digest(key_path: str | Path) -> str:
     return sha256_file(p)
 
 
+HANDOVER = "HANDOVER"
+"""The decision column of a hand-over row: the log's signer hands the log to another identity."""
+HANDOVER_FORMAT = "guardvla-audit-handover/1"
+
+
+def handover_message(registry_id: str, audit_id: int, old: str, new: str) -> bytes:
+    """What the old identity signs to hand the log over to ``new``."""
+    return f"{HANDOVER_FORMAT}|{registry_id}|{audit_id}|{old}|{new}".encode()
+
+
 class Registry:
-    def __init__(self, path: str | Path | None = None, upto: int = SCHEMA_VERSION):
-        """Open (and create or migrate) the registry; ``upto`` stops migrating at that version (tests)."""
+    def __init__(self, path: str | Path | None = None, upto: int = SCHEMA_VERSION, readonly: bool = False):
+        """Open (and create or migrate) the registry; ``upto`` stops migrating at that version (tests).
+        ``readonly``: open an existing registry for reading only (nothing is created, migrated or written; a
+        missing, empty or older file is refused)."""
         self.path = Path(path) if path is not None else default_path()
+        self.readonly = readonly
+        if readonly:
+            self._open_readonly()
+            return
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
             self.db = sqlite3.connect(str(self.path), timeout=BUSY_TIMEOUT_S, isolation_level=None)
@@ -178,6 +194,23 @@ class Registry:
             _retry_locked(lambda: self._migrate(upto))
         except sqlite3.DatabaseError as e:
             raise GuardVLAError(f"registry {self.path} cannot be opened: {e}") from None
+
+    def _open_readonly(self) -> None:
+        if not self.path.is_file() or self.path.stat().st_size == 0:
+            raise GuardVLAError(f"no registry at {self.path} ({'an empty file' if self.path.is_file() else 'none'};"
+                                " a read command never creates one)")
+        try:
+            self.db = sqlite3.connect(f"file:{self.path.resolve()}?mode=ro", uri=True, timeout=BUSY_TIMEOUT_S,
+                                      isolation_level=None)
+            self.db.row_factory = sqlite3.Row
+            v = self.version
+        except sqlite3.DatabaseError as e:
+            raise GuardVLAError(f"registry {self.path} is damaged: {e}") from None
+        if v != SCHEMA_VERSION:
+            self.db.close()
+            raise GuardVLAError(f"registry {self.path} has schema version {v}, this GuardVLA reads "
+                                f"{SCHEMA_VERSION}" + (": a writing command (registry add) migrates it"
+                                                       if v < SCHEMA_VERSION else ": upgrade guardvla"))
 
     # --- schema ---------------------------------------------------------------------------------------------
     @property
@@ -316,17 +349,31 @@ class Registry:
             raise GuardVLAError(f"the audit log records a Verdict (guard/verdict.py), not a {type(verdict).__name__}")
         record = verdict.to_dict()
         ident = identity or Identity.load()
+        row = {"key_digest": key_digest(key_path), "key_path": str(Path(key_path).resolve()),
+               "suspect": str(verdict.suspect), "decision": verdict.decision, "sr": _num(verdict.sr),
+               "wic": _num(verdict.wic), "record": json.dumps(record), "mode": verdict.mode or "local",
+               "report_path": str(report_path) if report_path else None}
+        return self._append(row, ident)
+
+    def _append(self, row: dict[str, Any], ident, expect_id: int | None = None) -> dict[str, Any]:
+        """Chain ``row`` onto the log and sign its head with ``ident``, which must be the log's signer."""
+        if self.readonly:
+            raise GuardVLAError(f"registry {self.path} is open for reading only")
         try:
             verifier = f"{getpass.getuser()}@{socket.gethostname()}"
         except Exception:
             verifier = socket.gethostname()
-        row = {"at": _now(), "key_digest": key_digest(key_path), "key_path": str(Path(key_path).resolve()),
-               "suspect": str(verdict.suspect), "decision": verdict.decision, "sr": _num(verdict.sr),
-               "wic": _num(verdict.wic), "record": json.dumps(record), "mode": verdict.mode or "local",
-               "report_path": str(report_path) if report_path else None, "verifier": verifier}
+        row = {**row, "at": _now(), "verifier": verifier}
         with self._write():
+            signer = self.log_signer()
+            if signer is not None and signer != ident.public_hex:
+                raise GuardVLAError(f"the audit log of {self.path} is signed by {signer[:16]}, not by this identity "
+                                    f"({ident.fingerprint}): its signer hands it over first (guardvla audit "
+                                    "hand-over --to PUBLIC_KEY)")
             last = self.db.execute("SELECT id, row_hash FROM audits ORDER BY id DESC LIMIT 1").fetchone()
             row["id"] = (last["id"] if last else 0) + 1
+            if expect_id is not None and row["id"] != expect_id:
+                raise GuardVLAError("the audit log grew while the hand-over was signed: run it again")
             prev = last["row_hash"] if last else GENESIS
             h = row_hash(prev, row)
             cols = [*CHAIN_FIELDS, "prev_hash", "row_hash"]
@@ -338,12 +385,56 @@ class Registry:
         return {"format": HEAD_FORMAT, "registry_id": rid, "audit_id": row["id"], "row_hash": h,
                 "public_key": ident.public_hex, "signature": sig}
 
+    def log_signer(self) -> str | None:
+        """Who signs the log's next head: the first head's signer, moved on by each valid hand-over."""
+        current = None
+        for r in self.db.execute("SELECT a.id, a.decision, a.record, h.public_key FROM audits a JOIN heads h ON "
+                                 "h.audit_id = a.id ORDER BY a.id"):
+            current = current or r["public_key"]
+            if r["decision"] == HANDOVER:
+                rec = json.loads(r["record"])
+                if r["public_key"] == current and verify(current, rec.get("signature", ""), handover_message(
+                        self.registry_id, r["id"], current, str(rec.get("new_key")))):
+                    current = rec["new_key"]
+        return current
+
+    def hand_over(self, new_public_key: str, identity=None) -> dict[str, Any]:
+        """Hand the log to ``new_public_key`` (64 hex digits): a chained row, signed by the current signer
+        (``identity``, default guardvla.signing's), after which only the new identity's heads are valid."""
+        import re
+
+        if not re.fullmatch(r"[0-9a-f]{64}", str(new_public_key)):
+            raise GuardVLAError(f"hand-over: {str(new_public_key)[:20]!r} is not a public key (64 hex digits)")
+        ident = identity or Identity.load()
+        current = self.log_signer()
+        if current is not None and current != ident.public_hex:
+            raise GuardVLAError(f"hand-over: the log is signed by {current[:16]}, not by you ({ident.fingerprint}):"
+                                " only its signer hands it over")
+        nxt = (self.db.execute("SELECT IFNULL(MAX(id), 0) FROM audits").fetchone()[0]) + 1
+        sig = ident.sign(handover_message(self.registry_id, nxt, ident.public_hex, new_public_key))
+        record = {"format": HANDOVER_FORMAT, "old_key": ident.public_hex, "new_key": new_public_key,
+                  "signature": sig}
+        return self._append({"key_digest": "", "key_path": "", "suspect": "", "decision": HANDOVER, "sr": None,
+                             "wic": None, "record": json.dumps(record), "mode": "handover", "report_path": None},
+                            ident, expect_id=nxt)
+
     def verify_log(self, receipts: list[dict[str, Any]] = (), signer: str | None = None) -> dict[str, Any]:
         """Check the whole log: triggers as created, ids 1..n, every row's hash chained and recomputed, every
-        row's head present and signed (by ``signer`` when given, else by one key throughout), and each receipt
-        (log_audit's) still matching its row. Returns ``{ok, rows, signers, problems}``."""
+        row's head present and signed by the log's signer (``signer`` when given, else the first head's; it
+        changes only through a hand-over row signed by the signer before), and each receipt (log_audit's) still
+        matching its row. Returns ``{ok, rows, signer, signers, handovers, problems}``; a damaged database is a
+        verdict ("damaged: ..."), never an exception."""
+        try:
+            return self._verify_log(receipts, signer)
+        except (sqlite3.DatabaseError, ValueError, TypeError, KeyError) as e:
+            return {"registry": str(self.path), "ok": False, "rows": None, "signer": None, "signers": [],
+                    "handovers": 0, "problems": [f"damaged: {' '.join(str(e).split())[:120]}"]}
 
+    def _verify_log(self, receipts, signer: str | None) -> dict[str, Any]:
         problems: list[str] = []
+        health = [r[0] for r in self.db.execute("PRAGMA quick_check(5)")]
+        if health != ["ok"]:  # the file itself is damaged (a zeroed or torn page), whatever the log's rows say
+            problems.append(f"damaged: {'; '.join(' '.join(str(h).split())[:80] for h in health)}")
         have = {r["name"]: " ".join(r["sql"].split()) for r in
                 self.db.execute("SELECT name, sql FROM sqlite_master WHERE type = 'trigger'")}
         for name, sql in TRIGGERS.items():
@@ -355,7 +446,7 @@ class Registry:
         rid = self.registry_id
         heads = {r["audit_id"]: dict(r) for r in self.db.execute("SELECT * FROM heads")}
         rows = self.db.execute(f"SELECT {', '.join(CHAIN_FIELDS)}, prev_hash, row_hash FROM audits ORDER BY id")
-        prev, n, hashes, signers = GENESIS, 0, {}, set()
+        prev, n, hashes, signers, current, handovers = GENESIS, 0, {}, set(), signer, 0
         for r in rows:
             n += 1
             r = dict(r)
@@ -376,10 +467,21 @@ class Registry:
                                                                head_message(rid, r["id"], r["row_hash"])):
                 problems.append(f"audit {r['id']}: its signed head does not hold")
             else:
-                signers.add(hd["public_key"])
+                pk = hd["public_key"]
+                signers.add(pk)
+                current = current or pk  # the first head pins the log's signer (unless one was given)
+                if pk != current:
+                    problems.append(f"audit {r['id']}: its head is signed by {pk[:16]}, not by the log's signer "
+                                    f"{current[:16]} (no hand-over)")
+                elif r["decision"] == HANDOVER:
+                    rec = json.loads(r["record"]) if r["record"] else {}
+                    new = str(rec.get("new_key", "")) if isinstance(rec, dict) else ""
+                    if verify(current, str(rec.get("signature", "")) if isinstance(rec, dict) else "",
+                              handover_message(rid, r["id"], current, new)):
+                        current, handovers = new, handovers + 1
+                    else:
+                        problems.append(f"audit {r['id']}: a hand-over its signer did not sign")
         problems += [f"a signed head for audit {a}, which the log no longer holds" for a in sorted(heads)]
-        if signer and signers - {signer}:
-            problems.append(f"heads signed by {', '.join(sorted(x[:16] for x in signers - {signer}))}, not {signer[:16]}")
         for rc in receipts:
             a = rc.get("audit_id")
             if rc.get("registry_id") != rid:
@@ -389,8 +491,10 @@ class Registry:
                 problems.append(f"receipt for audit {a} is not validly signed")
             elif hashes.get(a) != rc.get("row_hash"):
                 problems.append(f"audit {a} of a receipt is missing or changed (rows cut off or rewritten)")
+        first = self.db.execute("SELECT public_key FROM heads ORDER BY audit_id LIMIT 1").fetchone()
         return {"registry": str(self.path), "ok": not problems, "rows": n,
-                "signers": sorted(x[:16] for x in signers), "problems": problems}
+                "signer": (signer or (first["public_key"] if first else None) or "")[:16] or None,
+                "signers": sorted(x[:16] for x in signers), "handovers": handovers, "problems": problems}
 
     def audits(self, name: str | None = None, limit: int = 50) -> list[dict[str, Any]]:
         q = ("SELECT a.id, a.at, a.suspect, a.decision, a.sr, json_extract(a.record, '$.evidence.p_value') AS p_value, "

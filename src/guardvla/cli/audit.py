@@ -4,7 +4,9 @@ log|show|verify`` and ``guardvla key verify|sign|identity``."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import sqlite3
 import sys
 from pathlib import Path
 
@@ -76,8 +78,19 @@ def registry_path(args) -> Path:
     return default_path(Path(args.output_dir) / "registry.db")  # where verify with that output_dir logs
 
 
+@contextlib.contextmanager
+def _undamaged(path):
+    """A registry command's SQLite errors as one line: the file is damaged."""
+    try:
+        yield
+    except sqlite3.DatabaseError as e:
+        raise GuardVLAError(f"registry {path} is damaged: {' '.join(str(e).split())[:100]}") from None
+
+
 def cmd_registry(args) -> None:
-    with Registry(registry_path(args) if args.action == "add" else existing_registry(args)) as reg:
+    add = args.action == "add"
+    with _undamaged(registry_path(args)), \
+            Registry(registry_path(args) if add else existing_registry(args), readonly=not add) as reg:
         if args.action == "add":
             _print(reg.add(args.model_name, args.key, args.checkpoint, args.notes))
         elif args.action == "list":
@@ -97,7 +110,11 @@ def existing_registry(args) -> Path:
 
 
 def cmd_audit(args) -> int | None:
-    with Registry(existing_registry(args)) as reg:
+    if args.action == "hand-over":
+        with _undamaged(registry_path(args)), Registry(existing_registry(args)) as reg:
+            _print(reg.hand_over(args.to, Identity.load(args.identity)))
+        return None
+    with _undamaged(registry_path(args)), Registry(existing_registry(args), readonly=True) as reg:
         if args.action == "log":
             _print(reg.audits(args.model_name, args.limit))
         elif args.action == "show":
@@ -200,7 +217,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
         add_registry_arg(p)
     s.set_defaults(fn=cmd_registry)
 
-    s = sub.add_parser("audit", help="the tamper-evident verification log: log | show ID | verify")
+    s = sub.add_parser("audit", help="the tamper-evident verification log: log | show ID | verify | hand-over")
     asub = s.add_subparsers(dest="action", required=True)
     a = asub.add_parser("log", help="recent verifications, newest first")
     a.add_argument("--model", dest="model_name", default=None, help="only this registered model")
@@ -210,8 +227,13 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     a3 = asub.add_parser("verify", help="check the hash chain, the signed heads and the triggers (exit 1: tampered)")
     a3.add_argument("--receipt", action="append", default=[], metavar="FILE",
                     help="a verification's receipt.json: its row must still be in the log, unchanged")
-    a3.add_argument("--signer", default=None, help="the public key (hex) every head must be signed by")
-    for p in (a, a2, a3):
+    a3.add_argument("--signer", default=None, help="the public key (hex) the log's first head must be signed by "
+                    "(default: whoever signed it; later heads must be its signer's, moved on only by hand-overs)")
+    a4 = asub.add_parser("hand-over", help="hand the log to another identity (a chained row you sign): after it, "
+                         "only its heads are valid")
+    a4.add_argument("--to", required=True, metavar="PUBLIC_KEY", help="the new signer's public key (64 hex digits)")
+    a4.add_argument("--identity", default=None, help="your signing key file (the log's current signer)")
+    for p in (a, a2, a3, a4):
         add_registry_arg(p)
     s.set_defaults(fn=cmd_audit)
 

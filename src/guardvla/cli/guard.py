@@ -95,8 +95,8 @@ def cmd_verify(args) -> None:
     seen = parse_time(args.suspect_seen, "--suspect-seen") if args.suspect_seen else None
     trusted = tuple(read_certificate(f) for f in args.tsa_cert)
     earlier = 0
-    if db.is_file():  # every earlier verification of this suspect under this key is a test counted
-        with Registry(db) as reg:
+    if db.is_file() and db.stat().st_size:  # every earlier verification of this suspect, this key, is a test
+        with Registry(db, readonly=args.no_log) as reg:  # (a verification that logs may migrate the file)
             earlier = reg.earlier(key_path, suspect_identity(suspect))
     verdict, scores = verify(suspect, key, cfg, token=token, progress=not args.no_progress, suspect_seen=seen,
                              trusted_tsa=trusted, earlier=earlier)
@@ -138,7 +138,7 @@ def resolve_key(name: str, db: Path) -> Path:
     path = Path(name)
     if "/" in name or not db.is_file():
         return path
-    with Registry(db) as reg:
+    with Registry(db, readonly=True) as reg:
         if not reg.has_model(name):
             return path
         if path.exists():
