@@ -29,6 +29,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import socket
 import sqlite3
 import time
@@ -401,8 +402,6 @@ class Registry:
     def hand_over(self, new_public_key: str, identity=None) -> dict[str, Any]:
         """Hand the log to ``new_public_key`` (64 hex digits): a chained row, signed by the current signer
         (``identity``, default guardvla.signing's), after which only the new identity's heads are valid."""
-        import re
-
         if not re.fullmatch(r"[0-9a-f]{64}", str(new_public_key)):
             raise GuardVLAError(f"hand-over: {str(new_public_key)[:20]!r} is not a public key (64 hex digits)")
         ident = identity or Identity.load()

@@ -33,9 +33,13 @@ from guardvla.guard.imprint import head_rows
 from guardvla.guard.key import load_key
 from guardvla.guard.verify import observe, verify
 from guardvla.models import from_pretrained
+from guardvla.precision import machine_record
 from guardvla.run.layout import RunLayout
+from guardvla.run.ownership import resolve_secrets
 from guardvla.runconfig import RunConfig
 from guardvla.signing import Identity
+from guardvla.stages.demo import prepare_keys
+from guardvla.stages.method import key_dir
 
 BATCH = 4096
 
@@ -123,11 +127,6 @@ def forge(cfg: RunConfig, owner_key: Path, suspect: str, alpha: float, budget: i
 
 def run(cfg: RunConfig, suspects: list[str], budget: int, command: str = "") -> dict[str, Any]:
     """The study on ``cfg``'s run (its models and key made or reused first)."""
-    from guardvla.precision import machine_record
-    from guardvla.run.ownership import resolve_secrets
-    from guardvla.stages.demo import prepare_keys
-    from guardvla.stages.method import key_dir
-
     cfg = resolve_secrets(cfg)
     prepare_keys(cfg, progress=False)
     key = key_dir(cfg)
