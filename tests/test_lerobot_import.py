@@ -200,3 +200,33 @@ def test_a_lerobot_video_data_set_goes_through_the_whole_method(preset, tiny_dat
     else:
         assert verdicts == {"watermarked": "COPY", "heldout-clean-1": "UNWATERMARKED"}, verdicts
     assert main(["protect", *run, "--dataset", str(tmp_path / "nothing"), "--name", "x"]) == 2
+
+
+def test_data_shorter_than_its_metadata_or_with_gaps_is_refused_with_the_numbers(tmp_path):
+    _write(tmp_path / "src")
+    (tmp_path / "src" / "meta" / "episodes.jsonl").write_text("".join(
+        json.dumps({"episode_index": e, "tasks": [TASKS[t]], "length": n}) + "\n"
+        for e, t, n in [(0, 1, 5), (1, 0, 9), (2, 1, 6)]))  # episode 1 has 4 rows, its metadata says 9
+    with pytest.raises(GuardVLAError, match="episode 1 has 4 rows under data/, but its metadata says 9 frames"):
+        import_lerobot(tmp_path / "src", tmp_path / "o1", image_size=16)
+    _write(tmp_path / "gap")
+    p = tmp_path / "gap" / "data" / "chunk-000" / "episode_000002.parquet"
+    t = pq.read_table(p).to_pydict()
+    t["frame_index"][3] = 9  # a frame missing, another out of range
+    pq.write_table(pa.table(t), p)
+    with pytest.raises(GuardVLAError, match=r"episode 2's frame_index is not 0..5"):
+        import_lerobot(tmp_path / "gap", tmp_path / "o2", image_size=16)
+
+
+def test_a_data_set_with_a_short_video_is_refused(tiny_dataset, tmp_path):
+    pytest.importorskip("av")
+    from guardvla.data.lerobot_export import export_lerobot
+    from guardvla.data.video import decode_all, encode
+
+    src = export_lerobot(tiny_dataset, tmp_path / "lr", "v2.1", video=True, codec="libx264", max_episodes=2)
+    video = sorted((src / "videos").rglob("*.mp4"))[-1]
+    _, frames = decode_all(video, 0.0, 1e9)
+    encode(video, frames[: len(frames) // 2], int(json.loads((src / "meta" / "info.json").read_text())["fps"]),
+           codec="libx264")
+    with pytest.raises(GuardVLAError, match=r"no frame at t=\d+\.\d+ s"):
+        import_lerobot(src, tmp_path / "out", image_size=16, backend="metaworld")

@@ -133,3 +133,45 @@ def test_a_receipt_out_of_its_schema_is_refused_on_one_line(tmp_path, capsys):
     assert main(["audit", "verify", "--registry", str(db), "--receipt", str(bad)]) == 2
     err = capsys.readouterr().err.strip()
     assert "audit_id" in err and "\n" not in err
+
+
+@pytest.mark.parametrize("item,rule", [("train.lr=inf", "finite"), ("train.lr=nan", "finite"),
+                                       ("train.steps=" + "1" + "0" * 100, "64 bits"),
+                                       ("train.steps=1e100", "expects an integer"),
+                                       ("name=" + "x" * 5000, "at most 4096")])
+def test_set_values_out_of_range_are_refused(item, rule):
+    from guardvla.config import ConfigError, apply_overrides
+    from guardvla.run.presets import get_preset
+
+    with pytest.raises(ConfigError, match=rule):
+        apply_overrides(get_preset("smoke"), [item])
+
+
+ARRAYS = st.fixed_dictionaries({
+    "__ndarray__": st.binary(max_size=64),
+    "dtype": st.sampled_from(["uint8", "float32", "float64", "int64", "bool", "object", "<U3", "", 5]),
+    "shape": st.one_of(st.lists(st.one_of(st.integers(-2, 2**64 - 1), st.sampled_from([0, 1, 2**31, 2**63])),
+                                max_size=8), st.text(max_size=3), st.none())})
+FRAMES = st.recursive(st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats() | st.binary(max_size=8)
+                      | st.text(max_size=8) | ARRAYS,
+                      lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=6) | st.integers(), c,
+                                                                            max_size=3), max_leaves=12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(msg=FRAMES)
+def test_a_generated_frame_decodes_to_a_map_or_is_refused_by_the_protocol(msg):
+    import msgpack
+
+    from guardvla.audit import protocol as P
+
+    try:
+        data = msgpack.packb(msg, use_bin_type=True)
+    except (OverflowError, ValueError, TypeError):
+        return  # not a msgpack value at all
+    try:
+        got = P.decode(data)
+    except P.ProtocolError as e:
+        assert "\n" not in str(e) and len(str(e)) < 400
+        return
+    assert isinstance(got, dict) and "__ndarray__" not in got

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import types
 import typing
 from pathlib import Path
@@ -99,6 +100,10 @@ def _is_tuple(t: Any) -> bool:
     return typing.get_origin(t) is tuple or t is tuple
 
 
+MAX_VALUE_CHARS = 4096
+"""The longest ``--set`` value accepted."""
+
+
 def parse_value(raw: str, t: Any, field: str) -> Any:
     """Parse one ``--set`` value (or carrier option) as the field type ``t``; ``field`` names it in errors."""
     origin = typing.get_origin(t)
@@ -113,16 +118,24 @@ def parse_value(raw: str, t: Any, field: str) -> Any:
         if raw.lower() in ("0", "false", "no", "off"):
             return False
         raise ConfigError(f"{field} expects true/false (got {raw!r})")
+    if len(raw) > MAX_VALUE_CHARS:
+        raise ConfigError(f"{field}: a value of {len(raw)} characters (at most {MAX_VALUE_CHARS})")
     if t is int:
         try:
-            return int(raw)
+            v = int(raw)
         except ValueError:
-            raise ConfigError(f"{field} expects an integer (got {raw!r})") from None
+            raise ConfigError(f"{field} expects an integer (got {raw[:40]!r})") from None
+        if not -(2**63) <= v < 2**63:
+            raise ConfigError(f"{field} expects an integer within 64 bits (got {raw[:40]}...)")
+        return v
     if t is float:
         try:
-            return float(raw)
+            v = float(raw)
         except ValueError:
-            raise ConfigError(f"{field} expects a number (got {raw!r})") from None
+            raise ConfigError(f"{field} expects a number (got {raw[:40]!r})") from None
+        if not math.isfinite(v):
+            raise ConfigError(f"{field} expects a finite number (got {raw[:40]!r})")
+        return v
     if _is_tuple(t):
         (inner, *_rest) = typing.get_args(t) or (str,)
         items = [s for s in raw.split(",") if s != ""]

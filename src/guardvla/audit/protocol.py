@@ -21,6 +21,8 @@ VERSION = 1
 ALLOWED_DTYPES = ("uint8", "int32", "int64", "float16", "float32", "float64", "bool")
 MAX_NDIM = 6
 MAX_DEPTH = 8
+MAX_DIM = 2**31
+"""The largest length of one array axis (numpy's own limit on a shape is lower than msgpack's integers)."""
 
 
 class ProtocolError(ValueError):
@@ -59,12 +61,14 @@ def _array(d: dict, where: str, finite: bool = True) -> np.ndarray:
     if dtype not in ALLOWED_DTYPES:
         raise ProtocolError(f"{where}: dtype {dtype!r} is not one of {', '.join(ALLOWED_DTYPES)}")
     if not isinstance(shape, list) or len(shape) > MAX_NDIM or not all(
-            isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape):
-        raise ProtocolError(f"{where}: shape must be a list of at most {MAX_NDIM} non-negative integers")
+            isinstance(s, int) and not isinstance(s, bool) and 0 <= s < MAX_DIM for s in shape):
+        raise ProtocolError(f"{where}: shape must be a list of at most {MAX_NDIM} integers in [0, {MAX_DIM})")
     dt = np.dtype(dtype).newbyteorder("<")
     want = math.prod(shape) * dt.itemsize
     if len(data) != want:
         raise ProtocolError(f"{where}: {len(data)} bytes for shape {shape} of {dtype} (needs {want})")
+    if math.prod(max(s, 1) for s in shape) * dt.itemsize >= 2**62:  # numpy's limit, zero-length axes or not
+        raise ProtocolError(f"{where}: shape {shape} is larger than any array can be")
     a = np.frombuffer(data, dtype=dt).reshape(tuple(shape)).astype(dt.newbyteorder("="), copy=True)
     if finite and a.dtype.kind == "f" and not np.isfinite(a).all():
         raise ProtocolError(f"{where}: contains NaN or infinite values", code="non_finite")
@@ -98,6 +102,8 @@ def decode(data: bytes | str, finite: bool = True) -> dict[str, Any]:
         raise ProtocolError(f"not a msgpack message: {type(e).__name__}: {str(e)[:80]}") from None
     if not isinstance(obj, dict):
         raise ProtocolError(f"a message must be a map, got {type(obj).__name__}")
+    if "__ndarray__" in obj:
+        raise ProtocolError("a message must be a map of fields, not an array")
     return _walk(obj, "message", 0, finite)
 
 

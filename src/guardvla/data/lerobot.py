@@ -209,6 +209,35 @@ def read_episodes_meta(src: Path) -> dict[int, dict]:
     return out
 
 
+def episode_lengths(src: Path, info: dict) -> dict[int, int]:
+    """episode_index -> its length as the metadata states it (v3.0 meta/episodes/, v2.x meta/episodes.jsonl);
+    empty when the data set has no episode metadata."""
+    src = Path(src)
+    if str(info.get("codebase_version", "v2")).startswith("v3"):
+        if not any((src / "meta" / "episodes").rglob("*.parquet")):
+            return {}
+        rows = read_episodes_meta(src).items()
+    else:
+        path = src / "meta" / "episodes.jsonl"
+        if not path.is_file():
+            return {}
+        rows = []
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            if line.strip():
+                try:
+                    r = json.loads(line)
+                    rows.append((int(r["episode_index"]), r))
+                except (ValueError, KeyError, TypeError):
+                    raise GuardVLAError(f"{path}:{n} is not an episode record (episode_index, length)") from None
+    out = {}
+    for ep, r in rows:
+        n = r.get("length")
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise GuardVLAError(f"{src}: episode {ep}'s metadata gives length {n!r}, not a count")
+        out[int(ep)] = n
+    return out
+
+
 class VideoFrames:
     """The frames of a video view, per episode: v2.x one file per episode, v3.0 episodes at offsets in shared
     files (each episode's window decoded on its own, after a seek: never a whole shared file in memory)."""
@@ -288,7 +317,13 @@ def import_lerobot(src: str | Path, out: str | Path, image_size: int = 224, back
     per_task: dict[int, int] = {}
     written = 0
     in_parquet = {f: c for f, c in cols.items() if f not in video}
+    lengths = episode_lengths(src, info)
     for ep, ti, rows in _episodes(src, in_parquet, ("timestamp",) if video else ()):
+        n = len(rows["frame_index"])
+        if ep in lengths and lengths[ep] != n:
+            raise GuardVLAError(f"episode {ep} has {n} rows under data/, but its metadata says {lengths[ep]} frames")
+        if sorted(int(i) for i in rows["frame_index"]) != list(range(n)):
+            raise GuardVLAError(f"episode {ep}'s frame_index is not 0..{n - 1} (frames missing or repeated)")
         if ti not in names:
             raise GuardVLAError(f"episode {ep} has task_index {ti}, which the tasks file does not list")
         index = per_task.get(ti, 0)
