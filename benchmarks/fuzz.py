@@ -1,8 +1,10 @@
 """Bad inputs at every boundary (checkpoints, data sets, keys, configs, tokens, registries, server frames, hostile
-servers), each with what must happen: the harness guardvla_fuzz.harness (a test tool beside the library, which never
-imports it; its cases also run as tests/test_fuzz.py).
+servers), each with what must happen, and hypothesis-drawn cases on six surfaces (guardvla_fuzz.generated): the
+harness guardvla_fuzz.harness (a test tool beside the library, which never imports it; its cases also run as
+tests/test_fuzz.py).
 
-    python benchmarks/fuzz.py [--kinds checkpoint,key,...] [--seed 0] [--out benchmarks/results/fuzz.json]
+    python benchmarks/fuzz.py [--kinds checkpoint,key,...] [--seed 0] [--generated 350]
+        [--out benchmarks/results/fuzz.json]
 
 Writes ``cases[kind, input, expected, observed, ok]`` and the totals ``tracebacks``, ``accepted_bad``,
 ``server_errors``, ``lost`` and ``server_answering_after``, with the machine record. Its scratch files go to a
@@ -25,6 +27,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--kinds", default=",".join(Z.KINDS), help=f"comma-separated, of {', '.join(Z.KINDS)}")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--generated", type=int, default=350,
+                   help="hypothesis-drawn cases per surface of guardvla_fuzz.generated (six surfaces)")
     p.add_argument("--work", default=None, help="scratch folder (default: a temporary one, removed)")
     p.add_argument("--out", default=str(RESULTS / "fuzz.json"))
     args = p.parse_args()
@@ -40,10 +44,11 @@ def main() -> int:
                   f"observed {row['observed']}: {row['message'][:120]}", flush=True)
 
     with tempfile.TemporaryDirectory(prefix="guardvla-fuzz-") as tmp:
-        rec = Z.run(Path(args.work or tmp), Path(args.out), kinds, args.seed, command.strip(), on_case=show)
+        rec = Z.run(Path(args.work or tmp), Path(args.out), kinds, args.seed, command.strip(), on_case=show,
+                    generated=args.generated)
     print(Z.table(rec))
-    print({k: rec[k] for k in ("cases_total", "tracebacks", "accepted_bad", "server_errors", "lost",
-                               "server_answering_after", "minutes")})
+    print({k: rec[k] for k in ("cases_total", "generated_cases", "tracebacks", "accepted_bad", "server_errors", "lost",
+                               "undetected_tampers", "server_answering_after", "minutes")})
     return 0
 
 

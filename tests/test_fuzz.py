@@ -14,12 +14,24 @@ def fuzz_run(tmp_path_factory):
     """Every kind but the hostile servers (a handful of those are below), once for this module."""
     work = tmp_path_factory.mktemp("fuzz")
     kinds = tuple(k for k in Z.KINDS if k != "hostile")
-    return Z.run(work, work / "fuzz.json", kinds)
+    return Z.run(work, work / "fuzz.json", kinds, generated=GENERATED)
+
+
+GENERATED = 12
+"""Generated cases per surface in CI (benchmarks/fuzz.py draws hundreds)."""
+
+
+@pytest.mark.parametrize("surface", ["frame", "key", "config", "cli", "ledger", "dataset"])
+def test_every_generated_case_of_a_surface_ends_as_its_oracle_says(fuzz_run, surface):
+    rows = [r for r in fuzz_run["cases"] if r.get("generated") and r["kind"] == surface]
+    assert len(rows) >= GENERATED // 2, len(rows)
+    wrong = [(r["input"], r["expected"], r["observed"], r["message"][:120]) for r in rows if not r["ok"]]
+    assert not wrong, wrong
 
 
 @pytest.mark.parametrize("kind", [k for k in Z.KINDS if k != "hostile"])
 def test_every_bad_input_of_a_kind_ends_as_expected(fuzz_run, kind):
-    rows = [r for r in fuzz_run["cases"] if r["kind"] == kind]
+    rows = [r for r in fuzz_run["cases"] if r["kind"] == kind and not r.get("generated")]
     assert rows and (any(r["expected"] == Z.ACCEPTED for r in rows) or kind in ("lost", "tamper"))  # controls
     wrong = [(r["input"], r["expected"], r["observed"], r["message"][:120]) for r in rows if not r["ok"]]
     assert not wrong, wrong
@@ -29,6 +41,7 @@ def test_every_bad_input_of_a_kind_ends_as_expected(fuzz_run, kind):
 
 def test_totals_and_the_server_survives(fuzz_run):
     assert fuzz_run["tracebacks"] == fuzz_run["accepted_bad"] == fuzz_run["server_errors"] == fuzz_run["lost"] == 0
+    assert fuzz_run["undetected_tampers"] == 0 and fuzz_run["generated_cases"] >= 6 * GENERATED // 2
     assert fuzz_run["server_answering_after"] is True
     assert json.loads(json.dumps(fuzz_run))["cases_total"] == len(fuzz_run["cases"]) > 250
 

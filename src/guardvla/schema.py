@@ -7,7 +7,7 @@ record that fails gets one line naming the file, the field and the rule, e.g.
     ownership key runs/x/key: key.json: evidence.imprint_key: a hex string of 32 to 128 digits (got 'zz')
 
 The records (issue 54): an ownership key's key.json (its exact-test section), checksums.json and signature.json,
-the audit log's receipts, and registered model names (``model_name``); further surfaces add their models here.
+the audit log's receipts, a LeRobot data set's info.json and episode metadata, and registered model names (``model_name``); further surfaces add their models here.
 """
 
 from __future__ import annotations
@@ -102,6 +102,31 @@ def model_name(name: Any) -> str:
     return name
 
 
+class Feature(Record):
+    """One feature of a LeRobot data set's info.json."""
+
+    dtype: Annotated[str, StringConstraints(min_length=1, max_length=32)]
+    shape: Annotated[list[Annotated[int, Field(ge=0, lt=2**31)]], Field(max_length=8)] = []
+
+
+class LeRobotInfo(Record):
+    """A LeRobot data set's meta/info.json (the fields import reads)."""
+
+    codebase_version: Annotated[str, StringConstraints(pattern=r"^v\d+(\.\d+)*$")] = "v2.1"
+    fps: Annotated[float, Field(gt=0, le=10_000)] = 10
+    features: Annotated[dict[Annotated[str, StringConstraints(min_length=1, max_length=128)], Feature],
+                        Field(min_length=1, max_length=1024)]
+    video_path: Annotated[str, StringConstraints(min_length=1, max_length=512)] | None = None
+    chunks_size: Annotated[int, Field(ge=1, le=10**9)] = 1000
+
+
+class EpisodeMeta(Record):
+    """One line of a LeRobot v2.x meta/episodes.jsonl (or a row of v3.0 meta/episodes/)."""
+
+    episode_index: Annotated[int, Field(ge=0, lt=2**63)]
+    length: Annotated[int, Field(ge=0, lt=2**40)]
+
+
 R = TypeVar("R", bound=Record)
 
 
@@ -183,5 +208,5 @@ def read_json(path: Path, model: type[R], where: str) -> R:
     return check(model, load_json(path, where), where)
 
 
-__all__ = ["Checksums", "EvidenceSection", "MAX_BYTES", "MAX_DEPTH", "MODEL_NAME", "Receipt", "Record", "Signature",
+__all__ = ["Checksums", "EpisodeMeta", "EvidenceSection", "Feature", "LeRobotInfo", "MAX_BYTES", "MAX_DEPTH", "MODEL_NAME", "Receipt", "Record", "Signature",
            "check", "depth", "load_json", "model_name", "read_json"]

@@ -824,9 +824,35 @@ def tamper_cases(work: Path) -> list[Case]:
 
 
 # --- the run --------------------------------------------------------------------------------------------------
+def generated_context(work: Path, server_url: str) -> dict[str, Any]:
+    """What guardvla_fuzz.generated's surfaces need: a key with an exact-test section, a signed log, a LeRobot
+    data set, and ``send`` (one frame to the live server, its outcome as frame_cases reads it)."""
+    from guardvla_fuzz import generated as G
+
+    conn: dict[str, Any] = {}
+
+    def send(data: bytes) -> tuple[str, str]:
+        if conn.get("c") is None:
+            conn["c"] = AuditClient(server_url, TOKEN, timeout=60)
+        try:
+            rep = conn["c"].send_raw(data)
+        except GuardVLAError as e:
+            conn["c"] = None
+            return (CLOSED if "1009" in str(e) else SERVER_ERROR), str(e)[:200]
+        if rep.get("ok"):
+            return ACCEPTED, ""
+        err = rep.get("error") or {}
+        return (SERVER_ERROR if err.get("code") == "internal" else ERROR_REPLY), str(err.get("message"))[:200]
+
+    db, _ = audit_log(work / "gen-log")
+    return {"work": work, "key": G.evidence_key(owner_key(work / "key-good"), work / "gen-key-good"), "log": db,
+            "dataset": G.lerobot_set(work / "gen-lerobot"), "send": send}
+
+
 def run(work: Path, out: Path, kinds: tuple[str, ...] = KINDS, seed: int = 0, command: str = "",
-        on_case: Callable[[dict], None] | None = None) -> dict[str, Any]:
-    """Every case of ``kinds``; writes ``out`` (atomically) at the end with the totals and the machine."""
+        on_case: Callable[[dict], None] | None = None, generated: int = 0) -> dict[str, Any]:
+    """Every case of ``kinds``, and ``generated`` hypothesis-drawn cases per surface of guardvla_fuzz.generated;
+    writes ``out`` (atomically) at the end with the totals and the machine."""
     work.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     t0 = time.time()
@@ -852,6 +878,15 @@ def run(work: Path, out: Path, kinds: tuple[str, ...] = KINDS, seed: int = 0, co
                 rows.append(row)
                 if on_case:
                     on_case(row)
+        if generated:
+            from guardvla_fuzz import generated as G
+
+            ctx = generated_context(work, server.url)
+            for surface in G.SURFACES:
+                for row in G.cases(surface, generated, seed, ctx):
+                    rows.append(row)
+                    if on_case:
+                        on_case(row)
         alive = _alive(server.url)
     finally:
         server.stop()
@@ -861,10 +896,14 @@ def run(work: Path, out: Path, kinds: tuple[str, ...] = KINDS, seed: int = 0, co
            "accepted_bad": sum(r["observed"] == ACCEPTED and r["expected"] != ACCEPTED for r in rows),
            "server_errors": sum(r["observed"] == SERVER_ERROR for r in rows),
            "lost": sum(r["observed"] == "lost" for r in rows),
+           "undetected_tampers": sum(r["observed"] == "undetected" for r in rows),
+           "generated_cases": sum(bool(r.get("generated")) for r in rows),
            "not_as_expected": sum(not r["ok"] for r in rows),
            "server_answering_after": alive,
            "by_kind": {k: {"cases": sum(r["kind"] == k for r in rows),
-                           "ok": sum(r["ok"] for r in rows if r["kind"] == k)} for k in kinds},
+                           "ok": sum(r["ok"] for r in rows if r["kind"] == k),
+                           "generated": sum(r["kind"] == k and bool(r.get("generated")) for r in rows)}
+                       for k in dict.fromkeys([*kinds, *(r["kind"] for r in rows)])},
            "cases": rows}
     atomic_write_json(out, rec)
     return rec

@@ -37,6 +37,7 @@ from guardvla import constants as K
 from guardvla.config import GuardVLAError
 from guardvla.data import format as F
 from guardvla.data.video import decode_all, frames_at
+from guardvla.schema import EpisodeMeta, LeRobotInfo, check, load_json
 from guardvla.envs import task_instruction
 from guardvla.envs.libero.tasks import instruction_for, suite_tasks
 
@@ -61,9 +62,8 @@ def read_info(src: Path) -> dict:
     p = Path(src) / "meta" / "info.json"
     if not p.is_file():
         raise GuardVLAError(f"{src} is not a LeRobot data set (missing meta/info.json)")
-    info = json.loads(p.read_text())
-    if "features" not in info:
-        raise GuardVLAError(f"{p} has no 'features'")
+    info = load_json(p, str(p))
+    check(LeRobotInfo, info, str(p))  # the fields import reads, each within its rule (guardvla/schema.py)
     return info
 
 
@@ -226,15 +226,14 @@ def episode_lengths(src: Path, info: dict) -> dict[int, int]:
             if line.strip():
                 try:
                     r = json.loads(line)
-                    rows.append((int(r["episode_index"]), r))
-                except (ValueError, KeyError, TypeError):
-                    raise GuardVLAError(f"{path}:{n} is not an episode record (episode_index, length)") from None
+                except ValueError:
+                    raise GuardVLAError(f"{path}:{n} is not JSON") from None
+                e = check(EpisodeMeta, r if isinstance(r, dict) else {}, f"{path}:{n}")
+                rows.append((e.episode_index, r))
     out = {}
     for ep, r in rows:
-        n = r.get("length")
-        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
-            raise GuardVLAError(f"{src}: episode {ep}'s metadata gives length {n!r}, not a count")
-        out[int(ep)] = n
+        out[int(ep)] = check(EpisodeMeta, {"episode_index": int(ep), "length": r.get("length")},
+                             f"{src}: episode {ep}'s metadata").length
     return out
 
 
