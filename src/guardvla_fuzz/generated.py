@@ -202,7 +202,7 @@ def _dump(db: Path) -> str | None:
             return "\n".join(con.iterdump())
         finally:
             con.close()
-    except sqlite3.Error:
+    except (sqlite3.Error, ValueError):  # (a corrupted schema text is not UTF-8)
         return None
 
 

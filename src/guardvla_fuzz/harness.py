@@ -890,6 +890,9 @@ def run(work: Path, out: Path, kinds: tuple[str, ...] = KINDS, seed: int = 0, co
         alive = _alive(server.url)
     finally:
         server.stop()
+    for r in rows:  # the scratch folder's absolute path is the machine's, not the result's
+        for f in ("input", "message"):
+            r[f] = str(r[f]).replace(str(work.resolve()), "<work>").replace(str(work), "<work>")
     rec = {"benchmark": "fuzz", "command": command, "seed": seed, "machine": machine_record(),
            "minutes": (time.time() - t0) / 60, "cases_total": len(rows),
            "tracebacks": sum(r["observed"] == TRACEBACK for r in rows),
@@ -922,9 +925,10 @@ def _alive(url: str) -> bool:
 
 
 def table(rec: dict[str, Any]) -> str:
-    lines = ["| kind | cases | as expected |", "|---|---:|---:|"]
-    lines += [f"| {k} | {v['cases']} | {v['ok']} |" for k, v in rec["by_kind"].items()]
-    lines.append(f"| **all** | **{rec['cases_total']}** | **{rec['cases_total'] - rec['not_as_expected']}** |")
+    lines = ["| kind | cases | of them generated | as expected |", "|---|---:|---:|---:|"]
+    lines += [f"| {k} | {v['cases']} | {v.get('generated', 0)} | {v['ok']} |" for k, v in rec["by_kind"].items()]
+    lines.append(f"| **all** | **{rec['cases_total']}** | **{rec.get('generated_cases', 0)}** | "
+                 f"**{rec['cases_total'] - rec['not_as_expected']}** |")
     return "\n".join(lines)
 
 
@@ -936,5 +940,6 @@ def summary_table(r: dict) -> str:
     """The fuzz study by kind (table) with its totals."""
     m = r["machine"]
     return (table(r) + f"\n\ntracebacks {r['tracebacks']}, accepted bad {r['accepted_bad']}, server errors "
-            f"{r['server_errors']}, lost {r['lost']}; the server answering after all of it: "
+            f"{r['server_errors']}, lost {r['lost']}, undetected tampers {r.get('undetected_tampers', 0)} (seed "
+            f"{r['seed']}); the server answering after all of it: "
             f"{'yes' if r['server_answering_after'] else 'no'}. `{r['command']}` ({r['minutes']:.1f} min on {m['cpu']}).")

@@ -83,7 +83,7 @@ def _undamaged(path):
     """A registry command's SQLite errors as one line: the file is damaged."""
     try:
         yield
-    except sqlite3.DatabaseError as e:
+    except (sqlite3.DatabaseError, UnicodeDecodeError) as e:
         raise GuardVLAError(f"registry {path} is damaged: {' '.join(str(e).split())[:100]}") from None
 
 

@@ -185,6 +185,12 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, GuardVLAError, FileNotFoundError) as e:
         print(f"guardvla {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # a path the system refuses (too long, not a folder, no permission): one line
+        name = str(e.filename or "")
+        shown = name if len(name) <= 80 else name[:40] + "..." + name[-20:]
+        print(f"guardvla {args.command}: error: {e.strerror or type(e).__name__}"
+              + (f": {shown}" if shown else ""), file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"guardvla {args.command}: interrupted; run the same command again to resume", file=sys.stderr)
         return 130
