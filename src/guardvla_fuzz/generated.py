@@ -77,9 +77,16 @@ ARG = st.one_of(st.text(max_size=30), st.sampled_from(["--registry", "--key", "-
 
 
 def _row(kind: str, what: Any, expected: str, observed: str, message: str = "") -> dict[str, Any]:
-    shown = repr(what)
-    return {"kind": kind, "input": f"generated: {shown[:160]}", "expected": expected, "observed": observed,
-            "ok": observed == expected, "message": message[:300], "generated": True}
+    """One case's row (input and message whole: ``cases`` takes the scratch folder out, then shortens them)."""
+    return {"kind": kind, "input": f"generated: {what!r}", "expected": expected, "observed": observed,
+            "ok": observed == expected, "message": message, "generated": True}
+
+
+def _scrubbed(row: dict[str, Any], work: Path) -> dict[str, Any]:
+    for f, n in (("input", 160), ("message", 300)):
+        text = str(row[f]).replace(str(Path(work).resolve()), "<work>").replace(str(work), "<work>")
+        row[f] = text[:n] if f == "input" else text[-n:]
+    return row
 
 
 def _one_line(e: Exception) -> bool:
@@ -149,7 +156,7 @@ def _cli(ctx: dict, command: list[str], args: list[str]) -> dict[str, Any]:
     rc, out, err = cli(argv)
     last = err.strip().splitlines()[-1] if err.strip() else ""
     ok = rc in (0, 1) or rc == 2 and "Traceback" not in err
-    return _row("cli", argv, "answered", "answered" if ok else "traceback", last or out[-200:])
+    return _row("cli", argv, "answered", "answered" if ok else "traceback", last or out)
 
 
 def _ledger(ctx: dict, how: str, where: int, value: Any) -> dict[str, Any]:
@@ -192,7 +199,7 @@ def _ledger(ctx: dict, how: str, where: int, value: Any) -> dict[str, Any]:
         observed = "detected"
     else:
         observed = "traceback"
-    return _row("ledger", (how, where, value), "detected", observed, (err or out)[-200:])
+    return _row("ledger", (how, where, value), "detected", observed, err or out)
 
 
 def _dump(db: Path) -> str | None:
@@ -326,7 +333,7 @@ def cases(surface: str, n: int, seed: int, ctx: dict[str, Any]) -> list[dict[str
               suppress_health_check=list(HealthCheck))
     @given(**strategies)
     def draw(**kw):
-        rows.append(runner(ctx, **kw))
+        rows.append(_scrubbed(runner(ctx, **kw), ctx["work"]))
 
     draw()
     return rows

@@ -11,6 +11,12 @@ from guardvla.plugins import plugin_folders
 VISION_BACKBONES = ("cnn", "fused-vit", "siglip")
 
 
+SIZE_LIMITS = {"vision_layers": 512, "num_layers": 512, "expert_layers": 512, "vision_grid": 256, "chunk_size": 4096,
+               "flow_steps": 1024}
+"""The largest value of each size field a model config may ask for (others: 65536); the paper-size families are
+well inside them."""
+
+
 @dataclass(frozen=True)
 class ModelConfig(Config):
     family: str = "oft-compact"
@@ -59,7 +65,7 @@ class ModelConfig(Config):
     def validate(self) -> None:
         families = plugin_folders(str(Path(__file__)), "modeling")
         self._check(self.family in families, "family", f"must be one of {', '.join(families)}")
-        self._check(self.image_size >= 32, "image_size", "must be >= 32")
+        self._check(32 <= self.image_size <= 4096, "image_size", "must be in [32, 4096]")
         self._check(self.vision in VISION_BACKBONES, "vision", f"must be one of {VISION_BACKBONES}")
         self._check(self.image_size % self.patch_size == 0 or self.vision == "cnn", "image_size",
                     f"must be a multiple of patch_size={self.patch_size} for a ViT backbone")
@@ -67,8 +73,11 @@ class ModelConfig(Config):
                   "intermediate_size", "max_text_len", "chunk_size", "projector_hidden", "head_hidden", "flow_steps",
                   "expert_layers"):
             self._check(getattr(self, f) > 0, f, "must be > 0")
+            self._check(getattr(self, f) <= SIZE_LIMITS.get(f, 65536), f,
+                        f"must be <= {SIZE_LIMITS.get(f, 65536)} (a checkpoint asking for more is refused, not "
+                        "allocated)")
         self._check(self.hidden_size % self.num_heads == 0, "hidden_size", f"must be divisible by num_heads={self.num_heads}")
-        self._check(self.vocab_size >= 260, "vocab_size", "must be >= 260 (byte alphabet + PAD)")
+        self._check(260 <= self.vocab_size <= 1 << 22, "vocab_size", "must be in [260, 2^22] (byte alphabet + PAD)")
         self._check(0 <= self.bridge_layers <= self.num_layers, "bridge_layers", "must be in [0, num_layers]")
         self._check(0.0 <= self.dropout < 1.0, "dropout", "must be in [0, 1)")
         self._check(0.3 <= self.crop_scale <= 1.0, "crop_scale", "must be in [0.3, 1]")
