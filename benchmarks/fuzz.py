@@ -1,9 +1,9 @@
 """Bad inputs at every boundary (checkpoints, data sets, keys, configs, tokens, registries, server frames, hostile
-servers), each with what must happen, and hypothesis-drawn cases on six surfaces (guardvla_fuzz.generated): the
+servers), each with what must happen, and hypothesis-drawn cases on seven surfaces (guardvla_fuzz.generated): the
 harness guardvla_fuzz.harness (a test tool beside the library, which never imports it; its cases also run as
 tests/test_fuzz.py).
 
-    python benchmarks/fuzz.py [--kinds checkpoint,key,...] [--seed 0] [--generated 350]
+    python benchmarks/fuzz.py [--kinds checkpoint,key,...] [--seed 0] [--generated 300]
         [--out benchmarks/results/fuzz.json]
 
 Writes ``cases[kind, input, expected, observed, ok]`` and the totals ``tracebacks``, ``accepted_bad``,
@@ -27,8 +27,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--kinds", default=",".join(Z.KINDS), help=f"comma-separated, of {', '.join(Z.KINDS)}")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--generated", type=int, default=350,
-                   help="hypothesis-drawn cases per surface of guardvla_fuzz.generated (six surfaces)")
+    p.add_argument("--generated", type=int, default=300,
+                   help="hypothesis-drawn cases per surface of guardvla_fuzz.generated (seven surfaces)")
     p.add_argument("--work", default=None, help="scratch folder (default: a temporary one, removed)")
     p.add_argument("--out", default=str(RESULTS / "fuzz.json"))
     args = p.parse_args()

@@ -17,6 +17,9 @@ Surfaces and what must hold:
   (exit 1) or refuses the file on one line (exit 2); an ``ok`` there is an undetected tamper.
 - ``dataset``: a LeRobot data set whose info.json or episode metadata gets a generated value: import refuses it
   on one line or imports it (never a traceback).
+- ``hostile``: a provider's server whose reply to one call (info, vision or act) is generated (a field replaced,
+  the result replaced, or the whole frame): the verifier's client (RemoteSuspect) answers with arrays of the
+  shape it asked for and finite values, or a one-line error; never a traceback.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ from guardvla.ledger import TRIGGERS
 from guardvla.run.presets import get_preset
 from guardvla.signing import Identity
 
-SURFACES = ("frame", "key", "config", "cli", "ledger", "dataset")
+SURFACES = ("frame", "key", "config", "cli", "ledger", "dataset", "hostile")
 ANSWERED, UNDETECTED = "answered", "undetected"
 
 JSON = st.recursive(st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.floats() | st.text(max_size=40),
@@ -241,6 +244,39 @@ def _dataset(ctx: dict, target: str, field: str, value: Any) -> dict[str, Any]:
     return _row("dataset", {target: {field: value}}, "answered", observed, message)
 
 
+def _hostile(ctx: dict, method: str, how: str, field: str, value: Any) -> dict[str, Any]:
+    import numpy as np
+
+    from guardvla import constants as K
+    from guardvla.audit import protocol as P
+    from guardvla.audit.client import RemoteSuspect
+
+    def spoil(m: str, rid: Any, result: dict) -> bytes | str | None:
+        if m != method:
+            return P.reply(rid, result)
+        if how == "frame":
+            return value if isinstance(value, (bytes, str)) else P.encode(value)
+        if how == "result":
+            return P.encode({"id": rid, "ok": True, "result": value})
+        return P.encode({"id": rid, "ok": True, "result": {**result, field: value}})
+
+    ctx["spoil"]["fn"] = spoil
+    what = {"method": method, how: value} if how != "field" else {"method": method, field: value}
+    img = np.zeros((2, len(K.IMAGE_KEYS), 96, 96, 3), np.uint8)
+    try:
+        with RemoteSuspect(ctx["hostile_url"], ctx["token"], timeout=10) as s:
+            a = s.act(img, np.zeros((2, K.PROPRIO_DIM), np.float32), ["x", "y"])
+            f = s.vision(img)
+        good = a.shape[0] == 2 and np.isfinite(a).all() and f.shape[0] == 2 and bool(np.isfinite(f.numpy()).all())
+        observed = "answered" if good else "accepted-bad"
+        message = "" if good else f"actions {list(a.shape)}, features {list(f.shape)}"
+    except GuardVLAError as e:
+        observed, message = ("answered" if _one_line(e) else "traceback"), str(e)
+    except Exception as e:  # noqa: BLE001
+        observed, message = "traceback", f"{type(e).__name__}: {e}"
+    return _row("hostile", what, "answered", observed, message)
+
+
 STRATEGIES: dict[str, tuple[Callable, dict[str, Any]]] = {
     "frame": (_frame, {"msg": st.fixed_dictionaries({"id": st.one_of(st.integers(-(2**63), 2**64 - 1), JSON),
                                                       "method": st.one_of(st.sampled_from(METHODS), JSON),
@@ -259,6 +295,12 @@ STRATEGIES: dict[str, tuple[Callable, dict[str, Any]]] = {
                                                  "heads.signature", "heads.row_hash", "audits.prev_hash"]),
                          "where": st.integers(0, 2**20), "value": st.one_of(JSON, st.binary(min_size=1,
                                                                                              max_size=64))}),
+    "hostile": (_hostile, {"method": st.sampled_from(["info", "act", "vision"]),
+                           "how": st.sampled_from(["field", "field", "result", "frame"]),
+                           "field": st.sampled_from(["actions", "features", "architecture", "max_batch", "protocol",
+                                                     "views", "image_size"]),
+                           "value": st.one_of(VALUE, st.fixed_dictionaries({"id": JSON, "ok": JSON,
+                                                                           "result": VALUE}))}),
     "dataset": (_dataset, {"target": st.sampled_from(["info", "episodes"]),
                            "field": st.sampled_from(["fps", "features", "codebase_version", "video_path",
                                                      "chunks_size", "length", "episode_index", "tasks"]),

@@ -672,6 +672,8 @@ def hostile_cases(work: Path, cfg_args: list[str], service) -> list[Case]:
     tok.write_text(f"verifier {TOKEN}\n")
     cases = []
     for mode, about in MODES.items():
+        if mode == "spoiled":  # the generated replies' mode (guardvla_fuzz.generated's hostile surface)
+            continue
         expected = ACCEPTED if mode == "honest" else FAILED_TRIALS if mode in ("nan-actions", "huge-actions") else REFUSED
 
         def run(mode=mode):
@@ -824,7 +826,7 @@ def tamper_cases(work: Path) -> list[Case]:
 
 
 # --- the run --------------------------------------------------------------------------------------------------
-def generated_context(work: Path, server_url: str) -> dict[str, Any]:
+def generated_context(work: Path, server_url: str, service: AuditService) -> dict[str, Any]:
     """What guardvla_fuzz.generated's surfaces need: a key with an exact-test section, a signed log, a LeRobot
     data set, and ``send`` (one frame to the live server, its outcome as frame_cases reads it)."""
     from guardvla_fuzz import generated as G
@@ -845,8 +847,11 @@ def generated_context(work: Path, server_url: str) -> dict[str, Any]:
         return (SERVER_ERROR if err.get("code") == "internal" else ERROR_REPLY), str(err.get("message"))[:200]
 
     db, _ = audit_log(work / "gen-log")
+    spoil: dict[str, Any] = {"fn": None}
+    hostile = HostileServer(service, "spoiled", spoil=lambda m, rid, res: spoil["fn"](m, rid, res)).start()
     return {"work": work, "key": G.evidence_key(owner_key(work / "key-good"), work / "gen-key-good"), "log": db,
-            "dataset": G.lerobot_set(work / "gen-lerobot"), "send": send}
+            "dataset": G.lerobot_set(work / "gen-lerobot"), "send": send, "spoil": spoil,
+            "hostile_url": hostile.url, "hostile": hostile, "token": TOKEN}
 
 
 def run(work: Path, out: Path, kinds: tuple[str, ...] = KINDS, seed: int = 0, command: str = "",
@@ -881,12 +886,15 @@ def run(work: Path, out: Path, kinds: tuple[str, ...] = KINDS, seed: int = 0, co
         if generated:
             from guardvla_fuzz import generated as G
 
-            ctx = generated_context(work, server.url)
-            for surface in G.SURFACES:
-                for row in G.cases(surface, generated, seed, ctx):
-                    rows.append(row)
-                    if on_case:
-                        on_case(row)
+            ctx = generated_context(work, server.url, service)
+            try:
+                for surface in G.SURFACES:
+                    for row in G.cases(surface, generated, seed, ctx):
+                        rows.append(row)
+                        if on_case:
+                            on_case(row)
+            finally:
+                ctx["hostile"].stop()
         alive = _alive(server.url)
     finally:
         server.stop()

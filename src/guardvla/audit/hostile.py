@@ -45,16 +45,20 @@ MODES: dict[str, str] = {
     "oversize": "replies with a frame over the client's size limit",
     "claimed-shape": "an array whose shape claims a billion elements",
     "http-500": "fails the websocket handshake with HTTP 500",
+    "spoiled": "each reply made by the ``spoil`` function given (generated replies: guardvla_fuzz.generated)",
 }
 
 
 class HostileServer:
     """Serve ``service`` (an AuditService) from a thread, spoiling replies per ``mode``; ``start``/``stop``."""
 
-    def __init__(self, service, mode: str, silent_s: float = 30.0):
+    def __init__(self, service, mode: str, silent_s: float = 30.0, spoil=None):
+        """``spoil(method, request id, honest result) -> frame`` (bytes or str; None: close) for mode 'spoiled'."""
         if mode not in MODES:
             raise ValueError(f"unknown hostile mode {mode!r} (one of {', '.join(MODES)})")
-        self.service, self.mode, self.silent_s = service, mode, silent_s
+        if (mode == "spoiled") != (spoil is not None):
+            raise ValueError("mode 'spoiled' takes a spoil function, and only it does")
+        self.service, self.mode, self.silent_s, self.spoil = service, mode, silent_s, spoil
         self.port: int | None = None
         self._server = None
         self._thread: threading.Thread | None = None
@@ -70,6 +74,8 @@ class HostileServer:
             time.sleep(self.silent_s)
             return None
         result = self.service.call(method, req.get("args", {}))
+        if m == "spoiled":
+            return self.spoil(method, rid, result)
         if method == "info":
             result = self._info(dict(result))
         elif method == "act":
