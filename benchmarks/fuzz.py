@@ -1,5 +1,5 @@
 """Bad inputs at every boundary (checkpoints, data sets, keys, configs, tokens, registries, server frames, hostile
-servers), each with what must happen, and hypothesis-drawn cases on seven surfaces (guardvla_fuzz.generated): the
+servers), each with what must happen, and hypothesis-drawn cases on eight surfaces (guardvla_fuzz.generated): the
 harness guardvla_fuzz.harness (a test tool beside the library, which never imports it; its cases also run as
 tests/test_fuzz.py).
 
@@ -28,7 +28,7 @@ def main() -> int:
     p.add_argument("--kinds", default=",".join(Z.KINDS), help=f"comma-separated, of {', '.join(Z.KINDS)}")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--generated", type=int, default=300,
-                   help="hypothesis-drawn cases per surface of guardvla_fuzz.generated (seven surfaces)")
+                   help="hypothesis-drawn cases per surface of guardvla_fuzz.generated (eight surfaces)")
     p.add_argument("--work", default=None, help="scratch folder (default: a temporary one, removed)")
     p.add_argument("--out", default=str(RESULTS / "fuzz.json"))
     args = p.parse_args()

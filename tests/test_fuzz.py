@@ -21,7 +21,7 @@ GENERATED = 12
 """Generated cases per surface in CI (benchmarks/fuzz.py draws hundreds)."""
 
 
-@pytest.mark.parametrize("surface", ["frame", "key", "config", "cli", "ledger", "dataset", "hostile"])
+@pytest.mark.parametrize("surface", ["frame", "frame-openpi", "key", "config", "cli", "ledger", "dataset", "hostile"])
 def test_every_generated_case_of_a_surface_ends_as_its_oracle_says(fuzz_run, surface):
     rows = [r for r in fuzz_run["cases"] if r.get("generated") and r["kind"] == surface]
     assert len(rows) >= GENERATED // 2, len(rows)
@@ -41,7 +41,7 @@ def test_every_bad_input_of_a_kind_ends_as_expected(fuzz_run, kind):
 
 def test_totals_and_the_server_survives(fuzz_run):
     assert fuzz_run["tracebacks"] == fuzz_run["accepted_bad"] == fuzz_run["server_errors"] == fuzz_run["lost"] == 0
-    assert fuzz_run["undetected_tampers"] == 0 and fuzz_run["generated_cases"] >= 7 * GENERATED // 2
+    assert fuzz_run["undetected_tampers"] == 0 and fuzz_run["generated_cases"] >= 8 * GENERATED // 2
     assert fuzz_run["server_answering_after"] is True
     assert json.loads(json.dumps(fuzz_run))["cases_total"] == len(fuzz_run["cases"]) > 250
 

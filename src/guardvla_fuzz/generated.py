@@ -6,6 +6,7 @@ Surfaces and what must hold:
 
 - ``frame``: generated request frames (a method, an id, arguments of any type, arrays of any dtype, shape and
   bytes) sent to a live audit server: every one is answered (a reply or a named error), never ``internal``.
+- ``frame-openpi``: the same for a server speaking openpi's framing (its arrays and scalars, its ``infer``).
 - ``key``: a key whose evidence section or trigger fields get a generated value, re-signed by a fresh identity:
   ``load_key`` refuses it on one line, or accepts it only when the value keeps the oracle's rules (RULES).
 - ``config``: generated ``--set`` items on real field names: refused on one line (ConfigError), or accepted with
@@ -41,7 +42,7 @@ from guardvla.ledger import TRIGGERS
 from guardvla.run.presets import get_preset
 from guardvla.signing import Identity
 
-SURFACES = ("frame", "key", "config", "cli", "ledger", "dataset", "hostile")
+SURFACES = ("frame", "frame-openpi", "key", "config", "cli", "ledger", "dataset", "hostile")
 ANSWERED, UNDETECTED = "answered", "undetected"
 
 JSON = st.recursive(st.none() | st.booleans() | st.integers(-(2**70), 2**70) | st.floats() | st.text(max_size=40),
@@ -52,6 +53,10 @@ ARRAY = st.fixed_dictionaries({
     "dtype": st.sampled_from(["uint8", "float32", "float64", "int64", "int32", "bool", "float16", "object", "S3", 1]),
     "shape": st.lists(st.one_of(st.integers(0, 40), st.sampled_from([2**31, 2**62, -1])), max_size=7)})
 VALUE = st.one_of(JSON, ARRAY, st.binary(max_size=64), st.lists(ARRAY, max_size=2))
+OPENPI_ARRAY = st.fixed_dictionaries({
+    b"__ndarray__": st.one_of(st.just(True), JSON), b"data": st.one_of(st.binary(max_size=256), JSON),
+    b"dtype": st.sampled_from(["|u1", "<f4", ">f4", "<f8", "<i8", "|b1", "O", "<U3", "", 5, b"<f4"]),
+    b"shape": st.lists(st.one_of(st.integers(0, 40), st.sampled_from([2**31, 2**62, -1])), max_size=7)})
 METHODS = ["info", "act", "vision", "act_tokens", "llm", "", "ACT", "__init__", "call"]
 
 HEX = set("0123456789abcdef")
@@ -107,6 +112,18 @@ def _frame(ctx: dict, msg: dict) -> dict[str, Any]:
     observed, message = ctx["send"](data)
     return _row("frame", msg, ANSWERED, ANSWERED if observed in ("accepted", "error-reply", "closed") else observed,
                 message)
+
+
+def _frame_openpi(ctx: dict, msg: dict) -> dict[str, Any]:
+    import msgpack
+
+    try:
+        data = msgpack.packb(msg, use_bin_type=True)
+    except (OverflowError, ValueError, TypeError):
+        data = b"\xc1" + repr(msg).encode()[:200]
+    observed, message = ctx["send_openpi"](data)
+    return _row("frame-openpi", msg, ANSWERED, ANSWERED if observed in ("accepted", "error-reply", "closed")
+                else observed, message)
 
 
 def _key(ctx: dict, field: str, value: Any, section: str) -> dict[str, Any]:
@@ -284,6 +301,12 @@ STRATEGIES: dict[str, tuple[Callable, dict[str, Any]]] = {
                                                           st.sampled_from(["images", "proprio", "instructions",
                                                                            "tokens", "mask", "x"]), VALUE,
                                                           max_size=4), VALUE)})}),
+    "frame-openpi": (_frame_openpi, {"msg": st.one_of(
+        st.dictionaries(st.one_of(st.sampled_from(["observation/image", "observation/wrist_image", "observation/state",
+                                                   "prompt", "__method__", "__id__"]), st.text(max_size=6),
+                                  st.binary(max_size=4)),
+                        st.one_of(VALUE, OPENPI_ARRAY, st.sampled_from(["infer", "act", "vision", "info"])),
+                        max_size=5), OPENPI_ARRAY)}),
     "key": (_key, {"field": st.sampled_from([*RULES, "dim", "carrier", "carrier_config", "reference"]),
                    "value": JSON, "section": st.just("evidence")}),
     "config": (_config, {"field": st.sampled_from(CONFIG_FIELDS),

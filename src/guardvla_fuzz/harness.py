@@ -846,12 +846,40 @@ def generated_context(work: Path, server_url: str, service: AuditService) -> dic
         err = rep.get("error") or {}
         return (SERVER_ERROR if err.get("code") == "internal" else ERROR_REPLY), str(err.get("message"))[:200]
 
+    openpi = build_server(task_checkpoint(), {TOKEN: "fuzzer"}, ServerConfig(port=0, protocol="openpi"),
+                          log_event=lambda e: None).start()
+    pconn: dict[str, Any] = {}
+
+    def send_openpi(data: bytes) -> tuple[str, str]:
+        from guardvla.audit import openpi as O
+        from websockets.sync.client import connect
+
+        try:
+            if pconn.get("ws") is None:
+                pconn["ws"] = connect(openpi.url, additional_headers={"Authorization": f"Api-Key {TOKEN}"},
+                                      max_size=64 * 2**20, compression=None, proxy=None, open_timeout=30)
+                pconn["ws"].recv(timeout=30)  # the metadata frame
+            pconn["ws"].send(data)
+            rep = pconn["ws"].recv(timeout=60)
+        except Exception as e:  # noqa: BLE001 - a closed or dead connection
+            pconn["ws"] = None
+            return (CLOSED if "1009" in str(e) else SERVER_ERROR), f"{type(e).__name__}: {str(e)[:160]}"
+        if isinstance(rep, str):
+            return (SERVER_ERROR if rep.startswith("internal") else ERROR_REPLY), rep[:200]
+        try:
+            obj = O.unpack(rep, finite=False)
+        except P.ProtocolError as e:
+            return SERVER_ERROR, f"an unreadable reply: {e}"
+        err = obj.get("error") if isinstance(obj.get("error"), dict) else {}
+        return (SERVER_ERROR if err.get("code") == "internal" else ACCEPTED), str(err.get("message", ""))[:200]
+
     db, _ = audit_log(work / "gen-log")
     spoil: dict[str, Any] = {"fn": None}
     hostile = HostileServer(service, "spoiled", spoil=lambda m, rid, res: spoil["fn"](m, rid, res)).start()
     return {"work": work, "key": G.evidence_key(owner_key(work / "key-good"), work / "gen-key-good"), "log": db,
             "dataset": G.lerobot_set(work / "gen-lerobot"), "send": send, "spoil": spoil,
-            "hostile_url": hostile.url, "hostile": hostile, "token": TOKEN}
+            "hostile_url": hostile.url, "hostile": hostile, "token": TOKEN, "send_openpi": send_openpi,
+            "servers": [hostile, openpi]}
 
 
 def run(work: Path, out: Path, kinds: tuple[str, ...] = KINDS, seed: int = 0, command: str = "",
@@ -894,7 +922,8 @@ def run(work: Path, out: Path, kinds: tuple[str, ...] = KINDS, seed: int = 0, co
                         if on_case:
                             on_case(row)
             finally:
-                ctx["hostile"].stop()
+                for srv in ctx["servers"]:
+                    srv.stop()
         alive = _alive(server.url)
     finally:
         server.stop()

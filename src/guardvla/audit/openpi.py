@@ -92,7 +92,10 @@ def unpack(data: bytes | str, finite: bool = True) -> dict[str, Any]:
         raise P.ProtocolError(f"not a msgpack message: {type(e).__name__}: {str(e)[:80]}") from None
     if not isinstance(obj, dict):
         raise P.ProtocolError(f"a message must be a map, got {type(obj).__name__}")
-    return P._walk(_ours(obj, "message", 0), "message", 0, finite)
+    ours = _ours(obj, "message", 0)
+    if not isinstance(ours, dict) or "__ndarray__" in ours:
+        raise P.ProtocolError("a message must be a map of fields, not an array or a scalar")
+    return P._walk(ours, "message", 0, finite)
 
 
 def observation_args(obs: dict[str, Any]) -> dict[str, Any]:
