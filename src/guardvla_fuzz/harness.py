@@ -503,29 +503,36 @@ def registry_cases(work: Path) -> list[Case]:
 
 
 # --- the audit server -----------------------------------------------------------------------------------------
-def frame_cases(server_url: str, rng: np.random.Generator) -> list[Case]:
-    """Bad requests to a live server (its max_batch 16, max_request_bytes 4 MiB)."""
-    import msgpack
-
+def frame_sender(server_url: str) -> Callable[[bytes], tuple[str, str]]:
+    """send(frame) -> (outcome, message) over one kept connection to a live server (reopened after a close):
+    accepted, error-reply, closed (a frame over the size limit) or server-error (an ``internal`` reply)."""
     conn: dict[str, Any] = {}
 
-    def client() -> AuditClient:
+    def send(data: bytes) -> tuple[str, str]:
         if conn.get("c") is None:
             conn["c"] = AuditClient(server_url, TOKEN, timeout=60)
-        return conn["c"]
-
-    def send(data: bytes, expected: str) -> tuple[str, str]:
         try:
-            rep = client().send_raw(data)
+            rep = conn["c"].send_raw(data)
         except GuardVLAError as e:
             conn["c"] = None
             return (CLOSED if "1009" in str(e) else SERVER_ERROR), str(e)[:200]
         if rep.get("ok"):
             return ACCEPTED, ""
         err = rep.get("error") or {}
-        if err.get("code") == "internal":
-            return SERVER_ERROR, str(err.get("message"))[:200]
-        return ERROR_REPLY, f"{err.get('code')}: {str(err.get('message'))[:200]}"
+        code = SERVER_ERROR if err.get("code") == "internal" else ERROR_REPLY
+        return code, f"{err.get('code')}: {str(err.get('message'))[:200]}"
+
+    return send
+
+
+def frame_cases(server_url: str, rng: np.random.Generator) -> list[Case]:
+    """Bad requests to a live server (its max_batch 16, max_request_bytes 4 MiB)."""
+    import msgpack
+
+    sender = frame_sender(server_url)
+
+    def send(data: bytes, expected: str) -> tuple[str, str]:
+        return sender(data)
 
     B, side = 2, 96
     img = rng.integers(0, 255, (B, len(K.IMAGE_KEYS), side, side, 3), dtype=np.uint8)
@@ -831,21 +838,7 @@ def generated_context(work: Path, server_url: str, service: AuditService) -> dic
     data set, and ``send`` (one frame to the live server, its outcome as frame_cases reads it)."""
     from guardvla_fuzz import generated as G
 
-    conn: dict[str, Any] = {}
-
-    def send(data: bytes) -> tuple[str, str]:
-        if conn.get("c") is None:
-            conn["c"] = AuditClient(server_url, TOKEN, timeout=60)
-        try:
-            rep = conn["c"].send_raw(data)
-        except GuardVLAError as e:
-            conn["c"] = None
-            return (CLOSED if "1009" in str(e) else SERVER_ERROR), str(e)[:200]
-        if rep.get("ok"):
-            return ACCEPTED, ""
-        err = rep.get("error") or {}
-        return (SERVER_ERROR if err.get("code") == "internal" else ERROR_REPLY), str(err.get("message"))[:200]
-
+    send = frame_sender(server_url)
     openpi = build_server(task_checkpoint(), {TOKEN: "fuzzer"}, ServerConfig(port=0, protocol="openpi"),
                           log_event=lambda e: None).start()
     pconn: dict[str, Any] = {}
